@@ -1,0 +1,212 @@
+//! The small traits every capture backend implements (V4L2, libfreenect2, the simulator).
+//!
+//! The daemon owns the sweep loop; a backend only knows how to set a control, hand out the
+//! next frame converted to packed RGB24 straight into the caller's buffer (which is the
+//! loaned shared-memory slice), and reopen itself after an unplug.
+
+use std::fmt;
+
+/// Range of an integer V4L2-style control, as the driver reports it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ControlRange {
+    /// Smallest accepted value.
+    pub min: i32,
+    /// Largest accepted value.
+    pub max: i32,
+    /// Granularity: valid values are `min + k * step`.
+    pub step: i32,
+    /// The driver's default value.
+    pub default: i32,
+}
+
+/// Pinhole intrinsics plus plumb-bob distortion, OpenCV convention.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Intrinsics {
+    /// Image width in pixels the intrinsics describe.
+    pub width: u32,
+    /// Image height in pixels.
+    pub height: u32,
+    /// Focal length in pixels, x.
+    pub fx: f64,
+    /// Focal length in pixels, y.
+    pub fy: f64,
+    /// Principal point x in pixels.
+    pub cx: f64,
+    /// Principal point y in pixels.
+    pub cy: f64,
+    /// k1, k2, p1, p2, k3.
+    pub distortion: [f64; 5],
+}
+
+/// A rigid transform `a_from_b`: `p_a = rotation * p_b + translation_m`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RigidTransform {
+    /// Row-major 3x3 rotation.
+    pub rotation: [[f64; 3]; 3],
+    /// Translation in metres.
+    pub translation_m: [f64; 3],
+}
+
+impl RigidTransform {
+    /// The identity transform.
+    #[must_use]
+    pub const fn identity() -> Self {
+        Self {
+            rotation: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+            translation_m: [0.0; 3],
+        }
+    }
+
+    /// Applies the transform to a point.
+    #[must_use]
+    pub fn apply(&self, p: [f64; 3]) -> [f64; 3] {
+        let r = &self.rotation;
+        let t = &self.translation_m;
+        [
+            r[0][0] * p[0] + r[0][1] * p[1] + r[0][2] * p[2] + t[0],
+            r[1][0] * p[0] + r[1][1] * p[1] + r[1][2] * p[2] + t[1],
+            r[2][0] * p[0] + r[2][1] * p[1] + r[2][2] * p[2] + t[2],
+        ]
+    }
+}
+
+/// What a camera backend reports about itself once opened.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CameraInfo {
+    /// Human-readable identity (driver, card, bus, serial) for logs.
+    pub description: String,
+    /// Output width in pixels (frames are delivered as packed RGB24).
+    pub width: u32,
+    /// Output height in pixels.
+    pub height: u32,
+    /// Nominal frame rate.
+    pub fps: f64,
+    /// Range of the control the sweep drives (normally `focus_absolute`).
+    pub sweep_control: ControlRange,
+    /// Calibrated intrinsics, when known (the simulator always knows them).
+    pub intrinsics: Option<Intrinsics>,
+}
+
+/// Metadata of one delivered frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct FrameMeta {
+    /// Buffer timestamp, `CLOCK_MONOTONIC` nanoseconds (start of exposure or driver stamp).
+    pub timestamp_nanos: u64,
+    /// Device frame sequence number (V4L2 `sequence`), kept beside the time base.
+    pub sequence: u64,
+    /// Frames the device skipped before this one (sequence gap), counted as drops.
+    pub dropped_before: u32,
+    /// Exposure in microseconds in effect for this frame.
+    pub exposure_micros: u32,
+    /// The driver flagged this buffer as corrupt (`V4L2_BUF_FLAG_ERROR`): never publish it.
+    pub corrupt: bool,
+}
+
+/// Why a camera call failed. The daemon reacts per variant.
+#[derive(Debug, thiserror::Error)]
+pub enum CameraError {
+    /// The device went away (ENODEV, fatal EIO): the daemon closes it and calls
+    /// [`Camera::reopen`] with backoff until it is back.
+    #[error("camera disconnected: {0}")]
+    Disconnected(String),
+    /// A control or format the configuration asks for does not exist or is out of range.
+    #[error("{0}")]
+    Unsupported(String),
+    /// Any other I/O failure.
+    #[error("camera I/O failed: {0}")]
+    Io(String),
+}
+
+/// A focus-sweeping webcam.
+pub trait Camera: Send {
+    /// Identity, geometry and control range.
+    fn info(&self) -> CameraInfo;
+
+    /// Sets the swept control and returns the value read back from the device.
+    ///
+    /// # Errors
+    /// [`CameraError`] when the device rejects it or is gone.
+    fn set_sweep_control(&mut self, value: i32) -> Result<i32, CameraError>;
+
+    /// Blocks for the next frame and writes it as packed RGB24 (`width * 3` bytes a row) into
+    /// `out`, which is exactly `width * height * 3` bytes.
+    ///
+    /// # Errors
+    /// [`CameraError`] when the device fails or is gone.
+    fn next_frame(&mut self, out: &mut [u8]) -> Result<FrameMeta, CameraError>;
+
+    /// Closes every handle and opens the device again (after an unplug).
+    ///
+    /// # Errors
+    /// [`CameraError::Disconnected`] while the device is still absent.
+    fn reopen(&mut self) -> Result<(), CameraError>;
+
+    /// The exact lens model, where the backend knows it (the simulator). Real cameras get
+    /// theirs from the calibrated configuration instead.
+    fn lens_model(&self) -> Option<crate::optics::LensModel> {
+        None
+    }
+
+    /// Exact depth in metres in the webcam frame for every pixel of the last frame, row-major
+    /// (simulator only: real cameras return `None`).
+    fn ground_truth_depth_m(&self) -> Option<&[f32]> {
+        None
+    }
+}
+
+/// One frame from a depth sensor, in its own (IR camera) frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DepthFrame {
+    /// `CLOCK_MONOTONIC` nanoseconds.
+    pub timestamp_nanos: u64,
+    /// Device clock (Kinect ticks), kept beside the time base.
+    pub device_timestamp: u64,
+    /// Width in pixels (512 for a Kinect V2).
+    pub width: u32,
+    /// Height in pixels (424 for a Kinect V2).
+    pub height: u32,
+    /// Depth in metres, row-major; `0.0` is invalid.
+    pub depth_m: Vec<f32>,
+}
+
+/// Geometry of a depth sensor relative to the webcam.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DepthSensorInfo {
+    /// IR camera intrinsics and distortion.
+    pub intrinsics: Intrinsics,
+    /// Maps points in the depth sensor's frame into the webcam's frame.
+    pub webcam_from_kinect: RigidTransform,
+}
+
+/// Why a depth sensor call failed.
+#[derive(Debug, thiserror::Error)]
+pub enum DepthSensorError {
+    /// The device went away; reopen with backoff.
+    #[error("depth sensor disconnected: {0}")]
+    Disconnected(String),
+    /// Any other failure.
+    #[error("depth sensor failed: {0}")]
+    Io(String),
+}
+
+/// A ground-truth depth sensor (Kinect V2 or its simulation).
+pub trait DepthSensor: Send {
+    /// Geometry.
+    fn info(&self) -> DepthSensorInfo;
+
+    /// Blocks for the next depth frame.
+    ///
+    /// # Errors
+    /// [`DepthSensorError`] when the device fails or is gone.
+    fn next_frame(&mut self) -> Result<DepthFrame, DepthSensorError>;
+}
+
+impl fmt::Display for ControlRange {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "[{}, {}] step {} (default {})",
+            self.min, self.max, self.step, self.default
+        )
+    }
+}
