@@ -1,0 +1,296 @@
+//! Depth maps (from focus measures or a network) and the obstacle summary derived from them.
+//!
+//! Every depth producer publishes the same [`DepthHeader`] + `[u8]` payload on
+//! `{prefix}/depth/{method}`: payload = `depth` block (`f32` metres, [`crate::DEPTH_INVALID_M`]
+//! where invalid) followed by a `confidence` block (`f32` in `[0, 1]`), each `width * height`
+//! values row-major, each 64-byte aligned.
+
+use iceoryx2::prelude::ZeroCopySend;
+
+use crate::{
+    align_up, fixed_str, read_fixed_str, BlockRef, CameraIntrinsics, DEPTH_MAGIC, LAYOUT_VERSION,
+    MAX_IMAGE_SIDE, OBSTACLE_MAGIC,
+};
+
+/// Most bands an [`ObstacleScan`] carries.
+pub const MAX_BANDS: usize = 32;
+
+/// Header of a depth map.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("focusd::DepthHeader")]
+#[repr(C)]
+pub struct DepthHeader {
+    /// [`DEPTH_MAGIC`].
+    pub magic: u32,
+    /// [`LAYOUT_VERSION`].
+    pub layout_version: u32,
+    /// Sequence of the stack this depth map was computed from.
+    pub source_sequence: u64,
+    /// NUL-padded method name, e.g. `dff-sml` or `onnx`.
+    pub method: [u8; 16],
+    /// Width, pixels.
+    pub width: u32,
+    /// Height, pixels.
+    pub height: u32,
+    /// Reserved, zero.
+    pub flags: u32,
+    /// Reserved, zero.
+    pub reserved: u32,
+    /// Depth block (`f32` metres).
+    pub depth: BlockRef,
+    /// Confidence block (`f32`, 0..1).
+    pub confidence: BlockRef,
+    /// When the source stack was sent (its `publish_nanos`), `CLOCK_MONOTONIC` ns.
+    pub stack_sent_nanos: u64,
+    /// When the producer received the stack.
+    pub stack_received_nanos: u64,
+    /// When the depth map was computed.
+    pub computed_nanos: u64,
+    /// When this message was sent.
+    pub published_nanos: u64,
+    /// Intrinsics of the depth map's pixel grid (the webcam's, scaled if resized).
+    pub intrinsics: CameraIntrinsics,
+}
+
+/// Why a depth message was rejected.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum DepthError {
+    /// Wrong magic.
+    #[error("depth header magic is {0:#010x}, expected \"FDDP\": the publisher is not a focusd depth producer")]
+    BadMagic(u32),
+    /// Other version.
+    #[error("depth layout version {found} is not supported by this reader (it reads version {supported})")]
+    UnsupportedVersion {
+        /// Found.
+        found: u32,
+        /// Supported.
+        supported: u32,
+    },
+    /// Bad geometry.
+    #[error("depth map size {width}×{height} is outside 1..=8192 per side")]
+    Size {
+        /// Width.
+        width: u32,
+        /// Height.
+        height: u32,
+    },
+    /// A block does not match or fit.
+    #[error("depth block `{block}` (offset {offset}, length {length}) does not match a {expected}-byte block inside a {payload_len}-byte payload")]
+    Block {
+        /// Block name.
+        block: &'static str,
+        /// Offset.
+        offset: u64,
+        /// Length.
+        length: u64,
+        /// Expected length.
+        expected: u64,
+        /// Payload length.
+        payload_len: u64,
+    },
+    /// Payload not 4-byte aligned in memory.
+    #[error("depth payload is not 4-byte aligned in memory; create the service with 64-byte payload alignment")]
+    Misaligned,
+}
+
+/// Geometry of a depth map message.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DepthLayout {
+    /// Width, pixels.
+    pub width: u32,
+    /// Height, pixels.
+    pub height: u32,
+}
+
+impl DepthLayout {
+    /// `(depth, confidence, payload_len)`.
+    #[must_use]
+    pub fn blocks(&self) -> (BlockRef, BlockRef, u64) {
+        let n = u64::from(self.width) * u64::from(self.height) * 4;
+        let depth = BlockRef {
+            offset: 0,
+            length: n,
+        };
+        // n ≤ 8192² · 4 so this cannot overflow.
+        let conf_off = align_up(n).unwrap_or(n);
+        let confidence = BlockRef {
+            offset: conf_off,
+            length: n,
+        };
+        (depth, confidence, conf_off + n)
+    }
+
+    /// Writes magic, version, geometry and block table into `header`.
+    pub fn write_into(&self, header: &mut DepthHeader, method: &str) {
+        let (depth, confidence, _) = self.blocks();
+        header.magic = DEPTH_MAGIC;
+        header.layout_version = LAYOUT_VERSION;
+        header.method = fixed_str(method);
+        header.width = self.width;
+        header.height = self.height;
+        header.depth = depth;
+        header.confidence = confidence;
+    }
+}
+
+impl DepthHeader {
+    /// The method name.
+    #[must_use]
+    pub fn method(&self) -> String {
+        read_fixed_str(&self.method)
+    }
+
+    /// Checks magic, version, size and blocks against `payload_len`.
+    ///
+    /// # Errors
+    /// [`DepthError`] naming what is wrong.
+    pub fn validate(&self, payload_len: usize) -> Result<(), DepthError> {
+        if self.magic != DEPTH_MAGIC {
+            return Err(DepthError::BadMagic(self.magic));
+        }
+        if self.layout_version != LAYOUT_VERSION {
+            return Err(DepthError::UnsupportedVersion {
+                found: self.layout_version,
+                supported: LAYOUT_VERSION,
+            });
+        }
+        let side_ok = |v: u32| (1..=MAX_IMAGE_SIDE).contains(&v);
+        if !side_ok(self.width) || !side_ok(self.height) {
+            return Err(DepthError::Size {
+                width: self.width,
+                height: self.height,
+            });
+        }
+        let expected = u64::from(self.width) * u64::from(self.height) * 4;
+        let payload_len = payload_len as u64;
+        for (block, r) in [("depth", self.depth), ("confidence", self.confidence)] {
+            let fits = r
+                .offset
+                .checked_add(r.length)
+                .is_some_and(|e| e <= payload_len);
+            if r.length != expected || !fits || !r.offset.is_multiple_of(64) {
+                return Err(DepthError::Block {
+                    block,
+                    offset: r.offset,
+                    length: r.length,
+                    expected,
+                    payload_len,
+                });
+            }
+        }
+        let (d, c) = (self.depth, self.confidence);
+        if d.offset < c.offset + c.length && c.offset < d.offset + d.length {
+            return Err(DepthError::Block {
+                block: "confidence",
+                offset: c.offset,
+                length: c.length,
+                expected,
+                payload_len,
+            });
+        }
+        Ok(())
+    }
+}
+
+/// A validated view of a depth message.
+#[derive(Debug, Clone, Copy)]
+pub struct DepthView<'a> {
+    header: &'a DepthHeader,
+    depth: &'a [f32],
+    confidence: &'a [f32],
+}
+
+impl<'a> DepthView<'a> {
+    /// Validates and views.
+    ///
+    /// # Errors
+    /// [`DepthError`] when malformed.
+    pub fn new(header: &'a DepthHeader, payload: &'a [u8]) -> Result<Self, DepthError> {
+        header.validate(payload.len())?;
+        let get = |r: BlockRef| -> Result<&'a [f32], DepthError> {
+            let start = usize::try_from(r.offset).map_err(|_| DepthError::Misaligned)?;
+            let end = usize::try_from(r.offset + r.length).map_err(|_| DepthError::Misaligned)?;
+            bytemuck::try_cast_slice(&payload[start..end]).map_err(|_| DepthError::Misaligned)
+        };
+        Ok(Self {
+            header,
+            depth: get(header.depth)?,
+            confidence: get(header.confidence)?,
+        })
+    }
+
+    /// Header.
+    #[must_use]
+    pub fn header(&self) -> &'a DepthHeader {
+        self.header
+    }
+
+    /// Depth in metres.
+    #[must_use]
+    pub fn depth_m(&self) -> &'a [f32] {
+        self.depth
+    }
+
+    /// Confidence, 0..1.
+    #[must_use]
+    pub fn confidence(&self) -> &'a [f32] {
+        self.confidence
+    }
+}
+
+/// Nearest confident depth per vertical image band, like a laser scan, for an avoidance loop.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("focusd::ObstacleScan")]
+#[repr(C)]
+pub struct ObstacleScan {
+    /// [`OBSTACLE_MAGIC`].
+    pub magic: u32,
+    /// [`LAYOUT_VERSION`].
+    pub layout_version: u32,
+    /// Sequence of the source stack.
+    pub source_sequence: u64,
+    /// Method of the depth map it came from.
+    pub method: [u8; 16],
+    /// Valid bands.
+    pub band_count: u32,
+    /// Reserved, zero.
+    pub reserved: u32,
+    /// Horizontal angle of the left edge of band 0, radians (x right positive).
+    pub angle_min_rad: f32,
+    /// Horizontal angle of the right edge of the last band.
+    pub angle_max_rad: f32,
+    /// `CLOCK_MONOTONIC` ns when sent.
+    pub published_nanos: u64,
+    /// Nearest confident depth per band, metres; [`crate::DEPTH_INVALID_M`] when none.
+    pub nearest_m: [f32; MAX_BANDS],
+    /// Fraction of the band's pixels that were confident.
+    pub coverage: [f32; MAX_BANDS],
+}
+
+impl Default for ObstacleScan {
+    fn default() -> Self {
+        Self {
+            magic: OBSTACLE_MAGIC,
+            layout_version: LAYOUT_VERSION,
+            source_sequence: 0,
+            method: [0; 16],
+            band_count: 0,
+            reserved: 0,
+            angle_min_rad: 0.0,
+            angle_max_rad: 0.0,
+            published_nanos: 0,
+            nearest_m: [0.0; MAX_BANDS],
+            coverage: [0.0; MAX_BANDS],
+        }
+    }
+}
+
+impl ObstacleScan {
+    /// Whether magic, version and band count are valid.
+    #[must_use]
+    pub fn is_valid(&self) -> bool {
+        self.magic == OBSTACLE_MAGIC
+            && self.layout_version == LAYOUT_VERSION
+            && self.band_count as usize <= MAX_BANDS
+    }
+}

@@ -1,0 +1,382 @@
+//! Validation of crafted good and bad stack headers, and the layout table shared with Python.
+
+use core::mem::{offset_of, size_of};
+
+use crate::*;
+
+fn layout() -> StackLayout {
+    StackLayout {
+        slice_count: 3,
+        width: 8,
+        height: 4,
+        row_stride_bytes: 24,
+        pixel_format: FOURCC_RGB24,
+        depth_size: Some((5, 3)),
+        ground_truth: true,
+    }
+}
+
+fn good() -> (StackHeader, usize) {
+    let mut h = StackHeader::default();
+    let l = layout();
+    l.write_into(&mut h).unwrap();
+    (h, usize::try_from(l.payload_len().unwrap()).unwrap())
+}
+
+#[test]
+fn layout_places_blocks_aligned_and_in_order() {
+    let (h, len) = good();
+    assert_eq!(
+        h.slices,
+        BlockRef {
+            offset: 0,
+            length: 3 * 24 * 4
+        }
+    );
+    assert_eq!(h.depth.offset, 320);
+    assert_eq!(h.depth.length, 5 * 3 * 4);
+    assert_eq!(h.ground_truth.offset, 384);
+    assert_eq!(h.ground_truth.length, 8 * 4 * 4);
+    assert_eq!(len, 384 + 128);
+    assert_eq!(
+        h.flags & (FLAG_DEPTH | FLAG_GROUND_TRUTH),
+        FLAG_DEPTH | FLAG_GROUND_TRUTH
+    );
+    h.validate(len).unwrap();
+}
+
+#[test]
+fn view_exposes_slices_and_depth() {
+    let (h, len) = good();
+    // A u32-backed buffer is 4-aligned, which is what the f32 views need.
+    let mut words = vec![0u32; len / 4];
+    let bytes: &mut [u8] = bytemuck::cast_slice_mut(&mut words);
+    bytes[24 * 4] = 7; // first byte of slice 1
+    bytes[320..324].copy_from_slice(&1.5f32.to_le_bytes());
+    let v = StackView::new(&h, bytes).unwrap();
+    assert_eq!(v.len(), 3);
+    assert_eq!(v.slice(1).unwrap()[0], 7);
+    assert_eq!(v.slice(3), None);
+    assert!((v.depth_m().unwrap()[0] - 1.5).abs() < f32::EPSILON);
+    assert_eq!(v.ground_truth_m().unwrap().len(), 32);
+}
+
+type Mutation = Box<dyn Fn(&mut StackHeader)>;
+
+#[test]
+fn crafted_bad_headers_are_rejected_with_the_field_named() {
+    let (base, len) = good();
+    let cases: Vec<(&str, Mutation, usize)> = vec![
+        ("magic", Box::new(|h| h.magic = 0xdead_beef), len),
+        ("version", Box::new(|h| h.layout_version = 99), len),
+        ("slice_count", Box::new(|h| h.slice_count = 0), len),
+        ("slice_count", Box::new(|h| h.slice_count = 65), len),
+        ("width", Box::new(|h| h.width = 0), len),
+        ("height", Box::new(|h| h.height = 9000), len),
+        (
+            "pixel format",
+            Box::new(|h| h.pixel_format = fourcc(b"MJPG")),
+            len,
+        ),
+        ("row stride", Box::new(|h| h.row_stride_bytes = 23), len),
+        ("`slices`", Box::new(|h| h.slices.length += 1), len),
+        ("`depth`", Box::new(|_| {}), len - 200),
+        ("`depth`", Box::new(|h| h.depth.offset = u64::MAX - 8), len),
+        ("`depth`", Box::new(|h| h.depth.offset = 321), len),
+        (
+            "`ground_truth`",
+            Box::new(|h| h.ground_truth.offset = 448),
+            len,
+        ),
+        ("`depth`", Box::new(|h| h.flags &= !FLAG_DEPTH), len),
+        (
+            "`ground_truth`",
+            Box::new(|h| h.flags &= !FLAG_GROUND_TRUTH),
+            len,
+        ),
+        (
+            "depth_meta.width",
+            Box::new(|h| h.depth_meta.width = 0),
+            len,
+        ),
+        ("overlap", Box::new(|h| h.ground_truth.offset = 320), len),
+        ("truncated", Box::new(|_| {}), 10),
+    ];
+    for (what, mutate, plen) in cases {
+        let mut h = base;
+        mutate(&mut h);
+        let err = h.validate(plen).expect_err(what);
+        let msg = err.to_string();
+        assert!(!msg.is_empty(), "{what}");
+        match what {
+            "overlap" => assert!(
+                msg.contains("overlap") || msg.contains("fit"),
+                "{what}: {msg}"
+            ),
+            "truncated" => assert!(msg.contains("payload"), "{what}: {msg}"),
+            "version" => assert!(msg.contains("99") && msg.contains('1'), "{msg}"),
+            other => assert!(msg.contains(other), "{what}: {msg}"),
+        }
+    }
+}
+
+#[test]
+fn random_headers_never_panic() {
+    // A deterministic xorshift over header bytes: validate() must return, never panic, and a
+    // header it accepts must describe blocks inside the payload.
+    let (base, len) = good();
+    let mut state = 0x9e37_79b9_7f4a_7c15_u64;
+    let mut next = || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        state
+    };
+    let words = vec![0u32; len / 4 + 16];
+    let bytes: &[u8] = bytemuck::cast_slice(&words);
+    for _ in 0..20_000 {
+        let mut h = base;
+        let fields: [&mut u64; 6] = [
+            &mut h.slices.offset,
+            &mut h.slices.length,
+            &mut h.depth.offset,
+            &mut h.depth.length,
+            &mut h.ground_truth.offset,
+            &mut h.ground_truth.length,
+        ];
+        let pick = usize::try_from(next() % 6).unwrap();
+        *fields[pick] = next() % 1024;
+        h.slice_count = u32::try_from(next() % 70).unwrap();
+        h.width = u32::try_from(next() % 20).unwrap();
+        h.flags = u32::try_from(next() % 64).unwrap();
+        let plen = usize::try_from(next() % (len as u64 + 64)).unwrap();
+        if let Ok(v) = StackView::new(&h, &bytes[..plen]) {
+            for i in 0..v.len() {
+                assert!(v.slice(i).is_some());
+            }
+            let _ = v.depth_m();
+            let _ = v.ground_truth_m();
+        }
+    }
+}
+
+#[test]
+fn misaligned_payload_is_an_error_not_ub() {
+    let (h, len) = good();
+    let words = vec![0u32; len / 4 + 1];
+    let bytes: &[u8] = bytemuck::cast_slice(&words);
+    assert_eq!(
+        StackView::new(&h, &bytes[1..=len]).unwrap_err(),
+        StackError::Misaligned
+    );
+}
+
+#[test]
+fn depth_message_validates() {
+    let l = DepthLayout {
+        width: 6,
+        height: 5,
+    };
+    let mut h = DepthHeader::default();
+    l.write_into(&mut h, "dff-sml");
+    let (_, _, len) = l.blocks();
+    let len = usize::try_from(len).unwrap();
+    let words = vec![0u32; len / 4];
+    let bytes: &[u8] = bytemuck::cast_slice(&words);
+    let v = DepthView::new(&h, bytes).unwrap();
+    assert_eq!(v.depth_m().len(), 30);
+    assert_eq!(v.header().method(), "dff-sml");
+    assert!(matches!(
+        DepthView::new(&h, &bytes[..len - 4]),
+        Err(DepthError::Block { .. })
+    ));
+    let mut bad = h;
+    bad.magic = 1;
+    assert!(matches!(bad.validate(len), Err(DepthError::BadMagic(1))));
+}
+
+/// Offsets of every field, as `name offset size` lines. The Python mirror must print the same.
+pub(crate) fn layout_table() -> String {
+    macro_rules! rows {
+        ($out:ident, $t:ty, [$($f:ident),*]) => {
+            $out.push_str(&format!("{} size {}\n", stringify!($t), size_of::<$t>()));
+            $( $out.push_str(&format!("{}.{} {}\n", stringify!($t), stringify!($f), offset_of!($t, $f))); )*
+        };
+    }
+    let mut o = String::new();
+    rows!(o, BlockRef, [offset, length]);
+    rows!(
+        o,
+        CameraIntrinsics,
+        [fx, fy, cx, cy, distortion, width, height]
+    );
+    rows!(
+        o,
+        LensModel,
+        [
+            focal_length_mm,
+            f_number,
+            pixel_pitch_um,
+            sensor_distance_at_min_mm,
+            sensor_distance_at_max_mm,
+            control_min,
+            control_max
+        ]
+    );
+    rows!(o, Transform, [rotation, translation_m]);
+    rows!(
+        o,
+        DepthMeta,
+        [
+            width,
+            height,
+            frames_aggregated,
+            reserved,
+            first_timestamp_nanos,
+            last_timestamp_nanos,
+            ir_intrinsics,
+            webcam_from_kinect
+        ]
+    );
+    rows!(
+        o,
+        SliceMeta,
+        [
+            focus_requested,
+            focus_readback,
+            exposure_micros,
+            frames_discarded,
+            timestamp_nanos,
+            camera_sequence
+        ]
+    );
+    rows!(
+        o,
+        StackHeader,
+        [
+            magic,
+            layout_version,
+            sequence,
+            sweep_start_nanos,
+            sweep_end_nanos,
+            publish_nanos,
+            slice_count,
+            width,
+            height,
+            row_stride_bytes,
+            pixel_format,
+            flags,
+            frames_dropped_total,
+            stacks_dropped_total,
+            payload_crc32,
+            reserved,
+            slices,
+            depth,
+            ground_truth,
+            intrinsics,
+            lens,
+            depth_meta,
+            slice_meta
+        ]
+    );
+    rows!(o, StatEntry, [key, value]);
+    rows!(
+        o,
+        StatsMessage,
+        [
+            magic,
+            layout_version,
+            process_id,
+            entry_count,
+            timestamp_nanos,
+            uptime_s,
+            name,
+            entries
+        ]
+    );
+    rows!(
+        o,
+        DepthHeader,
+        [
+            magic,
+            layout_version,
+            source_sequence,
+            method,
+            width,
+            height,
+            flags,
+            reserved,
+            depth,
+            confidence,
+            stack_sent_nanos,
+            stack_received_nanos,
+            computed_nanos,
+            published_nanos,
+            intrinsics
+        ]
+    );
+    rows!(
+        o,
+        ObstacleScan,
+        [
+            magic,
+            layout_version,
+            source_sequence,
+            method,
+            band_count,
+            reserved,
+            angle_min_rad,
+            angle_max_rad,
+            published_nanos,
+            nearest_m,
+            coverage
+        ]
+    );
+    o
+}
+
+#[test]
+fn python_ctypes_mirror_has_the_same_layout() {
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/python/focusd_shm.py");
+    let out = std::process::Command::new("python3")
+        .arg(script)
+        .arg("--layout")
+        .output()
+        .expect("python3 is needed to check the Python mirror (apt-get install python3)");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let py = String::from_utf8(out.stdout).unwrap();
+    let rust = layout_table();
+    for (r, p) in rust.lines().zip(py.lines()) {
+        assert_eq!(r, p, "Rust and Python layouts differ");
+    }
+    assert_eq!(rust.lines().count(), py.lines().count());
+}
+
+#[test]
+fn type_names_are_explicit() {
+    // SAFETY: type_name() is an unsafe fn of the ZeroCopySend trait only because implementors
+    // must return a stable name; calling it has no preconditions.
+    #[expect(unsafe_code, reason = "reading ZeroCopySend::type_name, see SAFETY")]
+    let names = unsafe {
+        use iceoryx2::prelude::ZeroCopySend;
+        [
+            StackHeader::type_name(),
+            StatsMessage::type_name(),
+            DepthHeader::type_name(),
+            ObstacleScan::type_name(),
+        ]
+    };
+    assert_eq!(
+        names,
+        [
+            "focusd::StackHeader",
+            "focusd::StatsMessage",
+            "focusd::DepthHeader",
+            "focusd::ObstacleScan"
+        ]
+    );
+}

@@ -1,0 +1,445 @@
+//! Layout computation and validation of focal-stack messages.
+
+use crate::{
+    align_up, bytes_per_pixel, fourcc_name, BlockRef, SliceMeta, StackHeader, FLAG_DEPTH,
+    FLAG_GROUND_TRUTH, LAYOUT_VERSION, MAX_IMAGE_SIDE, MAX_SLICES, STACK_MAGIC,
+};
+
+/// Why a stack message was rejected. Every variant names the field and the values involved.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum StackError {
+    /// Not a focusd stack at all.
+    #[error("stack header magic is {found:#010x}, expected {expected:#010x} (\"FDST\"): the publisher is not a focusd stack producer")]
+    BadMagic {
+        /// Magic found.
+        found: u32,
+        /// Magic expected.
+        expected: u32,
+    },
+    /// Produced by another version of focusd.
+    #[error("stack layout version {found} is not supported by this reader (it reads version {supported}); run daemon and consumers from the same focusd release")]
+    UnsupportedVersion {
+        /// Version found.
+        found: u32,
+        /// Version this reader implements.
+        supported: u32,
+    },
+    /// A geometry field is out of range.
+    #[error("stack header field `{field}` is {value}, outside the accepted range {range}")]
+    OutOfRange {
+        /// Field name.
+        field: &'static str,
+        /// Value found.
+        value: u64,
+        /// Accepted range, as text.
+        range: &'static str,
+    },
+    /// Unknown pixel format.
+    #[error("stack pixel format {0} is not supported (expected RGB3 or YUYV)")]
+    PixelFormat(String),
+    /// Row stride smaller than a row.
+    #[error(
+        "stack row stride {stride} bytes is smaller than a row of {width} pixels × {bpp} bytes"
+    )]
+    Stride {
+        /// Stride found.
+        stride: u32,
+        /// Width.
+        width: u32,
+        /// Bytes per pixel.
+        bpp: u32,
+    },
+    /// A block's length does not match the geometry.
+    #[error("stack block `{block}` is {found} bytes long, but its geometry needs {expected}")]
+    BlockLength {
+        /// Block name.
+        block: &'static str,
+        /// Length found.
+        found: u64,
+        /// Length expected.
+        expected: u64,
+    },
+    /// A block extends past the payload or is misaligned.
+    #[error("stack block `{block}` at offset {offset} with length {length} does not fit a payload of {payload_len} bytes aligned to 64")]
+    BlockBounds {
+        /// Block name.
+        block: &'static str,
+        /// Offset.
+        offset: u64,
+        /// Length.
+        length: u64,
+        /// Payload length.
+        payload_len: u64,
+    },
+    /// Two blocks overlap.
+    #[error("stack blocks `{0}` and `{1}` overlap")]
+    Overlap(&'static str, &'static str),
+    /// A flag promises a block the table leaves empty, or the reverse.
+    #[error("stack block `{block}` is {state} but its flag says {flag}")]
+    FlagMismatch {
+        /// Block name.
+        block: &'static str,
+        /// "present" or "absent".
+        state: &'static str,
+        /// "set" or "clear".
+        flag: &'static str,
+    },
+    /// The payload is not 4-byte aligned in memory, so f32 blocks cannot be viewed in place.
+    #[error("stack payload is not 4-byte aligned in memory; the service must be created with 64-byte payload alignment")]
+    Misaligned,
+}
+
+/// Geometry of one stack, from which every offset follows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StackLayout {
+    /// Number of slices.
+    pub slice_count: u32,
+    /// Slice width, pixels.
+    pub width: u32,
+    /// Slice height, pixels.
+    pub height: u32,
+    /// Bytes per row.
+    pub row_stride_bytes: u32,
+    /// Pixel format fourcc.
+    pub pixel_format: u32,
+    /// Depth-sensor image size, when a depth block is carried.
+    pub depth_size: Option<(u32, u32)>,
+    /// Whether a ground-truth block (width × height f32) is carried.
+    pub ground_truth: bool,
+}
+
+impl StackLayout {
+    /// Bytes of one slice.
+    #[must_use]
+    pub fn slice_bytes(&self) -> u64 {
+        u64::from(self.row_stride_bytes) * u64::from(self.height)
+    }
+
+    /// The block table `(slices, depth, ground_truth)` and the total payload length.
+    ///
+    /// # Errors
+    /// [`StackError`] when the geometry is out of range.
+    pub fn blocks(&self) -> Result<(BlockRef, BlockRef, BlockRef, u64), StackError> {
+        check_geometry(
+            self.slice_count,
+            self.width,
+            self.height,
+            self.row_stride_bytes,
+            self.pixel_format,
+        )?;
+        let slices_len = self.slice_bytes() * u64::from(self.slice_count);
+        let slices = BlockRef {
+            offset: 0,
+            length: slices_len,
+        };
+        let mut end = slices_len;
+        let mut depth = BlockRef::default();
+        if let Some((w, h)) = self.depth_size {
+            check_side("depth_meta.width", w)?;
+            check_side("depth_meta.height", h)?;
+            let offset = align_up(end).ok_or(StackError::OutOfRange {
+                field: "payload length",
+                value: end,
+                range: "< 2^64",
+            })?;
+            depth = BlockRef {
+                offset,
+                length: u64::from(w) * u64::from(h) * 4,
+            };
+            end = offset + depth.length;
+        }
+        let mut gt = BlockRef::default();
+        if self.ground_truth {
+            let offset = align_up(end).ok_or(StackError::OutOfRange {
+                field: "payload length",
+                value: end,
+                range: "< 2^64",
+            })?;
+            gt = BlockRef {
+                offset,
+                length: u64::from(self.width) * u64::from(self.height) * 4,
+            };
+            end = offset + gt.length;
+        }
+        Ok((slices, depth, gt, end))
+    }
+
+    /// Total payload bytes.
+    ///
+    /// # Errors
+    /// [`StackError`] when the geometry is out of range.
+    pub fn payload_len(&self) -> Result<u64, StackError> {
+        Ok(self.blocks()?.3)
+    }
+
+    /// Writes geometry, block table and the matching flags into `header` (leaving every other
+    /// field as it is).
+    ///
+    /// # Errors
+    /// [`StackError`] when the geometry is out of range.
+    pub fn write_into(&self, header: &mut StackHeader) -> Result<(), StackError> {
+        let (slices, depth, gt, _) = self.blocks()?;
+        header.magic = STACK_MAGIC;
+        header.layout_version = LAYOUT_VERSION;
+        header.slice_count = self.slice_count;
+        header.width = self.width;
+        header.height = self.height;
+        header.row_stride_bytes = self.row_stride_bytes;
+        header.pixel_format = self.pixel_format;
+        header.slices = slices;
+        header.depth = depth;
+        header.ground_truth = gt;
+        header.flags &= !(FLAG_DEPTH | FLAG_GROUND_TRUTH);
+        if let Some((w, h)) = self.depth_size {
+            header.flags |= FLAG_DEPTH;
+            header.depth_meta.width = w;
+            header.depth_meta.height = h;
+        }
+        if self.ground_truth {
+            header.flags |= FLAG_GROUND_TRUTH;
+        }
+        Ok(())
+    }
+}
+
+fn check_side(field: &'static str, v: u32) -> Result<(), StackError> {
+    if v == 0 || v > MAX_IMAGE_SIDE {
+        return Err(StackError::OutOfRange {
+            field,
+            value: u64::from(v),
+            range: "1..=8192",
+        });
+    }
+    Ok(())
+}
+
+fn check_geometry(
+    slice_count: u32,
+    width: u32,
+    height: u32,
+    stride: u32,
+    pixel_format: u32,
+) -> Result<(), StackError> {
+    if slice_count == 0 || slice_count as usize > MAX_SLICES {
+        return Err(StackError::OutOfRange {
+            field: "slice_count",
+            value: u64::from(slice_count),
+            range: "1..=64",
+        });
+    }
+    check_side("width", width)?;
+    check_side("height", height)?;
+    let bpp = bytes_per_pixel(pixel_format)
+        .ok_or_else(|| StackError::PixelFormat(fourcc_name(pixel_format)))?;
+    if u64::from(stride) < u64::from(width) * u64::from(bpp) {
+        return Err(StackError::Stride { stride, width, bpp });
+    }
+    Ok(())
+}
+
+fn check_block(
+    block: &'static str,
+    r: BlockRef,
+    expected_len: u64,
+    payload_len: u64,
+) -> Result<(), StackError> {
+    if r.length != expected_len {
+        return Err(StackError::BlockLength {
+            block,
+            found: r.length,
+            expected: expected_len,
+        });
+    }
+    let fits = r
+        .offset
+        .checked_add(r.length)
+        .is_some_and(|end| end <= payload_len);
+    if !fits || !r.offset.is_multiple_of(crate::PAYLOAD_ALIGNMENT as u64) {
+        return Err(StackError::BlockBounds {
+            block,
+            offset: r.offset,
+            length: r.length,
+            payload_len,
+        });
+    }
+    Ok(())
+}
+
+fn check_flagged(block: &'static str, flag_set: bool, r: BlockRef) -> Result<bool, StackError> {
+    match (flag_set, r.length != 0 || r.offset != 0) {
+        (true, false) => Err(StackError::FlagMismatch {
+            block,
+            state: "absent",
+            flag: "set",
+        }),
+        (false, true) => Err(StackError::FlagMismatch {
+            block,
+            state: "present",
+            flag: "clear",
+        }),
+        (present, _) => Ok(present),
+    }
+}
+
+fn overlaps(a: BlockRef, b: BlockRef) -> bool {
+    a.length != 0
+        && b.length != 0
+        && a.offset < b.offset + b.length
+        && b.offset < a.offset + a.length
+}
+
+impl StackHeader {
+    /// Checks magic, version, geometry and every block against `payload_len` bytes.
+    ///
+    /// # Errors
+    /// [`StackError`] naming the first field that is wrong.
+    pub fn validate(&self, payload_len: usize) -> Result<(), StackError> {
+        if self.magic != STACK_MAGIC {
+            return Err(StackError::BadMagic {
+                found: self.magic,
+                expected: STACK_MAGIC,
+            });
+        }
+        if self.layout_version != LAYOUT_VERSION {
+            return Err(StackError::UnsupportedVersion {
+                found: self.layout_version,
+                supported: LAYOUT_VERSION,
+            });
+        }
+        check_geometry(
+            self.slice_count,
+            self.width,
+            self.height,
+            self.row_stride_bytes,
+            self.pixel_format,
+        )?;
+        let payload_len = payload_len as u64;
+        let slices_len =
+            u64::from(self.row_stride_bytes) * u64::from(self.height) * u64::from(self.slice_count);
+        check_block("slices", self.slices, slices_len, payload_len)?;
+        if check_flagged("depth", self.flags & FLAG_DEPTH != 0, self.depth)? {
+            check_side("depth_meta.width", self.depth_meta.width)?;
+            check_side("depth_meta.height", self.depth_meta.height)?;
+            let len = u64::from(self.depth_meta.width) * u64::from(self.depth_meta.height) * 4;
+            check_block("depth", self.depth, len, payload_len)?;
+        }
+        if check_flagged(
+            "ground_truth",
+            self.flags & FLAG_GROUND_TRUTH != 0,
+            self.ground_truth,
+        )? {
+            let len = u64::from(self.width) * u64::from(self.height) * 4;
+            check_block("ground_truth", self.ground_truth, len, payload_len)?;
+        }
+        let blocks = [
+            ("slices", self.slices),
+            ("depth", self.depth),
+            ("ground_truth", self.ground_truth),
+        ];
+        for (i, (na, a)) in blocks.iter().enumerate() {
+            for (nb, b) in &blocks[i + 1..] {
+                if overlaps(*a, *b) {
+                    return Err(StackError::Overlap(na, nb));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A validated, borrowed view of one stack message.
+#[derive(Debug, Clone, Copy)]
+pub struct StackView<'a> {
+    header: &'a StackHeader,
+    payload: &'a [u8],
+}
+
+impl<'a> StackView<'a> {
+    /// Validates `header` against `payload` and returns a view.
+    ///
+    /// # Errors
+    /// [`StackError`] when the message is malformed or truncated.
+    pub fn new(header: &'a StackHeader, payload: &'a [u8]) -> Result<Self, StackError> {
+        header.validate(payload.len())?;
+        if header.flags & (FLAG_DEPTH | FLAG_GROUND_TRUTH) != 0
+            && payload.as_ptr().align_offset(4) != 0
+        {
+            return Err(StackError::Misaligned);
+        }
+        Ok(Self { header, payload })
+    }
+
+    /// The header.
+    #[must_use]
+    pub fn header(&self) -> &'a StackHeader {
+        self.header
+    }
+
+    /// Number of slices.
+    #[must_use]
+    pub fn len(&self) -> usize {
+        self.header.slice_count as usize
+    }
+
+    /// Always false: a valid stack has at least one slice.
+    #[must_use]
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The whole slices block.
+    #[must_use]
+    pub fn slices_bytes(&self) -> &'a [u8] {
+        block(self.payload, self.header.slices)
+    }
+
+    /// Slice `i` (`row_stride_bytes * height` bytes), or `None` past the end.
+    #[must_use]
+    pub fn slice(&self, i: usize) -> Option<&'a [u8]> {
+        if i >= self.len() {
+            return None;
+        }
+        let n = usize::try_from(self.header.slices.length).ok()? / self.len();
+        self.slices_bytes().get(i * n..(i + 1) * n)
+    }
+
+    /// Metadata of the valid slices.
+    #[must_use]
+    pub fn slice_meta(&self) -> &'a [SliceMeta] {
+        &self.header.slice_meta[..self.len()]
+    }
+
+    /// Depth-sensor depth in metres, when present.
+    #[must_use]
+    pub fn depth_m(&self) -> Option<&'a [f32]> {
+        (self.header.flags & FLAG_DEPTH != 0)
+            .then(|| as_f32(block(self.payload, self.header.depth)))
+    }
+
+    /// Exact webcam-frame depth in metres, when present (simulator).
+    #[must_use]
+    pub fn ground_truth_m(&self) -> Option<&'a [f32]> {
+        (self.header.flags & FLAG_GROUND_TRUTH != 0)
+            .then(|| as_f32(block(self.payload, self.header.ground_truth)))
+    }
+
+    /// The whole payload.
+    #[must_use]
+    pub fn payload(&self) -> &'a [u8] {
+        self.payload
+    }
+}
+
+#[expect(
+    clippy::cast_possible_truncation,
+    reason = "validate() has checked offset + length <= payload.len(), a usize"
+)]
+fn block(payload: &[u8], r: BlockRef) -> &[u8] {
+    &payload[r.offset as usize..(r.offset + r.length) as usize]
+}
+
+fn as_f32(bytes: &[u8]) -> &[f32] {
+    // Offsets are multiples of 64 and the payload start was checked to be 4-aligned; length is
+    // a multiple of 4 by construction. `cast_slice` re-checks both and cannot fail here.
+    bytemuck::try_cast_slice(bytes).unwrap_or(&[])
+}
