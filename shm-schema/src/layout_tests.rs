@@ -196,6 +196,7 @@ fn depth_message_validates() {
 }
 
 /// Offsets of every field, as `name offset size` lines. The Python mirror must print the same.
+#[expect(clippy::too_many_lines, reason = "one line per mirrored field")]
 pub(crate) fn layout_table() -> String {
     macro_rules! rows {
         ($out:ident, $t:ty, [$($f:ident),*]) => {
