@@ -1,0 +1,482 @@
+//! Pixel formats the backend accepts and their conversion straight into packed RGB24.
+//!
+//! YUYV goes through `yuvutils-rs` (SIMD, runtime dispatch), MJPEG through `zune-jpeg`
+//! (which supplies the default Huffman tables webcams leave out); GREY and RGB3 are copies.
+
+use std::fmt;
+
+use yuvutils_rs::{YuvPackedImage, YuvRange, YuvStandardMatrix};
+use zune_jpeg::zune_core::bytestream::ZCursor;
+use zune_jpeg::zune_core::colorspace::ColorSpace;
+use zune_jpeg::zune_core::options::DecoderOptions;
+use zune_jpeg::JpegDecoder;
+
+/// A capture format this backend can turn into RGB24.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum PixelFormat {
+    /// Packed 4:2:2 `Y0 U Y1 V` (`YUYV`).
+    Yuyv,
+    /// Motion JPEG (`MJPG`), one JPEG per buffer.
+    Mjpeg,
+    /// 8-bit luma only (`GREY`).
+    Grey,
+    /// Packed `R G B` (`RGB3`).
+    Rgb3,
+}
+
+impl PixelFormat {
+    /// The V4L2 four-character code.
+    #[must_use]
+    pub const fn fourcc(self) -> [u8; 4] {
+        match self {
+            Self::Yuyv => *b"YUYV",
+            Self::Mjpeg => *b"MJPG",
+            Self::Grey => *b"GREY",
+            Self::Rgb3 => *b"RGB3",
+        }
+    }
+
+    /// The format for a four-character code, when the backend can convert it.
+    #[must_use]
+    pub fn from_fourcc(fourcc: [u8; 4]) -> Option<Self> {
+        [Self::Yuyv, Self::Mjpeg, Self::Grey, Self::Rgb3]
+            .into_iter()
+            .find(|f| f.fourcc() == fourcc)
+    }
+
+    /// Parses a config spelling (`yuyv`, `mjpeg`/`mjpg`, `grey`/`gray`, `rgb3`/`rgb24`).
+    #[must_use]
+    pub fn parse(text: &str) -> Option<Self> {
+        match text.to_ascii_lowercase().as_str() {
+            "yuyv" => Some(Self::Yuyv),
+            "mjpeg" | "mjpg" => Some(Self::Mjpeg),
+            "grey" | "gray" => Some(Self::Grey),
+            "rgb3" | "rgb24" => Some(Self::Rgb3),
+            _ => None,
+        }
+    }
+
+    /// Smallest number of bytes a row of `width_px` pixels occupies (0 for compressed).
+    #[must_use]
+    pub const fn min_bytes_per_line(self, width_px: u32) -> usize {
+        let w = width_px as usize;
+        match self {
+            Self::Yuyv => w * 2,
+            Self::Mjpeg => 0,
+            Self::Grey => w,
+            Self::Rgb3 => w * 3,
+        }
+    }
+}
+
+impl fmt::Display for PixelFormat {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&crate::select::fourcc_text(self.fourcc()))
+    }
+}
+
+/// How YUV maps to RGB (from the negotiated format's colorimetry).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct YuvColorimetry {
+    /// Limited (16–235) or full range.
+    pub full_range: bool,
+    /// BT.709 instead of BT.601 coefficients.
+    pub bt709: bool,
+}
+
+impl Default for YuvColorimetry {
+    /// BT.601 limited range: what webcams send and what `OpenCV`'s `COLOR_YUV2RGB_YUYV` assumes.
+    fn default() -> Self {
+        Self {
+            full_range: false,
+            bt709: false,
+        }
+    }
+}
+
+/// Why a buffer could not be converted.
+#[derive(Debug, thiserror::Error)]
+pub enum ConvertError {
+    /// The buffer holds fewer bytes than the format needs.
+    #[error("the {format} buffer holds {got} bytes but {width_px}x{height_px} needs {need}; the driver sent a short frame")]
+    ShortBuffer {
+        /// Pixel format.
+        format: PixelFormat,
+        /// Bytes in the buffer.
+        got: usize,
+        /// Bytes needed.
+        need: usize,
+        /// Width.
+        width_px: u32,
+        /// Height.
+        height_px: u32,
+    },
+    /// The output slice is not `width * height * 3` bytes.
+    #[error("the RGB24 output holds {got} bytes but {width_px}x{height_px} needs {need}")]
+    OutputSize {
+        /// Bytes given.
+        got: usize,
+        /// Bytes needed.
+        need: usize,
+        /// Width.
+        width_px: u32,
+        /// Height.
+        height_px: u32,
+    },
+    /// A JPEG did not decode or has another size.
+    #[error("the MJPEG frame does not decode to {width_px}x{height_px} RGB: {reason}")]
+    Jpeg {
+        /// What the decoder said.
+        reason: String,
+        /// Width.
+        width_px: u32,
+        /// Height.
+        height_px: u32,
+    },
+    /// The YUV converter refused the geometry.
+    #[error("YUYV conversion failed: {0}")]
+    Yuv(String),
+}
+
+/// Converts one `format` buffer of `width_px`×`height_px` with rows `bytes_per_line` apart into
+/// packed RGB24 in `out` (exactly `width_px * height_px * 3` bytes).
+///
+/// # Errors
+/// [`ConvertError`] for short buffers, a wrong output size or an undecodable JPEG.
+pub fn to_rgb24(
+    format: PixelFormat,
+    colorimetry: YuvColorimetry,
+    src: &[u8],
+    bytes_per_line: usize,
+    width_px: u32,
+    height_px: u32,
+    out: &mut [u8],
+) -> Result<(), ConvertError> {
+    let (w, h) = (width_px as usize, height_px as usize);
+    let need_out = w * h * 3;
+    if out.len() != need_out {
+        return Err(ConvertError::OutputSize {
+            got: out.len(),
+            need: need_out,
+            width_px,
+            height_px,
+        });
+    }
+    if format == PixelFormat::Mjpeg {
+        return decode_jpeg(src, width_px, height_px, out);
+    }
+    let stride = bytes_per_line.max(format.min_bytes_per_line(width_px));
+    let need = if h == 0 {
+        0
+    } else {
+        stride * (h - 1) + format.min_bytes_per_line(width_px)
+    };
+    if src.len() < need {
+        return Err(ConvertError::ShortBuffer {
+            format,
+            got: src.len(),
+            need,
+            width_px,
+            height_px,
+        });
+    }
+    match format {
+        PixelFormat::Yuyv => {
+            let range = if colorimetry.full_range {
+                YuvRange::Full
+            } else {
+                YuvRange::Limited
+            };
+            let matrix = if colorimetry.bt709 {
+                YuvStandardMatrix::Bt709
+            } else {
+                YuvStandardMatrix::Bt601
+            };
+            let packed = w * 2;
+            let yuv_err = |e: yuvutils_rs::YuvError| ConvertError::Yuv(e.to_string());
+            let packed_u32 = u32::try_from(packed).map_err(|e| ConvertError::Yuv(e.to_string()))?;
+            if stride == packed {
+                let image = YuvPackedImage {
+                    yuy: &src[..packed * h],
+                    yuy_stride: packed_u32,
+                    width: width_px,
+                    height: height_px,
+                };
+                yuvutils_rs::yuyv422_to_rgb(&image, out, width_px * 3, range, matrix)
+                    .map_err(yuv_err)
+            } else {
+                // yuvutils-rs 0.8 wants a tightly packed image: convert padded rows one by one.
+                for (row_out, row_in) in out.chunks_exact_mut(w * 3).zip(src.chunks(stride)) {
+                    let image = YuvPackedImage {
+                        yuy: &row_in[..packed],
+                        yuy_stride: packed_u32,
+                        width: width_px,
+                        height: 1,
+                    };
+                    yuvutils_rs::yuyv422_to_rgb(&image, row_out, width_px * 3, range, matrix)
+                        .map_err(yuv_err)?;
+                }
+                Ok(())
+            }
+        }
+        PixelFormat::Grey => {
+            for (row_out, row_in) in out.chunks_exact_mut(w * 3).zip(src.chunks(stride)) {
+                for (px, &y) in row_out.chunks_exact_mut(3).zip(&row_in[..w]) {
+                    px.fill(y);
+                }
+            }
+            Ok(())
+        }
+        PixelFormat::Rgb3 => {
+            for (row_out, row_in) in out.chunks_exact_mut(w * 3).zip(src.chunks(stride)) {
+                row_out.copy_from_slice(&row_in[..w * 3]);
+            }
+            Ok(())
+        }
+        PixelFormat::Mjpeg => unreachable!("handled above"),
+    }
+}
+
+fn decode_jpeg(
+    src: &[u8],
+    width_px: u32,
+    height_px: u32,
+    out: &mut [u8],
+) -> Result<(), ConvertError> {
+    let jpeg_err = |reason: String| ConvertError::Jpeg {
+        reason,
+        width_px,
+        height_px,
+    };
+    let options = DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::RGB);
+    let mut decoder = JpegDecoder::new_with_options(ZCursor::new(src), options);
+    decoder
+        .decode_headers()
+        .map_err(|e| jpeg_err(format!("{e:?}")))?;
+    let (w, h) = decoder
+        .dimensions()
+        .ok_or_else(|| jpeg_err("no frame header".into()))?;
+    if (w, h) != (width_px as usize, height_px as usize) {
+        return Err(jpeg_err(format!("the frame is {w}x{h}")));
+    }
+    decoder
+        .decode_into(out)
+        .map_err(|e| jpeg_err(format!("{e:?}")))
+}
+
+/// Mean BT.601 luma of a packed RGB24 image (used by tests and the vivid check).
+#[must_use]
+pub fn mean_luma(rgb: &[u8]) -> f64 {
+    let mut sum = 0u64;
+    let mut n = 0u64;
+    for px in rgb.chunks_exact(3) {
+        sum += 299 * u64::from(px[0]) + 587 * u64::from(px[1]) + 114 * u64::from(px[2]);
+        n += 1;
+    }
+    if n == 0 {
+        return 0.0;
+    }
+    #[expect(clippy::cast_precision_loss, reason = "image sums are far below 2^52")]
+    let mean = sum as f64 / (n as f64 * 1000.0);
+    mean
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Reference BT.601 limited-range conversion for one pixel.
+    #[expect(
+        clippy::many_single_char_names,
+        reason = "the textbook names of the terms"
+    )]
+    fn reference(y: u8, u: u8, v: u8) -> [f64; 3] {
+        let c = (f64::from(y) - 16.0) * 255.0 / 219.0;
+        let d = (f64::from(u) - 128.0) * 255.0 / 224.0;
+        let e = (f64::from(v) - 128.0) * 255.0 / 224.0;
+        [
+            c + 1.402 * e,
+            c - 0.344_136 * d - 0.714_136 * e,
+            c + 1.772 * d,
+        ]
+        .map(|x| x.clamp(0.0, 255.0))
+    }
+
+    #[test]
+    #[expect(clippy::many_single_char_names, reason = "Y, U, V and image sizes")]
+    fn yuyv_matches_the_bt601_limited_formula_with_padding_rows() {
+        let (w, h, stride) = (8u32, 2u32, 20usize);
+        let mut src = vec![0xAAu8; stride * 2];
+        let samples = [
+            (16u8, 128u8, 128u8),
+            (235, 128, 128),
+            (81, 90, 240),
+            (145, 54, 34),
+        ];
+        for row in 0..2 {
+            for pair in 0..4 {
+                let (y, u, v) = samples[(pair + row) % 4];
+                let o = row * stride + pair * 4;
+                src[o..o + 4].copy_from_slice(&[y, u, y, v]);
+            }
+        }
+        let mut out = vec![0u8; (w * h * 3) as usize];
+        to_rgb24(
+            PixelFormat::Yuyv,
+            YuvColorimetry::default(),
+            &src,
+            stride,
+            w,
+            h,
+            &mut out,
+        )
+        .unwrap();
+        for row in 0..2 {
+            for x in 0..8 {
+                let (y, u, v) = samples[(x / 2 + row) % 4];
+                let want = reference(y, u, v);
+                let got = &out[(row * 8 + x) * 3..][..3];
+                for c in 0..3 {
+                    assert!(
+                        (f64::from(got[c]) - want[c]).abs() <= 2.0,
+                        "pixel ({x},{row}) channel {c}: got {} want {:.1}",
+                        got[c],
+                        want[c]
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn grey_and_rgb3_honour_the_stride() {
+        let src = [1u8, 2, 0, 3, 4, 0];
+        let mut out = vec![0u8; 12];
+        to_rgb24(
+            PixelFormat::Grey,
+            YuvColorimetry::default(),
+            &src,
+            3,
+            2,
+            2,
+            &mut out,
+        )
+        .unwrap();
+        assert_eq!(out, vec![1, 1, 1, 2, 2, 2, 3, 3, 3, 4, 4, 4]);
+        let src = [1u8, 2, 3, 4, 5, 6, 9, 7, 8, 9, 10, 11, 12, 9];
+        let mut out = vec![0u8; 12];
+        to_rgb24(
+            PixelFormat::Rgb3,
+            YuvColorimetry::default(),
+            &src,
+            7,
+            2,
+            2,
+            &mut out,
+        )
+        .unwrap();
+        assert_eq!(out, vec![1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12]);
+    }
+
+    #[test]
+    fn short_buffers_and_wrong_outputs_are_errors() {
+        let mut out = vec![0u8; 4 * 2 * 3];
+        let err = to_rgb24(
+            PixelFormat::Yuyv,
+            YuvColorimetry::default(),
+            &[0; 10],
+            8,
+            4,
+            2,
+            &mut out,
+        )
+        .unwrap_err();
+        assert!(
+            matches!(err, ConvertError::ShortBuffer { need: 16, .. }),
+            "{err}"
+        );
+        let err = to_rgb24(
+            PixelFormat::Grey,
+            YuvColorimetry::default(),
+            &[0; 8],
+            4,
+            4,
+            2,
+            &mut out[..5],
+        )
+        .unwrap_err();
+        assert!(
+            matches!(err, ConvertError::OutputSize { need: 24, .. }),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn mjpeg_decodes_into_the_output_and_checks_its_size() {
+        let (w, h) = (32u16, 16u16);
+        let mut rgb = Vec::new();
+        for y in 0..h {
+            for x in 0..w {
+                rgb.extend_from_slice(&[
+                    u8::try_from(x * 8).unwrap(),
+                    u8::try_from(y * 16).unwrap(),
+                    100,
+                ]);
+            }
+        }
+        let mut jpeg = Vec::new();
+        jpeg_encoder::Encoder::new(&mut jpeg, 95)
+            .encode(&rgb, w, h, jpeg_encoder::ColorType::Rgb)
+            .unwrap();
+        let mut out = vec![0u8; rgb.len()];
+        to_rgb24(
+            PixelFormat::Mjpeg,
+            YuvColorimetry::default(),
+            &jpeg,
+            0,
+            32,
+            16,
+            &mut out,
+        )
+        .unwrap();
+        let max_err = out
+            .iter()
+            .zip(&rgb)
+            .map(|(a, b)| a.abs_diff(*b))
+            .max()
+            .unwrap();
+        assert!(max_err < 24, "max error {max_err}");
+        let mut small = vec![0u8; 16 * 16 * 3];
+        let err = to_rgb24(
+            PixelFormat::Mjpeg,
+            YuvColorimetry::default(),
+            &jpeg,
+            0,
+            16,
+            16,
+            &mut small,
+        )
+        .unwrap_err();
+        assert!(err.to_string().contains("the frame is 32x16"), "{err}");
+    }
+
+    #[test]
+    fn mean_luma_of_known_colours() {
+        assert!((mean_luma(&[255, 255, 255, 0, 0, 0]) - 127.5).abs() < 1e-9);
+        assert!((mean_luma(&[0, 255, 0]) - 149.685).abs() < 1e-9);
+    }
+
+    #[test]
+    fn fourcc_round_trip_and_parse() {
+        for f in [
+            PixelFormat::Yuyv,
+            PixelFormat::Mjpeg,
+            PixelFormat::Grey,
+            PixelFormat::Rgb3,
+        ] {
+            assert_eq!(PixelFormat::from_fourcc(f.fourcc()), Some(f));
+        }
+        assert_eq!(PixelFormat::parse("MJPEG"), Some(PixelFormat::Mjpeg));
+        assert_eq!(PixelFormat::parse("h264"), None);
+    }
+}

@@ -1,0 +1,104 @@
+//! Frame-sequence gap accounting: the driver's 32-bit `sequence` counts every frame it
+//! produced, so a gap between two dequeued buffers is the number of frames dropped between
+//! them (by the device, or because no buffer was queued).
+
+/// Turns the driver's 32-bit sequence numbers into 64-bit ones and counts the gaps.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct SequenceTracker {
+    last: Option<u64>,
+}
+
+/// What one observation tells.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SequenceStep {
+    /// Sequence extended to 64 bits across 32-bit wraps.
+    pub sequence: u64,
+    /// Frames missing between the previous buffer and this one.
+    pub dropped_before: u32,
+}
+
+impl SequenceTracker {
+    /// A tracker that has seen nothing (the first frame is never counted as a drop).
+    #[must_use]
+    pub const fn new() -> Self {
+        Self { last: None }
+    }
+
+    /// Forgets the history: call after STREAMON, where the driver restarts at 0.
+    pub fn reset(&mut self) {
+        self.last = None;
+    }
+
+    /// Accounts for a dequeued buffer's `sequence`.
+    pub fn observe(&mut self, raw: u32) -> SequenceStep {
+        let Some(last) = self.last else {
+            let sequence = u64::from(raw);
+            self.last = Some(sequence);
+            return SequenceStep {
+                sequence,
+                dropped_before: 0,
+            };
+        };
+        #[expect(
+            clippy::cast_possible_truncation,
+            reason = "only the low 32 bits are compared with the driver's counter"
+        )]
+        let low = last as u32;
+        let ahead = raw.wrapping_sub(low);
+        if ahead == 0 || ahead > u32::MAX / 2 {
+            // Repeated or going backwards: the driver restarted; resynchronise.
+            let sequence = (last & !u64::from(u32::MAX)) | u64::from(raw);
+            self.last = Some(sequence);
+            return SequenceStep {
+                sequence,
+                dropped_before: 0,
+            };
+        }
+        let sequence = last + u64::from(ahead);
+        self.last = Some(sequence);
+        SequenceStep {
+            sequence,
+            dropped_before: ahead - 1,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn consecutive_frames_drop_nothing_and_gaps_count_exactly() {
+        let mut t = SequenceTracker::new();
+        let drops: Vec<u32> = [5, 6, 7, 10, 11, 15]
+            .iter()
+            .map(|&s| t.observe(s).dropped_before)
+            .collect();
+        assert_eq!(drops, vec![0, 0, 0, 2, 0, 3]);
+    }
+
+    #[test]
+    fn wrap_of_the_32_bit_counter_is_a_normal_step() {
+        let mut t = SequenceTracker::new();
+        assert_eq!(t.observe(u32::MAX - 1).dropped_before, 0);
+        let s = t.observe(1);
+        assert_eq!(s.dropped_before, 2);
+        assert_eq!(s.sequence, u64::from(u32::MAX) + 2);
+    }
+
+    #[test]
+    fn restart_after_reopen_is_not_a_drop() {
+        let mut t = SequenceTracker::new();
+        t.observe(100);
+        assert_eq!(t.observe(3).dropped_before, 0);
+        t.reset();
+        assert_eq!(
+            t.observe(0),
+            SequenceStep {
+                sequence: 0,
+                dropped_before: 0
+            }
+        );
+        assert_eq!(t.observe(1).dropped_before, 0);
+    }
+}
