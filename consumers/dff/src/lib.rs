@@ -1,1 +1,34 @@
-//! Placeholder; see ARCHITECTURE.md.
+//! Classical depth from focus for focusd: a depth feed that needs no trained model.
+//!
+//! Given a focal stack (packed RGB24 slices taken at known focus control values) and the lens
+//! focus model, [`DepthFromFocus`] computes per pixel a metric depth and a confidence:
+//!
+//! 1. a focus measure from Pertuz et al. 2013 on luma, averaged over a square window with O(1)
+//!    cost per pixel ([`FocusMeasure`]: modified Laplacian, Tenengrad, variance of Laplacian,
+//!    grey-level variance);
+//! 2. the slice of largest focus, refined between slices by a Gaussian (or parabolic) fit;
+//! 3. the interpolated focus control mapped to metres through
+//!    [`focusd_proto::optics::LensModel`];
+//! 4. a confidence from the shape of the focus curve, with textureless pixels invalid
+//!    ([`INVALID_DEPTH_M`]).
+//!
+//! Beside it: the obstacle summary ([`obstacles`]: the nearest confident depth in K vertical
+//! bands), the lens focus calibration ([`calib`]: a robust fit of the focus model from peaks and
+//! depth-sensor depth) and optional focus-breathing alignment ([`SliceAlignment`]).
+//!
+//! The compute core is pure and allocation-free in the steady state, so the `focus-dff`
+//! consumer can write straight into a loaned shared-memory sample.
+#![forbid(unsafe_code)]
+
+pub mod calib;
+mod dff;
+pub mod measure;
+pub mod obstacles;
+pub mod synthetic;
+
+pub use dff::{
+    peak_offset, DepthFromFocus, DffConfig, DffConfigError, DffError, DffStats, PeakInterpolation,
+    SliceAlignment, StackView, StackViewError, INVALID_DEPTH_M,
+};
+pub use measure::FocusMeasure;
+pub use obstacles::BandConfig;

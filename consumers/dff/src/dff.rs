@@ -1,0 +1,1232 @@
+//! The depth-from-focus driver: fused per-slice focus measure and running argmax, sub-slice
+//! peak interpolation, confidence, and the control → metric depth map.
+//!
+//! # Memory and streaming
+//!
+//! The image is cut into horizontal strips (a few dozen rows). Each strip is one parallel task:
+//! it walks every slice of the stack, computes that slice's focus measure for its rows (plus a
+//! halo of `window/2 + 1` rows of luma and energy) and folds it into per-pixel running state:
+//! the largest value so far, its slice index, the value one slice before it, the value one slice
+//! after it (filled in when the next slice arrives) and the running sum. That is everything the
+//! peak fit and the confidence need, so no full measure image is ever stored and the strip's
+//! state (six `f32`/`u32` per pixel) stays in the core's cache for the whole stack.
+//!
+//! # Peak interpolation
+//!
+//! With the focus values `f−, f0, f+` at the best slice and its neighbours, the Gaussian fit
+//! (Nayar & Nakagawa's choice) fits `ln f = a − (i − μ)² / 2σ²` through the three points:
+//! `δ = (ln f− − ln f+) / (2 (ln f− − 2 ln f0 + ln f+))`. It needs all three values positive
+//! and a strictly concave log-curve; otherwise, and when asked for, the parabolic fit
+//! `δ = (f− − f+) / (2 (f− − 2 f0 + f+))` is used. `δ` is clamped to `[−½, ½]` (with `f0` the
+//! maximum both fits stay inside that range anyway). The fractional slice index `i0 + δ` maps
+//! to a control by linear interpolation between the neighbouring slices' controls and then to
+//! metres through [`LensModel::in_focus_distance_m`].
+//!
+//! # Confidence
+//!
+//! `confidence = 1 − mean(f) / max(f)` over the focus curve of the pixel: 0 for a flat curve
+//! (no focus cue: textureless, or noise only), approaching 1 for a single sharp peak over a
+//! dark background. A pixel is invalid — depth [`INVALID_DEPTH_M`] and confidence 0 — when its
+//! peak energy is below the noise floor `min_energy`, when the peak lies on the first or last
+//! slice (the true focus may be beyond the sweep; configurable), when the confidence is below
+//! `min_confidence`, or when the lens model puts the focus at infinity.
+
+use focusd_proto::optics::LensModel;
+use rayon::prelude::*;
+
+use crate::measure::{measure_strip, FocusMeasure, ImageGeom, LumaSource, StripScratch};
+use crate::obstacles::{nearest_per_band, BandConfig};
+
+/// The one invalid depth value of the project (see `focusd-shm-schema`).
+pub const INVALID_DEPTH_M: f32 = 0.0;
+
+/// How the focus curve's peak is refined between slices.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub enum PeakInterpolation {
+    /// The best slice as it is.
+    None,
+    /// Parabola through the peak and its two neighbours.
+    Parabolic,
+    /// Gaussian through the peak and its two neighbours (parabola in `ln f`), falling back to
+    /// the parabola where the logarithm is undefined or not concave.
+    #[default]
+    Gaussian,
+}
+
+/// Focus-breathing alignment: slice `n` is resampled at `c + scale[n] · (p − c)` (bilinear)
+/// before measuring, where `c` is the principal point. `scale[n]` is the slice's magnification
+/// relative to the reference slice (a calibrated input; `1.0` leaves a slice as it is).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SliceAlignment {
+    /// Principal point x in pixels.
+    pub cx_px: f32,
+    /// Principal point y in pixels.
+    pub cy_px: f32,
+    /// Magnification per slice, in stack order; each in `[0.8, 1.25]`.
+    pub scale: Vec<f32>,
+}
+
+/// Depth-from-focus settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DffConfig {
+    /// Focus measure operator.
+    pub measure: FocusMeasure,
+    /// Side of the square focus window in pixels; odd, 1–63.
+    pub window_px: u32,
+    /// Peak refinement between slices.
+    pub interpolation: PeakInterpolation,
+    /// Noise floor on the peak focus energy (window mean, luma in grey levels); pixels below it
+    /// are textureless and invalid.
+    pub min_energy: f32,
+    /// Pixels with a lower confidence get [`INVALID_DEPTH_M`] and confidence 0.
+    pub min_confidence: f32,
+    /// Accept peaks on the first or last slice (depth clamped to that slice's focus distance).
+    pub accept_edge_peaks: bool,
+    /// Obstacle summary; `bands.count == 0` turns it off.
+    pub bands: BandConfig,
+    /// Focus-breathing alignment, when calibrated.
+    pub alignment: Option<SliceAlignment>,
+    /// Worker threads (0: one per core).
+    pub threads: usize,
+}
+
+impl DffConfig {
+    /// Defaults for a measure: 9-pixel window, Gaussian interpolation, the measure's noise
+    /// floor, confidence ≥ 0.3, 16 obstacle bands, two threads.
+    #[must_use]
+    pub fn for_measure(measure: FocusMeasure) -> Self {
+        Self {
+            measure,
+            window_px: 9,
+            interpolation: PeakInterpolation::Gaussian,
+            min_energy: measure.default_min_energy(),
+            min_confidence: 0.3,
+            accept_edge_peaks: false,
+            bands: BandConfig::default(),
+            alignment: None,
+            threads: 2,
+        }
+    }
+}
+
+impl Default for DffConfig {
+    fn default() -> Self {
+        Self::for_measure(FocusMeasure::default())
+    }
+}
+
+/// A focal stack borrowed from a shared-memory sample or a buffer.
+#[derive(Debug, Clone, Copy)]
+pub struct StackView<'a> {
+    pixels: &'a [u8],
+    width: u32,
+    height: u32,
+    row_stride_bytes: usize,
+    controls: &'a [i32],
+}
+
+/// Why a [`StackView`] could not be made.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum StackViewError {
+    /// Zero width or height.
+    #[error("the stack is {width}x{height} pixels; both sides must be at least 1")]
+    Empty {
+        /// Width.
+        width: u32,
+        /// Height.
+        height: u32,
+    },
+    /// A row stride shorter than a packed RGB24 row.
+    #[error("row stride {stride} bytes is shorter than one RGB24 row of {width} pixels ({} bytes); pass at least {}", 3 * u64::from(*width), 3 * u64::from(*width))]
+    Stride {
+        /// Given stride.
+        stride: usize,
+        /// Width.
+        width: u32,
+    },
+    /// The pixel buffer does not hold `slices` images.
+    #[error("the stack buffer holds {got} bytes but {slices} slices of {height} rows at {stride} bytes need {expected}; pass one control per slice and the whole buffer")]
+    Size {
+        /// Bytes given.
+        got: usize,
+        /// Bytes needed.
+        expected: usize,
+        /// Slices (one per control).
+        slices: usize,
+        /// Rows per slice.
+        height: u32,
+        /// Row stride.
+        stride: usize,
+    },
+}
+
+impl<'a> StackView<'a> {
+    /// A stack of `controls.len()` slices, slice-major `[N][height][row_stride_bytes]` with
+    /// packed RGB24 pixels; `controls[n]` is the focus control value slice `n` was taken at.
+    ///
+    /// # Errors
+    /// [`StackViewError`] when the sizes do not add up.
+    pub fn new(
+        pixels: &'a [u8],
+        width: u32,
+        height: u32,
+        row_stride_bytes: usize,
+        controls: &'a [i32],
+    ) -> Result<Self, StackViewError> {
+        if width == 0 || height == 0 {
+            return Err(StackViewError::Empty { width, height });
+        }
+        if row_stride_bytes < 3 * width as usize {
+            return Err(StackViewError::Stride {
+                stride: row_stride_bytes,
+                width,
+            });
+        }
+        let expected = controls.len() * height as usize * row_stride_bytes;
+        if pixels.len() < expected {
+            return Err(StackViewError::Size {
+                got: pixels.len(),
+                expected,
+                slices: controls.len(),
+                height,
+                stride: row_stride_bytes,
+            });
+        }
+        Ok(Self {
+            pixels,
+            width,
+            height,
+            row_stride_bytes,
+            controls,
+        })
+    }
+
+    /// A packed stack (`row_stride_bytes == 3 · width`).
+    ///
+    /// # Errors
+    /// [`StackViewError`] when the sizes do not add up.
+    pub fn packed(
+        pixels: &'a [u8],
+        width: u32,
+        height: u32,
+        controls: &'a [i32],
+    ) -> Result<Self, StackViewError> {
+        Self::new(pixels, width, height, 3 * width as usize, controls)
+    }
+
+    /// Number of slices.
+    #[must_use]
+    pub fn slices(&self) -> usize {
+        self.controls.len()
+    }
+
+    /// Width in pixels.
+    #[must_use]
+    pub fn width(&self) -> u32 {
+        self.width
+    }
+
+    /// Height in pixels.
+    #[must_use]
+    pub fn height(&self) -> u32 {
+        self.height
+    }
+
+    /// Focus control per slice.
+    #[must_use]
+    pub fn controls(&self) -> &'a [i32] {
+        self.controls
+    }
+
+    fn slice(&self, n: usize) -> &'a [u8] {
+        let bytes = self.height as usize * self.row_stride_bytes;
+        &self.pixels[n * bytes..(n + 1) * bytes]
+    }
+}
+
+/// Why a [`DepthFromFocus`] could not be set up.
+#[derive(Debug, thiserror::Error)]
+pub enum DffConfigError {
+    /// Zero-sized image.
+    #[error("the image is {width}x{height} pixels; both sides must be at least 1")]
+    Empty {
+        /// Width.
+        width: u32,
+        /// Height.
+        height: u32,
+    },
+    /// Even or out-of-range window.
+    #[error("focus window {0} px is not allowed; use an odd size from 1 to 63")]
+    Window(u32),
+    /// A threshold that is not a finite number in range.
+    #[error("dff.{name} = {value} is not allowed; use a finite value {range}")]
+    Threshold {
+        /// Key name.
+        name: &'static str,
+        /// Value given.
+        value: f32,
+        /// Allowed range in words.
+        range: &'static str,
+    },
+    /// A bad alignment table.
+    #[error("focus-breathing scale {value} for slice {slice} is outside [0.8, 1.25]; recalibrate the alignment")]
+    AlignmentScale {
+        /// Slice index.
+        slice: usize,
+        /// Value given.
+        value: f32,
+    },
+    /// Bad obstacle band settings.
+    #[error(transparent)]
+    Bands(#[from] crate::obstacles::BandConfigError),
+    /// The worker pool could not start.
+    #[error("could not start {threads} depth-from-focus worker threads: {source}")]
+    ThreadPool {
+        /// Threads asked for.
+        threads: usize,
+        /// Cause.
+        source: rayon::ThreadPoolBuildError,
+    },
+}
+
+/// Why one [`DepthFromFocus::compute`] failed.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum DffError {
+    /// Stack size differs from the workspace's.
+    #[error("the stack is {got_width}x{got_height} but this depth-from-focus workspace was made for {width}x{height}; make a new one for the new size")]
+    Geometry {
+        /// Stack width.
+        got_width: u32,
+        /// Stack height.
+        got_height: u32,
+        /// Workspace width.
+        width: u32,
+        /// Workspace height.
+        height: u32,
+    },
+    /// Too few slices for a peak.
+    #[error("the stack has {0} slices; depth from focus needs at least 3")]
+    TooFewSlices(usize),
+    /// Controls that do not sweep in one direction.
+    #[error("focus controls must be strictly increasing or strictly decreasing along the stack, but slice {index} has {value} after {previous}; sort the slices by focus")]
+    NotMonotonic {
+        /// Slice index.
+        index: usize,
+        /// Its control.
+        value: i32,
+        /// The previous slice's control.
+        previous: i32,
+    },
+    /// Output buffer of the wrong size.
+    #[error("the {name} output holds {got} values but the image has {expected} pixels")]
+    Output {
+        /// Which output.
+        name: &'static str,
+        /// Values given.
+        got: usize,
+        /// Pixels.
+        expected: usize,
+    },
+    /// Alignment table of the wrong length.
+    #[error("the focus-breathing alignment has {got} scales but the stack has {slices} slices; calibrate it for this sweep")]
+    AlignmentLength {
+        /// Scales configured.
+        got: usize,
+        /// Slices in the stack.
+        slices: usize,
+    },
+}
+
+/// Pixel counts of one depth map.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct DffStats {
+    /// Pixels in the image.
+    pub pixels: u64,
+    /// Pixels with a depth.
+    pub valid: u64,
+    /// Peak focus energy below the noise floor (textureless).
+    pub below_noise_floor: u64,
+    /// Peak on the first or last slice (rejected).
+    pub edge_peaks: u64,
+    /// Confidence below `min_confidence`.
+    pub low_confidence: u64,
+    /// Focus at or beyond infinity according to the lens model.
+    pub out_of_range: u64,
+}
+
+impl DffStats {
+    /// Fraction of pixels with a depth.
+    #[must_use]
+    #[expect(clippy::cast_precision_loss, reason = "a ratio of pixel counts")]
+    pub fn coverage(&self) -> f64 {
+        if self.pixels == 0 {
+            0.0
+        } else {
+            self.valid as f64 / self.pixels as f64
+        }
+    }
+
+    fn add(&mut self, o: &Self) {
+        self.pixels += o.pixels;
+        self.valid += o.valid;
+        self.below_noise_floor += o.below_noise_floor;
+        self.edge_peaks += o.edge_peaks;
+        self.low_confidence += o.low_confidence;
+        self.out_of_range += o.out_of_range;
+    }
+}
+
+/// Running per-pixel state of one strip.
+#[derive(Debug, Default)]
+struct Strip {
+    r0: usize,
+    r1: usize,
+    scratch: StripScratch,
+    best: Vec<f32>,
+    best_idx: Vec<u32>,
+    left: Vec<f32>,
+    right: Vec<f32>,
+    prev: Vec<f32>,
+    sum: Vec<f32>,
+}
+
+/// Rows per strip: small enough that a strip's state and scratch stay in a core's L2, large
+/// enough that the halo (window/2 + 1 rows above and below) is a small overhead.
+const STRIP_ROWS: usize = 40;
+
+/// A reusable depth-from-focus workspace for one image size.
+#[derive(Debug)]
+pub struct DepthFromFocus {
+    width: usize,
+    height: usize,
+    cfg: DffConfig,
+    strips: Vec<Strip>,
+    pool: rayon::ThreadPool,
+    /// Per-slice column tables for the alignment: left source column and right weight.
+    align_x0: Vec<u32>,
+    align_fx: Vec<f32>,
+    peak_control: Vec<f32>,
+    bands_m: Vec<f32>,
+    band_scratch: Vec<f32>,
+}
+
+impl DepthFromFocus {
+    /// A workspace for `width × height` stacks.
+    ///
+    /// # Errors
+    /// [`DffConfigError`] for an unusable configuration.
+    pub fn new(width: u32, height: u32, cfg: DffConfig) -> Result<Self, DffConfigError> {
+        if width == 0 || height == 0 {
+            return Err(DffConfigError::Empty { width, height });
+        }
+        if cfg.window_px.is_multiple_of(2) || cfg.window_px > 63 {
+            return Err(DffConfigError::Window(cfg.window_px));
+        }
+        if !(cfg.min_energy.is_finite() && cfg.min_energy >= 0.0) {
+            return Err(DffConfigError::Threshold {
+                name: "min-energy",
+                value: cfg.min_energy,
+                range: "≥ 0",
+            });
+        }
+        if !(0.0..=1.0).contains(&cfg.min_confidence) {
+            return Err(DffConfigError::Threshold {
+                name: "min-confidence",
+                value: cfg.min_confidence,
+                range: "in [0, 1]",
+            });
+        }
+        if let Some(a) = &cfg.alignment {
+            if let Some((slice, &value)) = a
+                .scale
+                .iter()
+                .enumerate()
+                .find(|(_, s)| !(0.8..=1.25).contains(*s))
+            {
+                return Err(DffConfigError::AlignmentScale { slice, value });
+            }
+        }
+        cfg.bands.validate(width)?;
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(cfg.threads)
+            .thread_name(|i| format!("focus-dff-{i}"))
+            .build()
+            .map_err(|source| DffConfigError::ThreadPool {
+                threads: cfg.threads,
+                source,
+            })?;
+        let (w, h) = (width as usize, height as usize);
+        let strips = (0..h.div_ceil(STRIP_ROWS))
+            .map(|i| {
+                let r0 = i * STRIP_ROWS;
+                let r1 = (r0 + STRIP_ROWS).min(h);
+                let n = (r1 - r0) * w;
+                Strip {
+                    r0,
+                    r1,
+                    best: vec![0.0; n],
+                    best_idx: vec![0; n],
+                    left: vec![0.0; n],
+                    right: vec![0.0; n],
+                    prev: vec![0.0; n],
+                    sum: vec![0.0; n],
+                    ..Strip::default()
+                }
+            })
+            .collect();
+        Ok(Self {
+            width: w,
+            height: h,
+            bands_m: vec![INVALID_DEPTH_M; cfg.bands.count as usize],
+            cfg,
+            strips,
+            pool,
+            align_x0: Vec::new(),
+            align_fx: Vec::new(),
+            peak_control: vec![f32::NAN; w * h],
+            band_scratch: Vec::new(),
+        })
+    }
+
+    /// The configuration in use.
+    #[must_use]
+    pub fn config(&self) -> &DffConfig {
+        &self.cfg
+    }
+
+    /// Image width in pixels.
+    #[must_use]
+    pub fn width(&self) -> u32 {
+        u32::try_from(self.width).unwrap_or(u32::MAX)
+    }
+
+    /// Image height in pixels.
+    #[must_use]
+    pub fn height(&self) -> u32 {
+        u32::try_from(self.height).unwrap_or(u32::MAX)
+    }
+
+    /// The interpolated focus control at each pixel's peak from the last
+    /// [`compute`](Self::compute) (NaN where the depth is invalid): the input of the lens focus
+    /// calibration.
+    #[must_use]
+    pub fn peak_control(&self) -> &[f32] {
+        &self.peak_control
+    }
+
+    /// Nearest confident depth per vertical band from the last [`compute`](Self::compute),
+    /// left to right ([`INVALID_DEPTH_M`] where a band has too few confident pixels).
+    #[must_use]
+    pub fn obstacle_bands_m(&self) -> &[f32] {
+        &self.bands_m
+    }
+
+    /// Computes depth and confidence for one stack into the caller's buffers (e.g. a loaned
+    /// shared-memory sample), each `width · height` values row-major.
+    ///
+    /// # Errors
+    /// [`DffError`] when the stack or the buffers do not fit this workspace.
+    pub fn compute(
+        &mut self,
+        stack: &StackView<'_>,
+        lens: &LensModel,
+        out_depth_m: &mut [f32],
+        out_confidence: &mut [f32],
+    ) -> Result<DffStats, DffError> {
+        let (w, h) = (self.width, self.height);
+        if stack.width as usize != w || stack.height as usize != h {
+            return Err(DffError::Geometry {
+                got_width: stack.width,
+                got_height: stack.height,
+                width: self.width(),
+                height: self.height(),
+            });
+        }
+        let n = stack.slices();
+        if n < 3 {
+            return Err(DffError::TooFewSlices(n));
+        }
+        check_monotonic(stack.controls)?;
+        for (name, got) in [
+            ("depth", out_depth_m.len()),
+            ("confidence", out_confidence.len()),
+        ] {
+            if got != w * h {
+                return Err(DffError::Output {
+                    name,
+                    got,
+                    expected: w * h,
+                });
+            }
+        }
+        let aligned = self.prepare_alignment(n)?;
+        let alignment = self
+            .cfg
+            .alignment
+            .as_ref()
+            .filter(|_| aligned)
+            .map(|a| (a.cy_px, a.scale.as_slice()));
+        let geom = ImageGeom {
+            width: w,
+            height: h,
+            row_stride_bytes: stack.row_stride_bytes,
+        };
+        let cfg = &self.cfg;
+        let half = (cfg.window_px / 2) as usize;
+        let (x0_all, fx_all) = (&self.align_x0, &self.align_fx);
+        let chunk = STRIP_ROWS * w;
+        let strips = &mut self.strips;
+        let stats = self.pool.install(|| {
+            strips
+                .par_iter_mut()
+                .zip(out_depth_m.par_chunks_mut(chunk))
+                .zip(out_confidence.par_chunks_mut(chunk))
+                .zip(self.peak_control.par_chunks_mut(chunk))
+                .map(|(((strip, depth), conf), peak)| {
+                    for s in 0..n {
+                        let source = match alignment {
+                            Some((cy, scales)) if (scales[s] - 1.0).abs() > f32::EPSILON => {
+                                LumaSource::Scaled {
+                                    scale: scales[s],
+                                    cy,
+                                    x0: &x0_all[s * w..(s + 1) * w],
+                                    fx: &fx_all[s * w..(s + 1) * w],
+                                }
+                            }
+                            _ => LumaSource::Direct,
+                        };
+                        run_slice(strip, stack.slice(s), geom, source, cfg.measure, half, s);
+                    }
+                    finish_strip(strip, w, cfg, stack.controls, lens, depth, conf, peak)
+                })
+                .reduce(DffStats::default, |mut a, b| {
+                    a.add(&b);
+                    a
+                })
+        });
+        if self.cfg.bands.count > 0 {
+            nearest_per_band(
+                out_depth_m,
+                w,
+                h,
+                &self.cfg.bands,
+                &mut self.band_scratch,
+                &mut self.bands_m,
+            );
+        }
+        Ok(stats)
+    }
+
+    /// Fills the column tables for the alignment; returns whether to align.
+    fn prepare_alignment(&mut self, slices: usize) -> Result<bool, DffError> {
+        let Some(a) = &self.cfg.alignment else {
+            return Ok(false);
+        };
+        if a.scale.len() != slices {
+            return Err(DffError::AlignmentLength {
+                got: a.scale.len(),
+                slices,
+            });
+        }
+        let w = self.width;
+        self.align_x0.resize(slices * w, 0);
+        self.align_fx.resize(slices * w, 0.0);
+        for (s, &scale) in a.scale.iter().enumerate() {
+            for x in 0..w {
+                #[expect(clippy::cast_precision_loss, reason = "pixel indices < 2^24")]
+                let xs = a.cx_px + scale * (x as f32 - a.cx_px);
+                let (x0, _, t) = crate::measure::bilinear_tap(xs, w);
+                self.align_x0[s * w + x] = u32::try_from(x0).unwrap_or(u32::MAX);
+                self.align_fx[s * w + x] = t;
+            }
+        }
+        Ok(true)
+    }
+}
+
+fn check_monotonic(controls: &[i32]) -> Result<(), DffError> {
+    let increasing = controls[1] > controls[0];
+    for (i, pair) in controls.windows(2).enumerate() {
+        let ok = if increasing {
+            pair[1] > pair[0]
+        } else {
+            pair[1] < pair[0]
+        };
+        if !ok {
+            return Err(DffError::NotMonotonic {
+                index: i + 1,
+                value: pair[1],
+                previous: pair[0],
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Folds slice `s` of the stack into the strip's running state.
+fn run_slice(
+    strip: &mut Strip,
+    slice: &[u8],
+    geom: ImageGeom,
+    source: LumaSource<'_>,
+    measure: FocusMeasure,
+    half: usize,
+    s: usize,
+) {
+    let w = geom.width;
+    let r0 = strip.r0;
+    let Strip {
+        scratch,
+        best,
+        best_idx,
+        left,
+        right,
+        prev,
+        sum,
+        ..
+    } = strip;
+    let s_u32 = u32::try_from(s).unwrap_or(u32::MAX);
+    measure_strip(
+        slice,
+        geom,
+        source,
+        measure,
+        half,
+        strip.r0,
+        strip.r1,
+        scratch,
+        |y, row| {
+            let o = (y - r0) * w;
+            let range = o..o + w;
+            if s == 0 {
+                best[range.clone()].copy_from_slice(row);
+                best_idx[range.clone()].fill(0);
+                left[range.clone()].copy_from_slice(row);
+                right[range.clone()].copy_from_slice(row);
+                prev[range.clone()].copy_from_slice(row);
+                sum[range].copy_from_slice(row);
+                return;
+            }
+            update_row(
+                row,
+                s_u32,
+                &mut best[range.clone()],
+                &mut best_idx[range.clone()],
+                &mut left[range.clone()],
+                &mut right[range.clone()],
+                &mut prev[range.clone()],
+                &mut sum[range],
+            );
+        },
+    );
+}
+
+/// The streaming argmax step for one row; branch-free so it vectorises.
+#[expect(clippy::too_many_arguments, reason = "one slice per state array")]
+#[inline]
+fn update_row(
+    row: &[f32],
+    s: u32,
+    best: &mut [f32],
+    best_idx: &mut [u32],
+    left: &mut [f32],
+    right: &mut [f32],
+    prev: &mut [f32],
+    sum: &mut [f32],
+) {
+    let n = row.len();
+    let (best, best_idx, left, right, prev, sum) = (
+        &mut best[..n],
+        &mut best_idx[..n],
+        &mut left[..n],
+        &mut right[..n],
+        &mut prev[..n],
+        &mut sum[..n],
+    );
+    for i in 0..n {
+        let f = row[i];
+        let was_next = best_idx[i] + 1 == s;
+        let r = if was_next { f } else { right[i] };
+        let better = f > best[i];
+        left[i] = if better { prev[i] } else { left[i] };
+        right[i] = if better { f } else { r };
+        best[i] = if better { f } else { best[i] };
+        best_idx[i] = if better { s } else { best_idx[i] };
+        prev[i] = f;
+        sum[i] += f;
+    }
+}
+
+/// Sub-slice offset of the peak from the focus values at the best slice and its neighbours.
+#[must_use]
+pub fn peak_offset(left: f32, peak: f32, right: f32, method: PeakInterpolation) -> f32 {
+    let parabolic = || {
+        let den = left - 2.0 * peak + right;
+        if den < 0.0 {
+            (0.5 * (left - right) / den).clamp(-0.5, 0.5)
+        } else {
+            0.0
+        }
+    };
+    match method {
+        PeakInterpolation::None => 0.0,
+        PeakInterpolation::Parabolic => parabolic(),
+        PeakInterpolation::Gaussian => {
+            if left > 0.0 && peak > 0.0 && right > 0.0 {
+                let (a, b, c) = (left.ln(), peak.ln(), right.ln());
+                let den = a - 2.0 * b + c;
+                if den < 0.0 {
+                    return (0.5 * (a - c) / den).clamp(-0.5, 0.5);
+                }
+            }
+            parabolic()
+        }
+    }
+}
+
+/// Focus control at a fractional slice index (linear between neighbouring slices).
+fn control_at(controls: &[i32], index: f32) -> f64 {
+    let last = controls.len() - 1;
+    #[expect(clippy::cast_precision_loss, reason = "slice counts are tiny")]
+    let pos = f64::from(index).clamp(0.0, last as f64);
+    #[expect(
+        clippy::cast_possible_truncation,
+        clippy::cast_sign_loss,
+        reason = "pos is clamped to [0, last]"
+    )]
+    let i0 = (pos.floor() as usize).min(last.saturating_sub(1));
+    #[expect(clippy::cast_precision_loss, reason = "slice counts are tiny")]
+    let t = pos - i0 as f64;
+    let (a, b) = (f64::from(controls[i0]), f64::from(controls[i0 + 1]));
+    a + t * (b - a)
+}
+
+/// Turns a strip's running state into depth, confidence and peak control.
+#[expect(clippy::too_many_arguments, reason = "one output per buffer")]
+fn finish_strip(
+    strip: &Strip,
+    w: usize,
+    cfg: &DffConfig,
+    controls: &[i32],
+    lens: &LensModel,
+    depth: &mut [f32],
+    conf: &mut [f32],
+    peak_control: &mut [f32],
+) -> DffStats {
+    let n = controls.len();
+    let last = u32::try_from(n - 1).unwrap_or(u32::MAX);
+    #[expect(clippy::cast_precision_loss, reason = "slice counts are tiny")]
+    let inv_n = 1.0 / n as f32;
+    let pixels = (strip.r1 - strip.r0) * w;
+    let mut stats = DffStats {
+        pixels: pixels as u64,
+        ..DffStats::default()
+    };
+    for i in 0..pixels {
+        depth[i] = INVALID_DEPTH_M;
+        conf[i] = 0.0;
+        peak_control[i] = f32::NAN;
+        let f0 = strip.best[i];
+        if f0.is_nan() || f0 <= cfg.min_energy || f0 <= 0.0 {
+            stats.below_noise_floor += 1;
+            continue;
+        }
+        let idx = strip.best_idx[i];
+        let c = (1.0 - strip.sum[i] * inv_n / f0).clamp(0.0, 1.0);
+        if c < cfg.min_confidence {
+            stats.low_confidence += 1;
+            continue;
+        }
+        let edge = idx == 0 || idx == last;
+        if edge && !cfg.accept_edge_peaks {
+            stats.edge_peaks += 1;
+            continue;
+        }
+        let delta = if edge {
+            0.0
+        } else {
+            peak_offset(strip.left[i], f0, strip.right[i], cfg.interpolation)
+        };
+        #[expect(clippy::cast_precision_loss, reason = "slice counts are tiny")]
+        let control = control_at(controls, idx as f32 + delta);
+        let d = lens.in_focus_distance_m(control);
+        if !(d.is_finite() && d > 0.0) {
+            stats.out_of_range += 1;
+            continue;
+        }
+        #[expect(
+            clippy::cast_possible_truncation,
+            reason = "depths and controls are far inside f32 range"
+        )]
+        {
+            depth[i] = d as f32;
+            peak_control[i] = control as f32;
+        }
+        conf[i] = c;
+        stats.valid += 1;
+    }
+    stats
+}
+
+#[cfg(test)]
+#[expect(
+    clippy::cast_precision_loss,
+    clippy::cast_possible_truncation,
+    clippy::many_single_char_names,
+    clippy::float_cmp,
+    reason = "test arithmetic on small images"
+)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gaussian_offset_is_exact_on_a_sampled_gaussian() {
+        for mu in [-0.4_f32, -0.1, 0.0, 0.25, 0.45] {
+            let g = |i: f32| 5.0 * (-(i - mu).powi(2) / (2.0 * 1.3_f32.powi(2))).exp();
+            let d = peak_offset(g(-1.0), g(0.0), g(1.0), PeakInterpolation::Gaussian);
+            assert!((d - mu).abs() < 1e-4, "mu {mu}: {d}");
+        }
+    }
+
+    #[test]
+    fn parabolic_offset_is_exact_on_a_parabola_and_gaussian_falls_back() {
+        let p = |i: f32| 10.0 - (i - 0.3).powi(2);
+        let d = peak_offset(p(-1.0), p(0.0), p(1.0), PeakInterpolation::Parabolic);
+        assert!((d - 0.3).abs() < 1e-5, "{d}");
+        // A zero neighbour has no logarithm: the Gaussian fit falls back to the parabola.
+        let d = peak_offset(0.0, 4.0, 2.0, PeakInterpolation::Gaussian);
+        let e = peak_offset(0.0, 4.0, 2.0, PeakInterpolation::Parabolic);
+        assert!((d - e).abs() < 1e-6 && d > 0.0, "{d} {e}");
+        // Flat curve: no offset.
+        assert!(peak_offset(3.0, 3.0, 3.0, PeakInterpolation::Gaussian).abs() < 1e-9);
+        assert!(peak_offset(1.0, 3.0, 2.0, PeakInterpolation::None).abs() < 1e-9);
+    }
+
+    #[test]
+    fn streaming_argmax_keeps_the_neighbours_of_the_peak() {
+        let curves: [&[f32]; 4] = [
+            &[1.0, 3.0, 7.0, 4.0, 2.0],
+            &[9.0, 3.0, 7.0, 4.0, 2.0],
+            &[1.0, 3.0, 2.0, 4.0, 8.0],
+            &[1.0, 5.0, 5.0, 4.0, 2.0],
+        ];
+        let expect = [(2, 3.0, 4.0), (0, 9.0, 3.0), (4, 4.0, 8.0), (1, 1.0, 5.0)];
+        let k = curves.len();
+        let (mut best, mut idx, mut left, mut right, mut prev, mut sum) = (
+            vec![0.0; k],
+            vec![0_u32; k],
+            vec![0.0; k],
+            vec![0.0; k],
+            vec![0.0; k],
+            vec![0.0; k],
+        );
+        for s in 0..5 {
+            let row: Vec<f32> = curves.iter().map(|c| c[s]).collect();
+            if s == 0 {
+                best.copy_from_slice(&row);
+                left.copy_from_slice(&row);
+                right.copy_from_slice(&row);
+                prev.copy_from_slice(&row);
+                sum.copy_from_slice(&row);
+            } else {
+                update_row(
+                    &row, s as u32, &mut best, &mut idx, &mut left, &mut right, &mut prev, &mut sum,
+                );
+            }
+        }
+        for (p, &(i, l, r)) in expect.iter().enumerate() {
+            assert_eq!(idx[p], i, "curve {p}");
+            if i != 0 {
+                assert_eq!(left[p], l, "curve {p} left");
+            }
+            if i != 4 {
+                assert_eq!(right[p], r, "curve {p} right");
+            }
+            let total: f32 = curves[p].iter().sum();
+            assert!((sum[p] - total).abs() < 1e-6);
+        }
+    }
+
+    #[test]
+    fn control_interpolation_follows_the_sweep_either_way() {
+        assert!((control_at(&[0, 10, 30], 1.5) - 20.0).abs() < 1e-9);
+        assert!((control_at(&[30, 10, 0], 0.25) - 25.0).abs() < 1e-9);
+        assert!((control_at(&[0, 10, 30], 2.0) - 30.0).abs() < 1e-9);
+    }
+
+    use crate::synthetic;
+    use focusd_proto::optics::{FocusModel, ThinLens};
+
+    /// A fast lens over 10 µm pixels: focus from about 3 m (control 0) to 0.3 m (control 100).
+    fn test_lens() -> LensModel {
+        LensModel {
+            lens: ThinLens {
+                focal_length_mm: 16.0,
+                f_number: 2.8,
+                pixel_pitch_um: 10.0,
+            },
+            focus: FocusModel {
+                control_min: 0,
+                control_max: 100,
+                sensor_distance_at_min_mm: 16.0858,
+                sensor_distance_at_max_mm: 16.901,
+            },
+        }
+    }
+
+    fn sweep(n: i32) -> Vec<i32> {
+        (0..n).map(|i| i * 100 / (n - 1)).collect()
+    }
+
+    fn run(
+        cfg: DffConfig,
+        w: usize,
+        h: usize,
+        depth: &[f32],
+        tex: &[f32],
+        controls: &[i32],
+    ) -> (Vec<f32>, Vec<f32>, DffStats, DepthFromFocus) {
+        let lens = test_lens();
+        let stack = synthetic::render_stack(tex, w, h, depth, &lens, controls, 1.0, 3);
+        let mut dff = DepthFromFocus::new(w as u32, h as u32, cfg).expect("config");
+        let view = StackView::packed(&stack, w as u32, h as u32, controls).expect("view");
+        let (mut d, mut c) = (vec![0.0; w * h], vec![0.0; w * h]);
+        let stats = dff.compute(&view, &lens, &mut d, &mut c).expect("compute");
+        (d, c, stats, dff)
+    }
+
+    fn abs_rel(depth: &[f32], truth: &[f32], mask: impl Fn(usize) -> bool) -> (f64, usize) {
+        let (mut sum, mut n) = (0.0, 0);
+        for (i, (&d, &t)) in depth.iter().zip(truth).enumerate() {
+            if mask(i) && d > 0.0 {
+                sum += f64::from((d - t).abs() / t);
+                n += 1;
+            }
+        }
+        (sum / n.max(1) as f64, n)
+    }
+
+    /// Mean absolute peak-control error in units of the slice spacing.
+    fn control_err_slices(depth: &[f32], truth: &[f32], spacing: f64) -> f64 {
+        let lens = test_lens();
+        let (mut sum, mut n) = (0.0, 0);
+        for (&d, &t) in depth.iter().zip(truth) {
+            if d > 0.0 {
+                sum += (lens.control_for_distance(f64::from(d))
+                    - lens.control_for_distance(f64::from(t)))
+                .abs();
+                n += 1;
+            }
+        }
+        sum / f64::from(n.max(1)) / spacing
+    }
+
+    #[test]
+    fn plane_depths_are_recovered_for_every_measure() {
+        let (w, h) = (48, 40);
+        let tex = synthetic::texture(w, h, 11);
+        let controls = sweep(26);
+        for plane_m in [0.45_f32, 0.9, 1.6] {
+            let depth = vec![plane_m; w * h];
+            for measure in FocusMeasure::ALL {
+                let cfg = DffConfig {
+                    bands: BandConfig {
+                        count: 4,
+                        ..BandConfig::default()
+                    },
+                    ..DffConfig::for_measure(measure)
+                };
+                let (d, c, stats, dff) = run(cfg, w, h, &depth, &tex, &controls);
+                let (err, n) = abs_rel(&d, &depth, |_| true);
+                assert!(
+                    stats.coverage() > 0.9,
+                    "{measure} at {plane_m} m: coverage {stats:?}"
+                );
+                // Within a quarter of the slice spacing on average, and 5 % in depth.
+                let slices = control_err_slices(&d, &depth, 4.0);
+                assert!(slices < 0.25, "{measure} at {plane_m} m: {slices} slices");
+                assert!(
+                    err < 0.05,
+                    "{measure} at {plane_m} m: AbsRel {err} over {n}"
+                );
+                assert!(c.iter().zip(&d).all(|(&c, &d)| (d > 0.0) == (c > 0.0)));
+                for &b in dff.obstacle_bands_m() {
+                    assert!((b - plane_m).abs() < 0.06 * plane_m, "{measure}: band {b}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn interpolation_beats_the_bare_argmax_between_slices() {
+        let (w, h) = (40, 32);
+        let tex = synthetic::texture(w, h, 5);
+        let controls = sweep(11);
+        // 0.7 m focuses between two slices of this coarse sweep.
+        let depth = vec![0.7_f32; w * h];
+        let mut errs = Vec::new();
+        for interpolation in [PeakInterpolation::None, PeakInterpolation::Gaussian] {
+            let cfg = DffConfig {
+                interpolation,
+                ..DffConfig::default()
+            };
+            let (d, _, _, _) = run(cfg, w, h, &depth, &tex, &controls);
+            errs.push(abs_rel(&d, &depth, |_| true).0);
+        }
+        assert!(
+            errs[1] < 0.6 * errs[0],
+            "argmax {} vs gaussian {}",
+            errs[0],
+            errs[1]
+        );
+        assert!(errs[1] < 0.03, "{errs:?}");
+    }
+
+    #[test]
+    fn two_planes_and_a_textureless_patch() {
+        let (w, h) = (64, 40);
+        let mut tex = synthetic::texture(w, h, 9);
+        let mut depth = vec![0.5_f32; w * h];
+        for y in 0..h {
+            for x in w / 2..w {
+                depth[y * w + x] = 1.5;
+            }
+        }
+        // A flat grey patch in the middle of the left plane.
+        for y in 12..28 {
+            for x in 6..24 {
+                tex[y * w + x] = 120.0;
+            }
+        }
+        let controls = sweep(21);
+        let (d, c, stats, _) = run(DffConfig::default(), w, h, &depth, &tex, &controls);
+        // Inside the patch (away from its textured border by more than the window).
+        for y in 18..22 {
+            for x in 12..18 {
+                let i = y * w + x;
+                assert_eq!(d[i], INVALID_DEPTH_M, "patch pixel ({x},{y}) got {}", d[i]);
+                assert_eq!(c[i], 0.0);
+            }
+        }
+        assert!(
+            stats.below_noise_floor + stats.low_confidence > 0,
+            "{stats:?}"
+        );
+        let left = |i: usize| i % w < 24 && !(6..30).contains(&(i % w)) || i / w < 8;
+        let (err_l, _) = abs_rel(&d, &depth, |i| i % w < w / 2 - 6 && left(i));
+        let (err_r, n_r) = abs_rel(&d, &depth, |i| i % w >= w / 2 + 6);
+        // 1.5 m is far for this lens: one slice step is about 0.35 m there.
+        assert!(err_l < 0.04, "left plane AbsRel {err_l}");
+        assert!(
+            err_r < 0.07 && n_r > 300,
+            "right plane AbsRel {err_r} over {n_r}"
+        );
+        // Confident pixels beat the textureless ones.
+        let mean_conf = c.iter().filter(|&&v| v > 0.0).sum::<f32>()
+            / c.iter().filter(|&&v| v > 0.0).count() as f32;
+        assert!(mean_conf > 0.5, "{mean_conf}");
+    }
+
+    #[test]
+    fn flat_noise_only_stack_is_invalid_everywhere() {
+        let (w, h) = (32, 24);
+        let tex = vec![100.0; w * h];
+        let depth = vec![1.0_f32; w * h];
+        let (d, c, stats, _) = run(DffConfig::default(), w, h, &depth, &tex, &sweep(12));
+        assert_eq!(stats.valid, 0, "{stats:?}");
+        assert!(d.iter().all(|&v| v == INVALID_DEPTH_M));
+        assert!(c.iter().all(|&v| v == 0.0));
+    }
+
+    #[test]
+    fn reversed_sweep_gives_the_same_depth() {
+        let (w, h) = (40, 24);
+        let tex = synthetic::texture(w, h, 21);
+        let depth = vec![0.8_f32; w * h];
+        let mut controls = sweep(16);
+        let (d_up, _, _, _) = run(DffConfig::default(), w, h, &depth, &tex, &controls);
+        controls.reverse();
+        let (d_down, _, _, _) = run(DffConfig::default(), w, h, &depth, &tex, &controls);
+        let (e_up, _) = abs_rel(&d_up, &depth, |_| true);
+        let (e_down, _) = abs_rel(&d_down, &depth, |_| true);
+        assert!(e_up < 0.03 && e_down < 0.03, "{e_up} {e_down}");
+    }
+
+    #[test]
+    fn unit_alignment_changes_nothing() {
+        let (w, h) = (40, 24);
+        let tex = synthetic::texture(w, h, 8);
+        let depth = vec![0.8_f32; w * h];
+        let controls = sweep(12);
+        let (plain, _, _, _) = run(DffConfig::default(), w, h, &depth, &tex, &controls);
+        let cfg = DffConfig {
+            alignment: Some(SliceAlignment {
+                cx_px: 20.0,
+                cy_px: 12.0,
+                scale: vec![1.0; controls.len()],
+            }),
+            ..DffConfig::default()
+        };
+        let (aligned, _, _, _) = run(cfg, w, h, &depth, &tex, &controls);
+        assert_eq!(plain, aligned);
+    }
+
+    #[test]
+    fn bad_inputs_are_refused_with_errors() {
+        let lens = test_lens();
+        let cfg = DffConfig {
+            bands: BandConfig {
+                count: 0,
+                ..BandConfig::default()
+            },
+            ..DffConfig::default()
+        };
+        let mut dff = DepthFromFocus::new(8, 4, cfg.clone()).expect("config");
+        let px = vec![0_u8; 8 * 4 * 3 * 3];
+        let (mut d, mut c) = (vec![0.0; 32], vec![0.0; 32]);
+        let view = StackView::packed(&px, 8, 4, &[0, 1, 2]).expect("view");
+        assert!(dff.compute(&view, &lens, &mut d, &mut c).is_ok());
+        let view = StackView::packed(&px, 8, 4, &[0, 1]).expect("view");
+        assert_eq!(
+            dff.compute(&view, &lens, &mut d, &mut c),
+            Err(DffError::TooFewSlices(2))
+        );
+        let view = StackView::packed(&px, 8, 4, &[0, 1, 2]).expect("view");
+        assert!(matches!(
+            dff.compute(&view, &lens, &mut d[..10], &mut c),
+            Err(DffError::Output { .. })
+        ));
+        assert!(StackView::packed(&px, 8, 4, &[0, 1, 2, 3]).is_err());
+        let view = StackView::packed(&px[..48 * 3], 4, 4, &[0, 1, 2]).expect("view");
+        assert!(matches!(
+            dff.compute(&view, &lens, &mut d, &mut c),
+            Err(DffError::Geometry { .. })
+        ));
+        assert!(matches!(
+            DepthFromFocus::new(
+                8,
+                4,
+                DffConfig {
+                    window_px: 4,
+                    ..cfg.clone()
+                }
+            ),
+            Err(DffConfigError::Window(4))
+        ));
+        assert!(matches!(
+            DepthFromFocus::new(8, 4, DffConfig::default()),
+            Err(DffConfigError::Bands(_))
+        ));
+    }
+
+    #[test]
+    fn non_monotonic_controls_are_refused() {
+        assert!(check_monotonic(&[1, 2, 3]).is_ok());
+        assert!(check_monotonic(&[3, 2, 1]).is_ok());
+        assert!(matches!(
+            check_monotonic(&[1, 3, 2]),
+            Err(DffError::NotMonotonic { index: 2, .. })
+        ));
+        assert!(check_monotonic(&[1, 1, 2]).is_err());
+    }
+}

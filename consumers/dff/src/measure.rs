@@ -1,0 +1,840 @@
+//! Focus measures (Pertuz et al. 2013) on luma, over a square window, with O(1) window cost.
+//!
+//! Every measure is a per-pixel "energy" `e(x, y)` from a 3×3 neighbourhood of the luma image,
+//! averaged over a `window × window` box (two energies for the variance measures). The box is
+//! separable: a vertical running sum over rows (one add and one subtract per pixel, vectorised
+//! across the row) followed by a horizontal running sum (split into independent segments so the
+//! adds do not form one long dependency chain). Borders replicate the edge pixel, like `OpenCV`'s
+//! `BORDER_REPLICATE`, both for the 3×3 kernels and for the box.
+//!
+//! The code here works on a horizontal strip of output rows `[r0, r1)` and hands each finished
+//! row of the focus measure to a sink; the depth-from-focus driver uses this to fuse the
+//! measure with the running per-pixel argmax so no full measure image is ever stored.
+
+use std::fmt;
+
+/// A focus measure operator.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub enum FocusMeasure {
+    /// Modified Laplacian summed over the window (Nayar's SML, Pertuz `LAPM`):
+    /// `|2I − I(x−1) − I(x+1)| + |2I − I(y−1) − I(y+1)|`, averaged over the window.
+    #[default]
+    ModifiedLaplacian,
+    /// Tenengrad (Pertuz `TENG`): Sobel gradient energy `Gx² + Gy²` averaged over the window.
+    Tenengrad,
+    /// Variance of the 4-neighbour Laplacian over the window (Pertuz `LAPV`).
+    VarianceOfLaplacian,
+    /// Grey-level variance over the window (Pertuz `GLVA`).
+    GreyLevelVariance,
+}
+
+impl FocusMeasure {
+    /// Every measure, in a fixed order (benchmarks and tests iterate over it).
+    pub const ALL: [Self; 4] = [
+        Self::ModifiedLaplacian,
+        Self::Tenengrad,
+        Self::VarianceOfLaplacian,
+        Self::GreyLevelVariance,
+    ];
+
+    /// Short name as in Pertuz et al. (`LAPM`, `TENG`, `LAPV`, `GLVA`).
+    #[must_use]
+    pub const fn short_name(self) -> &'static str {
+        match self {
+            Self::ModifiedLaplacian => "LAPM",
+            Self::Tenengrad => "TENG",
+            Self::VarianceOfLaplacian => "LAPV",
+            Self::GreyLevelVariance => "GLVA",
+        }
+    }
+
+    /// Parses a short name (case-insensitive) or the long kebab-case name.
+    #[must_use]
+    pub fn from_name(name: &str) -> Option<Self> {
+        let lower = name.to_ascii_lowercase();
+        Self::ALL
+            .into_iter()
+            .find(|m| m.short_name().eq_ignore_ascii_case(&lower) || m.kebab_name() == lower)
+    }
+
+    /// Long kebab-case name, as used in configuration files.
+    #[must_use]
+    pub const fn kebab_name(self) -> &'static str {
+        match self {
+            Self::ModifiedLaplacian => "modified-laplacian",
+            Self::Tenengrad => "tenengrad",
+            Self::VarianceOfLaplacian => "variance-of-laplacian",
+            Self::GreyLevelVariance => "grey-level-variance",
+        }
+    }
+
+    /// A noise floor for the peak focus energy (luma in 0–255 grey levels): roughly the response
+    /// of the measure to sensor noise of 1–1.5 grey levels standard deviation on a flat patch.
+    #[must_use]
+    pub const fn default_min_energy(self) -> f32 {
+        match self {
+            // E|ML| of white noise σ: 2·σ·√6·√(2/π) ≈ 3.9σ.
+            Self::ModifiedLaplacian => 6.0,
+            // E[Gx² + Gy²] of white noise σ: 24σ².
+            Self::Tenengrad => 50.0,
+            // Var[L] of white noise σ: 20σ².
+            Self::VarianceOfLaplacian => 40.0,
+            Self::GreyLevelVariance => 2.0,
+        }
+    }
+
+    /// Whether the measure needs two box sums (mean and mean of squares).
+    pub(crate) const fn is_variance(self) -> bool {
+        matches!(self, Self::VarianceOfLaplacian | Self::GreyLevelVariance)
+    }
+}
+
+impl fmt::Display for FocusMeasure {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.kebab_name())
+    }
+}
+
+/// ITU-R BT.601 luma from 8-bit RGB, in grey levels 0–255.
+#[inline]
+fn luma(r: u8, g: u8, b: u8) -> f32 {
+    0.299 * f32::from(r) + 0.587 * f32::from(g) + 0.114 * f32::from(b)
+}
+
+/// Converts one packed RGB24 row to luma.
+#[inline]
+pub(crate) fn luma_row(rgb: &[u8], out: &mut [f32]) {
+    for (o, px) in out.iter_mut().zip(rgb.chunks_exact(3)) {
+        *o = luma(px[0], px[1], px[2]);
+    }
+}
+
+/// Where a strip's luma comes from: straight rows, or rows rescaled about a centre
+/// (focus-breathing alignment).
+#[derive(Debug, Clone, Copy)]
+pub(crate) enum LumaSource<'a> {
+    /// Use the slice's rows as they are.
+    Direct,
+    /// Sample the slice at `c + scale · (p − c)` (bilinear); `x0`/`fx` hold the per-column
+    /// left source column and weight of the right one.
+    Scaled {
+        scale: f32,
+        cy: f32,
+        x0: &'a [u32],
+        fx: &'a [f32],
+    },
+}
+
+/// Geometry of one packed RGB24 image.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct ImageGeom {
+    pub width: usize,
+    pub height: usize,
+    pub row_stride_bytes: usize,
+}
+
+/// Scratch buffers for one strip; sized once for the largest strip.
+#[derive(Debug, Default)]
+pub(crate) struct StripScratch {
+    /// Luma rows with one replicated column on each side (stride `width + 2`).
+    luma: Vec<f32>,
+    /// Unpadded source luma rows for the scaled path.
+    src_luma: Vec<f32>,
+    /// Energy rows (stride `width`), first and (variance measures) second channel.
+    e0: Vec<f32>,
+    e1: Vec<f32>,
+    /// Vertical running sums.
+    acc0: Vec<f32>,
+    acc1: Vec<f32>,
+    /// Vertical sums with `half` replicated columns on each side.
+    pad0: Vec<f32>,
+    pad1: Vec<f32>,
+    /// Horizontal box results.
+    box0: Vec<f32>,
+    box1: Vec<f32>,
+}
+
+#[inline]
+fn clamp_row(y: isize, height: usize) -> usize {
+    // `height` is at least 1 and far below isize::MAX (checked at construction).
+    y.clamp(0, height.cast_signed() - 1).cast_unsigned()
+}
+
+/// Computes one slice's focus measure for output rows `[r0, r1)` and calls `sink(y, row)` for
+/// every output row `y` in order, `row` holding `width` window means.
+#[expect(
+    clippy::too_many_arguments,
+    reason = "internal kernel entry; grouping the arguments would only add a struct"
+)]
+#[expect(
+    clippy::cast_precision_loss,
+    reason = "window areas are tiny integers, exact in f32"
+)]
+pub(crate) fn measure_strip(
+    slice: &[u8],
+    geom: ImageGeom,
+    source: LumaSource<'_>,
+    measure: FocusMeasure,
+    half: usize,
+    r0: usize,
+    r1: usize,
+    scratch: &mut StripScratch,
+    mut sink: impl FnMut(usize, &[f32]),
+) {
+    let w = geom.width;
+    let h = geom.height;
+    let lw = w + 2;
+    let hi = half.cast_signed();
+    // Luma rows needed: [llo, lhi); energy rows: [mlo, mhi).
+    let llo = clamp_row(r0.cast_signed() - hi - 1, h);
+    let lhi = (r1 + half + 1).min(h);
+    let mlo = clamp_row(r0.cast_signed() - hi, h);
+    let mhi = (r1 + half).min(h);
+    let luma_rows = lhi - llo;
+    let s = scratch;
+    s.luma.resize(luma_rows * lw, 0.0);
+    fill_luma(slice, geom, source, llo, lhi, &mut s.luma, &mut s.src_luma);
+
+    let energy_rows = mhi - mlo;
+    let two = measure.is_variance();
+    s.e0.resize(energy_rows * w, 0.0);
+    if two {
+        s.e1.resize(energy_rows * w, 0.0);
+    }
+    for y in mlo..mhi {
+        let row = |yy: isize| -> &[f32] {
+            let r = clamp_row(yy, h) - llo;
+            &s.luma[r * lw..(r + 1) * lw]
+        };
+        let yi = y.cast_signed();
+        let (up, mid, down) = (row(yi - 1), row(yi), row(yi + 1));
+        let off = (y - mlo) * w;
+        let e0 = &mut s.e0[off..off + w];
+        match measure {
+            FocusMeasure::ModifiedLaplacian => energy_ml(up, mid, down, e0),
+            FocusMeasure::Tenengrad => energy_sobel(up, mid, down, e0),
+            FocusMeasure::VarianceOfLaplacian => {
+                energy_lap(up, mid, down, e0, &mut s.e1[off..off + w]);
+            }
+            FocusMeasure::GreyLevelVariance => {
+                energy_grey(mid, e0, &mut s.e1[off..off + w]);
+            }
+        }
+    }
+
+    // Vertical running sums.
+    let erow = |yy: isize| -> std::ops::Range<usize> {
+        let r = clamp_row(yy, h) - mlo;
+        r * w..(r + 1) * w
+    };
+    s.acc0.clear();
+    s.acc0.resize(w, 0.0);
+    if two {
+        s.acc1.clear();
+        s.acc1.resize(w, 0.0);
+    }
+    let r0i = r0.cast_signed();
+    for k in -hi..=hi {
+        let rg = erow(r0i + k);
+        add_row(&mut s.acc0, &s.e0[rg.clone()]);
+        if two {
+            add_row(&mut s.acc1, &s.e1[rg]);
+        }
+    }
+    let win = 2 * half + 1;
+    let inv_area = 1.0 / (win * win) as f32;
+    s.pad0.resize(w + 2 * half, 0.0);
+    s.box0.resize(w, 0.0);
+    if two {
+        s.pad1.resize(w + 2 * half, 0.0);
+        s.box1.resize(w, 0.0);
+    }
+    for y in r0..r1 {
+        if y > r0 {
+            let yi = y.cast_signed();
+            let add = erow(yi + hi);
+            let sub = erow(yi - hi - 1);
+            slide_row(&mut s.acc0, &s.e0[add.clone()], &s.e0[sub.clone()]);
+            if two {
+                slide_row(&mut s.acc1, &s.e1[add], &s.e1[sub]);
+            }
+        }
+        box_row(&s.acc0, half, &mut s.pad0, &mut s.box0, inv_area);
+        if two {
+            box_row(&s.acc1, half, &mut s.pad1, &mut s.box1, inv_area);
+            for (m0, &m1) in s.box0.iter_mut().zip(&s.box1) {
+                *m0 = (m1 - *m0 * *m0).max(0.0);
+            }
+        }
+        sink(y, &s.box0);
+    }
+}
+
+/// Luma rows `[lo, hi)` into `out` (stride `width + 2`, one replicated column each side).
+fn fill_luma(
+    slice: &[u8],
+    geom: ImageGeom,
+    source: LumaSource<'_>,
+    lo: usize,
+    hi: usize,
+    out: &mut [f32],
+    src_luma: &mut Vec<f32>,
+) {
+    let w = geom.width;
+    let lw = w + 2;
+    let stride = geom.row_stride_bytes;
+    match source {
+        LumaSource::Direct => {
+            for y in lo..hi {
+                let o = &mut out[(y - lo) * lw..(y - lo + 1) * lw];
+                luma_row(&slice[y * stride..y * stride + 3 * w], &mut o[1..=w]);
+                o[0] = o[1];
+                o[w + 1] = o[w];
+            }
+        }
+        LumaSource::Scaled { scale, cy, x0, fx } => {
+            let src_y = |y: usize| -> (usize, usize, f32) {
+                #[expect(clippy::cast_precision_loss, reason = "row indices are far below 2^24")]
+                let ys = cy + scale * (y as f32 - cy);
+                bilinear_tap(ys, geom.height)
+            };
+            let (slo, _, _) = src_y(lo);
+            let (_, shi, _) = src_y(hi - 1);
+            let (slo, shi) = (slo.min(shi), slo.max(shi));
+            let rows = shi - slo + 1;
+            src_luma.resize(rows * w, 0.0);
+            for sy in slo..=shi {
+                let off = (sy - slo) * w;
+                luma_row(
+                    &slice[sy * stride..sy * stride + 3 * w],
+                    &mut src_luma[off..off + w],
+                );
+            }
+            for y in lo..hi {
+                let (ya, yb, ty) = src_y(y);
+                let a = &src_luma[(ya - slo) * w..(ya - slo + 1) * w];
+                let b = &src_luma[(yb - slo) * w..(yb - slo + 1) * w];
+                let o = &mut out[(y - lo) * lw..(y - lo + 1) * lw];
+                for ((ov, &xa), &tx) in o[1..=w].iter_mut().zip(x0).zip(fx) {
+                    let xa = xa as usize;
+                    let xb = (xa + 1).min(w - 1);
+                    let top = a[xa] + tx * (a[xb] - a[xa]);
+                    let bot = b[xa] + tx * (b[xb] - b[xa]);
+                    *ov = top + ty * (bot - top);
+                }
+                o[0] = o[1];
+                o[w + 1] = o[w];
+            }
+        }
+    }
+}
+
+/// Bilinear taps for a source coordinate, clamped to `[0, len − 1]`: (left, right, weight of
+/// right).
+#[inline]
+pub(crate) fn bilinear_tap(pos: f32, len: usize) -> (usize, usize, f32) {
+    #[expect(clippy::cast_precision_loss, reason = "image sizes are far below 2^24")]
+    let max = (len - 1) as f32;
+    let p = pos.clamp(0.0, max);
+    let f = p.floor();
+    #[expect(
+        clippy::cast_possible_truncation,
+        clippy::cast_sign_loss,
+        reason = "p is clamped to [0, len − 1]"
+    )]
+    let a = f as usize;
+    let b = (a + 1).min(len - 1);
+    (a, b, p - f)
+}
+
+/// Modified-Laplacian energy for one row; `up`/`mid`/`down` are padded luma rows.
+#[inline]
+#[expect(
+    clippy::many_single_char_names,
+    reason = "stencil taps named by position"
+)]
+fn energy_ml(up: &[f32], mid: &[f32], down: &[f32], out: &mut [f32]) {
+    let n = out.len();
+    let (l, c, r) = (&mid[0..n], &mid[1..=n], &mid[2..n + 2]);
+    let (u, d) = (&up[1..=n], &down[1..=n]);
+    for i in 0..n {
+        let c2 = 2.0 * c[i];
+        out[i] = (c2 - l[i] - r[i]).abs() + (c2 - u[i] - d[i]).abs();
+    }
+}
+
+/// Sobel gradient energy `Gx² + Gy²` for one row.
+#[inline]
+fn energy_sobel(up: &[f32], mid: &[f32], down: &[f32], out: &mut [f32]) {
+    let n = out.len();
+    let (ul, uc, ur) = (&up[0..n], &up[1..=n], &up[2..n + 2]);
+    let (ml, mr) = (&mid[0..n], &mid[2..n + 2]);
+    let (dl, dc, dr) = (&down[0..n], &down[1..=n], &down[2..n + 2]);
+    for i in 0..n {
+        let gx = (ur[i] + 2.0 * mr[i] + dr[i]) - (ul[i] + 2.0 * ml[i] + dl[i]);
+        let gy = (dl[i] + 2.0 * dc[i] + dr[i]) - (ul[i] + 2.0 * uc[i] + ur[i]);
+        out[i] = gx * gx + gy * gy;
+    }
+}
+
+/// 4-neighbour Laplacian and its square for one row.
+#[inline]
+#[expect(
+    clippy::many_single_char_names,
+    reason = "stencil taps named by position"
+)]
+fn energy_lap(up: &[f32], mid: &[f32], down: &[f32], out0: &mut [f32], out1: &mut [f32]) {
+    let n = out0.len();
+    let (l, c, r) = (&mid[0..n], &mid[1..=n], &mid[2..n + 2]);
+    let (u, d) = (&up[1..=n], &down[1..=n]);
+    let out1 = &mut out1[..n];
+    for i in 0..n {
+        let lap = u[i] + d[i] + l[i] + r[i] - 4.0 * c[i];
+        out0[i] = lap;
+        out1[i] = lap * lap;
+    }
+}
+
+/// Grey level (centred on 128 to keep the squares small in f32) and its square for one row.
+#[inline]
+fn energy_grey(mid: &[f32], out0: &mut [f32], out1: &mut [f32]) {
+    let n = out0.len();
+    let c = &mid[1..=n];
+    let out1 = &mut out1[..n];
+    for i in 0..n {
+        let g = c[i] - 128.0;
+        out0[i] = g;
+        out1[i] = g * g;
+    }
+}
+
+#[inline]
+fn add_row(acc: &mut [f32], row: &[f32]) {
+    for (a, &v) in acc.iter_mut().zip(row) {
+        *a += v;
+    }
+}
+
+#[inline]
+fn slide_row(acc: &mut [f32], add: &[f32], sub: &[f32]) {
+    for ((a, &p), &m) in acc.iter_mut().zip(add).zip(sub) {
+        *a += p - m;
+    }
+}
+
+/// Number of independent running sums per row in [`box_row`].
+const SEGMENTS: usize = 8;
+
+/// Horizontal box mean of one row with replicated borders: `out[x] = inv_area · Σ_{|k|≤half}
+/// src[clamp(x + k)]`. The row is cut into [`SEGMENTS`] pieces whose running sums are
+/// independent, so the adds pipeline instead of waiting on each other.
+#[inline]
+fn box_row(src: &[f32], half: usize, pad: &mut [f32], out: &mut [f32], inv_area: f32) {
+    let w = src.len();
+    let win = 2 * half + 1;
+    pad[half..half + w].copy_from_slice(src);
+    let (first, last) = (src[0], src[w - 1]);
+    pad[..half].fill(first);
+    pad[half + w..].fill(last);
+    let seg = w.div_ceil(SEGMENTS);
+    if w < 2 * SEGMENTS {
+        let mut acc: f32 = pad[..win].iter().sum();
+        out[0] = acc * inv_area;
+        for x in 1..w {
+            acc += pad[x + win - 1] - pad[x - 1];
+            out[x] = acc * inv_area;
+        }
+        return;
+    }
+    // Segment j covers x in [j·seg, min((j+1)·seg, w)); the last may be shorter.
+    let mut acc = [0.0_f32; SEGMENTS];
+    for (j, a) in acc.iter_mut().enumerate() {
+        let x = (j * seg).min(w - 1);
+        *a = pad[x..x + win].iter().sum();
+        out[x] = *a * inv_area;
+    }
+    for t in 1..seg {
+        for (j, a) in acc.iter_mut().enumerate() {
+            let x = j * seg + t;
+            if x < w {
+                *a += pad[x + win - 1] - pad[x - 1];
+                out[x] = *a * inv_area;
+            }
+        }
+    }
+}
+
+/// Computes the focus measure of a whole luma-from-RGB image (window means), for tests and
+/// tools that want to look at one measure image. `out` must hold `width · height` values.
+///
+/// # Panics
+/// When `rgb` or `out` is smaller than the image, or the window is even.
+#[must_use]
+pub fn measure_image(
+    rgb: &[u8],
+    width: usize,
+    height: usize,
+    measure: FocusMeasure,
+    window_px: usize,
+) -> Vec<f32> {
+    assert!(window_px % 2 == 1, "the focus window must be odd");
+    let geom = ImageGeom {
+        width,
+        height,
+        row_stride_bytes: 3 * width,
+    };
+    let mut out = vec![0.0; width * height];
+    let mut scratch = StripScratch::default();
+    measure_strip(
+        rgb,
+        geom,
+        LumaSource::Direct,
+        measure,
+        window_px / 2,
+        0,
+        height,
+        &mut scratch,
+        |y, row| out[y * width..(y + 1) * width].copy_from_slice(row),
+    );
+    out
+}
+
+#[cfg(test)]
+#[expect(
+    clippy::cast_precision_loss,
+    clippy::cast_possible_truncation,
+    clippy::cast_sign_loss,
+    clippy::cast_possible_wrap,
+    clippy::many_single_char_names,
+    clippy::similar_names,
+    reason = "test arithmetic on small images"
+)]
+mod tests {
+    use super::*;
+
+    fn grey_rgb(values: &[f32]) -> Vec<u8> {
+        values
+            .iter()
+            .flat_map(|&v| {
+                #[expect(
+                    clippy::cast_possible_truncation,
+                    clippy::cast_sign_loss,
+                    reason = "test values are in 0..=255"
+                )]
+                let b = v.round().clamp(0.0, 255.0) as u8;
+                [b, b, b]
+            })
+            .collect()
+    }
+
+    /// Naive reference: replicate borders, direct window sums in f64.
+    fn naive(
+        luma: &[f64],
+        w: usize,
+        h: usize,
+        measure: FocusMeasure,
+        window: usize,
+    ) -> Vec<(f64, f64)> {
+        let at = |x: isize, y: isize| -> f64 {
+            let xc = x.clamp(0, w as isize - 1) as usize;
+            let yc = y.clamp(0, h as isize - 1) as usize;
+            luma[yc * w + xc]
+        };
+        let energy = |x: isize, y: isize| -> (f64, f64) {
+            let c = at(x, y);
+            match measure {
+                FocusMeasure::ModifiedLaplacian => (
+                    (2.0 * c - at(x - 1, y) - at(x + 1, y)).abs()
+                        + (2.0 * c - at(x, y - 1) - at(x, y + 1)).abs(),
+                    0.0,
+                ),
+                FocusMeasure::Tenengrad => {
+                    let gx = at(x + 1, y - 1) + 2.0 * at(x + 1, y) + at(x + 1, y + 1)
+                        - at(x - 1, y - 1)
+                        - 2.0 * at(x - 1, y)
+                        - at(x - 1, y + 1);
+                    let gy = at(x - 1, y + 1) + 2.0 * at(x, y + 1) + at(x + 1, y + 1)
+                        - at(x - 1, y - 1)
+                        - 2.0 * at(x, y - 1)
+                        - at(x + 1, y - 1);
+                    (gx * gx + gy * gy, 0.0)
+                }
+                FocusMeasure::VarianceOfLaplacian => {
+                    let l = at(x - 1, y) + at(x + 1, y) + at(x, y - 1) + at(x, y + 1) - 4.0 * c;
+                    (l, l * l)
+                }
+                FocusMeasure::GreyLevelVariance => (c, c * c),
+            }
+        };
+        let hf = (window / 2) as isize;
+        let mut out = vec![(0.0, 0.0); w * h];
+        for y in 0..h as isize {
+            for x in 0..w as isize {
+                let (mut s0, mut s1) = (0.0, 0.0);
+                for dy in -hf..=hf {
+                    for dx in -hf..=hf {
+                        let xx = (x + dx).clamp(0, w as isize - 1);
+                        let yy = (y + dy).clamp(0, h as isize - 1);
+                        let (a, b) = energy(xx, yy);
+                        s0 += a;
+                        s1 += b;
+                    }
+                }
+                let area = (window * window) as f64;
+                let v = if measure.is_variance() {
+                    (s1 / area - (s0 / area).powi(2)).max(0.0)
+                } else {
+                    s0 / area
+                };
+                out[y as usize * w + x as usize] = (v, s1 / area);
+            }
+        }
+        out
+    }
+
+    fn pseudo_random_image(w: usize, h: usize, seed: u64) -> Vec<f32> {
+        let mut state = seed;
+        (0..w * h)
+            .map(|_| {
+                state = state
+                    .wrapping_mul(6_364_136_223_846_793_005)
+                    .wrapping_add(1_442_695_040_888_963_407);
+                ((state >> 33) % 256) as f32
+            })
+            .collect()
+    }
+
+    #[test]
+    fn strip_kernel_matches_naive_reference_for_every_measure_and_window() {
+        for &(w, h) in &[(37, 23), (5, 4), (64, 3)] {
+            let luma = pseudo_random_image(w, h, (w * h) as u64);
+            let rgb = grey_rgb(&luma);
+            let luma64: Vec<f64> = luma.iter().map(|&v| f64::from(v)).collect();
+            for measure in FocusMeasure::ALL {
+                for window in [1, 3, 5, 9] {
+                    let fast = measure_image(&rgb, w, h, measure, window);
+                    let slow = naive(&luma64, w, h, measure, window);
+                    // Running sums in f32 carry an error of a few ulps of the largest sum
+                    // seen along the row, and variances cancel E[e²] − E[e]²: allow for it.
+                    let scale = slow.iter().map(|&(_, m)| m).fold(0.0, f64::max);
+                    for (i, (&a, &(b, _))) in fast.iter().zip(&slow).enumerate() {
+                        let tol = 1e-3 * b.abs().max(1.0) + 1e-6 * scale;
+                        assert!(
+                            (f64::from(a) - b).abs() <= tol,
+                            "{measure} window {window} {w}x{h} pixel {i}: fast {a} vs naive {b}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn strips_agree_with_whole_image() {
+        let (w, h) = (29, 31);
+        let luma = pseudo_random_image(w, h, 7);
+        let rgb = grey_rgb(&luma);
+        let geom = ImageGeom {
+            width: w,
+            height: h,
+            row_stride_bytes: 3 * w,
+        };
+        for measure in FocusMeasure::ALL {
+            let whole = measure_image(&rgb, w, h, measure, 7);
+            let mut pieces = vec![0.0; w * h];
+            let mut scratch = StripScratch::default();
+            for (r0, r1) in [(0, 4), (4, 5), (5, 17), (17, 31)] {
+                measure_strip(
+                    &rgb,
+                    geom,
+                    LumaSource::Direct,
+                    measure,
+                    3,
+                    r0,
+                    r1,
+                    &mut scratch,
+                    |y, row| pieces[y * w..(y + 1) * w].copy_from_slice(row),
+                );
+            }
+            for (a, b) in whole.iter().zip(&pieces) {
+                assert!(
+                    (a - b).abs() <= 1e-3 * a.abs().max(1.0),
+                    "{measure}: {a} vs {b}"
+                );
+            }
+        }
+    }
+
+    /// Pixel-period checkerboard `B ± A`: analytic interior responses.
+    #[test]
+    fn checkerboard_responses_match_analytic_values() {
+        let (w, h, a, b) = (24, 24, 40.0_f32, 128.0_f32);
+        let luma: Vec<f32> = (0..w * h)
+            .map(|i| {
+                if (i % w + i / w) % 2 == 0 {
+                    b + a
+                } else {
+                    b - a
+                }
+            })
+            .collect();
+        let rgb = grey_rgb(&luma);
+        let window = 5;
+        let inner = |img: &[f32]| -> Vec<f32> {
+            let mut v = Vec::new();
+            for y in 4..h - 4 {
+                for x in 4..w - 4 {
+                    v.push(img[y * w + x]);
+                }
+            }
+            v
+        };
+        // SML: each axis |2(B±A) − 2(B∓A)| = 4A → 8A.
+        for v in inner(&measure_image(
+            &rgb,
+            w,
+            h,
+            FocusMeasure::ModifiedLaplacian,
+            window,
+        )) {
+            assert!((v - 8.0 * a).abs() < 1e-3, "LAPM {v}");
+        }
+        // Tenengrad: the x±1 columns have equal values, so Gx = Gy = 0 at Nyquist.
+        for v in inner(&measure_image(&rgb, w, h, FocusMeasure::Tenengrad, window)) {
+            assert!(v.abs() < 1e-3, "TENG {v}");
+        }
+        // LAPV: L = ∓8A; an odd window holds one more of one sign: mean ±8A/w², so the
+        // variance is 64A²(1 − 1/w⁴).
+        let w4 = (window as f32).powi(4);
+        let lapv = 64.0 * a * a * (1.0 - 1.0 / w4);
+        for v in inner(&measure_image(
+            &rgb,
+            w,
+            h,
+            FocusMeasure::VarianceOfLaplacian,
+            window,
+        )) {
+            assert!((v - lapv).abs() < 1e-2 * lapv, "LAPV {v} vs {lapv}");
+        }
+        let glva = a * a * (1.0 - 1.0 / w4);
+        for v in inner(&measure_image(
+            &rgb,
+            w,
+            h,
+            FocusMeasure::GreyLevelVariance,
+            window,
+        )) {
+            assert!((v - glva).abs() < 1e-2 * glva, "GLVA {v} vs {glva}");
+        }
+    }
+
+    /// Horizontal ramp `I = s·x`: Sobel Gx = 8s, Laplacians vanish, grey variance is that of
+    /// the window's x positions.
+    #[test]
+    fn ramp_responses_match_analytic_values() {
+        let (w, h, slope) = (40, 12, 3.0_f32);
+        let luma: Vec<f32> = (0..w * h).map(|i| 60.0 + slope * (i % w) as f32).collect();
+        let rgb = grey_rgb(&luma);
+        let window = 7;
+        let px = |img: &[f32]| img[6 * w + 20];
+        let teng = px(&measure_image(&rgb, w, h, FocusMeasure::Tenengrad, window));
+        assert!((teng - 64.0 * slope * slope).abs() < 1e-2, "TENG {teng}");
+        let lapm = px(&measure_image(
+            &rgb,
+            w,
+            h,
+            FocusMeasure::ModifiedLaplacian,
+            window,
+        ));
+        assert!(lapm.abs() < 1e-3, "LAPM {lapm}");
+        let lapv = px(&measure_image(
+            &rgb,
+            w,
+            h,
+            FocusMeasure::VarianceOfLaplacian,
+            window,
+        ));
+        assert!(lapv.abs() < 1e-3, "LAPV {lapv}");
+        let glva = px(&measure_image(
+            &rgb,
+            w,
+            h,
+            FocusMeasure::GreyLevelVariance,
+            window,
+        ));
+        let expected = slope * slope * ((window * window) as f32 - 1.0) / 12.0;
+        assert!(
+            (glva - expected).abs() < 1e-2 * expected,
+            "GLVA {glva} vs {expected}"
+        );
+    }
+
+    /// Slice magnified by `m` about `c` (content at reference p shows at c + m(p − c)); the
+    /// scaled luma source must give the reference image back.
+    #[test]
+    fn scaled_source_undoes_a_magnification() {
+        let (w, h) = (60, 44);
+        let (cx, cy, m) = (28.0_f32, 20.0_f32, 1.05_f32);
+        let f = |x: f32, y: f32| {
+            128.0 + 50.0 * (0.3 * x + 0.2 * y).sin() + 40.0 * (0.17 * x - 0.25 * y).cos()
+        };
+        let mut slice = Vec::with_capacity(w * h);
+        for y in 0..h {
+            for x in 0..w {
+                slice.push(f(cx + (x as f32 - cx) / m, cy + (y as f32 - cy) / m));
+            }
+        }
+        let rgb = grey_rgb(&slice);
+        let (x0, fx): (Vec<u32>, Vec<f32>) = (0..w)
+            .map(|x| {
+                let (a, _, t) = bilinear_tap(cx + m * (x as f32 - cx), w);
+                (a as u32, t)
+            })
+            .unzip();
+        let geom = ImageGeom {
+            width: w,
+            height: h,
+            row_stride_bytes: 3 * w,
+        };
+        let mut luma = vec![0.0; h * (w + 2)];
+        fill_luma(
+            &rgb,
+            geom,
+            LumaSource::Scaled {
+                scale: m,
+                cy,
+                x0: &x0,
+                fx: &fx,
+            },
+            0,
+            h,
+            &mut luma,
+            &mut Vec::new(),
+        );
+        for y in 4..h - 4 {
+            for x in 4..w - 4 {
+                let got = luma[y * (w + 2) + x + 1];
+                let want = f(x as f32, y as f32);
+                assert!((got - want).abs() < 4.0, "({x},{y}): {got} vs {want}");
+            }
+        }
+    }
+
+    #[test]
+    fn flat_image_has_zero_energy() {
+        let rgb = vec![77_u8; 16 * 16 * 3];
+        for m in FocusMeasure::ALL {
+            let img = measure_image(&rgb, 16, 16, m, 5);
+            assert!(img.iter().all(|&v| v.abs() < 1e-3), "{m}");
+        }
+    }
+
+    #[test]
+    fn names_round_trip() {
+        for m in FocusMeasure::ALL {
+            assert_eq!(FocusMeasure::from_name(m.short_name()), Some(m));
+            assert_eq!(FocusMeasure::from_name(m.kebab_name()), Some(m));
+        }
+        assert_eq!(FocusMeasure::from_name("nope"), None);
+    }
+}
