@@ -19,7 +19,7 @@ pub struct ControlRange {
     pub default: i32,
 }
 
-/// Pinhole intrinsics plus plumb-bob distortion, OpenCV convention.
+/// Pinhole intrinsics plus plumb-bob distortion, `OpenCV` convention.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Intrinsics {
     /// Image width in pixels the intrinsics describe.
