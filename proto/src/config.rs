@@ -346,6 +346,7 @@ impl Config {
     ///
     /// # Errors
     /// [`ConfigError::Invalid`] naming the first bad key.
+    #[expect(clippy::too_many_lines, reason = "one flat check per key reads best")]
     pub fn validate(&self) -> Result<(), ConfigError> {
         let bad = |key, reason: String| Err(ConfigError::Invalid { key, reason });
         let c = &self.camera;
