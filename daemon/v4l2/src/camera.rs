@@ -11,7 +11,7 @@ use crate::config::{DeviceSelector, V4l2Config};
 use crate::controls::{self, ControlDesc, ControlError, ControlState, SweepControl};
 use crate::convert::{self, PixelFormat, YuvColorimetry};
 use crate::select::{self, FormatOffer, Interval, IntervalRange, Selection, SizeOffer, SizeRange};
-use crate::seq::SequenceTracker;
+use crate::seq::{frame_start_nanos, SequenceTracker};
 use crate::sys::{self, FdControls, MmapQueue};
 
 const SYSFS_VIDEO: &str = "/sys/class/video4linux";
@@ -45,6 +45,7 @@ struct Opened {
     selection: Selection,
     bytes_per_line: usize,
     colorimetry: YuvColorimetry,
+    interval_nanos: u64,
     description: String,
 }
 
@@ -64,9 +65,11 @@ impl std::fmt::Debug for V4l2Camera {
 /// then (after STREAMON, which the C920 needs for focus) locks autofocus off, white balance
 /// and exposure manual. Every control changed is restored by [`V4l2Camera::close`] or drop.
 ///
-/// Stale frames: [`FrameMeta::timestamp_nanos`] is `CLOCK_MONOTONIC`, the same clock as
+/// Stale frames: [`FrameMeta::timestamp_nanos`] is the frame's start on `CLOCK_MONOTONIC`
+/// (end-of-frame buffer stamps are moved back one frame interval, see
+/// [`crate::seq::frame_start_nanos`]), the same clock as
 /// [`V4l2Camera::last_control_change_nanos`] and [`crate::monotonic_nanos`]; a frame whose
-/// timestamp is earlier than the last change was captured before it.
+/// timestamp is earlier than the last change was (at least partly) captured before it.
 pub struct V4l2Camera {
     config: V4l2Config,
     opened: Option<Opened>,
@@ -274,6 +277,8 @@ impl V4l2Camera {
             selection,
             bytes_per_line: set.stride as usize,
             colorimetry,
+            interval_nanos: u64::from(got.numerator) * 1_000_000_000
+                / u64::from(got.denominator.max(1)),
             description,
         });
         Ok(())
@@ -424,6 +429,9 @@ fn enumerate_offers(device: &Device, config: &V4l2Config) -> io::Result<Vec<Form
     Ok(offers)
 }
 
+/// `next_frame` converts every frame except those that started before the last
+/// `set_sweep_control` returned ([`V4l2Camera::last_control_change_nanos`]): those are stale,
+/// the sweep discards them, and `out` is left untouched for them.
 impl Camera for V4l2Camera {
     fn info(&self) -> CameraInfo {
         self.info.clone()
@@ -490,8 +498,13 @@ impl Camera for V4l2Camera {
                 buffer.flags & sys::BUF_FLAG_TIMESTAMP_MASK
             )));
         }
+        let start_nanos =
+            frame_start_nanos(buffer.timestamp_nanos, buffer.flags, opened.interval_nanos);
         let mut corrupt = buffer.flags & sys::BUF_FLAG_ERROR != 0;
-        if !corrupt {
+        // A frame that started before the last control change is stale: the sweep discards
+        // it, so it is not converted (`out` keeps what it held).
+        let stale = start_nanos < self.last_change_nanos;
+        if !corrupt && !stale {
             let converted = convert::to_rgb24(
                 opened.selection.pixel_format,
                 opened.colorimetry,
@@ -510,7 +523,11 @@ impl Camera for V4l2Camera {
             .map_err(|e| os_error(&format!("VIDIOC_QBUF on {}", opened.description), &e))?;
         let step = self.seq.observe(buffer.sequence);
         Ok(FrameMeta {
-            timestamp_nanos: buffer.timestamp_nanos,
+            timestamp_nanos: frame_start_nanos(
+                buffer.timestamp_nanos,
+                buffer.flags,
+                opened.interval_nanos,
+            ),
             sequence: step.sequence,
             dropped_before: step.dropped_before,
             exposure_micros: self.exposure_micros,

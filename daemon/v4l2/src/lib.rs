@@ -6,8 +6,9 @@
 //! exposure and white balance for the sweep, and converts each buffer straight into the
 //! caller's RGB24 slice (the loaned shared-memory sample).
 //!
-//! Time base: `FrameMeta::timestamp_nanos` is the buffer timestamp (`CLOCK_MONOTONIC`, checked
-//! from the buffer flags). The daemon discards a frame as stale when its timestamp is earlier
+//! Time base: `FrameMeta::timestamp_nanos` is the frame's start from the buffer timestamp
+//! (`CLOCK_MONOTONIC`, checked from the buffer flags; an end-of-frame stamp is moved back one
+//! frame interval, a start-of-exposure stamp kept). The daemon discards a frame as stale when its timestamp is earlier
 //! than [`monotonic_nanos`] read right after `set_sweep_control` returned (the backend records
 //! the same instant as [`V4l2Camera::last_control_change_nanos`]).
 //!

@@ -2,6 +2,27 @@
 //! produced, so a gap between two dequeued buffers is the number of frames dropped between
 //! them (by the device, or because no buffer was queued).
 
+/// `V4L2_BUF_FLAG_TSTAMP_SRC_MASK`.
+pub const TSTAMP_SRC_MASK: u32 = 0x0007_0000;
+/// `V4L2_BUF_FLAG_TSTAMP_SRC_SOE`: the timestamp is the start of exposure.
+pub const TSTAMP_SRC_SOE: u32 = 0x0001_0000;
+
+/// The start of a frame from its buffer timestamp and flags: a start-of-exposure stamp as it
+/// is, an end-of-frame stamp (the V4L2 default) moved back by one frame interval.
+///
+/// A control changed at `t` can only affect frames that start after `t`; comparing the
+/// end-of-frame stamp instead lets a frame filled just before the change pass as fresh
+/// (vivid stamps `fill start + 0.9 period`). Exposure longer than the frame interval is
+/// left to the settle frames.
+#[must_use]
+pub const fn frame_start_nanos(timestamp_nanos: u64, flags: u32, interval_nanos: u64) -> u64 {
+    if flags & TSTAMP_SRC_MASK == TSTAMP_SRC_SOE {
+        timestamp_nanos
+    } else {
+        timestamp_nanos.saturating_sub(interval_nanos)
+    }
+}
+
 /// Turns the driver's 32-bit sequence numbers into 64-bit ones and counts the gaps.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct SequenceTracker {
@@ -75,6 +96,20 @@ mod tests {
             .map(|&s| t.observe(s).dropped_before)
             .collect();
         assert_eq!(drops, vec![0, 0, 0, 2, 0, 3]);
+    }
+
+    #[test]
+    fn end_of_frame_stamps_move_back_one_interval_start_of_exposure_stamps_stay() {
+        let eof_flags = 0x0000_2000; // monotonic, source EOF (0)
+        assert_eq!(
+            frame_start_nanos(1_000_000_000, eof_flags, 100_000_000),
+            900_000_000
+        );
+        assert_eq!(
+            frame_start_nanos(1_000_000_000, eof_flags | TSTAMP_SRC_SOE, 100_000_000),
+            1_000_000_000
+        );
+        assert_eq!(frame_start_nanos(5, eof_flags, 100), 0);
     }
 
     #[test]
