@@ -1,2 +1,262 @@
-//! Placeholder.
-fn main() {}
+//! `focusd`: the capture daemon.
+//!
+//! Sweeps a webcam's focus (V4L2, or the physically based simulator), reads a depth sensor
+//! (Kinect V2, or its simulation) and publishes every focal stack zero-copy on
+//! `{prefix}/stack` over iceoryx2 shared memory. Lifecycle: logging → config → devices →
+//! services → `READY=1` → watchdog pings from the capture loop → clean exit on SIGTERM.
+#![forbid(unsafe_code)]
+
+mod backends;
+mod capture;
+mod depth;
+mod publisher;
+mod systemd;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+use focusd_consumer::ipc::create_node;
+use focusd_consumer::StatsPublisher;
+use focusd_proto::config::{CameraBackend, Config, DepthBackend, SweepMode};
+use shm_schema::{ServiceNames, StackLayout, FOURCC_RGB24};
+
+/// Default configuration file.
+const DEFAULT_CONFIG: &str = "/etc/focusd/focusd.toml";
+
+/// Exit codes.
+mod exit {
+    /// Bad configuration or command line.
+    pub const CONFIG: u8 = 2;
+    /// A device could not be opened.
+    pub const DEVICE: u8 = 3;
+    /// Shared memory could not be set up (no space, another daemon on the prefix).
+    pub const IPC: u8 = 4;
+    /// Failure while running.
+    pub const RUNTIME: u8 = 1;
+}
+
+#[derive(Debug, Parser)]
+#[command(name = "focusd", version, about = "Focal-stack capture daemon")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Run the daemon in the foreground (systemd Type=notify).
+    Run(RunArgs),
+    /// Check a configuration file and print what is wrong, naming the key.
+    Validate {
+        /// The TOML file.
+        file: PathBuf,
+    },
+}
+
+#[derive(Debug, clap::Args)]
+struct RunArgs {
+    /// Configuration file; without it, /etc/focusd/focusd.toml if present, else defaults.
+    #[arg(long, short)]
+    config: Option<PathBuf>,
+    /// Override publish.prefix.
+    #[arg(long)]
+    prefix: Option<String>,
+    /// Override camera.backend (sim or v4l2).
+    #[arg(long, value_parser = ["sim", "v4l2"])]
+    camera: Option<String>,
+    /// Override depth-sensor.backend (none, sim or kinect2).
+    #[arg(long, value_parser = ["none", "sim", "kinect2"])]
+    depth_sensor: Option<String>,
+    /// Override sweep.slices.
+    #[arg(long)]
+    slices: Option<usize>,
+    /// Override sweep.mode (sweep or rolling).
+    #[arg(long, value_parser = ["sweep", "rolling"])]
+    mode: Option<String>,
+    /// Override sweep.max-stacks (exit after that many stacks).
+    #[arg(long)]
+    max_stacks: Option<u64>,
+    /// Override sim.realtime.
+    #[arg(long)]
+    realtime: Option<bool>,
+    /// Override sim.preset (dslr or c920).
+    #[arg(long)]
+    preset: Option<String>,
+    /// Override camera.width and camera.height, e.g. 320x240.
+    #[arg(long)]
+    size: Option<String>,
+    /// Override publish.checksum.
+    #[arg(long)]
+    checksum: Option<bool>,
+}
+
+fn init_logging() {
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
+    // Under systemd the journal adds its own timestamps; plain lines read best there.
+    let journald = std::env::var_os("JOURNAL_STREAM").is_some();
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_ansi(false)
+        .with_target(false);
+    if journald {
+        builder.without_time().init();
+    } else {
+        builder.init();
+    }
+}
+
+fn load_config(args: &RunArgs) -> Result<Config> {
+    let mut cfg = match &args.config {
+        Some(p) => Config::load(p)?,
+        None if std::path::Path::new(DEFAULT_CONFIG).exists() => {
+            Config::load(std::path::Path::new(DEFAULT_CONFIG))?
+        }
+        None => {
+            tracing::info!("no --config and no {DEFAULT_CONFIG}: using built-in defaults (simulator)");
+            Config::default()
+        }
+    };
+    if let Some(p) = &args.prefix {
+        cfg.publish.prefix.clone_from(p);
+    }
+    if let Some(c) = &args.camera {
+        cfg.camera.backend = if c == "v4l2" { CameraBackend::V4l2 } else { CameraBackend::Sim };
+    }
+    if let Some(d) = &args.depth_sensor {
+        cfg.depth_sensor.backend = match d.as_str() {
+            "none" => DepthBackend::None,
+            "kinect2" => DepthBackend::Kinect2,
+            _ => DepthBackend::Sim,
+        };
+    }
+    if let Some(n) = args.slices {
+        cfg.sweep.slices = n;
+        cfg.sweep.values.clear();
+    }
+    if let Some(m) = &args.mode {
+        cfg.sweep.mode = if m == "rolling" { SweepMode::Rolling } else { SweepMode::Sweep };
+    }
+    if let Some(n) = args.max_stacks {
+        cfg.sweep.max_stacks = n;
+    }
+    if let Some(r) = args.realtime {
+        cfg.sim.realtime = r;
+    }
+    if let Some(p) = &args.preset {
+        cfg.sim.preset.clone_from(p);
+    }
+    if let Some(s) = &args.size {
+        let (w, h) = s
+            .split_once('x')
+            .and_then(|(w, h)| Some((w.parse().ok()?, h.parse().ok()?)))
+            .with_context(|| format!("--size {s:?} is not WIDTHxHEIGHT, e.g. 640x480"))?;
+        cfg.camera.width = w;
+        cfg.camera.height = h;
+    }
+    if let Some(c) = args.checksum {
+        cfg.publish.checksum = c;
+    }
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+/// A failure with the exit code it maps to.
+struct Failure(u8, anyhow::Error);
+
+fn run(args: &RunArgs) -> Result<(), Failure> {
+    let cfg = load_config(args).map_err(|e| Failure(exit::CONFIG, e))?;
+    let names =
+        ServiceNames::new(&cfg.publish.prefix).map_err(|e| Failure(exit::CONFIG, e.into()))?;
+    let camera = backends::open_camera(&cfg).map_err(|e| Failure(exit::DEVICE, e))?;
+    let info = camera.info();
+    tracing::info!(
+        camera = %info.description,
+        width = info.width,
+        height = info.height,
+        fps = info.fps,
+        control = %info.sweep_control,
+        "camera open"
+    );
+    let depth = backends::open_depth(&cfg)
+        .map_err(|e| Failure(exit::DEVICE, e))?
+        .map(|s| depth::DepthThread::spawn(s, cfg.depth_sensor.queue_frames))
+        .transpose()
+        .map_err(|e| Failure(exit::RUNTIME, anyhow::Error::new(e).context("depth thread")))?;
+
+    let (node, cleaned) =
+        create_node("focusd", &cfg).map_err(|e| Failure(exit::IPC, e.into()))?;
+    if cleaned > 0 {
+        tracing::info!(cleaned, "removed the shared-memory leftovers of dead processes");
+    }
+    let slices = focusd_proto::sweep::plan_positions(
+        info.sweep_control,
+        cfg.sweep.slices,
+        &cfg.sweep.values,
+    )
+    .map_err(|e| Failure(exit::CONFIG, e.into()))?
+    .len();
+    let layout = StackLayout {
+        slice_count: u32::try_from(slices).unwrap_or(0),
+        width: info.width,
+        height: info.height,
+        row_stride_bytes: info.width * 3,
+        pixel_format: FOURCC_RGB24,
+        depth_size: depth
+            .as_ref()
+            .map(|d| (d.info.intrinsics.width, d.info.intrinsics.height)),
+        ground_truth: camera.ground_truth_depth_m().is_some(),
+    };
+    let publisher = publisher::StackPublisher::new(&node, &names, &layout, &cfg.publish)
+        .map_err(|e| Failure(exit::IPC, e))?;
+    let stats = StatsPublisher::new(&node, &names, "focusd")
+        .map_err(|e| Failure(exit::IPC, anyhow::anyhow!(e)))?;
+    let mut capture = capture::Capture::new(&cfg, &node, camera, depth, publisher, stats, layout)
+        .map_err(|e| Failure(exit::CONFIG, e))?;
+    tracing::info!(
+        prefix = %names.prefix(),
+        slices,
+        positions = ?capture.positions(),
+        mode = ?cfg.sweep.mode,
+        "services created; sweeping"
+    );
+    systemd::ready();
+    let result = capture.run();
+    systemd::stopping();
+    let c = capture.counters().clone();
+    tracing::info!(
+        stacks = c.stacks_published,
+        frames_dropped = c.frames_dropped,
+        stacks_dropped = c.stacks_dropped,
+        "focusd stopped"
+    );
+    result.map_err(|e| Failure(exit::RUNTIME, e))
+}
+
+fn main() -> ExitCode {
+    init_logging();
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Validate { file } => match Config::load(&file) {
+            Ok(_) => {
+                println!("{}: ok", file.display());
+                ExitCode::SUCCESS
+            }
+            Err(e) => {
+                eprintln!("focusd: {e:#}");
+                ExitCode::from(exit::CONFIG)
+            }
+        },
+        Command::Run(args) => match run(&args) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(Failure(code, e)) => {
+                tracing::error!("{e:#}");
+                eprintln!("focusd: {e:#}");
+                ExitCode::from(code)
+            }
+        },
+    }
+}

@@ -1,1 +1,21 @@
-//! Placeholder; see ARCHITECTURE.md.
+//! The client library of focusd's shared-memory services.
+//!
+//! Every consumer process (depth from focus, registration, dataset writer, inference,
+//! `focusctl`) and the daemon itself use it, so that node setup, the iceoryx2 root directory,
+//! dead-node cleanup, the time base, sequence-gap counting and statistics are done one way.
+//!
+//! * [`ipc`]: the monotonic clock, node creation under the configured root, cleanup.
+//! * [`StackSubscriber`]: blocks on the stack event, validates every message, counts sequence
+//!   gaps and publisher restarts, keeps working across a daemon restart.
+//! * [`StatsPublisher`]: named counters on `{prefix}/stats/{name}`.
+//! * [`DepthPublisher`]: the depth message every depth producer sends.
+#![forbid(unsafe_code)]
+
+pub mod ipc;
+mod depth;
+mod stats;
+mod subscriber;
+
+pub use depth::{DepthPublisher, DepthSubscriber};
+pub use stats::{RateLimiter, StatsPublisher};
+pub use subscriber::{ConsumerError, Next, ReceivedStack, StackSubscriber, SubscriberCounters};

@@ -1,0 +1,81 @@
+//! Opens the configured camera and depth sensor. The simulator is always built; hardware
+//! backends left out by a feature fail with "built without feature `…`".
+
+use anyhow::{bail, Context, Result};
+use focusd_proto::config::{CameraBackend, Config, DepthBackend};
+use focusd_proto::device::{Camera, DepthSensor};
+use focusd_sim::{LensPreset, SimCamera, SimKinect};
+
+/// The simulator configuration the `[sim]` and `[camera]` sections describe.
+#[must_use]
+pub fn sim_config(cfg: &Config) -> focusd_sim::SimConfig {
+    focusd_sim::SimConfig {
+        seed: cfg.sim.seed,
+        width: cfg.camera.width,
+        height: cfg.camera.height,
+        preset: if cfg.sim.preset == "c920" {
+            LensPreset::C920
+        } else {
+            LensPreset::Dslr
+        },
+        fps: cfg.camera.fps,
+        realtime: cfg.sim.realtime,
+        settle_frames: cfg.sim.lens_settle_frames,
+        focus_breathing: cfg.sim.focus_breathing,
+        ..focusd_sim::SimConfig::default()
+    }
+}
+
+/// Opens the webcam.
+///
+/// # Errors
+/// When the device is missing or lacks a control, or the backend was not built.
+pub fn open_camera(cfg: &Config) -> Result<Box<dyn Camera>> {
+    match cfg.camera.backend {
+        CameraBackend::Sim => Ok(Box::new(
+            SimCamera::new(&sim_config(cfg)).context("cannot start the simulated webcam")?,
+        )),
+        CameraBackend::V4l2 => open_v4l2(cfg),
+    }
+}
+
+#[cfg(feature = "v4l2")]
+fn open_v4l2(cfg: &Config) -> Result<Box<dyn Camera>> {
+    let cam = focusd_v4l2::V4l2Camera::open(&focusd_v4l2::V4l2Config::from_camera_config(
+        &cfg.camera,
+    ))
+    .with_context(|| format!("cannot open webcam {}", cfg.camera.device.display()))?;
+    Ok(Box::new(cam))
+}
+
+#[cfg(not(feature = "v4l2"))]
+fn open_v4l2(_cfg: &Config) -> Result<Box<dyn Camera>> {
+    bail!(
+        "camera.backend = \"v4l2\" but this focusd was built without feature `v4l2`; rebuild with \
+         `cargo build --release -p focusd --features v4l2` or set camera.backend = \"sim\""
+    )
+}
+
+/// Opens the depth sensor, or `None` when `[depth-sensor] backend = "none"`.
+///
+/// # Errors
+/// When the device is missing or the backend was not built.
+pub fn open_depth(cfg: &Config) -> Result<Option<Box<dyn DepthSensor>>> {
+    match cfg.depth_sensor.backend {
+        DepthBackend::None => Ok(None),
+        DepthBackend::Sim => {
+            // The simulated Kinect always paces at its 30 Hz, even when the webcam runs as fast
+            // as possible, so it never steals a core from the sweep.
+            let mut sc = sim_config(cfg);
+            sc.realtime = true;
+            Ok(Some(Box::new(
+                SimKinect::new(&sc).context("cannot start the simulated Kinect")?,
+            )))
+        }
+        DepthBackend::Kinect2 => bail!(
+            "depth-sensor.backend = \"kinect2\" but this focusd was built without feature \
+             `kinect2`; rebuild with `--features kinect2` (needs libfreenect2) or set \
+             depth-sensor.backend = \"sim\" or \"none\""
+        ),
+    }
+}

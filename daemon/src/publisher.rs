@@ -1,0 +1,201 @@
+//! The stack service: sized deliberately, checked against /dev/shm before creation, one
+//! publisher per prefix, and an event so consumers block instead of spinning.
+
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+use focusd_consumer::ipc::{service_name, Ipc};
+use focusd_proto::config::PublishConfig;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::prelude::*;
+use iceoryx2::sample_mut::SampleMut;
+use shm_schema::{ServiceNames, StackHeader, StackLayout, PAYLOAD_ALIGNMENT};
+
+/// Shared-memory chunks iceoryx2 preallocates for the publisher, as it computes them:
+/// every subscriber's buffer and borrowed samples, the history, and our one loan.
+#[must_use]
+pub fn chunk_count(p: &PublishConfig) -> usize {
+    p.max_subscribers * (p.subscriber_buffer + p.subscriber_borrowed) + 1
+}
+
+/// Bytes of /dev/shm the stack service will need.
+#[must_use]
+pub fn shm_bytes_needed(p: &PublishConfig, payload_len: u64) -> u64 {
+    // Each chunk also holds iceoryx2's header and our user header, padded to the alignment.
+    let per_chunk = payload_len
+        + u64::try_from(std::mem::size_of::<StackHeader>()).unwrap_or(0)
+        + 2 * PAYLOAD_ALIGNMENT as u64
+        + 256;
+    u64::try_from(chunk_count(p)).unwrap_or(u64::MAX) * per_chunk
+}
+
+/// Refuses to start when /dev/shm cannot hold the service (iceoryx2 would die later with
+/// SIGBUS when a page cannot be backed).
+///
+/// # Errors
+/// A message saying how much is needed and how to get it.
+pub fn check_shm_space(dir: &Path, needed: u64, p: &PublishConfig) -> Result<()> {
+    let st = rustix::fs::statvfs(dir)
+        .with_context(|| format!("cannot inspect {} (is /dev/shm mounted?)", dir.display()))?;
+    let free = st.f_bavail.saturating_mul(st.f_frsize);
+    if free < needed {
+        bail!(
+            "{} has {} MiB free but the stack service needs {} MiB ({} chunks of one stack: \
+             publish.max-subscribers={} × (subscriber-buffer={} + subscriber-borrowed={}) + 1); \
+             lower those keys or sweep.slices, or enlarge it (mount -o remount,size=4G /dev/shm)",
+            dir.display(),
+            free >> 20,
+            needed.div_ceil(1 << 20),
+            chunk_count(p),
+            p.max_subscribers,
+            p.subscriber_buffer,
+            p.subscriber_borrowed,
+        );
+    }
+    Ok(())
+}
+
+/// Publisher of focal stacks plus the ready event.
+#[derive(Debug)]
+pub struct StackPublisher {
+    publisher: Publisher<Ipc, [u8], StackHeader>,
+    notifier: Notifier<Ipc>,
+    payload_len: usize,
+}
+
+impl StackPublisher {
+    /// Creates the services for stacks of `layout`.
+    ///
+    /// # Errors
+    /// When /dev/shm is too small, another daemon publishes on the prefix, or iceoryx2 fails.
+    pub fn new(
+        node: &Node<Ipc>,
+        names: &ServiceNames,
+        layout: &StackLayout,
+        p: &PublishConfig,
+    ) -> Result<Self> {
+        let payload_len = layout.payload_len().context("stack geometry")?;
+        check_shm_space(Path::new("/dev/shm"), shm_bytes_needed(p, payload_len), p)?;
+        let payload_len = usize::try_from(payload_len).context("stack larger than memory")?;
+        let stack = names.stack();
+        let svc = node
+            .service_builder(&service_name(&stack).map_err(anyhow::Error::msg)?)
+            .publish_subscribe::<[u8]>()
+            .user_header::<StackHeader>()
+            .payload_alignment(
+                Alignment::new(PAYLOAD_ALIGNMENT).context("payload alignment is a power of 2")?,
+            )
+            .max_publishers(1)
+            .max_subscribers(p.max_subscribers)
+            .subscriber_max_buffer_size(p.subscriber_buffer)
+            .subscriber_max_borrowed_samples(p.subscriber_borrowed)
+            .history_size(0)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(|e| {
+                anyhow::anyhow!(
+                    "cannot create or open service {stack}: {e:?}; if consumers from an older \
+                     configuration still hold it, restart them or use another publish.prefix"
+                )
+            })?;
+        let publisher = svc
+            .publisher_builder()
+            .initial_max_slice_len(payload_len)
+            .allocation_strategy(AllocationStrategy::Static)
+            .max_loaned_samples(1)
+            .create()
+            .map_err(|e| {
+                anyhow::anyhow!(
+                    "cannot publish on {stack}: {e:?}; another focusd is probably running with \
+                     publish.prefix = {:?} (stop it, or give this one another prefix)",
+                    names.prefix()
+                )
+            })?;
+        let ready = names.stack_ready();
+        let notifier = node
+            .service_builder(&service_name(&ready).map_err(anyhow::Error::msg)?)
+            .event()
+            .open_or_create()
+            .map_err(|e| anyhow::anyhow!("cannot create event service {ready}: {e:?}"))?
+            .notifier_builder()
+            .create()
+            .map_err(|e| anyhow::anyhow!("cannot notify on {ready}: {e:?}"))?;
+        Ok(Self {
+            publisher,
+            notifier,
+            payload_len,
+        })
+    }
+
+    /// Payload bytes of one stack.
+    #[must_use]
+    pub fn payload_len(&self) -> usize {
+        self.payload_len
+    }
+
+    /// Loans a zeroed stack sample to be filled in place.
+    ///
+    /// # Errors
+    /// When no chunk is free (every chunk is held by slow subscribers).
+    pub fn loan_zeroed(&self) -> Result<SampleMut<Ipc, [u8], StackHeader>> {
+        let s = self
+            .publisher
+            .loan_slice_uninit(self.payload_len)
+            .map_err(|e| anyhow::anyhow!("cannot loan a stack sample: {e:?}"))?;
+        Ok(s.write_from_fn(|_| 0))
+    }
+
+    /// Loans a sample initialised from `bytes` (rolling mode).
+    ///
+    /// # Errors
+    /// When no chunk is free or `bytes` has the wrong length.
+    pub fn loan_from(&self, bytes: &[u8]) -> Result<SampleMut<Ipc, [u8], StackHeader>> {
+        if bytes.len() != self.payload_len {
+            bail!(
+                "internal: rolling buffer is {} bytes, payload is {}",
+                bytes.len(),
+                self.payload_len
+            );
+        }
+        let s = self
+            .publisher
+            .loan_slice_uninit(self.payload_len)
+            .map_err(|e| anyhow::anyhow!("cannot loan a stack sample: {e:?}"))?;
+        Ok(s.write_from_slice(bytes))
+    }
+
+    /// Sends the sample and wakes every listener. Returns how many subscribers got it.
+    ///
+    /// # Errors
+    /// When iceoryx2 fails to deliver.
+    pub fn send(&self, sample: SampleMut<Ipc, [u8], StackHeader>) -> Result<usize> {
+        let n = sample
+            .send()
+            .map_err(|e| anyhow::anyhow!("cannot send a stack: {e:?}"))?;
+        // A failed wake-up only delays consumers until their timeout; the stack is delivered.
+        let _ = self.notifier.notify();
+        Ok(n)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shm_need_scales_with_the_chunk_count() {
+        let p = PublishConfig::default();
+        assert_eq!(chunk_count(&p), 8 * (2 + 2) + 1);
+        let need = shm_bytes_needed(&p, 48_000_000);
+        assert!(need > 33 * 48_000_000 && need < 34 * 48_000_000, "{need}");
+    }
+
+    #[test]
+    fn too_little_space_is_refused_with_the_amount() {
+        let p = PublishConfig::default();
+        let err = check_shm_space(Path::new("/"), u64::MAX / 2, &p).unwrap_err();
+        let msg = format!("{err:#}");
+        assert!(msg.contains("MiB free") && msg.contains("publish.max-subscribers=8"), "{msg}");
+    }
+}
