@@ -200,9 +200,9 @@ impl LensModel {
         let f = self.lens.focal_length_mm;
         // 1/s in 1/mm from the thin-lens equation; negative when the sensor sits inside f
         // (focused "beyond infinity"), which the formula handles consistently.
-        let inv_s_per_mm = 1.0 / f - 1.0 / v_mm;
-        let inv_d_per_mm = inverse_depth_per_m / 1000.0;
-        self.lens.aperture_mm() * v_mm * (inv_s_per_mm - inv_d_per_mm).abs() * 1000.0
+        let focus_inv_per_mm = 1.0 / f - 1.0 / v_mm;
+        let depth_inv_per_mm = inverse_depth_per_m / 1000.0;
+        self.lens.aperture_mm() * v_mm * (focus_inv_per_mm - depth_inv_per_mm).abs() * 1000.0
             / self.lens.pixel_pitch_um
     }
 
