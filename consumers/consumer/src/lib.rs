@@ -12,6 +12,7 @@
 #![forbid(unsafe_code)]
 
 pub mod ipc;
+pub mod pictures;
 mod depth;
 mod stats;
 mod subscriber;
