@@ -384,3 +384,199 @@ impl Camera for SimCamera {
         Some(&self.gt_depth_m)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{LensPreset, SimKinect};
+    use focusd_proto::device::DepthSensor;
+
+    fn small(seed: u64, preset: LensPreset) -> SimConfig {
+        SimConfig {
+            seed,
+            width: 160,
+            height: 120,
+            preset,
+            realtime: false,
+            ..SimConfig::default()
+        }
+    }
+
+    fn frames(cfg: &SimConfig, controls: &[i32]) -> Vec<Vec<u8>> {
+        let mut cam = SimCamera::new(cfg).unwrap();
+        let mut out = Vec::new();
+        for &c in controls {
+            cam.set_sweep_control(c).unwrap();
+            let mut buf = vec![0u8; 160 * 120 * 3];
+            cam.next_frame(&mut buf).unwrap();
+            out.push(buf);
+        }
+        out
+    }
+
+    #[test]
+    fn same_seed_gives_the_same_bytes_and_another_seed_does_not() {
+        let controls = [0, 0, 50, 50, 50, 120];
+        let a = frames(&small(7, LensPreset::Dslr), &controls);
+        let b = frames(&small(7, LensPreset::Dslr), &controls);
+        assert_eq!(a, b);
+        let c = frames(&small(8, LensPreset::Dslr), &controls);
+        assert_ne!(a, c);
+        // Fresh noise every frame: two frames of the same settled slice differ.
+        assert_ne!(a[3], a[4]);
+    }
+
+    #[test]
+    fn controls_snap_and_clamp_like_a_c920() {
+        let mut cam = SimCamera::new(&small(1, LensPreset::C920)).unwrap();
+        let info = cam.info();
+        assert_eq!(
+            (
+                info.sweep_control.min,
+                info.sweep_control.max,
+                info.sweep_control.step
+            ),
+            (0, 250, 5)
+        );
+        assert_eq!(info.sweep_control.default, 0);
+        assert!(info.intrinsics.is_some());
+        assert_eq!(cam.lens_model(), Some(LensPreset::C920.lens_model(160)));
+        for (ask, got) in [(7, 5), (8, 10), (2, 0), (-10, 0), (999, 250), (125, 125)] {
+            assert_eq!(cam.set_sweep_control(ask).unwrap(), got, "asked {ask}");
+        }
+        let mut wrong = vec![0u8; 10];
+        assert!(matches!(
+            cam.next_frame(&mut wrong),
+            Err(CameraError::Unsupported(_))
+        ));
+    }
+
+    #[test]
+    fn frames_after_a_focus_change_blend_until_the_lens_settles() {
+        let cfg = SimConfig {
+            read_noise: 0.0,
+            shot_noise: false,
+            settle_frames: 3,
+            ..small(2, LensPreset::Dslr)
+        };
+        let mut cam = SimCamera::new(&cfg).unwrap();
+        let a = cam.cached(0);
+        let b = cam.cached(200);
+        let mut buf = vec![0u8; 160 * 120 * 3];
+        let m0 = cam.next_frame(&mut buf).unwrap();
+        let round = |v: f32| ((v / 256.0) + 0.5).floor().clamp(0.0, 255.0) as u8;
+        assert!(buf
+            .iter()
+            .zip(a.iter())
+            .all(|(&o, &m)| o == round(f32::from(m))));
+        cam.set_sweep_control(200).unwrap();
+        for k in 1..=4u32 {
+            let meta = cam.next_frame(&mut buf).unwrap();
+            assert_eq!(meta.sequence, m0.sequence + u64::from(k));
+            assert!(meta.timestamp_nanos > m0.timestamp_nanos);
+            let w = (k.min(4) as f32 / 4.0).min(1.0);
+            let w = if k == 4 { 1.0 } else { w };
+            let mut worst = 0i32;
+            for ((&o, &x), &y) in buf.iter().zip(a.iter()).zip(b.iter()) {
+                let expect = f32::from(x) + w * (f32::from(y) - f32::from(x));
+                worst = worst.max((i32::from(o) - i32::from(round(expect))).abs());
+            }
+            assert!(worst <= 1, "frame {k} after the change: off by {worst} DN");
+        }
+        // The blends really are between the states (the slices differ).
+        assert!(a
+            .iter()
+            .zip(b.iter())
+            .any(|(&x, &y)| x.abs_diff(y) > 2 * 256));
+    }
+
+    #[test]
+    fn ground_truth_depth_is_exact_and_follows_focus_breathing() {
+        let cfg = small(4, LensPreset::Dslr);
+        let cam = SimCamera::new(&cfg).unwrap();
+        let gt = cam.ground_truth_depth_m().unwrap();
+        assert_eq!(gt.len(), 160 * 120);
+        let scene = cam.scene().unwrap();
+        let k = cam.intrinsics();
+        for (x, y) in [(0usize, 0usize), (80, 60), (159, 119), (33, 97)] {
+            let dir = [(x as f64 - k.cx) / k.fx, (y as f64 - k.cy) / k.fy, 1.0];
+            let hit = scene.cast([0.0; 3], dir).unwrap();
+            assert!((f64::from(gt[y * 160 + x]) - hit.point_m[2]).abs() < 1e-6);
+        }
+        let mut breathing = SimCamera::new(&SimConfig {
+            focus_breathing: 0.05,
+            ..cfg
+        })
+        .unwrap();
+        breathing.set_sweep_control(250).unwrap();
+        let gt_b = breathing.ground_truth_depth_m().unwrap().to_vec();
+        // Magnified 5 % about the centre: pixel x shows what x' = cx + (x − cx)/1.05 showed.
+        let src = |x: f64| (k.cx + (x - k.cx) / 1.05).round() as usize;
+        for (x, y) in [(2usize, 3usize), (150, 110), (80, 60)] {
+            let (sx, sy) = (
+                src(x as f64),
+                (k.cy + (y as f64 - k.cy) / 1.05).round() as usize,
+            );
+            assert_eq!(gt_b[y * 160 + x].to_bits(), gt[sy * 160 + sx].to_bits());
+        }
+    }
+
+    #[test]
+    fn unplug_fails_until_reopen_succeeds() {
+        let mut cam = SimCamera::new(&small(1, LensPreset::C920)).unwrap();
+        cam.unplug(2);
+        let mut buf = vec![0u8; 160 * 120 * 3];
+        assert!(matches!(
+            cam.next_frame(&mut buf),
+            Err(CameraError::Disconnected(_))
+        ));
+        assert!(cam.reopen().is_err());
+        assert!(cam.reopen().is_err());
+        cam.reopen().unwrap();
+        cam.next_frame(&mut buf).unwrap();
+    }
+
+    #[test]
+    fn kinect_sees_the_same_scene_as_the_webcam() {
+        let mut cfg = small(5, LensPreset::C920);
+        cfg.kinect.noise_base_m = 0.0;
+        cfg.kinect.noise_quadratic_per_m = 0.0;
+        let cam = SimCamera::new(&cfg).unwrap();
+        let mut kinect = SimKinect::new(&cfg).unwrap();
+        let info = kinect.info();
+        let frame = kinect.next_frame().unwrap();
+        assert_eq!((frame.width, frame.height), (512, 424));
+        let flying = kinect.flying_mask();
+        let gt = cam.ground_truth_depth_m().unwrap();
+        let k = cam.intrinsics();
+        let mut diffs = Vec::new();
+        for v in 0..424usize {
+            for u in 0..512usize {
+                let z = frame.depth_m[v * 512 + u];
+                if z == 0.0 || flying[v * 512 + u] {
+                    continue;
+                }
+                let p = crate::kinect_pixel_to_webcam(
+                    &info.intrinsics,
+                    &info.webcam_from_kinect,
+                    u as f64,
+                    v as f64,
+                    f64::from(z),
+                );
+                let x = (k.fx * p[0] / p[2] + k.cx).round();
+                let y = (k.fy * p[1] / p[2] + k.cy).round();
+                if x < 0.0 || y < 0.0 || x >= 160.0 || y >= 120.0 {
+                    continue;
+                }
+                diffs.push((f64::from(gt[y as usize * 160 + x as usize]) - p[2]).abs());
+            }
+        }
+        assert!(diffs.len() > 5000, "{} overlapping pixels", diffs.len());
+        diffs.sort_by(f64::total_cmp);
+        let median = diffs[diffs.len() / 2];
+        assert!(
+            median < 0.005,
+            "median |webcam GT − registered Kinect| = {median} m"
+        );
+    }
+}

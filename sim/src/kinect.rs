@@ -395,3 +395,226 @@ pub fn distance_to_scene(scene: &Scene, p: [f64; 3]) -> f64 {
     }
     best
 }
+
+#[cfg(test)]
+#[expect(clippy::float_cmp, reason = "invalid pixels are exactly 0.0")]
+mod tests {
+    use super::*;
+    use crate::scene::Plane;
+    use crate::texture::{Texture, TextureKind};
+
+    fn quiet_config() -> SimConfig {
+        let mut cfg = SimConfig {
+            seed: 21,
+            width: 160,
+            height: 120,
+            realtime: false,
+            ..SimConfig::default()
+        };
+        cfg.kinect.noise_base_m = 0.0;
+        cfg.kinect.noise_quadratic_per_m = 0.0;
+        cfg
+    }
+
+    #[test]
+    fn distortion_round_trips() {
+        let k = kinect_v2_intrinsics().distortion;
+        for (x, y) in [(0.0, 0.0), (0.5, -0.4), (-0.7, 0.55), (0.2, 0.1)] {
+            let (xd, yd) = distort(&k, x, y);
+            let (xu, yu) = undistort(&k, xd, yd);
+            assert!((xu - x).abs() < 1e-9 && (yu - y).abs() < 1e-9, "({x},{y})");
+        }
+        let p = RigidTransform {
+            rotation: [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]],
+            translation_m: [0.1, 0.2, 0.3],
+        };
+        let q = inverse(&p).apply(p.apply([1.0, 2.0, 3.0]));
+        assert!(q
+            .iter()
+            .zip([1.0, 2.0, 3.0])
+            .all(|(a, b)| (a - b).abs() < 1e-12));
+    }
+
+    #[test]
+    fn back_projected_depth_lands_on_the_scene_and_invalid_pixels_are_where_they_must_be() {
+        let cfg = quiet_config();
+        let world = build_world(&cfg).unwrap();
+        let scene = world.scene.unwrap();
+        let (depth, state) = cast_scene(&scene, &cfg);
+        let k = cfg.kinect.intrinsics;
+        let (w, h) = (k.width as usize, k.height as usize);
+        let mut valid = 0;
+        for v in 0..h {
+            for u in 0..w {
+                let i = v * w + u;
+                let z = f64::from(depth[i]);
+                match state[i] {
+                    PixelState::Valid => {
+                        valid += 1;
+                        assert!((cfg.kinect.min_range_m..=cfg.kinect.max_range_m).contains(&z));
+                        let p = kinect_pixel_to_webcam(&k, &cfg.kinect_pose, u as f64, v as f64, z);
+                        let d = distance_to_scene(&scene, p);
+                        assert!(d.abs() < 1e-5, "pixel ({u},{v}) is {d} m off the geometry");
+                    }
+                    PixelState::Flying => assert!(z > 0.0),
+                    _ => assert_eq!(z, 0.0, "invalid pixels are 0"),
+                }
+            }
+        }
+        assert!(valid > w * h / 3, "{valid} valid pixels");
+        // The doorway shows the far wall at 6 m: beyond range, so invalid.
+        let far_wall = state
+            .iter()
+            .enumerate()
+            .filter(|&(i, _)| {
+                let (u, v) = ((i % w) as f64, (i / w) as f64);
+                let (x, y) = undistort(&k.distortion, (u - k.cx) / k.fx, (v - k.cy) / k.fy);
+                scene
+                    .cast(cfg.kinect_pose.translation_m, [x, y, 1.0])
+                    .is_some_and(|hit| hit.plane == 0)
+            })
+            .map(|(_, s)| *s)
+            .collect::<Vec<_>>();
+        assert!(!far_wall.is_empty(), "the doorway is in view");
+        // Out of range, except for pixels straddling the doorway's edge whose mixed
+        // (flying) depth falls back into range: those are flying, shadowed or grazing.
+        assert!(far_wall.iter().all(|s| *s != PixelState::Valid));
+        assert!(
+            far_wall
+                .iter()
+                .filter(|s| **s == PixelState::OutOfRange)
+                .count()
+                * 10
+                > far_wall.len() * 9
+        );
+    }
+
+    #[test]
+    fn emitter_shadows_grazing_surfaces_and_flying_pixels() {
+        let cfg = quiet_config();
+        let k = cfg.kinect.intrinsics;
+        let flat = Texture::generate(
+            TextureKind::Flat,
+            4,
+            4,
+            true,
+            &mut <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(1),
+        );
+        // Occluder at 1 m covering x > 0 (in the Kinect frame, which is 5 cm below the
+        // webcam), a wall at 2 m, and a strip at (-0.5, 0.4, 1.5) turned to about 82° from
+        // the line of sight (which is 18.4° off-axis there).
+        let ky = cfg.kinect_pose.translation_m[1];
+        let mut wall = Plane::oriented([0.0, 0.0, 2.0], 0.0, 0.0, None, 0);
+        wall.texture_span_m = [1.0, 1.0];
+        let occluder = Plane::oriented([1.0, ky, 1.0], 0.0, 0.0, Some([1.0, 0.3]), 0);
+        let grazing = Plane::oriented(
+            [-0.5, ky + 0.4, 1.5],
+            63.6f64.to_radians(),
+            0.0,
+            Some([0.2, 0.1]),
+            0,
+        );
+        let scene = Scene {
+            planes: vec![wall, occluder, grazing.clone()],
+            textures: vec![flat],
+        };
+        let (depth, state) = cast_scene(&scene, &cfg);
+        let w = k.width as usize;
+        let v = k.cy.round() as usize; // the row through the principal point
+                                       // Emitter is 2.5 cm to the right (+x): the occluder's left edge casts a shadow of
+                                       // about b · (Z_wall / Z_occ − 1) = 2.5 cm on the wall, ≈ 4.6 px at 2 m.
+        let row: Vec<PixelState> = (0..w).map(|u| state[v * w + u]).collect();
+        let edge = (0..w)
+            .find(|&u| depth[v * w + u] > 0.0 && depth[v * w + u] < 1.5)
+            .unwrap();
+        let shadow = row[..edge]
+            .iter()
+            .filter(|s| **s == PixelState::Shadow)
+            .count();
+        assert!(
+            (3..=7).contains(&shadow),
+            "{shadow} shadow pixels left of the occluder"
+        );
+        assert!(
+            row[edge - 12] == PixelState::Valid,
+            "the wall beyond the shadow is seen"
+        );
+        // Flying pixels along the occluder's left edge lie between the two surfaces.
+        let flying: Vec<f32> = (0..depth.len())
+            .filter(|&i| state[i] == PixelState::Flying)
+            .map(|i| depth[i])
+            .collect();
+        assert!(!flying.is_empty());
+        assert!(
+            flying.iter().all(|&z| z > 1.0 + 1e-3 && z < 2.0 - 1e-3),
+            "{flying:?}"
+        );
+        // Pixels seeing the strip beyond the incidence limit are invalid, the others not.
+        let cos_limit = cfg.kinect.max_incidence_deg.to_radians().cos();
+        let mut grazed = 0;
+        for (i, s) in state.iter().enumerate() {
+            let (u, vv) = ((i % w) as f64, (i / w) as f64);
+            let (x, y) = undistort(&k.distortion, (u - k.cx) / k.fx, (vv - k.cy) / k.fy);
+            let Some(hit) = scene.cast(cfg.kinect_pose.translation_m, [x, y, 1.0]) else {
+                continue;
+            };
+            if hit.plane == 2 && *s != PixelState::Flying {
+                if hit.cos_incidence < cos_limit {
+                    grazed += 1;
+                    assert_eq!(*s, PixelState::Grazing);
+                } else {
+                    assert_ne!(*s, PixelState::Grazing);
+                }
+            }
+        }
+        assert!(
+            grazed > 10,
+            "{grazed} pixels see the strip at a grazing angle"
+        );
+    }
+
+    #[test]
+    fn noise_grows_with_distance_and_frames_are_stamped_at_30_hz_ticks() {
+        let mut cfg = quiet_config();
+        cfg.kinect.noise_base_m = 0.001;
+        cfg.kinect.noise_quadratic_per_m = 0.001;
+        let mut kinect = SimKinect::new(&cfg).unwrap();
+        let a = kinect.next_frame().unwrap();
+        let b = kinect.next_frame().unwrap();
+        assert!(b.timestamp_nanos > a.timestamp_nanos);
+        assert!(b.device_timestamp >= a.device_timestamp);
+        let clean = kinect.noise_free_depth_m().to_vec();
+        let (mut near, mut far) = (Vec::new(), Vec::new());
+        for (i, &z) in clean.iter().enumerate() {
+            if z <= 0.0 {
+                assert_eq!(a.depth_m[i], 0.0);
+                continue;
+            }
+            let r = f64::from(a.depth_m[i] - z);
+            if z < 1.5 {
+                near.push((r, f64::from(z)));
+            } else if z > 3.0 {
+                far.push((r, f64::from(z)));
+            }
+        }
+        let ratio = |v: &[(f64, f64)]| {
+            let var = v.iter().map(|(r, _)| r * r).sum::<f64>() / v.len() as f64;
+            let model = v
+                .iter()
+                .map(|(_, z)| (0.001 + 0.001 * z * z).powi(2))
+                .sum::<f64>()
+                / v.len() as f64;
+            (var / model).sqrt()
+        };
+        assert!(
+            near.len() > 1000 && far.len() > 1000,
+            "{} {}",
+            near.len(),
+            far.len()
+        );
+        assert!((ratio(&near) - 1.0).abs() < 0.1 && (ratio(&far) - 1.0).abs() < 0.1);
+        // Same config, same frames.
+        let mut again = SimKinect::new(&cfg).unwrap();
+        assert_eq!(again.next_frame().unwrap().depth_m, a.depth_m);
+    }
+}
