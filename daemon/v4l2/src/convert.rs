@@ -1,11 +1,11 @@
 //! Pixel formats the backend accepts and their conversion straight into packed RGB24.
 //!
-//! YUYV goes through `yuvutils-rs` (SIMD, runtime dispatch), MJPEG through `zune-jpeg`
+//! YUYV goes through the `yuv` crate (successor of `yuvutils-rs`; SIMD, runtime dispatch), MJPEG through `zune-jpeg`
 //! (which supplies the default Huffman tables webcams leave out); GREY and RGB3 are copies.
 
 use std::fmt;
 
-use yuvutils_rs::{YuvPackedImage, YuvRange, YuvStandardMatrix};
+use yuv::{YuvPackedImage, YuvRange, YuvStandardMatrix};
 use zune_jpeg::zune_core::bytestream::ZCursor;
 use zune_jpeg::zune_core::colorspace::ColorSpace;
 use zune_jpeg::zune_core::options::DecoderOptions;
@@ -193,19 +193,23 @@ pub fn to_rgb24(
                 YuvStandardMatrix::Bt601
             };
             let packed = w * 2;
-            let yuv_err = |e: yuvutils_rs::YuvError| ConvertError::Yuv(e.to_string());
+            let yuv_err = |e: yuv::YuvError| ConvertError::Yuv(e.to_string());
             let packed_u32 = u32::try_from(packed).map_err(|e| ConvertError::Yuv(e.to_string()))?;
-            if stride == packed {
+            if stride == packed && w % 2 == 0 {
+                // Rows are contiguous on both sides, and each pixel pair converts on its
+                // own: hand the frame over as one long row. The SIMD kernels leave the last
+                // 32..64 pixels of every row to scalar code; as one row that tail is paid
+                // once per frame instead of once per row.
+                let pixels = u32::try_from(w * h).map_err(|e| ConvertError::Yuv(e.to_string()))?;
                 let image = YuvPackedImage {
                     yuy: &src[..packed * h],
-                    yuy_stride: packed_u32,
-                    width: width_px,
-                    height: height_px,
+                    yuy_stride: pixels * 2,
+                    width: pixels,
+                    height: 1,
                 };
-                yuvutils_rs::yuyv422_to_rgb(&image, out, width_px * 3, range, matrix)
-                    .map_err(yuv_err)
+                yuv::yuyv422_to_rgb(&image, out, pixels * 3, range, matrix).map_err(yuv_err)
             } else {
-                // yuvutils-rs 0.8 wants a tightly packed image: convert padded rows one by one.
+                // `yuv` 0.8 wants a tightly packed image: convert padded rows one by one.
                 for (row_out, row_in) in out.chunks_exact_mut(w * 3).zip(src.chunks(stride)) {
                     let image = YuvPackedImage {
                         yuy: &row_in[..packed],
@@ -213,7 +217,7 @@ pub fn to_rgb24(
                         width: width_px,
                         height: 1,
                     };
-                    yuvutils_rs::yuyv422_to_rgb(&image, row_out, width_px * 3, range, matrix)
+                    yuv::yuyv422_to_rgb(&image, row_out, width_px * 3, range, matrix)
                         .map_err(yuv_err)?;
                 }
                 Ok(())
@@ -346,6 +350,75 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn contiguous_frames_convert_like_padded_rows() {
+        // The contiguous path hands the frame over as one long row: the result must match
+        // the row-by-row path used for padded strides.
+        let (w, h) = (70u32, 5u32);
+        // Valid limited-range samples (luma 16..=235, chroma 16..=240): out-of-range input is
+        // clamped at different stages by the SIMD and scalar code.
+        let packed: Vec<u8> = (0..w * h * 2)
+            .map(|i| {
+                let span = if i % 2 == 0 { 220 } else { 225 };
+                u8::try_from(16 + (i * 37 + i / 7) % span).unwrap()
+            })
+            .collect();
+        let mut padded = Vec::new();
+        for row in packed.chunks(140) {
+            padded.extend_from_slice(row);
+            padded.extend_from_slice(&[0xEE; 12]);
+        }
+        let mut whole = vec![0u8; (w * h * 3) as usize];
+        let mut by_row = whole.clone();
+        to_rgb24(
+            PixelFormat::Yuyv,
+            YuvColorimetry::default(),
+            &packed,
+            140,
+            w,
+            h,
+            &mut whole,
+        )
+        .unwrap();
+        to_rgb24(
+            PixelFormat::Yuyv,
+            YuvColorimetry::default(),
+            &padded,
+            152,
+            w,
+            h,
+            &mut by_row,
+        )
+        .unwrap();
+        for out in [&whole, &by_row] {
+            for px in 0..(w * h) as usize {
+                let pair = px / 2 * 4;
+                let want = reference(
+                    packed[pair + (px % 2) * 2],
+                    packed[pair + 1],
+                    packed[pair + 3],
+                );
+                for c in 0..3 {
+                    let err = (f64::from(out[px * 3 + c]) - want[c]).abs();
+                    assert!(
+                        err <= 2.5,
+                        "pixel {px} channel {c}: {} vs {:.1}",
+                        out[px * 3 + c],
+                        want[c]
+                    );
+                }
+            }
+        }
+        let max_diff = whole
+            .iter()
+            .zip(&by_row)
+            .map(|(x, y)| x.abs_diff(*y))
+            .max()
+            .unwrap();
+        assert!(max_diff <= 2, "max difference {max_diff}");
+        assert!(whole.iter().any(|&v| v > 0));
     }
 
     #[test]
