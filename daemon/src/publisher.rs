@@ -83,9 +83,9 @@ impl StackPublisher {
             .service_builder(&service_name(&stack).map_err(anyhow::Error::msg)?)
             .publish_subscribe::<[u8]>()
             .user_header::<StackHeader>()
-            .payload_alignment(
-                Alignment::new(PAYLOAD_ALIGNMENT).context("payload alignment is a power of 2")?,
-            )
+            // No `payload_alignment`: for a `[u8]` payload iceoryx2 0.10 pads every element to
+            // it (64× the memory). The payload follows the 8-byte aligned headers, which is
+            // all the f32 blocks need; `loan_zeroed` checks it.
             .max_publishers(1)
             .max_subscribers(p.max_subscribers)
             .subscriber_max_buffer_size(p.subscriber_buffer)
@@ -143,7 +143,11 @@ impl StackPublisher {
             .publisher
             .loan_slice_uninit(self.payload_len)
             .map_err(|e| anyhow::anyhow!("cannot loan a stack sample: {e:?}"))?;
-        Ok(s.write_from_fn(|_| 0))
+        let s = s.write_from_fn(|_| 0);
+        if s.payload().as_ptr().align_offset(8) != 0 {
+            bail!("internal: iceoryx2 placed the stack payload at a misaligned address");
+        }
+        Ok(s)
     }
 
     /// Loans a sample initialised from `bytes` (rolling mode).

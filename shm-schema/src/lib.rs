@@ -20,8 +20,10 @@
 //!
 //! # Stack payload
 //!
-//! The payload is a byte slice aligned to [`PAYLOAD_ALIGNMENT`] bytes. Blocks are located by the
-//! [`BlockRef`] table in the header, each starting at a multiple of [`PAYLOAD_ALIGNMENT`]:
+//! The payload is a byte slice that starts 8-byte aligned (it follows iceoryx2's headers; the
+//! service sets no `payload_alignment`, which iceoryx2 0.10 would apply to every `u8` element).
+//! Blocks are located by the [`BlockRef`] table in the header, each starting at an offset that is
+//! a multiple of [`PAYLOAD_ALIGNMENT`] from the payload start:
 //!
 //! * `slices`: `slice_count` images, slice-major `[N][height][row_stride_bytes]`, pixels as given
 //!   by `pixel_format` (RGB24 canonical: `[N][H][W][3]` when `row_stride_bytes == 3 * width`);
@@ -64,7 +66,7 @@ pub const OBSTACLE_MAGIC: u32 = u32::from_le_bytes(*b"FDOB");
 pub const MAX_SLICES: usize = 64;
 /// Largest accepted image side, in pixels.
 pub const MAX_IMAGE_SIDE: u32 = 8192;
-/// Alignment of every payload and of every block inside one.
+/// Alignment of every block's offset inside a payload.
 pub const PAYLOAD_ALIGNMENT: usize = 64;
 /// The one invalid depth value, in every message and file (metres).
 pub const DEPTH_INVALID_M: f32 = 0.0;

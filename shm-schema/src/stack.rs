@@ -85,7 +85,7 @@ pub enum StackError {
         flag: &'static str,
     },
     /// The payload is not 4-byte aligned in memory, so f32 blocks cannot be viewed in place.
-    #[error("stack payload is not 4-byte aligned in memory; the service must be created with 64-byte payload alignment")]
+    #[error("stack payload is not 4-byte aligned in memory, so its f32 blocks cannot be read in place")]
     Misaligned,
 }
 

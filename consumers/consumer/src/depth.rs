@@ -7,7 +7,7 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use shm_schema::{
-    DepthHeader, DepthLayout, DepthView, ObstacleScan, ServiceNames, PAYLOAD_ALIGNMENT,
+    DepthHeader, DepthLayout, DepthView, ObstacleScan, ServiceNames,
 };
 
 use crate::ipc::{now_nanos, service_name, Ipc};
@@ -46,7 +46,7 @@ impl DepthPublisher {
             .service_builder(&service_name(&name)?)
             .publish_subscribe::<[u8]>()
             .user_header::<DepthHeader>()
-            .payload_alignment(Alignment::new(PAYLOAD_ALIGNMENT).ok_or("bad alignment")?)
+            // No payload_alignment: iceoryx2 0.10 pads each `u8` element to it.
             .max_publishers(1)
             .max_subscribers(8)
             .subscriber_max_buffer_size(2)

@@ -119,10 +119,11 @@ fn ms(ns: u128) -> f64 {
     ns as f64 / 1e6
 }
 
+const ROUNDS: usize = 3;
+
 fn main() -> ExitCode {
     let src = test_frame();
     let mut rust_out = vec![0u8; (WIDTH * HEIGHT * 3) as usize];
-    let rust_ns = run_rust(&src, &mut rust_out);
 
     let python = std::env::var_os("FOCUSD_BENCH_PYTHON").map_or_else(
         || PathBuf::from("/work/venvs/bench/bin/python"),
@@ -130,64 +131,72 @@ fn main() -> ExitCode {
     );
     let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("benches/opencv_yuyv.py");
     let dir = std::env::temp_dir().join(format!("focusd-yuyv-bench-{}", std::process::id()));
-    if let Err(e) = std::fs::create_dir_all(&dir) {
-        eprintln!("cannot create {}: {e}", dir.display());
-        return ExitCode::from(1);
-    }
     let input = dir.join("frame.yuyv");
-    if let Err(e) = std::fs::write(&input, &src) {
+    if let Err(e) = std::fs::create_dir_all(&dir).and_then(|()| std::fs::write(&input, &src)) {
         eprintln!("cannot write {}: {e}", input.display());
         return ExitCode::from(1);
     }
 
-    println!("YUYV -> RGB24 {WIDTH}x{HEIGHT}, median of {ITERATIONS} runs");
-    println!("| implementation | median ms | vs OpenCV |");
-    println!("|---|---|---|");
+    // Rounds alternate the two sides so that load from other processes hits both alike;
+    // each side keeps its best median.
+    let mut rust_ns = u128::MAX;
+    let mut single: Option<OpenCv> = None;
+    let mut default: Option<OpenCv> = None;
     let mut code = ExitCode::SUCCESS;
-    let mut rows = Vec::new();
-    for threads in [1i32, -1] {
-        match run_opencv(&python, &script, &input, threads, &dir) {
-            Ok(cv) => rows.push((threads, cv)),
-            Err(e) => {
-                eprintln!("OpenCV side unavailable ({e}); create the venv: python3 -m venv /work/venvs/bench && /work/venvs/bench/bin/pip install opencv-python-headless numpy");
-                code = ExitCode::from(2);
-                break;
+    for round in 1..=ROUNDS {
+        let r = run_rust(&src, &mut rust_out);
+        rust_ns = rust_ns.min(r);
+        let mut line = format!("round {round}: yuv {:.3} ms", ms(r));
+        for (threads, best) in [(1i32, &mut single), (-1, &mut default)] {
+            match run_opencv(&python, &script, &input, threads, &dir) {
+                Ok(cv) => {
+                    line.push_str(&format!("; {}", cv.line));
+                    if best.as_ref().is_none_or(|b| cv.median_ns < b.median_ns) {
+                        *best = Some(cv);
+                    }
+                }
+                Err(e) => {
+                    eprintln!(
+                        "OpenCV side unavailable ({e}); create the venv: python3 -m venv \
+                         /work/venvs/bench && /work/venvs/bench/bin/pip install \
+                         opencv-python-headless numpy"
+                    );
+                    code = ExitCode::from(2);
+                }
             }
         }
+        println!("{line}");
     }
+
     #[expect(clippy::cast_precision_loss, reason = "nanosecond medians")]
     let ratio = |a: u128, b: u128| a as f64 / b as f64;
-    for (threads, cv) in &rows {
-        let label = if *threads == 1 {
-            "OpenCV cvtColor, 1 thread"
-        } else {
-            "OpenCV cvtColor, default threads"
-        };
-        println!("| {label} | {:.3} | 1.00 |", ms(cv.median_ns));
+    println!("\nYUYV -> RGB24 {WIDTH}x{HEIGHT}: best of {ROUNDS} medians of {ITERATIONS} runs");
+    println!("| implementation | median ms | yuv / this |");
+    println!("|---|---|---|");
+    for (label, cv) in [
+        ("OpenCV cvtColor, 1 thread", &single),
+        ("OpenCV cvtColor, default threads", &default),
+    ] {
+        if let Some(cv) = cv {
+            println!(
+                "| {label} | {:.3} | {:.2} |",
+                ms(cv.median_ns),
+                ratio(rust_ns, cv.median_ns)
+            );
+        }
     }
-    if let Some((_, single)) = rows.first() {
-        let default = rows.get(1).map_or(single.median_ns, |(_, cv)| cv.median_ns);
-        println!(
-            "| yuv crate (focusd-v4l2), 1 thread | {:.3} | {:.2}x of 1-thread, {:.2}x of default |",
-            ms(rust_ns),
-            ratio(rust_ns, single.median_ns),
-            ratio(rust_ns, default)
-        );
+    println!(
+        "| yuv crate (focusd-v4l2), 1 thread | {:.3} | 1.00 |",
+        ms(rust_ns)
+    );
+    if let Some(cv) = &single {
         let max_diff = rust_out
             .iter()
-            .zip(&single.output)
+            .zip(&cv.output)
             .map(|(a, b)| a.abs_diff(*b))
             .max()
             .unwrap_or(0);
         println!("largest per-channel difference to OpenCV's output: {max_diff}");
-        for (_, cv) in &rows {
-            println!("{}", cv.line);
-        }
-    } else {
-        println!(
-            "| yuv crate (focusd-v4l2), 1 thread | {:.3} | n/a |",
-            ms(rust_ns)
-        );
     }
     let _ = std::fs::remove_dir_all(&dir);
     code
