@@ -150,7 +150,8 @@ fn main() -> ExitCode {
         for (threads, best) in [(1i32, &mut single), (-1, &mut default)] {
             match run_opencv(&python, &script, &input, threads, &dir) {
                 Ok(cv) => {
-                    line.push_str(&format!("; {}", cv.line));
+                    line.push_str("; ");
+                    line.push_str(&cv.line);
                     if best.as_ref().is_none_or(|b| cv.median_ns < b.median_ns) {
                         *best = Some(cv);
                     }
