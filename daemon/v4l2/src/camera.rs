@@ -552,24 +552,73 @@ impl Drop for V4l2Camera {
     }
 }
 
-/// Sets one control on a separately opened node by its `v4l2-ctl` name (tools and tests:
-/// error injection on vivid). The fd is closed before returning.
+/// One control on a separately opened node, looked up by its `v4l2-ctl` name (tools and
+/// tests: error injection on vivid). Holding it keeps an fd open: drop it before a reopen
+/// after an unplug.
+pub struct NamedControl {
+    device: Device,
+    id: u32,
+    key: String,
+}
+
+impl std::fmt::Debug for NamedControl {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("NamedControl")
+            .field("id", &self.id)
+            .field("key", &self.key)
+            .finish_non_exhaustive()
+    }
+}
+
+impl NamedControl {
+    /// Opens `path` and finds the control `key`.
+    ///
+    /// # Errors
+    /// [`CameraError`] when the node or the control is missing.
+    pub fn open(path: &Path, key: &str) -> Result<Self, CameraError> {
+        let device = Device::with_path(path)
+            .map_err(|e| os_error(&format!("opening {}", path.display()), &e))?;
+        let descs = sys::query_controls(device.handle().fd())
+            .map_err(|e| os_error("listing controls", &e))?;
+        let Some(desc) = descs.iter().find(|d| d.key() == key) else {
+            return Err(CameraError::Unsupported(format!(
+                "{} has no control named {key}",
+                path.display()
+            )));
+        };
+        Ok(Self {
+            id: desc.id,
+            key: key.to_owned(),
+            device,
+        })
+    }
+
+    /// Writes the control.
+    ///
+    /// # Errors
+    /// [`CameraError`] when the driver refuses or the device is gone.
+    pub fn set(&self, value: i32) -> Result<(), CameraError> {
+        controls::ControlIo::set(&mut FdControls(self.device.handle().fd()), self.id, value)
+            .map_err(|e| os_error(&format!("setting {}={value}", self.key), &e))
+    }
+
+    /// Reads the control.
+    ///
+    /// # Errors
+    /// [`CameraError`] when the device is gone.
+    pub fn get(&self) -> Result<i32, CameraError> {
+        controls::ControlIo::get(&mut FdControls(self.device.handle().fd()), self.id)
+            .map_err(|e| os_error(&format!("reading {}", self.key), &e))
+    }
+}
+
+/// Sets one control on a separately opened node by its `v4l2-ctl` name; the fd is closed
+/// before returning.
 ///
 /// # Errors
 /// [`CameraError`] when the node or the control is missing or the driver refuses.
 pub fn set_control_on(path: &Path, key: &str, value: i32) -> Result<(), CameraError> {
-    let device = Device::with_path(path)
-        .map_err(|e| os_error(&format!("opening {}", path.display()), &e))?;
-    let fd = device.handle().fd();
-    let descs = sys::query_controls(fd).map_err(|e| os_error("listing controls", &e))?;
-    let Some(desc) = descs.iter().find(|d| d.key() == key) else {
-        return Err(CameraError::Unsupported(format!(
-            "{} has no control named {key}",
-            path.display()
-        )));
-    };
-    controls::ControlIo::set(&mut FdControls(fd), desc.id, value)
-        .map_err(|e| os_error(&format!("setting {key}={value}"), &e))
+    NamedControl::open(path, key)?.set(value)
 }
 
 /// Reads one control on a separately opened node by its `v4l2-ctl` name.
@@ -577,16 +626,5 @@ pub fn set_control_on(path: &Path, key: &str, value: i32) -> Result<(), CameraEr
 /// # Errors
 /// [`CameraError`] when the node or the control is missing.
 pub fn get_control_on(path: &Path, key: &str) -> Result<i32, CameraError> {
-    let device = Device::with_path(path)
-        .map_err(|e| os_error(&format!("opening {}", path.display()), &e))?;
-    let fd = device.handle().fd();
-    let descs = sys::query_controls(fd).map_err(|e| os_error("listing controls", &e))?;
-    let Some(desc) = descs.iter().find(|d| d.key() == key) else {
-        return Err(CameraError::Unsupported(format!(
-            "{} has no control named {key}",
-            path.display()
-        )));
-    };
-    controls::ControlIo::get(&mut FdControls(fd), desc.id)
-        .map_err(|e| os_error(&format!("reading {key}"), &e))
+    NamedControl::open(path, key)?.get()
 }

@@ -30,7 +30,7 @@ pub mod seq;
 )]
 pub mod sys;
 
-pub use camera::{get_control_on, set_control_on, V4l2Camera};
+pub use camera::{get_control_on, set_control_on, NamedControl, V4l2Camera};
 pub use config::{DeviceSelector, ExposureSetting, V4l2Config};
 pub use convert::PixelFormat;
 pub use sys::monotonic_nanos;

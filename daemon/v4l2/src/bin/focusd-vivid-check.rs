@@ -15,7 +15,7 @@ use std::time::Duration;
 
 use anyhow::{bail, Context as _, Result};
 use focusd_proto::device::{Camera, CameraError, FrameMeta};
-use focusd_v4l2::{get_control_on, set_control_on, V4l2Camera, V4l2Config};
+use focusd_v4l2::{get_control_on, set_control_on, NamedControl, V4l2Camera, V4l2Config};
 
 struct Args {
     device: PathBuf,
@@ -316,8 +316,10 @@ fn check_drops(rig: &mut Rig, device: &Path) -> Result<bool> {
 
 fn check_buf_error(rig: &mut Rig, device: &Path, reference: &[Slice]) -> Result<bool> {
     let value = 153;
+    // Opened beforehand: the injection must land before the next frame is filled.
+    let button = NamedControl::open(device, "inject_v4l2_buf_flag_error")?;
     let inject = || {
-        if let Err(e) = set_control_on(device, "inject_v4l2_buf_flag_error", 1) {
+        if let Err(e) = button.set(1) {
             println!(
                 "VIVID info inject_buf_error_failed={}",
                 no_spaces(&e.to_string())
