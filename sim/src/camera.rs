@@ -250,6 +250,17 @@ impl SimCamera {
         self.noise.expose(&mean, out, &mut self.rng);
     }
 
+    /// One noisy 8-bit exposure of any noise-free linear image (e.g. from
+    /// [`Self::render_noise_free`] at a fractional focus value) with this sensor's noise.
+    ///
+    /// # Panics
+    /// When `out` is not three bytes per pixel of `img`.
+    pub fn expose_image(&mut self, img: &[[f32; 3]], out: &mut [u8]) {
+        assert_eq!(out.len(), img.len() * 3, "out must hold RGB24 of img");
+        let mean = to_mean_u16(img);
+        self.noise.expose(&mean, out, &mut self.rng);
+    }
+
     /// Simulates an unplug: calls fail with [`CameraError::Disconnected`] until
     /// [`Camera::reopen`] succeeds, which it does after `reopen_failures` failed attempts.
     pub fn unplug(&mut self, reopen_failures: u32) {
@@ -578,5 +589,127 @@ mod tests {
             median < 0.005,
             "median |webcam GT − registered Kinect| = {median} m"
         );
+    }
+
+    #[test]
+    #[expect(
+        clippy::too_many_lines,
+        reason = "one end-to-end scenario over both depth formats"
+    )]
+    fn rgbd_input_renders_like_the_scene_it_came_from() {
+        let cfg = SimConfig {
+            read_noise: 0.0,
+            shot_noise: false,
+            ..small(6, LensPreset::Dslr)
+        };
+        let cam = SimCamera::new(&cfg).unwrap();
+        let view = cam.all_in_focus();
+        let dir = std::env::temp_dir().join(format!("focusd-sim-rgbd-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let rgb_path = dir.join("rgb.png");
+        let rgb8: Vec<u8> = view
+            .rgb
+            .iter()
+            .flat_map(|p| p.map(|v| (v * 255.0 + 0.5) as u8))
+            .collect();
+        image::RgbImage::from_raw(160, 120, rgb8)
+            .unwrap()
+            .save(&rgb_path)
+            .unwrap();
+        let mm: Vec<u16> = view
+            .depth_m
+            .iter()
+            .map(|&d| (d * 1000.0).round() as u16)
+            .collect();
+        let depth_png = dir.join("depth.png");
+        image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(160, 120, mm)
+            .unwrap()
+            .save(&depth_png)
+            .unwrap();
+        let depth_npy = dir.join("depth.npy");
+        crate::write_npy_f32(&depth_npy, 160, 120, &view.depth_m).unwrap();
+        for depth in [depth_png, depth_npy] {
+            let rgbd_cfg = SimConfig {
+                scene: SceneKind::Rgbd {
+                    rgb: rgb_path.clone(),
+                    depth: depth.clone(),
+                    intrinsics: None,
+                },
+                ..cfg.clone()
+            };
+            let rgbd = SimCamera::new(&rgbd_cfg).unwrap();
+            for control in [0.0, 120.0, 250.0] {
+                let a = cam.render_noise_free(control);
+                let b = rgbd.render_noise_free(control);
+                // Away from the borders (where the RGB-D path can only replicate edges).
+                let mut worst = 0.0f32;
+                for y in 20..100 {
+                    for x in 20..140 {
+                        for c in 0..3 {
+                            worst = worst.max((a[y * 160 + x][c] - b[y * 160 + x][c]).abs());
+                        }
+                    }
+                }
+                // With exact (npy) depth the two agree to within the 8-bit quantisation of the
+                // input; millimetre depth moves some layer boundaries, which changes a few
+                // occlusion-edge pixels (where the slab rule flips between sum and over).
+                let mut bad = 0;
+                for y in 20..100 {
+                    for x in 20..140 {
+                        if (0..3).any(|c| (a[y * 160 + x][c] - b[y * 160 + x][c]).abs() > 0.01) {
+                            bad += 1;
+                        }
+                    }
+                }
+                let is_npy = depth.extension().is_some_and(|e| e == "npy");
+                if is_npy {
+                    assert!(
+                        worst < 0.02,
+                        "{}: control {control}: {worst}",
+                        depth.display()
+                    );
+                } else {
+                    assert!(
+                        bad * 100 < 120 * 80,
+                        "{}: control {control}: {bad}",
+                        depth.display()
+                    );
+                }
+            }
+            // The Kinect splats the webcam's points: where it sees them, depth agrees with
+            // the ray-cast Kinect.
+            let mut quiet = rgbd_cfg.clone();
+            quiet.kinect.noise_base_m = 0.0;
+            quiet.kinect.noise_quadratic_per_m = 0.0;
+            let splat = SimKinect::new(&quiet).unwrap();
+            let mut cast_cfg = cfg.clone();
+            cast_cfg.kinect = quiet.kinect.clone();
+            let cast = SimKinect::new(&cast_cfg).unwrap();
+            let mut diffs: Vec<f32> = splat
+                .noise_free_depth_m()
+                .iter()
+                .zip(cast.noise_free_depth_m())
+                .filter(|(a, b)| **a > 0.0 && **b > 0.0)
+                .map(|(a, b)| (a - b).abs())
+                .collect();
+            assert!(diffs.len() > 1000);
+            diffs.sort_by(f32::total_cmp);
+            assert!(
+                diffs[diffs.len() / 2] < 0.002,
+                "median {}",
+                diffs[diffs.len() / 2]
+            );
+        }
+        let missing = SimConfig {
+            scene: SceneKind::Rgbd {
+                rgb: dir.join("nope.png"),
+                depth: dir.join("depth.png"),
+                intrinsics: None,
+            },
+            ..cfg
+        };
+        let err = SimCamera::new(&missing).unwrap_err().to_string();
+        assert!(err.contains("nope.png"), "{err}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

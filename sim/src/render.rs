@@ -6,9 +6,14 @@
 //! Depth values shared by many pixels (fronto-parallel planes, quantised depth maps) get a
 //! layer centred exactly on them, so a plane at the focus distance is rendered with zero
 //! blur. For one focus setting every layer's premultiplied colour and coverage is convolved
-//! with its own disc of the thin-lens diameter, and the layers are composited back to front
-//! with the "over" operator, then normalised by the accumulated coverage (which undoes the
-//! darkening at image borders and behind holes of the single-view input).
+//! with its own disc of the thin-lens diameter. Consecutive layers whose blur radii agree
+//! within [`slab_tolerance_px`] form a slab and are summed (adjacent strips of one slanted
+//! surface do not occlude each other; "over" between them would bias the blur towards the
+//! near side); slabs are composited back to front with the "over" operator, so a sharp
+//! foreground still hides a blurred background. The result is normalised by the accumulated
+//! coverage (which undoes the darkening behind holes of the single-view input). Renders
+//! are made with a margin beyond the frame (ray-cast for procedural scenes, edge-replicated
+//! for RGB-D) so blur reaching in from outside the frame is right.
 //!
 //! The disc kernel is the exact pixel-integrated disc: the disc convolved with the bilinear
 //! (tent) reconstruction of the pixel grid, integrated numerically, so blur changes smoothly
@@ -17,9 +22,13 @@
 //! (box reduction, bilinear expansion) with the reduced radius chosen so the kernel's
 //! variance matches the full-resolution disc exactly.
 //!
-//! Known approximation (shared by all single-view layered renderers): surfaces hidden behind
-//! a foreground object in the pinhole view are unknown, so a blurred foreground edge spreads
-//! outwards over the background but not "inwards" over the hidden background.
+//! Known approximations: surfaces hidden behind a foreground object in the pinhole view are
+//! unknown (as in every single-view layered renderer), so a blurred foreground edge spreads
+//! outwards over the background but not "inwards" over the hidden background; and at an
+//! occluding edge between surfaces whose blur radii differ by about the slab tolerance the
+//! sum/over choice can flip between nearby focus settings. Against a per-pixel scatter
+//! reference a slanted plane is within 0.44 DN mean absolute error (0.67 DN with "over"
+//! between all layers); see the tests.
 
 use focusd_proto::optics::LensModel;
 
@@ -360,21 +369,68 @@ impl LayeredRenderer {
     pub fn render(&self, control: f64) -> Vec<[f32; 3]> {
         let (w, h) = (self.width, self.height);
         let mut acc = vec![[0.0f32; 4]; w * h];
+        let mut slab = vec![[0.0f32; 4]; w * h];
         let mut scratch = Scratch::default();
-        for layer in &self.layers {
-            let r = self
-                .lens
-                .blur_diameter_px_at_inverse_depth(layer.inverse_depth_per_m, control)
-                / 2.0;
-            if r < SHARP_RADIUS_PX {
-                for (&p, c) in layer.pixels.iter().zip(&layer.colours) {
-                    acc[p as usize] = [c[0], c[1], c[2], 1.0];
+        let radii: Vec<f64> = self
+            .layers
+            .iter()
+            .map(|l| {
+                self.lens
+                    .blur_diameter_px_at_inverse_depth(l.inverse_depth_per_m, control)
+                    / 2.0
+            })
+            .collect();
+        let mut i = 0;
+        while i < self.layers.len() {
+            // A slab: consecutive layers (far to near) whose blur radii agree within
+            // SLAB_TOLERANCE; they are summed, slabs are composited with "over".
+            let (mut lo, mut hi) = (radii[i], radii[i]);
+            let mut j = i + 1;
+            while j < self.layers.len() {
+                let (l2, h2) = (lo.min(radii[j]), hi.max(radii[j]));
+                if h2 - l2 > slab_tolerance_px(l2) {
+                    break;
                 }
-            } else if r <= DIRECT_RADIUS_PX {
-                self.blur_direct(layer, r, &mut scratch, &mut acc);
-            } else {
-                self.blur_reduced(layer, r, &mut scratch, &mut acc);
+                (lo, hi) = (l2, h2);
+                j += 1;
             }
+            let mut region = [usize::MAX, usize::MAX, 0, 0];
+            for (layer, &r) in self.layers[i..j].iter().zip(&radii[i..j]) {
+                let got = if r < SHARP_RADIUS_PX {
+                    for (&p, c) in layer.pixels.iter().zip(&layer.colours) {
+                        let d = &mut slab[p as usize];
+                        d[0] += c[0];
+                        d[1] += c[1];
+                        d[2] += c[2];
+                        d[3] += 1.0;
+                    }
+                    layer.bbox
+                } else if r <= DIRECT_RADIUS_PX {
+                    self.blur_direct(layer, r, &mut scratch, &mut slab)
+                } else {
+                    self.blur_reduced(layer, r, &mut scratch, &mut slab)
+                };
+                region = [
+                    region[0].min(got[0]),
+                    region[1].min(got[1]),
+                    region[2].max(got[2]),
+                    region[3].max(got[3]),
+                ];
+            }
+            for y in region[1]..region[3] {
+                let span = y * w + region[0]..y * w + region[2];
+                for (a, sl) in acc[span.clone()].iter_mut().zip(&mut slab[span]) {
+                    // Coverage above 1 where summed layers overlap: renormalise.
+                    let mut o = *sl;
+                    if o[3] > 1.0 {
+                        let inv = 1.0 / o[3];
+                        o = o.map(|v| v * inv);
+                    }
+                    over(a, o);
+                    *sl = [0.0; 4];
+                }
+            }
+            i = j;
         }
         let m = self.margin;
         let mut out = Vec::with_capacity((w - 2 * m) * (h - 2 * m));
@@ -391,27 +447,46 @@ impl LayeredRenderer {
         out
     }
 
-    /// Composites a blurred region `out` (origin `(ox, oy)`, `ow` wide) over `acc`.
-    fn composite(&self, out: &[[f32; 4]], ox: isize, oy: isize, ow: usize, acc: &mut [[f32; 4]]) {
+    /// Adds a blurred region `out` (origin `(ox, oy)`, `ow` wide) into `slab`; returns the
+    /// part inside the image as `[x0, y0, x1, y1)`.
+    fn deposit(
+        &self,
+        out: &[[f32; 4]],
+        ox: isize,
+        oy: isize,
+        ow: usize,
+        slab: &mut [[f32; 4]],
+    ) -> [usize; 4] {
         let oh = out.len() / ow;
         let (w, h) = (self.width as isize, self.height as isize);
         let x_lo = ox.max(0);
         let x_hi = (ox + ow as isize).min(w);
-        for j in 0..oh as isize {
-            let y = oy + j;
-            if y < 0 || y >= h || x_lo >= x_hi {
-                continue;
+        let y_lo = oy.max(0);
+        let y_hi = (oy + oh as isize).min(h);
+        for y in y_lo..y_hi {
+            if x_lo >= x_hi {
+                break;
             }
-            let arow = &mut acc[(y * w + x_lo) as usize..(y * w + x_hi) as usize];
+            let j = y - oy;
+            let srow = &mut slab[(y * w + x_lo) as usize..(y * w + x_hi) as usize];
             let start = (j * ow as isize + x_lo - ox) as usize;
-            let orow = &out[start..start + arow.len()];
-            for (a, o) in arow.iter_mut().zip(orow) {
-                over(a, *o);
+            let orow = &out[start..start + srow.len()];
+            for (d, o) in srow.iter_mut().zip(orow) {
+                for c in 0..4 {
+                    d[c] += o[c];
+                }
             }
         }
+        [x_lo, y_lo, x_hi.max(x_lo), y_hi.max(y_lo)].map(|v| v as usize)
     }
 
-    fn blur_direct(&self, layer: &Layer, r: f64, s: &mut Scratch, acc: &mut [[f32; 4]]) {
+    fn blur_direct(
+        &self,
+        layer: &Layer,
+        r: f64,
+        s: &mut Scratch,
+        slab: &mut [[f32; 4]],
+    ) -> [usize; 4] {
         let k = DiscKernel::new(r);
         let hk = k.half as isize;
         let [x0, y0, x1, y1] = layer.bbox.map(|v| v as isize);
@@ -430,10 +505,16 @@ impl LayeredRenderer {
             s.src[((y - sy) as usize) * sw + (x - sx) as usize] = [c[0], c[1], c[2], 1.0];
         }
         k.convolve(&s.src, ow, oh, &mut s.out);
-        self.composite(&s.out, ox, oy, ow, acc);
+        self.deposit(&s.out, ox, oy, ow, slab)
     }
 
-    fn blur_reduced(&self, layer: &Layer, r: f64, s: &mut Scratch, acc: &mut [[f32; 4]]) {
+    fn blur_reduced(
+        &self,
+        layer: &Layer,
+        r: f64,
+        s: &mut Scratch,
+        slab: &mut [[f32; 4]],
+    ) -> [usize; 4] {
         let k = (r / DIRECT_RADIUS_PX).ceil().max(2.0);
         let ki = k as isize;
         // Variance match: full-res kernel r²/4 + 1/6 per axis; reduced path adds the box
@@ -467,7 +548,7 @@ impl LayeredRenderer {
             d[3] += norm;
         }
         kern.convolve(&s.src, lw, lh, &mut s.out);
-        // Bilinear expansion straight into the composite.
+        // Bilinear expansion straight into the slab.
         let (w, h) = (self.width as isize, self.height as isize);
         let fx_lo = lox.max(0);
         let fx_hi = (lox + lw as isize * ki).min(w);
@@ -486,18 +567,29 @@ impl LayeredRenderer {
             let (j0, j1, ty) = coord(y, loy, lh);
             let r0 = &s.out[j0 * lw..(j0 + 1) * lw];
             let r1 = &s.out[j1 * lw..(j1 + 1) * lw];
-            let arow = &mut acc[(y * w + fx_lo) as usize..(y * w + fx_hi) as usize];
-            for (a, &(i0, i1, tx)) in arow.iter_mut().zip(&cols) {
-                let mut v = [0.0f32; 4];
+            let srow = &mut slab[(y * w + fx_lo) as usize..(y * w + fx_hi) as usize];
+            for (d, &(i0, i1, tx)) in srow.iter_mut().zip(&cols) {
                 for c in 0..4 {
                     let top = r0[i0][c] + tx * (r0[i1][c] - r0[i0][c]);
                     let bot = r1[i0][c] + tx * (r1[i1][c] - r1[i0][c]);
-                    v[c] = top + ty * (bot - top);
+                    d[c] += top + ty * (bot - top);
                 }
-                over(a, v);
             }
         }
+        [fx_lo, fy_lo, fx_hi.max(fx_lo), fy_hi.max(fy_lo)].map(|v| v as usize)
     }
+}
+
+/// Blur radii (px) within which consecutive depth layers are summed instead of occluding
+/// each other: `max(1, 0.25 · r)`.
+///
+/// "Over" between adjacent layers of one continuous surface (a slanted plane cut into
+/// strips) would wrongly let each strip occlude the next and bias the blur towards the
+/// near side; summing is exact there. Occluding edges separate layers whose blur differs
+/// much more (a sharp foreground over a blurred background), and those still occlude.
+#[must_use]
+pub fn slab_tolerance_px(r_px: f64) -> f64 {
+    (0.25 * r_px).max(1.0)
 }
 
 /// Premultiplied "over": `a ← o + (1 − o.α) · a`.
@@ -862,5 +954,77 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn slanted_plane_matches_a_per_pixel_scatter_reference() {
+        let (lens, k) = small_dslr(160);
+        let margin = 14usize;
+        let mut kp = k;
+        kp.width += 2 * margin as u32;
+        kp.height += 2 * margin as u32;
+        kp.cx += margin as f64;
+        kp.cy += margin as f64;
+        let mut plane = Plane::oriented([0.0, 0.0, 1.2], 50f64.to_radians(), 0.0, None, 0);
+        plane.texture_span_m = [0.3, 0.3];
+        let scene = Scene {
+            planes: vec![plane],
+            textures: vec![textured(TextureKind::DeadLeaves, 11)],
+        };
+        let padded = scene.render_pinhole(&kp);
+        let ctl = lens.control_for_distance(0.55);
+        let layered = LayeredRenderer::with_margin(&padded, margin, &lens, 1.0).render(ctl);
+        // Reference: every source pixel spreads its own exact disc (no layers, no occlusion:
+        // a plane does not occlude itself).
+        let (pw, ph) = (padded.width, padded.height);
+        let mut reference = vec![[0.0f64; 3]; pw * ph];
+        let mut kernels = std::collections::HashMap::<u64, DiscKernel>::default();
+        let mut max_r: f64 = 0.0;
+        for q in 0..pw * ph {
+            let r = lens.blur_diameter_px(f64::from(padded.depth_m[q]), ctl) / 2.0;
+            max_r = max_r.max(r);
+            let kern = kernels
+                .entry((r * 200.0).round() as u64)
+                .or_insert_with(|| DiscKernel::new((r * 200.0).round() / 200.0));
+            let (qx, qy) = ((q % pw) as isize, (q / pw) as isize);
+            for (dy, first, taps) in &kern.rows {
+                let y = qy + dy;
+                if y < 0 || y >= ph as isize {
+                    continue;
+                }
+                for (i, &wt) in taps.iter().enumerate() {
+                    let x = qx + first + i as isize;
+                    if x < 0 || x >= pw as isize {
+                        continue;
+                    }
+                    let o = &mut reference[y as usize * pw + x as usize];
+                    for (oc, &sc) in o.iter_mut().zip(&padded.rgb[q]) {
+                        *oc += f64::from(wt) * f64::from(sc);
+                    }
+                }
+            }
+        }
+        assert!(
+            max_r > 4.0 && max_r + 2.0 < margin as f64,
+            "blur up to {max_r} px"
+        );
+        let (w, h) = (k.width as usize, k.height as usize);
+        let (mut abs, mut signed, mut n) = (0.0, 0.0, 0.0);
+        for y in 0..h {
+            for x in 0..w {
+                let a = layered[y * w + x];
+                let b = reference[(y + margin) * pw + x + margin];
+                for c in 0..3 {
+                    let e = f64::from(a[c]) - b[c];
+                    abs += e.abs();
+                    signed += e;
+                    n += 1.0;
+                }
+            }
+        }
+        let (mae, bias) = (abs / n * 255.0, signed / n * 255.0);
+        eprintln!("slanted plane: mean |error| {mae:.3} DN, bias {bias:.3} DN");
+        assert!(mae < 0.55, "mean |layered − reference| = {mae} DN");
+        assert!(bias.abs() < 0.1, "bias {bias} DN");
     }
 }
