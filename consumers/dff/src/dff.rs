@@ -31,10 +31,16 @@
 //! slice (the true focus may be beyond the sweep; configurable), when the confidence is below
 //! `min_confidence`, or when the lens model puts the focus at infinity.
 
+#![expect(
+    clippy::inline_always,
+    reason = "the kernels must be inlined into the pulp-dispatched strip pass to be compiled \
+              with its SIMD target features; a plain #[inline] leaves them at the SSE2 baseline"
+)]
+
 use focusd_proto::optics::LensModel;
 use rayon::prelude::*;
 
-use crate::measure::{measure_strip, FocusMeasure, ImageGeom, LumaSource, StripScratch};
+use crate::measure::{measure_strip, FocusMeasure, ImageGeom, LumaSource, RowSink, StripScratch};
 use crate::obstacles::{nearest_per_band, BandConfig};
 
 /// The one invalid depth value of the project (see `focusd-shm-schema`).
@@ -73,6 +79,9 @@ pub struct DffConfig {
     pub measure: FocusMeasure,
     /// Side of the square focus window in pixels; odd, 1–63.
     pub window_px: u32,
+    /// Tap distance of the modified Laplacian (Nayar's `step`), 1–4 pixels: larger steps
+    /// respond to coarser texture, which survives better in smooth or low-contrast surfaces.
+    pub step_px: u32,
     /// Peak refinement between slices.
     pub interpolation: PeakInterpolation,
     /// Noise floor on the peak focus energy (window mean, luma in grey levels); pixels below it
@@ -98,6 +107,7 @@ impl DffConfig {
         Self {
             measure,
             window_px: 9,
+            step_px: 1,
             interpolation: PeakInterpolation::Gaussian,
             min_energy: measure.default_min_energy(),
             min_confidence: 0.3,
@@ -238,6 +248,7 @@ impl<'a> StackView<'a> {
         self.controls
     }
 
+    #[inline(always)]
     fn slice(&self, n: usize) -> &'a [u8] {
         let bytes = self.height as usize * self.row_stride_bytes;
         &self.pixels[n * bytes..(n + 1) * bytes]
@@ -258,6 +269,9 @@ pub enum DffConfigError {
     /// Even or out-of-range window.
     #[error("focus window {0} px is not allowed; use an odd size from 1 to 63")]
     Window(u32),
+    /// Laplacian step out of range.
+    #[error("modified-Laplacian step {0} px is not allowed; use 1 to 4")]
+    Step(u32),
     /// A threshold that is not a finite number in range.
     #[error("dff.{name} = {value} is not allowed; use a finite value {range}")]
     Threshold {
@@ -392,7 +406,7 @@ struct Strip {
 
 /// Rows per strip: small enough that a strip's state and scratch stay in a core's L2, large
 /// enough that the halo (window/2 + 1 rows above and below) is a small overhead.
-const STRIP_ROWS: usize = 40;
+const STRIP_ROWS: usize = 64;
 
 /// A reusable depth-from-focus workspace for one image size.
 #[derive(Debug)]
@@ -402,10 +416,13 @@ pub struct DepthFromFocus {
     cfg: DffConfig,
     strips: Vec<Strip>,
     pool: rayon::ThreadPool,
+    /// SIMD level detected at construction.
+    arch: pulp::Arch,
     /// Per-slice column tables for the alignment: left source column and right weight.
     align_x0: Vec<u32>,
     align_fx: Vec<f32>,
     peak_control: Vec<f32>,
+    depth_lut: DepthLut,
     bands_m: Vec<f32>,
     band_scratch: Vec<f32>,
 }
@@ -421,6 +438,9 @@ impl DepthFromFocus {
         }
         if cfg.window_px.is_multiple_of(2) || cfg.window_px > 63 {
             return Err(DffConfigError::Window(cfg.window_px));
+        }
+        if !(1..=4).contains(&cfg.step_px) {
+            return Err(DffConfigError::Step(cfg.step_px));
         }
         if !(cfg.min_energy.is_finite() && cfg.min_energy >= 0.0) {
             return Err(DffConfigError::Threshold {
@@ -481,9 +501,11 @@ impl DepthFromFocus {
             cfg,
             strips,
             pool,
+            arch: pulp::Arch::new(),
             align_x0: Vec::new(),
             align_fx: Vec::new(),
             peak_control: vec![f32::NAN; w * h],
+            depth_lut: DepthLut::default(),
             band_scratch: Vec::new(),
         })
     }
@@ -576,6 +598,9 @@ impl DepthFromFocus {
         let (x0_all, fx_all) = (&self.align_x0, &self.align_fx);
         let chunk = STRIP_ROWS * w;
         let strips = &mut self.strips;
+        let arch = self.arch;
+        self.depth_lut.fill(stack.controls, lens);
+        let depth_lut = &self.depth_lut;
         let stats = self.pool.install(|| {
             strips
                 .par_iter_mut()
@@ -583,21 +608,18 @@ impl DepthFromFocus {
                 .zip(out_confidence.par_chunks_mut(chunk))
                 .zip(self.peak_control.par_chunks_mut(chunk))
                 .map(|(((strip, depth), conf), peak)| {
-                    for s in 0..n {
-                        let source = match alignment {
-                            Some((cy, scales)) if (scales[s] - 1.0).abs() > f32::EPSILON => {
-                                LumaSource::Scaled {
-                                    scale: scales[s],
-                                    cy,
-                                    x0: &x0_all[s * w..(s + 1) * w],
-                                    fx: &fx_all[s * w..(s + 1) * w],
-                                }
-                            }
-                            _ => LumaSource::Direct,
-                        };
-                        run_slice(strip, stack.slice(s), geom, source, cfg.measure, half, s);
-                    }
-                    finish_strip(strip, w, cfg, stack.controls, lens, depth, conf, peak)
+                    arch.dispatch(StripPass {
+                        strip: &mut *strip,
+                        stack,
+                        geom,
+                        measure: cfg.measure,
+                        half,
+                        step: cfg.step_px as usize,
+                        alignment,
+                        x0_all,
+                        fx_all,
+                    });
+                    finish_strip(strip, w, cfg, stack.controls, depth_lut, depth, conf, peak)
                 })
                 .reduce(DffStats::default, |mut a, b| {
                     a.add(&b);
@@ -663,7 +685,56 @@ fn check_monotonic(controls: &[i32]) -> Result<(), DffError> {
     Ok(())
 }
 
+/// One strip over every slice of a stack: the unit of parallel work. Dispatched through
+/// [`pulp::Arch::dispatch`] so that it and every kernel inlined into it are compiled once per
+/// SIMD level (AVX2 + FMA where the CPU has it; the crate's baseline target is plain SSE2).
+struct StripPass<'a> {
+    strip: &'a mut Strip,
+    stack: &'a StackView<'a>,
+    geom: ImageGeom,
+    measure: FocusMeasure,
+    half: usize,
+    step: usize,
+    alignment: Option<(f32, &'a [f32])>,
+    x0_all: &'a [u32],
+    fx_all: &'a [f32],
+}
+
+impl pulp::WithSimd for StripPass<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _simd: S) {
+        let w = self.geom.width;
+        for s in 0..self.stack.slices() {
+            let source = match self.alignment {
+                Some((cy, scales)) if (scales[s] - 1.0).abs() > f32::EPSILON => {
+                    LumaSource::Scaled {
+                        scale: scales[s],
+                        cy,
+                        x0: &self.x0_all[s * w..(s + 1) * w],
+                        fx: &self.fx_all[s * w..(s + 1) * w],
+                    }
+                }
+                _ => LumaSource::Direct,
+            };
+            run_slice(
+                self.strip,
+                self.stack.slice(s),
+                self.geom,
+                source,
+                self.measure,
+                self.half,
+                self.step,
+                s,
+            );
+        }
+    }
+}
+
 /// Folds slice `s` of the stack into the strip's running state.
+#[inline(always)]
+#[expect(clippy::too_many_arguments, reason = "internal kernel entry")]
 fn run_slice(
     strip: &mut Strip,
     slice: &[u8],
@@ -671,10 +742,10 @@ fn run_slice(
     source: LumaSource<'_>,
     measure: FocusMeasure,
     half: usize,
+    step: usize,
     s: usize,
 ) {
-    let w = geom.width;
-    let r0 = strip.r0;
+    let (r0, r1) = (strip.r0, strip.r1);
     let Strip {
         scratch,
         best,
@@ -685,45 +756,65 @@ fn run_slice(
         sum,
         ..
     } = strip;
-    let s_u32 = u32::try_from(s).unwrap_or(u32::MAX);
+    let mut sink = StateSink {
+        width: geom.width,
+        r0,
+        slice: u32::try_from(s).unwrap_or(u32::MAX),
+        best,
+        best_idx,
+        left,
+        right,
+        prev,
+        sum,
+    };
     measure_strip(
-        slice,
-        geom,
-        source,
-        measure,
-        half,
-        strip.r0,
-        strip.r1,
-        scratch,
-        |y, row| {
-            let o = (y - r0) * w;
-            let range = o..o + w;
-            if s == 0 {
-                best[range.clone()].copy_from_slice(row);
-                best_idx[range.clone()].fill(0);
-                left[range.clone()].copy_from_slice(row);
-                right[range.clone()].copy_from_slice(row);
-                prev[range.clone()].copy_from_slice(row);
-                sum[range].copy_from_slice(row);
-                return;
-            }
-            update_row(
-                row,
-                s_u32,
-                &mut best[range.clone()],
-                &mut best_idx[range.clone()],
-                &mut left[range.clone()],
-                &mut right[range.clone()],
-                &mut prev[range.clone()],
-                &mut sum[range],
-            );
-        },
+        slice, geom, source, measure, half, step, r0, r1, scratch, &mut sink,
     );
+}
+
+/// Folds measure rows into the running per-pixel state.
+struct StateSink<'a> {
+    width: usize,
+    r0: usize,
+    slice: u32,
+    best: &'a mut [f32],
+    best_idx: &'a mut [u32],
+    left: &'a mut [f32],
+    right: &'a mut [f32],
+    prev: &'a mut [f32],
+    sum: &'a mut [f32],
+}
+
+impl RowSink for StateSink<'_> {
+    #[inline(always)]
+    fn row(&mut self, y: usize, row: &[f32]) {
+        let o = (y - self.r0) * self.width;
+        let range = o..o + self.width;
+        if self.slice == 0 {
+            self.best[range.clone()].copy_from_slice(row);
+            self.best_idx[range.clone()].fill(0);
+            self.left[range.clone()].copy_from_slice(row);
+            self.right[range.clone()].copy_from_slice(row);
+            self.prev[range.clone()].copy_from_slice(row);
+            self.sum[range].copy_from_slice(row);
+            return;
+        }
+        update_row(
+            row,
+            self.slice,
+            &mut self.best[range.clone()],
+            &mut self.best_idx[range.clone()],
+            &mut self.left[range.clone()],
+            &mut self.right[range.clone()],
+            &mut self.prev[range.clone()],
+            &mut self.sum[range],
+        );
+    }
 }
 
 /// The streaming argmax step for one row; branch-free so it vectorises.
 #[expect(clippy::too_many_arguments, reason = "one slice per state array")]
-#[inline]
+#[inline(always)]
 fn update_row(
     row: &[f32],
     s: u32,
@@ -743,15 +834,20 @@ fn update_row(
         &mut prev[..n],
         &mut sum[..n],
     );
+    // Selects as bit masks: the compiler keeps them branch-free and vectorises the loop
+    // (with `if`s it emits unpredictable branches).
+    let pick = |mask: u32, yes: f32, no: f32| {
+        f32::from_bits((yes.to_bits() & mask) | (no.to_bits() & !mask))
+    };
     for i in 0..n {
         let f = row[i];
-        let was_next = best_idx[i] + 1 == s;
-        let r = if was_next { f } else { right[i] };
-        let better = f > best[i];
-        left[i] = if better { prev[i] } else { left[i] };
-        right[i] = if better { f } else { r };
-        best[i] = if better { f } else { best[i] };
-        best_idx[i] = if better { s } else { best_idx[i] };
+        let next_mask = 0_u32.wrapping_sub(u32::from(best_idx[i].wrapping_add(1) == s));
+        let better = 0_u32.wrapping_sub(u32::from(f > best[i]));
+        let r = pick(next_mask, f, right[i]);
+        left[i] = pick(better, prev[i], left[i]);
+        right[i] = pick(better, f, r);
+        best[i] = pick(better, f, best[i]);
+        best_idx[i] = (s & better) | (best_idx[i] & !better);
         prev[i] = f;
         sum[i] += f;
     }
@@ -801,6 +897,54 @@ fn control_at(controls: &[i32], index: f32) -> f64 {
     a + t * (b - a)
 }
 
+/// Depth at fractional slice positions, sampled finely enough that linear interpolation is
+/// exact to far below the depth-from-focus error, so the per-pixel work has no division.
+#[derive(Debug, Default)]
+struct DepthLut {
+    /// `depth[k]` is the in-focus distance at slice position `k / STEPS` (NaN where the lens
+    /// model focuses at or beyond infinity).
+    depth: Vec<f32>,
+}
+
+impl DepthLut {
+    const STEPS: usize = 64;
+
+    fn fill(&mut self, controls: &[i32], lens: &LensModel) {
+        let len = (controls.len() - 1) * Self::STEPS + 1;
+        self.depth.clear();
+        #[expect(
+            clippy::cast_precision_loss,
+            clippy::cast_possible_truncation,
+            reason = "small table indices; depths far inside f32 range"
+        )]
+        self.depth.extend((0..len).map(|k| {
+            let pos = k as f32 / Self::STEPS as f32;
+            let d = lens.in_focus_distance_m(control_at(controls, pos));
+            if d.is_finite() && d > 0.0 {
+                d as f32
+            } else {
+                f32::NAN
+            }
+        }));
+    }
+
+    #[inline]
+    fn at(&self, pos: f32) -> f32 {
+        #[expect(clippy::cast_precision_loss, reason = "small table sizes")]
+        let t = (pos * Self::STEPS as f32).clamp(0.0, (self.depth.len() - 1) as f32);
+        #[expect(
+            clippy::cast_possible_truncation,
+            clippy::cast_sign_loss,
+            reason = "t is clamped to the table"
+        )]
+        let k = (t as usize).min(self.depth.len() - 2);
+        #[expect(clippy::cast_precision_loss, reason = "small table sizes")]
+        let frac = t - k as f32;
+        let (a, b) = (self.depth[k], self.depth[k + 1]);
+        a + frac * (b - a)
+    }
+}
+
 /// Turns a strip's running state into depth, confidence and peak control.
 #[expect(clippy::too_many_arguments, reason = "one output per buffer")]
 fn finish_strip(
@@ -808,7 +952,7 @@ fn finish_strip(
     w: usize,
     cfg: &DffConfig,
     controls: &[i32],
-    lens: &LensModel,
+    depth_lut: &DepthLut,
     depth: &mut [f32],
     conf: &mut [f32],
     peak_control: &mut [f32],
@@ -817,6 +961,9 @@ fn finish_strip(
     let last = u32::try_from(n - 1).unwrap_or(u32::MAX);
     #[expect(clippy::cast_precision_loss, reason = "slice counts are tiny")]
     let inv_n = 1.0 / n as f32;
+    // The running state holds window sums; the noise floor is on the window mean.
+    #[expect(clippy::cast_precision_loss, reason = "window areas are small")]
+    let min_sum = cfg.min_energy * (cfg.window_px * cfg.window_px) as f32;
     let pixels = (strip.r1 - strip.r0) * w;
     let mut stats = DffStats {
         pixels: pixels as u64,
@@ -827,7 +974,7 @@ fn finish_strip(
         conf[i] = 0.0;
         peak_control[i] = f32::NAN;
         let f0 = strip.best[i];
-        if f0.is_nan() || f0 <= cfg.min_energy || f0 <= 0.0 {
+        if f0.is_nan() || f0 <= min_sum || f0 <= 0.0 {
             stats.below_noise_floor += 1;
             continue;
         }
@@ -849,17 +996,18 @@ fn finish_strip(
         };
         #[expect(clippy::cast_precision_loss, reason = "slice counts are tiny")]
         let control = control_at(controls, idx as f32 + delta);
-        let d = lens.in_focus_distance_m(control);
+        #[expect(clippy::cast_precision_loss, reason = "slice counts are tiny")]
+        let d = depth_lut.at(idx as f32 + delta);
         if !(d.is_finite() && d > 0.0) {
             stats.out_of_range += 1;
             continue;
         }
+        depth[i] = d;
         #[expect(
             clippy::cast_possible_truncation,
-            reason = "depths and controls are far inside f32 range"
+            reason = "controls are far inside f32 range"
         )]
         {
-            depth[i] = d as f32;
             peak_control[i] = control as f32;
         }
         conf[i] = c;
@@ -1217,6 +1365,23 @@ mod tests {
             DepthFromFocus::new(8, 4, DffConfig::default()),
             Err(DffConfigError::Bands(_))
         ));
+    }
+
+    #[test]
+    fn depth_table_matches_the_lens_model() {
+        let lens = test_lens();
+        let controls = sweep(26);
+        let mut lut = DepthLut::default();
+        lut.fill(&controls, &lens);
+        for k in 0..=2500 {
+            let pos = k as f32 / 100.0;
+            let exact = lens.in_focus_distance_m(control_at(&controls, pos));
+            let got = f64::from(lut.at(pos));
+            assert!(
+                ((got - exact) / exact).abs() < 1e-5,
+                "{pos}: {got} vs {exact}"
+            );
+        }
     }
 
     #[test]

@@ -11,6 +11,12 @@
 //! row of the focus measure to a sink; the depth-from-focus driver uses this to fuse the
 //! measure with the running per-pixel argmax so no full measure image is ever stored.
 
+#![expect(
+    clippy::inline_always,
+    reason = "the kernels must be inlined into the pulp-dispatched strip pass to be compiled \
+              with its SIMD target features; a plain #[inline] leaves them at the SSE2 baseline"
+)]
+
 use std::fmt;
 
 /// A focus measure operator.
@@ -96,13 +102,13 @@ impl fmt::Display for FocusMeasure {
 }
 
 /// ITU-R BT.601 luma from 8-bit RGB, in grey levels 0–255.
-#[inline]
+#[inline(always)]
 fn luma(r: u8, g: u8, b: u8) -> f32 {
     0.299 * f32::from(r) + 0.587 * f32::from(g) + 0.114 * f32::from(b)
 }
 
 /// Converts one packed RGB24 row to luma.
-#[inline]
+#[inline(always)]
 pub(crate) fn luma_row(rgb: &[u8], out: &mut [f32]) {
     for (o, px) in out.iter_mut().zip(rgb.chunks_exact(3)) {
         *o = luma(px[0], px[1], px[2]);
@@ -143,25 +149,51 @@ pub(crate) struct StripScratch {
     /// Energy rows (stride `width`), first and (variance measures) second channel.
     e0: Vec<f32>,
     e1: Vec<f32>,
-    /// Vertical running sums.
+    /// Vertical running sums with `half` replicated columns on each side.
     acc0: Vec<f32>,
     acc1: Vec<f32>,
-    /// Vertical sums with `half` replicated columns on each side.
-    pad0: Vec<f32>,
-    pad1: Vec<f32>,
+    /// Buffers for the doubling passes of the horizontal box.
+    tmp: Vec<f32>,
+    tmp2: Vec<f32>,
     /// Horizontal box results.
     box0: Vec<f32>,
     box1: Vec<f32>,
 }
 
-#[inline]
+#[inline(always)]
 fn clamp_row(y: isize, height: usize) -> usize {
     // `height` is at least 1 and far below isize::MAX (checked at construction).
     y.clamp(0, height.cast_signed() - 1).cast_unsigned()
 }
 
-/// Computes one slice's focus measure for output rows `[r0, r1)` and calls `sink(y, row)` for
-/// every output row `y` in order, `row` holding `width` window means.
+/// Receives the rows of one slice's focus measure. A trait rather than a closure so the
+/// implementation can be `#[inline(always)]` into the SIMD-dispatched kernel.
+pub(crate) trait RowSink {
+    /// Row `y` of the measure (`width` window sums).
+    fn row(&mut self, y: usize, row: &[f32]);
+}
+
+/// Copies rows into a full image.
+struct CopySink<'a> {
+    out: &'a mut [f32],
+    width: usize,
+}
+
+impl RowSink for CopySink<'_> {
+    #[inline(always)]
+    fn row(&mut self, y: usize, row: &[f32]) {
+        self.out[y * self.width..(y + 1) * self.width].copy_from_slice(row);
+    }
+}
+
+/// Computes one slice's focus measure for output rows `[r0, r1)` and calls `sink.row(y, row)` for
+/// every output row `y` in order, `row` holding `width` window *sums* (the window mean times
+/// the window area; for the variance measures the area times the variance), so the hot loop
+/// spends no multiply on a scale that the argmax does not need.
+///
+/// Always inlined so that it is compiled with the SIMD features of the caller's
+/// [`pulp::Arch::dispatch`].
+#[inline(always)]
 #[expect(
     clippy::too_many_arguments,
     reason = "internal kernel entry; grouping the arguments would only add a struct"
@@ -170,30 +202,54 @@ fn clamp_row(y: isize, height: usize) -> usize {
     clippy::cast_precision_loss,
     reason = "window areas are tiny integers, exact in f32"
 )]
+#[expect(clippy::many_single_char_names, reason = "image code: w, h, p, s, …")]
+#[expect(
+    clippy::too_many_lines,
+    reason = "one fused pass (luma, energy, vertical and horizontal box, sink); splitting it \
+              would only move the ring-buffer index arithmetic apart"
+)]
 pub(crate) fn measure_strip(
     slice: &[u8],
     geom: ImageGeom,
     source: LumaSource<'_>,
     measure: FocusMeasure,
     half: usize,
+    step: usize,
     r0: usize,
     r1: usize,
     scratch: &mut StripScratch,
-    mut sink: impl FnMut(usize, &[f32]),
+    sink: &mut impl RowSink,
 ) {
     let w = geom.width;
     let h = geom.height;
-    let lw = w + 2;
+    // Luma padding (rows and columns): the modified Laplacian reaches `step` pixels, the
+    // other kernels one.
+    let p = if measure == FocusMeasure::ModifiedLaplacian {
+        step.max(1)
+    } else {
+        1
+    };
+    let lw = w + 2 * p;
     let hi = half.cast_signed();
+    let pi = p.cast_signed();
     // Luma rows needed: [llo, lhi); energy rows: [mlo, mhi).
-    let llo = clamp_row(r0.cast_signed() - hi - 1, h);
-    let lhi = (r1 + half + 1).min(h);
+    let llo = clamp_row(r0.cast_signed() - hi - pi, h);
+    let lhi = (r1 + half + p).min(h);
     let mlo = clamp_row(r0.cast_signed() - hi, h);
     let mhi = (r1 + half).min(h);
     let luma_rows = lhi - llo;
     let s = scratch;
     s.luma.resize(luma_rows * lw, 0.0);
-    fill_luma(slice, geom, source, llo, lhi, &mut s.luma, &mut s.src_luma);
+    fill_luma(
+        slice,
+        geom,
+        source,
+        p,
+        llo,
+        lhi,
+        &mut s.luma,
+        &mut s.src_luma,
+    );
 
     let energy_rows = mhi - mlo;
     let two = measure.is_variance();
@@ -207,11 +263,21 @@ pub(crate) fn measure_strip(
             &s.luma[r * lw..(r + 1) * lw]
         };
         let yi = y.cast_signed();
-        let (up, mid, down) = (row(yi - 1), row(yi), row(yi + 1));
         let off = (y - mlo) * w;
         let e0 = &mut s.e0[off..off + w];
+        if measure == FocusMeasure::ModifiedLaplacian {
+            energy_ml(row(yi - pi), row(yi), row(yi + pi), p, e0);
+            continue;
+        }
+        // 3×3 kernels: rows y ± 1, columns x ± 1 of the padded rows.
+        let core = p - 1..p + w + 1;
+        let (up, mid, down) = (
+            &row(yi - 1)[core.clone()],
+            &row(yi)[core.clone()],
+            &row(yi + 1)[core],
+        );
         match measure {
-            FocusMeasure::ModifiedLaplacian => energy_ml(up, mid, down, e0),
+            FocusMeasure::ModifiedLaplacian => {}
             FocusMeasure::Tenengrad => energy_sobel(up, mid, down, e0),
             FocusMeasure::VarianceOfLaplacian => {
                 energy_lap(up, mid, down, e0, &mut s.e1[off..off + w]);
@@ -222,31 +288,33 @@ pub(crate) fn measure_strip(
         }
     }
 
-    // Vertical running sums.
+    // Vertical running sums, kept with `half` replicated columns on each side so the
+    // horizontal pass reads them in place.
     let erow = |yy: isize| -> std::ops::Range<usize> {
         let r = clamp_row(yy, h) - mlo;
         r * w..(r + 1) * w
     };
+    let padded = w + 2 * half;
     s.acc0.clear();
-    s.acc0.resize(w, 0.0);
+    s.acc0.resize(padded, 0.0);
     if two {
         s.acc1.clear();
-        s.acc1.resize(w, 0.0);
+        s.acc1.resize(padded, 0.0);
     }
     let r0i = r0.cast_signed();
     for k in -hi..=hi {
         let rg = erow(r0i + k);
-        add_row(&mut s.acc0, &s.e0[rg.clone()]);
+        add_row(&mut s.acc0[half..half + w], &s.e0[rg.clone()]);
         if two {
-            add_row(&mut s.acc1, &s.e1[rg]);
+            add_row(&mut s.acc1[half..half + w], &s.e1[rg]);
         }
     }
     let win = 2 * half + 1;
     let inv_area = 1.0 / (win * win) as f32;
-    s.pad0.resize(w + 2 * half, 0.0);
+    s.tmp.resize(padded, 0.0);
+    s.tmp2.resize(padded, 0.0);
     s.box0.resize(w, 0.0);
     if two {
-        s.pad1.resize(w + 2 * half, 0.0);
         s.box1.resize(w, 0.0);
     }
     for y in r0..r1 {
@@ -254,42 +322,61 @@ pub(crate) fn measure_strip(
             let yi = y.cast_signed();
             let add = erow(yi + hi);
             let sub = erow(yi - hi - 1);
-            slide_row(&mut s.acc0, &s.e0[add.clone()], &s.e0[sub.clone()]);
+            slide_row(
+                &mut s.acc0[half..half + w],
+                &s.e0[add.clone()],
+                &s.e0[sub.clone()],
+            );
             if two {
-                slide_row(&mut s.acc1, &s.e1[add], &s.e1[sub]);
+                slide_row(&mut s.acc1[half..half + w], &s.e1[add], &s.e1[sub]);
             }
         }
-        box_row(&s.acc0, half, &mut s.pad0, &mut s.box0, inv_area);
+        replicate_borders(&mut s.acc0, half);
+        box_row(&s.acc0, half, &mut s.tmp, &mut s.tmp2, &mut s.box0);
         if two {
-            box_row(&s.acc1, half, &mut s.pad1, &mut s.box1, inv_area);
+            replicate_borders(&mut s.acc1, half);
+            box_row(&s.acc1, half, &mut s.tmp, &mut s.tmp2, &mut s.box1);
+            // Σe² − (Σe)²/A = A · variance.
             for (m0, &m1) in s.box0.iter_mut().zip(&s.box1) {
-                *m0 = (m1 - *m0 * *m0).max(0.0);
+                *m0 = (m1 - *m0 * *m0 * inv_area).max(0.0);
             }
         }
-        sink(y, &s.box0);
+        sink.row(y, &s.box0);
     }
 }
 
-/// Luma rows `[lo, hi)` into `out` (stride `width + 2`, one replicated column each side).
+/// Copies the first and last real values of a padded row into its `half`-wide borders.
+#[inline(always)]
+fn replicate_borders(row: &mut [f32], half: usize) {
+    let w = row.len() - 2 * half;
+    let (first, last) = (row[half], row[half + w - 1]);
+    row[..half].fill(first);
+    row[half + w..].fill(last);
+}
+
+/// Luma rows `[lo, hi)` into `out` (stride `width + 2·pad`, `pad` replicated columns each
+/// side).
+#[inline(always)]
+#[expect(clippy::too_many_arguments, reason = "internal kernel")]
 fn fill_luma(
     slice: &[u8],
     geom: ImageGeom,
     source: LumaSource<'_>,
+    pad: usize,
     lo: usize,
     hi: usize,
     out: &mut [f32],
     src_luma: &mut Vec<f32>,
 ) {
     let w = geom.width;
-    let lw = w + 2;
+    let lw = w + 2 * pad;
     let stride = geom.row_stride_bytes;
     match source {
         LumaSource::Direct => {
             for y in lo..hi {
                 let o = &mut out[(y - lo) * lw..(y - lo + 1) * lw];
-                luma_row(&slice[y * stride..y * stride + 3 * w], &mut o[1..=w]);
-                o[0] = o[1];
-                o[w + 1] = o[w];
+                luma_row(&slice[y * stride..y * stride + 3 * w], &mut o[pad..pad + w]);
+                replicate_borders(o, pad);
             }
         }
         LumaSource::Scaled { scale, cy, x0, fx } => {
@@ -315,15 +402,14 @@ fn fill_luma(
                 let a = &src_luma[(ya - slo) * w..(ya - slo + 1) * w];
                 let b = &src_luma[(yb - slo) * w..(yb - slo + 1) * w];
                 let o = &mut out[(y - lo) * lw..(y - lo + 1) * lw];
-                for ((ov, &xa), &tx) in o[1..=w].iter_mut().zip(x0).zip(fx) {
+                for ((ov, &xa), &tx) in o[pad..pad + w].iter_mut().zip(x0).zip(fx) {
                     let xa = xa as usize;
                     let xb = (xa + 1).min(w - 1);
                     let top = a[xa] + tx * (a[xb] - a[xa]);
                     let bot = b[xa] + tx * (b[xb] - b[xa]);
                     *ov = top + ty * (bot - top);
                 }
-                o[0] = o[1];
-                o[w + 1] = o[w];
+                replicate_borders(o, pad);
             }
         }
     }
@@ -331,7 +417,7 @@ fn fill_luma(
 
 /// Bilinear taps for a source coordinate, clamped to `[0, len − 1]`: (left, right, weight of
 /// right).
-#[inline]
+#[inline(always)]
 pub(crate) fn bilinear_tap(pos: f32, len: usize) -> (usize, usize, f32) {
     #[expect(clippy::cast_precision_loss, reason = "image sizes are far below 2^24")]
     let max = (len - 1) as f32;
@@ -347,16 +433,21 @@ pub(crate) fn bilinear_tap(pos: f32, len: usize) -> (usize, usize, f32) {
     (a, b, p - f)
 }
 
-/// Modified-Laplacian energy for one row; `up`/`mid`/`down` are padded luma rows.
-#[inline]
+/// Modified-Laplacian energy for one row with tap distance `step`; `up`/`mid`/`down` are the
+/// luma rows `y − step`, `y`, `y + step`, padded by `step` columns.
+#[inline(always)]
 #[expect(
     clippy::many_single_char_names,
     reason = "stencil taps named by position"
 )]
-fn energy_ml(up: &[f32], mid: &[f32], down: &[f32], out: &mut [f32]) {
+fn energy_ml(up: &[f32], mid: &[f32], down: &[f32], step: usize, out: &mut [f32]) {
     let n = out.len();
-    let (l, c, r) = (&mid[0..n], &mid[1..=n], &mid[2..n + 2]);
-    let (u, d) = (&up[1..=n], &down[1..=n]);
+    let (l, c, r) = (
+        &mid[0..n],
+        &mid[step..step + n],
+        &mid[2 * step..2 * step + n],
+    );
+    let (u, d) = (&up[step..step + n], &down[step..step + n]);
     for i in 0..n {
         let c2 = 2.0 * c[i];
         out[i] = (c2 - l[i] - r[i]).abs() + (c2 - u[i] - d[i]).abs();
@@ -364,7 +455,7 @@ fn energy_ml(up: &[f32], mid: &[f32], down: &[f32], out: &mut [f32]) {
 }
 
 /// Sobel gradient energy `Gx² + Gy²` for one row.
-#[inline]
+#[inline(always)]
 fn energy_sobel(up: &[f32], mid: &[f32], down: &[f32], out: &mut [f32]) {
     let n = out.len();
     let (ul, uc, ur) = (&up[0..n], &up[1..=n], &up[2..n + 2]);
@@ -378,7 +469,7 @@ fn energy_sobel(up: &[f32], mid: &[f32], down: &[f32], out: &mut [f32]) {
 }
 
 /// 4-neighbour Laplacian and its square for one row.
-#[inline]
+#[inline(always)]
 #[expect(
     clippy::many_single_char_names,
     reason = "stencil taps named by position"
@@ -396,7 +487,7 @@ fn energy_lap(up: &[f32], mid: &[f32], down: &[f32], out0: &mut [f32], out1: &mu
 }
 
 /// Grey level (centred on 128 to keep the squares small in f32) and its square for one row.
-#[inline]
+#[inline(always)]
 fn energy_grey(mid: &[f32], out0: &mut [f32], out1: &mut [f32]) {
     let n = out0.len();
     let c = &mid[1..=n];
@@ -408,58 +499,59 @@ fn energy_grey(mid: &[f32], out0: &mut [f32], out1: &mut [f32]) {
     }
 }
 
-#[inline]
+#[inline(always)]
 fn add_row(acc: &mut [f32], row: &[f32]) {
     for (a, &v) in acc.iter_mut().zip(row) {
         *a += v;
     }
 }
 
-#[inline]
+#[inline(always)]
 fn slide_row(acc: &mut [f32], add: &[f32], sub: &[f32]) {
     for ((a, &p), &m) in acc.iter_mut().zip(add).zip(sub) {
         *a += p - m;
     }
 }
 
-/// Number of independent running sums per row in [`box_row`].
-const SEGMENTS: usize = 8;
-
-/// Horizontal box mean of one row with replicated borders: `out[x] = inv_area · Σ_{|k|≤half}
-/// src[clamp(x + k)]`. The row is cut into [`SEGMENTS`] pieces whose running sums are
-/// independent, so the adds pipeline instead of waiting on each other.
-#[inline]
-fn box_row(src: &[f32], half: usize, pad: &mut [f32], out: &mut [f32], inv_area: f32) {
-    let w = src.len();
+/// Horizontal box sum of one padded row: `out[x] = Σ_{k<w} pad[x + k]`, `w = 2·half + 1`,
+/// `pad` holding `out.len() + 2·half` values.
+///
+/// A running sum along the row is one long chain of dependent adds; instead the window sum is
+/// built by doubling (`s₂[i] = s₁[i] + s₁[i+1]`, `s₄[i] = s₂[i] + s₂[i+2]`, …) and adding the
+/// partial sums for the set bits of the window size. Every pass is a plain vectorisable loop,
+/// `⌊log₂ w⌋ + popcount(w) − 1` of them (4 for a 9-pixel window), and unlike a running sum it
+/// does not accumulate rounding drift along the row.
+#[inline(always)]
+fn box_row(pad: &[f32], half: usize, tmp_a: &mut [f32], tmp_b: &mut [f32], out: &mut [f32]) {
+    let w = out.len();
     let win = 2 * half + 1;
-    pad[half..half + w].copy_from_slice(src);
-    let (first, last) = (src[0], src[w - 1]);
-    pad[..half].fill(first);
-    pad[half + w..].fill(last);
-    let seg = w.div_ceil(SEGMENTS);
-    if w < 2 * SEGMENTS {
-        let mut acc: f32 = pad[..win].iter().sum();
-        out[0] = acc * inv_area;
-        for x in 1..w {
-            acc += pad[x + win - 1] - pad[x - 1];
-            out[x] = acc * inv_area;
+    let len0 = w + 2 * half;
+    let pad = &pad[..len0];
+    // win is odd: bit 0 is always set, so the sum starts with s₁ at offset 0.
+    out.copy_from_slice(&pad[..w]);
+    let mut offset = 1;
+    let mut step = 1;
+    // Which buffer holds s_step: 0 = pad, 1 = tmp_a, 2 = tmp_b.
+    let mut at = 0_u8;
+    while 2 * step <= win {
+        let valid = len0 - 2 * step + 1;
+        let (src, dst): (&[f32], &mut [f32]) = match at {
+            0 => (pad, &mut *tmp_a),
+            1 => (&*tmp_a, &mut *tmp_b),
+            _ => (&*tmp_b, &mut *tmp_a),
+        };
+        let (a, b) = (&src[..valid], &src[step..step + valid]);
+        for ((d, &x), &y) in dst[..valid].iter_mut().zip(a).zip(b) {
+            *d = x + y;
         }
-        return;
-    }
-    // Segment j covers x in [j·seg, min((j+1)·seg, w)); the last may be shorter.
-    let mut acc = [0.0_f32; SEGMENTS];
-    for (j, a) in acc.iter_mut().enumerate() {
-        let x = (j * seg).min(w - 1);
-        *a = pad[x..x + win].iter().sum();
-        out[x] = *a * inv_area;
-    }
-    for t in 1..seg {
-        for (j, a) in acc.iter_mut().enumerate() {
-            let x = j * seg + t;
-            if x < w {
-                *a += pad[x + win - 1] - pad[x - 1];
-                out[x] = *a * inv_area;
+        at = if at == 1 { 2 } else { 1 };
+        step *= 2;
+        if (win & step) != 0 {
+            let cur: &[f32] = if at == 1 { tmp_a } else { tmp_b };
+            for (o, &v) in out.iter_mut().zip(&cur[offset..offset + w]) {
+                *o += v;
             }
+            offset += step;
         }
     }
 }
@@ -476,6 +568,7 @@ pub fn measure_image(
     height: usize,
     measure: FocusMeasure,
     window_px: usize,
+    step_px: usize,
 ) -> Vec<f32> {
     assert!(window_px % 2 == 1, "the focus window must be odd");
     let geom = ImageGeom {
@@ -491,11 +584,20 @@ pub fn measure_image(
         LumaSource::Direct,
         measure,
         window_px / 2,
+        step_px,
         0,
         height,
         &mut scratch,
-        |y, row| out[y * width..(y + 1) * width].copy_from_slice(row),
+        &mut CopySink {
+            out: &mut out,
+            width,
+        },
     );
+    #[expect(clippy::cast_precision_loss, reason = "window areas are small")]
+    let inv_area = 1.0 / (window_px * window_px) as f32;
+    for v in &mut out {
+        *v *= inv_area;
+    }
     out
 }
 
@@ -534,6 +636,7 @@ mod tests {
         h: usize,
         measure: FocusMeasure,
         window: usize,
+        step: isize,
     ) -> Vec<(f64, f64)> {
         let at = |x: isize, y: isize| -> f64 {
             let xc = x.clamp(0, w as isize - 1) as usize;
@@ -544,8 +647,8 @@ mod tests {
             let c = at(x, y);
             match measure {
                 FocusMeasure::ModifiedLaplacian => (
-                    (2.0 * c - at(x - 1, y) - at(x + 1, y)).abs()
-                        + (2.0 * c - at(x, y - 1) - at(x, y + 1)).abs(),
+                    (2.0 * c - at(x - step, y) - at(x + step, y)).abs()
+                        + (2.0 * c - at(x, y - step) - at(x, y + step)).abs(),
                     0.0,
                 ),
                 FocusMeasure::Tenengrad => {
@@ -611,9 +714,9 @@ mod tests {
             let rgb = grey_rgb(&luma);
             let luma64: Vec<f64> = luma.iter().map(|&v| f64::from(v)).collect();
             for measure in FocusMeasure::ALL {
-                for window in [1, 3, 5, 9] {
-                    let fast = measure_image(&rgb, w, h, measure, window);
-                    let slow = naive(&luma64, w, h, measure, window);
+                for (window, step) in [(1, 1), (3, 1), (5, 2), (9, 1), (9, 3), (15, 1), (31, 2)] {
+                    let fast = measure_image(&rgb, w, h, measure, window, step);
+                    let slow = naive(&luma64, w, h, measure, window, step.cast_signed());
                     // Running sums in f32 carry an error of a few ulps of the largest sum
                     // seen along the row, and variances cancel E[e²] − E[e]²: allow for it.
                     let scale = slow.iter().map(|&(_, m)| m).fold(0.0, f64::max);
@@ -640,7 +743,7 @@ mod tests {
             row_stride_bytes: 3 * w,
         };
         for measure in FocusMeasure::ALL {
-            let whole = measure_image(&rgb, w, h, measure, 7);
+            let whole = measure_image(&rgb, w, h, measure, 7, 1);
             let mut pieces = vec![0.0; w * h];
             let mut scratch = StripScratch::default();
             for (r0, r1) in [(0, 4), (4, 5), (5, 17), (17, 31)] {
@@ -650,13 +753,19 @@ mod tests {
                     LumaSource::Direct,
                     measure,
                     3,
+                    1,
                     r0,
                     r1,
                     &mut scratch,
-                    |y, row| pieces[y * w..(y + 1) * w].copy_from_slice(row),
+                    &mut CopySink {
+                        out: &mut pieces,
+                        width: w,
+                    },
                 );
             }
+            // measure_strip hands out window sums; measure_image means.
             for (a, b) in whole.iter().zip(&pieces) {
+                let b = b / 49.0;
                 assert!(
                     (a - b).abs() <= 1e-3 * a.abs().max(1.0),
                     "{measure}: {a} vs {b}"
@@ -696,11 +805,19 @@ mod tests {
             h,
             FocusMeasure::ModifiedLaplacian,
             window,
+            1,
         )) {
             assert!((v - 8.0 * a).abs() < 1e-3, "LAPM {v}");
         }
         // Tenengrad: the x±1 columns have equal values, so Gx = Gy = 0 at Nyquist.
-        for v in inner(&measure_image(&rgb, w, h, FocusMeasure::Tenengrad, window)) {
+        for v in inner(&measure_image(
+            &rgb,
+            w,
+            h,
+            FocusMeasure::Tenengrad,
+            window,
+            1,
+        )) {
             assert!(v.abs() < 1e-3, "TENG {v}");
         }
         // LAPV: L = ∓8A; an odd window holds one more of one sign: mean ±8A/w², so the
@@ -713,6 +830,7 @@ mod tests {
             h,
             FocusMeasure::VarianceOfLaplacian,
             window,
+            1,
         )) {
             assert!((v - lapv).abs() < 1e-2 * lapv, "LAPV {v} vs {lapv}");
         }
@@ -723,6 +841,7 @@ mod tests {
             h,
             FocusMeasure::GreyLevelVariance,
             window,
+            1,
         )) {
             assert!((v - glva).abs() < 1e-2 * glva, "GLVA {v} vs {glva}");
         }
@@ -737,7 +856,14 @@ mod tests {
         let rgb = grey_rgb(&luma);
         let window = 7;
         let px = |img: &[f32]| img[6 * w + 20];
-        let teng = px(&measure_image(&rgb, w, h, FocusMeasure::Tenengrad, window));
+        let teng = px(&measure_image(
+            &rgb,
+            w,
+            h,
+            FocusMeasure::Tenengrad,
+            window,
+            1,
+        ));
         assert!((teng - 64.0 * slope * slope).abs() < 1e-2, "TENG {teng}");
         let lapm = px(&measure_image(
             &rgb,
@@ -745,6 +871,7 @@ mod tests {
             h,
             FocusMeasure::ModifiedLaplacian,
             window,
+            1,
         ));
         assert!(lapm.abs() < 1e-3, "LAPM {lapm}");
         let lapv = px(&measure_image(
@@ -753,6 +880,7 @@ mod tests {
             h,
             FocusMeasure::VarianceOfLaplacian,
             window,
+            1,
         ));
         assert!(lapv.abs() < 1e-3, "LAPV {lapv}");
         let glva = px(&measure_image(
@@ -761,6 +889,7 @@ mod tests {
             h,
             FocusMeasure::GreyLevelVariance,
             window,
+            1,
         ));
         let expected = slope * slope * ((window * window) as f32 - 1.0) / 12.0;
         assert!(
@@ -806,6 +935,7 @@ mod tests {
                 x0: &x0,
                 fx: &fx,
             },
+            1,
             0,
             h,
             &mut luma,
@@ -824,7 +954,7 @@ mod tests {
     fn flat_image_has_zero_energy() {
         let rgb = vec![77_u8; 16 * 16 * 3];
         for m in FocusMeasure::ALL {
-            let img = measure_image(&rgb, 16, 16, m, 5);
+            let img = measure_image(&rgb, 16, 16, m, 5, 1);
             assert!(img.iter().all(|&v| v.abs() < 1e-3), "{m}");
         }
     }

@@ -1,0 +1,66 @@
+//! Time per stack against the number of slices and threads (min of repetitions), to separate
+//! the per-slice cost from the per-stack cost: `cargo run --release -p focus-dff --example scaling`.
+#![forbid(unsafe_code)]
+
+use std::time::Instant;
+
+use focus_dff::{DepthFromFocus, DffConfig, FocusMeasure, StackView};
+use focusd_proto::optics::{FocusModel, LensModel, ThinLens};
+
+fn main() {
+    let (w, h) = (640_usize, 480_usize);
+    let lens = LensModel {
+        lens: ThinLens {
+            focal_length_mm: 16.0,
+            f_number: 2.8,
+            pixel_pitch_um: 10.0,
+        },
+        focus: FocusModel {
+            control_min: 0,
+            control_max: 250,
+            sensor_distance_at_min_mm: 16.0858,
+            sensor_distance_at_max_mm: 16.901,
+        },
+    };
+    let mut noise = focus_dff::synthetic::Noise::new(5);
+    #[expect(
+        clippy::cast_possible_truncation,
+        clippy::cast_sign_loss,
+        reason = "bytes"
+    )]
+    let pixels: Vec<u8> = (0..52 * w * h * 3)
+        .map(|_| (noise.uniform() * 255.0) as u8)
+        .collect();
+    println!("| threads | slices | measure | min ms | ms per slice |");
+    println!("|---:|---:|---|---:|---:|");
+    for threads in [1, 2] {
+        for slices in [3_i32, 10, 52] {
+            let controls: Vec<i32> = (0..slices).map(|i| i * 250 / (slices - 1)).collect();
+            #[expect(clippy::cast_possible_truncation, reason = "small sizes")]
+            let view = StackView::packed(&pixels, w as u32, h as u32, &controls).expect("view");
+            for measure in [
+                FocusMeasure::ModifiedLaplacian,
+                FocusMeasure::GreyLevelVariance,
+            ] {
+                let cfg = DffConfig {
+                    threads,
+                    ..DffConfig::for_measure(measure)
+                };
+                #[expect(clippy::cast_possible_truncation, reason = "small sizes")]
+                let mut dff = DepthFromFocus::new(w as u32, h as u32, cfg).expect("config");
+                let (mut d, mut c) = (vec![0.0; w * h], vec![0.0; w * h]);
+                let mut best = f64::INFINITY;
+                for _ in 0..12 {
+                    let t0 = Instant::now();
+                    dff.compute(&view, &lens, &mut d, &mut c).expect("dff");
+                    best = best.min(t0.elapsed().as_secs_f64() * 1e3);
+                }
+                println!(
+                    "| {threads} | {slices} | {} | {best:.2} | {:.3} |",
+                    measure.short_name(),
+                    best / f64::from(slices)
+                );
+            }
+        }
+    }
+}
