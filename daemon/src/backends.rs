@@ -32,9 +32,20 @@ pub fn sim_config(cfg: &Config) -> focusd_sim::SimConfig {
 /// When the device is missing or lacks a control, or the backend was not built.
 pub fn open_camera(cfg: &Config) -> Result<Box<dyn Camera>> {
     match cfg.camera.backend {
-        CameraBackend::Sim => Ok(Box::new(
-            SimCamera::new(&sim_config(cfg)).context("cannot start the simulated webcam")?,
-        )),
+        CameraBackend::Sim => {
+            let sc = sim_config(cfg);
+            let mut cam = SimCamera::new(&sc).context("cannot start the simulated webcam")?;
+            // Render the positions the sweep will visit now, so the first sweep runs in real
+            // time instead of dropping frames while the cache fills.
+            if let Ok(values) = focusd_proto::sweep::plan_positions(
+                sc.sweep_control(),
+                cfg.sweep.slices,
+                &cfg.sweep.values,
+            ) {
+                cam.prewarm_values(&values);
+            }
+            Ok(Box::new(cam))
+        }
         CameraBackend::V4l2 => open_v4l2(cfg),
     }
 }

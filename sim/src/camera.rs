@@ -243,6 +243,13 @@ impl SimCamera {
         }
     }
 
+    /// Renders just `values` into the cache (the positions a sweep will visit).
+    pub fn prewarm_values(&mut self, values: &[i32]) {
+        for &v in values {
+            let _ = self.cached(v);
+        }
+    }
+
     /// One noisy 8-bit exposure at `control` without pacing, settling or state change
     /// (for dataset generation and benchmarks).
     pub fn expose_at(&mut self, control: i32, out: &mut [u8]) {

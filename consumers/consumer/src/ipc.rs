@@ -9,6 +9,9 @@ use iceoryx2::prelude::*;
 /// The service type every focusd process uses (inter-process, single-threaded ports).
 pub type Ipc = ipc::Service;
 
+/// A node of that service type.
+pub type IpcNode = Node<Ipc>;
+
 /// Why a node could not be created.
 #[derive(Debug, thiserror::Error)]
 pub enum NodeError {

@@ -134,9 +134,11 @@ impl StackSubscriber {
             .user_header::<StackHeader>()
             .open()
             .map_err(|e| format!("{e:?}"))?;
+        // Ask for no more than the daemon configured (publish.subscriber-buffer).
+        let max = svc.static_config().subscriber_max_buffer_size();
         let subscriber = svc
             .subscriber_builder()
-            .buffer_size(self.buffer)
+            .buffer_size(self.buffer.min(max))
             .create()
             .map_err(|e| format!("{e:?}"))?;
         let ready = self.names.stack_ready();
@@ -165,6 +167,7 @@ impl StackSubscriber {
             if let Err(e) = self.connect(node) {
                 if self.connect_log.allow().is_some() {
                     tracing::info!(
+                        connected_before = self.counters.connects,
                         service = %self.names.stack(),
                         "waiting for the focusd daemon to create its stack service ({e})"
                     );

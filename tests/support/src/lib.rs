@@ -1,1 +1,222 @@
-//! Placeholder; see ARCHITECTURE.md.
+//! Shared test support: every end-to-end test gets its own iceoryx2 root directory and service
+//! prefix (so tests run in parallel without seeing each other), and runs the real binaries as
+//! separate processes. Fakes are not declared here: the simulator *is* the fake camera.
+
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::time::{Duration, Instant};
+
+use focusd_proto::config::Config;
+
+static COUNTER: AtomicU32 = AtomicU32::new(0);
+
+/// A private test environment: a prefix and an iceoryx2 root nobody else uses.
+#[derive(Debug)]
+pub struct TestEnv {
+    /// Service prefix.
+    pub prefix: String,
+    /// Scratch directory (removed on drop).
+    pub dir: PathBuf,
+    /// iceoryx2 root inside `dir`.
+    pub ipc_root: PathBuf,
+}
+
+impl TestEnv {
+    /// A fresh environment tagged `tag` (letters, digits, '-').
+    ///
+    /// # Panics
+    /// When the scratch directory cannot be created.
+    #[must_use]
+    pub fn new(tag: &str) -> Self {
+        let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+        let prefix = format!("t-{tag}-{}-{n}", std::process::id());
+        let dir = std::env::temp_dir().join("focusd-tests").join(&prefix);
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("create test scratch dir");
+        let ipc_root = dir.join("ipc");
+        Self {
+            prefix,
+            dir,
+            ipc_root,
+        }
+    }
+
+    /// A config for in-test nodes that sees the same services as the child processes.
+    #[must_use]
+    pub fn config(&self) -> Config {
+        let mut c = Config::default();
+        c.publish.prefix.clone_from(&self.prefix);
+        c.publish.ipc_root.clone_from(&self.ipc_root);
+        c
+    }
+
+    /// Starts binary `name` with `args` in this environment; its output goes to
+    /// `dir/{log_name}.log`.
+    ///
+    /// # Panics
+    /// When the binary is missing or cannot start.
+    #[must_use]
+    pub fn spawn(&self, name: &str, log_name: &str, args: &[&str]) -> Proc {
+        let log = self.dir.join(format!("{log_name}.log"));
+        let f = std::fs::File::create(&log).expect("create log");
+        let child = Command::new(bin(name))
+            .args(args)
+            .env("FOCUSD_IPC_ROOT", &self.ipc_root)
+            .env("RUST_LOG", "info")
+            .stdin(Stdio::null())
+            .stdout(f.try_clone().expect("dup log"))
+            .stderr(f)
+            .spawn()
+            .unwrap_or_else(|e| panic!("cannot start {name}: {e}"));
+        Proc { child, log }
+    }
+
+    /// Starts `focusd run` on the simulator under this prefix with `extra` arguments.
+    #[must_use]
+    pub fn spawn_daemon(&self, log_name: &str, extra: &[&str]) -> Proc {
+        let mut args = vec!["run", "--prefix", &self.prefix, "--camera", "sim"];
+        args.extend_from_slice(extra);
+        self.spawn("focusd", log_name, &args)
+    }
+}
+
+impl Drop for TestEnv {
+    fn drop(&mut self) {
+        if std::env::var_os("FOCUSD_KEEP_TEST_DIRS").is_none() {
+            let _ = std::fs::remove_dir_all(&self.dir);
+        }
+    }
+}
+
+/// A child process, killed (SIGKILL) when dropped unless it already exited.
+#[derive(Debug)]
+pub struct Proc {
+    /// The process.
+    pub child: Child,
+    /// Its combined stdout/stderr log.
+    pub log: PathBuf,
+}
+
+impl Proc {
+    /// The process id.
+    #[must_use]
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    /// Sends `signal`.
+    pub fn signal(&self, signal: rustix::process::Signal) {
+        if let Some(pid) = rustix::process::Pid::from_raw(i32::try_from(self.pid()).unwrap_or(0)) {
+            let _ = rustix::process::kill_process(pid, signal);
+        }
+    }
+
+    /// Waits up to `timeout` for the exit.
+    pub fn wait_timeout(&mut self, timeout: Duration) -> Option<ExitStatus> {
+        let deadline = Instant::now() + timeout;
+        while Instant::now() < deadline {
+            if let Ok(Some(s)) = self.child.try_wait() {
+                return Some(s);
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        None
+    }
+
+    /// The log so far.
+    #[must_use]
+    pub fn log_text(&self) -> String {
+        let mut s = String::new();
+        if let Ok(mut f) = std::fs::File::open(&self.log) {
+            let _ = f.read_to_string(&mut s);
+        }
+        s
+    }
+
+    /// Polls the log until it contains `needle` (or panics with the log after `timeout`).
+    ///
+    /// # Panics
+    /// On timeout.
+    pub fn wait_for_log(&mut self, needle: &str, timeout: Duration) -> String {
+        let deadline = Instant::now() + timeout;
+        loop {
+            let text = self.log_text();
+            if text.contains(needle) {
+                return text;
+            }
+            if let Ok(Some(status)) = self.child.try_wait() {
+                panic!("process exited ({status}) before logging {needle:?}:\n{text}");
+            }
+            assert!(Instant::now() < deadline, "no {needle:?} within {timeout:?}:\n{text}");
+            std::thread::sleep(Duration::from_millis(25));
+        }
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if matches!(self.child.try_wait(), Ok(None)) {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
+/// Path of a workspace binary (built by `cargo build --workspace --bins` or `cargo test`).
+///
+/// # Panics
+/// When it has not been built, with the command that builds it.
+#[must_use]
+pub fn bin(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("current exe");
+    // target/<profile>/deps/<test> → target/<profile>/<name>
+    let dir = exe
+        .parent()
+        .and_then(Path::parent)
+        .expect("test binary lives in target/<profile>/deps");
+    let p = dir.join(name);
+    assert!(
+        p.exists(),
+        "{} is missing: run `cargo build --workspace --bins` before the end-to-end tests",
+        p.display()
+    );
+    p
+}
+
+/// The repository root.
+#[must_use]
+pub fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../..")
+        .canonicalize()
+        .expect("repo root")
+}
+
+/// The proto lens model a stack header carries.
+#[must_use]
+pub fn lens_from_header(l: &shm_schema::LensModel) -> focusd_proto::optics::LensModel {
+    use focusd_proto::optics::{FocusModel, LensModel, ThinLens};
+    LensModel {
+        lens: ThinLens {
+            focal_length_mm: l.focal_length_mm,
+            f_number: l.f_number,
+            pixel_pitch_um: l.pixel_pitch_um,
+        },
+        focus: FocusModel {
+            control_min: l.control_min,
+            control_max: l.control_max,
+            sensor_distance_at_min_mm: l.sensor_distance_at_min_mm,
+            sensor_distance_at_max_mm: l.sensor_distance_at_max_mm,
+        },
+    }
+}
+
+/// Luma of packed RGB24 as f32.
+#[must_use]
+pub fn luma(rgb: &[u8]) -> Vec<f32> {
+    rgb.chunks_exact(3)
+        .map(|p| 0.299 * f32::from(p[0]) + 0.587 * f32::from(p[1]) + 0.114 * f32::from(p[2]))
+        .collect()
+}

@@ -1,0 +1,285 @@
+//! The spine end to end: the real `focusd` on the simulator in one process, subscribers in
+//! this one, over real iceoryx2 shared memory under a private root and prefix per test.
+
+use std::time::{Duration, Instant};
+
+use focusd_consumer::ipc::{create_node, IpcNode};
+use focusd_consumer::{Next, ReceivedStack, StackSubscriber};
+use focusd_proto::device::ControlRange;
+use focusd_proto::sweep::plan_positions;
+use focusd_test_support::{lens_from_header, luma, TestEnv};
+use rustix::process::Signal;
+use shm_schema::{ServiceNames, FLAG_DEPTH, FLAG_GROUND_TRUTH, FLAG_LENS};
+
+const C920_RANGE: ControlRange = ControlRange {
+    min: 0,
+    max: 250,
+    step: 5,
+    default: 0,
+};
+
+/// Receives `n` stacks, calling `check` on each, panicking after `timeout`.
+fn take<F: FnMut(&ReceivedStack)>(
+    node: &IpcNode,
+    sub: &mut StackSubscriber,
+    n: usize,
+    timeout: Duration,
+    mut check: F,
+) {
+    let deadline = Instant::now() + timeout;
+    let mut got = 0;
+    while got < n {
+        assert!(
+            Instant::now() < deadline,
+            "only {got} of {n} stacks within {timeout:?}"
+        );
+        if let Next::Stack(s) = sub.next(node, Duration::from_millis(200)).unwrap() {
+            check(&s);
+            got += 1;
+        }
+    }
+}
+
+fn subscriber(env: &TestEnv, tag: &str) -> (IpcNode, StackSubscriber) {
+    let cfg = env.config();
+    let (node, _) = create_node(tag, &cfg).unwrap();
+    let sub = StackSubscriber::new(ServiceNames::new(&env.prefix).unwrap(), 4);
+    (node, sub)
+}
+
+/// Sum of squared Laplacian of luma over a `(2r+1)²` window, per pixel (border: 0).
+fn focus_energy(l: &[f32], w: usize, h: usize, r: usize) -> Vec<f32> {
+    let mut lap = vec![0f32; w * h];
+    for y in 1..h - 1 {
+        for x in 1..w - 1 {
+            let c = l[y * w + x];
+            let v = l[y * w + x - 1] + l[y * w + x + 1] + l[(y - 1) * w + x] + l[(y + 1) * w + x]
+                - 4.0 * c;
+            lap[y * w + x] = v * v;
+        }
+    }
+    let mut out = vec![0f32; w * h];
+    for y in r..h - r {
+        for x in r..w - r {
+            let mut s = 0.0;
+            for yy in y - r..=y + r {
+                for xx in x - r..=x + r {
+                    s += lap[yy * w + xx];
+                }
+            }
+            out[y * w + x] = s;
+        }
+    }
+    out
+}
+
+#[test]
+fn stacks_reach_a_subscriber_process_with_physics_intact() {
+    let env = TestEnv::new("flow");
+    // Seed 1 puts four textured surfaces at distinct focus slices (seed 7, the default, has
+    // one large textureless background).
+    let seed = 1;
+    let cfg_path = env.dir.join("focusd.toml");
+    std::fs::write(&cfg_path, format!("[sim]\nseed = {seed}\n")).unwrap();
+    let cfg_arg = cfg_path.display().to_string();
+    let mut daemon = env.spawn_daemon(
+        "focusd",
+        &["--config", &cfg_arg, "--slices", "10", "--size", "320x240", "--realtime", "false"],
+    );
+    let (node, mut sub) = subscriber(&env, "e2e-flow");
+    let expected = plan_positions(C920_RANGE, 10, &[]).unwrap();
+    let mut sequences = Vec::new();
+    let mut physics_checked = false;
+    take(&node, &mut sub, 3, Duration::from_secs(120), |s| {
+        let v = s.view();
+        let h = v.header();
+        sequences.push(h.sequence);
+        assert_eq!(h.slice_count, 10);
+        assert_eq!((h.width, h.height), (320, 240));
+        let focus: Vec<i32> = v.slice_meta().iter().map(|m| m.focus_requested).collect();
+        assert_eq!(focus, expected, "focus values as configured");
+        let ts: Vec<u64> = v.slice_meta().iter().map(|m| m.timestamp_nanos).collect();
+        assert!(ts.windows(2).all(|w| w[1] > w[0]), "monotonic timestamps {ts:?}");
+        assert!(h.sweep_start_nanos <= ts[0] && ts[9] <= h.sweep_end_nanos);
+        assert!(h.sweep_end_nanos <= h.publish_nanos);
+        assert_ne!(h.flags & FLAG_GROUND_TRUTH, 0, "ground truth present");
+        assert_ne!(h.flags & FLAG_DEPTH, 0, "Kinect depth present");
+        assert_ne!(h.flags & FLAG_LENS, 0, "lens model present");
+        if !physics_checked {
+            check_sharpest_slice_matches_depth(&v);
+            physics_checked = true;
+        }
+    });
+    assert!(sequences.windows(2).all(|w| w[1] > w[0]), "{sequences:?}");
+    assert_eq!(sub.counters().malformed, 0);
+    daemon.signal(Signal::TERM);
+    let status = daemon.wait_timeout(Duration::from_secs(10)).expect("exits on SIGTERM");
+    assert!(status.success(), "clean exit: {status}\n{}", daemon.log_text());
+}
+
+/// For the pixels of a plane at depth d, the sharpest slice is the one whose in-focus
+/// distance is nearest d (in dioptres). Pixels are grouped by that nearest slice, keeping only
+/// those whose neighbourhood lies on the same surface (no depth edge within the window).
+fn check_sharpest_slice_matches_depth(v: &shm_schema::StackView<'_>) {
+    let h = v.header();
+    let (w, ht) = (h.width as usize, h.height as usize);
+    let gt = v.ground_truth_m().unwrap();
+    let lens = lens_from_header(&h.lens);
+    let dioptre: Vec<f64> = v
+        .slice_meta()
+        .iter()
+        .map(|m| 1.0 / lens.in_focus_distance_m(f64::from(m.focus_readback)))
+        .collect();
+    let nearest = |d: f64| {
+        (0..dioptre.len())
+            .min_by(|&a, &b| (dioptre[a] - 1.0 / d).abs().total_cmp(&(dioptre[b] - 1.0 / d).abs()))
+            .unwrap()
+    };
+    let energies: Vec<Vec<f32>> = (0..v.len())
+        .map(|i| focus_energy(&luma(v.slice(i).unwrap()), w, ht, 4))
+        .collect();
+    let r = 10;
+    let mut groups: Vec<Vec<usize>> = vec![Vec::new(); v.len()];
+    for y in r..ht - r {
+        for x in r..w - r {
+            let d = gt[y * w + x];
+            let smooth = [(r, 0), (0, r), (r, r)].iter().all(|&(dx, dy)| {
+                [gt[(y - dy) * w + x - dx], gt[(y + dy) * w + x + dx]]
+                    .iter()
+                    .all(|&o| (o - d).abs() < 0.02 * d)
+            });
+            if smooth && d > 0.0 {
+                groups[nearest(f64::from(d))].push(y * w + x);
+            }
+        }
+    }
+    let mut checked = 0;
+    let mut report = Vec::new();
+    for (k, pixels) in groups.iter().enumerate() {
+        if pixels.len() < w * ht / 100 {
+            report.push(format!("slice {k}: only {} px", pixels.len()));
+            continue;
+        }
+        let median = |e: &Vec<f32>| {
+            let mut v: Vec<f32> = pixels.iter().map(|&p| e[p]).collect();
+            v.sort_unstable_by(f32::total_cmp);
+            v[v.len() / 2]
+        };
+        let med: Vec<f32> = energies.iter().map(median).collect();
+        let best = (0..med.len()).max_by(|&a, &b| med[a].total_cmp(&med[b])).unwrap();
+        let (lo, hi) = med.iter().fold((f32::MAX, 0f32), |(l, h), &m| (l.min(m), h.max(m)));
+        if hi < 2.0 * lo.max(1e-3) {
+            report.push(format!("slice {k}: {} px textureless {med:?}", pixels.len()));
+            continue; // textureless: no focus cue, nothing to check
+        }
+        report.push(format!(
+            "{} px focused best by slice {k} ({:.2} m): sharpest slice {best}",
+            pixels.len(),
+            1.0 / dioptre[k]
+        ));
+        assert!(
+            best.abs_diff(k) <= 1,
+            "pixels nearest in focus at slice {k} ({:.3} m) are sharpest in slice {best} \
+             ({:.3} m); median energies {med:?}",
+            1.0 / dioptre[k],
+            1.0 / dioptre[best]
+        );
+        checked += 1;
+    }
+    assert!(checked >= 3, "too few textured depth groups to check: {report:?}");
+    eprintln!("{}", report.join("\n"));
+}
+
+#[test]
+fn a_consumer_survives_kill_9_of_the_daemon_and_stale_files_are_removed() {
+    let env = TestEnv::new("restart");
+    let args = ["--slices", "4", "--size", "64x48", "--depth-sensor", "none"];
+    let mut first = env.spawn_daemon("focusd-1", &args);
+    first.wait_for_log("services created", Duration::from_secs(60));
+    let (node, mut sub) = subscriber(&env, "e2e-restart");
+    take(&node, &mut sub, 2, Duration::from_secs(60), |_| {});
+    let dead_ports = daemon_ports(&env);
+    assert!(!dead_ports.is_empty(), "the daemon's ports are visible");
+    first.signal(Signal::KILL);
+    let _ = first.wait_timeout(Duration::from_secs(5)).expect("killed");
+    assert!(segments_of(&dead_ports).len() >= 1, "kill -9 leaves its segments behind");
+    let mut second = env.spawn_daemon("focusd-2", &args);
+    second.wait_for_log("services created", Duration::from_secs(60));
+    let mut restarted_seen = false;
+    take(&node, &mut sub, 3, Duration::from_secs(60), |_| {
+        restarted_seen |= true;
+    });
+    assert!(restarted_seen);
+    let c = sub.counters();
+    assert_eq!(c.publisher_restarts, 1, "the consumer reports the restart: {c:?}");
+    assert!(c.received >= 5);
+    // The killed daemon's data segments are gone from /dev/shm.
+    let stale = segments_of(&dead_ports);
+    assert!(stale.is_empty(), "stale shared memory after restart: {stale:?}");
+    // Its node directory is gone too: only the new daemon and this test remain.
+    let nodes = std::fs::read_dir(env.ipc_root.join("nodes"))
+        .unwrap()
+        .filter(|e| e.as_ref().unwrap().path().is_dir())
+        .count();
+    assert_eq!(nodes, 2, "node directories of live processes only");
+}
+
+/// Port ids of the `focusd` node in the test's iceoryx2 root (from its node directory).
+fn daemon_ports(env: &TestEnv) -> Vec<String> {
+    let mut ports = Vec::new();
+    for e in std::fs::read_dir(env.ipc_root.join("nodes")).unwrap() {
+        let dir = e.unwrap().path();
+        let details = std::fs::read_to_string(dir.join("iox2_node.details")).unwrap_or_default();
+        if !dir.is_dir() || !details.contains("focusd") || details.contains("e2e-") {
+            continue;
+        }
+        for f in std::fs::read_dir(&dir).unwrap() {
+            let name = f.unwrap().file_name().to_string_lossy().into_owned();
+            if let Some(id) = name.strip_prefix("iox2_").and_then(|n| n.strip_suffix(".port_tag")) {
+                ports.push(id.to_owned());
+            }
+        }
+    }
+    ports
+}
+
+/// Files in /dev/shm that belong to the given ports.
+fn segments_of(ports: &[String]) -> Vec<String> {
+    std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|f| ports.iter().any(|p| f.contains(&format!("_{p}."))))
+        .collect()
+}
+
+#[test]
+fn a_second_daemon_on_the_same_prefix_is_refused() {
+    let env = TestEnv::new("second");
+    let args = ["--slices", "4", "--size", "64x48", "--depth-sensor", "none"];
+    let mut first = env.spawn_daemon("focusd-1", &args);
+    first.wait_for_log("services created", Duration::from_secs(60));
+    let mut second = env.spawn_daemon("focusd-2", &args);
+    let status = second.wait_timeout(Duration::from_secs(60)).expect("second exits");
+    assert_eq!(status.code(), Some(4), "{}", second.log_text());
+    assert!(second.log_text().contains("another focusd is probably running"));
+    assert!(first.child.try_wait().unwrap().is_none(), "the first keeps running");
+}
+
+#[test]
+fn sigterm_exits_cleanly_and_removes_the_shared_memory() {
+    let env = TestEnv::new("sigterm");
+    let mut d = env.spawn_daemon(
+        "focusd",
+        &["--slices", "4", "--size", "64x48", "--depth-sensor", "none"],
+    );
+    d.wait_for_log("services created", Duration::from_secs(60));
+    std::thread::sleep(Duration::from_millis(300));
+    let ports = daemon_ports(&env);
+    assert!(!segments_of(&ports).is_empty(), "the daemon created shared memory");
+    d.signal(Signal::TERM);
+    let status = d.wait_timeout(Duration::from_secs(10)).expect("exits on SIGTERM");
+    assert!(status.success(), "{status}: {}", d.log_text());
+    let left = segments_of(&ports);
+    assert!(left.is_empty(), "left behind: {left:?}");
+    assert!(d.log_text().contains("focusd stopped"));
+}
