@@ -50,12 +50,45 @@ pub fn open_camera(cfg: &Config) -> Result<Box<dyn Camera>> {
     }
 }
 
+/// The V4L2 backend's settings from `[camera]`.
+#[cfg(feature = "v4l2")]
+fn v4l2_config(cfg: &Config) -> Result<focusd_v4l2::V4l2Config> {
+    use focusd_v4l2::{DeviceSelector, ExposureSetting, PixelFormat, V4l2Config};
+    let c = &cfg.camera;
+    let device = if c.serial.is_empty() {
+        DeviceSelector::Path(c.device.clone())
+    } else {
+        DeviceSelector::Serial(c.serial.clone())
+    };
+    let preferred = PixelFormat::parse(&c.pixel_format).with_context(|| {
+        format!("camera.pixel-format {:?} is not a format the V4L2 backend reads", c.pixel_format)
+    })?;
+    // The configured format first, the others as fallbacks (the error lists what the device
+    // offers when none fits).
+    let mut pixel_formats = vec![preferred];
+    pixel_formats.extend(V4l2Config::default().pixel_formats.into_iter().filter(|f| *f != preferred));
+    let exposure = match c.exposure_micros {
+        // exposure_time_absolute counts 100 µs units.
+        Some(us) => ExposureSetting::Fixed(i32::try_from(us.div_ceil(100)).unwrap_or(i32::MAX)),
+        None => ExposureSetting::LockCurrent,
+    };
+    Ok(V4l2Config {
+        device,
+        width_px: c.width,
+        height_px: c.height,
+        fps: c.fps,
+        pixel_formats,
+        sweep_control: c.sweep_control.clone(),
+        exposure,
+        buffers: c.buffers,
+        ..V4l2Config::default()
+    })
+}
+
 #[cfg(feature = "v4l2")]
 fn open_v4l2(cfg: &Config) -> Result<Box<dyn Camera>> {
-    let cam = focusd_v4l2::V4l2Camera::open(&focusd_v4l2::V4l2Config::from_camera_config(
-        &cfg.camera,
-    ))
-    .with_context(|| format!("cannot open webcam {}", cfg.camera.device.display()))?;
+    let cam = focusd_v4l2::V4l2Camera::open(v4l2_config(cfg)?)
+        .with_context(|| format!("cannot open webcam {}", cfg.camera.device.display()))?;
     Ok(Box::new(cam))
 }
 
