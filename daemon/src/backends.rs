@@ -61,12 +61,20 @@ fn v4l2_config(cfg: &Config) -> Result<focusd_v4l2::V4l2Config> {
         DeviceSelector::Serial(c.serial.clone())
     };
     let preferred = PixelFormat::parse(&c.pixel_format).with_context(|| {
-        format!("camera.pixel-format {:?} is not a format the V4L2 backend reads", c.pixel_format)
+        format!(
+            "camera.pixel-format {:?} is not a format the V4L2 backend reads",
+            c.pixel_format
+        )
     })?;
     // The configured format first, the others as fallbacks (the error lists what the device
     // offers when none fits).
     let mut pixel_formats = vec![preferred];
-    pixel_formats.extend(V4l2Config::default().pixel_formats.into_iter().filter(|f| *f != preferred));
+    pixel_formats.extend(
+        V4l2Config::default()
+            .pixel_formats
+            .into_iter()
+            .filter(|f| *f != preferred),
+    );
     let exposure = match c.exposure_micros {
         // exposure_time_absolute counts 100 µs units.
         Some(us) => ExposureSetting::Fixed(i32::try_from(us.div_ceil(100)).unwrap_or(i32::MAX)),

@@ -148,7 +148,8 @@ impl<'a> Capture<'a> {
         }
         if let Some(d) = &depth {
             template.depth_meta.ir_intrinsics = to_schema_intrinsics(&d.info.intrinsics);
-            template.depth_meta.webcam_from_kinect = to_schema_transform(&d.info.webcam_from_kinect);
+            template.depth_meta.webcam_from_kinect =
+                to_schema_transform(&d.info.webcam_from_kinect);
         }
         if cfg.sweep.mode == SweepMode::Rolling {
             template.flags |= FLAG_ROLLING;
@@ -288,7 +289,14 @@ impl<'a> Capture<'a> {
             ("reconnects", f(c.reconnects)),
             ("camera_errors", f(c.camera_errors)),
             ("sweep_period_s", c.sweep_period_s),
-            ("stack_rate_hz", if c.sweep_period_s > 0.0 { 1.0 / c.sweep_period_s } else { 0.0 }),
+            (
+                "stack_rate_hz",
+                if c.sweep_period_s > 0.0 {
+                    1.0 / c.sweep_period_s
+                } else {
+                    0.0
+                },
+            ),
             ("capture_s_per_slice", c.capture_s_per_slice),
             ("publish_s", c.publish_s),
             ("sweep_efficiency", c.sweep_efficiency),
@@ -310,7 +318,11 @@ impl<'a> Capture<'a> {
             tracing::warn!("{err}");
         }
         let c = &self.counters;
-        let rate = if c.sweep_period_s > 0.0 { 1.0 / c.sweep_period_s } else { 0.0 };
+        let rate = if c.sweep_period_s > 0.0 {
+            1.0 / c.sweep_period_s
+        } else {
+            0.0
+        };
         let line = format!(
             "stacks={} rate={rate:.2}/s frames={} dropped={} discarded={} corrupt={} stacks_dropped={} reconnects={} efficiency={:.3}",
             c.stacks_published,
@@ -330,8 +342,13 @@ impl<'a> Capture<'a> {
     ///
     /// # Errors
     /// On a failure retrying cannot fix.
+    #[expect(
+        clippy::too_many_lines,
+        reason = "the sweep loop reads best in one piece: loan, capture N slices, send"
+    )]
     pub fn run(&mut self) -> Result<()> {
         let n = self.positions.len();
+        let n_f64 = f64::from(u32::try_from(n).unwrap_or(u32::MAX));
         let slice_bytes = self.slice_bytes();
         let info = self.camera.info();
         let mut order = SweepOrder::new(n, self.cfg.sweep.direction.into());
@@ -349,7 +366,7 @@ impl<'a> Capture<'a> {
         let mut metas = [SliceMeta::default(); shm_schema::MAX_SLICES];
         let stats_every = Duration::from_millis(self.cfg.publish.stats_interval_ms);
         let mut last_stats = Instant::now();
-        let ideal_s = n as f64 * f64::from(self.cfg.sweep.settle_frames + 1) / info.fps;
+        let ideal_s = n_f64 * f64::from(self.cfg.sweep.settle_frames + 1) / info.fps;
         'sweeps: loop {
             if termination_requested(self.node) {
                 break;
@@ -421,7 +438,7 @@ impl<'a> Capture<'a> {
                 }
                 if rolling && window.complete() {
                     let start = window.oldest_nanos().unwrap_or(sweep_start);
-                    self.publish_rolling(&ring, &metas, start, agg.as_ref())?;
+                    self.publish_rolling(&ring, &metas, start, agg.as_ref());
                     if self.done() {
                         break 'sweeps;
                     }
@@ -432,7 +449,7 @@ impl<'a> Capture<'a> {
             }
             let period = t0.elapsed().as_secs_f64();
             self.counters.sweep_period_s = period;
-            self.counters.capture_s_per_slice = capture_s / n as f64;
+            self.counters.capture_s_per_slice = capture_s / n_f64;
             self.counters.sweep_efficiency = if ideal_s > 0.0 { period / ideal_s } else { 0.0 };
             if let Some(s) = sample.take() {
                 self.finish_and_send(s, &metas, sweep_start, agg.as_ref());
@@ -519,7 +536,7 @@ impl<'a> Capture<'a> {
         metas: &[SliceMeta; shm_schema::MAX_SLICES],
         sweep_start: u64,
         agg: Option<&DepthAggregator>,
-    ) -> Result<()> {
+    ) {
         let t = Instant::now();
         let mut sample = match self.publisher.loan_from(ring) {
             Ok(s) => s,
@@ -528,14 +545,13 @@ impl<'a> Capture<'a> {
                 if let Some(suppressed) = self.error_log.allow() {
                     tracing::warn!(suppressed, "{e:#}");
                 }
-                return Ok(());
+                return;
             }
         };
         let mut h = StackHeader::default();
         self.fill_header(&mut h, metas, sweep_start, sample.payload_mut(), agg);
         *sample.user_header_mut() = h;
         self.send(sample, &h, t);
-        Ok(())
     }
 
     fn send(

@@ -116,7 +116,9 @@ fn load_config(args: &RunArgs) -> Result<Config> {
             Config::load(std::path::Path::new(DEFAULT_CONFIG))?
         }
         None => {
-            tracing::info!("no --config and no {DEFAULT_CONFIG}: using built-in defaults (simulator)");
+            tracing::info!(
+                "no --config and no {DEFAULT_CONFIG}: using built-in defaults (simulator)"
+            );
             Config::default()
         }
     };
@@ -124,7 +126,11 @@ fn load_config(args: &RunArgs) -> Result<Config> {
         cfg.publish.prefix.clone_from(p);
     }
     if let Some(c) = &args.camera {
-        cfg.camera.backend = if c == "v4l2" { CameraBackend::V4l2 } else { CameraBackend::Sim };
+        cfg.camera.backend = if c == "v4l2" {
+            CameraBackend::V4l2
+        } else {
+            CameraBackend::Sim
+        };
     }
     if let Some(d) = &args.depth_sensor {
         cfg.depth_sensor.backend = match d.as_str() {
@@ -138,7 +144,11 @@ fn load_config(args: &RunArgs) -> Result<Config> {
         cfg.sweep.values.clear();
     }
     if let Some(m) = &args.mode {
-        cfg.sweep.mode = if m == "rolling" { SweepMode::Rolling } else { SweepMode::Sweep };
+        cfg.sweep.mode = if m == "rolling" {
+            SweepMode::Rolling
+        } else {
+            SweepMode::Sweep
+        };
     }
     if let Some(n) = args.max_stacks {
         cfg.sweep.max_stacks = n;
@@ -187,10 +197,12 @@ fn run(args: &RunArgs) -> Result<(), Failure> {
         .transpose()
         .map_err(|e| Failure(exit::RUNTIME, anyhow::Error::new(e).context("depth thread")))?;
 
-    let (node, cleaned) =
-        create_node("focusd", &cfg).map_err(|e| Failure(exit::IPC, e.into()))?;
+    let (node, cleaned) = create_node("focusd", &cfg).map_err(|e| Failure(exit::IPC, e.into()))?;
     if cleaned > 0 {
-        tracing::info!(cleaned, "removed the shared-memory leftovers of dead processes");
+        tracing::info!(
+            cleaned,
+            "removed the shared-memory leftovers of dead processes"
+        );
     }
     let slices = focusd_proto::sweep::plan_positions(
         info.sweep_control,

@@ -200,6 +200,9 @@ mod tests {
         let p = PublishConfig::default();
         let err = check_shm_space(Path::new("/"), u64::MAX / 2, &p).unwrap_err();
         let msg = format!("{err:#}");
-        assert!(msg.contains("MiB free") && msg.contains("publish.max-subscribers=8"), "{msg}");
+        assert!(
+            msg.contains("MiB free") && msg.contains("publish.max-subscribers=8"),
+            "{msg}"
+        );
     }
 }

@@ -89,7 +89,9 @@ pub enum DepthError {
         payload_len: u64,
     },
     /// Payload not 4-byte aligned in memory.
-    #[error("depth payload is not 4-byte aligned in memory, so its f32 blocks cannot be read in place")]
+    #[error(
+        "depth payload is not 4-byte aligned in memory, so its f32 blocks cannot be read in place"
+    )]
     Misaligned,
 }
 

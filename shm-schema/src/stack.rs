@@ -85,7 +85,9 @@ pub enum StackError {
         flag: &'static str,
     },
     /// The payload is not 4-byte aligned in memory, so f32 blocks cannot be viewed in place.
-    #[error("stack payload is not 4-byte aligned in memory, so its f32 blocks cannot be read in place")]
+    #[error(
+        "stack payload is not 4-byte aligned in memory, so its f32 blocks cannot be read in place"
+    )]
     Misaligned,
 }
 

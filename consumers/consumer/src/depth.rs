@@ -6,9 +6,7 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
-use shm_schema::{
-    DepthHeader, DepthLayout, DepthView, ObstacleScan, ServiceNames,
-};
+use shm_schema::{DepthHeader, DepthLayout, DepthView, ObstacleScan, ServiceNames};
 
 use crate::ipc::{now_nanos, service_name, Ipc};
 

@@ -108,6 +108,7 @@ pub fn create_node(name: &str, cfg: &Config) -> Result<(Node<Ipc>, u64), NodeErr
 }
 
 /// Removes the resources of every dead node; returns how many were removed.
+#[must_use = "the count says whether anything was left behind"]
 pub fn cleanup_dead_nodes(node: &Node<Ipc>) -> u64 {
     let state = node.blocking_cleanup_dead_nodes(Duration::from_millis(500));
     state.cleanups

@@ -11,9 +11,9 @@
 //! * [`DepthPublisher`]: the depth message every depth producer sends.
 #![forbid(unsafe_code)]
 
+mod depth;
 pub mod ipc;
 pub mod pictures;
-mod depth;
 mod stats;
 mod subscriber;
 

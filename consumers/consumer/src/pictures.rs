@@ -5,14 +5,39 @@ use image::{Rgb, RgbImage};
 
 /// The turbo colour map at `x` in [0, 1] (polynomial approximation of Google's turbo).
 #[must_use]
+#[expect(
+    clippy::many_single_char_names,
+    reason = "x and r, g, b are the formula's names"
+)]
 pub fn turbo(x: f32) -> [u8; 3] {
     let x = x.clamp(0.0, 1.0);
     let (x2, x3) = (x * x, x * x * x);
     let (x4, x5) = (x2 * x2, x2 * x3);
     let poly = |c: [f32; 6]| c[0] + c[1] * x + c[2] * x2 + c[3] * x3 + c[4] * x4 + c[5] * x5;
-    let r = poly([0.135_721_38, 4.615_392_6, -42.660_32, 132.131_08, -152.942_4, 59.286_38]);
-    let g = poly([0.091_402_61, 2.194_188_4, 4.842_966_6, -14.185_033, 4.277_298_6, 2.829_566]);
-    let b = poly([0.106_673_3, 12.641_946, -60.582_05, 110.362_77, -89.903_11, 27.348_25]);
+    let r = poly([
+        0.135_721_38,
+        4.615_392_6,
+        -42.660_32,
+        132.131_08,
+        -152.942_4,
+        59.286_38,
+    ]);
+    let g = poly([
+        0.091_402_61,
+        2.194_188_4,
+        4.842_966_6,
+        -14.185_033,
+        4.277_298_6,
+        2.829_566,
+    ]);
+    let b = poly([
+        0.106_673_3,
+        12.641_946,
+        -60.582_05,
+        110.362_77,
+        -89.903_11,
+        27.348_25,
+    ]);
     #[expect(
         clippy::cast_possible_truncation,
         clippy::cast_sign_loss,
@@ -68,7 +93,12 @@ pub fn draw_text(img: &mut RgbImage, x: u32, y: u32, text: &str, scale: u32, col
 /// (0 or non-finite) are black. `range_m` fixes the colour scale; `None` uses the data's
 /// 2nd–98th percentiles.
 #[must_use]
-pub fn depth_picture(depth_m: &[f32], width: u32, height: u32, range_m: Option<(f32, f32)>) -> RgbImage {
+pub fn depth_picture(
+    depth_m: &[f32],
+    width: u32,
+    height: u32,
+    range_m: Option<(f32, f32)>,
+) -> RgbImage {
     let (lo, hi) = range_m.unwrap_or_else(|| percentile_range(depth_m));
     let hi = if hi > lo { hi } else { lo + 1.0 };
     let bar_w = 60u32;
@@ -86,6 +116,7 @@ pub fn depth_picture(depth_m: &[f32], width: u32, height: u32, range_m: Option<(
     }
     // Scale bar: near (top) to far (bottom), with labels at both ends and the middle.
     let (x0, y0, y1) = (width + 6, 6u32, height.max(60) - 6);
+    let y_mid = y0.midpoint(y1);
     for y in y0..y1 {
         #[expect(clippy::cast_precision_loss, reason = "small pixel counts")]
         let t = (y - y0) as f32 / (y1 - y0).max(1) as f32;
@@ -94,9 +125,16 @@ pub fn depth_picture(depth_m: &[f32], width: u32, height: u32, range_m: Option<(
         }
     }
     let black = [0, 0, 0];
-    let mid = (lo + hi) / 2.0;
+    let mid = lo.midpoint(hi);
     draw_text(&mut img, x0 + 15, y0, &format!("{lo:.2}m"), 2, black);
-    draw_text(&mut img, x0 + 15, (y0 + y1) / 2 - 5, &format!("{mid:.2}m"), 2, black);
+    draw_text(
+        &mut img,
+        x0 + 15,
+        y_mid - 5,
+        &format!("{mid:.2}m"),
+        2,
+        black,
+    );
     draw_text(&mut img, x0 + 15, y1 - 10, &format!("{hi:.2}m"), 2, black);
     img
 }
@@ -122,11 +160,15 @@ pub fn percentile_range(depth_m: &[f32]) -> (f32, f32) {
 #[must_use]
 pub fn contact_sheet(slices: &[&[u8]], focus: &[i32], width: u32, height: u32) -> RgbImage {
     let n = u32::try_from(slices.len()).unwrap_or(0).max(1);
-    let cols = (f64::from(n).sqrt().ceil() as u32).max(1);
+    let mut cols = 1;
+    while cols * cols < n {
+        cols += 1;
+    }
     let rows = n.div_ceil(cols);
     let scale = (width / 160).max(1);
     let (tw, th) = (width / scale, height / scale);
-    let mut sheet = RgbImage::from_pixel(cols * (tw + 4) + 4, rows * (th + 4) + 4, Rgb([32, 32, 32]));
+    let mut sheet =
+        RgbImage::from_pixel(cols * (tw + 4) + 4, rows * (th + 4) + 4, Rgb([32, 32, 32]));
     for (i, s) in slices.iter().enumerate() {
         let i = u32::try_from(i).unwrap_or(0);
         let (ox, oy) = (4 + (i % cols) * (tw + 4), 4 + (i / cols) * (th + 4));

@@ -105,7 +105,11 @@ mod tests {
         assert_eq!(r.allow(), Some(0));
         assert_eq!(r.allow(), None);
         assert_eq!(r.allow(), None);
-        r.last = Some(Instant::now().checked_sub(Duration::from_secs(7200)).unwrap());
+        r.last = Some(
+            Instant::now()
+                .checked_sub(Duration::from_secs(7200))
+                .unwrap(),
+        );
         assert_eq!(r.allow(), Some(2));
     }
 }

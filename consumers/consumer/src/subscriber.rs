@@ -74,6 +74,9 @@ impl ReceivedStack {
     }
 }
 
+/// The subscriber and the event listener of a connected [`StackSubscriber`].
+type StackPorts = (Subscriber<Ipc, [u8], StackHeader>, Listener<Ipc>);
+
 /// Subscribes to `{prefix}/stack`, waiting on `{prefix}/stack/ready` instead of spinning.
 ///
 /// If the daemon is not running yet, [`StackSubscriber::next`] keeps trying to connect; if it
@@ -83,7 +86,7 @@ impl ReceivedStack {
 pub struct StackSubscriber {
     names: ServiceNames,
     buffer: usize,
-    port: Option<(Subscriber<Ipc, [u8], StackHeader>, Listener<Ipc>)>,
+    port: Option<StackPorts>,
     last: Option<(String, u64)>,
     counters: SubscriberCounters,
     malformed_log: RateLimiter,

@@ -64,7 +64,11 @@ fn spawn(name: &str, args: &[String], log: &Path) -> Result<ChildGuard> {
         .stderr(log_file)
         .spawn()
         .with_context(|| format!("cannot start {}", bin.display()))?;
-    println!("started {name} (pid {}), log: {}", child.id(), log.display());
+    println!(
+        "started {name} (pid {}), log: {}",
+        child.id(),
+        log.display()
+    );
     Ok(ChildGuard(name.to_owned(), child))
 }
 
@@ -84,7 +88,10 @@ fn score(depth: &DepthView<'_>, truth: &[f32], min_conf: f32) -> (f64, f64) {
     (absrel, cov)
 }
 
-#[expect(clippy::too_many_lines, reason = "a linear script: start, watch, write, stop")]
+#[expect(
+    clippy::too_many_lines,
+    reason = "a linear script: start, watch, write, stop"
+)]
 pub fn run(base: &Config, config_path: Option<&Path>, args: &DemoArgs) -> Result<ExitCode> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
@@ -107,7 +114,11 @@ pub fn run(base: &Config, config_path: Option<&Path>, args: &DemoArgs) -> Result
     ]);
     let daemon = spawn("focusd", &daemon_args, &args.out.join("focusd.log"))?;
     let dff = match sibling("focus-dff") {
-        Some(_) => Some(spawn("focus-dff", &common, &args.out.join("focus-dff.log"))?),
+        Some(_) => Some(spawn(
+            "focus-dff",
+            &common,
+            &args.out.join("focus-dff.log"),
+        )?),
         None => {
             println!("focus-dff is not built: running without live depth");
             None
@@ -124,7 +135,11 @@ pub fn run(base: &Config, config_path: Option<&Path>, args: &DemoArgs) -> Result
     let mut last_depth: Option<(f64, f64, u64)> = None;
     let mut truth: Option<Vec<f32>> = None;
     let (mut received_at_print, mut depth_count) = (0u64, 0u64);
-    println!("demo on prefix {prefix} for {} s; pictures go to {}", args.seconds, args.out.display());
+    println!(
+        "demo on prefix {prefix} for {} s; pictures go to {}",
+        args.seconds,
+        args.out.display()
+    );
     while start.elapsed().as_secs_f64() < args.seconds {
         match stacks.next(&node, Duration::from_millis(100)) {
             Ok(Next::Stack(s)) => {
@@ -198,7 +213,10 @@ pub fn run(base: &Config, config_path: Option<&Path>, args: &DemoArgs) -> Result
         args.out.join("contact-sheet.png").display()
     );
     if c.received == 0 {
-        eprintln!("focusctl: no stack arrived; see {}", args.out.join("focusd.log").display());
+        eprintln!(
+            "focusctl: no stack arrived; see {}",
+            args.out.join("focusd.log").display()
+        );
         return Ok(ExitCode::from(1));
     }
     Ok(ExitCode::SUCCESS)

@@ -42,7 +42,11 @@ pub fn write_stack(view: &StackView<'_>, out: &Path) -> Result<()> {
         slices.push(s);
     }
     let refs: Vec<&[u8]> = slices.iter().map(Vec::as_slice).collect();
-    let focus: Vec<i32> = view.slice_meta().iter().map(|m| m.focus_requested).collect();
+    let focus: Vec<i32> = view
+        .slice_meta()
+        .iter()
+        .map(|m| m.focus_requested)
+        .collect();
     contact_sheet(&refs, &focus, h.width, h.height)
         .save(out.join("contact_sheet.png"))
         .context("cannot write contact_sheet.png")?;
@@ -56,8 +60,11 @@ pub fn write_stack(view: &StackView<'_>, out: &Path) -> Result<()> {
             .save(out.join("ground_truth.png"))
             .context("cannot write ground_truth.png")?;
     }
-    std::fs::write(out.join("metadata.json"), serde_json::to_string_pretty(&metadata(view))?)
-        .context("cannot write metadata.json")?;
+    std::fs::write(
+        out.join("metadata.json"),
+        serde_json::to_string_pretty(&metadata(view))?,
+    )
+    .context("cannot write metadata.json")?;
     Ok(())
 }
 

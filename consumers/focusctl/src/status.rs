@@ -99,7 +99,12 @@ pub fn run(cfg: &Config, json: bool, wait_s: f64) -> Result<ExitCode> {
         match m {
             None => println!("{service}: no report within {wait_s} s (process stalled or gone)"),
             Some(m) => {
-                println!("{} (pid {}, up {:.0} s)", m.name(), m.process_id, m.uptime_s);
+                println!(
+                    "{} (pid {}, up {:.0} s)",
+                    m.name(),
+                    m.process_id,
+                    m.uptime_s
+                );
                 for (k, v) in m.entries() {
                     println!("  {k:<22} {}", format_value(v));
                 }

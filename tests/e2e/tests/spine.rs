@@ -1,5 +1,13 @@
 //! The spine end to end: the real `focusd` on the simulator in one process, subscribers in
 //! this one, over real iceoryx2 shared memory under a private root and prefix per test.
+#![expect(
+    clippy::unwrap_used,
+    reason = "test helpers fail the test on any error"
+)]
+#![expect(
+    clippy::many_single_char_names,
+    reason = "image maths: w, h, x, y, r, d"
+)]
 
 use std::time::{Duration, Instant};
 
@@ -84,7 +92,16 @@ fn stacks_reach_a_subscriber_process_with_physics_intact() {
     let cfg_arg = cfg_path.display().to_string();
     let mut daemon = env.spawn_daemon(
         "focusd",
-        &["--config", &cfg_arg, "--slices", "10", "--size", "320x240", "--realtime", "false"],
+        &[
+            "--config",
+            &cfg_arg,
+            "--slices",
+            "10",
+            "--size",
+            "320x240",
+            "--realtime",
+            "false",
+        ],
     );
     let (node, mut sub) = subscriber(&env, "e2e-flow");
     let expected = plan_positions(C920_RANGE, 10, &[]).unwrap();
@@ -99,7 +116,10 @@ fn stacks_reach_a_subscriber_process_with_physics_intact() {
         let focus: Vec<i32> = v.slice_meta().iter().map(|m| m.focus_requested).collect();
         assert_eq!(focus, expected, "focus values as configured");
         let ts: Vec<u64> = v.slice_meta().iter().map(|m| m.timestamp_nanos).collect();
-        assert!(ts.windows(2).all(|w| w[1] > w[0]), "monotonic timestamps {ts:?}");
+        assert!(
+            ts.windows(2).all(|w| w[1] > w[0]),
+            "monotonic timestamps {ts:?}"
+        );
         assert!(h.sweep_start_nanos <= ts[0] && ts[9] <= h.sweep_end_nanos);
         assert!(h.sweep_end_nanos <= h.publish_nanos);
         assert_ne!(h.flags & FLAG_GROUND_TRUTH, 0, "ground truth present");
@@ -113,8 +133,14 @@ fn stacks_reach_a_subscriber_process_with_physics_intact() {
     assert!(sequences.windows(2).all(|w| w[1] > w[0]), "{sequences:?}");
     assert_eq!(sub.counters().malformed, 0);
     daemon.signal(Signal::TERM);
-    let status = daemon.wait_timeout(Duration::from_secs(10)).expect("exits on SIGTERM");
-    assert!(status.success(), "clean exit: {status}\n{}", daemon.log_text());
+    let status = daemon
+        .wait_timeout(Duration::from_secs(10))
+        .expect("exits on SIGTERM");
+    assert!(
+        status.success(),
+        "clean exit: {status}\n{}",
+        daemon.log_text()
+    );
 }
 
 /// For the pixels of a plane at depth d, the sharpest slice is the one whose in-focus
@@ -132,7 +158,11 @@ fn check_sharpest_slice_matches_depth(v: &shm_schema::StackView<'_>) {
         .collect();
     let nearest = |d: f64| {
         (0..dioptre.len())
-            .min_by(|&a, &b| (dioptre[a] - 1.0 / d).abs().total_cmp(&(dioptre[b] - 1.0 / d).abs()))
+            .min_by(|&a, &b| {
+                (dioptre[a] - 1.0 / d)
+                    .abs()
+                    .total_cmp(&(dioptre[b] - 1.0 / d).abs())
+            })
             .unwrap()
     };
     let energies: Vec<Vec<f32>> = (0..v.len())
@@ -166,10 +196,17 @@ fn check_sharpest_slice_matches_depth(v: &shm_schema::StackView<'_>) {
             v[v.len() / 2]
         };
         let med: Vec<f32> = energies.iter().map(median).collect();
-        let best = (0..med.len()).max_by(|&a, &b| med[a].total_cmp(&med[b])).unwrap();
-        let (lo, hi) = med.iter().fold((f32::MAX, 0f32), |(l, h), &m| (l.min(m), h.max(m)));
+        let best = (0..med.len())
+            .max_by(|&a, &b| med[a].total_cmp(&med[b]))
+            .unwrap();
+        let (lo, hi) = med
+            .iter()
+            .fold((f32::MAX, 0f32), |(l, h), &m| (l.min(m), h.max(m)));
         if hi < 2.0 * lo.max(1e-3) {
-            report.push(format!("slice {k}: {} px textureless {med:?}", pixels.len()));
+            report.push(format!(
+                "slice {k}: {} px textureless {med:?}",
+                pixels.len()
+            ));
             continue; // textureless: no focus cue, nothing to check
         }
         report.push(format!(
@@ -186,7 +223,10 @@ fn check_sharpest_slice_matches_depth(v: &shm_schema::StackView<'_>) {
         );
         checked += 1;
     }
-    assert!(checked >= 3, "too few textured depth groups to check: {report:?}");
+    assert!(
+        checked >= 3,
+        "too few textured depth groups to check: {report:?}"
+    );
     eprintln!("{}", report.join("\n"));
 }
 
@@ -202,7 +242,10 @@ fn a_consumer_survives_kill_9_of_the_daemon_and_stale_files_are_removed() {
     assert!(!dead_ports.is_empty(), "the daemon's ports are visible");
     first.signal(Signal::KILL);
     let _ = first.wait_timeout(Duration::from_secs(5)).expect("killed");
-    assert!(segments_of(&dead_ports).len() >= 1, "kill -9 leaves its segments behind");
+    assert!(
+        !segments_of(&dead_ports).is_empty(),
+        "kill -9 leaves its segments behind"
+    );
     let mut second = env.spawn_daemon("focusd-2", &args);
     second.wait_for_log("services created", Duration::from_secs(60));
     let mut restarted_seen = false;
@@ -211,11 +254,17 @@ fn a_consumer_survives_kill_9_of_the_daemon_and_stale_files_are_removed() {
     });
     assert!(restarted_seen);
     let c = sub.counters();
-    assert_eq!(c.publisher_restarts, 1, "the consumer reports the restart: {c:?}");
+    assert_eq!(
+        c.publisher_restarts, 1,
+        "the consumer reports the restart: {c:?}"
+    );
     assert!(c.received >= 5);
     // The killed daemon's data segments are gone from /dev/shm.
     let stale = segments_of(&dead_ports);
-    assert!(stale.is_empty(), "stale shared memory after restart: {stale:?}");
+    assert!(
+        stale.is_empty(),
+        "stale shared memory after restart: {stale:?}"
+    );
     // Its node directory is gone too: only the new daemon and this test remain.
     let nodes = std::fs::read_dir(env.ipc_root.join("nodes"))
         .unwrap()
@@ -235,7 +284,10 @@ fn daemon_ports(env: &TestEnv) -> Vec<String> {
         }
         for f in std::fs::read_dir(&dir).unwrap() {
             let name = f.unwrap().file_name().to_string_lossy().into_owned();
-            if let Some(id) = name.strip_prefix("iox2_").and_then(|n| n.strip_suffix(".port_tag")) {
+            if let Some(id) = name
+                .strip_prefix("iox2_")
+                .and_then(|n| n.strip_suffix(".port_tag"))
+            {
                 ports.push(id.to_owned());
             }
         }
@@ -259,10 +311,17 @@ fn a_second_daemon_on_the_same_prefix_is_refused() {
     let mut first = env.spawn_daemon("focusd-1", &args);
     first.wait_for_log("services created", Duration::from_secs(60));
     let mut second = env.spawn_daemon("focusd-2", &args);
-    let status = second.wait_timeout(Duration::from_secs(60)).expect("second exits");
+    let status = second
+        .wait_timeout(Duration::from_secs(60))
+        .expect("second exits");
     assert_eq!(status.code(), Some(4), "{}", second.log_text());
-    assert!(second.log_text().contains("another focusd is probably running"));
-    assert!(first.child.try_wait().unwrap().is_none(), "the first keeps running");
+    assert!(second
+        .log_text()
+        .contains("another focusd is probably running"));
+    assert!(
+        first.child.try_wait().unwrap().is_none(),
+        "the first keeps running"
+    );
 }
 
 #[test]
@@ -275,9 +334,14 @@ fn sigterm_exits_cleanly_and_removes_the_shared_memory() {
     d.wait_for_log("services created", Duration::from_secs(60));
     std::thread::sleep(Duration::from_millis(300));
     let ports = daemon_ports(&env);
-    assert!(!segments_of(&ports).is_empty(), "the daemon created shared memory");
+    assert!(
+        !segments_of(&ports).is_empty(),
+        "the daemon created shared memory"
+    );
     d.signal(Signal::TERM);
-    let status = d.wait_timeout(Duration::from_secs(10)).expect("exits on SIGTERM");
+    let status = d
+        .wait_timeout(Duration::from_secs(10))
+        .expect("exits on SIGTERM");
     assert!(status.success(), "{status}: {}", d.log_text());
     let left = segments_of(&ports);
     assert!(left.is_empty(), "left behind: {left:?}");

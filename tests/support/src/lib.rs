@@ -149,7 +149,10 @@ impl Proc {
             if let Ok(Some(status)) = self.child.try_wait() {
                 panic!("process exited ({status}) before logging {needle:?}:\n{text}");
             }
-            assert!(Instant::now() < deadline, "no {needle:?} within {timeout:?}:\n{text}");
+            assert!(
+                Instant::now() < deadline,
+                "no {needle:?} within {timeout:?}:\n{text}"
+            );
             std::thread::sleep(Duration::from_millis(25));
         }
     }
@@ -186,6 +189,9 @@ pub fn bin(name: &str) -> PathBuf {
 }
 
 /// The repository root.
+///
+/// # Panics
+/// When the crate is not inside the repository checkout.
 #[must_use]
 pub fn repo_root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))

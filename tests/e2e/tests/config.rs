@@ -1,0 +1,98 @@
+//! `focusd validate` on the real binary: the shipped config passes, and bad configs fail with
+//! exit code 2 and a message that names the key and the fix.
+#![expect(
+    clippy::unwrap_used,
+    reason = "test helpers fail the test on any error"
+)]
+
+use std::process::Command;
+
+use focusd_test_support::{bin, repo_root, TestEnv};
+
+fn validate(text: &str, env: &TestEnv, n: usize) -> (Option<i32>, String) {
+    let path = env.dir.join(format!("bad-{n}.toml"));
+    std::fs::write(&path, text).unwrap();
+    let out = Command::new(bin("focusd"))
+        .arg("validate")
+        .arg(&path)
+        .output()
+        .unwrap();
+    (
+        out.status.code(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn the_shipped_config_validates() {
+    let out = Command::new(bin("focusd"))
+        .arg("validate")
+        .arg(repo_root().join("daemon/focusd.toml"))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+#[test]
+fn bad_configs_are_refused_with_the_key_and_the_fix() {
+    let env = TestEnv::new("config");
+    let cases: &[(&str, &[&str])] = &[
+        ("[sweep]\nslices = 0\n", &["sweep.slices", "1–64"]),
+        ("[sweep]\nslices = 100\n", &["sweep.slices", "cap"]),
+        (
+            "[sweep]\nsetle-frames = 1\n",
+            &["unknown field", "setle-frames"],
+        ),
+        ("[sweep]\ndirection = \"sideways\"\n", &["sideways", "up"]),
+        ("[camera]\nbackend = \"usb\"\n", &["usb", "v4l2"]),
+        ("[camera]\nfps = 0.0\n", &["camera.fps"]),
+        ("[camera]\nwidth = 9000\n", &["camera.width", "16–8192"]),
+        (
+            "[camera]\npixel-format = \"H264\"\n",
+            &["camera.pixel-format", "YUYV"],
+        ),
+        ("[camera]\nbuffers = 1\n", &["camera.buffers", "4–32"]),
+        (
+            "[publish]\nprefix = \"my robot\"\n",
+            &["publish.prefix", "focusd"],
+        ),
+        (
+            "[publish]\nmax-subscribers = 0\n",
+            &["publish.max-subscribers"],
+        ),
+        (
+            "[publish]\nstats-interval-ms = 5\n",
+            &["publish.stats-interval-ms", "100"],
+        ),
+        ("[sim]\npreset = \"phone\"\n", &["sim.preset", "dslr"]),
+        ("[dff]\nwindow-px = 8\n", &["dff.window-px", "odd"]),
+        (
+            "[depth-sensor]\nqueue-frames = 0\n",
+            &["depth-sensor.queue-frames"],
+        ),
+        ("[kinect]\n", &["unknown field", "kinect"]),
+        ("[sweep]\nslices = \"ten\"\n", &["slices", "invalid type"]),
+        ("[sweep\nslices = 3\n", &["bad-17.toml"]),
+    ];
+    for (n, (text, needles)) in cases.iter().enumerate() {
+        let (code, err) = validate(text, &env, n);
+        assert_eq!(code, Some(2), "{text:?} must exit 2, got {code:?}: {err}");
+        for needle in *needles {
+            assert!(
+                err.contains(needle),
+                "{text:?}: {needle:?} missing from {err:?}"
+            );
+        }
+    }
+    // A missing file names the file.
+    let out = Command::new(bin("focusd"))
+        .args(["validate", "/nonexistent/focusd.toml"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/focusd.toml"));
+}
