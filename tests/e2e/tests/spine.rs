@@ -353,7 +353,16 @@ fn rolling_mode_publishes_after_every_new_slice() {
     let env = TestEnv::new("rolling");
     let mut d = env.spawn_daemon(
         "focusd",
-        &["--mode", "rolling", "--slices", "4", "--size", "64x48", "--depth-sensor", "none"],
+        &[
+            "--mode",
+            "rolling",
+            "--slices",
+            "4",
+            "--size",
+            "64x48",
+            "--depth-sensor",
+            "none",
+        ],
     );
     d.wait_for_log("services created", Duration::from_secs(60));
     let (node, mut sub) = subscriber(&env, "e2e-rolling");
@@ -363,10 +372,16 @@ fn rolling_mode_publishes_after_every_new_slice() {
         let v = s.view();
         assert_ne!(v.header().flags & shm_schema::FLAG_ROLLING, 0);
         let ts: Vec<u64> = v.slice_meta().iter().map(|m| m.timestamp_nanos).collect();
-        assert!(ts.iter().all(|&t| t > 0), "a rolling stack is published only when full");
+        assert!(
+            ts.iter().all(|&t| t > 0),
+            "a rolling stack is published only when full"
+        );
         if let (Some(p), 0) = (&previous, s.missed_before) {
             let changed = p.iter().zip(&ts).filter(|(a, b)| a != b).count();
-            assert_eq!(changed, 1, "exactly the newest slice differs: {p:?} → {ts:?}");
+            assert_eq!(
+                changed, 1,
+                "exactly the newest slice differs: {p:?} → {ts:?}"
+            );
             compared += 1;
         }
         previous = Some(ts);
