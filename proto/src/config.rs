@@ -287,6 +287,20 @@ pub struct DffConfig {
     pub min_confidence: f32,
     /// Vertical bands of the obstacle summary.
     pub bands: u32,
+    /// Tap distance of the modified Laplacian in pixels (1–4); larger steps see coarser texture.
+    pub step_px: u32,
+    /// Noise floor on the peak focus energy (window mean, grey levels); absent = the measure's
+    /// own default. Raise it for noisy sensors.
+    pub min_energy: Option<f32>,
+    /// Which quantile of a band's valid depths the obstacle summary reports (0 = minimum).
+    pub band_quantile: f32,
+    /// Valid pixels a band needs before it reports a depth.
+    pub band_min_pixels: u32,
+    /// Worker threads of the depth computation (0 = one per core).
+    pub threads: usize,
+    /// Calibrated lens focus model (`focus-dff calibrate --write` fills it in); when present it
+    /// overrides the lens model the stacks carry.
+    pub lens: Option<DffLensConfig>,
 }
 
 impl Default for DffConfig {
@@ -294,10 +308,39 @@ impl Default for DffConfig {
         Self {
             measure: "sml".to_owned(),
             window_px: 9,
-            min_confidence: 0.2,
+            min_confidence: 0.3,
             bands: 16,
+            step_px: 1,
+            min_energy: None,
+            band_quantile: 0.05,
+            band_min_pixels: 50,
+            threads: 2,
+            lens: None,
         }
     }
+}
+
+/// `[dff.lens]`: a lens focus model: the focus control maps linearly to the lens-to-sensor
+/// distance, which the thin-lens equation turns into the in-focus distance.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+pub struct DffLensConfig {
+    /// Focal length in mm (datasheet; the calibration keeps it fixed).
+    pub focal_length_mm: f64,
+    /// Aperture f-number (informational; depth does not use it).
+    #[serde(default)]
+    pub f_number: Option<f64>,
+    /// Pixel pitch at the output resolution in µm (informational; depth does not use it).
+    #[serde(default)]
+    pub pixel_pitch_um: Option<f64>,
+    /// Focus control value of the first model point.
+    pub control_min: i32,
+    /// Focus control value of the second model point.
+    pub control_max: i32,
+    /// Lens-to-sensor distance at `control-min`, mm.
+    pub sensor_distance_at_min_mm: f64,
+    /// Lens-to-sensor distance at `control-max`, mm.
+    pub sensor_distance_at_max_mm: f64,
 }
 
 /// Environment variable that overrides `publish.ipc-root`.
@@ -487,6 +530,64 @@ impl Config {
         if d.bands == 0 || d.bands > 32 {
             return bad("dff.bands", format!("is {}; use 1–32", d.bands));
         }
+        if !(1..=4).contains(&d.step_px) {
+            return bad("dff.step-px", format!("is {}; use 1–4", d.step_px));
+        }
+        if d.min_energy.is_some_and(|e| !e.is_finite() || e < 0.0) {
+            return bad(
+                "dff.min-energy",
+                format!(
+                    "is {:?}; use a finite value ≥ 0 or leave it out",
+                    d.min_energy
+                ),
+            );
+        }
+        if !(0.0..=1.0).contains(&d.band_quantile) {
+            return bad(
+                "dff.band-quantile",
+                format!("is {}; use 0–1 (0.05 is a good start)", d.band_quantile),
+            );
+        }
+        if d.threads > 256 {
+            return bad("dff.threads", format!("is {}; use 0–256", d.threads));
+        }
+        if let Some(l) = &d.lens {
+            if !(l.focal_length_mm.is_finite() && l.focal_length_mm > 0.0) {
+                return bad(
+                    "dff.lens.focal-length-mm",
+                    format!(
+                        "is {}; give the lens's focal length in mm",
+                        l.focal_length_mm
+                    ),
+                );
+            }
+            if l.control_min == l.control_max {
+                return bad(
+                    "dff.lens.control-max",
+                    format!(
+                        "equals control-min ({}); the two model points need different controls",
+                        l.control_min
+                    ),
+                );
+            }
+            for (key, v) in [
+                (
+                    "dff.lens.sensor-distance-at-min-mm",
+                    l.sensor_distance_at_min_mm,
+                ),
+                (
+                    "dff.lens.sensor-distance-at-max-mm",
+                    l.sensor_distance_at_max_mm,
+                ),
+            ] {
+                if !(v.is_finite() && v >= l.focal_length_mm) {
+                    return bad(
+                        key,
+                        format!("is {v}; a lens-to-sensor distance is at least the focal length ({} mm): run `focus-dff calibrate --write`", l.focal_length_mm),
+                    );
+                }
+            }
+        }
         Ok(())
     }
 }
@@ -549,6 +650,11 @@ mod tests {
             ("[sim]\npreset = \"phone\"\n", "sim.preset"),
             ("[dff]\nwindow-px = 4\n", "dff.window-px"),
             ("[dff]\nmeasure = \"fft\"\n", "dff.measure"),
+            ("[dff]\nstep-px = 9\n", "dff.step-px"),
+            (
+                "[dff.lens]\nfocal-length-mm = 4.0\ncontrol-min = 0\ncontrol-max = 250\nsensor-distance-at-min-mm = 3.0\nsensor-distance-at-max-mm = 4.2\n",
+                "dff.lens.sensor-distance-at-min-mm",
+            ),
             ("[bogus]\n", "bogus"),
             ("[sweep]\nslices = \"ten\"\n", "slices"),
             ("[sweep\n", "test.toml"),

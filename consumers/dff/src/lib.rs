@@ -14,7 +14,8 @@
 //!
 //! Beside it: the obstacle summary ([`obstacles`]: the nearest confident depth in K vertical
 //! bands), the lens focus calibration ([`calib`]: a robust fit of the focus model from peaks and
-//! depth-sensor depth) and optional focus-breathing alignment ([`SliceAlignment`]).
+//! depth-sensor depth, with [`register`] moving that depth into the webcam grid) and optional
+//! focus-breathing alignment ([`SliceAlignment`]).
 //!
 //! The compute core is pure and allocation-free in the steady state, so the `focus-dff`
 //! consumer can write straight into a loaned shared-memory sample.
@@ -24,6 +25,7 @@ pub mod calib;
 mod dff;
 pub mod measure;
 pub mod obstacles;
+pub mod register;
 pub mod synthetic;
 
 pub use dff::{

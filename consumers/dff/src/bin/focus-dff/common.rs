@@ -1,0 +1,274 @@
+//! What the consumer loop and the calibration share: configuration mapping, schema ↔ optics
+//! conversions, the stack checks and the ground-truth score.
+
+use anyhow::{bail, Context, Result};
+use focus_dff::{BandConfig, DffConfig, FocusMeasure};
+use focusd_proto::config::{self, Config, DffLensConfig};
+use focusd_proto::device::{Intrinsics, RigidTransform};
+use focusd_proto::optics::{FocusModel, LensModel, ThinLens};
+use shm_schema::{CameraIntrinsics, StackHeader, Transform, FLAG_INTRINSICS, FLAG_LENS};
+
+/// Default configuration file.
+pub const DEFAULT_CONFIG: &str = "/etc/focusd/focusd.toml";
+
+/// Loads `path`, else the default file when present, else built-in defaults; applies `prefix`.
+pub fn load_config(path: Option<&std::path::Path>, prefix: Option<&str>) -> Result<Config> {
+    let mut cfg = match path {
+        Some(p) => Config::load(p)?,
+        None if std::path::Path::new(DEFAULT_CONFIG).exists() => {
+            Config::load(std::path::Path::new(DEFAULT_CONFIG))?
+        }
+        None => {
+            tracing::info!("no --config and no {DEFAULT_CONFIG}: using built-in defaults");
+            Config::default()
+        }
+    };
+    if let Some(p) = prefix {
+        p.clone_into(&mut cfg.publish.prefix);
+    }
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+/// The focus measure a `[dff] measure` name means.
+pub fn measure(name: &str) -> Result<FocusMeasure> {
+    Ok(match name {
+        "sml" => FocusMeasure::ModifiedLaplacian,
+        "tenengrad" => FocusMeasure::Tenengrad,
+        "laplacian-variance" => FocusMeasure::VarianceOfLaplacian,
+        "grey-variance" => FocusMeasure::GreyLevelVariance,
+        other => FocusMeasure::from_name(other).with_context(|| {
+            format!("dff.measure {other:?} is unknown; use sml, tenengrad, laplacian-variance or grey-variance")
+        })?,
+    })
+}
+
+/// The depth-from-focus settings `[dff]` describes.
+pub fn dff_config(d: &config::DffConfig) -> Result<DffConfig> {
+    let m = measure(&d.measure)?;
+    let base = DffConfig::for_measure(m);
+    Ok(DffConfig {
+        window_px: d.window_px,
+        step_px: d.step_px,
+        min_energy: d.min_energy.unwrap_or(base.min_energy),
+        min_confidence: d.min_confidence,
+        bands: BandConfig {
+            count: d.bands,
+            quantile: d.band_quantile,
+            min_pixels: d.band_min_pixels,
+            rows: None,
+        },
+        threads: d.threads,
+        ..base
+    })
+}
+
+/// The optics lens model a stack header carries.
+pub fn lens_from_header(l: &shm_schema::LensModel) -> LensModel {
+    LensModel {
+        lens: ThinLens {
+            focal_length_mm: l.focal_length_mm,
+            f_number: l.f_number,
+            pixel_pitch_um: l.pixel_pitch_um,
+        },
+        focus: FocusModel {
+            control_min: l.control_min,
+            control_max: l.control_max,
+            sensor_distance_at_min_mm: l.sensor_distance_at_min_mm,
+            sensor_distance_at_max_mm: l.sensor_distance_at_max_mm,
+        },
+    }
+}
+
+/// The optics lens model of `[dff.lens]` (unknown f-number / pixel pitch are NaN: depth does
+/// not use them).
+pub fn lens_from_config(l: &DffLensConfig) -> LensModel {
+    LensModel {
+        lens: ThinLens {
+            focal_length_mm: l.focal_length_mm,
+            f_number: l.f_number.unwrap_or(f64::NAN),
+            pixel_pitch_um: l.pixel_pitch_um.unwrap_or(f64::NAN),
+        },
+        focus: FocusModel {
+            control_min: l.control_min,
+            control_max: l.control_max,
+            sensor_distance_at_min_mm: l.sensor_distance_at_min_mm,
+            sensor_distance_at_max_mm: l.sensor_distance_at_max_mm,
+        },
+    }
+}
+
+/// Where the lens model of a stack came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LensSource {
+    /// `[dff.lens]` in the config (calibrated).
+    Config,
+    /// The stack header (the simulator, or a daemon that knows its lens).
+    Stack,
+}
+
+/// The lens model to use for a stack: `[dff.lens]` overrides the stack's own.
+pub fn lens_for(cfg: &config::DffConfig, h: &StackHeader) -> Option<(LensModel, LensSource)> {
+    if let Some(l) = &cfg.lens {
+        return Some((lens_from_config(l), LensSource::Config));
+    }
+    (h.flags & FLAG_LENS != 0).then(|| (lens_from_header(&h.lens), LensSource::Stack))
+}
+
+/// Schema intrinsics as optics intrinsics.
+pub fn intrinsics(k: &CameraIntrinsics) -> Intrinsics {
+    Intrinsics {
+        width: k.width,
+        height: k.height,
+        fx: k.fx,
+        fy: k.fy,
+        cx: k.cx,
+        cy: k.cy,
+        distortion: k.distortion,
+    }
+}
+
+/// Optics intrinsics as schema intrinsics.
+pub fn schema_intrinsics(k: &Intrinsics) -> CameraIntrinsics {
+    CameraIntrinsics {
+        fx: k.fx,
+        fy: k.fy,
+        cx: k.cx,
+        cy: k.cy,
+        distortion: k.distortion,
+        width: k.width,
+        height: k.height,
+    }
+}
+
+/// Schema transform (row-major 3×3 + t) as a rigid transform.
+pub fn transform(t: &Transform) -> RigidTransform {
+    let r = &t.rotation;
+    RigidTransform {
+        rotation: [[r[0], r[1], r[2]], [r[3], r[4], r[5]], [r[6], r[7], r[8]]],
+        translation_m: t.translation_m,
+    }
+}
+
+/// The webcam intrinsics of a `width × height` image: the stack's (scaled if they describe
+/// another resolution), else a pinhole from the lens (focal length / pixel pitch, centred).
+pub fn webcam_intrinsics(h: &StackHeader, lens: Option<&LensModel>) -> Option<Intrinsics> {
+    let (w, ht) = (h.width, h.height);
+    if h.flags & FLAG_INTRINSICS != 0 && h.intrinsics.fx > 0.0 && h.intrinsics.width > 0 {
+        let mut k = intrinsics(&h.intrinsics);
+        if k.width != w || k.height != ht {
+            let (sx, sy) = (
+                f64::from(w) / f64::from(k.width),
+                f64::from(ht) / f64::from(k.height.max(1)),
+            );
+            k.fx *= sx;
+            k.cx *= sx;
+            k.fy *= sy;
+            k.cy *= sy;
+            k.width = w;
+            k.height = ht;
+        }
+        return Some(k);
+    }
+    let f_px = lens?.lens.focal_length_px();
+    (f_px.is_finite() && f_px > 0.0).then(|| Intrinsics {
+        width: w,
+        height: ht,
+        fx: f_px,
+        fy: f_px,
+        cx: f64::from(w) / 2.0,
+        cy: f64::from(ht) / 2.0,
+        distortion: [0.0; 5],
+    })
+}
+
+/// The focus control of each slice (the value the device reported back), checked: at least
+/// three slices sweeping in one direction.
+pub fn controls(view: &shm_schema::StackView<'_>) -> Result<Vec<i32>> {
+    let c: Vec<i32> = view.slice_meta().iter().map(|m| m.focus_readback).collect();
+    if c.len() < 3 {
+        bail!(
+            "the stack has {} slices; depth from focus needs at least 3 (raise sweep.slices)",
+            c.len()
+        );
+    }
+    let up = c[1] > c[0];
+    if let Some(i) = c
+        .windows(2)
+        .position(|p| if up { p[1] <= p[0] } else { p[1] >= p[0] })
+    {
+        bail!(
+            "focus readbacks {:?} do not sweep in one direction (slice {} is {} after {}); depth from focus needs distinct, monotonic focus positions",
+            c,
+            i + 1,
+            c[i + 1],
+            c[i]
+        );
+    }
+    Ok(c)
+}
+
+/// `AbsRel` over pixels with a depth and a ground truth, and the fraction of all pixels that
+/// have a depth.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Score {
+    /// Mean of |d − t| / t over scored pixels.
+    pub abs_rel: f64,
+    /// Pixels with a depth over all pixels.
+    pub coverage: f64,
+}
+
+/// Scores `depth` against `truth` (`0.0` invalid in both).
+pub fn score(depth: &[f32], truth: &[f32]) -> Score {
+    let (mut err, mut n, mut valid) = (0.0_f64, 0_u64, 0_u64);
+    for (&d, &t) in depth.iter().zip(truth) {
+        if d > 0.0 {
+            valid += 1;
+            if t > 0.0 && t.is_finite() {
+                err += f64::from((d - t).abs() / t);
+                n += 1;
+            }
+        }
+    }
+    #[expect(clippy::cast_precision_loss, reason = "pixel counts")]
+    Score {
+        abs_rel: if n == 0 { f64::NAN } else { err / n as f64 },
+        coverage: valid as f64 / depth.len().max(1) as f64,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn config_names_map_to_measures() {
+        assert_eq!(measure("sml").unwrap(), FocusMeasure::ModifiedLaplacian);
+        assert_eq!(
+            measure("laplacian-variance").unwrap(),
+            FocusMeasure::VarianceOfLaplacian
+        );
+        assert_eq!(
+            measure("grey-variance").unwrap(),
+            FocusMeasure::GreyLevelVariance
+        );
+        assert!(measure("fft").is_err());
+    }
+
+    #[test]
+    fn score_counts_invalid_as_uncovered() {
+        let s = score(&[1.0, 0.0, 2.2, 0.0], &[1.0, 1.0, 2.0, 0.0]);
+        assert!((s.abs_rel - 0.05).abs() < 1e-6, "{s:?}");
+        assert!((s.coverage - 0.5).abs() < 1e-9);
+    }
+
+    #[test]
+    fn transform_is_row_major() {
+        let t = Transform {
+            rotation: [0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0],
+            translation_m: [0.1, 0.2, 0.3],
+        };
+        let p = transform(&t).apply([1.0, 0.0, 0.0]);
+        assert!((p[0] - 0.1).abs() < 1e-12 && (p[1] - 1.2).abs() < 1e-12);
+    }
+}

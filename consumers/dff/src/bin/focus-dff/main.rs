@@ -1,0 +1,179 @@
+//! `focus-dff`: the classical depth-from-focus consumer process.
+//!
+//! Subscribes to `{prefix}/stack`, computes depth and confidence for every stack straight into
+//! a loaned shared-memory sample and publishes it on `{prefix}/depth/{method}`, with the
+//! obstacle scan on `{prefix}/obstacles/{method}` and statistics on `{prefix}/stats/focus-dff`.
+//! `focus-dff calibrate` fits the lens focus model from stacks that carry depth-sensor depth and
+//! can write it into the config file. Lifecycle: logging → config → node → services →
+//! `READY=1` → a watchdog ping per stack (or per idle second) → clean exit 0 on SIGTERM.
+#![forbid(unsafe_code)]
+
+mod calibrate;
+mod common;
+mod run;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use clap::{Parser, Subcommand};
+
+/// Exit codes (as the daemon's).
+mod exit {
+    /// Bad configuration or command line.
+    pub const CONFIG: u8 = 2;
+    /// Shared memory could not be set up (e.g. another producer with the same method).
+    pub const IPC: u8 = 4;
+    /// Failure while running.
+    pub const RUNTIME: u8 = 1;
+}
+
+/// A failure with the exit code it maps to.
+#[derive(Debug)]
+pub struct Failure(pub u8, pub anyhow::Error);
+
+/// systemd notification; every call is a no-op outside systemd.
+mod systemd {
+    use std::sync::Mutex;
+    use std::time::{Duration, Instant};
+
+    static LAST_WATCHDOG: Mutex<Option<Instant>> = Mutex::new(None);
+
+    /// Services exist.
+    pub fn ready() {
+        let _ = sd_notify::notify(&[sd_notify::NotifyState::Ready]);
+    }
+
+    /// Shutting down.
+    pub fn stopping() {
+        let _ = sd_notify::notify(&[sd_notify::NotifyState::Stopping]);
+    }
+
+    /// Watchdog ping, at most every 500 ms.
+    pub fn watchdog() {
+        let Ok(mut last) = LAST_WATCHDOG.lock() else {
+            return;
+        };
+        let now = Instant::now();
+        if last.is_some_and(|t| now.duration_since(t) < Duration::from_millis(500)) {
+            return;
+        }
+        *last = Some(now);
+        let _ = sd_notify::notify(&[sd_notify::NotifyState::Watchdog]);
+    }
+}
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "focus-dff",
+    version,
+    about = "Depth from focus: publishes depth maps computed from focusd's focal stacks"
+)]
+struct Cli {
+    /// Configuration file; without it, /etc/focusd/focusd.toml if present, else defaults.
+    #[arg(long, short, global = true)]
+    config: Option<PathBuf>,
+    /// Override publish.prefix.
+    #[arg(long, global = true)]
+    prefix: Option<String>,
+    /// Method name: the depth service is {prefix}/depth/{method}.
+    #[arg(long, default_value = "dff")]
+    method: String,
+    #[command(subcommand)]
+    command: Option<Command>,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Fit the lens focus model from stacks carrying depth-sensor depth; print it (and, on the
+    /// simulator, its error against the exact model); with --write, store it as [dff.lens].
+    Calibrate {
+        /// Stacks with depth to collect.
+        #[arg(long, default_value_t = 3)]
+        stacks: usize,
+        /// Write the fitted model into the --config file (other keys and comments are kept).
+        #[arg(long)]
+        write: bool,
+        /// Use every N-th registered pixel in both directions.
+        #[arg(long, default_value_t = 2)]
+        stride: usize,
+        /// Focal length in mm, when neither [dff.lens] nor the stacks carry one.
+        #[arg(long)]
+        focal_length_mm: Option<f64>,
+        /// Inlier threshold of the robust fit, in focus-control units.
+        #[arg(long, default_value_t = 3.0)]
+        inlier_threshold: f64,
+        /// Give up after this many seconds without enough stacks.
+        #[arg(long, default_value_t = 120)]
+        timeout_s: u64,
+    },
+}
+
+fn init_logging() {
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
+    let journald = std::env::var_os("JOURNAL_STREAM").is_some();
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_ansi(false)
+        .with_target(false);
+    if journald {
+        builder.without_time().init();
+    } else {
+        builder.init();
+    }
+}
+
+fn main_inner(cli: &Cli) -> Result<(), Failure> {
+    let cfg = common::load_config(cli.config.as_deref(), cli.prefix.as_deref())
+        .map_err(|e| Failure(exit::CONFIG, e))?;
+    match &cli.command {
+        None => run::run(&cfg, &cli.method),
+        Some(Command::Calibrate {
+            stacks,
+            write,
+            stride,
+            focal_length_mm,
+            inlier_threshold,
+            timeout_s,
+        }) => {
+            let write = if *write {
+                Some(cli.config.clone().ok_or_else(|| {
+                    Failure(
+                        exit::CONFIG,
+                        anyhow::anyhow!(
+                            "--write needs --config FILE: the file to write [dff.lens] into"
+                        ),
+                    )
+                })?)
+            } else {
+                None
+            };
+            calibrate::calibrate(
+                &cfg,
+                &calibrate::CalibrateOptions {
+                    stacks: *stacks,
+                    stride: *stride,
+                    focal_length_mm: *focal_length_mm,
+                    inlier_threshold: *inlier_threshold,
+                    timeout: Duration::from_secs(*timeout_s),
+                    write,
+                },
+            )
+        }
+    }
+}
+
+fn main() -> ExitCode {
+    init_logging();
+    let cli = Cli::parse();
+    match main_inner(&cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(Failure(code, e)) => {
+            tracing::error!("{e:#}");
+            eprintln!("focus-dff: {e:#}");
+            ExitCode::from(code)
+        }
+    }
+}

@@ -1,0 +1,208 @@
+//! `focus-dff` as a process beside the real `focusd` on the simulator, over real shared memory
+//! under a private root and prefix: depth maps arrive, match the ground truth on the planes
+//! and carry consistent sequences and timestamps; `focus-dff calibrate` recovers the
+//! simulator's lens focus model and writes it into the config.
+//!
+//! Needs the daemon binary: `cargo build -p focusd` before `cargo test -p focus-dff`.
+#![expect(
+    clippy::unwrap_used,
+    reason = "test helpers fail the test on any error"
+)]
+
+use std::collections::HashMap;
+use std::time::{Duration, Instant};
+
+use focusd_consumer::ipc::{create_node, service_name};
+use focusd_consumer::{DepthSubscriber, Next, StackSubscriber};
+use focusd_proto::config::Config;
+use focusd_test_support::{lens_from_header, TestEnv};
+use rustix::process::Signal;
+use shm_schema::{DepthView, ObstacleScan, ServiceNames};
+
+const SIZE: (u32, u32) = (320, 240);
+
+fn write_config(env: &TestEnv, name: &str) -> String {
+    let path = env.dir.join(name);
+    std::fs::write(
+        &path,
+        format!(
+            "# test robot\n[camera]\nwidth = {}\nheight = {}\n\n[sim]\nseed = 1\nrealtime = false\npreset = \"dslr\"\n\n[sweep]\nslices = 16\n\n[dff]\nwindow-px = 9\n",
+            SIZE.0, SIZE.1
+        ),
+    )
+    .unwrap();
+    path.display().to_string()
+}
+
+/// Relative errors of `depth` against `truth` where both are valid.
+fn rel_errors(depth: &[f32], truth: &[f32]) -> Vec<f32> {
+    let mut e: Vec<f32> = depth
+        .iter()
+        .zip(truth)
+        .filter(|&(&d, &t)| d > 0.0 && t > 0.0)
+        .map(|(&d, &t)| (d - t).abs() / t)
+        .collect();
+    e.sort_by(f32::total_cmp);
+    e
+}
+
+#[test]
+#[expect(
+    clippy::too_many_lines,
+    reason = "one scenario: daemon, consumer, reader, calibration, shutdown"
+)]
+fn depth_maps_from_the_process_match_ground_truth_and_calibration_recovers_the_lens() {
+    let env = TestEnv::new("dff");
+    let cfg_path = write_config(&env, "focusd.toml");
+    let mut daemon = env.spawn_daemon("focusd", &["--config", &cfg_path]);
+    daemon.wait_for_log("services created", Duration::from_secs(60));
+    let mut dff = env.spawn(
+        "focus-dff",
+        "focus-dff",
+        &["--config", &cfg_path, "--prefix", &env.prefix],
+    );
+    dff.wait_for_log("services created", Duration::from_secs(30));
+
+    let cfg = env.config();
+    let names = ServiceNames::new(&env.prefix).unwrap();
+    let (node, _) = create_node("dff-test", &cfg).unwrap();
+    let depth_sub = DepthSubscriber::open(&node, &names, "dff")
+        .expect("depth service exists once focus-dff is ready");
+    let obstacles = node
+        .service_builder(&service_name(&names.obstacles("dff").unwrap()).unwrap())
+        .publish_subscribe::<ObstacleScan>()
+        .open()
+        .unwrap()
+        .subscriber_builder()
+        .create()
+        .unwrap();
+    let mut stack_sub = StackSubscriber::new(names.clone(), 4);
+
+    // Stacks seen here: sequence → publish time, plus the (static scene's) ground truth and lens.
+    let mut sent: HashMap<u64, u64> = HashMap::new();
+    let mut truth: Option<Vec<f32>> = None;
+    let mut sim_lens = None;
+    let mut maps = 0;
+    let mut last_seq = None;
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while maps < 3 {
+        assert!(
+            Instant::now() < deadline,
+            "only {maps} depth maps within 120 s:\n{}",
+            dff.log_text()
+        );
+        while let Next::Stack(s) = stack_sub.next(&node, Duration::from_millis(10)).unwrap() {
+            let h = s.header();
+            sent.insert(h.sequence, h.publish_nanos);
+            if truth.is_none() {
+                truth = s.view().ground_truth_m().map(<[f32]>::to_vec);
+                sim_lens = Some(lens_from_header(&h.lens));
+            }
+        }
+        let Some(sample) = depth_sub.next(Duration::from_millis(200)).unwrap() else {
+            continue;
+        };
+        let v = DepthView::new(sample.user_header(), sample.payload()).unwrap();
+        let h = v.header();
+        assert_eq!((h.width, h.height), SIZE);
+        assert_eq!(h.method(), "dff");
+        assert!(h.stack_sent_nanos > 0);
+        assert!(
+            h.stack_sent_nanos <= h.stack_received_nanos
+                && h.stack_received_nanos <= h.computed_nanos
+                && h.computed_nanos <= h.published_nanos,
+            "stage timestamps in order: {h:?}"
+        );
+        if let Some(&p) = sent.get(&h.source_sequence) {
+            assert_eq!(
+                p, h.stack_sent_nanos,
+                "stack_sent_nanos is the stack's publish time"
+            );
+        }
+        if let Some(prev) = last_seq {
+            assert!(h.source_sequence > prev, "source sequences increase");
+        }
+        last_seq = Some(h.source_sequence);
+        assert!(h.intrinsics.fx > 0.0, "intrinsics forwarded");
+        let Some(gt) = &truth else { continue };
+        let errs = rel_errors(v.depth_m(), gt);
+        #[expect(clippy::cast_precision_loss, reason = "pixel counts")]
+        let coverage = errs.len() as f32 / gt.len() as f32;
+        let median = errs[errs.len() / 2];
+        let p80 = errs[errs.len() * 4 / 5];
+        eprintln!(
+            "depth map {}: coverage {coverage:.3}, median rel err {median:.4}, p80 {p80:.4}",
+            h.source_sequence
+        );
+        assert!(coverage > 0.2, "coverage {coverage}");
+        assert!(median < 0.05, "median relative error {median}");
+        assert!(p80 < 0.15, "80th percentile relative error {p80}");
+        assert!(
+            v.confidence()
+                .iter()
+                .zip(v.depth_m())
+                .all(|(&c, &d)| (d > 0.0) == (c > 0.0)),
+            "confidence is zero exactly where depth is invalid"
+        );
+        maps += 1;
+    }
+    let scan = obstacles.receive().unwrap().expect("an obstacle scan");
+    let scan = *scan.payload();
+    assert!(scan.is_valid());
+    assert_eq!(scan.band_count, 16);
+    assert!(
+        scan.angle_min_rad < 0.0 && scan.angle_max_rad > 0.0,
+        "{scan:?}"
+    );
+    assert!(
+        scan.nearest_m[..16].iter().any(|&d| d > 0.0),
+        "some band has a depth"
+    );
+
+    // Calibration, into a copy of the config.
+    let calib_cfg = write_config(&env, "calib.toml");
+    let mut calib = env.spawn(
+        "focus-dff",
+        "calibrate",
+        &[
+            "calibrate",
+            "--config",
+            &calib_cfg,
+            "--prefix",
+            &env.prefix,
+            "--stacks",
+            "2",
+            "--write",
+        ],
+    );
+    let status = calib
+        .wait_timeout(Duration::from_secs(120))
+        .expect("calibration finishes");
+    let log = calib.log_text();
+    assert!(status.success(), "calibrate exit {status}:\n{log}");
+    eprintln!("{log}");
+    let written = Config::load(std::path::Path::new(&calib_cfg)).unwrap();
+    let lens = written.dff.lens.expect("[dff.lens] written");
+    assert_eq!(written.sim.seed, 1, "the rest of the file is kept");
+    let truth_lens = sim_lens.expect("stacks carry the simulator's lens");
+    let mut fitted = truth_lens;
+    fitted.focus.sensor_distance_at_min_mm = lens.sensor_distance_at_min_mm;
+    fitted.focus.sensor_distance_at_max_mm = lens.sensor_distance_at_max_mm;
+    assert_eq!(
+        (lens.control_min, lens.control_max),
+        (truth_lens.focus.control_min, truth_lens.focus.control_max)
+    );
+    let err = focus_dff::calib::model_depth_error(&fitted, &truth_lens, 50);
+    assert!(err < 0.02, "median in-focus distance error {err}:\n{log}");
+
+    dff.signal(Signal::TERM);
+    let status = dff
+        .wait_timeout(Duration::from_secs(10))
+        .expect("focus-dff exits on SIGTERM");
+    assert!(status.success(), "clean exit: {status}\n{}", dff.log_text());
+    daemon.signal(Signal::TERM);
+    let status = daemon
+        .wait_timeout(Duration::from_secs(10))
+        .expect("focusd exits on SIGTERM");
+    assert!(status.success(), "{status}");
+}
