@@ -86,6 +86,7 @@ fn main() {
     println!("|---|---:|---|---:|---:|---:|");
     let mut tradeoff = Vec::new();
     let mut calib = Vec::new();
+    let mut variants = Vec::new();
     for preset in [LensPreset::Dslr, LensPreset::C920] {
         for seed in 0..seeds {
             let cap = capture(preset, seed);
@@ -93,6 +94,53 @@ fn main() {
                 .expect("stack");
             let n = cap.width as usize * cap.height as usize;
             let (mut depth, mut conf) = (vec![0.0; n], vec![0.0; n]);
+            let run = |step: u32, window: u32| {
+                let cfg = DffConfig {
+                    window_px: window,
+                    step_px: step,
+                    ..DffConfig::for_measure(FocusMeasure::ModifiedLaplacian)
+                };
+                let mut dff = DepthFromFocus::new(cap.width, cap.height, cfg).expect("dff config");
+                let (mut d, mut c) = (vec![0.0; n], vec![0.0; n]);
+                dff.compute(&view, &cap.lens, &mut d, &mut c).expect("dff");
+                (d, c)
+            };
+            let mut fine = None;
+            for (step, window) in [(1, 9), (2, 9), (3, 9), (2, 15), (3, 15), (4, 21)] {
+                let (d, c) = run(step, window);
+                let (s3, s4) = (score(&d, &c, &cap.truth, 0.3), score(&d, &c, &cap.truth, 0.4));
+                variants.push((
+                    preset.name(),
+                    seed,
+                    format!("step {step} window {window}"),
+                    s3.abs_rel,
+                    s3.coverage,
+                    s4.abs_rel,
+                    s4.coverage,
+                ));
+                if (step, window) == (1, 9) {
+                    fine = Some((d, c));
+                } else if let Some((fd, fc)) = &fine {
+                    let (mut d2, mut c2) = (fd.clone(), fc.clone());
+                    for i in 0..n {
+                        if c[i] > c2[i] {
+                            d2[i] = d[i];
+                            c2[i] = c[i];
+                        }
+                    }
+                    let (s3, s4) =
+                        (score(&d2, &c2, &cap.truth, 0.3), score(&d2, &c2, &cap.truth, 0.4));
+                    variants.push((
+                        preset.name(),
+                        seed,
+                        format!("fuse step 1 w 9 + step {step} w {window}"),
+                        s3.abs_rel,
+                        s3.coverage,
+                        s4.abs_rel,
+                        s4.coverage,
+                    ));
+                }
+            }
             for measure in FocusMeasure::ALL {
                 for window in [9_u32, 15] {
                     let cfg = DffConfig {
@@ -137,6 +185,17 @@ fn main() {
                 }
             }
         }
+    }
+    println!();
+    println!("Coarser scales and two-scale fusion (LAPM; fusion keeps, per pixel, the more confident of the two):");
+    println!("| preset | seed | variant | AbsRel @0.3 | coverage @0.3 | AbsRel @0.4 | coverage @0.4 |");
+    println!("|---|---:|---|---:|---:|---:|---:|");
+    for (p, seed, name, a3, c3, a4, c4) in variants {
+        println!(
+            "| {p} | {seed} | {name} | {a3:.4} | {:.1} % | {a4:.4} | {:.1} % |",
+            100.0 * c3,
+            100.0 * c4
+        );
     }
     println!();
     println!("Confidence threshold trade-off (LAPM, window 9):");
