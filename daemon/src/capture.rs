@@ -4,21 +4,20 @@
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
+use focusd_consumer::convert::{intrinsics_to_schema, lens_to_schema, transform_to_schema};
 use focusd_consumer::ipc::{now_nanos, termination_requested, Ipc};
-use focusd_consumer::{RateLimiter, StatsPublisher};
+use focusd_consumer::{systemd, RateLimiter, StatsPublisher};
 use focusd_proto::config::{Config, SweepMode};
-use focusd_proto::device::{Camera, CameraError, FrameMeta, Intrinsics, RigidTransform};
-use focusd_proto::optics::LensModel;
+use focusd_proto::device::{Camera, CameraError, FrameMeta};
 use focusd_proto::sweep::{plan_positions, RollingWindow, SweepOrder};
 use iceoryx2::prelude::*;
 use shm_schema::{
-    CameraIntrinsics, SliceMeta, StackHeader, StackLayout, Transform, FLAG_CHECKSUM,
-    FLAG_INTRINSICS, FLAG_LENS, FLAG_ROLLING, FOURCC_RGB24,
+    SliceMeta, StackHeader, StackLayout, FLAG_CHECKSUM, FLAG_INTRINSICS, FLAG_LENS, FLAG_ROLLING,
+    FOURCC_RGB24,
 };
 
 use crate::depth::{DepthAggregator, DepthThread};
 use crate::publisher::StackPublisher;
-use crate::systemd;
 
 /// Everything counted by the daemon; published on `{prefix}/stats/focusd`.
 #[derive(Debug, Default, Clone)]
@@ -51,40 +50,6 @@ pub struct Counters {
     pub sweep_efficiency: f64,
     /// Sequence of the last stack sent.
     pub last_sequence: u64,
-}
-
-fn to_schema_intrinsics(k: &Intrinsics) -> CameraIntrinsics {
-    CameraIntrinsics {
-        fx: k.fx,
-        fy: k.fy,
-        cx: k.cx,
-        cy: k.cy,
-        distortion: k.distortion,
-        width: k.width,
-        height: k.height,
-    }
-}
-
-fn to_schema_lens(m: &LensModel) -> shm_schema::LensModel {
-    shm_schema::LensModel {
-        focal_length_mm: m.lens.focal_length_mm,
-        f_number: m.lens.f_number,
-        pixel_pitch_um: m.lens.pixel_pitch_um,
-        sensor_distance_at_min_mm: m.focus.sensor_distance_at_min_mm,
-        sensor_distance_at_max_mm: m.focus.sensor_distance_at_max_mm,
-        control_min: m.focus.control_min,
-        control_max: m.focus.control_max,
-    }
-}
-
-fn to_schema_transform(t: &RigidTransform) -> Transform {
-    let r = &t.rotation;
-    Transform {
-        rotation: [
-            r[0][0], r[0][1], r[0][2], r[1][0], r[1][1], r[1][2], r[2][0], r[2][1], r[2][2],
-        ],
-        translation_m: t.translation_m,
-    }
 }
 
 /// How a capture attempt for one slice ended.
@@ -139,17 +104,17 @@ impl<'a> Capture<'a> {
         let mut template = StackHeader::default();
         layout.write_into(&mut template).context("stack layout")?;
         if let Some(k) = &info.intrinsics {
-            template.intrinsics = to_schema_intrinsics(k);
+            template.intrinsics = intrinsics_to_schema(k);
             template.flags |= FLAG_INTRINSICS;
         }
         if let Some(m) = camera.lens_model() {
-            template.lens = to_schema_lens(&m);
+            template.lens = lens_to_schema(&m);
             template.flags |= FLAG_LENS;
         }
         if let Some(d) = &depth {
-            template.depth_meta.ir_intrinsics = to_schema_intrinsics(&d.info.intrinsics);
+            template.depth_meta.ir_intrinsics = intrinsics_to_schema(&d.info.intrinsics);
             template.depth_meta.webcam_from_kinect =
-                to_schema_transform(&d.info.webcam_from_kinect);
+                transform_to_schema(&d.info.webcam_from_kinect);
         }
         if cfg.sweep.mode == SweepMode::Rolling {
             template.flags |= FLAG_ROLLING;

@@ -10,7 +10,6 @@ mod backends;
 mod capture;
 mod depth;
 mod publisher;
-mod systemd;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -18,7 +17,7 @@ use std::process::ExitCode;
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use focusd_consumer::ipc::create_node;
-use focusd_consumer::StatsPublisher;
+use focusd_consumer::{systemd, StatsPublisher};
 use focusd_proto::config::{CameraBackend, Config, DepthBackend, SweepMode};
 use shm_schema::{ServiceNames, StackLayout, FOURCC_RGB24};
 
@@ -90,23 +89,6 @@ struct RunArgs {
     /// Override publish.checksum.
     #[arg(long)]
     checksum: Option<bool>,
-}
-
-fn init_logging() {
-    use tracing_subscriber::EnvFilter;
-    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
-    // Under systemd the journal adds its own timestamps; plain lines read best there.
-    let journald = std::env::var_os("JOURNAL_STREAM").is_some();
-    let builder = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .with_ansi(false)
-        .with_target(false);
-    if journald {
-        builder.without_time().init();
-    } else {
-        builder.init();
-    }
 }
 
 fn load_config(args: &RunArgs) -> Result<Config> {
@@ -249,7 +231,7 @@ fn run(args: &RunArgs) -> Result<(), Failure> {
 }
 
 fn main() -> ExitCode {
-    init_logging();
+    focusd_consumer::logging::init("info");
     let cli = Cli::parse();
     match cli.command {
         Command::Validate { file } => match Config::load(&file) {

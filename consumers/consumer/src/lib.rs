@@ -11,11 +11,14 @@
 //! * [`DepthPublisher`]: the depth message every depth producer sends.
 #![forbid(unsafe_code)]
 
+pub mod convert;
 mod depth;
 pub mod ipc;
+pub mod logging;
 pub mod pictures;
 mod stats;
 mod subscriber;
+pub mod systemd;
 
 pub use depth::{DepthPublisher, DepthSubscriber};
 pub use stats::{RateLimiter, StatsPublisher};

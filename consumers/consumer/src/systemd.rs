@@ -1,5 +1,6 @@
-//! systemd notification: READY=1 once the services exist, WATCHDOG=1 from the capture loop,
-//! STATUS= with the current rates. Every call is a no-op outside systemd.
+//! systemd notification for every focusd process (`Type=notify` units): READY=1 once the
+//! services exist, WATCHDOG=1 from the main loop, STATUS= with current rates. Every call is a
+//! no-op outside systemd.
 
 use std::sync::Mutex;
 use std::time::{Duration, Instant};

@@ -70,14 +70,7 @@ fn load_config(cli: &Cli) -> anyhow::Result<focusd_proto::config::Config> {
 }
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
-        )
-        .with_writer(std::io::stderr)
-        .with_target(false)
-        .init();
+    focusd_consumer::logging::init("warn");
     let cli = Cli::parse();
     let result = load_config(&cli).and_then(|cfg| match &cli.command {
         Command::Status { json, wait } => status::run(&cfg, *json, *wait),

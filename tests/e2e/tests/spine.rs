@@ -11,11 +11,12 @@
 
 use std::time::{Duration, Instant};
 
+use focusd_consumer::convert::lens_from_schema;
 use focusd_consumer::ipc::{create_node, IpcNode};
 use focusd_consumer::{Next, ReceivedStack, StackSubscriber};
 use focusd_proto::device::ControlRange;
 use focusd_proto::sweep::plan_positions;
-use focusd_test_support::{lens_from_header, luma, TestEnv};
+use focusd_test_support::{luma, TestEnv};
 use rustix::process::Signal;
 use shm_schema::{ServiceNames, FLAG_DEPTH, FLAG_GROUND_TRUTH, FLAG_LENS};
 
@@ -150,7 +151,7 @@ fn check_sharpest_slice_matches_depth(v: &shm_schema::StackView<'_>) {
     let h = v.header();
     let (w, ht) = (h.width as usize, h.height as usize);
     let gt = v.ground_truth_m().unwrap();
-    let lens = lens_from_header(&h.lens);
+    let lens = lens_from_schema(&h.lens);
     let dioptre: Vec<f64> = v
         .slice_meta()
         .iter()

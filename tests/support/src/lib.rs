@@ -200,25 +200,6 @@ pub fn repo_root() -> PathBuf {
         .expect("repo root")
 }
 
-/// The proto lens model a stack header carries.
-#[must_use]
-pub fn lens_from_header(l: &shm_schema::LensModel) -> focusd_proto::optics::LensModel {
-    use focusd_proto::optics::{FocusModel, LensModel, ThinLens};
-    LensModel {
-        lens: ThinLens {
-            focal_length_mm: l.focal_length_mm,
-            f_number: l.f_number,
-            pixel_pitch_um: l.pixel_pitch_um,
-        },
-        focus: FocusModel {
-            control_min: l.control_min,
-            control_max: l.control_max,
-            sensor_distance_at_min_mm: l.sensor_distance_at_min_mm,
-            sensor_distance_at_max_mm: l.sensor_distance_at_max_mm,
-        },
-    }
-}
-
 /// Luma of packed RGB24 as f32.
 #[must_use]
 pub fn luma(rgb: &[u8]) -> Vec<f32> {
