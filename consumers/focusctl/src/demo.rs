@@ -3,6 +3,7 @@
 //! writes a contact sheet, the ground truth and — when a depth consumer runs — its depth
 //! picture with the error against ground truth.
 
+use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitCode, Stdio};
 use std::time::{Duration, Instant};
@@ -113,16 +114,15 @@ pub fn run(base: &Config, config_path: Option<&Path>, args: &DemoArgs) -> Result
         args.preset.clone(),
     ]);
     let daemon = spawn("focusd", &daemon_args, &args.out.join("focusd.log"))?;
-    let dff = match sibling("focus-dff") {
-        Some(_) => Some(spawn(
+    let dff = if sibling("focus-dff").is_some() {
+        Some(spawn(
             "focus-dff",
             &common,
             &args.out.join("focus-dff.log"),
-        )?),
-        None => {
-            println!("focus-dff is not built: running without live depth");
-            None
-        }
+        )?)
+    } else {
+        println!("focus-dff is not built: running without live depth");
+        None
     };
 
     let (node, _) = create_node(&format!("focusctl-demo-{}", std::process::id()), &cfg)?;
@@ -193,10 +193,11 @@ pub fn run(base: &Config, config_path: Option<&Path>, args: &DemoArgs) -> Result
                 c.publisher_restarts
             );
             if let Some((absrel, cov, lat)) = last_depth {
-                line.push_str(&format!(
+                let _ = write!(
+                    line,
                     " | depth maps={depth_count} AbsRel={absrel:.3} coverage={:.0}% latency={lat}ms",
                     cov * 100.0
-                ));
+                );
             }
             println!("{line}");
             last_print = Instant::now();
