@@ -76,6 +76,10 @@ fn capture(preset: LensPreset, seed: u64) -> Capture {
     }
 }
 
+#[expect(
+    clippy::too_many_lines,
+    reason = "one report: every table of the accuracy study in order"
+)]
 fn main() {
     let seeds: u64 = std::env::args()
         .nth(1)
@@ -108,7 +112,10 @@ fn main() {
             let mut fine = None;
             for (step, window) in [(1, 9), (2, 9), (3, 9), (2, 15), (3, 15), (4, 21)] {
                 let (d, c) = run(step, window);
-                let (s3, s4) = (score(&d, &c, &cap.truth, 0.3), score(&d, &c, &cap.truth, 0.4));
+                let (s3, s4) = (
+                    score(&d, &c, &cap.truth, 0.3),
+                    score(&d, &c, &cap.truth, 0.4),
+                );
                 variants.push((
                     preset.name(),
                     seed,
@@ -128,8 +135,10 @@ fn main() {
                             c2[i] = c[i];
                         }
                     }
-                    let (s3, s4) =
-                        (score(&d2, &c2, &cap.truth, 0.3), score(&d2, &c2, &cap.truth, 0.4));
+                    let (s3, s4) = (
+                        score(&d2, &c2, &cap.truth, 0.3),
+                        score(&d2, &c2, &cap.truth, 0.4),
+                    );
                     variants.push((
                         preset.name(),
                         seed,
@@ -188,7 +197,9 @@ fn main() {
     }
     println!();
     println!("Coarser scales and two-scale fusion (LAPM; fusion keeps, per pixel, the more confident of the two):");
-    println!("| preset | seed | variant | AbsRel @0.3 | coverage @0.3 | AbsRel @0.4 | coverage @0.4 |");
+    println!(
+        "| preset | seed | variant | AbsRel @0.3 | coverage @0.3 | AbsRel @0.4 | coverage @0.4 |"
+    );
     println!("|---|---:|---|---:|---:|---:|---:|");
     for (p, seed, name, a3, c3, a4, c4) in variants {
         println!(

@@ -12,10 +12,11 @@
 use std::collections::HashMap;
 use std::time::{Duration, Instant};
 
+use focusd_consumer::convert::lens_from_schema;
 use focusd_consumer::ipc::{create_node, service_name};
 use focusd_consumer::{DepthSubscriber, Next, StackSubscriber};
 use focusd_proto::config::Config;
-use focusd_test_support::{lens_from_header, TestEnv};
+use focusd_test_support::TestEnv;
 use rustix::process::Signal;
 use shm_schema::{DepthView, ObstacleScan, ServiceNames};
 
@@ -96,7 +97,7 @@ fn depth_maps_from_the_process_match_ground_truth_and_calibration_recovers_the_l
             sent.insert(h.sequence, h.publish_nanos);
             if truth.is_none() {
                 truth = s.view().ground_truth_m().map(<[f32]>::to_vec);
-                sim_lens = Some(lens_from_header(&h.lens));
+                sim_lens = Some(lens_from_schema(&h.lens));
             }
         }
         let Some(sample) = depth_sub.next(Duration::from_millis(200)).unwrap() else {

@@ -8,6 +8,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use focus_dff::calib::{collect_samples, fit_focus_model, FocusFit, FocusFitConfig, FocusSample};
 use focus_dff::register::Registration;
 use focus_dff::{DepthFromFocus, StackView};
+use focusd_consumer::convert::{intrinsics_from_schema, lens_from_schema, transform_from_schema};
 use focusd_consumer::ipc::create_node;
 use focusd_consumer::{ConsumerError, Next, RateLimiter, StackSubscriber};
 use focusd_proto::config::Config;
@@ -97,7 +98,7 @@ impl Collector<'_> {
         );
         let out = &mut self.out;
         out.swept = (out.swept.0.min(cmin), out.swept.1.max(cmax));
-        let stack_lens = (h.flags & FLAG_LENS != 0).then(|| common::lens_from_header(&h.lens));
+        let stack_lens = (h.flags & FLAG_LENS != 0).then(|| lens_from_schema(&h.lens));
         out.stack_lens = out.stack_lens.or(stack_lens);
         let focal = focal_length(self.cfg, self.opts, stack_lens.as_ref())
             .map_err(|e| Failure(exit::CONFIG, e))?;
@@ -127,8 +128,8 @@ impl Collector<'_> {
         .map_err(runtime)?;
         d.compute(&sv, &lens, &mut self.depth, &mut self.conf)
             .map_err(runtime)?;
-        let ir = common::intrinsics(&h.depth_meta.ir_intrinsics);
-        let pose = common::transform(&h.depth_meta.webcam_from_kinect);
+        let ir = intrinsics_from_schema(&h.depth_meta.ir_intrinsics);
+        let pose = transform_from_schema(&h.depth_meta.webcam_from_kinect);
         let filled = self
             .reg
             .register(kinect, &ir, &pose, &webcam, &mut self.registered)

@@ -3,10 +3,11 @@
 
 use anyhow::{bail, Context, Result};
 use focus_dff::{BandConfig, DffConfig, FocusMeasure};
+use focusd_consumer::convert::{intrinsics_from_schema, lens_from_schema};
 use focusd_proto::config::{self, Config, DffLensConfig};
-use focusd_proto::device::{Intrinsics, RigidTransform};
+use focusd_proto::device::Intrinsics;
 use focusd_proto::optics::{FocusModel, LensModel, ThinLens};
-use shm_schema::{CameraIntrinsics, StackHeader, Transform, FLAG_INTRINSICS, FLAG_LENS};
+use shm_schema::{StackHeader, FLAG_INTRINSICS, FLAG_LENS};
 
 /// Default configuration file.
 pub const DEFAULT_CONFIG: &str = "/etc/focusd/focusd.toml";
@@ -63,23 +64,6 @@ pub fn dff_config(d: &config::DffConfig) -> Result<DffConfig> {
     })
 }
 
-/// The optics lens model a stack header carries.
-pub fn lens_from_header(l: &shm_schema::LensModel) -> LensModel {
-    LensModel {
-        lens: ThinLens {
-            focal_length_mm: l.focal_length_mm,
-            f_number: l.f_number,
-            pixel_pitch_um: l.pixel_pitch_um,
-        },
-        focus: FocusModel {
-            control_min: l.control_min,
-            control_max: l.control_max,
-            sensor_distance_at_min_mm: l.sensor_distance_at_min_mm,
-            sensor_distance_at_max_mm: l.sensor_distance_at_max_mm,
-        },
-    }
-}
-
 /// The optics lens model of `[dff.lens]` (unknown f-number / pixel pitch are NaN: depth does
 /// not use them).
 pub fn lens_from_config(l: &DffLensConfig) -> LensModel {
@@ -112,42 +96,7 @@ pub fn lens_for(cfg: &config::DffConfig, h: &StackHeader) -> Option<(LensModel, 
     if let Some(l) = &cfg.lens {
         return Some((lens_from_config(l), LensSource::Config));
     }
-    (h.flags & FLAG_LENS != 0).then(|| (lens_from_header(&h.lens), LensSource::Stack))
-}
-
-/// Schema intrinsics as optics intrinsics.
-pub fn intrinsics(k: &CameraIntrinsics) -> Intrinsics {
-    Intrinsics {
-        width: k.width,
-        height: k.height,
-        fx: k.fx,
-        fy: k.fy,
-        cx: k.cx,
-        cy: k.cy,
-        distortion: k.distortion,
-    }
-}
-
-/// Optics intrinsics as schema intrinsics.
-pub fn schema_intrinsics(k: &Intrinsics) -> CameraIntrinsics {
-    CameraIntrinsics {
-        fx: k.fx,
-        fy: k.fy,
-        cx: k.cx,
-        cy: k.cy,
-        distortion: k.distortion,
-        width: k.width,
-        height: k.height,
-    }
-}
-
-/// Schema transform (row-major 3×3 + t) as a rigid transform.
-pub fn transform(t: &Transform) -> RigidTransform {
-    let r = &t.rotation;
-    RigidTransform {
-        rotation: [[r[0], r[1], r[2]], [r[3], r[4], r[5]], [r[6], r[7], r[8]]],
-        translation_m: t.translation_m,
-    }
+    (h.flags & FLAG_LENS != 0).then(|| (lens_from_schema(&h.lens), LensSource::Stack))
 }
 
 /// The webcam intrinsics of a `width × height` image: the stack's (scaled if they describe
@@ -155,7 +104,7 @@ pub fn transform(t: &Transform) -> RigidTransform {
 pub fn webcam_intrinsics(h: &StackHeader, lens: Option<&LensModel>) -> Option<Intrinsics> {
     let (w, ht) = (h.width, h.height);
     if h.flags & FLAG_INTRINSICS != 0 && h.intrinsics.fx > 0.0 && h.intrinsics.width > 0 {
-        let mut k = intrinsics(&h.intrinsics);
+        let mut k = intrinsics_from_schema(&h.intrinsics);
         if k.width != w || k.height != ht {
             let (sx, sy) = (
                 f64::from(w) / f64::from(k.width),
@@ -260,15 +209,5 @@ mod tests {
         let s = score(&[1.0, 0.0, 2.2, 0.0], &[1.0, 1.0, 2.0, 0.0]);
         assert!((s.abs_rel - 0.05).abs() < 1e-6, "{s:?}");
         assert!((s.coverage - 0.5).abs() < 1e-9);
-    }
-
-    #[test]
-    fn transform_is_row_major() {
-        let t = Transform {
-            rotation: [0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0],
-            translation_m: [0.1, 0.2, 0.3],
-        };
-        let p = transform(&t).apply([1.0, 0.0, 0.0]);
-        assert!((p[0] - 0.1).abs() < 1e-12 && (p[1] - 1.2).abs() < 1e-12);
     }
 }

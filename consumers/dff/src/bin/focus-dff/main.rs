@@ -32,37 +32,6 @@ mod exit {
 #[derive(Debug)]
 pub struct Failure(pub u8, pub anyhow::Error);
 
-/// systemd notification; every call is a no-op outside systemd.
-mod systemd {
-    use std::sync::Mutex;
-    use std::time::{Duration, Instant};
-
-    static LAST_WATCHDOG: Mutex<Option<Instant>> = Mutex::new(None);
-
-    /// Services exist.
-    pub fn ready() {
-        let _ = sd_notify::notify(&[sd_notify::NotifyState::Ready]);
-    }
-
-    /// Shutting down.
-    pub fn stopping() {
-        let _ = sd_notify::notify(&[sd_notify::NotifyState::Stopping]);
-    }
-
-    /// Watchdog ping, at most every 500 ms.
-    pub fn watchdog() {
-        let Ok(mut last) = LAST_WATCHDOG.lock() else {
-            return;
-        };
-        let now = Instant::now();
-        if last.is_some_and(|t| now.duration_since(t) < Duration::from_millis(500)) {
-            return;
-        }
-        *last = Some(now);
-        let _ = sd_notify::notify(&[sd_notify::NotifyState::Watchdog]);
-    }
-}
-
 #[derive(Debug, Parser)]
 #[command(
     name = "focus-dff",
@@ -109,22 +78,6 @@ enum Command {
     },
 }
 
-fn init_logging() {
-    use tracing_subscriber::EnvFilter;
-    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
-    let journald = std::env::var_os("JOURNAL_STREAM").is_some();
-    let builder = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .with_ansi(false)
-        .with_target(false);
-    if journald {
-        builder.without_time().init();
-    } else {
-        builder.init();
-    }
-}
-
 fn main_inner(cli: &Cli) -> Result<(), Failure> {
     let cfg = common::load_config(cli.config.as_deref(), cli.prefix.as_deref())
         .map_err(|e| Failure(exit::CONFIG, e))?;
@@ -166,7 +119,7 @@ fn main_inner(cli: &Cli) -> Result<(), Failure> {
 }
 
 fn main() -> ExitCode {
-    init_logging();
+    focusd_consumer::logging::init("info");
     let cli = Cli::parse();
     match main_inner(&cli) {
         Ok(()) => ExitCode::SUCCESS,

@@ -15,7 +15,8 @@ use focusd_proto::optics::LensModel;
 use shm_schema::{DepthLayout, ObstacleScan, ServiceNames, StackHeader, FOURCC_RGB24, MAX_BANDS};
 
 use crate::common::{self, LensSource, Score};
-use crate::{exit, systemd, Failure};
+use crate::{exit, Failure};
+use focusd_consumer::systemd;
 
 /// Depth workspace and publisher for one stack geometry.
 struct Pipeline {
@@ -260,7 +261,7 @@ impl Consumer<'_> {
             hdr.stack_received_nanos = received;
             hdr.computed_nanos = t1;
             if let Some(k) = &cam {
-                hdr.intrinsics = common::schema_intrinsics(k);
+                hdr.intrinsics = focusd_consumer::convert::intrinsics_to_schema(k);
             }
             if r.is_ok() {
                 band_coverage(depth, width as usize, bands, &mut coverage);
