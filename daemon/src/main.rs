@@ -7,6 +7,7 @@
 #![forbid(unsafe_code)]
 
 mod backends;
+mod calibrate;
 mod capture;
 mod depth;
 mod publisher;
@@ -51,6 +52,18 @@ enum Command {
     Validate {
         /// The TOML file.
         file: PathBuf,
+    },
+    /// Measure the frames the lens needs to settle after a focus change (frame-to-frame change
+    /// converging) and, with --write, store it as sweep.settle-frames in --config.
+    CalibrateSettle {
+        #[command(flatten)]
+        run: RunArgs,
+        /// Frames captured after each focus change.
+        #[arg(long, default_value_t = 12)]
+        frames_per_step: usize,
+        /// Write the result into the --config file.
+        #[arg(long)]
+        write: bool,
     },
 }
 
@@ -244,6 +257,31 @@ fn main() -> ExitCode {
                 ExitCode::from(exit::CONFIG)
             }
         },
+        Command::CalibrateSettle {
+            run: args,
+            frames_per_step,
+            write,
+        } => {
+            let cfg = match load_config(&args) {
+                Ok(c) => c,
+                Err(e) => {
+                    eprintln!("focusd: {e:#}");
+                    return ExitCode::from(exit::CONFIG);
+                }
+            };
+            if write && args.config.is_none() {
+                eprintln!("focusd: --write needs --config FILE to write into");
+                return ExitCode::from(exit::CONFIG);
+            }
+            let target = if write { args.config.as_deref() } else { None };
+            match calibrate::run(&cfg, frames_per_step, target) {
+                Ok(_) => ExitCode::SUCCESS,
+                Err(e) => {
+                    eprintln!("focusd: {e:#}");
+                    ExitCode::from(exit::DEVICE)
+                }
+            }
+        }
         Command::Run(args) => match run(&args) {
             Ok(()) => ExitCode::SUCCESS,
             Err(Failure(code, e)) => {

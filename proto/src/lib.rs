@@ -9,4 +9,5 @@
 pub mod config;
 pub mod device;
 pub mod optics;
+pub mod settle;
 pub mod sweep;
