@@ -186,7 +186,8 @@ impl DepthSubscriber {
         timeout: core::time::Duration,
     ) -> Result<Option<Sample<Ipc, [u8], DepthHeader>>, String> {
         let mut s = self.subscriber.receive().map_err(|e| format!("{e:?}"))?;
-        if s.is_none() {
+        if s.is_none() && !timeout.is_zero() {
+            // iceoryx2 0.10 treats a zero timeout as "wait forever": only wait for real ones.
             let _ = self.listener.timed_wait(|_| {}, timeout);
             s = self.subscriber.receive().map_err(|e| format!("{e:?}"))?;
         }

@@ -184,8 +184,13 @@ impl StackSubscriber {
             return Ok(Next::Stack(s));
         }
         if let Some((_, listener)) = &self.port {
-            // Wake on the daemon's event; a timeout just means no stack yet.
-            let _ = listener.timed_wait(|_| {}, timeout);
+            // Wake on the daemon's event; a timeout just means no stack yet. iceoryx2 0.10
+            // treats a zero timeout as "wait forever", so a zero timeout only polls.
+            if timeout.is_zero() {
+                let _ = listener.try_wait(|_| {});
+            } else {
+                let _ = listener.timed_wait(|_| {}, timeout);
+            }
         }
         if termination_requested(node) {
             return Err(ConsumerError::Terminated);
