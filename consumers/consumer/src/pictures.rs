@@ -1,7 +1,50 @@
 //! Pictures people look at: depth drawn with the turbo colour map and a scale bar in metres,
 //! and a contact sheet of a focal stack.
 
+use std::path::Path;
+
 use image::{Rgb, RgbImage};
+
+/// Creates `dir` (and parents) readable by its owner only: camera frames are private data.
+///
+/// # Errors
+/// When the directory cannot be created.
+pub fn create_private_dir(dir: &Path) -> std::io::Result<()> {
+    use std::os::unix::fs::DirBuilderExt;
+    std::fs::DirBuilder::new()
+        .recursive(true)
+        .mode(0o700)
+        .create(dir)
+}
+
+/// Writes `bytes` to `path` with mode 0600 (replacing it atomically).
+///
+/// # Errors
+/// When the file cannot be written.
+pub fn write_private(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    use std::io::Write;
+    use std::os::unix::fs::OpenOptionsExt;
+    let tmp = path.with_extension("part");
+    let mut f = std::fs::OpenOptions::new()
+        .write(true)
+        .create(true)
+        .truncate(true)
+        .mode(0o600)
+        .open(&tmp)?;
+    f.write_all(bytes)?;
+    f.sync_all()?;
+    std::fs::rename(tmp, path)
+}
+
+/// Encodes an RGB image as PNG and writes it with mode 0600.
+///
+/// # Errors
+/// When encoding or writing fails.
+pub fn save_png_private(img: &RgbImage, path: &Path) -> Result<(), image::ImageError> {
+    let mut png = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
+    write_private(path, &png).map_err(image::ImageError::IoError)
+}
 
 /// The turbo colour map at `x` in [0, 1] (polynomial approximation of Google's turbo).
 #[must_use]
@@ -208,6 +251,26 @@ mod tests {
         assert_eq!(img.get_pixel(0, 0).0, [0, 0, 0]);
         assert_ne!(img.get_pixel(1, 0).0, img.get_pixel(1, 1).0);
         assert_eq!(img.width(), 62);
+    }
+
+    #[test]
+    fn pictures_are_written_owner_only() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = std::env::temp_dir().join(format!("focusd-pictures-{}", std::process::id()));
+        create_private_dir(&dir.join("a")).unwrap();
+        let p = dir.join("a/x.png");
+        save_png_private(&RgbImage::new(2, 2), &p).unwrap();
+        assert_eq!(
+            std::fs::metadata(&p).unwrap().permissions().mode() & 0o777,
+            0o600
+        );
+        let d = std::fs::metadata(dir.join("a"))
+            .unwrap()
+            .permissions()
+            .mode()
+            & 0o777;
+        assert_eq!(d, 0o700);
+        std::fs::remove_dir_all(dir).unwrap();
     }
 
     #[test]

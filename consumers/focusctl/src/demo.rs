@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use focusd_consumer::ipc::create_node;
-use focusd_consumer::pictures::depth_picture;
+use focusd_consumer::pictures::{create_private_dir, depth_picture, save_png_private};
 use focusd_consumer::{DepthSubscriber, Next, StackSubscriber};
 use focusd_proto::config::Config;
 use shm_schema::{DepthView, ServiceNames};
@@ -56,8 +56,16 @@ fn spawn(name: &str, args: &[String], log: &Path) -> Result<ChildGuard> {
     let bin = sibling(name).with_context(|| {
         format!("{name} is not installed beside focusctl; build the workspace first (cargo build --release --workspace)")
     })?;
-    let log_file = std::fs::File::create(log)
-        .with_context(|| format!("cannot create log {}", log.display()))?;
+    let log_file = {
+        use std::os::unix::fs::OpenOptionsExt;
+        std::fs::OpenOptions::new()
+            .write(true)
+            .create(true)
+            .truncate(true)
+            .mode(0o600)
+            .open(log)
+    }
+    .with_context(|| format!("cannot create log {}", log.display()))?;
     let child = Command::new(&bin)
         .args(args)
         .stdin(Stdio::null())
@@ -94,7 +102,7 @@ fn score(depth: &DepthView<'_>, truth: &[f32], min_conf: f32) -> (f64, f64) {
     reason = "a linear script: start, watch, write, stop"
 )]
 pub fn run(base: &Config, config_path: Option<&Path>, args: &DemoArgs) -> Result<ExitCode> {
-    std::fs::create_dir_all(&args.out)
+    create_private_dir(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
     let prefix = format!("demo-{}", std::process::id());
     let mut cfg = base.clone();
@@ -175,8 +183,10 @@ pub fn run(base: &Config, config_path: Option<&Path>, args: &DemoArgs) -> Result
                         h.published_nanos.saturating_sub(h.stack_sent_nanos) / 1_000_000;
                     last_depth = Some((absrel, cov, latency_ms));
                 }
-                depth_picture(view.depth_m(), h.width, h.height, Some((0.4, 4.5)))
-                    .save(args.out.join("depth.png"))?;
+                save_png_private(
+                    &depth_picture(view.depth_m(), h.width, h.height, Some((0.4, 4.5))),
+                    &args.out.join("depth.png"),
+                )?;
             }
         }
         if last_print.elapsed() >= Duration::from_secs(1) {

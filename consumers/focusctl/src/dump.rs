@@ -6,7 +6,9 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use focusd_consumer::ipc::create_node;
-use focusd_consumer::pictures::{contact_sheet, depth_picture};
+use focusd_consumer::pictures::{
+    contact_sheet, create_private_dir, depth_picture, save_png_private, write_private,
+};
 use focusd_consumer::{Next, StackSubscriber};
 use focusd_proto::config::Config;
 use serde_json::json;
@@ -14,7 +16,7 @@ use shm_schema::{fourcc_name, ServiceNames, StackView, FOURCC_RGB24};
 
 /// Writes every slice, depth, ground truth, a contact sheet and `metadata.json` into `out`.
 pub fn write_stack(view: &StackView<'_>, out: &Path) -> Result<()> {
-    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    create_private_dir(out).with_context(|| format!("cannot create {}", out.display()))?;
     let h = view.header();
     if h.pixel_format != FOURCC_RGB24 {
         bail!(
@@ -31,14 +33,10 @@ pub fn write_stack(view: &StackView<'_>, out: &Path) -> Result<()> {
     let mut slices = Vec::with_capacity(view.len());
     for i in 0..view.len() {
         let s = packed(view.slice(i).context("slice")?);
-        image::save_buffer(
-            out.join(format!("slice_{i:02}.png")),
-            &s,
-            h.width,
-            h.height,
-            image::ColorType::Rgb8,
-        )
-        .context("cannot write a slice PNG")?;
+        let img = image::RgbImage::from_raw(h.width, h.height, s.clone())
+            .context("slice size does not match its header")?;
+        save_png_private(&img, &out.join(format!("slice_{i:02}.png")))
+            .context("cannot write a slice PNG")?;
         slices.push(s);
     }
     let refs: Vec<&[u8]> = slices.iter().map(Vec::as_slice).collect();
@@ -47,22 +45,26 @@ pub fn write_stack(view: &StackView<'_>, out: &Path) -> Result<()> {
         .iter()
         .map(|m| m.focus_requested)
         .collect();
-    contact_sheet(&refs, &focus, h.width, h.height)
-        .save(out.join("contact_sheet.png"))
-        .context("cannot write contact_sheet.png")?;
+    save_png_private(
+        &contact_sheet(&refs, &focus, h.width, h.height),
+        &out.join("contact_sheet.png"),
+    )
+    .context("cannot write contact_sheet.png")?;
     if let Some(d) = view.depth_m() {
-        depth_picture(d, h.depth_meta.width, h.depth_meta.height, Some((0.4, 4.5)))
-            .save(out.join("depth_sensor.png"))
+        let pic = depth_picture(d, h.depth_meta.width, h.depth_meta.height, Some((0.4, 4.5)));
+        save_png_private(&pic, &out.join("depth_sensor.png"))
             .context("cannot write depth_sensor.png")?;
     }
     if let Some(g) = view.ground_truth_m() {
-        depth_picture(g, h.width, h.height, Some((0.4, 4.5)))
-            .save(out.join("ground_truth.png"))
-            .context("cannot write ground_truth.png")?;
+        save_png_private(
+            &depth_picture(g, h.width, h.height, Some((0.4, 4.5))),
+            &out.join("ground_truth.png"),
+        )
+        .context("cannot write ground_truth.png")?;
     }
-    std::fs::write(
-        out.join("metadata.json"),
-        serde_json::to_string_pretty(&metadata(view))?,
+    write_private(
+        &out.join("metadata.json"),
+        serde_json::to_string_pretty(&metadata(view))?.as_bytes(),
     )
     .context("cannot write metadata.json")?;
     Ok(())
