@@ -11,7 +11,6 @@ use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use focusd_test_support::{repo_root, Proc, TestEnv};
-use rustix::process::Signal;
 use shm_schema::{FLAG_CHECKSUM, FLAG_DEPTH, FLAG_GROUND_TRUTH};
 
 const DEFAULT_PYTHON: &str = "/work/venvs/reader/bin/python";
@@ -222,13 +221,5 @@ fn python_reader_receives_stacks_zero_copy_with_the_daemons_checksum() {
     let sequences: Vec<u64> = lines.iter().map(|l| check_record(l, &mut daemon)).collect();
     assert!(sequences.windows(2).all(|w| w[1] > w[0]), "{sequences:?}");
 
-    daemon.signal(Signal::TERM);
-    let status = daemon
-        .wait_timeout(Duration::from_secs(10))
-        .expect("exits on SIGTERM");
-    assert!(
-        status.success(),
-        "clean exit: {status}\n{}",
-        daemon.log_text()
-    );
+    daemon.terminate_cleanly(Duration::from_secs(10));
 }

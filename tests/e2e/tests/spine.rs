@@ -133,15 +133,7 @@ fn stacks_reach_a_subscriber_process_with_physics_intact() {
     });
     assert!(sequences.windows(2).all(|w| w[1] > w[0]), "{sequences:?}");
     assert_eq!(sub.counters().malformed, 0);
-    daemon.signal(Signal::TERM);
-    let status = daemon
-        .wait_timeout(Duration::from_secs(10))
-        .expect("exits on SIGTERM");
-    assert!(
-        status.success(),
-        "clean exit: {status}\n{}",
-        daemon.log_text()
-    );
+    daemon.terminate_cleanly(Duration::from_secs(10));
 }
 
 /// For the pixels of a plane at depth d, the sharpest slice is the one whose in-focus
@@ -339,11 +331,7 @@ fn sigterm_exits_cleanly_and_removes_the_shared_memory() {
         !segments_of(&ports).is_empty(),
         "the daemon created shared memory"
     );
-    d.signal(Signal::TERM);
-    let status = d
-        .wait_timeout(Duration::from_secs(10))
-        .expect("exits on SIGTERM");
-    assert!(status.success(), "{status}: {}", d.log_text());
+    d.terminate_cleanly(Duration::from_secs(10));
     let left = segments_of(&ports);
     assert!(left.is_empty(), "left behind: {left:?}");
     assert!(d.log_text().contains("focusd stopped"));

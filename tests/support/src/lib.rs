@@ -125,6 +125,25 @@ impl Proc {
         None
     }
 
+    /// Sends SIGTERM and asserts a clean exit (status 0) within `timeout`.
+    ///
+    /// # Panics
+    /// When the process does not exit in time or exits with a failure.
+    pub fn terminate_cleanly(&mut self, timeout: Duration) {
+        self.signal(rustix::process::Signal::TERM);
+        let status = self.wait_timeout(timeout).unwrap_or_else(|| {
+            panic!(
+                "no exit within {timeout:?} of SIGTERM:\n{}",
+                self.log_text()
+            )
+        });
+        assert!(
+            status.success(),
+            "unclean exit: {status}\n{}",
+            self.log_text()
+        );
+    }
+
     /// The log so far.
     #[must_use]
     pub fn log_text(&self) -> String {
