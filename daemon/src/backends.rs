@@ -22,6 +22,8 @@ pub fn sim_config(cfg: &Config) -> focusd_sim::SimConfig {
         realtime: cfg.sim.realtime,
         settle_frames: cfg.sim.lens_settle_frames,
         focus_breathing: cfg.sim.focus_breathing,
+        unplug_every_frames: cfg.sim.unplug_every_frames,
+        unplug_reopen_failures: cfg.sim.unplug_reopen_failures,
         ..focusd_sim::SimConfig::default()
     }
 }

@@ -226,6 +226,10 @@ pub struct SimConfig {
     pub lens_settle_frames: u32,
     /// Relative magnification change across the focus range (0 = off).
     pub focus_breathing: f64,
+    /// Fault injection: the simulated webcam unplugs itself every this many frames (0 = never).
+    pub unplug_every_frames: u64,
+    /// Failed reopen attempts after each simulated unplug before the camera is back.
+    pub unplug_reopen_failures: u32,
 }
 
 impl Default for SimConfig {
@@ -236,6 +240,8 @@ impl Default for SimConfig {
             realtime: true,
             lens_settle_frames: 1,
             focus_breathing: 0.0,
+            unplug_every_frames: 0,
+            unplug_reopen_failures: 2,
         }
     }
 }

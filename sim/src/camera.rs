@@ -104,6 +104,8 @@ pub struct SimCamera {
     blend_scratch: Vec<u16>,
     unplugged: bool,
     reopen_failures_left: u32,
+    /// Frames left before the next scheduled unplug ([`SimConfig::unplug_every_frames`]).
+    frames_until_unplug: u64,
 }
 
 impl std::fmt::Debug for SimCamera {
@@ -152,6 +154,7 @@ impl SimCamera {
             blend_scratch: Vec::new(),
             unplugged: false,
             reopen_failures_left: 0,
+            frames_until_unplug: cfg.unplug_every_frames,
         };
         cam.update_ground_truth();
         Ok(cam)
@@ -345,6 +348,15 @@ impl Camera for SimCamera {
     fn next_frame(&mut self, out: &mut [u8]) -> Result<FrameMeta, CameraError> {
         if self.unplugged {
             return Err(CameraError::Disconnected("simulated unplug".into()));
+        }
+        let every = self.cfg.unplug_every_frames;
+        if every > 0 {
+            self.frames_until_unplug = self.frames_until_unplug.saturating_sub(1);
+            if self.frames_until_unplug == 0 {
+                self.frames_until_unplug = every;
+                self.unplug(self.cfg.unplug_reopen_failures);
+                return Err(CameraError::Disconnected("simulated unplug".into()));
+            }
         }
         let expected = self.view.width * self.view.height * 3;
         if out.len() != expected {

@@ -167,6 +167,11 @@ pub struct SimConfig {
     pub kinect_pose: RigidTransform,
     /// Fake Kinect V2 parameters.
     pub kinect: KinectConfig,
+    /// Fault injection: the camera unplugs itself every this many frames (0 = never), like a
+    /// USB cable pulled mid-sweep, so the daemon's reconnect path runs on the simulator too.
+    pub unplug_every_frames: u64,
+    /// Failed `reopen` attempts after each simulated unplug before the device is back.
+    pub unplug_reopen_failures: u32,
 }
 
 impl Default for SimConfig {
@@ -193,6 +198,8 @@ impl Default for SimConfig {
                 translation_m: [0.0, 0.05, 0.0],
             },
             kinect: KinectConfig::default(),
+            unplug_every_frames: 0,
+            unplug_reopen_failures: 2,
         }
     }
 }

@@ -377,3 +377,64 @@ fn rolling_mode_publishes_after_every_new_slice() {
     });
     assert!(compared >= 5, "only {compared} consecutive pairs compared");
 }
+
+#[test]
+fn the_daemon_survives_camera_unplugs_and_counts_them() {
+    let env = TestEnv::new("unplug");
+    let cfg_path = env.dir.join("focusd.toml");
+    std::fs::write(
+        &cfg_path,
+        "[sim]\nunplug-every-frames = 30\nunplug-reopen-failures = 2\n\
+         [publish]\nstats-interval-ms = 200\n",
+    )
+    .unwrap();
+    let cfg_arg = cfg_path.display().to_string();
+    let mut d = env.spawn_daemon(
+        "focusd",
+        &[
+            "--config",
+            &cfg_arg,
+            "--slices",
+            "4",
+            "--size",
+            "64x48",
+            "--depth-sensor",
+            "none",
+        ],
+    );
+    d.wait_for_log("services created", Duration::from_secs(60));
+    let (node, mut sub) = subscriber(&env, "e2e-unplug");
+    let mut sequences = Vec::new();
+    // 30 frames between unplugs, 8 frames a stack: several unplugs happen while these arrive.
+    take(&node, &mut sub, 12, Duration::from_secs(60), |s| {
+        sequences.push(s.header().sequence);
+    });
+    assert!(sequences.windows(2).all(|w| w[1] > w[0]), "{sequences:?}");
+    let log = d.wait_for_log("camera is back", Duration::from_secs(10));
+    assert!(log.contains("camera lost (simulated unplug)"), "{log}");
+    // The figures through the real focusctl, as a user would read them.
+    let out = std::process::Command::new(focusd_test_support::bin("focusctl"))
+        .args(["--prefix", &env.prefix, "status", "--json", "--wait", "3"])
+        .env("FOCUSD_IPC_ROOT", &env.ipc_root)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let stats = &v[format!("{}/stats/focusd", env.prefix)];
+    let reconnects = stats["reconnects"].as_f64().unwrap();
+    let aborted = stats["stacks_aborted"].as_f64().unwrap();
+    assert!(reconnects >= 1.0, "{stats}");
+    assert!(
+        aborted >= 1.0,
+        "a stack interrupted by the unplug is counted: {stats}"
+    );
+    assert!(
+        d.child.try_wait().unwrap().is_none(),
+        "the daemon keeps running"
+    );
+    d.terminate_cleanly(Duration::from_secs(10));
+}
