@@ -13,7 +13,6 @@ use focusd_proto::sweep::{plan_positions, RollingWindow, SweepOrder};
 use iceoryx2::prelude::*;
 use shm_schema::{
     SliceMeta, StackHeader, StackLayout, FLAG_CHECKSUM, FLAG_INTRINSICS, FLAG_LENS, FLAG_ROLLING,
-    FOURCC_RGB24,
 };
 
 use crate::depth::{DepthAggregator, DepthThread};
@@ -450,7 +449,6 @@ impl<'a> Capture<'a> {
         h.slice_meta = *metas;
         h.frames_dropped_total = self.counters.frames_dropped;
         h.stacks_dropped_total = self.counters.stacks_dropped;
-        h.pixel_format = FOURCC_RGB24;
         if let Some(a) = agg {
             let r = h.depth;
             let block = &mut payload[usize::try_from(r.offset).unwrap_or(0)

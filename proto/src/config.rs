@@ -672,7 +672,7 @@ mod tests {
     }
 
     #[test]
-    fn ipc_root_prefers_the_environment() {
+    fn ipc_root_falls_back_to_the_config_key() {
         let mut c = Config::default();
         c.publish.ipc_root = PathBuf::from("/run/x");
         // The environment variable is only read here; tests in this crate never set it.

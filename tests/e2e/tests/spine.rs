@@ -27,6 +27,16 @@ const C920_RANGE: ControlRange = ControlRange {
     default: 0,
 };
 
+/// A small, fast sweep for the lifecycle tests: 4 slices of 64×48, no depth sensor.
+const SMALL: [&str; 6] = ["--slices", "4", "--size", "64x48", "--depth-sensor", "none"];
+
+/// `SMALL` after `extra`.
+fn small_with<'a>(extra: &[&'a str]) -> Vec<&'a str> {
+    let mut v = extra.to_vec();
+    v.extend_from_slice(&SMALL);
+    v
+}
+
 /// Receives `n` stacks, calling `check` on each, panicking after `timeout`.
 fn take<F: FnMut(&ReceivedStack)>(
     node: &IpcNode,
@@ -226,7 +236,7 @@ fn check_sharpest_slice_matches_depth(v: &shm_schema::StackView<'_>) {
 #[test]
 fn a_consumer_survives_kill_9_of_the_daemon_and_stale_files_are_removed() {
     let env = TestEnv::new("restart");
-    let args = ["--slices", "4", "--size", "64x48", "--depth-sensor", "none"];
+    let args = SMALL;
     let mut first = env.spawn_daemon("focusd-1", &args);
     first.wait_for_log("services created", Duration::from_secs(60));
     let (node, mut sub) = subscriber(&env, "e2e-restart");
@@ -241,11 +251,7 @@ fn a_consumer_survives_kill_9_of_the_daemon_and_stale_files_are_removed() {
     );
     let mut second = env.spawn_daemon("focusd-2", &args);
     second.wait_for_log("services created", Duration::from_secs(60));
-    let mut restarted_seen = false;
-    take(&node, &mut sub, 3, Duration::from_secs(60), |_| {
-        restarted_seen |= true;
-    });
-    assert!(restarted_seen);
+    take(&node, &mut sub, 3, Duration::from_secs(60), |_| {});
     let c = sub.counters();
     assert_eq!(
         c.publisher_restarts, 1,
@@ -300,7 +306,7 @@ fn segments_of(ports: &[String]) -> Vec<String> {
 #[test]
 fn a_second_daemon_on_the_same_prefix_is_refused() {
     let env = TestEnv::new("second");
-    let args = ["--slices", "4", "--size", "64x48", "--depth-sensor", "none"];
+    let args = SMALL;
     let mut first = env.spawn_daemon("focusd-1", &args);
     first.wait_for_log("services created", Duration::from_secs(60));
     let mut second = env.spawn_daemon("focusd-2", &args);
@@ -320,10 +326,7 @@ fn a_second_daemon_on_the_same_prefix_is_refused() {
 #[test]
 fn sigterm_exits_cleanly_and_removes_the_shared_memory() {
     let env = TestEnv::new("sigterm");
-    let mut d = env.spawn_daemon(
-        "focusd",
-        &["--slices", "4", "--size", "64x48", "--depth-sensor", "none"],
-    );
+    let mut d = env.spawn_daemon("focusd", &SMALL);
     d.wait_for_log("services created", Duration::from_secs(60));
     std::thread::sleep(Duration::from_millis(300));
     let ports = daemon_ports(&env);
@@ -340,19 +343,7 @@ fn sigterm_exits_cleanly_and_removes_the_shared_memory() {
 #[test]
 fn rolling_mode_publishes_after_every_new_slice() {
     let env = TestEnv::new("rolling");
-    let mut d = env.spawn_daemon(
-        "focusd",
-        &[
-            "--mode",
-            "rolling",
-            "--slices",
-            "4",
-            "--size",
-            "64x48",
-            "--depth-sensor",
-            "none",
-        ],
-    );
+    let mut d = env.spawn_daemon("focusd", &small_with(&["--mode", "rolling"]));
     d.wait_for_log("services created", Duration::from_secs(60));
     let (node, mut sub) = subscriber(&env, "e2e-rolling");
     let mut previous: Option<Vec<u64>> = None;
@@ -389,19 +380,7 @@ fn the_daemon_survives_camera_unplugs_and_counts_them() {
     )
     .unwrap();
     let cfg_arg = cfg_path.display().to_string();
-    let mut d = env.spawn_daemon(
-        "focusd",
-        &[
-            "--config",
-            &cfg_arg,
-            "--slices",
-            "4",
-            "--size",
-            "64x48",
-            "--depth-sensor",
-            "none",
-        ],
-    );
+    let mut d = env.spawn_daemon("focusd", &small_with(&["--config", &cfg_arg]));
     d.wait_for_log("services created", Duration::from_secs(60));
     let (node, mut sub) = subscriber(&env, "e2e-unplug");
     let mut sequences = Vec::new();
