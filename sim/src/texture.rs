@@ -10,7 +10,8 @@ use rand_chacha::ChaCha8Rng;
 /// Which generator made a texture.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum TextureKind {
-    /// Sum of value-noise octaves with amplitude ∝ wavelength (1/f amplitude spectrum).
+    /// Sum of value-noise octaves of equal amplitude: equal contrast per octave, the 1/f
+    /// amplitude spectrum of natural images (Field 1987).
     Fractal,
     /// Dead leaves: random discs and rectangles, radii with density ∝ r⁻³.
     DeadLeaves,
@@ -175,15 +176,19 @@ fn value_noise_octave(w: usize, h: usize, cell: f64, wrap: bool, rng: &mut ChaCh
     out
 }
 
-/// 1/f noise: octaves from a quarter of the texture down to 1 texel, amplitude ∝ cell size.
+/// 1/f noise: octaves from a quarter of the texture down to 1 texel, all of one amplitude.
+///
+/// A 2-D amplitude spectrum ∝ 1/f is a power density ∝ 1/f², whose integral over an octave
+/// (`∫ 2πf df / f²` from f to 2f) is the same for every octave: equal variance per octave.
+/// (Weighting octaves by their wavelength instead gives a 1/f² amplitude spectrum: a surface far
+/// smoother than natural ones, with almost no contrast at the pixel scale.)
 fn pink_noise(w: usize, h: usize, rng: &mut ChaCha8Rng) -> Vec<f32> {
     let mut acc = vec![0.0f32; w * h];
     let mut cell = (w.max(h) as f64 / 4.0).max(2.0);
     while cell >= 1.0 {
-        let amp = cell as f32;
         let oct = value_noise_octave(w, h, cell, true, rng);
         for (a, o) in acc.iter_mut().zip(oct) {
-            *a += amp * o;
+            *a += o;
         }
         cell /= 2.0;
     }
@@ -298,14 +303,16 @@ mod tests {
     fn pink_noise_has_structure_at_all_scales() {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let t = Texture::generate(TextureKind::Fractal, 256, 256, true, &mut rng);
-        // For a 1/f amplitude spectrum the structure function grows with lag, but far
-        // slower than for smooth noise (∝ lag²) and it is not flat as for white noise.
+        // With equal variance per octave (a 1/f amplitude spectrum) the structure function
+        // grows by about the same step for every doubling of the lag (logarithmically): not
+        // flat as for white noise, and far slower than for a 1/f² spectrum, where it grows
+        // about in proportion to the lag (×4 per two doublings), or smooth noise (∝ lag²).
         let e1 = lag_energy(&t, 1);
         let e4 = lag_energy(&t, 4);
         let e16 = lag_energy(&t, 16);
-        assert!(e1 > 0.5, "fine detail present: {e1}");
+        assert!(e1 > 20.0, "fine detail present: {e1}");
         assert!(e4 > 1.3 * e1 && e16 > 1.3 * e4, "{e1} {e4} {e16}");
-        assert!(e16 < 16.0 * e4, "not smooth: {e4} {e16}");
+        assert!(e4 < 3.0 * e1 && e16 < 3.0 * e4, "scale invariant: {e1} {e4} {e16}");
     }
 
     #[test]
