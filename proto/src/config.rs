@@ -314,9 +314,9 @@ impl Default for DffConfig {
         Self {
             measure: "sml".to_owned(),
             window_px: 9,
-            min_confidence: 0.3,
+            min_confidence: 0.4,
             bands: 16,
-            step_px: 1,
+            step_px: 2,
             min_energy: None,
             band_quantile: 0.05,
             band_min_pixels: 50,

@@ -100,17 +100,19 @@ pub struct DffConfig {
 }
 
 impl DffConfig {
-    /// Defaults for a measure: 9-pixel window, Gaussian interpolation, the measure's noise
-    /// floor, confidence ≥ 0.3, 16 obstacle bands, two threads.
+    /// Defaults for a measure: 9-pixel window, modified-Laplacian step 2, Gaussian
+    /// interpolation, the measure's noise floor, confidence ≥ 0.4, 16 obstacle bands, two
+    /// threads (the best trade-off measured on the simulator's `dslr` scenes; see the
+    /// `sim_accuracy` example).
     #[must_use]
     pub fn for_measure(measure: FocusMeasure) -> Self {
         Self {
             measure,
             window_px: 9,
-            step_px: 1,
+            step_px: 2,
             interpolation: PeakInterpolation::Gaussian,
             min_energy: measure.default_min_energy(),
-            min_confidence: 0.3,
+            min_confidence: 0.4,
             accept_edge_peaks: false,
             bands: BandConfig::default(),
             alignment: None,
