@@ -40,7 +40,9 @@
 use focusd_proto::optics::LensModel;
 use rayon::prelude::*;
 
-use crate::measure::{measure_strip, FocusMeasure, ImageGeom, LumaSource, RowSink, StripScratch};
+use crate::measure::{
+    measure_strip, FocusMeasure, ImageGeom, LumaSource, PixelFormat, RowSink, StripScratch,
+};
 use crate::obstacles::{nearest_per_band, BandConfig};
 
 /// The one invalid depth value of the project (see `focusd-shm-schema`).
@@ -135,6 +137,7 @@ pub struct StackView<'a> {
     height: u32,
     row_stride_bytes: usize,
     controls: &'a [i32],
+    format: PixelFormat,
 }
 
 /// Why a [`StackView`] could not be made.
@@ -148,11 +151,19 @@ pub enum StackViewError {
         /// Height.
         height: u32,
     },
-    /// A row stride shorter than a packed RGB24 row.
-    #[error("row stride {stride} bytes is shorter than one RGB24 row of {width} pixels ({} bytes); pass at least {}", 3 * u64::from(*width), 3 * u64::from(*width))]
+    /// A row stride shorter than a packed row.
+    #[error("row stride {stride} bytes is shorter than one {format:?} row of {width} pixels ({} bytes); pass at least that", format.bytes_per_pixel() as u64 * u64::from(*width))]
     Stride {
         /// Given stride.
         stride: usize,
+        /// Width.
+        width: u32,
+        /// Pixel format.
+        format: PixelFormat,
+    },
+    /// YUYV with an odd width (a 4:2:2 pair would be split).
+    #[error("a YUYV stack must have an even width, not {width}; configure an even capture width")]
+    OddYuyvWidth {
         /// Width.
         width: u32,
     },
@@ -185,13 +196,39 @@ impl<'a> StackView<'a> {
         row_stride_bytes: usize,
         controls: &'a [i32],
     ) -> Result<Self, StackViewError> {
+        Self::with_format(
+            pixels,
+            width,
+            height,
+            row_stride_bytes,
+            controls,
+            PixelFormat::Rgb24,
+        )
+    }
+
+    /// Like [`StackView::new`] for slices in `format`.
+    ///
+    /// # Errors
+    /// [`StackViewError`] when the sizes do not add up, or a YUYV width is odd.
+    pub fn with_format(
+        pixels: &'a [u8],
+        width: u32,
+        height: u32,
+        row_stride_bytes: usize,
+        controls: &'a [i32],
+        format: PixelFormat,
+    ) -> Result<Self, StackViewError> {
         if width == 0 || height == 0 {
             return Err(StackViewError::Empty { width, height });
         }
-        if row_stride_bytes < 3 * width as usize {
+        if format == PixelFormat::Yuyv && width % 2 == 1 {
+            return Err(StackViewError::OddYuyvWidth { width });
+        }
+        if row_stride_bytes < format.bytes_per_pixel() * width as usize {
             return Err(StackViewError::Stride {
                 stride: row_stride_bytes,
                 width,
+                format,
             });
         }
         let expected = controls.len() * height as usize * row_stride_bytes;
@@ -210,6 +247,7 @@ impl<'a> StackView<'a> {
             height,
             row_stride_bytes,
             controls,
+            format,
         })
     }
 
@@ -248,6 +286,12 @@ impl<'a> StackView<'a> {
     #[must_use]
     pub fn controls(&self) -> &'a [i32] {
         self.controls
+    }
+
+    /// Pixel format of the slices.
+    #[must_use]
+    pub fn format(&self) -> PixelFormat {
+        self.format
     }
 
     #[inline(always)]
@@ -594,6 +638,7 @@ impl DepthFromFocus {
             width: w,
             height: h,
             row_stride_bytes: stack.row_stride_bytes,
+            format: stack.format,
         };
         let cfg = &self.cfg;
         let half = (cfg.window_px / 2) as usize;
@@ -1024,6 +1069,7 @@ fn finish_strip(
     clippy::cast_possible_truncation,
     clippy::many_single_char_names,
     clippy::float_cmp,
+    clippy::cast_sign_loss,
     reason = "test arithmetic on small images"
 )]
 mod tests {
@@ -1205,6 +1251,93 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// Packed RGB24 grey slices → YUYV with BT.601 limited-range luma and neutral chroma.
+    fn rgb_to_yuyv(rgb: &[u8]) -> Vec<u8> {
+        rgb.chunks_exact(3)
+            .flat_map(|px| {
+                let y = 16.0
+                    + 219.0 / 255.0
+                        * (0.299 * f32::from(px[0])
+                            + 0.587 * f32::from(px[1])
+                            + 0.114 * f32::from(px[2]));
+                [y.round() as u8, 128]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn yuyv_stacks_give_the_depth_of_the_same_rgb_stack() {
+        let (w, h) = (48, 40);
+        let tex = synthetic::texture(w, h, 4);
+        let controls = sweep(26);
+        let lens = test_lens();
+        let depth: Vec<f32> = (0..w * h)
+            .map(|i| if i % w < w / 2 { 0.6 } else { 1.3 })
+            .collect();
+        let rgb = synthetic::render_stack(&tex, w, h, &depth, &lens, &controls, 1.0, 3);
+        let yuyv = rgb_to_yuyv(&rgb);
+        let cfg = DffConfig::default();
+        let (mut d_rgb, mut c_rgb) = (vec![0.0; w * h], vec![0.0; w * h]);
+        let (mut d_yuv, mut c_yuv) = (vec![0.0; w * h], vec![0.0; w * h]);
+        let mut dff = DepthFromFocus::new(w as u32, h as u32, cfg).expect("config");
+        let rgb_view = StackView::packed(&rgb, w as u32, h as u32, &controls).expect("view");
+        dff.compute(&rgb_view, &lens, &mut d_rgb, &mut c_rgb)
+            .expect("rgb");
+        let yuv_view = StackView::with_format(
+            &yuyv,
+            w as u32,
+            h as u32,
+            2 * w,
+            &controls,
+            PixelFormat::Yuyv,
+        )
+        .expect("view");
+        assert_eq!(yuv_view.format(), PixelFormat::Yuyv);
+        let stats = dff
+            .compute(&yuv_view, &lens, &mut d_yuv, &mut c_yuv)
+            .expect("yuyv");
+        assert!(stats.coverage() > 0.8, "{stats:?}");
+        let (err, n) = abs_rel(&d_yuv, &depth, |_| true);
+        assert!(err < 0.05, "YUYV AbsRel {err} over {n}");
+        // Same luma up to 8-bit rounding: the depths agree pixel by pixel.
+        let (mut both, mut close) = (0, 0);
+        for (&a, &b) in d_rgb.iter().zip(&d_yuv) {
+            if a > 0.0 && b > 0.0 {
+                both += 1;
+                close += usize::from((a - b).abs() < 0.02 * a);
+            }
+        }
+        assert!(
+            both > w * h * 3 / 4 && close * 100 > both * 95,
+            "{close}/{both}"
+        );
+        // The chroma bytes are never read: changing them changes nothing.
+        let tinted: Vec<u8> = yuyv
+            .iter()
+            .enumerate()
+            .map(|(i, &v)| if i % 2 == 1 { (i * 37 % 256) as u8 } else { v })
+            .collect();
+        let view = StackView::with_format(
+            &tinted,
+            w as u32,
+            h as u32,
+            2 * w,
+            &controls,
+            PixelFormat::Yuyv,
+        )
+        .expect("view");
+        let (mut d2, mut c2) = (vec![0.0; w * h], vec![0.0; w * h]);
+        dff.compute(&view, &lens, &mut d2, &mut c2).expect("tinted");
+        assert_eq!(d2, d_yuv);
+        // Odd widths and short strides are refused with the reason.
+        let e = StackView::with_format(&yuyv, 47, 40, 2 * w, &controls, PixelFormat::Yuyv)
+            .expect_err("odd");
+        assert!(e.to_string().contains("even width"), "{e}");
+        let e = StackView::with_format(&yuyv, 48, 40, 2 * w - 2, &controls, PixelFormat::Yuyv)
+            .expect_err("stride");
+        assert!(e.to_string().contains("96 bytes"), "{e}");
     }
 
     #[test]

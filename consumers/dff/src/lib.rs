@@ -1,6 +1,6 @@
 //! Classical depth from focus for focusd: a depth feed that needs no trained model.
 //!
-//! Given a focal stack (packed RGB24 slices taken at known focus control values) and the lens
+//! Given a focal stack (packed RGB24 or YUYV slices taken at known focus control values) and the lens
 //! focus model, [`DepthFromFocus`] computes per pixel a metric depth and a confidence:
 //!
 //! 1. a focus measure from Pertuz et al. 2013 on luma, averaged over a square window with O(1)
@@ -32,5 +32,5 @@ pub use dff::{
     peak_offset, DepthFromFocus, DffConfig, DffConfigError, DffError, DffStats, PeakInterpolation,
     SliceAlignment, StackView, StackViewError, INVALID_DEPTH_M,
 };
-pub use measure::FocusMeasure;
+pub use measure::{FocusMeasure, PixelFormat};
 pub use obstacles::BandConfig;

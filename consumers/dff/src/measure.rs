@@ -107,11 +107,44 @@ fn luma(r: u8, g: u8, b: u8) -> f32 {
     0.299 * f32::from(r) + 0.587 * f32::from(g) + 0.114 * f32::from(b)
 }
 
-/// Converts one packed RGB24 row to luma.
+/// How the pixels of a slice are stored.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub enum PixelFormat {
+    /// Packed 8-bit RGB, 3 bytes per pixel (`RGB3`); luma by ITU-R BT.601 weights.
+    #[default]
+    Rgb24,
+    /// Packed 4:2:2 `Y0 U Y1 V`, 2 bytes per pixel (`YUYV`), BT.601 limited range: luma is the
+    /// Y byte rescaled from 16–235 to the 0–255 scale of the RGB path, so noise floors and
+    /// confidences mean the same for both formats. The chroma bytes are never read.
+    Yuyv,
+}
+
+impl PixelFormat {
+    /// Bytes per pixel.
+    #[must_use]
+    pub const fn bytes_per_pixel(self) -> usize {
+        match self {
+            Self::Rgb24 => 3,
+            Self::Yuyv => 2,
+        }
+    }
+}
+
+/// Converts one packed row of `out.len()` pixels to luma.
 #[inline(always)]
-pub(crate) fn luma_row(rgb: &[u8], out: &mut [f32]) {
-    for (o, px) in out.iter_mut().zip(rgb.chunks_exact(3)) {
-        *o = luma(px[0], px[1], px[2]);
+pub(crate) fn luma_row(format: PixelFormat, bytes: &[u8], out: &mut [f32]) {
+    match format {
+        PixelFormat::Rgb24 => {
+            for (o, px) in out.iter_mut().zip(bytes.chunks_exact(3)) {
+                *o = luma(px[0], px[1], px[2]);
+            }
+        }
+        PixelFormat::Yuyv => {
+            const SCALE: f32 = 255.0 / 219.0;
+            for (o, px) in out.iter_mut().zip(bytes.chunks_exact(2)) {
+                *o = (f32::from(px[0]) - 16.0) * SCALE;
+            }
+        }
     }
 }
 
@@ -131,12 +164,22 @@ pub(crate) enum LumaSource<'a> {
     },
 }
 
-/// Geometry of one packed RGB24 image.
+/// Geometry and pixel format of one image.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct ImageGeom {
     pub width: usize,
     pub height: usize,
     pub row_stride_bytes: usize,
+    pub format: PixelFormat,
+}
+
+impl ImageGeom {
+    /// The bytes of row `y` that hold pixels.
+    #[inline(always)]
+    fn row<'a>(&self, slice: &'a [u8], y: usize) -> &'a [u8] {
+        let o = y * self.row_stride_bytes;
+        &slice[o..o + self.format.bytes_per_pixel() * self.width]
+    }
 }
 
 /// Scratch buffers for one strip; sized once for the largest strip.
@@ -370,12 +413,11 @@ fn fill_luma(
 ) {
     let w = geom.width;
     let lw = w + 2 * pad;
-    let stride = geom.row_stride_bytes;
     match source {
         LumaSource::Direct => {
             for y in lo..hi {
                 let o = &mut out[(y - lo) * lw..(y - lo + 1) * lw];
-                luma_row(&slice[y * stride..y * stride + 3 * w], &mut o[pad..pad + w]);
+                luma_row(geom.format, geom.row(slice, y), &mut o[pad..pad + w]);
                 replicate_borders(o, pad);
             }
         }
@@ -393,7 +435,8 @@ fn fill_luma(
             for sy in slo..=shi {
                 let off = (sy - slo) * w;
                 luma_row(
-                    &slice[sy * stride..sy * stride + 3 * w],
+                    geom.format,
+                    geom.row(slice, sy),
                     &mut src_luma[off..off + w],
                 );
             }
@@ -575,6 +618,7 @@ pub fn measure_image(
         width,
         height,
         row_stride_bytes: 3 * width,
+        format: PixelFormat::Rgb24,
     };
     let mut out = vec![0.0; width * height];
     let mut scratch = StripScratch::default();
@@ -741,6 +785,7 @@ mod tests {
             width: w,
             height: h,
             row_stride_bytes: 3 * w,
+            format: PixelFormat::Rgb24,
         };
         for measure in FocusMeasure::ALL {
             let whole = measure_image(&rgb, w, h, measure, 7, 1);
@@ -924,6 +969,7 @@ mod tests {
             width: w,
             height: h,
             row_stride_bytes: 3 * w,
+            format: PixelFormat::Rgb24,
         };
         let mut luma = vec![0.0; h * (w + 2)];
         fill_luma(

@@ -7,13 +7,13 @@ use std::time::{Duration, Instant};
 use anyhow::{anyhow, bail, Context, Result};
 use focus_dff::calib::{collect_samples, fit_focus_model, FocusFit, FocusFitConfig, FocusSample};
 use focus_dff::register::Registration;
-use focus_dff::{DepthFromFocus, StackView};
+use focus_dff::DepthFromFocus;
 use focusd_consumer::convert::{intrinsics_from_schema, lens_from_schema, transform_from_schema};
 use focusd_consumer::ipc::create_node;
 use focusd_consumer::{ConsumerError, Next, RateLimiter, StackSubscriber};
 use focusd_proto::config::Config;
 use focusd_proto::optics::{FocusModel, LensModel, ThinLens};
-use shm_schema::{ServiceNames, FLAG_DEPTH, FLAG_LENS, FOURCC_RGB24};
+use shm_schema::{ServiceNames, FLAG_DEPTH, FLAG_LENS};
 
 use crate::common;
 use crate::{exit, Failure};
@@ -85,12 +85,7 @@ impl Collector<'_> {
     /// Adds the samples of one stack that carries depth-sensor depth `kinect`.
     fn add(&mut self, view: &shm_schema::StackView<'_>, kinect: &[f32]) -> Result<(), Failure> {
         let h = view.header();
-        if h.pixel_format != FOURCC_RGB24 {
-            return Err(runtime(anyhow!(
-                "stack pixel format is {}, not RGB3",
-                shm_schema::fourcc_name(h.pixel_format)
-            )));
-        }
+        common::pixel_format(h.pixel_format).map_err(runtime)?;
         let controls = common::controls(view).map_err(runtime)?;
         let (cmin, cmax) = (
             controls.iter().copied().min().unwrap_or(0),
@@ -118,14 +113,7 @@ impl Collector<'_> {
         self.depth.resize(n, 0.0);
         self.conf.resize(n, 0.0);
         self.registered.resize(n, 0.0);
-        let sv = StackView::new(
-            view.slices_bytes(),
-            w,
-            ht,
-            h.row_stride_bytes as usize,
-            &controls,
-        )
-        .map_err(runtime)?;
+        let sv = common::stack_view(view, &controls).map_err(runtime)?;
         d.compute(&sv, &lens, &mut self.depth, &mut self.conf)
             .map_err(runtime)?;
         let ir = intrinsics_from_schema(&h.depth_meta.ir_intrinsics);

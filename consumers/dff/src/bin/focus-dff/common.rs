@@ -133,6 +133,35 @@ pub fn webcam_intrinsics(h: &StackHeader, lens: Option<&LensModel>) -> Option<In
 
 /// The focus control of each slice (the value the device reported back), checked: at least
 /// three slices sweeping in one direction.
+/// The depth-from-focus pixel format of a stack's fourcc, or a sentence naming the fix.
+pub fn pixel_format(fourcc: u32) -> Result<focus_dff::PixelFormat> {
+    match fourcc {
+        shm_schema::FOURCC_RGB24 => Ok(focus_dff::PixelFormat::Rgb24),
+        shm_schema::FOURCC_YUYV => Ok(focus_dff::PixelFormat::Yuyv),
+        other => Err(anyhow::anyhow!(
+            "pixel format {} is neither RGB3 nor YUYV; set camera.pixel-format to one of them",
+            shm_schema::fourcc_name(other)
+        )),
+    }
+}
+
+/// A depth-from-focus view of a stack's slices.
+pub fn stack_view<'a>(
+    view: &shm_schema::StackView<'a>,
+    controls: &'a [i32],
+) -> Result<focus_dff::StackView<'a>> {
+    let h = view.header();
+    let format = pixel_format(h.pixel_format)?;
+    Ok(focus_dff::StackView::with_format(
+        view.slices_bytes(),
+        h.width,
+        h.height,
+        h.row_stride_bytes as usize,
+        controls,
+        format,
+    )?)
+}
+
 pub fn controls(view: &shm_schema::StackView<'_>) -> Result<Vec<i32>> {
     let c: Vec<i32> = view.slice_meta().iter().map(|m| m.focus_readback).collect();
     if c.len() < 3 {

@@ -3,7 +3,7 @@
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Result};
-use focus_dff::{DepthFromFocus, DffStats, StackView};
+use focus_dff::{DepthFromFocus, DffStats};
 use focusd_consumer::ipc::{create_node, now_nanos, IpcNode};
 use focusd_consumer::{
     ConsumerError, DepthPublisher, Next, RateLimiter, ReceivedStack, StackSubscriber,
@@ -12,7 +12,7 @@ use focusd_consumer::{
 use focusd_proto::config::Config;
 use focusd_proto::device::Intrinsics;
 use focusd_proto::optics::LensModel;
-use shm_schema::{DepthLayout, ObstacleScan, ServiceNames, StackHeader, FOURCC_RGB24, MAX_BANDS};
+use shm_schema::{DepthLayout, ObstacleScan, ServiceNames, StackHeader, MAX_BANDS};
 
 use crate::common::{self, LensSource, Score};
 use crate::{exit, Failure};
@@ -178,7 +178,7 @@ impl Consumer<'_> {
             .ok_or_else(|| Failure(exit::RUNTIME, anyhow!("depth pipeline missing")))
     }
 
-    /// The checks before a stack is computed: RGB24 slices, a lens model, usable focus
+    /// The checks before a stack is computed: RGB24 or YUYV slices, a lens model, usable focus
     /// positions. `None` (with a rate-limited warning naming the fix) skips the stack.
     fn admit(&mut self, view: &shm_schema::StackView<'_>) -> Option<(LensModel, Vec<i32>)> {
         let h: &StackHeader = view.header();
@@ -194,12 +194,8 @@ impl Consumer<'_> {
                 tracing::warn!(sequence = seq, suppressed, "skipping stack: {msg}");
             }
         };
-        if h.pixel_format != FOURCC_RGB24 {
-            let msg = format!(
-                "pixel format {} is not RGB3; set camera.pixel-format so the daemon publishes RGB24 slices",
-                shm_schema::fourcc_name(h.pixel_format)
-            );
-            skip(self, false, &msg);
+        if let Err(e) = common::pixel_format(h.pixel_format) {
+            skip(self, false, &format!("{e:#}"));
             return None;
         }
         let Some((lens, source)) = common::lens_for(&self.cfg.dff, h) else {
@@ -233,15 +229,15 @@ impl Consumer<'_> {
         let Some((lens, controls)) = self.admit(&view) else {
             return Ok(());
         };
-        let Ok(sv) = StackView::new(
-            view.slices_bytes(),
-            h.width,
-            h.height,
-            h.row_stride_bytes as usize,
-            &controls,
-        ) else {
-            self.totals.skipped += 1;
-            return Ok(());
+        let sv = match common::stack_view(&view, &controls) {
+            Ok(sv) => sv,
+            Err(e) => {
+                self.totals.skipped += 1;
+                if let Some(suppressed) = self.warn.bad_stack.allow() {
+                    tracing::warn!(sequence = seq, suppressed, "skipping stack: {e:#}");
+                }
+                return Ok(());
+            }
         };
         let cam = common::webcam_intrinsics(h, Some(&lens));
         let truth = view.ground_truth_m();
