@@ -1,19 +1,22 @@
-//! YUYV → RGB24 at 640×480: the backend's converter (`yuv` (the successor of `yuvutils-rs`)) against `OpenCV`'s
-//! `cv2.cvtColor(COLOR_YUV2RGB_YUYV)` on the same frame, in the same run.
+//! YUYV → RGB24 at 640×480: the backend's converter (the AVX-512 kernel of `yuyv_simd` where the CPU
+//! has it) and the `yuv` crate (the successor of `yuvutils-rs`, the fallback) against `OpenCV`'s
+//! `cv2.cvtColor(COLOR_YUV2RGB_YUYV)` on the same frame, in the same run. Every side writes into
+//! a preallocated output; ours run on one thread, `OpenCV` on one and on its default threads.
 //!
 //! `cargo bench -p focusd-v4l2 --bench yuyv_to_rgb`
 //!
 //! The `OpenCV` side is `benches/opencv_yuyv.py`, run with the Python of `FOCUSD_BENCH_PYTHON`
 //! (default `/work/venvs/bench/bin/python`, a venv with `opencv-python-headless` and `numpy`).
 //! Prints a table of median times and the ratio, and the largest per-channel difference
-//! between the two outputs.
+//! between the outputs: on the noise frame, and over every (Y, U, V) triple (one 8192×4096
+//! frame converted once by each side).
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, ExitCode};
 use std::time::Instant;
 
-use focusd_v4l2::convert::{to_rgb24, YuvColorimetry};
-use focusd_v4l2::PixelFormat;
+use focusd_v4l2::convert::{to_rgb24, yuyv_to_rgb24_yuv_crate, YuvColorimetry};
+use focusd_v4l2::{yuyv_simd, PixelFormat};
 
 const WIDTH: u32 = 640;
 const HEIGHT: u32 = 480;
@@ -40,30 +43,83 @@ fn median_ns(mut samples: Vec<u128>) -> u128 {
     samples[samples.len() / 2]
 }
 
-fn run_rust(src: &[u8], out: &mut [u8]) -> u128 {
-    let convert = |out: &mut [u8]| {
-        to_rgb24(
-            PixelFormat::Yuyv,
-            YuvColorimetry::default(),
-            src,
-            (WIDTH * 2) as usize,
-            WIDTH,
-            HEIGHT,
-            out,
-        )
-        .expect("640x480 YUYV converts");
-    };
+type Converter = fn(&[u8], u32, u32, &mut [u8]);
+
+fn ours(src: &[u8], width_px: u32, height_px: u32, out: &mut [u8]) {
+    to_rgb24(
+        PixelFormat::Yuyv,
+        YuvColorimetry::default(),
+        src,
+        (width_px * 2) as usize,
+        width_px,
+        height_px,
+        out,
+    )
+    .expect("YUYV converts");
+}
+
+fn yuv_crate(src: &[u8], width_px: u32, height_px: u32, out: &mut [u8]) {
+    yuyv_to_rgb24_yuv_crate(
+        YuvColorimetry::default(),
+        src,
+        (width_px * 2) as usize,
+        width_px,
+        height_px,
+        out,
+    )
+    .expect("YUYV converts");
+}
+
+fn run_rust(convert: Converter, src: &[u8], out: &mut [u8]) -> u128 {
     for _ in 0..10 {
-        convert(out);
+        convert(src, WIDTH, HEIGHT, out);
     }
     let samples = (0..ITERATIONS)
         .map(|_| {
             let t0 = Instant::now();
-            convert(out);
+            convert(src, WIDTH, HEIGHT, out);
             t0.elapsed().as_nanos()
         })
         .collect();
     median_ns(samples)
+}
+
+/// Every (Y, U, V): pair `v·65536 + u·256 + y` is `y, u, 255 − y, v`, 8192×4096 pixels.
+const ALL_WIDTH: u32 = 8192;
+const ALL_HEIGHT: u32 = 4096;
+
+fn all_triples_frame() -> Vec<u8> {
+    (0..=255u8)
+        .flat_map(|v| {
+            (0..=255u8).flat_map(move |u| (0..=255u8).flat_map(move |y| [y, u, 255 - y, v]))
+        })
+        .collect()
+}
+
+/// Largest per-channel difference to `OpenCV` over [`all_triples_frame`]: ours, the crate's.
+fn compare_all_triples(python: &Path, script: &Path, dir: &Path) -> Result<(u8, u8), String> {
+    let all = all_triples_frame();
+    let input = dir.join("all.yuyv");
+    std::fs::write(&input, &all).map_err(|e| format!("writing {}: {e}", input.display()))?;
+    let geometry = Geometry {
+        width_px: ALL_WIDTH,
+        height_px: ALL_HEIGHT,
+        iterations: 1,
+    };
+    let cv = run_opencv(python, script, &input, &geometry, 1, dir)?;
+    let mut out = vec![0u8; all.len() / 2 * 3];
+    ours(&all, ALL_WIDTH, ALL_HEIGHT, &mut out);
+    let ours_diff = max_diff(&out, &cv.output);
+    yuv_crate(&all, ALL_WIDTH, ALL_HEIGHT, &mut out);
+    Ok((ours_diff, max_diff(&out, &cv.output)))
+}
+
+fn max_diff(a: &[u8], b: &[u8]) -> u8 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| x.abs_diff(*y))
+        .max()
+        .unwrap_or(0)
 }
 
 struct OpenCv {
@@ -72,10 +128,23 @@ struct OpenCv {
     output: Vec<u8>,
 }
 
+struct Geometry {
+    width_px: u32,
+    height_px: u32,
+    iterations: usize,
+}
+
+const BENCH: Geometry = Geometry {
+    width_px: WIDTH,
+    height_px: HEIGHT,
+    iterations: ITERATIONS,
+};
+
 fn run_opencv(
     python: &Path,
     script: &Path,
     input: &Path,
+    geometry: &Geometry,
     threads: i32,
     dir: &Path,
 ) -> Result<OpenCv, String> {
@@ -84,9 +153,9 @@ fn run_opencv(
         .arg(script)
         .arg(input)
         .args([
-            WIDTH.to_string(),
-            HEIGHT.to_string(),
-            ITERATIONS.to_string(),
+            geometry.width_px.to_string(),
+            geometry.height_px.to_string(),
+            geometry.iterations.to_string(),
             threads.to_string(),
         ])
         .arg(&output_path)
@@ -121,9 +190,48 @@ fn ms(ns: u128) -> f64 {
 
 const ROUNDS: usize = 3;
 
+/// The table of best medians; `opencv` is the 1-thread and the default-threads side.
+fn print_table(ours_ns: u128, crate_ns: u128, opencv: [&Option<OpenCv>; 2], kernel: &str) {
+    #[expect(clippy::cast_precision_loss, reason = "nanosecond medians")]
+    let ratio = |a: u128, b: u128| a as f64 / b as f64;
+    println!("\nYUYV -> RGB24 {WIDTH}x{HEIGHT}: best of {ROUNDS} medians of {ITERATIONS} runs");
+    println!("| implementation | median ms | ours / this |");
+    println!("|---|---|---|");
+    for (label, cv) in [
+        "OpenCV cvtColor, 1 thread",
+        "OpenCV cvtColor, default threads",
+    ]
+    .into_iter()
+    .zip(opencv)
+    {
+        if let Some(cv) = cv {
+            let threads = cv
+                .line
+                .split_whitespace()
+                .find_map(|w| w.strip_prefix("threads="))
+                .unwrap_or("?");
+            println!(
+                "| {label} ({threads}) | {:.3} | {:.2} |",
+                ms(cv.median_ns),
+                ratio(ours_ns, cv.median_ns)
+            );
+        }
+    }
+    println!(
+        "| yuv crate 0.8 (fallback), 1 thread | {:.3} | {:.2} |",
+        ms(crate_ns),
+        ratio(ours_ns, crate_ns)
+    );
+    println!(
+        "| focusd-v4l2 to_rgb24 ({kernel}), 1 thread | {:.3} | 1.00 |",
+        ms(ours_ns)
+    );
+}
+
 fn main() -> ExitCode {
     let src = test_frame();
-    let mut rust_out = vec![0u8; (WIDTH * HEIGHT * 3) as usize];
+    let mut ours_out = vec![0u8; (WIDTH * HEIGHT * 3) as usize];
+    let mut crate_out = ours_out.clone();
 
     let python = std::env::var_os("FOCUSD_BENCH_PYTHON").map_or_else(
         || PathBuf::from("/work/venvs/bench/bin/python"),
@@ -136,19 +244,38 @@ fn main() -> ExitCode {
         eprintln!("cannot write {}: {e}", input.display());
         return ExitCode::from(1);
     }
+    let kernel = if yuyv_simd::avx512_available() {
+        "AVX-512 kernel"
+    } else {
+        "no AVX-512: yuv crate"
+    };
 
-    // Rounds alternate the two sides so that load from other processes hits both alike;
-    // each side keeps its best median.
-    let mut rust_ns = u128::MAX;
+    // Rounds alternate the sides so that load from other processes hits all alike; each side
+    // keeps its best median.
+    let mut ours_ns = u128::MAX;
+    let mut crate_ns = u128::MAX;
     let mut single: Option<OpenCv> = None;
     let mut default: Option<OpenCv> = None;
     let mut code = ExitCode::SUCCESS;
+    let unavailable = |e: &str| {
+        eprintln!(
+            "OpenCV side unavailable ({e}); create the venv: python3 -m venv \
+             /work/venvs/bench && /work/venvs/bench/bin/pip install \
+             opencv-python-headless numpy"
+        );
+    };
     for round in 1..=ROUNDS {
-        let r = run_rust(&src, &mut rust_out);
-        rust_ns = rust_ns.min(r);
-        let mut line = format!("round {round}: yuv {:.3} ms", ms(r));
+        let r = run_rust(ours, &src, &mut ours_out);
+        ours_ns = ours_ns.min(r);
+        let c = run_rust(yuv_crate, &src, &mut crate_out);
+        crate_ns = crate_ns.min(c);
+        let mut line = format!(
+            "round {round}: ours {:.3} ms; yuv crate {:.3} ms",
+            ms(r),
+            ms(c)
+        );
         for (threads, best) in [(1i32, &mut single), (-1, &mut default)] {
-            match run_opencv(&python, &script, &input, threads, &dir) {
+            match run_opencv(&python, &script, &input, &BENCH, threads, &dir) {
                 Ok(cv) => {
                     line.push_str("; ");
                     line.push_str(&cv.line);
@@ -157,11 +284,7 @@ fn main() -> ExitCode {
                     }
                 }
                 Err(e) => {
-                    eprintln!(
-                        "OpenCV side unavailable ({e}); create the venv: python3 -m venv \
-                         /work/venvs/bench && /work/venvs/bench/bin/pip install \
-                         opencv-python-headless numpy"
-                    );
+                    unavailable(&e);
                     code = ExitCode::from(2);
                 }
             }
@@ -169,35 +292,24 @@ fn main() -> ExitCode {
         println!("{line}");
     }
 
-    #[expect(clippy::cast_precision_loss, reason = "nanosecond medians")]
-    let ratio = |a: u128, b: u128| a as f64 / b as f64;
-    println!("\nYUYV -> RGB24 {WIDTH}x{HEIGHT}: best of {ROUNDS} medians of {ITERATIONS} runs");
-    println!("| implementation | median ms | yuv / this |");
-    println!("|---|---|---|");
-    for (label, cv) in [
-        ("OpenCV cvtColor, 1 thread", &single),
-        ("OpenCV cvtColor, default threads", &default),
-    ] {
-        if let Some(cv) = cv {
-            println!(
-                "| {label} | {:.3} | {:.2} |",
-                ms(cv.median_ns),
-                ratio(rust_ns, cv.median_ns)
-            );
-        }
-    }
-    println!(
-        "| yuv crate (focusd-v4l2), 1 thread | {:.3} | 1.00 |",
-        ms(rust_ns)
-    );
+    print_table(ours_ns, crate_ns, [&single, &default], kernel);
     if let Some(cv) = &single {
-        let max_diff = rust_out
-            .iter()
-            .zip(&cv.output)
-            .map(|(a, b)| a.abs_diff(*b))
-            .max()
-            .unwrap_or(0);
-        println!("largest per-channel difference to OpenCV's output: {max_diff}");
+        println!(
+            "largest per-channel difference to OpenCV on the noise frame: ours {}, yuv crate {}",
+            max_diff(&ours_out, &cv.output),
+            max_diff(&crate_out, &cv.output)
+        );
+    }
+
+    match compare_all_triples(&python, &script, &dir) {
+        Ok((ours_diff, crate_diff)) => println!(
+            "largest per-channel difference to OpenCV over every (Y, U, V): ours {ours_diff}, \
+             yuv crate {crate_diff}"
+        ),
+        Err(e) => {
+            unavailable(&e);
+            code = ExitCode::from(2);
+        }
     }
     let _ = std::fs::remove_dir_all(&dir);
     code

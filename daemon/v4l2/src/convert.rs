@@ -1,9 +1,12 @@
 //! Pixel formats the backend accepts and their conversion straight into packed RGB24.
 //!
-//! YUYV goes through the `yuv` crate (successor of `yuvutils-rs`; SIMD, runtime dispatch), MJPEG through `zune-jpeg`
+//! YUYV goes through the AVX-512 kernel of [`crate::yuyv_simd`] where the CPU has it, else through the
+//! `yuv` crate (successor of `yuvutils-rs`; SSE/AVX2/NEON, runtime dispatch); MJPEG through `zune-jpeg`
 //! (which supplies the default Huffman tables webcams leave out); GREY and RGB3 are copies.
 
 use std::fmt;
+
+use crate::yuyv_simd;
 
 use yuv::{YuvPackedImage, YuvRange, YuvStandardMatrix};
 use zune_jpeg::zune_core::bytestream::ZCursor;
@@ -141,6 +144,9 @@ pub enum ConvertError {
 /// Converts one `format` buffer of `width_px`×`height_px` with rows `bytes_per_line` apart into
 /// packed RGB24 in `out` (exactly `width_px * height_px * 3` bytes).
 ///
+/// YUYV of even width goes through the AVX-512 kernel of [`crate::yuyv_simd`] where the CPU has
+/// it, otherwise (and for odd widths) through the `yuv` crate.
+///
 /// # Errors
 /// [`ConvertError`] for short buffers, a wrong output size or an undecodable JPEG.
 pub fn to_rgb24(
@@ -152,76 +158,30 @@ pub fn to_rgb24(
     height_px: u32,
     out: &mut [u8],
 ) -> Result<(), ConvertError> {
-    let (w, h) = (width_px as usize, height_px as usize);
-    let need_out = w * h * 3;
-    if out.len() != need_out {
-        return Err(ConvertError::OutputSize {
-            got: out.len(),
-            need: need_out,
-            width_px,
-            height_px,
-        });
-    }
+    check_output(out, width_px, height_px)?;
     if format == PixelFormat::Mjpeg {
         return decode_jpeg(src, width_px, height_px, out);
     }
-    let stride = bytes_per_line.max(format.min_bytes_per_line(width_px));
-    let need = if h == 0 {
-        0
-    } else {
-        stride * (h - 1) + format.min_bytes_per_line(width_px)
-    };
-    if src.len() < need {
-        return Err(ConvertError::ShortBuffer {
-            format,
-            got: src.len(),
-            need,
-            width_px,
-            height_px,
-        });
-    }
+    let stride = check_source(format, src, bytes_per_line, width_px, height_px)?;
+    let w = width_px as usize;
     match format {
         PixelFormat::Yuyv => {
-            let range = if colorimetry.full_range {
-                YuvRange::Full
-            } else {
-                YuvRange::Limited
-            };
-            let matrix = if colorimetry.bt709 {
-                YuvStandardMatrix::Bt709
-            } else {
-                YuvStandardMatrix::Bt601
-            };
+            let coefficients =
+                yuyv_simd::Coefficients::new(colorimetry.full_range, colorimetry.bt709);
             let packed = w * 2;
-            let yuv_err = |e: yuv::YuvError| ConvertError::Yuv(e.to_string());
-            let packed_u32 = u32::try_from(packed).map_err(|e| ConvertError::Yuv(e.to_string()))?;
-            if stride == packed && w % 2 == 0 {
-                // Rows are contiguous on both sides, and each pixel pair converts on its
-                // own: hand the frame over as one long row. The SIMD kernels leave the last
-                // 32..64 pixels of every row to scalar code; as one row that tail is paid
-                // once per frame instead of once per row.
-                let pixels = u32::try_from(w * h).map_err(|e| ConvertError::Yuv(e.to_string()))?;
-                let image = YuvPackedImage {
-                    yuy: &src[..packed * h],
-                    yuy_stride: pixels * 2,
-                    width: pixels,
-                    height: 1,
-                };
-                yuv::yuyv422_to_rgb(&image, out, pixels * 3, range, matrix).map_err(yuv_err)
-            } else {
-                // `yuv` 0.8 wants a tightly packed image: convert padded rows one by one.
-                for (row_out, row_in) in out.chunks_exact_mut(w * 3).zip(src.chunks(stride)) {
-                    let image = YuvPackedImage {
-                        yuy: &row_in[..packed],
-                        yuy_stride: packed_u32,
-                        width: width_px,
-                        height: 1,
-                    };
-                    yuv::yuyv422_to_rgb(&image, row_out, width_px * 3, range, matrix)
-                        .map_err(yuv_err)?;
-                }
-                Ok(())
+            let h = height_px as usize;
+            if w % 2 == 1 || !yuyv_simd::avx512_available() {
+                return yuyv_with_yuv_crate(colorimetry, src, stride, width_px, height_px, out);
             }
+            if stride == packed {
+                // Contiguous rows on both sides: one call, so the scalar tail is paid once.
+                yuyv_simd::convert_avx512(&coefficients, &src[..packed * h], out);
+            } else {
+                for (row_out, row_in) in out.chunks_exact_mut(w * 3).zip(src.chunks(stride)) {
+                    yuyv_simd::convert_avx512(&coefficients, &row_in[..packed], row_out);
+                }
+            }
+            Ok(())
         }
         PixelFormat::Grey => {
             for (row_out, row_in) in out.chunks_exact_mut(w * 3).zip(src.chunks(stride)) {
@@ -238,6 +198,115 @@ pub fn to_rgb24(
             Ok(())
         }
         PixelFormat::Mjpeg => unreachable!("handled above"),
+    }
+}
+
+/// YUYV → RGB24 through the `yuv` crate alone: what [`to_rgb24`] falls back to on CPUs without
+/// AVX-512 (public for the benchmark, which times both).
+///
+/// # Errors
+/// [`ConvertError`] for a short buffer or a wrong output size.
+pub fn yuyv_to_rgb24_yuv_crate(
+    colorimetry: YuvColorimetry,
+    src: &[u8],
+    bytes_per_line: usize,
+    width_px: u32,
+    height_px: u32,
+    out: &mut [u8],
+) -> Result<(), ConvertError> {
+    check_output(out, width_px, height_px)?;
+    let stride = check_source(PixelFormat::Yuyv, src, bytes_per_line, width_px, height_px)?;
+    yuyv_with_yuv_crate(colorimetry, src, stride, width_px, height_px, out)
+}
+
+fn check_output(out: &[u8], width_px: u32, height_px: u32) -> Result<(), ConvertError> {
+    let need = width_px as usize * height_px as usize * 3;
+    if out.len() == need {
+        Ok(())
+    } else {
+        Err(ConvertError::OutputSize {
+            got: out.len(),
+            need,
+            width_px,
+            height_px,
+        })
+    }
+}
+
+/// The row stride to use, once `src` is known to hold every row.
+fn check_source(
+    format: PixelFormat,
+    src: &[u8],
+    bytes_per_line: usize,
+    width_px: u32,
+    height_px: u32,
+) -> Result<usize, ConvertError> {
+    let h = height_px as usize;
+    let stride = bytes_per_line.max(format.min_bytes_per_line(width_px));
+    let need = if h == 0 {
+        0
+    } else {
+        stride * (h - 1) + format.min_bytes_per_line(width_px)
+    };
+    if src.len() < need {
+        return Err(ConvertError::ShortBuffer {
+            format,
+            got: src.len(),
+            need,
+            width_px,
+            height_px,
+        });
+    }
+    Ok(stride)
+}
+
+fn yuyv_with_yuv_crate(
+    colorimetry: YuvColorimetry,
+    src: &[u8],
+    stride: usize,
+    width_px: u32,
+    height_px: u32,
+    out: &mut [u8],
+) -> Result<(), ConvertError> {
+    let (w, h) = (width_px as usize, height_px as usize);
+    let range = if colorimetry.full_range {
+        YuvRange::Full
+    } else {
+        YuvRange::Limited
+    };
+    let matrix = if colorimetry.bt709 {
+        YuvStandardMatrix::Bt709
+    } else {
+        YuvStandardMatrix::Bt601
+    };
+    let packed = w * 2;
+    let yuv_err = |e: yuv::YuvError| ConvertError::Yuv(e.to_string());
+    let packed_u32 = u32::try_from(packed).map_err(|e| ConvertError::Yuv(e.to_string()))?;
+    if stride == packed && w % 2 == 0 {
+        // Rows are contiguous on both sides, and each pixel pair converts on its
+        // own: hand the frame over as one long row. The SIMD kernels leave the last
+        // 32..64 pixels of every row to scalar code; as one row that tail is paid
+        // once per frame instead of once per row.
+        let pixels = u32::try_from(w * h).map_err(|e| ConvertError::Yuv(e.to_string()))?;
+        let image = YuvPackedImage {
+            yuy: &src[..packed * h],
+            yuy_stride: pixels * 2,
+            width: pixels,
+            height: 1,
+        };
+        yuv::yuyv422_to_rgb(&image, out, pixels * 3, range, matrix).map_err(yuv_err)
+    } else {
+        // `yuv` 0.8 wants a tightly packed image: convert padded rows one by one.
+        for (row_out, row_in) in out.chunks_exact_mut(w * 3).zip(src.chunks(stride)) {
+            let image = YuvPackedImage {
+                yuy: &row_in[..packed],
+                yuy_stride: packed_u32,
+                width: width_px,
+                height: 1,
+            };
+            yuv::yuyv422_to_rgb(&image, row_out, width_px * 3, range, matrix).map_err(yuv_err)?;
+        }
+        Ok(())
     }
 }
 
@@ -419,6 +488,37 @@ mod tests {
             .unwrap();
         assert!(max_diff <= 2, "max difference {max_diff}");
         assert!(whole.iter().any(|&v| v > 0));
+    }
+
+    #[test]
+    fn default_path_agrees_with_the_yuv_crate_on_a_noise_frame() {
+        // 64x6 plus a row tail: valid limited-range samples, independent chroma per pair.
+        let (w, h) = (70u32, 6u32);
+        let mut state = 0x2545_f491_4f6c_dd1d_u64;
+        let src: Vec<u8> = (0..w * h * 2)
+            .map(|i| {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                let span = if i % 2 == 0 { 220 } else { 225 };
+                u8::try_from(16 + state % span).unwrap()
+            })
+            .collect();
+        let mut ours = vec![0u8; (w * h * 3) as usize];
+        let mut theirs = ours.clone();
+        let colorimetry = YuvColorimetry::default();
+        to_rgb24(PixelFormat::Yuyv, colorimetry, &src, 140, w, h, &mut ours).unwrap();
+        yuyv_to_rgb24_yuv_crate(colorimetry, &src, 140, w, h, &mut theirs).unwrap();
+        let max_diff = ours
+            .iter()
+            .zip(&theirs)
+            .map(|(a, b)| a.abs_diff(*b))
+            .max()
+            .unwrap();
+        // The crate rounds its coefficients to 6 bits (luma 75/64 for 1.164): up to 2 off the
+        // exact value, and the kernel up to 1.
+        assert!(max_diff <= 3, "max difference {max_diff}");
+        assert!(ours.iter().any(|&v| v > 200) && ours.iter().any(|&v| v < 50));
     }
 
     #[test]

@@ -29,6 +29,11 @@ pub mod seq;
     reason = "ioctl and mmap FFI; every block carries a SAFETY comment"
 )]
 pub mod sys;
+#[expect(
+    unsafe_code,
+    reason = "AVX-512 intrinsics (loads, stores, the feature-gated call); every block carries a SAFETY comment"
+)]
+pub mod yuyv_simd;
 
 pub use camera::{get_control_on, set_control_on, NamedControl, V4l2Camera};
 pub use config::{DeviceSelector, ExposureSetting, V4l2Config};
