@@ -224,10 +224,18 @@ impl MmapQueue {
 
     /// Waits up to `timeout_ms` for a buffer (or an error) to be ready.
     ///
+    /// A signal interrupting the wait (`EINTR`: poll(2) is never restarted, and the daemon's
+    /// SIGTERM handler lands here) returns `true` early, so the caller tries to dequeue and
+    /// waits again rather than failing the frame.
+    ///
     /// # Errors
     /// The poll error.
     pub fn wait(&self, timeout_ms: i32) -> io::Result<bool> {
-        Ok(self.handle.poll(libc::POLLIN, timeout_ms)? > 0)
+        match self.handle.poll(libc::POLLIN, timeout_ms) {
+            Ok(ready) => Ok(ready > 0),
+            Err(e) if e.kind() == io::ErrorKind::Interrupted => Ok(true),
+            Err(e) => Err(e),
+        }
     }
 
     /// Dequeues one filled buffer (the fd is non-blocking: `WouldBlock` when none is ready).
