@@ -2,7 +2,10 @@
 //! driver and prints one machine-readable line per check:
 //! `VIVID check=<name> ok=<0|1> key=value ...` (values without spaces), then `VIVID done`.
 //!
-//! usage: `focusd-vivid-check [DEVICE] [--fps N] [--settle N]` (default `/dev/video0`, 10, 0)
+//! usage: `focusd-vivid-check [DEVICE] [--fps N] [--settle N] [--daemon BIN_DIR]` (default
+//! `/dev/video0`, 10, 0). With `--daemon`, the `daemon` check ([`daemon`]) runs last: the
+//! `focusd` and `focusctl` binaries appended to this program's file are unpacked (into
+//! `BIN_DIR`) and the real daemon sweeps the device.
 //!
 //! The sweep loop is the daemon's in miniature: set the control, discard frames stamped
 //! before the change (stale queued buffers), discard `settle` more, keep the next one;
@@ -17,10 +20,13 @@ use anyhow::{bail, Context as _, Result};
 use focusd_proto::device::{Camera, CameraError, FrameMeta};
 use focusd_v4l2::{get_control_on, set_control_on, NamedControl, V4l2Camera, V4l2Config};
 
+mod daemon;
+
 struct Args {
     device: PathBuf,
     fps: f64,
     settle: u32,
+    daemon: Option<PathBuf>,
 }
 
 fn parse_args() -> Result<Args> {
@@ -28,14 +34,18 @@ fn parse_args() -> Result<Args> {
         device: PathBuf::from("/dev/video0"),
         fps: 10.0,
         settle: 0,
+        daemon: None,
     };
     let mut it = std::env::args().skip(1);
     while let Some(a) = it.next() {
         match a.as_str() {
             "--fps" => args.fps = it.next().context("--fps needs a value")?.parse()?,
             "--settle" => args.settle = it.next().context("--settle needs a value")?.parse()?,
+            "--daemon" => {
+                args.daemon = Some(PathBuf::from(it.next().context("--daemon needs a directory")?));
+            }
             other if !other.starts_with('-') => args.device = PathBuf::from(other),
-            other => bail!("unknown argument {other}; usage: focusd-vivid-check [DEVICE] [--fps N] [--settle N]"),
+            other => bail!("unknown argument {other}; usage: focusd-vivid-check [DEVICE] [--fps N] [--settle N] [--daemon BIN_DIR]"),
         }
     }
     Ok(args)
@@ -459,6 +469,11 @@ fn run(args: &Args) -> Result<bool> {
             failures.len()
         ),
     );
+    if let Some(bin_dir) = &args.daemon {
+        let written = daemon::extract_payload()?;
+        println!("VIVID info payload_files={}", written.len());
+        all &= daemon::check_daemon(&args.device, bin_dir)?;
+    }
     Ok(all)
 }
 

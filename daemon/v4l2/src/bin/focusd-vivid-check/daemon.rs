@@ -1,0 +1,371 @@
+//! The `daemon` check: the real `focusd` binary (built with feature `v4l2`) sweeping vivid's
+//! brightness, watched by the real `focusctl`.
+//!
+//! The harness copies one guest program (plus its libraries) into the initramfs, so the host
+//! test appends the two binaries and the libraries they need to this program's file
+//! ([`extract_payload`] reads them back). Then: tmpfs on `/dev/shm`, `focusd validate`,
+//! `focusd run` with `camera.backend = "v4l2"` on the device, `focusctl status --json` until
+//! stacks arrive, `focusctl dump` of one stack (mean luma of each slice PNG must increase with
+//! its brightness value), and SIGTERM: exit code 0 and brightness back to its value before.
+
+use std::fs::File;
+use std::io::{Read, Seek, SeekFrom};
+use std::os::unix::fs::PermissionsExt as _;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, ensure, Context as _, Result};
+use focusd_v4l2::get_control_on;
+
+/// Last 8 bytes of a file that carries a payload; the 8 before them are the payload's length.
+pub const PAYLOAD_MAGIC: &[u8; 8] = b"FOCUSDPL";
+
+const WORK: &str = "/tmp/focusd-vivid";
+const SLICES: usize = 6;
+const FPS: f64 = 10.0;
+/// Stacks to see published before dumping one.
+const MIN_STACKS: f64 = 3.0;
+
+/// Writes the files appended to `/proc/self/exe` (entries `path_len u32, path, mode u32,
+/// len u64, bytes`, little endian) to their absolute paths, skipping paths that exist.
+/// Returns the paths written, or an empty list when the file carries no payload.
+pub fn extract_payload() -> Result<Vec<PathBuf>> {
+    let mut exe = File::open("/proc/self/exe").context("opening /proc/self/exe")?;
+    let size = exe.seek(SeekFrom::End(0))?;
+    if size < 16 {
+        return Ok(Vec::new());
+    }
+    let mut trailer = [0u8; 16];
+    exe.seek(SeekFrom::End(-16))?;
+    exe.read_exact(&mut trailer)?;
+    if &trailer[8..] != PAYLOAD_MAGIC {
+        return Ok(Vec::new());
+    }
+    let len = u64::from_le_bytes(trailer[..8].try_into()?);
+    ensure!(len + 16 <= size, "payload length {len} exceeds the file");
+    exe.seek(SeekFrom::Start(size - 16 - len))?;
+    let mut payload = exe.take(len);
+    let mut written = Vec::new();
+    let mut word = [0u8; 4];
+    let mut long = [0u8; 8];
+    while payload.limit() > 0 {
+        payload.read_exact(&mut word)?;
+        let mut path = vec![0u8; usize::try_from(u32::from_le_bytes(word))?];
+        payload.read_exact(&mut path)?;
+        let path = PathBuf::from(String::from_utf8(path)?);
+        payload.read_exact(&mut word)?;
+        let mode = u32::from_le_bytes(word);
+        payload.read_exact(&mut long)?;
+        let mut bytes = vec![0u8; usize::try_from(u64::from_le_bytes(long))?];
+        payload.read_exact(&mut bytes)?;
+        if path.exists() {
+            continue;
+        }
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir)?;
+        }
+        std::fs::write(&path, &bytes).with_context(|| format!("writing {}", path.display()))?;
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(mode))?;
+        written.push(path);
+    }
+    Ok(written)
+}
+
+fn config_text(device: &Path) -> String {
+    format!(
+        r#"[camera]
+backend = "v4l2"
+device = "{device}"
+width = 640
+height = 480
+fps = {FPS:.1}
+pixel-format = "YUYV"
+sweep-control = "brightness"
+buffers = 4
+
+[sweep]
+slices = {SLICES}
+direction = "up"
+mode = "sweep"
+settle-frames = 0
+
+[depth-sensor]
+backend = "none"
+
+[publish]
+prefix = "vivid"
+ipc-root = "{WORK}/ipc"
+max-subscribers = 2
+subscriber-buffer = 1
+subscriber-borrowed = 1
+stats-interval-ms = 1000
+"#,
+        device = device.display()
+    )
+}
+
+/// Runs a command to completion; its stdout, or an error with its stderr.
+fn output(cmd: &mut Command) -> Result<String> {
+    let out = cmd
+        .output()
+        .with_context(|| format!("cannot run {cmd:?}"))?;
+    if !out.status.success() {
+        bail!(
+            "{cmd:?} exited with {}: {}",
+            out.status,
+            String::from_utf8_lossy(&out.stderr).trim()
+        );
+    }
+    Ok(String::from_utf8_lossy(&out.stdout).into_owned())
+}
+
+/// The daemon's figures from `focusctl status --json` (`{prefix}/stats/focusd`).
+fn daemon_stats(focusctl: &Path, config: &Path) -> Result<serde_json::Value> {
+    let text = output(
+        Command::new(focusctl)
+            .arg("--config")
+            .arg(config)
+            .args(["status", "--json", "--wait", "3"]),
+    )?;
+    let all: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("status is not JSON: {text}"))?;
+    all.as_object()
+        .and_then(|m| m.iter().find(|(k, _)| k.ends_with("/stats/focusd")))
+        .map(|(_, v)| v.clone())
+        .filter(|v| !v.is_null())
+        .with_context(|| format!("no report from focusd in {text}"))
+}
+
+fn field(stats: &serde_json::Value, key: &str) -> f64 {
+    stats
+        .get(key)
+        .and_then(serde_json::Value::as_f64)
+        .unwrap_or(f64::NAN)
+}
+
+/// Mean BT.601 luma of an RGB8 PNG over every 4th pixel of every 4th row.
+fn png_luma(path: &Path) -> Result<f64> {
+    let decoder = png::Decoder::new(std::io::BufReader::new(File::open(path)?));
+    let mut reader = decoder.read_info()?;
+    let mut buf = vec![0u8; reader.output_buffer_size().context("PNG too large")?];
+    let info = reader.next_frame(&mut buf)?;
+    ensure!(
+        info.color_type == png::ColorType::Rgb && info.bit_depth == png::BitDepth::Eight,
+        "{} is not RGB8",
+        path.display()
+    );
+    let (mut sum, mut n) = (0u64, 0u64);
+    for row in buf.chunks(info.line_size).step_by(4) {
+        for px in row.chunks_exact(3).step_by(4) {
+            sum += 299 * u64::from(px[0]) + 587 * u64::from(px[1]) + 114 * u64::from(px[2]);
+            n += 1;
+        }
+    }
+    #[expect(clippy::cast_precision_loss, reason = "small sums")]
+    let mean = sum as f64 / (n.max(1) as f64 * 1000.0);
+    Ok(mean)
+}
+
+/// `(brightness requested, read back, luma, frame start ns)` of every slice of the dumped
+/// stack, in order.
+fn dumped_slices(dir: &Path) -> Result<Vec<(i64, i64, f64, u64)>> {
+    let meta: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("metadata.json")).context("reading metadata.json")?,
+    )?;
+    ensure!(
+        meta["pixel_format"] == "RGB3" || meta["pixel_format"] == "RGB24",
+        "stack format {}",
+        meta["pixel_format"]
+    );
+    let slices = meta["slices"].as_array().context("no slices in metadata")?;
+    slices
+        .iter()
+        .enumerate()
+        .map(|(i, s)| {
+            let luma = png_luma(&dir.join(format!("slice_{i:02}.png")))?;
+            Ok((
+                s["focus_requested"].as_i64().unwrap_or(-1),
+                s["focus_readback"].as_i64().unwrap_or(-1),
+                luma,
+                s["timestamp_nanos"].as_u64().unwrap_or(0),
+            ))
+        })
+        .collect()
+}
+
+/// SIGTERM (busybox `kill`), then the exit code within `limit` (None: still running, killed).
+fn terminate(child: &mut Child, limit: Duration) -> Result<Option<i32>> {
+    output(Command::new("kill").args(["-TERM", &child.id().to_string()]))?;
+    let t0 = Instant::now();
+    while t0.elapsed() < limit {
+        if let Some(status) = child.try_wait()? {
+            return Ok(Some(status.code().unwrap_or(-1)));
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+    Ok(None)
+}
+
+fn log_tail(path: &Path) -> String {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let lines: Vec<&str> = text.lines().collect();
+    lines[lines.len().saturating_sub(15)..].join("\n")
+}
+
+/// The whole check; prints `VIVID check=daemon ...` and returns whether it passed.
+pub fn check_daemon(device: &Path, bin_dir: &Path) -> Result<bool> {
+    let (focusd, focusctl) = (bin_dir.join("focusd"), bin_dir.join("focusctl"));
+    ensure!(
+        focusd.exists() && focusctl.exists(),
+        "{} or {} missing from the payload",
+        focusd.display(),
+        focusctl.display()
+    );
+    let work = PathBuf::from(WORK);
+    std::fs::create_dir_all(&work)?;
+    std::fs::create_dir_all("/dev/shm")?;
+    output(Command::new("mount").args(["-t", "tmpfs", "-o", "size=128m", "shm", "/dev/shm"]))
+        .context("mounting /dev/shm for iceoryx2")?;
+    let config = work.join("focusd.toml");
+    std::fs::write(&config, config_text(device))?;
+    output(Command::new(&focusd).arg("validate").arg(&config)).context("focusd validate")?;
+
+    let before = get_control_on(device, "brightness")?;
+    let log_path = work.join("focusd.log");
+    let log = File::create(&log_path)?;
+    let t0 = Instant::now();
+    let mut child = Command::new(&focusd)
+        .arg("run")
+        .arg("--config")
+        .arg(&config)
+        .env("RUST_LOG", "info")
+        .stdin(Stdio::null())
+        .stdout(log.try_clone()?)
+        .stderr(log)
+        .spawn()
+        .context("starting focusd run")?;
+    let result = watch(&focusctl, &config, &work, &mut child, t0);
+    let exit = terminate(&mut child, Duration::from_secs(10))?;
+    let after = get_control_on(device, "brightness")?;
+    for line in log_tail(&log_path).lines() {
+        println!("VIVID info focusd_log={}", super::no_spaces(line));
+    }
+    let (fields, watched_ok) = match result {
+        Ok((fields, ok)) => (fields, ok),
+        Err(e) => (
+            format!("reason={}", super::no_spaces(&format!("{e:#}"))),
+            false,
+        ),
+    };
+    let ok = watched_ok && exit == Some(0) && after == before;
+    Ok(super::report(
+        "daemon",
+        ok,
+        &format!(
+            "{fields} exit_code={} brightness_before={before} brightness_after={after}",
+            exit.map_or_else(|| "none_killed".to_owned(), |c| c.to_string())
+        ),
+    ))
+}
+
+/// From start to a dumped stack: the result fields and whether they pass.
+fn watch(
+    focusctl: &Path,
+    config: &Path,
+    work: &Path,
+    child: &mut Child,
+    t0: Instant,
+) -> Result<(String, bool)> {
+    // Under TCG every focusctl start costs the daemon CPU: let it sweep undisturbed first,
+    // then ask, then poll.
+    std::thread::sleep(Duration::from_secs(6));
+    let first;
+    loop {
+        if let Some(status) = child.try_wait()? {
+            bail!("focusd exited early with {status}");
+        }
+        let stats = daemon_stats(focusctl, config).ok();
+        if let Some(s) = stats
+            .as_ref()
+            .filter(|s| field(s, "stacks_published") >= MIN_STACKS)
+        {
+            first = (Instant::now(), field(s, "stacks_published"));
+            break;
+        }
+        ensure!(
+            t0.elapsed() < Duration::from_secs(40),
+            "fewer than {MIN_STACKS} stacks within 40 s (last stats {stats:?})"
+        );
+        std::thread::sleep(Duration::from_secs(1));
+    }
+    let first_stats_s = t0.elapsed().as_secs_f64();
+    let dump = work.join("dump");
+    output(
+        Command::new(focusctl)
+            .arg("--config")
+            .arg(config)
+            .arg("dump")
+            .arg("--out")
+            .arg(&dump)
+            .args(["--timeout", "20"]),
+    )
+    .context("focusctl dump")?;
+    let slices = dumped_slices(&dump)?;
+    let stats = daemon_stats(focusctl, config)?;
+    // Stack cadence between the two reports (loan, sweep and publish), and the sweep within
+    // the dumped stack from its frame timestamps: N−1 frame intervals from first to last slice.
+    let stack_interval_s =
+        first.0.elapsed().as_secs_f64() / (field(&stats, "stacks_published") - first.1).max(1.0);
+    let timestamps: Vec<u64> = slices.iter().map(|s| s.3).collect();
+    #[expect(clippy::cast_precision_loss, reason = "nanosecond spans")]
+    let frame_efficiency = timestamps
+        .first()
+        .zip(timestamps.last())
+        .map_or(f64::NAN, |(a, b)| {
+            b.saturating_sub(*a) as f64 * 1e-9 * FPS / (slices.len().max(2) - 1) as f64
+        });
+    let mut sorted = slices.clone();
+    sorted.sort_by_key(|s| s.0);
+    let monotonic = sorted
+        .windows(2)
+        .all(|w| w[0].0 < w[1].0 && w[0].2 < w[1].2);
+    let readback = slices.iter().all(|s| s.0 == s.1);
+    let spread = sorted
+        .first()
+        .zip(sorted.last())
+        .is_some_and(|(a, b)| b.0 - a.0 >= 200);
+    let efficiency = field(&stats, "sweep_efficiency");
+    let published = field(&stats, "stacks_published");
+    let values: Vec<String> = slices.iter().map(|s| s.0.to_string()).collect();
+    let lumas: Vec<String> = slices.iter().map(|s| format!("{:.1}", s.2)).collect();
+    let ok = slices.len() == SLICES
+        && monotonic
+        && readback
+        && spread
+        && published >= MIN_STACKS
+        && field(&stats, "frames_corrupt") == 0.0
+        && efficiency > 0.0;
+    Ok((
+        format!(
+            "stacks_published={published} sweep_efficiency={efficiency:.3} sweep_period_s={:.3} frame_timestamp_efficiency={frame_efficiency:.3} stack_interval_s={stack_interval_s:.3} capture_s_per_slice={:.3} publish_s={:.3} frames_captured={} frames_dropped={} frames_discarded={} frames_corrupt={} stacks_dropped={} reconnects={} slices={} values={} lumas={} readback_equal={} first_stats_s={first_stats_s:.1} run_s={:.1}",
+            field(&stats, "sweep_period_s"),
+            field(&stats, "capture_s_per_slice"),
+            field(&stats, "publish_s"),
+            field(&stats, "frames_captured"),
+            field(&stats, "frames_dropped"),
+            field(&stats, "frames_discarded"),
+            field(&stats, "frames_corrupt"),
+            field(&stats, "stacks_dropped"),
+            field(&stats, "reconnects"),
+            slices.len(),
+            values.join(","),
+            lumas.join(","),
+            u8::from(readback),
+            t0.elapsed().as_secs_f64(),
+        ),
+        ok,
+    ))
+}
