@@ -304,6 +304,11 @@ pub struct DffConfig {
     pub band_min_pixels: u32,
     /// Worker threads of the depth computation (0 = one per core).
     pub threads: usize,
+    /// Focus breathing: relative image magnification per focus-control unit, measured from the
+    /// lens model's `control-min` (`focus-dff calibrate-breathing --write` fills it in). Each
+    /// slice is rescaled about the principal point by `1 + k · (control − control-min)` before
+    /// its focus is measured; 0 turns the alignment off.
+    pub breathing_per_control: f64,
     /// Calibrated lens focus model (`focus-dff calibrate --write` fills it in); when present it
     /// overrides the lens model the stacks carry.
     pub lens: Option<DffLensConfig>,
@@ -321,6 +326,7 @@ impl Default for DffConfig {
             band_quantile: 0.05,
             band_min_pixels: 50,
             threads: 2,
+            breathing_per_control: 0.0,
             lens: None,
         }
     }
@@ -557,6 +563,15 @@ impl Config {
         if d.threads > 256 {
             return bad("dff.threads", format!("is {}; use 0–256", d.threads));
         }
+        if !(d.breathing_per_control.is_finite() && d.breathing_per_control.abs() < 1e-3) {
+            return bad(
+                "dff.breathing-per-control",
+                format!(
+                    "is {}; a lens breathes by a fraction of a percent per control step (|k| < 0.001); run `focus-dff calibrate-breathing` or set 0",
+                    d.breathing_per_control
+                ),
+            );
+        }
         if let Some(l) = &d.lens {
             if !(l.focal_length_mm.is_finite() && l.focal_length_mm > 0.0) {
                 return bad(
@@ -657,6 +672,7 @@ mod tests {
             ("[dff]\nwindow-px = 4\n", "dff.window-px"),
             ("[dff]\nmeasure = \"fft\"\n", "dff.measure"),
             ("[dff]\nstep-px = 9\n", "dff.step-px"),
+            ("[dff]\nbreathing-per-control = 0.5\n", "dff.breathing-per-control"),
             (
                 "[dff.lens]\nfocal-length-mm = 4.0\ncontrol-min = 0\ncontrol-max = 250\nsensor-distance-at-min-mm = 3.0\nsensor-distance-at-max-mm = 4.2\n",
                 "dff.lens.sensor-distance-at-min-mm",

@@ -601,27 +601,68 @@ fn over(a: &mut [f32; 4], o: [f32; 4]) {
     }
 }
 
-/// Magnifies `img` by `m` about `(cx, cy)` (focus breathing), bilinear, edges clamped.
+/// Lanczos-3 taps for resampling a line of `len` samples at `src(i)` for every output `i`:
+/// (first source index, six normalised weights), edges clamped by the caller.
+fn lanczos_taps(len: usize, src: impl Fn(usize) -> f64) -> Vec<(isize, [f32; 6])> {
+    let sinc = |x: f64| {
+        if x.abs() < 1e-9 {
+            1.0
+        } else {
+            let px = std::f64::consts::PI * x;
+            px.sin() / px
+        }
+    };
+    (0..len)
+        .map(|i| {
+            let p = src(i);
+            let base = p.floor();
+            let mut wts = [0.0f64; 6];
+            for (k, wt) in wts.iter_mut().enumerate() {
+                let d = p - (base + k as f64 - 2.0);
+                *wt = if d.abs() < 3.0 { sinc(d) * sinc(d / 3.0) } else { 0.0 };
+            }
+            let sum: f64 = wts.iter().sum();
+            (base as isize - 2, wts.map(|v| (v / sum) as f32))
+        })
+        .collect()
+}
+
+/// Magnifies `img` by `m` about `(cx, cy)` (focus breathing), edges clamped.
+///
+/// Separable Lanczos-3: bilinear interpolation would low-pass the image by an amount that
+/// varies with the sub-pixel phase (none at phase 0, a [½, ½] average at phase ½), a blur
+/// pattern no lens makes and one that a focus measure — a high-pass energy — picks up.
 #[must_use]
 pub fn magnify(img: &[[f32; 3]], w: usize, h: usize, cx: f64, cy: f64, m: f64) -> Vec<[f32; 3]> {
-    let mut out = Vec::with_capacity(w * h);
+    let xs = lanczos_taps(w, |x| cx + (x as f64 - cx) / m);
+    let ys = lanczos_taps(h, |y| cy + (y as f64 - cy) / m);
+    let clamp = |i: isize, n: usize| i.clamp(0, n as isize - 1) as usize;
+    let mut rows = vec![[0.0f32; 3]; w * h];
     for y in 0..h {
-        let sy = (cy + (y as f64 - cy) / m).clamp(0.0, (h - 1) as f64);
-        let y0 = (sy.floor() as usize).min(h.saturating_sub(2));
-        let ty = (sy - y0 as f64) as f32;
-        let y1 = (y0 + 1).min(h - 1);
-        for x in 0..w {
-            let sx = (cx + (x as f64 - cx) / m).clamp(0.0, (w - 1) as f64);
-            let x0 = (sx.floor() as usize).min(w.saturating_sub(2));
-            let tx = (sx - x0 as f64) as f32;
-            let x1 = (x0 + 1).min(w - 1);
+        let src = &img[y * w..(y + 1) * w];
+        for (x, (x0, wts)) in xs.iter().enumerate() {
             let mut v = [0.0f32; 3];
-            for c in 0..3 {
-                let top = img[y0 * w + x0][c] + tx * (img[y0 * w + x1][c] - img[y0 * w + x0][c]);
-                let bot = img[y1 * w + x0][c] + tx * (img[y1 * w + x1][c] - img[y1 * w + x0][c]);
-                v[c] = top + ty * (bot - top);
+            for (k, &wt) in wts.iter().enumerate() {
+                let p = src[clamp(x0 + k as isize, w)];
+                for c in 0..3 {
+                    v[c] += wt * p[c];
+                }
             }
-            out.push(v);
+            rows[y * w + x] = v;
+        }
+    }
+    let mut out = vec![[0.0f32; 3]; w * h];
+    for (y, (y0, wts)) in ys.iter().enumerate() {
+        for x in 0..w {
+            let mut v = [0.0f32; 3];
+            for (k, &wt) in wts.iter().enumerate() {
+                let p = rows[clamp(y0 + k as isize, h) * w + x];
+                for c in 0..3 {
+                    v[c] += wt * p[c];
+                }
+            }
+            // Lanczos rings a little at hard edges; radiance stays non-negative.
+            out[y * w + x] = v.map(|c| c.max(0.0));
         }
     }
     out

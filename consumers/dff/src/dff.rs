@@ -40,9 +40,7 @@
 use focusd_proto::optics::LensModel;
 use rayon::prelude::*;
 
-use crate::measure::{
-    measure_strip, FocusMeasure, ImageGeom, LumaSource, PixelFormat, RowSink, StripScratch,
-};
+use crate::measure::{measure_strip, FocusMeasure, ImageGeom, PixelFormat, RowSink, StripScratch};
 use crate::obstacles::{nearest_per_band, BandConfig};
 
 /// The one invalid depth value of the project (see `focusd-shm-schema`).
@@ -294,6 +292,21 @@ impl<'a> StackView<'a> {
         self.format
     }
 
+    /// Bytes from one row to the next.
+    #[must_use]
+    pub fn row_stride_bytes(&self) -> usize {
+        self.row_stride_bytes
+    }
+
+    /// The bytes of slice `n` (`height` rows of `row_stride_bytes`).
+    ///
+    /// # Panics
+    /// When `n` is not below [`StackView::slices`].
+    #[must_use]
+    pub fn slice_bytes(&self, n: usize) -> &'a [u8] {
+        self.slice(n)
+    }
+
     #[inline(always)]
     fn slice(&self, n: usize) -> &'a [u8] {
         let bytes = self.height as usize * self.row_stride_bytes;
@@ -448,6 +461,8 @@ struct Strip {
     right: Vec<f32>,
     prev: Vec<f32>,
     sum: Vec<f32>,
+    /// Measure rows of one slice in its own (breathing) geometry, before the warp.
+    warp: Vec<f32>,
 }
 
 /// Rows per strip: small enough that a strip's state and scratch stay in a core's L2, large
@@ -554,6 +569,12 @@ impl DepthFromFocus {
             depth_lut: DepthLut::default(),
             band_scratch: Vec::new(),
         })
+    }
+
+    /// Replaces the focus-breathing alignment (per stack, when the sweep changes). Checked by
+    /// the next [`DepthFromFocus::compute`].
+    pub fn set_alignment(&mut self, alignment: Option<SliceAlignment>) {
+        self.cfg.alignment = alignment;
     }
 
     /// The configuration in use.
@@ -754,39 +775,140 @@ impl pulp::WithSimd for StripPass<'_> {
     fn with_simd<S: pulp::Simd>(self, _simd: S) {
         let w = self.geom.width;
         for s in 0..self.stack.slices() {
-            let source = match self.alignment {
+            match self.alignment {
                 Some((cy, scales)) if (scales[s] - 1.0).abs() > f32::EPSILON => {
-                    LumaSource::Scaled {
-                        scale: scales[s],
-                        cy,
-                        x0: &self.x0_all[s * w..(s + 1) * w],
-                        fx: &self.fx_all[s * w..(s + 1) * w],
-                    }
+                    warp_slice(
+                        self.strip,
+                        self.stack.slice(s),
+                        self.geom,
+                        self.measure,
+                        self.half,
+                        self.step,
+                        s,
+                        (
+                            scales[s],
+                            cy,
+                            &self.x0_all[s * w..(s + 1) * w],
+                            &self.fx_all[s * w..(s + 1) * w],
+                        ),
+                    );
                 }
-                _ => LumaSource::Direct,
-            };
-            run_slice(
-                self.strip,
-                self.stack.slice(s),
-                self.geom,
-                source,
-                self.measure,
-                self.half,
-                self.step,
-                s,
-            );
+                _ => run_slice(
+                    self.strip,
+                    self.stack.slice(s),
+                    self.geom,
+                    self.measure,
+                    self.half,
+                    self.step,
+                    s,
+                ),
+            }
         }
     }
 }
 
-/// Folds slice `s` of the stack into the strip's running state.
+/// Collects measure rows `[r0, r1)` of one slice into a buffer.
+struct BufferSink<'a> {
+    out: &'a mut [f32],
+    width: usize,
+    r0: usize,
+}
+
+impl RowSink for BufferSink<'_> {
+    #[inline(always)]
+    fn row(&mut self, y: usize, row: &[f32]) {
+        let o = (y - self.r0) * self.width;
+        self.out[o..o + self.width].copy_from_slice(row);
+    }
+}
+
+/// Folds a breathing slice into the strip: its focus measure is computed on its own pixels
+/// (no resampling of the image, whose interpolation would smooth away the very detail the
+/// measure responds to, by an amount that varies with the sub-pixel phase) and the
+/// window-averaged measure, which is smooth on the scale of a pixel, is resampled (bilinear) at
+/// `c + scale · (p − c)` into the reference grid.
 #[inline(always)]
 #[expect(clippy::too_many_arguments, reason = "internal kernel entry")]
+fn warp_slice(
+    strip: &mut Strip,
+    slice: &[u8],
+    geom: ImageGeom,
+    measure: FocusMeasure,
+    half: usize,
+    step: usize,
+    s: usize,
+    (scale, cy, x0, fx): (f32, f32, &[u32], &[f32]),
+) {
+    let (w, h) = (geom.width, geom.height);
+    let (r0, r1) = (strip.r0, strip.r1);
+    #[expect(clippy::cast_precision_loss, reason = "row indices are far below 2^24")]
+    let src_y = |y: usize| crate::measure::bilinear_tap(cy + scale * (y as f32 - cy), h);
+    let (first, _, _) = src_y(r0);
+    let (_, last, _) = src_y(r1 - 1);
+    let (sr0, sr1) = (first.min(last), first.max(last) + 1);
+    let rows = sr1 - sr0;
+    let mut warp = std::mem::take(&mut strip.warp);
+    warp.resize(rows * w, 0.0);
+    let mut sink = BufferSink {
+        out: &mut warp,
+        width: w,
+        r0: sr0,
+    };
+    measure_strip(
+        slice,
+        geom,
+        measure,
+        half,
+        step,
+        sr0,
+        sr1,
+        &mut strip.scratch,
+        &mut sink,
+    );
+    let Strip {
+        best,
+        best_idx,
+        left,
+        right,
+        prev,
+        sum,
+        scratch,
+        ..
+    } = strip;
+    let mut state = StateSink {
+        width: w,
+        r0,
+        slice: u32::try_from(s).unwrap_or(u32::MAX),
+        best,
+        best_idx,
+        left,
+        right,
+        prev,
+        sum,
+    };
+    let row = scratch.row_buffer(w);
+    for y in r0..r1 {
+        let (ya, yb, ty) = src_y(y);
+        let ra = &warp[(ya - sr0) * w..(ya - sr0 + 1) * w];
+        let rb = &warp[(yb - sr0) * w..(yb - sr0 + 1) * w];
+        for ((o, &xa), &tx) in row.iter_mut().zip(x0).zip(fx) {
+            let xa = xa as usize;
+            let xb = (xa + 1).min(w - 1);
+            let top = ra[xa] + tx * (ra[xb] - ra[xa]);
+            let bot = rb[xa] + tx * (rb[xb] - rb[xa]);
+            *o = top + ty * (bot - top);
+        }
+        state.row(y, row);
+    }
+    strip.warp = warp;
+}
+
+/// Folds slice `s` of the stack into the strip's running state.
+#[inline(always)]
 fn run_slice(
     strip: &mut Strip,
     slice: &[u8],
     geom: ImageGeom,
-    source: LumaSource<'_>,
     measure: FocusMeasure,
     half: usize,
     step: usize,
@@ -814,9 +936,7 @@ fn run_slice(
         prev,
         sum,
     };
-    measure_strip(
-        slice, geom, source, measure, half, step, r0, r1, scratch, &mut sink,
-    );
+    measure_strip(slice, geom, measure, half, step, r0, r1, scratch, &mut sink);
 }
 
 /// Folds measure rows into the running per-pixel state.
@@ -1452,6 +1572,61 @@ mod tests {
         };
         let (aligned, _, _, _) = run(cfg, w, h, &depth, &tex, &controls);
         assert_eq!(plain, aligned);
+    }
+
+    #[test]
+    fn breathing_alignment_restores_the_depth_of_a_breathing_stack() {
+        // Vertical bands 16 px wide at alternating depths; 15 % magnification over the sweep
+        // moves the outer band edges by ~6 px between the first and last slice.
+        let (w, h) = (96, 72);
+        let tex = synthetic::texture(w, h, 12);
+        let lens = test_lens();
+        let depth: Vec<f32> = (0..w * h)
+            .map(|i| if (i % w / 16) % 2 == 0 { 0.6 } else { 1.4 })
+            .collect();
+        let controls = sweep(26);
+        let still = synthetic::render_stack(&tex, w, h, &depth, &lens, &controls, 1.0, 5);
+        let k = 0.15 / 100.0;
+        let (cx, cy) = (47.5_f32, 35.5_f32);
+        let frame = w * h * 3;
+        let mut breathing = Vec::with_capacity(still.len());
+        for (slice, &c) in still.chunks_exact(frame).zip(&controls) {
+            let img: Vec<[f32; 3]> = slice
+                .chunks_exact(3)
+                .map(|p| [f32::from(p[0]), f32::from(p[1]), f32::from(p[2])])
+                .collect();
+            let m = 1.0 + k * f64::from(c);
+            let big = focusd_sim::render::magnify(&img, w, h, f64::from(cx), f64::from(cy), m);
+            breathing.extend(
+                big.iter()
+                    .flat_map(|p| p.map(|v| v.round().clamp(0.0, 255.0) as u8)),
+            );
+        }
+        let view = StackView::packed(&breathing, w as u32, h as u32, &controls).expect("view");
+        let n = w * h;
+        let mut errors = Vec::new();
+        for alignment in [
+            None,
+            Some(SliceAlignment::for_breathing([cx, cy], k, 0, &controls)),
+        ] {
+            let mut dff =
+                DepthFromFocus::new(w as u32, h as u32, DffConfig::default()).expect("config");
+            dff.set_alignment(alignment);
+            let (mut d, mut c) = (vec![0.0; n], vec![0.0; n]);
+            dff.compute(&view, &lens, &mut d, &mut c).expect("compute");
+            // Score inside the magnified field (the border rows/columns leave the frame).
+            let (err, count) = abs_rel(&d, &depth, |i| {
+                let (x, y) = (i % w, i / w);
+                (8..w - 8).contains(&x) && (8..h - 8).contains(&y)
+            });
+            errors.push((err, count));
+        }
+        let ((plain, _), (aligned, count)) = (errors[0], errors[1]);
+        assert!(count > n / 2, "coverage {count}");
+        // Measured 0.103 plain → 0.064 aligned (the rest: windows straddling band edges,
+        // which every 16 px has).
+        assert!(aligned < 0.08, "aligned AbsRel {aligned}");
+        assert!(aligned < 0.7 * plain, "aligned {aligned} vs plain {plain}");
     }
 
     #[test]

@@ -15,12 +15,14 @@
 //! Beside it: the obstacle summary ([`obstacles`]: the nearest confident depth in K vertical
 //! bands), the lens focus calibration ([`calib`]: a robust fit of the focus model from peaks and
 //! depth-sensor depth, with [`register`] moving that depth into the webcam grid) and optional
-//! focus-breathing alignment ([`SliceAlignment`]).
+//! focus-breathing alignment ([`SliceAlignment`], calibrated by [`breathing`] from the stacks
+//! alone).
 //!
 //! The compute core is pure and allocation-free in the steady state, so the `focus-dff`
 //! consumer can write straight into a loaned shared-memory sample.
 #![forbid(unsafe_code)]
 
+pub mod breathing;
 pub mod calib;
 mod dff;
 pub mod measure;

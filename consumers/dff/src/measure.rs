@@ -148,22 +148,6 @@ pub(crate) fn luma_row(format: PixelFormat, bytes: &[u8], out: &mut [f32]) {
     }
 }
 
-/// Where a strip's luma comes from: straight rows, or rows rescaled about a centre
-/// (focus-breathing alignment).
-#[derive(Debug, Clone, Copy)]
-pub(crate) enum LumaSource<'a> {
-    /// Use the slice's rows as they are.
-    Direct,
-    /// Sample the slice at `c + scale · (p − c)` (bilinear); `x0`/`fx` hold the per-column
-    /// left source column and weight of the right one.
-    Scaled {
-        scale: f32,
-        cy: f32,
-        x0: &'a [u32],
-        fx: &'a [f32],
-    },
-}
-
 /// Geometry and pixel format of one image.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct ImageGeom {
@@ -187,8 +171,6 @@ impl ImageGeom {
 pub(crate) struct StripScratch {
     /// Luma rows with one replicated column on each side (stride `width + 2`).
     luma: Vec<f32>,
-    /// Unpadded source luma rows for the scaled path.
-    src_luma: Vec<f32>,
     /// Energy rows (stride `width`), first and (variance measures) second channel.
     e0: Vec<f32>,
     e1: Vec<f32>,
@@ -201,6 +183,16 @@ pub(crate) struct StripScratch {
     /// Horizontal box results.
     box0: Vec<f32>,
     box1: Vec<f32>,
+    /// One output row for callers that resample measure rows.
+    out_row: Vec<f32>,
+}
+
+impl StripScratch {
+    /// A row buffer of `width` values (contents unspecified).
+    pub(crate) fn row_buffer(&mut self, width: usize) -> &mut [f32] {
+        self.out_row.resize(width, 0.0);
+        &mut self.out_row
+    }
 }
 
 #[inline(always)]
@@ -254,7 +246,6 @@ impl RowSink for CopySink<'_> {
 pub(crate) fn measure_strip(
     slice: &[u8],
     geom: ImageGeom,
-    source: LumaSource<'_>,
     measure: FocusMeasure,
     half: usize,
     step: usize,
@@ -283,16 +274,7 @@ pub(crate) fn measure_strip(
     let luma_rows = lhi - llo;
     let s = scratch;
     s.luma.resize(luma_rows * lw, 0.0);
-    fill_luma(
-        slice,
-        geom,
-        source,
-        p,
-        llo,
-        lhi,
-        &mut s.luma,
-        &mut s.src_luma,
-    );
+    fill_luma(slice, geom, p, llo, lhi, &mut s.luma);
 
     let energy_rows = mhi - mlo;
     let two = measure.is_variance();
@@ -400,61 +382,13 @@ fn replicate_borders(row: &mut [f32], half: usize) {
 /// Luma rows `[lo, hi)` into `out` (stride `width + 2·pad`, `pad` replicated columns each
 /// side).
 #[inline(always)]
-#[expect(clippy::too_many_arguments, reason = "internal kernel")]
-fn fill_luma(
-    slice: &[u8],
-    geom: ImageGeom,
-    source: LumaSource<'_>,
-    pad: usize,
-    lo: usize,
-    hi: usize,
-    out: &mut [f32],
-    src_luma: &mut Vec<f32>,
-) {
+fn fill_luma(slice: &[u8], geom: ImageGeom, pad: usize, lo: usize, hi: usize, out: &mut [f32]) {
     let w = geom.width;
     let lw = w + 2 * pad;
-    match source {
-        LumaSource::Direct => {
-            for y in lo..hi {
-                let o = &mut out[(y - lo) * lw..(y - lo + 1) * lw];
-                luma_row(geom.format, geom.row(slice, y), &mut o[pad..pad + w]);
-                replicate_borders(o, pad);
-            }
-        }
-        LumaSource::Scaled { scale, cy, x0, fx } => {
-            let src_y = |y: usize| -> (usize, usize, f32) {
-                #[expect(clippy::cast_precision_loss, reason = "row indices are far below 2^24")]
-                let ys = cy + scale * (y as f32 - cy);
-                bilinear_tap(ys, geom.height)
-            };
-            let (slo, _, _) = src_y(lo);
-            let (_, shi, _) = src_y(hi - 1);
-            let (slo, shi) = (slo.min(shi), slo.max(shi));
-            let rows = shi - slo + 1;
-            src_luma.resize(rows * w, 0.0);
-            for sy in slo..=shi {
-                let off = (sy - slo) * w;
-                luma_row(
-                    geom.format,
-                    geom.row(slice, sy),
-                    &mut src_luma[off..off + w],
-                );
-            }
-            for y in lo..hi {
-                let (ya, yb, ty) = src_y(y);
-                let a = &src_luma[(ya - slo) * w..(ya - slo + 1) * w];
-                let b = &src_luma[(yb - slo) * w..(yb - slo + 1) * w];
-                let o = &mut out[(y - lo) * lw..(y - lo + 1) * lw];
-                for ((ov, &xa), &tx) in o[pad..pad + w].iter_mut().zip(x0).zip(fx) {
-                    let xa = xa as usize;
-                    let xb = (xa + 1).min(w - 1);
-                    let top = a[xa] + tx * (a[xb] - a[xa]);
-                    let bot = b[xa] + tx * (b[xb] - b[xa]);
-                    *ov = top + ty * (bot - top);
-                }
-                replicate_borders(o, pad);
-            }
-        }
+    for y in lo..hi {
+        let o = &mut out[(y - lo) * lw..(y - lo + 1) * lw];
+        luma_row(geom.format, geom.row(slice, y), &mut o[pad..pad + w]);
+        replicate_borders(o, pad);
     }
 }
 
@@ -625,7 +559,6 @@ pub fn measure_image(
     measure_strip(
         rgb,
         geom,
-        LumaSource::Direct,
         measure,
         window_px / 2,
         step_px,
@@ -648,7 +581,6 @@ pub fn measure_image(
 #[cfg(test)]
 #[expect(
     clippy::cast_precision_loss,
-    clippy::cast_possible_truncation,
     clippy::cast_sign_loss,
     clippy::cast_possible_wrap,
     clippy::many_single_char_names,
@@ -795,7 +727,6 @@ mod tests {
                 measure_strip(
                     &rgb,
                     geom,
-                    LumaSource::Direct,
                     measure,
                     3,
                     1,
@@ -945,57 +876,6 @@ mod tests {
 
     /// Slice magnified by `m` about `c` (content at reference p shows at c + m(p − c)); the
     /// scaled luma source must give the reference image back.
-    #[test]
-    fn scaled_source_undoes_a_magnification() {
-        let (w, h) = (60, 44);
-        let (cx, cy, m) = (28.0_f32, 20.0_f32, 1.05_f32);
-        let f = |x: f32, y: f32| {
-            128.0 + 50.0 * (0.3 * x + 0.2 * y).sin() + 40.0 * (0.17 * x - 0.25 * y).cos()
-        };
-        let mut slice = Vec::with_capacity(w * h);
-        for y in 0..h {
-            for x in 0..w {
-                slice.push(f(cx + (x as f32 - cx) / m, cy + (y as f32 - cy) / m));
-            }
-        }
-        let rgb = grey_rgb(&slice);
-        let (x0, fx): (Vec<u32>, Vec<f32>) = (0..w)
-            .map(|x| {
-                let (a, _, t) = bilinear_tap(cx + m * (x as f32 - cx), w);
-                (a as u32, t)
-            })
-            .unzip();
-        let geom = ImageGeom {
-            width: w,
-            height: h,
-            row_stride_bytes: 3 * w,
-            format: PixelFormat::Rgb24,
-        };
-        let mut luma = vec![0.0; h * (w + 2)];
-        fill_luma(
-            &rgb,
-            geom,
-            LumaSource::Scaled {
-                scale: m,
-                cy,
-                x0: &x0,
-                fx: &fx,
-            },
-            1,
-            0,
-            h,
-            &mut luma,
-            &mut Vec::new(),
-        );
-        for y in 4..h - 4 {
-            for x in 4..w - 4 {
-                let got = luma[y * (w + 2) + x + 1];
-                let want = f(x as f32, y as f32);
-                assert!((got - want).abs() < 4.0, "({x},{y}): {got} vs {want}");
-            }
-        }
-    }
-
     #[test]
     fn flat_image_has_zero_energy() {
         let rgb = vec![77_u8; 16 * 16 * 3];

@@ -207,3 +207,90 @@ fn depth_maps_from_the_process_match_ground_truth_and_calibration_recovers_the_l
         .expect("focusd exits on SIGTERM");
     assert!(status.success(), "{status}");
 }
+
+/// `focus-dff calibrate-breathing` measures the simulator's focus breathing from the stacks
+/// alone and writes it; the consumer then runs with the alignment.
+#[test]
+fn breathing_calibration_measures_the_simulated_lens_and_the_consumer_uses_it() {
+    let env = TestEnv::new("dffbr");
+    let path = env.dir.join("focusd.toml");
+    let breathing = 0.08;
+    std::fs::write(
+        &path,
+        format!(
+            "# breathing lens\n[camera]\nwidth = {}\nheight = {}\n\n[sim]\nseed = 2\nrealtime = false\npreset = \"dslr\"\nfocus-breathing = {breathing}\n\n[sweep]\nslices = 26\n",
+            SIZE.0, SIZE.1
+        ),
+    )
+    .unwrap();
+    let cfg_path = path.display().to_string();
+    let mut daemon = env.spawn_daemon("focusd", &["--config", &cfg_path]);
+    daemon.wait_for_log("services created", Duration::from_secs(60));
+    let mut calib = env.spawn(
+        "focus-dff",
+        "calibrate-breathing",
+        &[
+            "calibrate-breathing",
+            "--config",
+            &cfg_path,
+            "--prefix",
+            &env.prefix,
+            "--stacks",
+            "2",
+            "--write",
+        ],
+    );
+    let status = calib
+        .wait_timeout(Duration::from_secs(120))
+        .expect("breathing calibration finishes");
+    let log = calib.log_text();
+    assert!(
+        status.success(),
+        "calibrate-breathing exit {status}:\n{log}"
+    );
+    eprintln!("{log}");
+    assert!(log.contains("simulator: sim.focus-breathing"), "{log}");
+    let written = Config::load(&path).unwrap();
+    let exact = breathing / 250.0;
+    let k = written.dff.breathing_per_control;
+    // The stacks alone give the constant to within a few tens of percent on this scene (the
+    // sim's occlusion edges bias single tiles); the depth a wrong sign or a missing alignment
+    // costs is far larger.
+    assert!(
+        (k - exact).abs() < 0.35 * exact,
+        "measured {k}, exact {exact}:\n{log}"
+    );
+    assert_eq!(written.sim.seed, 2, "the rest of the file is kept");
+
+    let mut dff = env.spawn(
+        "focus-dff",
+        "focus-dff",
+        &["--config", &cfg_path, "--prefix", &env.prefix],
+    );
+    dff.wait_for_log("services created", Duration::from_secs(30));
+    let cfg = env.config();
+    let names = ServiceNames::new(&env.prefix).unwrap();
+    let (node, _) = create_node("dffbr-test", &cfg).unwrap();
+    let depth_sub = DepthSubscriber::open(&node, &names, "dff").unwrap();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let mut got = None;
+    while got.is_none() && Instant::now() < deadline {
+        let Some(sample) = depth_sub.next(Duration::from_millis(500)).unwrap() else {
+            continue;
+        };
+        let v = DepthView::new(sample.user_header(), sample.payload()).unwrap();
+        got = Some(v.depth_m().iter().filter(|&&d| d > 0.0).count());
+    }
+    let valid = got.expect("a depth map with the alignment on");
+    assert!(
+        valid * 2 > (SIZE.0 * SIZE.1) as usize,
+        "coverage {valid} px with alignment"
+    );
+    dff.signal(Signal::TERM);
+    assert!(dff.wait_timeout(Duration::from_secs(10)).unwrap().success());
+    daemon.signal(Signal::TERM);
+    assert!(daemon
+        .wait_timeout(Duration::from_secs(10))
+        .unwrap()
+        .success());
+}

@@ -131,8 +131,31 @@ pub fn webcam_intrinsics(h: &StackHeader, lens: Option<&LensModel>) -> Option<In
     })
 }
 
-/// The focus control of each slice (the value the device reported back), checked: at least
-/// three slices sweeping in one direction.
+/// The focus-breathing alignment `[dff] breathing-per-control` asks for, about the principal
+/// point of `cam` (the image centre without intrinsics), from the lens model's `control_min`.
+pub fn breathing_alignment(
+    d: &config::DffConfig,
+    lens: &LensModel,
+    cam: Option<&Intrinsics>,
+    width: u32,
+    height: u32,
+    controls: &[i32],
+) -> Option<focus_dff::SliceAlignment> {
+    if d.breathing_per_control == 0.0 {
+        return None;
+    }
+    let (cx, cy) = cam.map_or((f64::from(width) / 2.0, f64::from(height) / 2.0), |k| {
+        (k.cx, k.cy)
+    });
+    #[expect(clippy::cast_possible_truncation, reason = "pixel coordinates")]
+    Some(focus_dff::SliceAlignment::for_breathing(
+        [cx as f32, cy as f32],
+        d.breathing_per_control,
+        lens.focus.control_min,
+        controls,
+    ))
+}
+
 /// The depth-from-focus pixel format of a stack's fourcc, or a sentence naming the fix.
 pub fn pixel_format(fourcc: u32) -> Result<focus_dff::PixelFormat> {
     match fourcc {
@@ -162,6 +185,8 @@ pub fn stack_view<'a>(
     )?)
 }
 
+/// The focus control of each slice (the value the device reported back), checked: at least
+/// three slices sweeping in one direction.
 pub fn controls(view: &shm_schema::StackView<'_>) -> Result<Vec<i32>> {
     let c: Vec<i32> = view.slice_meta().iter().map(|m| m.focus_readback).collect();
     if c.len() < 3 {

@@ -8,6 +8,7 @@
 //! `READY=1` → a watchdog ping per stack (or per idle second) → clean exit 0 on SIGTERM.
 #![forbid(unsafe_code)]
 
+mod breathing;
 mod calibrate;
 mod common;
 mod run;
@@ -76,6 +77,21 @@ enum Command {
         #[arg(long, default_value_t = 120)]
         timeout_s: u64,
     },
+    /// Measure the lens's focus breathing (image scale against focus control) from the stacks
+    /// alone — no depth sensor needed, a textured static scene is; print it (and, on the
+    /// simulator, its error against sim.focus-breathing); with --write, store it as
+    /// dff.breathing-per-control.
+    CalibrateBreathing {
+        /// Stacks to measure.
+        #[arg(long, default_value_t = 2)]
+        stacks: usize,
+        /// Write the result into the --config file (other keys and comments are kept).
+        #[arg(long)]
+        write: bool,
+        /// Give up after this many seconds without enough stacks.
+        #[arg(long, default_value_t = 120)]
+        timeout_s: u64,
+    },
 }
 
 fn main_inner(cli: &Cli) -> Result<(), Failure> {
@@ -110,6 +126,32 @@ fn main_inner(cli: &Cli) -> Result<(), Failure> {
                     stride: *stride,
                     focal_length_mm: *focal_length_mm,
                     inlier_threshold: *inlier_threshold,
+                    timeout: Duration::from_secs(*timeout_s),
+                    write,
+                },
+            )
+        }
+        Some(Command::CalibrateBreathing {
+            stacks,
+            write,
+            timeout_s,
+        }) => {
+            let write = if *write {
+                Some(cli.config.clone().ok_or_else(|| {
+                    Failure(
+                        exit::CONFIG,
+                        anyhow::anyhow!(
+                            "--write needs --config FILE: the file to write dff.breathing-per-control into"
+                        ),
+                    )
+                })?)
+            } else {
+                None
+            };
+            breathing::calibrate_breathing(
+                &cfg,
+                &breathing::BreathingOptions {
+                    stacks: *stacks,
                     timeout: Duration::from_secs(*timeout_s),
                     write,
                 },

@@ -244,7 +244,16 @@ impl Consumer<'_> {
         let (width, height) = (h.width, h.height);
         let bands = (self.cfg.dff.bands as usize).min(MAX_BANDS);
         let received = stack.received_nanos;
+        let alignment = common::breathing_alignment(
+            &self.cfg.dff,
+            &lens,
+            cam.as_ref(),
+            width,
+            height,
+            &controls,
+        );
         let p = self.pipeline_for(width, height)?;
+        p.dff.set_alignment(alignment);
         let mut outcome: Option<(Result<DffStats, focus_dff::DffError>, u64)> = None;
         let mut gt = None;
         let mut coverage = [0.0_f32; MAX_BANDS];
