@@ -62,6 +62,10 @@ pub struct StackPublisher {
     publisher: Publisher<Ipc, [u8], StackHeader>,
     notifier: Notifier<Ipc>,
     payload_len: usize,
+    /// One payload of zeros to initialise loans from: a `memcpy` (from never-touched, hence
+    /// shared zero, pages) instead of a per-byte closure, which an unoptimised (debug) build
+    /// runs byte by byte.
+    zeros: Vec<u8>,
 }
 
 impl StackPublisher {
@@ -125,6 +129,7 @@ impl StackPublisher {
             publisher,
             notifier,
             payload_len,
+            zeros: vec![0; payload_len],
         })
     }
 
@@ -143,7 +148,7 @@ impl StackPublisher {
             .publisher
             .loan_slice_uninit(self.payload_len)
             .map_err(|e| anyhow::anyhow!("cannot loan a stack sample: {e:?}"))?;
-        let s = s.write_from_fn(|_| 0);
+        let s = s.write_from_slice(&self.zeros);
         if s.payload().as_ptr().align_offset(8) != 0 {
             bail!("internal: iceoryx2 placed the stack payload at a misaligned address");
         }
