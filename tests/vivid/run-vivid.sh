@@ -14,6 +14,11 @@
 #        FOCUSD_VIVID_WORK   work directory for the initramfs and the log (default: mktemp)
 #        QEMU_TIMEOUT        seconds before qemu is killed (default 300)
 #        VIVID_OPTS          vivid module options (default: one webcam input)
+#        FOCUSD_VIVID_EXTRA_BINS
+#                            space-separated executables (paths without spaces) the guest
+#                            program needs besides itself: each one is copied to
+#                            /opt/focusd/bin/<name> in the initramfs, with its ldd libraries
+#                            (default: none)
 set -euo pipefail
 
 CACHE=${FOCUSD_VIVID_CACHE:-/var/cache/focusd-vivid}
@@ -94,6 +99,11 @@ fi
 [ $# -ge 1 ] || die "usage: run-vivid.sh --check | GUEST_BINARY [ARGS...]"
 GUEST=$1; shift
 [ -x "$GUEST" ] || die "$GUEST is not an executable"
+EXTRA_BINS=()
+read -r -a EXTRA_BINS <<<"${FOCUSD_VIVID_EXTRA_BINS:-}"
+for b in "${EXTRA_BINS[@]}"; do
+  [ -f "$b" ] && [ -x "$b" ] || die "FOCUSD_VIVID_EXTRA_BINS names $b, which is not an executable file"
+done
 cached "$KVER" || fetch_kernel "$KVER"
 K=$CACHE/$KVER
 
@@ -104,11 +114,24 @@ R=$W/rootfs
 rm -rf "$R"
 mkdir -p "$R"/{bin,dev,proc,sys,tmp,mod}
 cp /bin/busybox "$R/bin/busybox"
-cp "$GUEST" "$R/bin/guest"
 # A dynamically linked binary runs once its libraries (and the loader) are in place.
-for lib in $(ldd "$GUEST" 2>/dev/null | grep -o '/[^ ]*' || true); do
-  cp -L --parents "$lib" "$R"
-done
+copy_libs() {
+  local lib
+  for lib in $(ldd "$1" 2>/dev/null | grep -o '/[^ ]*' || true); do
+    [ -e "$R$lib" ] || cp -L --parents "$lib" "$R"
+  done
+}
+cp "$GUEST" "$R/bin/guest"
+copy_libs "$GUEST"
+if [ ${#EXTRA_BINS[@]} -gt 0 ]; then
+  mkdir -p "$R/opt/focusd/bin"
+  for b in "${EXTRA_BINS[@]}"; do
+    [ ! -e "$R/opt/focusd/bin/$(basename "$b")" ] \
+      || die "FOCUSD_VIVID_EXTRA_BINS names two executables called $(basename "$b")"
+    cp "$b" "$R/opt/focusd/bin/"
+    copy_libs "$b"
+  done
+fi
 cp "$K"/modules/*.ko "$K/modules/order" "$R/mod/"
 
 GUEST_ARGS=""

@@ -3,9 +3,9 @@
 //! guest and asserts every result line it prints.
 //!
 //! The last check (`daemon`) runs the real `focusd` (feature `v4l2`) and `focusctl` binaries
-//! from the same target directory in the guest: the harness copies one program and its
-//! libraries, so they travel appended to a copy of the check program (debug info stripped),
-//! with the libraries they link that the check program does not. Without them the check is
+//! from the same target directory in the guest: copies without debug info go to the harness in
+//! `FOCUSD_VIVID_EXTRA_BINS`, which puts them (and their libraries) in `/opt/focusd/bin`, and
+//! the guest program gets `--daemon /opt/focusd/bin`. Without them the check is
 //! skipped with a message, or fails when `FOCUSD_REQUIRE_VIVID` is set (`.ci/vivid` builds them
 //! first: `cargo build -p focusd --features v4l2 --bin focusd && cargo build -p focusctl`).
 //!
@@ -14,7 +14,6 @@
 
 use std::collections::BTreeMap;
 use std::io::Write as _;
-use std::os::unix::fs::PermissionsExt as _;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -31,23 +30,12 @@ const REQUIRED: [&str; 10] = [
     "restore",
 ];
 
-/// Where the guest unpacks `focusd` and `focusctl`.
+/// Where the harness puts the executables named in `FOCUSD_VIVID_EXTRA_BINS`.
 const GUEST_BIN_DIR: &str = "/opt/focusd/bin";
-/// Marks the end of a payload (see `src/bin/focusd-vivid-check/daemon.rs`).
-const PAYLOAD_MAGIC: &[u8; 8] = b"FOCUSDPL";
 
-/// Libraries `ldd` lists for `binary` (absolute paths, links resolved by the guest copy).
-fn libraries(binary: &Path) -> Vec<PathBuf> {
-    let out = Command::new("ldd").arg(binary).output().expect("ldd runs");
-    String::from_utf8_lossy(&out.stdout)
-        .split_whitespace()
-        .filter(|w| w.starts_with('/'))
-        .map(PathBuf::from)
-        .collect()
-}
-
-/// `binary` without debug info (`objcopy --strip-debug`), or as it is when objcopy is missing.
-fn stripped(binary: &Path, dir: &Path) -> Vec<u8> {
+/// `binary` without debug info (`objcopy --strip-debug`) in `dir`, or `binary` itself when
+/// objcopy is missing or fails: debug builds are large and the initramfs is packed every run.
+fn stripped(binary: &Path, dir: &Path) -> PathBuf {
     let dst = dir.join(binary.file_name().expect("a binary has a file name"));
     let ok = Command::new("objcopy")
         .arg("--strip-debug")
@@ -55,24 +43,17 @@ fn stripped(binary: &Path, dir: &Path) -> Vec<u8> {
         .arg(&dst)
         .status()
         .is_ok_and(|s| s.success());
-    std::fs::read(if ok { &dst } else { binary }).expect("the binary is readable")
+    if ok {
+        dst
+    } else {
+        binary.to_owned()
+    }
 }
 
-fn push_entry(payload: &mut Vec<u8>, guest_path: &str, mode: u32, bytes: &[u8]) {
-    payload.extend_from_slice(
-        &u32::try_from(guest_path.len())
-            .expect("short paths")
-            .to_le_bytes(),
-    );
-    payload.extend_from_slice(guest_path.as_bytes());
-    payload.extend_from_slice(&mode.to_le_bytes());
-    payload.extend_from_slice(&(bytes.len() as u64).to_le_bytes());
-    payload.extend_from_slice(bytes);
-}
-
-/// The check program with `focusd`, `focusctl` and their extra libraries appended, written to
-/// `dir`; the reason when either binary is not built.
-fn guest_with_daemon(check: &Path, dir: &Path) -> Result<PathBuf, String> {
+/// The guest program and the value of `FOCUSD_VIVID_EXTRA_BINS` (stripped `focusd` and
+/// `focusctl` from the check program's target directory), written to `dir`; the reason when
+/// either binary is not built.
+fn daemon_bins(check: &Path, dir: &Path) -> Result<(PathBuf, String), String> {
     let target = check
         .parent()
         .expect("the check binary lies in the target directory");
@@ -84,40 +65,15 @@ fn guest_with_daemon(check: &Path, dir: &Path) -> Result<PathBuf, String> {
         ));
     }
     std::fs::create_dir_all(dir).expect("the temp directory is writable");
-    let mut payload = Vec::new();
-    let check_libs = libraries(check);
-    let mut extra_libs = Vec::new();
-    for bin in &bins {
-        let name = bin
-            .file_name()
-            .expect("a binary has a file name")
-            .to_string_lossy();
-        push_entry(
-            &mut payload,
-            &format!("{GUEST_BIN_DIR}/{name}"),
-            0o755,
-            &stripped(bin, dir),
-        );
-        for lib in libraries(bin) {
-            if !check_libs.contains(&lib) && !extra_libs.contains(&lib) {
-                extra_libs.push(lib);
-            }
-        }
-    }
-    for lib in &extra_libs {
-        let bytes = std::fs::read(lib).expect("ldd lists readable libraries");
-        push_entry(&mut payload, &lib.to_string_lossy(), 0o755, &bytes);
-    }
-    let mut guest = stripped(check, dir);
-    let len = payload.len() as u64;
-    guest.extend_from_slice(&payload);
-    guest.extend_from_slice(&len.to_le_bytes());
-    guest.extend_from_slice(PAYLOAD_MAGIC);
-    let path = dir.join("focusd-vivid-check-with-daemon");
-    std::fs::write(&path, &guest).expect("the temp directory is writable");
-    std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o755))
-        .expect("the guest file is ours");
-    Ok(path)
+    let extra: Vec<String> = bins
+        .iter()
+        .map(|b| stripped(b, dir).to_string_lossy().into_owned())
+        .collect();
+    assert!(
+        extra.iter().all(|p| !p.contains(char::is_whitespace)),
+        "FOCUSD_VIVID_EXTRA_BINS is split at spaces: {extra:?}"
+    );
+    Ok((stripped(check, dir), extra.join(" ")))
 }
 
 fn harness() -> PathBuf {
@@ -174,10 +130,12 @@ fn vivid_backend_checks_pass_in_the_guest() {
     let check_bin = Path::new(env!("CARGO_BIN_EXE_focusd-vivid-check"));
     let dir = std::env::temp_dir().join(format!("focusd-vivid-guest-{}", std::process::id()));
     let mut guest = check_bin.to_owned();
+    let mut extra_bins = String::new();
     let mut guest_args = vec!["--fps", "10", "--settle", "0"];
-    match guest_with_daemon(check_bin, &dir) {
-        Ok(path) => {
-            guest = path;
+    match daemon_bins(check_bin, &dir) {
+        Ok((check_stripped, bins)) => {
+            guest = check_stripped;
+            extra_bins = bins;
             guest_args.extend(["--daemon", GUEST_BIN_DIR]);
         }
         Err(why) => {
@@ -188,11 +146,12 @@ fn vivid_backend_checks_pass_in_the_guest() {
             );
         }
     }
-    let with_daemon = guest != check_bin;
+    let with_daemon = !extra_bins.is_empty();
     let out = Command::new("bash")
         .arg(&script)
         .arg(&guest)
         .args(&guest_args)
+        .env("FOCUSD_VIVID_EXTRA_BINS", &extra_bins)
         .output()
         .unwrap();
     let _ = std::fs::remove_dir_all(&dir);

@@ -1,16 +1,14 @@
 //! The `daemon` check: the real `focusd` binary (built with feature `v4l2`) sweeping vivid's
 //! brightness, watched by the real `focusctl`.
 //!
-//! The harness copies one guest program (plus its libraries) into the initramfs, so the host
-//! test appends the two binaries and the libraries they need to this program's file
-//! ([`extract_payload`] reads them back). Then: tmpfs on `/dev/shm`, `focusd validate`,
-//! `focusd run` with `camera.backend = "v4l2"` on the device, `focusctl status --json` until
-//! stacks arrive, `focusctl dump` of one stack (mean luma of each slice PNG must increase with
-//! its brightness value), and SIGTERM: exit code 0 and brightness back to its value before.
+//! Both binaries come from the directory given with `--daemon` (the host test has the harness
+//! put them in `/opt/focusd/bin` through `FOCUSD_VIVID_EXTRA_BINS`). Steps: tmpfs on
+//! `/dev/shm`, `focusd validate`, `focusd run` with `camera.backend = "v4l2"` on the device,
+//! `focusctl status --json` until stacks arrive, `focusctl dump` of one stack (mean luma of each
+//! slice PNG must increase with its brightness value), and SIGTERM: exit code 0 and brightness
+//! back to its value before.
 
 use std::fs::File;
-use std::io::{Read, Seek, SeekFrom};
-use std::os::unix::fs::PermissionsExt as _;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -18,59 +16,11 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, ensure, Context as _, Result};
 use focusd_v4l2::get_control_on;
 
-/// Last 8 bytes of a file that carries a payload; the 8 before them are the payload's length.
-pub const PAYLOAD_MAGIC: &[u8; 8] = b"FOCUSDPL";
-
 const WORK: &str = "/tmp/focusd-vivid";
 const SLICES: usize = 6;
 const FPS: f64 = 10.0;
 /// Stacks to see published before dumping one.
 const MIN_STACKS: f64 = 3.0;
-
-/// Writes the files appended to `/proc/self/exe` (entries `path_len u32, path, mode u32,
-/// len u64, bytes`, little endian) to their absolute paths, skipping paths that exist.
-/// Returns the paths written, or an empty list when the file carries no payload.
-pub fn extract_payload() -> Result<Vec<PathBuf>> {
-    let mut exe = File::open("/proc/self/exe").context("opening /proc/self/exe")?;
-    let size = exe.seek(SeekFrom::End(0))?;
-    if size < 16 {
-        return Ok(Vec::new());
-    }
-    let mut trailer = [0u8; 16];
-    exe.seek(SeekFrom::End(-16))?;
-    exe.read_exact(&mut trailer)?;
-    if &trailer[8..] != PAYLOAD_MAGIC {
-        return Ok(Vec::new());
-    }
-    let len = u64::from_le_bytes(trailer[..8].try_into()?);
-    ensure!(len + 16 <= size, "payload length {len} exceeds the file");
-    exe.seek(SeekFrom::Start(size - 16 - len))?;
-    let mut payload = exe.take(len);
-    let mut written = Vec::new();
-    let mut word = [0u8; 4];
-    let mut long = [0u8; 8];
-    while payload.limit() > 0 {
-        payload.read_exact(&mut word)?;
-        let mut path = vec![0u8; usize::try_from(u32::from_le_bytes(word))?];
-        payload.read_exact(&mut path)?;
-        let path = PathBuf::from(String::from_utf8(path)?);
-        payload.read_exact(&mut word)?;
-        let mode = u32::from_le_bytes(word);
-        payload.read_exact(&mut long)?;
-        let mut bytes = vec![0u8; usize::try_from(u64::from_le_bytes(long))?];
-        payload.read_exact(&mut bytes)?;
-        if path.exists() {
-            continue;
-        }
-        if let Some(dir) = path.parent() {
-            std::fs::create_dir_all(dir)?;
-        }
-        std::fs::write(&path, &bytes).with_context(|| format!("writing {}", path.display()))?;
-        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(mode))?;
-        written.push(path);
-    }
-    Ok(written)
-}
 
 fn config_text(device: &Path) -> String {
     format!(
@@ -218,12 +168,13 @@ fn log_tail(path: &Path) -> String {
 /// The whole check; prints `VIVID check=daemon ...` and returns whether it passed.
 pub fn check_daemon(device: &Path, bin_dir: &Path) -> Result<bool> {
     let (focusd, focusctl) = (bin_dir.join("focusd"), bin_dir.join("focusctl"));
-    ensure!(
-        focusd.exists() && focusctl.exists(),
-        "{} or {} missing from the payload",
-        focusd.display(),
-        focusctl.display()
-    );
+    for bin in [&focusd, &focusctl] {
+        ensure!(
+            bin.is_file(),
+            "{} is missing: --daemon names the directory that holds focusd and focusctl",
+            bin.display()
+        );
+    }
     let work = PathBuf::from(WORK);
     std::fs::create_dir_all(&work)?;
     std::fs::create_dir_all("/dev/shm")?;

@@ -4,8 +4,7 @@
 //!
 //! usage: `focusd-vivid-check [DEVICE] [--fps N] [--settle N] [--daemon BIN_DIR]` (default
 //! `/dev/video0`, 10, 0). With `--daemon`, the `daemon` check ([`daemon`]) runs last: the
-//! `focusd` and `focusctl` binaries appended to this program's file are unpacked (into
-//! `BIN_DIR`) and the real daemon sweeps the device.
+//! real `focusd` and `focusctl` in `BIN_DIR` sweep the device and read the stacks back.
 //!
 //! The sweep loop is the daemon's in miniature: set the control, discard frames stamped
 //! before the change (stale queued buffers), discard `settle` more, keep the next one;
@@ -470,8 +469,6 @@ fn run(args: &Args) -> Result<bool> {
         ),
     );
     if let Some(bin_dir) = &args.daemon {
-        let written = daemon::extract_payload()?;
-        println!("VIVID info payload_files={}", written.len());
         all &= daemon::check_daemon(&args.device, bin_dir)?;
     }
     Ok(all)
