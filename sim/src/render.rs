@@ -287,8 +287,16 @@ fn group_layers(runs: &[(f64, usize)], step: f64) -> Vec<(f64, f64, f64)> {
     groups
 }
 
+/// The coarsest layer spacing in inverse depth (m⁻¹), whatever the blur step. A small aperture
+/// blurs little per dioptre — on the `c920` preset one pixel of blur diameter spans 0.9 m⁻¹, so
+/// 0.5–2 m would be two layers and every depth in a layer would come into focus at the same
+/// control, a depth quantisation no lens has. 0.05 m⁻¹ is a depth step of 0.05·d (1 % at
+/// 0.2 m, 5 % at 1 m, 20 % at 4 m), finer than depth from focus resolves on such a lens.
+pub const MAX_LAYER_INVERSE_DEPTH_STEP_PER_M: f64 = 0.05;
+
 impl LayeredRenderer {
-    /// Cuts `view` into layers for `lens` with a blur-diameter step of `layer_step_px`.
+    /// Cuts `view` into layers for `lens` with a blur-diameter step of `layer_step_px` (and at
+    /// most [`MAX_LAYER_INVERSE_DEPTH_STEP_PER_M`] apart in inverse depth).
     /// Content beyond the frame is taken as empty (see [`Self::with_margin`]).
     #[must_use]
     pub fn new(view: &View, lens: &LensModel, layer_step_px: f64) -> Self {
@@ -301,7 +309,7 @@ impl LayeredRenderer {
     pub fn with_margin(view: &View, margin: usize, lens: &LensModel, layer_step_px: f64) -> Self {
         let n = view.width * view.height;
         let slope = lens.blur_px_per_inverse_m().max(1e-9);
-        let step = layer_step_px / slope;
+        let step = (layer_step_px / slope).min(MAX_LAYER_INVERSE_DEPTH_STEP_PER_M);
         let inv: Vec<f64> = view.depth_m.iter().map(|&d| 1.0 / f64::from(d)).collect();
         let mut order: Vec<u32> = (0..n as u32).collect();
         order.sort_by(|&a, &b| inv[a as usize].total_cmp(&inv[b as usize]));

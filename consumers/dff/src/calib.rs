@@ -112,32 +112,70 @@ impl SplitMix {
 }
 
 /// Least-squares line `c = a + b·v` through the selected points; `None` when degenerate.
-fn least_squares(points: &[(f64, f64)], select: impl Fn(usize) -> bool) -> Option<(f64, f64)> {
-    let (mut n, mut sv, mut sc) = (0.0, 0.0, 0.0);
-    for (i, &(v, c)) in points.iter().enumerate() {
+fn least_squares(
+    points: &[(f64, f64)],
+    weights: &[f64],
+    select: impl Fn(usize) -> bool,
+) -> Option<(f64, f64)> {
+    let (mut n, mut sw, mut sv, mut sc) = (0.0, 0.0, 0.0, 0.0);
+    for (i, (&(v, c), &wt)) in points.iter().zip(weights).enumerate() {
         if select(i) {
             n += 1.0;
-            sv += v;
-            sc += c;
+            sw += wt;
+            sv += wt * v;
+            sc += wt * c;
         }
     }
-    if n < 2.0 {
+    if n < 2.0 || sw <= 0.0 {
         return None;
     }
-    let (mv, mc) = (sv / n, sc / n);
+    let (mv, mc) = (sv / sw, sc / sw);
     let (mut svv, mut svc) = (0.0, 0.0);
-    for (i, &(v, c)) in points.iter().enumerate() {
+    for (i, (&(v, c), &wt)) in points.iter().zip(weights).enumerate() {
         if select(i) {
-            svv += (v - mv) * (v - mv);
-            svc += (v - mv) * (c - mc);
+            svv += wt * (v - mv) * (v - mv);
+            svc += wt * (v - mv) * (c - mc);
         }
     }
-    if svv <= f64::EPSILON * mv * mv * n {
+    if svv <= f64::EPSILON * mv * mv * sw {
         return None;
     }
     let b = svc / svv;
     Some((mc - b * mv, b))
 }
+
+/// Per-sample weights that give every well-populated range of inverse depth the same say:
+/// samples are binned by sensor distance (linear in inverse depth) into [`DEPTH_BINS`] bins and
+/// weighted by one over their bin's count, but never more than one over a quarter of an even
+/// share (so a bin of a few stray samples does not outvote a plane). A scene is rarely spread
+/// evenly in depth — a far wall can hold 80 % of the pixels — and an unweighted robust fit
+/// then follows the crowd.
+fn balance_weights(points: &[(f64, f64)]) -> Vec<f64> {
+    let (lo, hi) = points
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(lo, hi), &(v, _)| (lo.min(v), hi.max(v)));
+    let span = (hi - lo).max(f64::MIN_POSITIVE);
+    #[expect(
+        clippy::cast_possible_truncation,
+        clippy::cast_sign_loss,
+        clippy::cast_precision_loss,
+        reason = "bin indices of a small table"
+    )]
+    let bin = |v: f64| (((v - lo) / span) * (DEPTH_BINS as f64 - 1e-9)) as usize;
+    let mut counts = [0_u32; DEPTH_BINS];
+    for &(v, _) in points {
+        counts[bin(v)] += 1;
+    }
+    #[expect(clippy::cast_precision_loss, reason = "sample counts")]
+    let floor = (points.len() as f64 / (4.0 * DEPTH_BINS as f64)).max(1.0);
+    points
+        .iter()
+        .map(|&(v, _)| 1.0 / f64::from(counts[bin(v)]).max(floor))
+        .collect()
+}
+
+/// Bins of [`balance_weights`].
+const DEPTH_BINS: usize = 24;
 
 /// Fits the focus model for a lens of focal length `focal_length_mm` whose control runs from
 /// `control_min` to `control_max`.
@@ -169,14 +207,27 @@ pub fn fit_focus_model(
         });
     }
     let thr = cfg.inlier_threshold_control;
-    let count_inliers = |a: f64, b: f64| {
+    let weights = balance_weights(&points);
+    let score = |a: f64, b: f64| -> f64 {
         points
             .iter()
-            .filter(|&&(v, c)| (c - a - b * v).abs() <= thr)
-            .count()
+            .zip(&weights)
+            .filter(|&(&(v, c), _)| (c - a - b * v).abs() <= thr)
+            .map(|(_, &wt)| wt)
+            .sum()
+    };
+    // Only lenses that can exist: the control range maps to sensor distances from just short
+    // of infinity focus (v = f) to unit magnification (v = 2f). Without this a nearly flat
+    // line through the crowd of far pixels (whose peaks all sit within a few controls of
+    // infinity on a short lens) puts v in the centimetres.
+    let plausible = |a: f64, b: f64| {
+        [control_min, control_max].iter().all(|&c| {
+            let v = (f64::from(c) - a) / b;
+            (0.98 * focal_length_mm..=2.0 * focal_length_mm).contains(&v)
+        })
     };
     let mut rng = SplitMix(cfg.seed);
-    let mut best: Option<(usize, f64, f64)> = None;
+    let mut best: Option<(f64, f64, f64)> = None;
     for _ in 0..cfg.iterations {
         let (first, second) = (rng.below(usable), rng.below(usable));
         let ((vi, ci), (vj, cj)) = (points[first], points[second]);
@@ -186,7 +237,10 @@ pub fn fit_focus_model(
         }
         let slope = (cj - ci) / dv;
         let intercept = ci - slope * vi;
-        let count = count_inliers(intercept, slope);
+        if !plausible(intercept, slope) {
+            continue;
+        }
+        let count = score(intercept, slope);
         if best.is_none_or(|(bn, _, _)| count > bn) {
             best = Some((count, intercept, slope));
         }
@@ -203,8 +257,10 @@ pub fn fit_focus_model(
         if !changed {
             break;
         }
-        match least_squares(&points, |i| inlier[i]) {
-            Some((na, nb)) => (a, b) = (na, nb),
+        match least_squares(&points, &weights, |i| inlier[i]) {
+            Some((na, nb)) if plausible(na, nb) => (a, b) = (na, nb),
+            // The refit left the lenses that exist: keep the last plausible line.
+            Some(_) => break,
             None => return Err(FocusFitError::Degenerate),
         }
     }
@@ -353,6 +409,40 @@ mod tests {
         assert!(err < 0.01, "median depth error {err}");
         assert!(fit.rms_residual_control < 1.5, "{fit:?}");
         assert!(fit.inliers > samples.len() / 2, "{fit:?}");
+    }
+
+    #[test]
+    fn far_pixels_crowding_near_infinity_do_not_flatten_the_fit() {
+        // A short lens where most of the scene is far: beyond ~1.5 m everything peaks on the
+        // first slices after infinity (control 5 of a 5-step sweep), whatever its depth; only
+        // a few near pixels resolve.
+        let truth = webcam();
+        let mut rng = SplitMix(7);
+        let mut uniform = || (rng.next() >> 11) as f64 / (1_u64 << 53) as f64;
+        let mut samples = Vec::new();
+        for i in 0..6000 {
+            let near = i % 5 == 0;
+            let depth_m = if near {
+                0.15 + 0.6 * uniform()
+            } else {
+                1.5 + 6.0 * uniform()
+            };
+            let control = if near {
+                truth.control_for_distance(depth_m) + 2.0 * (uniform() - 0.5)
+            } else {
+                5.0 + uniform() - 0.5
+            };
+            samples.push(FocusSample { control, depth_m });
+        }
+        let fit = fit_focus_model(&samples, 3.67, 0, 250, &FocusFitConfig::default())
+            .expect("fit succeeds");
+        let fitted = LensModel {
+            focus: fit.model,
+            ..truth
+        };
+        let err = model_depth_error(&fitted, &truth, 50);
+        assert!(err < 0.05, "median depth error {err}: {:?}", fit.model);
+        assert!(fit.model.sensor_distance_at_max_mm < 2.0 * 3.67, "{:?}", fit.model);
     }
 
     #[test]
