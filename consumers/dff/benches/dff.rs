@@ -88,6 +88,7 @@ fn run_reference(
             reps.to_string(),
         ])
         .arg(&out)
+        .arg(cfg.step_px.to_string())
         .output()
         .map_err(|e| format!("could not run {python}: {e}"))?;
     if !output.status.success() {
@@ -140,7 +141,7 @@ fn main() {
     std::fs::create_dir_all(&tmp).expect("temp dir");
     let threads = DffConfig::default().threads;
     println!(
-        "focus-dff: {WIDTH}x{HEIGHT}, window 9, Gaussian interpolation, {threads} threads; \
+        "focus-dff: {WIDTH}x{HEIGHT}, window 9, LAPM step 2, Gaussian interpolation, {threads} threads; \
          reference: {}",
         python
             .as_deref()

@@ -19,10 +19,12 @@ import numpy as np
 REPL = cv2.BORDER_REPLICATE
 
 
-def measure(gray, name, window):
+def measure(gray, name, window, step):
     box = lambda img: cv2.boxFilter(img, cv2.CV_32F, (window, window), normalize=True, borderType=REPL)
     if name == "LAPM":
-        kx = np.array([[-1.0, 2.0, -1.0]], np.float32)
+        # Taps at -step, 0, +step (Nayar's modified Laplacian with a step).
+        kx = np.zeros((1, 2 * step + 1), np.float32)
+        kx[0, 0], kx[0, step], kx[0, -1] = -1.0, 2.0, -1.0
         ex = np.abs(cv2.filter2D(gray, cv2.CV_32F, kx, borderType=REPL))
         ey = np.abs(cv2.filter2D(gray, cv2.CV_32F, kx.T, borderType=REPL))
         return box(ex + ey)
@@ -41,12 +43,12 @@ def measure(gray, name, window):
     raise SystemExit(f"unknown measure {name}")
 
 
-def dff(stack, controls, name, window, min_energy, min_conf, lens):
+def dff(stack, controls, name, window, min_energy, min_conf, lens, step):
     n = stack.shape[0]
     focus = np.empty(stack.shape[:3], np.float32)
     for s in range(n):
         gray = cv2.cvtColor(stack[s].astype(np.float32), cv2.COLOR_RGB2GRAY)
-        focus[s] = measure(gray, name, window)
+        focus[s] = measure(gray, name, window, step)
     idx = focus.argmax(axis=0)
     peak = np.take_along_axis(focus, idx[None], 0)[0]
     left = np.take_along_axis(focus, np.clip(idx - 1, 0, n - 1)[None], 0)[0]
@@ -80,12 +82,13 @@ def main():
     min_energy, min_conf = float(a[6]), float(a[7])
     lens = (float(a[8]), float(a[9]), float(a[10]), float(a[11]), float(a[12]))
     reps, out = int(a[13]), a[14]
+    step = int(a[15]) if len(a) > 15 else 1
     stack = np.fromfile(path, np.uint8).reshape(len(controls), h, w, 3)
-    dff(stack, controls, name, window, min_energy, min_conf, lens)  # warm-up
+    dff(stack, controls, name, window, min_energy, min_conf, lens, step)  # warm-up
     times = []
     for _ in range(reps):
         t0 = time.perf_counter()
-        depth, ctrl = dff(stack, controls, name, window, min_energy, min_conf, lens)
+        depth, ctrl = dff(stack, controls, name, window, min_energy, min_conf, lens, step)
         times.append(time.perf_counter() - t0)
     ctrl.tofile(out)
     print(json.dumps({

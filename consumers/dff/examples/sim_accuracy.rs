@@ -85,7 +85,9 @@ fn main() {
         .nth(1)
         .and_then(|s| s.parse().ok())
         .unwrap_or(2);
-    println!("focus-dff accuracy on focusd-sim (planes scene, 640x480, full 0-250 step-5 sweep)");
+    println!(
+        "focus-dff accuracy on focusd-sim (planes scene, 640x480, full 0-250 step-5 sweep; defaults: LAPM step 2, confidence >= 0.4)"
+    );
     println!("| preset | seed | measure | window | AbsRel | coverage |");
     println!("|---|---:|---|---:|---:|---:|");
     let mut tradeoff = Vec::new();
@@ -102,6 +104,8 @@ fn main() {
                 let cfg = DffConfig {
                     window_px: window,
                     step_px: step,
+                    // Every pixel out; the thresholds below are applied when scoring.
+                    min_confidence: 0.0,
                     ..DffConfig::for_measure(FocusMeasure::ModifiedLaplacian)
                 };
                 let mut dff = DepthFromFocus::new(cap.width, cap.height, cfg).expect("dff config");
@@ -152,15 +156,18 @@ fn main() {
             }
             for measure in FocusMeasure::ALL {
                 for window in [9_u32, 15] {
+                    let default_cfg = DffConfig::for_measure(measure);
                     let cfg = DffConfig {
                         window_px: window,
-                        ..DffConfig::for_measure(measure)
+                        min_confidence: 0.0,
+                        ..default_cfg.clone()
                     };
                     let mut dff =
                         DepthFromFocus::new(cap.width, cap.height, cfg).expect("dff config");
                     dff.compute(&view, &cap.lens, &mut depth, &mut conf)
                         .expect("dff");
-                    let s = score(&depth, &conf, &cap.truth, 0.0);
+                    // The default pipeline: the measure's own confidence threshold.
+                    let s = score(&depth, &conf, &cap.truth, default_cfg.min_confidence);
                     println!(
                         "| {} | {seed} | {} | {window} | {:.4} | {:.1} % |",
                         preset.name(),

@@ -153,7 +153,9 @@ fn least_squares(
 fn balance_weights(points: &[(f64, f64)]) -> Vec<f64> {
     let (lo, hi) = points
         .iter()
-        .fold((f64::MAX, f64::MIN), |(lo, hi), &(v, _)| (lo.min(v), hi.max(v)));
+        .fold((f64::MAX, f64::MIN), |(lo, hi), &(v, _)| {
+            (lo.min(v), hi.max(v))
+        });
     let span = (hi - lo).max(f64::MIN_POSITIVE);
     #[expect(
         clippy::cast_possible_truncation,
@@ -442,7 +444,11 @@ mod tests {
         };
         let err = model_depth_error(&fitted, &truth, 50);
         assert!(err < 0.05, "median depth error {err}: {:?}", fit.model);
-        assert!(fit.model.sensor_distance_at_max_mm < 2.0 * 3.67, "{:?}", fit.model);
+        assert!(
+            fit.model.sensor_distance_at_max_mm < 2.0 * 3.67,
+            "{:?}",
+            fit.model
+        );
     }
 
     #[test]
