@@ -627,7 +627,11 @@ fn lanczos_taps(len: usize, src: impl Fn(usize) -> f64) -> Vec<(isize, [f32; 6])
             let mut wts = [0.0f64; 6];
             for (k, wt) in wts.iter_mut().enumerate() {
                 let d = p - (base + k as f64 - 2.0);
-                *wt = if d.abs() < 3.0 { sinc(d) * sinc(d / 3.0) } else { 0.0 };
+                *wt = if d.abs() < 3.0 {
+                    sinc(d) * sinc(d / 3.0)
+                } else {
+                    0.0
+                };
             }
             let sum: f64 = wts.iter().sum();
             (base as isize - 2, wts.map(|v| (v / sum) as f32))

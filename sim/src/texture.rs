@@ -312,7 +312,10 @@ mod tests {
         let e16 = lag_energy(&t, 16);
         assert!(e1 > 20.0, "fine detail present: {e1}");
         assert!(e4 > 1.3 * e1 && e16 > 1.3 * e4, "{e1} {e4} {e16}");
-        assert!(e4 < 3.0 * e1 && e16 < 3.0 * e4, "scale invariant: {e1} {e4} {e16}");
+        assert!(
+            e4 < 3.0 * e1 && e16 < 3.0 * e4,
+            "scale invariant: {e1} {e4} {e16}"
+        );
     }
 
     #[test]
