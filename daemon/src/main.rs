@@ -38,11 +38,22 @@ mod exit {
 }
 
 #[derive(Debug, Parser)]
-#[command(name = "focusd", version, about = "Focal-stack capture daemon")]
+#[command(name = "focusd", version = VERSION, about = "Focal-stack capture daemon")]
 struct Cli {
     #[command(subcommand)]
     command: Command,
 }
+
+/// `focusd --version`: the version and the backends this binary was built with (the simulator
+/// always; the hardware ones by feature), so an installed binary says what it can drive.
+#[cfg(all(feature = "v4l2", feature = "kinect2"))]
+const VERSION: &str = concat!(env!("CARGO_PKG_VERSION"), " (backends: sim, v4l2, kinect2)");
+#[cfg(all(feature = "v4l2", not(feature = "kinect2")))]
+const VERSION: &str = concat!(env!("CARGO_PKG_VERSION"), " (backends: sim, v4l2)");
+#[cfg(all(not(feature = "v4l2"), feature = "kinect2"))]
+const VERSION: &str = concat!(env!("CARGO_PKG_VERSION"), " (backends: sim, kinect2)");
+#[cfg(not(any(feature = "v4l2", feature = "kinect2")))]
+const VERSION: &str = concat!(env!("CARGO_PKG_VERSION"), " (backends: sim)");
 
 #[derive(Debug, Subcommand)]
 enum Command {

@@ -52,7 +52,7 @@ fn stripped(binary: &Path, dir: &Path) -> PathBuf {
 
 /// The guest program and the value of `FOCUSD_VIVID_EXTRA_BINS` (stripped `focusd` and
 /// `focusctl` from the check program's target directory), written to `dir`; the reason when
-/// either binary is not built.
+/// either binary is not built, or `focusd` lacks the V4L2 backend.
 fn daemon_bins(check: &Path, dir: &Path) -> Result<(PathBuf, String), String> {
     let target = check
         .parent()
@@ -62,6 +62,20 @@ fn daemon_bins(check: &Path, dir: &Path) -> Result<(PathBuf, String), String> {
         return Err(format!(
             "{} is not built (cargo build -p focusd --features v4l2 --bin focusd && cargo build -p focusctl)",
             missing.display()
+        ));
+    }
+    // A plain `cargo build --workspace` leaves a focusd without the V4L2 backend there; it
+    // says so in its version line.
+    let version = Command::new(&bins[0])
+        .arg("--version")
+        .output()
+        .map(|o| String::from_utf8_lossy(&o.stdout).into_owned())
+        .unwrap_or_default();
+    if !version.contains("v4l2") {
+        return Err(format!(
+            "{} was built without feature `v4l2` (its --version says {:?}); cargo build -p focusd --features v4l2 --bin focusd",
+            bins[0].display(),
+            version.trim()
         ));
     }
     std::fs::create_dir_all(dir).expect("the temp directory is writable");
