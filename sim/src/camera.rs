@@ -260,6 +260,26 @@ impl SimCamera {
         self.noise.expose(&mean, out, &mut self.rng);
     }
 
+    /// Every value of the sweep control's range, min to max in its steps.
+    #[must_use]
+    pub fn every_control(&self) -> Vec<i32> {
+        let r = self.cfg.sweep_control();
+        let step = usize::try_from(r.step.max(1)).unwrap_or(1);
+        (r.min..=r.max).step_by(step).collect()
+    }
+
+    /// One noisy exposure per control in `controls` ([`Self::expose_at`]), packed slice-major
+    /// RGB24: a focal stack laid out as the daemon publishes one.
+    #[must_use]
+    pub fn expose_stack(&mut self, controls: &[i32]) -> Vec<u8> {
+        let frame = self.view.width * self.view.height * 3;
+        let mut pixels = vec![0_u8; frame * controls.len()];
+        for (slice, &c) in pixels.chunks_exact_mut(frame).zip(controls) {
+            self.expose_at(c, slice);
+        }
+        pixels
+    }
+
     /// One noisy 8-bit exposure of any noise-free linear image (e.g. from
     /// [`Self::render_noise_free`] at a fractional focus value) with this sensor's noise.
     ///
@@ -518,6 +538,44 @@ mod tests {
             .iter()
             .zip(b.iter())
             .any(|(&x, &y)| x.abs_diff(y) > 2 * 256));
+    }
+
+    #[test]
+    fn expose_stack_lays_out_one_exposure_per_control() {
+        let mut cam = SimCamera::new(&small(4, LensPreset::Dslr)).unwrap();
+        let controls = cam.every_control();
+        let r = cam.info().sweep_control;
+        assert_eq!(controls.first(), Some(&r.min));
+        assert_eq!(controls.last(), Some(&r.max));
+        assert!(controls.windows(2).all(|p| p[1] - p[0] == r.step));
+        let picked = [controls[0], controls[controls.len() / 2], r.max];
+        let stack = cam.expose_stack(&picked);
+        let frame = 160 * 120 * 3;
+        assert_eq!(stack.len(), 3 * frame);
+        // Slice n is an exposure at picked[n]: closer to a fresh exposure at that control
+        // (noise only) than to one at any other picked control (different blur).
+        let diff = |a: &[u8], b: &[u8]| {
+            a.iter()
+                .zip(b)
+                .map(|(&x, &y)| f64::from(x.abs_diff(y)))
+                .sum::<f64>()
+                / a.len() as f64
+        };
+        let fresh: Vec<Vec<u8>> = picked
+            .iter()
+            .map(|&c| {
+                let mut one = vec![0_u8; frame];
+                cam.expose_at(c, &mut one);
+                one
+            })
+            .collect();
+        for n in 0..picked.len() {
+            let slice = &stack[n * frame..(n + 1) * frame];
+            let own = diff(slice, &fresh[n]);
+            for (m, other) in fresh.iter().enumerate().filter(|&(m, _)| m != n) {
+                assert!(own < diff(slice, other), "slice {n}: {own} vs control {m}");
+            }
+        }
     }
 
     #[test]

@@ -44,18 +44,12 @@ fn main() {
         };
         let mut cam = SimCamera::new(&cfg).expect("simulator config");
         let info = cam.info();
-        let range = info.sweep_control;
-        let controls: Vec<i32> = (range.min..=range.max)
-            .step_by(usize::try_from(range.step).expect("positive step"))
-            .collect();
+        let controls = cam.every_control();
         let (w, h) = (info.width, info.height);
-        let frame = w as usize * h as usize * 3;
-        let mut pixels = vec![0_u8; frame * controls.len()];
-        for (slice, &c) in pixels.chunks_exact_mut(frame).zip(&controls) {
-            cam.expose_at(c, slice);
-        }
+        let pixels = cam.expose_stack(&controls);
         // The reference frame is the image at control min, where the intrinsics hold.
-        cam.set_sweep_control(range.min).expect("control min");
+        cam.set_sweep_control(info.sweep_control.min)
+            .expect("control min");
         let truth = cam.ground_truth_depth_m().expect("ground truth").to_vec();
         let lens = cam.lens_model().expect("lens");
         let k_cam = cam.intrinsics();

@@ -54,15 +54,8 @@ fn capture(preset: LensPreset, seed: u64) -> Capture {
     };
     let mut cam = SimCamera::new(&cfg).expect("simulator config");
     let info = cam.info();
-    let range = info.sweep_control;
-    let controls: Vec<i32> = (range.min..=range.max)
-        .step_by(usize::try_from(range.step).expect("positive step"))
-        .collect();
-    let frame = info.width as usize * info.height as usize * 3;
-    let mut pixels = vec![0_u8; frame * controls.len()];
-    for (slice, &c) in pixels.chunks_exact_mut(frame).zip(&controls) {
-        cam.expose_at(c, slice);
-    }
+    let controls = cam.every_control();
+    let pixels = cam.expose_stack(&controls);
     Capture {
         truth: cam
             .ground_truth_depth_m()

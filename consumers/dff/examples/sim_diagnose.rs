@@ -59,14 +59,10 @@ fn main() {
     };
     let mut cam = SimCamera::new(&cfg).expect("sim");
     let info = cam.info();
-    let r = info.sweep_control;
-    let controls: Vec<i32> = (r.min..=r.max).step_by(r.step as usize).collect();
+    let controls = cam.every_control();
     let (w, h) = (info.width, info.height);
     let frame = (w * h * 3) as usize;
-    let mut px = vec![0_u8; frame * controls.len()];
-    for (s, &c) in px.chunks_exact_mut(frame).zip(&controls) {
-        cam.expose_at(c, s);
-    }
+    let px = cam.expose_stack(&controls);
     let truth = cam.ground_truth_depth_m().expect("gt").to_vec();
     let lens = cam.lens_model().expect("lens");
     let view = StackView::packed(&px, w, h, &controls).expect("view");

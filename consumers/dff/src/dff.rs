@@ -465,6 +465,39 @@ struct Strip {
     warp: Vec<f32>,
 }
 
+impl Strip {
+    /// The sink that folds slice `s`'s measure rows into this strip's state, and the scratch
+    /// the measure needs (borrowed apart).
+    #[inline(always)]
+    fn state_sink(&mut self, width: usize, s: usize) -> (StateSink<'_>, &mut StripScratch) {
+        let Self {
+            r0,
+            scratch,
+            best,
+            best_idx,
+            left,
+            right,
+            prev,
+            sum,
+            ..
+        } = self;
+        (
+            StateSink {
+                width,
+                r0: *r0,
+                slice: u32::try_from(s).unwrap_or(u32::MAX),
+                best,
+                best_idx,
+                left,
+                right,
+                prev,
+                sum,
+            },
+            scratch,
+        )
+    }
+}
+
 /// Rows per strip: small enough that a strip's state and scratch stay in a core's L2, large
 /// enough that the halo (window/2 + 1 rows above and below) is a small overhead.
 const STRIP_ROWS: usize = 64;
@@ -865,27 +898,7 @@ fn warp_slice(
         &mut strip.scratch,
         &mut sink,
     );
-    let Strip {
-        best,
-        best_idx,
-        left,
-        right,
-        prev,
-        sum,
-        scratch,
-        ..
-    } = strip;
-    let mut state = StateSink {
-        width: w,
-        r0,
-        slice: u32::try_from(s).unwrap_or(u32::MAX),
-        best,
-        best_idx,
-        left,
-        right,
-        prev,
-        sum,
-    };
+    let (mut state, scratch) = strip.state_sink(w, s);
     let row = scratch.row_buffer(w);
     for y in r0..r1 {
         let (ya, yb, ty) = src_y(y);
@@ -915,27 +928,7 @@ fn run_slice(
     s: usize,
 ) {
     let (r0, r1) = (strip.r0, strip.r1);
-    let Strip {
-        scratch,
-        best,
-        best_idx,
-        left,
-        right,
-        prev,
-        sum,
-        ..
-    } = strip;
-    let mut sink = StateSink {
-        width: geom.width,
-        r0,
-        slice: u32::try_from(s).unwrap_or(u32::MAX),
-        best,
-        best_idx,
-        left,
-        right,
-        prev,
-        sum,
-    };
+    let (mut sink, scratch) = strip.state_sink(geom.width, s);
     measure_strip(slice, geom, measure, half, step, r0, r1, scratch, &mut sink);
 }
 

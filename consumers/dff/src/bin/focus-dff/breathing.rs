@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 use anyhow::{anyhow, Context, Result};
 use focus_dff::breathing::{fit_breathing, stack_estimates};
 use focusd_consumer::ipc::create_node;
-use focusd_consumer::{ConsumerError, Next, StackSubscriber};
+use focusd_consumer::StackSubscriber;
 use focusd_proto::config::{CameraBackend, Config};
 use shm_schema::ServiceNames;
 
@@ -50,21 +50,15 @@ pub fn calibrate_breathing(cfg: &Config, opts: &BreathingOptions) -> Result<(), 
     let mut range: Option<(i32, i32, i32)> = None;
     let mut lens_range: Option<(i32, i32)> = None;
     while stacks < opts.stacks {
-        if Instant::now() > deadline {
-            return Err(runtime(anyhow!(
+        let Some(stack) = common::next_calibration_stack(&mut sub, &node, deadline, || {
+            format!(
                 "only {stacks} of {} stacks arrived within {:?}; is focusd running on prefix {:?}?",
-                opts.stacks,
-                opts.timeout,
-                cfg.publish.prefix
-            )));
-        }
-        let stack = match sub.next(&node, Duration::from_millis(500)) {
-            Ok(Next::Stack(s)) => s,
-            Ok(Next::Idle) => continue,
-            Err(ConsumerError::Terminated) => {
-                return Err(runtime(anyhow!("interrupted before the fit")))
-            }
-            Err(e) => return Err(runtime(e)),
+                opts.stacks, opts.timeout, cfg.publish.prefix
+            )
+        })
+        .map_err(runtime)?
+        else {
+            continue;
         };
         let view = stack.view();
         let h = view.header();

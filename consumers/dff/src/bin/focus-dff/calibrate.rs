@@ -10,7 +10,7 @@ use focus_dff::register::Registration;
 use focus_dff::DepthFromFocus;
 use focusd_consumer::convert::{intrinsics_from_schema, lens_from_schema, transform_from_schema};
 use focusd_consumer::ipc::create_node;
-use focusd_consumer::{ConsumerError, Next, RateLimiter, StackSubscriber};
+use focusd_consumer::{RateLimiter, StackSubscriber};
 use focusd_proto::config::Config;
 use focusd_proto::optics::{FocusModel, LensModel, ThinLens};
 use shm_schema::{ServiceNames, FLAG_DEPTH, FLAG_LENS};
@@ -169,22 +169,16 @@ fn collect(cfg: &Config, opts: &CalibrateOptions) -> Result<Collected, Failure> 
     let mut no_depth = RateLimiter::new(Duration::from_secs(5));
     let deadline = Instant::now() + opts.timeout;
     while collector.out.stacks < opts.stacks {
-        if Instant::now() > deadline {
-            return Err(runtime(anyhow!(
-                "only {} of {} stacks with depth-sensor depth arrived within {:?}; is focusd running with a depth sensor ([depth-sensor] backend) on prefix {:?}?",
-                collector.out.stacks,
-                opts.stacks,
-                opts.timeout,
-                cfg.publish.prefix
-            )));
-        }
-        let stack = match sub.next(&node, Duration::from_millis(500)) {
-            Ok(Next::Stack(s)) => s,
-            Ok(Next::Idle) => continue,
-            Err(ConsumerError::Terminated) => {
-                return Err(runtime(anyhow!("interrupted before the fit")))
-            }
-            Err(e) => return Err(runtime(e)),
+        let got = collector.out.stacks;
+        let Some(stack) = common::next_calibration_stack(&mut sub, &node, deadline, || {
+            format!(
+                "only {got} of {} stacks with depth-sensor depth arrived within {:?}; is focusd running with a depth sensor ([depth-sensor] backend) on prefix {:?}?",
+                opts.stacks, opts.timeout, cfg.publish.prefix
+            )
+        })
+        .map_err(runtime)?
+        else {
+            continue;
         };
         let view = stack.view();
         match view

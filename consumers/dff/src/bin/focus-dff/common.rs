@@ -131,6 +131,26 @@ pub fn webcam_intrinsics(h: &StackHeader, lens: Option<&LensModel>) -> Option<In
     })
 }
 
+/// The next stack for a calibration command, waiting at most until `deadline`. `Ok(None)`:
+/// nothing yet, call again. After the deadline the error is `too_late()`'s sentence (what did
+/// not arrive and what to check); SIGTERM/SIGINT end the wait with "interrupted".
+pub fn next_calibration_stack(
+    sub: &mut focusd_consumer::StackSubscriber,
+    node: &focusd_consumer::ipc::IpcNode,
+    deadline: std::time::Instant,
+    too_late: impl FnOnce() -> String,
+) -> Result<Option<focusd_consumer::ReceivedStack>> {
+    if std::time::Instant::now() > deadline {
+        bail!("{}", too_late());
+    }
+    match sub.next(node, std::time::Duration::from_millis(500)) {
+        Ok(focusd_consumer::Next::Stack(s)) => Ok(Some(s)),
+        Ok(focusd_consumer::Next::Idle) => Ok(None),
+        Err(focusd_consumer::ConsumerError::Terminated) => bail!("interrupted before the fit"),
+        Err(e) => Err(e.into()),
+    }
+}
+
 /// The focus-breathing alignment `[dff] breathing-per-control` asks for, about the principal
 /// point of `cam` (the image centre without intrinsics), from the lens model's `control_min`.
 pub fn breathing_alignment(

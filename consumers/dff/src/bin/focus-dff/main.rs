@@ -94,6 +94,19 @@ enum Command {
     },
 }
 
+/// The config file `--write` writes `what` into: `--config`, which it needs.
+fn write_target(cli: &Cli, write: bool, what: &str) -> Result<Option<PathBuf>, Failure> {
+    if !write {
+        return Ok(None);
+    }
+    cli.config.clone().map(Some).ok_or_else(|| {
+        Failure(
+            exit::CONFIG,
+            anyhow::anyhow!("--write needs --config FILE: the file to write {what} into"),
+        )
+    })
+}
+
 fn main_inner(cli: &Cli) -> Result<(), Failure> {
     let cfg = common::load_config(cli.config.as_deref(), cli.prefix.as_deref())
         .map_err(|e| Failure(exit::CONFIG, e))?;
@@ -107,18 +120,7 @@ fn main_inner(cli: &Cli) -> Result<(), Failure> {
             inlier_threshold,
             timeout_s,
         }) => {
-            let write = if *write {
-                Some(cli.config.clone().ok_or_else(|| {
-                    Failure(
-                        exit::CONFIG,
-                        anyhow::anyhow!(
-                            "--write needs --config FILE: the file to write [dff.lens] into"
-                        ),
-                    )
-                })?)
-            } else {
-                None
-            };
+            let write = write_target(cli, *write, "[dff.lens]")?;
             calibrate::calibrate(
                 &cfg,
                 &calibrate::CalibrateOptions {
@@ -136,18 +138,7 @@ fn main_inner(cli: &Cli) -> Result<(), Failure> {
             write,
             timeout_s,
         }) => {
-            let write = if *write {
-                Some(cli.config.clone().ok_or_else(|| {
-                    Failure(
-                        exit::CONFIG,
-                        anyhow::anyhow!(
-                            "--write needs --config FILE: the file to write dff.breathing-per-control into"
-                        ),
-                    )
-                })?)
-            } else {
-                None
-            };
+            let write = write_target(cli, *write, "dff.breathing-per-control")?;
             breathing::calibrate_breathing(
                 &cfg,
                 &breathing::BreathingOptions {
