@@ -238,12 +238,8 @@ impl SimCamera {
     /// Renders every value of the sweep range into the cache now (so the first sweep runs
     /// at full rate). Values beyond [`SimConfig::cache_slices`] evict the oldest.
     pub fn prewarm(&mut self) {
-        let r = self.cfg.sweep_control();
-        let mut v = r.min;
-        while v <= r.max {
-            let _ = self.cached(v);
-            v += r.step;
-        }
+        let values = self.every_control();
+        self.prewarm_values(&values);
     }
 
     /// Renders just `values` into the cache (the positions a sweep will visit).

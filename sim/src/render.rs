@@ -648,36 +648,39 @@ fn lanczos_taps(len: usize, src: impl Fn(usize) -> f64) -> Vec<(isize, [f32; 6])
 pub fn magnify(img: &[[f32; 3]], w: usize, h: usize, cx: f64, cy: f64, m: f64) -> Vec<[f32; 3]> {
     let xs = lanczos_taps(w, |x| cx + (x as f64 - cx) / m);
     let ys = lanczos_taps(h, |y| cy + (y as f64 - cy) / m);
-    let clamp = |i: isize, n: usize| i.clamp(0, n as isize - 1) as usize;
     let mut rows = vec![[0.0f32; 3]; w * h];
     for y in 0..h {
         let src = &img[y * w..(y + 1) * w];
-        for (x, (x0, wts)) in xs.iter().enumerate() {
-            let mut v = [0.0f32; 3];
-            for (k, &wt) in wts.iter().enumerate() {
-                let p = src[clamp(x0 + k as isize, w)];
-                for c in 0..3 {
-                    v[c] += wt * p[c];
-                }
-            }
-            rows[y * w + x] = v;
+        for (x, &taps) in xs.iter().enumerate() {
+            rows[y * w + x] = tap_sum(taps, w, |i| src[i]);
         }
     }
     let mut out = vec![[0.0f32; 3]; w * h];
-    for (y, (y0, wts)) in ys.iter().enumerate() {
+    for (y, &taps) in ys.iter().enumerate() {
         for x in 0..w {
-            let mut v = [0.0f32; 3];
-            for (k, &wt) in wts.iter().enumerate() {
-                let p = rows[clamp(y0 + k as isize, h) * w + x];
-                for c in 0..3 {
-                    v[c] += wt * p[c];
-                }
-            }
             // Lanczos rings a little at hard edges; radiance stays non-negative.
-            out[y * w + x] = v.map(|c| c.max(0.0));
+            out[y * w + x] = tap_sum(taps, h, |i| rows[i * w + x]).map(|c| c.max(0.0));
         }
     }
     out
+}
+
+/// The weighted sum of six taps from `first` along a line of `len` samples (`at(i)`), indices
+/// clamped to the line.
+#[inline]
+fn tap_sum(
+    (first, wts): (isize, [f32; 6]),
+    len: usize,
+    at: impl Fn(usize) -> [f32; 3],
+) -> [f32; 3] {
+    let mut v = [0.0f32; 3];
+    for (k, &wt) in wts.iter().enumerate() {
+        let p = at((first + k as isize).clamp(0, len as isize - 1) as usize);
+        for c in 0..3 {
+            v[c] += wt * p[c];
+        }
+    }
+    v
 }
 
 /// Nearest-neighbour version of [`magnify`] for depth maps.

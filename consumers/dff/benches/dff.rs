@@ -12,28 +12,12 @@ use std::time::Instant;
 
 use focus_dff::synthetic::{render_stack, texture};
 use focus_dff::{DepthFromFocus, DffConfig, FocusMeasure, StackView};
-use focusd_proto::optics::{FocusModel, LensModel, ThinLens};
+use focusd_proto::optics::LensModel;
 
 const WIDTH: usize = 640;
 const HEIGHT: usize = 480;
 const WIDTH_U32: u32 = 640;
 const HEIGHT_U32: u32 = 480;
-
-fn bench_lens() -> LensModel {
-    LensModel {
-        lens: ThinLens {
-            focal_length_mm: 16.0,
-            f_number: 2.8,
-            pixel_pitch_um: 10.0,
-        },
-        focus: FocusModel {
-            control_min: 0,
-            control_max: 250,
-            sensor_distance_at_min_mm: 16.0858,
-            sensor_distance_at_max_mm: 16.901,
-        },
-    }
-}
 
 /// (median, min) of the samples.
 fn median_min_ms(mut v: Vec<f64>) -> (f64, f64) {
@@ -126,7 +110,7 @@ fn run_reference(
 
 #[expect(clippy::too_many_lines, reason = "one table, one loop")]
 fn main() {
-    let lens = bench_lens();
+    let lens = focus_dff::synthetic::lens(250);
     let tex = texture(WIDTH, HEIGHT, 1);
     // Three vertical bands of depth.
     let truth: Vec<f32> = (0..WIDTH * HEIGHT)

@@ -5,23 +5,10 @@
 use std::time::Instant;
 
 use focus_dff::{DepthFromFocus, DffConfig, FocusMeasure, StackView};
-use focusd_proto::optics::{FocusModel, LensModel, ThinLens};
 
 fn main() {
     let (w, h) = (640_usize, 480_usize);
-    let lens = LensModel {
-        lens: ThinLens {
-            focal_length_mm: 16.0,
-            f_number: 2.8,
-            pixel_pitch_um: 10.0,
-        },
-        focus: FocusModel {
-            control_min: 0,
-            control_max: 250,
-            sensor_distance_at_min_mm: 16.0858,
-            sensor_distance_at_max_mm: 16.901,
-        },
-    };
+    let lens = focus_dff::synthetic::lens(250);
     let mut noise = focus_dff::synthetic::Noise::new(5);
     #[expect(
         clippy::cast_possible_truncation,

@@ -303,12 +303,8 @@ impl<'a> StackView<'a> {
     /// # Panics
     /// When `n` is not below [`StackView::slices`].
     #[must_use]
-    pub fn slice_bytes(&self, n: usize) -> &'a [u8] {
-        self.slice(n)
-    }
-
     #[inline(always)]
-    fn slice(&self, n: usize) -> &'a [u8] {
+    pub fn slice_bytes(&self, n: usize) -> &'a [u8] {
         let bytes = self.height as usize * self.row_stride_bytes;
         &self.pixels[n * bytes..(n + 1) * bytes]
     }
@@ -812,7 +808,7 @@ impl pulp::WithSimd for StripPass<'_> {
                 Some((cy, scales)) if (scales[s] - 1.0).abs() > f32::EPSILON => {
                     warp_slice(
                         self.strip,
-                        self.stack.slice(s),
+                        self.stack.slice_bytes(s),
                         self.geom,
                         self.measure,
                         self.half,
@@ -828,7 +824,7 @@ impl pulp::WithSimd for StripPass<'_> {
                 }
                 _ => run_slice(
                     self.strip,
-                    self.stack.slice(s),
+                    self.stack.slice_bytes(s),
                     self.geom,
                     self.measure,
                     self.half,
@@ -1264,23 +1260,10 @@ mod tests {
     }
 
     use crate::synthetic;
-    use focusd_proto::optics::{FocusModel, ThinLens};
 
     /// A fast lens over 10 µm pixels: focus from about 3 m (control 0) to 0.3 m (control 100).
     fn test_lens() -> LensModel {
-        LensModel {
-            lens: ThinLens {
-                focal_length_mm: 16.0,
-                f_number: 2.8,
-                pixel_pitch_um: 10.0,
-            },
-            focus: FocusModel {
-                control_min: 0,
-                control_max: 100,
-                sensor_distance_at_min_mm: 16.0858,
-                sensor_distance_at_max_mm: 16.901,
-            },
-        }
+        synthetic::lens(100)
     }
 
     fn sweep(n: i32) -> Vec<i32> {

@@ -6,7 +6,26 @@
 //! a space-invariant blur and composited by mask, which is exact inside each region and only
 //! approximate within a blur radius of a boundary.
 
-use focusd_proto::optics::LensModel;
+use focusd_proto::optics::{FocusModel, LensModel, ThinLens};
+
+/// The lens the synthetic stacks of the tests, benchmarks and examples are rendered with: 16 mm
+/// f/2.8, 10 µm pixels, focus control `0..=control_max` from ≈ 3 m down to ≈ 0.3 m.
+#[must_use]
+pub fn lens(control_max: i32) -> LensModel {
+    LensModel {
+        lens: ThinLens {
+            focal_length_mm: 16.0,
+            f_number: 2.8,
+            pixel_pitch_um: 10.0,
+        },
+        focus: FocusModel {
+            control_min: 0,
+            control_max,
+            sensor_distance_at_min_mm: 16.0858,
+            sensor_distance_at_max_mm: 16.901,
+        },
+    }
+}
 
 /// Deterministic `SplitMix64` noise source.
 #[derive(Debug, Clone)]

@@ -35,6 +35,32 @@ fn write_config(env: &TestEnv, name: &str) -> String {
     path.display().to_string()
 }
 
+/// Runs `focus-dff SUBCOMMAND --config CFG --prefix … --stacks 2 --write` to completion against
+/// the running daemon; asserts it succeeds and returns its log.
+fn run_calibration(env: &TestEnv, subcommand: &str, cfg: &str) -> String {
+    let mut calib = env.spawn(
+        "focus-dff",
+        subcommand,
+        &[
+            subcommand,
+            "--config",
+            cfg,
+            "--prefix",
+            &env.prefix,
+            "--stacks",
+            "2",
+            "--write",
+        ],
+    );
+    let status = calib
+        .wait_timeout(Duration::from_secs(120))
+        .unwrap_or_else(|| panic!("{subcommand} finishes"));
+    let log = calib.log_text();
+    assert!(status.success(), "{subcommand} exit {status}:\n{log}");
+    eprintln!("{log}");
+    log
+}
+
 /// Relative errors of `depth` against `truth` where both are valid.
 fn rel_errors(depth: &[f32], truth: &[f32]) -> Vec<f32> {
     let mut e: Vec<f32> = depth
@@ -162,26 +188,7 @@ fn depth_maps_from_the_process_match_ground_truth_and_calibration_recovers_the_l
 
     // Calibration, into a copy of the config.
     let calib_cfg = write_config(&env, "calib.toml");
-    let mut calib = env.spawn(
-        "focus-dff",
-        "calibrate",
-        &[
-            "calibrate",
-            "--config",
-            &calib_cfg,
-            "--prefix",
-            &env.prefix,
-            "--stacks",
-            "2",
-            "--write",
-        ],
-    );
-    let status = calib
-        .wait_timeout(Duration::from_secs(120))
-        .expect("calibration finishes");
-    let log = calib.log_text();
-    assert!(status.success(), "calibrate exit {status}:\n{log}");
-    eprintln!("{log}");
+    let log = run_calibration(&env, "calibrate", &calib_cfg);
     let written = Config::load(std::path::Path::new(&calib_cfg)).unwrap();
     let lens = written.dff.lens.expect("[dff.lens] written");
     assert_eq!(written.sim.seed, 1, "the rest of the file is kept");
@@ -226,29 +233,7 @@ fn breathing_calibration_measures_the_simulated_lens_and_the_consumer_uses_it() 
     let cfg_path = path.display().to_string();
     let mut daemon = env.spawn_daemon("focusd", &["--config", &cfg_path]);
     daemon.wait_for_log("services created", Duration::from_secs(60));
-    let mut calib = env.spawn(
-        "focus-dff",
-        "calibrate-breathing",
-        &[
-            "calibrate-breathing",
-            "--config",
-            &cfg_path,
-            "--prefix",
-            &env.prefix,
-            "--stacks",
-            "2",
-            "--write",
-        ],
-    );
-    let status = calib
-        .wait_timeout(Duration::from_secs(120))
-        .expect("breathing calibration finishes");
-    let log = calib.log_text();
-    assert!(
-        status.success(),
-        "calibrate-breathing exit {status}:\n{log}"
-    );
-    eprintln!("{log}");
+    let log = run_calibration(&env, "calibrate-breathing", &cfg_path);
     assert!(log.contains("simulator: sim.focus-breathing"), "{log}");
     let written = Config::load(&path).unwrap();
     let exact = breathing / 250.0;

@@ -166,13 +166,13 @@ pub fn to_rgb24(
     let w = width_px as usize;
     match format {
         PixelFormat::Yuyv => {
+            if w % 2 == 1 || !yuyv_simd::avx512_available() {
+                return yuyv_with_yuv_crate(colorimetry, src, stride, width_px, height_px, out);
+            }
             let coefficients =
                 yuyv_simd::Coefficients::new(colorimetry.full_range, colorimetry.bt709);
             let packed = w * 2;
             let h = height_px as usize;
-            if w % 2 == 1 || !yuyv_simd::avx512_available() {
-                return yuyv_with_yuv_crate(colorimetry, src, stride, width_px, height_px, out);
-            }
             if stride == packed {
                 // Contiguous rows on both sides: one call, so the scalar tail is paid once.
                 yuyv_simd::convert_avx512(&coefficients, &src[..packed * h], out);
@@ -337,14 +337,26 @@ fn decode_jpeg(
         .map_err(|e| jpeg_err(format!("{e:?}")))
 }
 
-/// Mean BT.601 luma of a packed RGB24 image (used by tests and the vivid check).
+/// Mean BT.601 luma of a packed RGB24 image.
 #[must_use]
 pub fn mean_luma(rgb: &[u8]) -> f64 {
-    let mut sum = 0u64;
-    let mut n = 0u64;
-    for px in rgb.chunks_exact(3) {
-        sum += 299 * u64::from(px[0]) + 587 * u64::from(px[1]) + 114 * u64::from(px[2]);
-        n += 1;
+    mean_luma_sampled(rgb, rgb.len() / 3, 1)
+}
+
+/// Mean BT.601 luma of a packed RGB24 image `width_px` wide over every `step`-th pixel of every
+/// `step`-th row (the vivid guest runs under TCG, where a full-frame mean in a debug build costs
+/// more than a frame period).
+#[must_use]
+pub fn mean_luma_sampled(rgb: &[u8], width_px: usize, step: usize) -> f64 {
+    let (mut sum, mut n) = (0u64, 0u64);
+    if width_px > 0 {
+        let step = step.max(1);
+        for row in rgb.chunks_exact(width_px * 3).step_by(step) {
+            for px in row.chunks_exact(3).step_by(step) {
+                sum += 299 * u64::from(px[0]) + 587 * u64::from(px[1]) + 114 * u64::from(px[2]);
+                n += 1;
+            }
+        }
     }
     if n == 0 {
         return 0.0;
@@ -358,22 +370,7 @@ pub fn mean_luma(rgb: &[u8]) -> f64 {
 mod tests {
     use super::*;
 
-    /// Reference BT.601 limited-range conversion for one pixel.
-    #[expect(
-        clippy::many_single_char_names,
-        reason = "the textbook names of the terms"
-    )]
-    fn reference(y: u8, u: u8, v: u8) -> [f64; 3] {
-        let c = (f64::from(y) - 16.0) * 255.0 / 219.0;
-        let d = (f64::from(u) - 128.0) * 255.0 / 224.0;
-        let e = (f64::from(v) - 128.0) * 255.0 / 224.0;
-        [
-            c + 1.402 * e,
-            c - 0.344_136 * d - 0.714_136 * e,
-            c + 1.772 * d,
-        ]
-        .map(|x| x.clamp(0.0, 255.0))
-    }
+    use crate::yuyv_simd::bt601_limited_reference as reference;
 
     #[test]
     #[expect(clippy::many_single_char_names, reason = "Y, U, V and image sizes")]
@@ -637,6 +634,10 @@ mod tests {
     fn mean_luma_of_known_colours() {
         assert!((mean_luma(&[255, 255, 255, 0, 0, 0]) - 127.5).abs() < 1e-9);
         assert!((mean_luma(&[0, 255, 0]) - 149.685).abs() < 1e-9);
+        // 2×2 image, step 2: only the top-left pixel counts.
+        let img = [255, 255, 255, 0, 0, 0, 0, 0, 0, 0, 0, 0];
+        assert!((mean_luma_sampled(&img, 2, 2) - 255.0).abs() < 1e-9);
+        assert!((mean_luma_sampled(&img, 2, 1) - 63.75).abs() < 1e-9);
     }
 
     #[test]

@@ -296,22 +296,24 @@ fn convert_blocks(c: &Coefficients, src: &[u8], out: &mut [u8]) {
     }
 }
 
+/// The exact BT.601 limited-range conversion of one pixel (`OpenCV`'s formula: luma clamped to
+/// the range floor), for the tests of this module and of `convert`.
+#[cfg(test)]
+pub(crate) fn bt601_limited_reference(y: u8, u: u8, v: u8) -> [f64; 3] {
+    let l = f64::from(y.max(16) - 16) * 255.0 / 219.0;
+    let cb = (f64::from(u) - 128.0) * 255.0 / 224.0;
+    let cr = (f64::from(v) - 128.0) * 255.0 / 224.0;
+    [
+        l + 1.402 * cr,
+        l - 0.344_136 * cb - 0.714_136 * cr,
+        l + 1.772 * cb,
+    ]
+    .map(|x| x.clamp(0.0, 255.0))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    /// The exact conversion (`OpenCV`'s formula: luma clamped to the range floor).
-    fn reference(y: u8, u: u8, v: u8) -> [f64; 3] {
-        let l = f64::from(y.max(16) - 16) * 255.0 / 219.0;
-        let cb = (f64::from(u) - 128.0) * 255.0 / 224.0;
-        let cr = (f64::from(v) - 128.0) * 255.0 / 224.0;
-        [
-            l + 1.402 * cr,
-            l - 0.344_136 * cb - 0.714_136 * cr,
-            l + 1.772 * cb,
-        ]
-        .map(|x| x.clamp(0.0, 255.0))
-    }
 
     #[test]
     fn scalar_is_within_one_of_the_exact_formula_for_every_yuv_triple() {
@@ -321,7 +323,7 @@ mod tests {
             for u in 0..=255u8 {
                 for v in 0..=255u8 {
                     let got = c.pixel(y, u, v);
-                    let want = reference(y, u, v);
+                    let want = bt601_limited_reference(y, u, v);
                     for ch in 0..3 {
                         worst = worst.max((f64::from(got[ch]) - want[ch]).abs());
                     }

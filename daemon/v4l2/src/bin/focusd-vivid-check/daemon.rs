@@ -105,16 +105,16 @@ fn png_luma(path: &Path) -> Result<f64> {
         "{} is not RGB8",
         path.display()
     );
-    let (mut sum, mut n) = (0u64, 0u64);
-    for row in buf.chunks(info.line_size).step_by(4) {
-        for px in row.chunks_exact(3).step_by(4) {
-            sum += 299 * u64::from(px[0]) + 587 * u64::from(px[1]) + 114 * u64::from(px[2]);
-            n += 1;
-        }
-    }
-    #[expect(clippy::cast_precision_loss, reason = "small sums")]
-    let mean = sum as f64 / (n.max(1) as f64 * 1000.0);
-    Ok(mean)
+    ensure!(
+        info.line_size == info.width as usize * 3,
+        "{} has padded rows",
+        path.display()
+    );
+    Ok(focusd_v4l2::convert::mean_luma_sampled(
+        &buf[..info.buffer_size()],
+        info.width as usize,
+        4,
+    ))
 }
 
 /// `(brightness requested, read back, luma, frame start ns)` of every slice of the dumped

@@ -56,28 +56,10 @@ fn report(name: &str, ok: bool, fields: &str) -> bool {
     ok
 }
 
-/// Mean BT.601 luma over every 8th pixel of every 8th row: the guest runs under TCG, where
-/// a full-frame mean in a debug build costs more than a frame period.
+/// Mean BT.601 luma of a 640-pixel-wide frame over every 8th pixel of every 8th row: the
+/// guest runs under TCG, where a full-frame mean in a debug build costs more than a frame period.
 fn mean_luma(rgb: &[u8]) -> f64 {
-    const W: usize = 640;
-    const STEP: usize = 8;
-    let (mut sum, mut n) = (0u64, 0u64);
-    let rows = rgb.len() / (W * 3);
-    let mut y = 0;
-    while y < rows {
-        let mut x = 0;
-        while x < W {
-            let i = (y * W + x) * 3;
-            sum +=
-                299 * u64::from(rgb[i]) + 587 * u64::from(rgb[i + 1]) + 114 * u64::from(rgb[i + 2]);
-            n += 1;
-            x += STEP;
-        }
-        y += STEP;
-    }
-    #[expect(clippy::cast_precision_loss, reason = "small sums")]
-    let mean = sum as f64 / (n.max(1) as f64 * 1000.0);
-    mean
+    focusd_v4l2::convert::mean_luma_sampled(rgb, 640, 8)
 }
 
 fn no_spaces(s: &str) -> String {
