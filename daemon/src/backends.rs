@@ -2,8 +2,8 @@
 //! backends left out by a feature fail with "built without feature `…`".
 
 use anyhow::{bail, Context, Result};
-use focusd_proto::config::{CameraBackend, Config, DepthBackend};
-use focusd_proto::device::{Camera, DepthSensor};
+use focusd_core::config::{CameraBackend, Config, DepthBackend};
+use focusd_core::device::{Camera, DepthSensor};
 use focusd_sim::{LensPreset, SimCamera, SimKinect};
 
 /// The simulator configuration the `[sim]` and `[camera]` sections describe.
@@ -39,7 +39,7 @@ pub fn open_camera(cfg: &Config) -> Result<Box<dyn Camera>> {
             let mut cam = SimCamera::new(&sc).context("cannot start the simulated webcam")?;
             // Render the positions the sweep will visit now, so the first sweep runs in real
             // time instead of dropping frames while the cache fills.
-            if let Ok(values) = focusd_proto::sweep::plan_positions(
+            if let Ok(values) = focusd_core::sweep::plan_positions(
                 sc.sweep_control(),
                 cfg.sweep.slices,
                 &cfg.sweep.values,

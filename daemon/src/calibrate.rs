@@ -5,11 +5,11 @@
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use focusd_consumer::ipc::now_nanos;
-use focusd_proto::config::Config;
-use focusd_proto::device::CameraError;
-use focusd_proto::settle::{settle_frames, settle_frames_for_step};
-use focusd_proto::sweep::plan_positions;
+use focusd_core::config::Config;
+use focusd_core::device::CameraError;
+use focusd_core::settle::{settle_frames, settle_frames_for_step};
+use focusd_core::sweep::plan_positions;
+use focusd_node::ipc::now_nanos;
 
 use crate::backends;
 

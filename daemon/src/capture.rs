@@ -4,16 +4,16 @@
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
-use focusd_consumer::convert::{intrinsics_to_schema, lens_to_schema, transform_to_schema};
-use focusd_consumer::ipc::{now_nanos, termination_requested, Ipc};
-use focusd_consumer::{systemd, RateLimiter, StatsPublisher};
-use focusd_proto::config::{Config, SweepMode};
-use focusd_proto::device::{Camera, CameraError, FrameMeta};
-use focusd_proto::sweep::{plan_positions, RollingWindow, SweepOrder};
-use iceoryx2::prelude::*;
-use shm_schema::{
+use focusd_core::config::{Config, SweepMode};
+use focusd_core::device::{Camera, CameraError, FrameMeta};
+use focusd_core::sweep::{plan_positions, RollingWindow, SweepOrder};
+use focusd_node::convert::{intrinsics_to_schema, lens_to_schema, transform_to_schema};
+use focusd_node::ipc::{now_nanos, termination_requested, Ipc};
+use focusd_node::{systemd, RateLimiter, StatsPublisher};
+use focusd_shm_schema::{
     SliceMeta, StackHeader, StackLayout, FLAG_CHECKSUM, FLAG_INTRINSICS, FLAG_LENS, FLAG_ROLLING,
 };
+use iceoryx2::prelude::*;
 
 use crate::depth::{DepthAggregator, DepthThread};
 use crate::publisher::StackPublisher;
@@ -327,7 +327,7 @@ impl<'a> Capture<'a> {
         } else {
             Vec::new()
         };
-        let mut metas = [SliceMeta::default(); shm_schema::MAX_SLICES];
+        let mut metas = [SliceMeta::default(); focusd_shm_schema::MAX_SLICES];
         let stats_every = Duration::from_millis(self.cfg.publish.stats_interval_ms);
         let mut last_stats = Instant::now();
         let ideal_s = n_f64 * f64::from(self.cfg.sweep.settle_frames + 1) / info.fps;
@@ -433,7 +433,7 @@ impl<'a> Capture<'a> {
     fn fill_header(
         &self,
         h: &mut StackHeader,
-        metas: &[SliceMeta; shm_schema::MAX_SLICES],
+        metas: &[SliceMeta; focusd_shm_schema::MAX_SLICES],
         sweep_start: u64,
         payload: &mut [u8],
         agg: Option<&DepthAggregator>,
@@ -482,7 +482,7 @@ impl<'a> Capture<'a> {
     fn finish_and_send(
         &mut self,
         mut sample: iceoryx2::sample_mut::SampleMut<Ipc, [u8], StackHeader>,
-        metas: &[SliceMeta; shm_schema::MAX_SLICES],
+        metas: &[SliceMeta; focusd_shm_schema::MAX_SLICES],
         sweep_start: u64,
         agg: Option<&DepthAggregator>,
     ) {
@@ -496,7 +496,7 @@ impl<'a> Capture<'a> {
     fn publish_rolling(
         &mut self,
         ring: &[u8],
-        metas: &[SliceMeta; shm_schema::MAX_SLICES],
+        metas: &[SliceMeta; focusd_shm_schema::MAX_SLICES],
         sweep_start: u64,
         agg: Option<&DepthAggregator>,
     ) {

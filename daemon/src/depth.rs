@@ -10,7 +10,7 @@ use std::thread::JoinHandle;
 use std::time::Duration;
 
 use crossbeam_channel::{bounded, Receiver, TrySendError};
-use focusd_proto::device::{DepthFrame, DepthSensor, DepthSensorError, DepthSensorInfo};
+use focusd_core::device::{DepthFrame, DepthSensor, DepthSensorError, DepthSensorInfo};
 
 /// Counters shared with the sensor thread.
 #[derive(Debug, Default)]

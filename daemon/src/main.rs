@@ -17,10 +17,10 @@ use std::process::ExitCode;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use focusd_consumer::ipc::create_node;
-use focusd_consumer::{systemd, StatsPublisher};
-use focusd_proto::config::{CameraBackend, Config, DepthBackend, SweepMode};
-use shm_schema::{ServiceNames, StackLayout, FOURCC_RGB24};
+use focusd_core::config::{CameraBackend, Config, DepthBackend, SweepMode};
+use focusd_node::ipc::create_node;
+use focusd_node::{systemd, StatsPublisher};
+use focusd_shm_schema::{ServiceNames, StackLayout, FOURCC_RGB24};
 
 /// Default configuration file.
 const DEFAULT_CONFIG: &str = "/etc/focusd/focusd.toml";
@@ -210,13 +210,10 @@ fn run(args: &RunArgs) -> Result<(), Failure> {
             "removed the shared-memory leftovers of dead processes"
         );
     }
-    let slices = focusd_proto::sweep::plan_positions(
-        info.sweep_control,
-        cfg.sweep.slices,
-        &cfg.sweep.values,
-    )
-    .map_err(|e| Failure(exit::CONFIG, e.into()))?
-    .len();
+    let slices =
+        focusd_core::sweep::plan_positions(info.sweep_control, cfg.sweep.slices, &cfg.sweep.values)
+            .map_err(|e| Failure(exit::CONFIG, e.into()))?
+            .len();
     let layout = StackLayout {
         slice_count: u32::try_from(slices).unwrap_or(0),
         width: info.width,
@@ -255,7 +252,7 @@ fn run(args: &RunArgs) -> Result<(), Failure> {
 }
 
 fn main() -> ExitCode {
-    focusd_consumer::logging::init("info");
+    focusd_node::logging::init("info");
     let cli = Cli::parse();
     match cli.command {
         Command::Validate { file } => match Config::load(&file) {

@@ -4,13 +4,13 @@
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
-use focusd_consumer::ipc::{service_name, Ipc};
-use focusd_proto::config::PublishConfig;
+use focusd_core::config::PublishConfig;
+use focusd_node::ipc::{service_name, Ipc};
+use focusd_shm_schema::{ServiceNames, StackHeader, StackLayout, PAYLOAD_ALIGNMENT};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::prelude::*;
 use iceoryx2::sample_mut::SampleMut;
-use shm_schema::{ServiceNames, StackHeader, StackLayout, PAYLOAD_ALIGNMENT};
 
 /// Shared-memory chunks iceoryx2 preallocates for the publisher, as it computes them:
 /// every subscriber's buffer and borrowed samples, the history, and our one loan.

@@ -12,7 +12,7 @@ use std::time::Instant;
 
 use focus_dff::synthetic::{render_stack, texture};
 use focus_dff::{DepthFromFocus, DffConfig, FocusMeasure, StackView};
-use focusd_proto::optics::LensModel;
+use focusd_core::optics::LensModel;
 
 const WIDTH: usize = 640;
 const HEIGHT: usize = 480;

@@ -9,7 +9,7 @@
 
 use focus_dff::breathing::{fit_breathing, stack_estimates};
 use focus_dff::{DepthFromFocus, DffConfig, SliceAlignment, StackView};
-use focusd_proto::device::Camera;
+use focusd_core::device::Camera;
 use focusd_sim::{LensPreset, SimCamera, SimConfig};
 
 fn score(depth: &[f32], truth: &[f32]) -> (f64, f64) {

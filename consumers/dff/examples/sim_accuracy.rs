@@ -11,8 +11,8 @@
 
 use focus_dff::calib::{collect_samples, fit_focus_model, model_depth_error, FocusFitConfig};
 use focus_dff::{DepthFromFocus, DffConfig, FocusMeasure, StackView};
-use focusd_proto::device::Camera;
-use focusd_proto::optics::LensModel;
+use focusd_core::device::Camera;
+use focusd_core::optics::LensModel;
 use focusd_sim::{LensPreset, SimCamera, SimConfig};
 
 struct Score {

@@ -13,7 +13,7 @@
 )]
 
 use focus_dff::{DepthFromFocus, DffConfig, FocusMeasure, StackView};
-use focusd_proto::device::Camera;
+use focusd_core::device::Camera;
 use focusd_sim::{LensPreset, SimCamera, SimConfig};
 
 fn save(path: &std::path::Path, w: u32, h: u32, v: impl Fn(usize) -> f32) {

@@ -10,7 +10,7 @@
 //! inliers until they no longer change. The line then gives `v` at the two ends of the control
 //! range.
 
-use focusd_proto::optics::{FocusModel, LensModel};
+use focusd_core::optics::{FocusModel, LensModel};
 
 /// One observation: the focus control at which a pixel was sharpest and its true depth.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -357,7 +357,7 @@ pub fn model_depth_error(fitted: &LensModel, reference: &LensModel, steps: u32) 
 )]
 mod tests {
     use super::*;
-    use focusd_proto::optics::ThinLens;
+    use focusd_core::optics::ThinLens;
 
     fn webcam() -> LensModel {
         LensModel {

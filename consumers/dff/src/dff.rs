@@ -37,7 +37,7 @@
               with its SIMD target features; a plain #[inline] leaves them at the SSE2 baseline"
 )]
 
-use focusd_proto::optics::LensModel;
+use focusd_core::optics::LensModel;
 use rayon::prelude::*;
 
 use crate::measure::{measure_strip, FocusMeasure, ImageGeom, PixelFormat, RowSink, StripScratch};

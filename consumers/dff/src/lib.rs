@@ -8,7 +8,7 @@
 //!    grey-level variance);
 //! 2. the slice of largest focus, refined between slices by a Gaussian (or parabolic) fit;
 //! 3. the interpolated focus control mapped to metres through
-//!    [`focusd_proto::optics::LensModel`];
+//!    [`focusd_core::optics::LensModel`];
 //! 4. a confidence from the shape of the focus curve, with textureless pixels invalid
 //!    ([`INVALID_DEPTH_M`]).
 //!

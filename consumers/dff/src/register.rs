@@ -13,7 +13,7 @@
 //! than the depth sensor's this leaves holes, which is fine for calibration (every valid pixel
 //! is one sample); nothing is interpolated across them.
 
-use focusd_proto::device::{Intrinsics, RigidTransform};
+use focusd_core::device::{Intrinsics, RigidTransform};
 
 /// Applies plumb-bob distortion (k1, k2, p1, p2, k3) to normalised coordinates.
 #[must_use]

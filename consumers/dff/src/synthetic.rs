@@ -6,7 +6,7 @@
 //! a space-invariant blur and composited by mask, which is exact inside each region and only
 //! approximate within a blur radius of a boundary.
 
-use focusd_proto::optics::{FocusModel, LensModel, ThinLens};
+use focusd_core::optics::{FocusModel, LensModel, ThinLens};
 
 /// The lens the synthetic stacks of the tests, benchmarks and examples are rendered with: 16 mm
 /// f/2.8, 10 µm pixels, focus control `0..=control_max` from ≈ 3 m down to ≈ 0.3 m.

@@ -12,13 +12,13 @@
 use std::collections::HashMap;
 use std::time::{Duration, Instant};
 
-use focusd_consumer::convert::lens_from_schema;
-use focusd_consumer::ipc::{create_node, service_name};
-use focusd_consumer::{DepthSubscriber, Next, StackSubscriber};
-use focusd_proto::config::Config;
+use focusd_core::config::Config;
+use focusd_node::convert::lens_from_schema;
+use focusd_node::ipc::{create_node, service_name};
+use focusd_node::{DepthSubscriber, Next, StackSubscriber};
+use focusd_shm_schema::{DepthView, ObstacleScan, ServiceNames};
 use focusd_test_support::TestEnv;
 use rustix::process::Signal;
-use shm_schema::{DepthView, ObstacleScan, ServiceNames};
 
 const SIZE: (u32, u32) = (320, 240);
 

@@ -4,7 +4,7 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use shm_schema::{BlockRef, DepthHeader, DepthView, StackHeader, StackView};
+use focusd_shm_schema::{BlockRef, DepthHeader, DepthView, StackHeader, StackView};
 
 struct Cursor<'a>(&'a [u8]);
 
@@ -46,8 +46,8 @@ fuzz_target!(|data: &[u8]| {
     h.height = c.small(40);
     h.row_stride_bytes = c.small(200);
     h.pixel_format = match c.small(3) {
-        0 => shm_schema::FOURCC_RGB24,
-        1 => shm_schema::FOURCC_YUYV,
+        0 => focusd_shm_schema::FOURCC_RGB24,
+        1 => focusd_shm_schema::FOURCC_YUYV,
         _ => c.u32(),
     };
     h.flags = c.small(63);
@@ -57,7 +57,7 @@ fuzz_target!(|data: &[u8]| {
     h.depth_meta.width = c.small(40);
     h.depth_meta.height = c.small(40);
     let mut d = DepthHeader::default();
-    shm_schema::DepthLayout { width: c.small(20).max(1), height: c.small(20).max(1) }
+    focusd_shm_schema::DepthLayout { width: c.small(20).max(1), height: c.small(20).max(1) }
         .write_into(&mut d, "fuzz");
     if c.u32() % 2 == 0 {
         d.depth = c.block();

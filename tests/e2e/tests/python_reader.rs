@@ -10,8 +10,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
+use focusd_shm_schema::{FLAG_CHECKSUM, FLAG_DEPTH, FLAG_GROUND_TRUTH};
 use focusd_test_support::{repo_root, Proc, TestEnv};
-use shm_schema::{FLAG_CHECKSUM, FLAG_DEPTH, FLAG_GROUND_TRUTH};
 
 const DEFAULT_PYTHON: &str = "/work/venvs/reader/bin/python";
 const STACKS: usize = 3;

@@ -11,14 +11,14 @@
 
 use std::time::{Duration, Instant};
 
-use focusd_consumer::convert::lens_from_schema;
-use focusd_consumer::ipc::{create_node, IpcNode};
-use focusd_consumer::{Next, ReceivedStack, StackSubscriber};
-use focusd_proto::device::ControlRange;
-use focusd_proto::sweep::plan_positions;
+use focusd_core::device::ControlRange;
+use focusd_core::sweep::plan_positions;
+use focusd_node::convert::lens_from_schema;
+use focusd_node::ipc::{create_node, IpcNode};
+use focusd_node::{Next, ReceivedStack, StackSubscriber};
+use focusd_shm_schema::{ServiceNames, FLAG_DEPTH, FLAG_GROUND_TRUTH, FLAG_LENS};
 use focusd_test_support::{luma, TestEnv};
 use rustix::process::Signal;
-use shm_schema::{ServiceNames, FLAG_DEPTH, FLAG_GROUND_TRUTH, FLAG_LENS};
 
 const C920_RANGE: ControlRange = ControlRange {
     min: 0,
@@ -149,7 +149,7 @@ fn stacks_reach_a_subscriber_process_with_physics_intact() {
 /// For the pixels of a plane at depth d, the sharpest slice is the one whose in-focus
 /// distance is nearest d (in dioptres). Pixels are grouped by that nearest slice, keeping only
 /// those whose neighbourhood lies on the same surface (no depth edge within the window).
-fn check_sharpest_slice_matches_depth(v: &shm_schema::StackView<'_>) {
+fn check_sharpest_slice_matches_depth(v: &focusd_shm_schema::StackView<'_>) {
     let h = v.header();
     let (w, ht) = (h.width as usize, h.height as usize);
     let gt = v.ground_truth_m().unwrap();
@@ -350,7 +350,7 @@ fn rolling_mode_publishes_after_every_new_slice() {
     let mut compared = 0;
     take(&node, &mut sub, 10, Duration::from_secs(60), |s| {
         let v = s.view();
-        assert_ne!(v.header().flags & shm_schema::FLAG_ROLLING, 0);
+        assert_ne!(v.header().flags & focusd_shm_schema::FLAG_ROLLING, 0);
         let ts: Vec<u64> = v.slice_meta().iter().map(|m| m.timestamp_nanos).collect();
         assert!(
             ts.iter().all(|&t| t > 0),

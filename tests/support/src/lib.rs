@@ -8,7 +8,7 @@ use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::{Duration, Instant};
 
-use focusd_proto::config::Config;
+use focusd_core::config::Config;
 
 static COUNTER: AtomicU32 = AtomicU32::new(0);
 

@@ -7,10 +7,10 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Context, Result};
 use focus_dff::breathing::{fit_breathing, stack_estimates};
-use focusd_consumer::ipc::create_node;
-use focusd_consumer::StackSubscriber;
-use focusd_proto::config::{CameraBackend, Config};
-use shm_schema::ServiceNames;
+use focusd_core::config::{CameraBackend, Config};
+use focusd_node::ipc::create_node;
+use focusd_node::StackSubscriber;
+use focusd_shm_schema::ServiceNames;
 
 use crate::common;
 use crate::{exit, Failure};

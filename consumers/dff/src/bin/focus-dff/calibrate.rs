@@ -8,12 +8,12 @@ use anyhow::{anyhow, bail, Context, Result};
 use focus_dff::calib::{collect_samples, fit_focus_model, FocusFit, FocusFitConfig, FocusSample};
 use focus_dff::register::Registration;
 use focus_dff::DepthFromFocus;
-use focusd_consumer::convert::{intrinsics_from_schema, lens_from_schema, transform_from_schema};
-use focusd_consumer::ipc::create_node;
-use focusd_consumer::{RateLimiter, StackSubscriber};
-use focusd_proto::config::Config;
-use focusd_proto::optics::{FocusModel, LensModel, ThinLens};
-use shm_schema::{ServiceNames, FLAG_DEPTH, FLAG_LENS};
+use focusd_core::config::Config;
+use focusd_core::optics::{FocusModel, LensModel, ThinLens};
+use focusd_node::convert::{intrinsics_from_schema, lens_from_schema, transform_from_schema};
+use focusd_node::ipc::create_node;
+use focusd_node::{RateLimiter, StackSubscriber};
+use focusd_shm_schema::{ServiceNames, FLAG_DEPTH, FLAG_LENS};
 
 use crate::common;
 use crate::{exit, Failure};
@@ -83,7 +83,11 @@ fn runtime(e: impl Into<anyhow::Error>) -> Failure {
 
 impl Collector<'_> {
     /// Adds the samples of one stack that carries depth-sensor depth `kinect`.
-    fn add(&mut self, view: &shm_schema::StackView<'_>, kinect: &[f32]) -> Result<(), Failure> {
+    fn add(
+        &mut self,
+        view: &focusd_shm_schema::StackView<'_>,
+        kinect: &[f32],
+    ) -> Result<(), Failure> {
         let h = view.header();
         common::pixel_format(h.pixel_format).map_err(runtime)?;
         let controls = common::controls(view).map_err(runtime)?;

@@ -3,11 +3,11 @@
 
 use anyhow::{bail, Context, Result};
 use focus_dff::{BandConfig, DffConfig, FocusMeasure};
-use focusd_consumer::convert::{intrinsics_from_schema, lens_from_schema};
-use focusd_proto::config::{self, Config, DffLensConfig};
-use focusd_proto::device::Intrinsics;
-use focusd_proto::optics::{FocusModel, LensModel, ThinLens};
-use shm_schema::{StackHeader, FLAG_INTRINSICS, FLAG_LENS};
+use focusd_core::config::{self, Config, DffLensConfig};
+use focusd_core::device::Intrinsics;
+use focusd_core::optics::{FocusModel, LensModel, ThinLens};
+use focusd_node::convert::{intrinsics_from_schema, lens_from_schema};
+use focusd_shm_schema::{StackHeader, FLAG_INTRINSICS, FLAG_LENS};
 
 /// Default configuration file.
 pub const DEFAULT_CONFIG: &str = "/etc/focusd/focusd.toml";
@@ -135,18 +135,18 @@ pub fn webcam_intrinsics(h: &StackHeader, lens: Option<&LensModel>) -> Option<In
 /// nothing yet, call again. After the deadline the error is `too_late()`'s sentence (what did
 /// not arrive and what to check); SIGTERM/SIGINT end the wait with "interrupted".
 pub fn next_calibration_stack(
-    sub: &mut focusd_consumer::StackSubscriber,
-    node: &focusd_consumer::ipc::IpcNode,
+    sub: &mut focusd_node::StackSubscriber,
+    node: &focusd_node::ipc::IpcNode,
     deadline: std::time::Instant,
     too_late: impl FnOnce() -> String,
-) -> Result<Option<focusd_consumer::ReceivedStack>> {
+) -> Result<Option<focusd_node::ReceivedStack>> {
     if std::time::Instant::now() > deadline {
         bail!("{}", too_late());
     }
     match sub.next(node, std::time::Duration::from_millis(500)) {
-        Ok(focusd_consumer::Next::Stack(s)) => Ok(Some(s)),
-        Ok(focusd_consumer::Next::Idle) => Ok(None),
-        Err(focusd_consumer::ConsumerError::Terminated) => bail!("interrupted before the fit"),
+        Ok(focusd_node::Next::Stack(s)) => Ok(Some(s)),
+        Ok(focusd_node::Next::Idle) => Ok(None),
+        Err(focusd_node::ConsumerError::Terminated) => bail!("interrupted before the fit"),
         Err(e) => Err(e.into()),
     }
 }
@@ -179,18 +179,18 @@ pub fn breathing_alignment(
 /// The depth-from-focus pixel format of a stack's fourcc, or a sentence naming the fix.
 pub fn pixel_format(fourcc: u32) -> Result<focus_dff::PixelFormat> {
     match fourcc {
-        shm_schema::FOURCC_RGB24 => Ok(focus_dff::PixelFormat::Rgb24),
-        shm_schema::FOURCC_YUYV => Ok(focus_dff::PixelFormat::Yuyv),
+        focusd_shm_schema::FOURCC_RGB24 => Ok(focus_dff::PixelFormat::Rgb24),
+        focusd_shm_schema::FOURCC_YUYV => Ok(focus_dff::PixelFormat::Yuyv),
         other => Err(anyhow::anyhow!(
             "pixel format {} is neither RGB3 nor YUYV; set camera.pixel-format to one of them",
-            shm_schema::fourcc_name(other)
+            focusd_shm_schema::fourcc_name(other)
         )),
     }
 }
 
 /// A depth-from-focus view of a stack's slices.
 pub fn stack_view<'a>(
-    view: &shm_schema::StackView<'a>,
+    view: &focusd_shm_schema::StackView<'a>,
     controls: &'a [i32],
 ) -> Result<focus_dff::StackView<'a>> {
     let h = view.header();
@@ -207,7 +207,7 @@ pub fn stack_view<'a>(
 
 /// The focus control of each slice (the value the device reported back), checked: at least
 /// three slices sweeping in one direction.
-pub fn controls(view: &shm_schema::StackView<'_>) -> Result<Vec<i32>> {
+pub fn controls(view: &focusd_shm_schema::StackView<'_>) -> Result<Vec<i32>> {
     let c: Vec<i32> = view.slice_meta().iter().map(|m| m.focus_readback).collect();
     if c.len() < 3 {
         bail!(

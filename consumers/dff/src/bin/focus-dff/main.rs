@@ -152,7 +152,7 @@ fn main_inner(cli: &Cli) -> Result<(), Failure> {
 }
 
 fn main() -> ExitCode {
-    focusd_consumer::logging::init("info");
+    focusd_node::logging::init("info");
     let cli = Cli::parse();
     match main_inner(&cli) {
         Ok(()) => ExitCode::SUCCESS,

@@ -4,19 +4,19 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Result};
 use focus_dff::{DepthFromFocus, DffStats};
-use focusd_consumer::ipc::{create_node, now_nanos, IpcNode};
-use focusd_consumer::{
+use focusd_core::config::Config;
+use focusd_core::device::Intrinsics;
+use focusd_core::optics::LensModel;
+use focusd_node::ipc::{create_node, now_nanos, IpcNode};
+use focusd_node::{
     ConsumerError, DepthPublisher, Next, RateLimiter, ReceivedStack, StackSubscriber,
     StatsPublisher,
 };
-use focusd_proto::config::Config;
-use focusd_proto::device::Intrinsics;
-use focusd_proto::optics::LensModel;
-use shm_schema::{DepthLayout, ObstacleScan, ServiceNames, StackHeader, MAX_BANDS};
+use focusd_shm_schema::{DepthLayout, ObstacleScan, ServiceNames, StackHeader, MAX_BANDS};
 
 use crate::common::{self, LensSource, Score};
 use crate::{exit, Failure};
-use focusd_consumer::systemd;
+use focusd_node::systemd;
 
 /// Depth workspace and publisher for one stack geometry.
 struct Pipeline {
@@ -180,7 +180,7 @@ impl Consumer<'_> {
 
     /// The checks before a stack is computed: RGB24 or YUYV slices, a lens model, usable focus
     /// positions. `None` (with a rate-limited warning naming the fix) skips the stack.
-    fn admit(&mut self, view: &shm_schema::StackView<'_>) -> Option<(LensModel, Vec<i32>)> {
+    fn admit(&mut self, view: &focusd_shm_schema::StackView<'_>) -> Option<(LensModel, Vec<i32>)> {
         let h: &StackHeader = view.header();
         let seq = h.sequence;
         let skip = |this: &mut Self, no_lens: bool, msg: &str| {
@@ -266,7 +266,7 @@ impl Consumer<'_> {
             hdr.stack_received_nanos = received;
             hdr.computed_nanos = t1;
             if let Some(k) = &cam {
-                hdr.intrinsics = focusd_consumer::convert::intrinsics_to_schema(k);
+                hdr.intrinsics = focusd_node::convert::intrinsics_to_schema(k);
             }
             if r.is_ok() {
                 band_coverage(depth, width as usize, bands, &mut coverage);

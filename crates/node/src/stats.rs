@@ -1,0 +1,115 @@
+//! Statistics publication and rate-limited logging.
+
+use std::time::{Duration, Instant};
+
+use focusd_shm_schema::{ServiceNames, StatsMessage};
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::prelude::*;
+
+use crate::ipc::{now_nanos, service_name, Ipc};
+
+/// Publishes a process's named counters on `{prefix}/stats/{name}`. The service keeps the
+/// latest message as history, so `focusctl status` sees it as soon as it subscribes.
+#[derive(Debug)]
+pub struct StatsPublisher {
+    name: String,
+    publisher: Publisher<Ipc, StatsMessage, ()>,
+    started: Instant,
+}
+
+impl StatsPublisher {
+    /// Creates (or opens) the stats service for process `name`.
+    ///
+    /// # Errors
+    /// A sentence naming the service when iceoryx2 refuses.
+    pub fn new(node: &Node<Ipc>, names: &ServiceNames, name: &str) -> Result<Self, String> {
+        let svc_name = names.stats(name).map_err(|e| e.to_string())?;
+        let publisher = node
+            .service_builder(&service_name(&svc_name)?)
+            .publish_subscribe::<StatsMessage>()
+            .history_size(1)
+            .subscriber_max_buffer_size(1)
+            .max_subscribers(16)
+            .open_or_create()
+            .map_err(|e| format!("cannot open stats service {svc_name}: {e:?}"))?
+            .publisher_builder()
+            .create()
+            .map_err(|e| format!("cannot publish on stats service {svc_name}: {e:?}"))?;
+        Ok(Self {
+            name: name.to_owned(),
+            publisher,
+            started: Instant::now(),
+        })
+    }
+
+    /// Sends one message with `entries`.
+    ///
+    /// # Errors
+    /// A sentence when the send fails.
+    pub fn publish(&self, entries: &[(&str, f64)]) -> Result<(), String> {
+        let mut m = StatsMessage::new(&self.name, entries);
+        m.process_id = std::process::id();
+        m.timestamp_nanos = now_nanos();
+        m.uptime_s = self.started.elapsed().as_secs_f64();
+        self.publisher
+            .send_copy(m)
+            .map(|_| ())
+            .map_err(|e| format!("cannot send stats: {e:?}"))
+    }
+}
+
+/// Lets an event through at most once per interval and counts what it held back, so a
+/// per-frame warning cannot flood the journal.
+#[derive(Debug, Clone)]
+pub struct RateLimiter {
+    interval: Duration,
+    last: Option<Instant>,
+    suppressed: u64,
+}
+
+impl RateLimiter {
+    /// At most once per `interval`.
+    #[must_use]
+    pub fn new(interval: Duration) -> Self {
+        Self {
+            interval,
+            last: None,
+            suppressed: 0,
+        }
+    }
+
+    /// `Some(n)` when the event may be logged now (`n` = events held back since the last one),
+    /// `None` when it must be suppressed.
+    pub fn allow(&mut self) -> Option<u64> {
+        let now = Instant::now();
+        match self.last {
+            Some(t) if now.duration_since(t) < self.interval => {
+                self.suppressed += 1;
+                None
+            }
+            _ => {
+                self.last = Some(now);
+                Some(std::mem::take(&mut self.suppressed))
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rate_limiter_counts_what_it_suppresses() {
+        let mut r = RateLimiter::new(Duration::from_secs(3600));
+        assert_eq!(r.allow(), Some(0));
+        assert_eq!(r.allow(), None);
+        assert_eq!(r.allow(), None);
+        r.last = Some(
+            Instant::now()
+                .checked_sub(Duration::from_secs(7200))
+                .unwrap(),
+        );
+        assert_eq!(r.allow(), Some(2));
+    }
+}

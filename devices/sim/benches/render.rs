@@ -1,0 +1,117 @@
+//! Render benchmark of the simulated webcam: uncached slice, cached frame, 52-slice stack.
+//!
+//! Single-threaded (the simulator must run the daemon in real time on one core). Prints a
+//! table; the memcpy row is the same-run baseline of this machine's memory speed.
+
+use std::hint::black_box;
+use std::time::Instant;
+
+use focusd_core::device::Camera;
+use focusd_sim::{LensPreset, SimCamera, SimConfig};
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+fn main() {
+    let width = 640u32;
+    let height = 480u32;
+    println!("focusd-sim render benchmark, {width}x{height}, one thread");
+    println!(
+        "{:<6} {:>7} {:>10} {:>12} {:>12} {:>12} {:>12} {:>11} {:>10}",
+        "preset",
+        "layers",
+        "build ms",
+        "slice ms",
+        "slice max",
+        "stack52 s",
+        "frame ms",
+        "blend ms",
+        "frames/s"
+    );
+    let frame_len = (width * height * 3) as usize;
+    let src = vec![7u8; frame_len];
+    let mut dst = vec![0u8; frame_len];
+    let t = Instant::now();
+    let reps = 200;
+    for _ in 0..reps {
+        dst.copy_from_slice(black_box(&src));
+        black_box(&mut dst);
+    }
+    let memcpy_ms = ms(t) / f64::from(reps);
+    for preset in [LensPreset::C920, LensPreset::Dslr] {
+        let cfg = SimConfig {
+            seed: 7,
+            width,
+            height,
+            preset,
+            realtime: false,
+            settle_frames: 2,
+            ..SimConfig::default()
+        };
+        let t = Instant::now();
+        let mut cam = SimCamera::new(&cfg).expect("bench config is valid");
+        let build_ms = ms(t);
+        let range = cam.info().sweep_control;
+        // 52-slice stack at evenly spaced (fractional) controls, each rendered uncached.
+        let n = 52;
+        let t = Instant::now();
+        let mut worst: f64 = 0.0;
+        for i in 0..n {
+            let c = f64::from(range.min)
+                + f64::from(range.max - range.min) * f64::from(i) / f64::from(n - 1);
+            let ts = Instant::now();
+            black_box(cam.render_noise_free(c));
+            worst = worst.max(ms(ts));
+        }
+        let stack_s = ms(t) / 1e3;
+        let slice_ms = stack_s * 1e3 / f64::from(n);
+        // Cached frames: warm the cache, then time steady-state frames (noise + quantise).
+        cam.prewarm();
+        let mut buf = vec![0u8; frame_len];
+        cam.set_sweep_control(range.min)
+            .expect("sim accepts controls");
+        for _ in 0..5 {
+            cam.next_frame(&mut buf).expect("frame");
+        }
+        let frames = 300;
+        let t = Instant::now();
+        for _ in 0..frames {
+            black_box(cam.next_frame(&mut buf).expect("frame"));
+        }
+        let frame_ms = ms(t) / f64::from(frames);
+        // Unsettled-lens frames: blend of two cached slices plus noise.
+        let t = Instant::now();
+        let mut blends = 0;
+        let mut v = range.min;
+        for _ in 0..150 {
+            v = if v == range.min {
+                range.min + range.step
+            } else {
+                range.min
+            };
+            cam.set_sweep_control(v).expect("sim accepts controls");
+            black_box(cam.next_frame(&mut buf).expect("frame"));
+            blends += 1;
+        }
+        let blend_ms = ms(t) / f64::from(blends);
+        println!(
+            "{:<6} {:>7} {:>10.1} {:>12.1} {:>12.1} {:>12.2} {:>12.2} {:>11.2} {:>10.0}",
+            preset.name(),
+            cam.layer_count(),
+            build_ms,
+            slice_ms,
+            worst,
+            stack_s,
+            frame_ms,
+            blend_ms,
+            1e3 / frame_ms
+        );
+    }
+    println!("baseline: memcpy of one {width}x{height} RGB24 frame: {memcpy_ms:.3} ms");
+    println!(
+        "slice ms = uncached noise-free render of one focus value (mean over the stack), \
+         stack52 s = 52 such slices, frame ms = cached frame (shot+read noise, 8-bit \
+         quantisation), blend ms = unsettled-lens frame (blend of two cached slices + noise)"
+    );
+}

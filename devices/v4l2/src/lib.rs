@@ -1,0 +1,41 @@
+//! V4L2 webcam backend of focusd: the real capture path.
+//!
+//! [`V4l2Camera`] implements [`focusd_core::device::Camera`] with the `v4l` crate: it opens a
+//! node by path, `/dev/v4l/by-id` link or USB serial, negotiates YUYV / MJPEG / GREY / RGB3 at
+//! the configured size and rate, streams through at least 4 mmap buffers, locks autofocus,
+//! exposure and white balance for the sweep, and converts each buffer straight into the
+//! caller's RGB24 slice (the loaned shared-memory sample).
+//!
+//! Time base: `FrameMeta::timestamp_nanos` is the frame's start from the buffer timestamp
+//! (`CLOCK_MONOTONIC`, checked from the buffer flags; an end-of-frame stamp is moved back one
+//! frame interval, a start-of-exposure stamp kept). The daemon discards a frame as stale when its timestamp is earlier
+//! than [`monotonic_nanos`] read right after `set_sweep_control` returned (the backend records
+//! the same instant as [`V4l2Camera::last_control_change_nanos`]).
+//!
+//! The pure parts (format choice, sequence-gap accounting, control locking and restore,
+//! conversion) are unit-tested on the host; the device path is verified against the kernel's
+//! `vivid` driver under qemu (`tests/vivid.rs`, harness in `tests/vivid/` of the repository).
+
+#![deny(unsafe_code)]
+
+pub mod camera;
+pub mod config;
+pub mod controls;
+pub mod convert;
+pub mod select;
+pub mod seq;
+#[expect(
+    unsafe_code,
+    reason = "ioctl and mmap FFI; every block carries a SAFETY comment"
+)]
+pub mod sys;
+#[expect(
+    unsafe_code,
+    reason = "AVX-512 intrinsics (loads, stores, the feature-gated call); every block carries a SAFETY comment"
+)]
+pub mod yuyv_simd;
+
+pub use camera::{get_control_on, set_control_on, NamedControl, V4l2Camera};
+pub use config::{DeviceSelector, ExposureSetting, V4l2Config};
+pub use convert::PixelFormat;
+pub use sys::monotonic_nanos;

@@ -1,0 +1,234 @@
+//! `focusctl demo`: the quick start. Starts `focusd` on the simulator (and every depth
+//! consumer installed beside it) under a private prefix, prints live rates and drops, and
+//! writes a contact sheet, the ground truth and — when a depth consumer runs — its depth
+//! picture with the error against ground truth.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitCode, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use focusd_core::config::Config;
+use focusd_node::ipc::create_node;
+use focusd_node::pictures::{create_private_dir, depth_picture, save_png_private};
+use focusd_node::{DepthSubscriber, Next, StackSubscriber};
+use focusd_shm_schema::{DepthView, ServiceNames};
+
+#[derive(Debug, clap::Args)]
+pub struct DemoArgs {
+    /// How long to run, seconds.
+    #[arg(long, default_value_t = 20.0)]
+    seconds: f64,
+    /// Where to write the pictures.
+    #[arg(long, short, default_value = "out")]
+    out: PathBuf,
+    /// Focus positions per stack.
+    #[arg(long, default_value_t = 16)]
+    slices: usize,
+    /// Lens preset: dslr (shallow depth of field) or c920 (the paper's webcam).
+    #[arg(long, default_value = "dslr")]
+    preset: String,
+}
+
+/// A child process that is sent SIGTERM (then waited for) when dropped.
+struct ChildGuard(String, Child);
+
+impl Drop for ChildGuard {
+    fn drop(&mut self) {
+        if let Some(pid) = rustix::process::Pid::from_raw(i32::try_from(self.1.id()).unwrap_or(0)) {
+            let _ = rustix::process::kill_process(pid, rustix::process::Signal::TERM);
+        }
+        match self.1.wait() {
+            Ok(s) => println!("{} exited: {s}", self.0),
+            Err(e) => eprintln!("{} could not be waited for: {e}", self.0),
+        }
+    }
+}
+
+fn sibling(name: &str) -> Option<PathBuf> {
+    let exe = std::env::current_exe().ok()?;
+    let p = exe.parent()?.join(name);
+    p.exists().then_some(p)
+}
+
+fn spawn(name: &str, args: &[String], log: &Path) -> Result<ChildGuard> {
+    let bin = sibling(name).with_context(|| {
+        format!("{name} is not installed beside focusctl; build the workspace first (cargo build --release --workspace)")
+    })?;
+    let log_file = {
+        use std::os::unix::fs::OpenOptionsExt;
+        std::fs::OpenOptions::new()
+            .write(true)
+            .create(true)
+            .truncate(true)
+            .mode(0o600)
+            .open(log)
+    }
+    .with_context(|| format!("cannot create log {}", log.display()))?;
+    let child = Command::new(&bin)
+        .args(args)
+        .stdin(Stdio::null())
+        .stdout(log_file.try_clone()?)
+        .stderr(log_file)
+        .spawn()
+        .with_context(|| format!("cannot start {}", bin.display()))?;
+    println!(
+        "started {name} (pid {}), log: {}",
+        child.id(),
+        log.display()
+    );
+    Ok(ChildGuard(name.to_owned(), child))
+}
+
+/// Absolute relative error over confident pixels and their coverage.
+fn score(depth: &DepthView<'_>, truth: &[f32], min_conf: f32) -> (f64, f64) {
+    let (mut sum, mut n) = (0.0f64, 0usize);
+    for ((&d, &c), &t) in depth.depth_m().iter().zip(depth.confidence()).zip(truth) {
+        if d > 0.0 && c >= min_conf && t > 0.0 {
+            sum += f64::from((d - t).abs() / t);
+            n += 1;
+        }
+    }
+    #[expect(clippy::cast_precision_loss, reason = "pixel counts")]
+    let cov = n as f64 / truth.len().max(1) as f64;
+    #[expect(clippy::cast_precision_loss, reason = "pixel counts")]
+    let absrel = if n == 0 { f64::NAN } else { sum / n as f64 };
+    (absrel, cov)
+}
+
+#[expect(
+    clippy::too_many_lines,
+    reason = "a linear script: start, watch, write, stop"
+)]
+pub fn run(base: &Config, config_path: Option<&Path>, args: &DemoArgs) -> Result<ExitCode> {
+    create_private_dir(&args.out)
+        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    let prefix = format!("demo-{}", std::process::id());
+    let mut cfg = base.clone();
+    cfg.publish.prefix.clone_from(&prefix);
+    let mut common = vec!["--prefix".to_owned(), prefix.clone()];
+    if let Some(p) = config_path {
+        common.extend(["--config".to_owned(), p.display().to_string()]);
+    }
+    let mut daemon_args = vec!["run".to_owned()];
+    daemon_args.extend(common.iter().cloned());
+    daemon_args.extend([
+        "--camera".to_owned(),
+        "sim".to_owned(),
+        "--slices".to_owned(),
+        args.slices.to_string(),
+        "--preset".to_owned(),
+        args.preset.clone(),
+    ]);
+    let daemon = spawn("focusd", &daemon_args, &args.out.join("focusd.log"))?;
+    let dff = if sibling("focus-dff").is_some() {
+        Some(spawn(
+            "focus-dff",
+            &common,
+            &args.out.join("focus-dff.log"),
+        )?)
+    } else {
+        println!("focus-dff is not built: running without live depth");
+        None
+    };
+
+    let (node, _) = create_node(&format!("focusctl-demo-{}", std::process::id()), &cfg)?;
+    let names = ServiceNames::new(&prefix)?;
+    let mut stacks = StackSubscriber::new(names.clone(), 2);
+    let mut depth_sub: Option<DepthSubscriber> = None;
+    let start = Instant::now();
+    let mut last_print = Instant::now();
+    let mut wrote_stack = false;
+    let mut last_depth: Option<(f64, f64, u64)> = None;
+    let mut truth: Option<Vec<f32>> = None;
+    let (mut received_at_print, mut depth_count) = (0u64, 0u64);
+    println!(
+        "demo on prefix {prefix} for {} s; pictures go to {}",
+        args.seconds,
+        args.out.display()
+    );
+    while start.elapsed().as_secs_f64() < args.seconds {
+        match stacks.next(&node, Duration::from_millis(100)) {
+            Ok(Next::Stack(s)) => {
+                let view = s.view();
+                if truth.is_none() {
+                    truth = view.ground_truth_m().map(<[f32]>::to_vec);
+                }
+                if !wrote_stack || s.header().sequence % 5 == 0 {
+                    crate::dump::write_stack(&view, &args.out.join("stack"))?;
+                    std::fs::copy(
+                        args.out.join("stack/contact_sheet.png"),
+                        args.out.join("contact-sheet.png"),
+                    )?;
+                    wrote_stack = true;
+                }
+            }
+            Ok(Next::Idle) => {}
+            Err(_) => break,
+        }
+        if dff.is_some() && depth_sub.is_none() {
+            depth_sub = DepthSubscriber::open(&node, &names, "dff").ok();
+        }
+        if let Some(ds) = &depth_sub {
+            while let Ok(Some(sample)) = ds.next(Duration::ZERO) {
+                let Ok(view) = DepthView::new(sample.user_header(), sample.payload()) else {
+                    continue;
+                };
+                depth_count += 1;
+                let h = view.header();
+                if let Some(t) = &truth {
+                    let (absrel, cov) = score(&view, t, cfg.dff.min_confidence);
+                    let latency_ms =
+                        h.published_nanos.saturating_sub(h.stack_sent_nanos) / 1_000_000;
+                    last_depth = Some((absrel, cov, latency_ms));
+                }
+                save_png_private(
+                    &depth_picture(view.depth_m(), h.width, h.height, Some((0.4, 4.5))),
+                    &args.out.join("depth.png"),
+                )?;
+            }
+        }
+        if last_print.elapsed() >= Duration::from_secs(1) {
+            let c = stacks.counters();
+            #[expect(clippy::cast_precision_loss, reason = "counts")]
+            let rate = (c.received - received_at_print) as f64 / last_print.elapsed().as_secs_f64();
+            received_at_print = c.received;
+            let mut line = format!(
+                "t={:5.1}s stacks={} rate={rate:.2}/s missed={} malformed={} daemon_restarts={}",
+                start.elapsed().as_secs_f64(),
+                c.received,
+                c.missed,
+                c.malformed,
+                c.publisher_restarts
+            );
+            if let Some((absrel, cov, lat)) = last_depth {
+                let _ = write!(
+                    line,
+                    " | depth maps={depth_count} AbsRel={absrel:.3} coverage={:.0}% latency={lat}ms",
+                    cov * 100.0
+                );
+            }
+            println!("{line}");
+            last_print = Instant::now();
+        }
+    }
+    drop(dff);
+    drop(daemon);
+    let c = stacks.counters();
+    println!(
+        "received {} stacks, missed {}, malformed {}; wrote {}",
+        c.received,
+        c.missed,
+        c.malformed,
+        args.out.join("contact-sheet.png").display()
+    );
+    if c.received == 0 {
+        eprintln!(
+            "focusctl: no stack arrived; see {}",
+            args.out.join("focusd.log").display()
+        );
+        return Ok(ExitCode::from(1));
+    }
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,123 @@
+//! `focusctl status`.
+
+use std::collections::BTreeMap;
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use focusd_core::config::Config;
+use focusd_node::ipc::{create_node, iceoryx_config, service_name, Ipc};
+use focusd_shm_schema::StatsMessage;
+use iceoryx2::prelude::*;
+
+/// Every `{prefix}/stats/{name}` service that exists now.
+pub fn stats_services(cfg: &Config) -> Result<Vec<String>> {
+    let ice = iceoryx_config(cfg)?;
+    let stats_prefix = format!("{}/stats/", cfg.publish.prefix);
+    let mut found = Vec::new();
+    Ipc::list(&ice, |details| {
+        let name = details.static_details.name().to_string();
+        if name.starts_with(&stats_prefix)
+            && matches!(
+                details.static_details.messaging_pattern(),
+                iceoryx2::service::static_config::messaging_pattern::MessagingPattern::PublishSubscribe(_)
+            )
+        {
+            found.push(name);
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| anyhow::anyhow!("cannot list iceoryx2 services: {e:?}"))?;
+    found.sort();
+    Ok(found)
+}
+
+/// Subscribes to every stats service and collects one message from each (or times out).
+pub fn collect(cfg: &Config, wait_s: f64) -> Result<BTreeMap<String, Option<StatsMessage>>> {
+    let (node, _) = create_node(&format!("focusctl-{}", std::process::id()), cfg)?;
+    let services = stats_services(cfg)?;
+    let mut subs = Vec::new();
+    for s in &services {
+        let sub = node
+            .service_builder(&service_name(s).map_err(anyhow::Error::msg)?)
+            .publish_subscribe::<StatsMessage>()
+            .open()
+            .map_err(|e| anyhow::anyhow!("cannot open {s}: {e:?}"))?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| anyhow::anyhow!("cannot subscribe to {s}: {e:?}"))?;
+        subs.push((s.clone(), sub));
+    }
+    let mut out: BTreeMap<String, Option<StatsMessage>> =
+        services.iter().map(|s| (s.clone(), None)).collect();
+    let deadline = Instant::now() + Duration::from_secs_f64(wait_s.max(0.0));
+    while Instant::now() < deadline && out.values().any(Option::is_none) {
+        for (name, sub) in &subs {
+            while let Ok(Some(sample)) = sub.receive() {
+                if sample.is_valid() {
+                    out.insert(name.clone(), Some(*sample));
+                }
+            }
+        }
+        if node.wait(Duration::from_millis(50)).is_err() {
+            break;
+        }
+    }
+    Ok(out)
+}
+
+pub fn run(cfg: &Config, json: bool, wait_s: f64) -> Result<ExitCode> {
+    let all = collect(cfg, wait_s).context("cannot read focusd statistics")?;
+    if all.is_empty() {
+        eprintln!(
+            "focusctl: no focusd process publishes on prefix {:?} (is focusd running? \
+             `systemctl status focusd`; run as the focusd user or root, the shared memory is private)",
+            cfg.publish.prefix
+        );
+        return Ok(ExitCode::from(3));
+    }
+    if json {
+        let v: BTreeMap<String, serde_json::Value> = all
+            .iter()
+            .map(|(k, m)| {
+                let v = m.as_ref().map_or(serde_json::Value::Null, |m| {
+                    let mut o = serde_json::Map::new();
+                    o.insert("pid".into(), m.process_id.into());
+                    o.insert("uptime_s".into(), m.uptime_s.into());
+                    for (k, v) in m.entries() {
+                        o.insert(k, v.into());
+                    }
+                    serde_json::Value::Object(o)
+                });
+                (k.clone(), v)
+            })
+            .collect();
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(ExitCode::SUCCESS);
+    }
+    for (service, m) in &all {
+        match m {
+            None => println!("{service}: no report within {wait_s} s (process stalled or gone)"),
+            Some(m) => {
+                println!(
+                    "{} (pid {}, up {:.0} s)",
+                    m.name(),
+                    m.process_id,
+                    m.uptime_s
+                );
+                for (k, v) in m.entries() {
+                    println!("  {k:<22} {}", format_value(v));
+                }
+            }
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn format_value(v: f64) -> String {
+    if v.fract() == 0.0 && v.abs() < 1e15 {
+        format!("{v:.0}")
+    } else {
+        format!("{v:.4}")
+    }
+}
