@@ -9,7 +9,6 @@ use focusd_core::config::Config;
 use focusd_core::device::CameraError;
 use focusd_core::settle::{settle_frames, settle_frames_for_step};
 use focusd_core::sweep::plan_positions;
-use focusd_node::ipc::now_nanos;
 
 use crate::backends;
 
@@ -48,13 +47,12 @@ pub fn run(cfg: &Config, frames_per_step: usize, write_to: Option<&Path>) -> Res
     println!("step  focus  frames_to_settle  changes (mean |Δluma| between consecutive frames)");
     let mut per_step = Vec::with_capacity(positions.len());
     for (i, &value) in positions.iter().enumerate() {
-        let change_nanos = now_nanos();
         cam.set_sweep_control(value)
             .with_context(|| format!("cannot set the sweep control to {value}"))?;
         let mut frames: Vec<Vec<f32>> = Vec::with_capacity(frames_per_step);
         while frames.len() < frames_per_step {
             match cam.next_frame(&mut buf) {
-                Ok(meta) if meta.corrupt || meta.timestamp_nanos < change_nanos => {}
+                Ok(meta) if meta.corrupt || meta.stale => {}
                 Ok(_) => frames.push(sample_luma(&buf, width)),
                 Err(CameraError::Disconnected(e)) => anyhow::bail!("camera lost: {e}"),
                 Err(e) => tracing::warn!("frame failed, retrying: {e}"),

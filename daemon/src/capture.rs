@@ -4,6 +4,7 @@
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
+use focusd_core::capture::{Discard, SliceCapture, Step, MAX_CONSECUTIVE_ERRORS};
 use focusd_core::config::{Config, SweepMode};
 use focusd_core::device::{Camera, CameraError, FrameMeta};
 use focusd_core::sweep::{plan_positions, RollingWindow, SweepOrder};
@@ -25,6 +26,8 @@ pub struct Counters {
     pub frames_captured: u64,
     /// Frames discarded while the lens settled (stale buffers and settle frames).
     pub frames_discarded: u64,
+    /// Of those, frames exposed before the focus change took effect (stale).
+    pub frames_stale: u64,
     /// Frames the camera skipped (sequence gaps).
     pub frames_dropped: u64,
     /// Frames flagged corrupt and retaken.
@@ -56,6 +59,8 @@ enum SliceOutcome {
     /// Frame metadata, frames discarded before it, focus value read back.
     Kept(FrameMeta, u32, i32),
     Disconnected(String),
+    /// SIGTERM/SIGINT arrived while frames were being discarded.
+    Terminated,
 }
 
 /// The running capture loop and its state.
@@ -155,54 +160,16 @@ impl<'a> Capture<'a> {
 
     /// Captures one slice at `value` into `out`, discarding stale, settling and corrupt frames.
     fn capture_slice(&mut self, value: i32, out: &mut [u8]) -> Result<SliceOutcome> {
-        let mut consecutive_errors = 0u32;
-        let change_nanos = now_nanos();
-        let readback = match self.camera.set_sweep_control(value) {
-            Ok(v) => v,
-            Err(CameraError::Disconnected(e)) => return Ok(SliceOutcome::Disconnected(e)),
-            Err(e) => return Err(e).context("cannot set the sweep control"),
-        };
-        let mut settle_left = self.cfg.sweep.settle_frames;
-        let mut discarded = 0u32;
-        loop {
-            match self.camera.next_frame(out) {
-                Ok(meta) => {
-                    consecutive_errors = 0;
-                    self.counters.frames_captured += 1;
-                    self.counters.frames_dropped += u64::from(meta.dropped_before);
-                    if meta.corrupt {
-                        self.counters.frames_corrupt += 1;
-                        discarded += 1;
-                        continue;
-                    }
-                    if meta.timestamp_nanos < change_nanos || settle_left > 0 {
-                        if meta.timestamp_nanos >= change_nanos {
-                            settle_left -= 1;
-                        }
-                        self.counters.frames_discarded += 1;
-                        discarded += 1;
-                        continue;
-                    }
-                    return Ok(SliceOutcome::Kept(meta, discarded, readback));
-                }
-                Err(CameraError::Disconnected(e)) => return Ok(SliceOutcome::Disconnected(e)),
-                Err(e) => {
-                    self.counters.camera_errors += 1;
-                    consecutive_errors += 1;
-                    if let Some(suppressed) = self.error_log.allow() {
-                        tracing::warn!(suppressed, "camera frame failed, retrying: {e}");
-                    }
-                    if consecutive_errors >= 50 {
-                        return Ok(SliceOutcome::Disconnected(format!(
-                            "50 consecutive frame errors, last: {e}"
-                        )));
-                    }
-                    if termination_requested(self.node) {
-                        anyhow::bail!("terminated");
-                    }
-                }
-            }
-        }
+        let node = self.node;
+        capture_slice(
+            self.camera.as_mut(),
+            self.cfg.sweep.settle_frames,
+            value,
+            out,
+            &mut self.counters,
+            &mut self.error_log,
+            &|| termination_requested(node),
+        )
     }
 
     /// Closes and reopens the camera with backoff until it is back (or SIGTERM).
@@ -245,6 +212,7 @@ impl<'a> Capture<'a> {
         let mut e = vec![
             ("frames_captured", f(c.frames_captured)),
             ("frames_discarded", f(c.frames_discarded)),
+            ("frames_stale", f(c.frames_stale)),
             ("frames_dropped", f(c.frames_dropped)),
             ("frames_corrupt", f(c.frames_corrupt)),
             ("stacks_published", f(c.stacks_published)),
@@ -385,6 +353,7 @@ impl<'a> Capture<'a> {
                         };
                         window.update(idx, meta.timestamp_nanos);
                     }
+                    SliceOutcome::Terminated => break 'sweeps,
                     SliceOutcome::Disconnected(why) => {
                         self.counters.stacks_aborted += 1;
                         drop(sample.take());
@@ -549,6 +518,159 @@ impl<'a> Capture<'a> {
     }
 }
 
+/// Captures one slice at `value` into `out`: sets the focus, then reads frames until
+/// [`SliceCapture`] keeps one, counting every frame it discards.
+fn capture_slice(
+    camera: &mut dyn Camera,
+    settle_frames: u32,
+    value: i32,
+    out: &mut [u8],
+    counters: &mut Counters,
+    error_log: &mut RateLimiter,
+    terminated: &dyn Fn() -> bool,
+) -> Result<SliceOutcome> {
+    let readback = match camera.set_sweep_control(value) {
+        Ok(v) => v,
+        Err(CameraError::Disconnected(e)) => return Ok(SliceOutcome::Disconnected(e)),
+        Err(e) => return Err(e).context("cannot set the sweep control"),
+    };
+    let mut slice = SliceCapture::new(settle_frames);
+    loop {
+        let step = match camera.next_frame(out) {
+            Ok(meta) => {
+                counters.frames_captured += 1;
+                counters.frames_dropped += u64::from(meta.dropped_before);
+                match slice.on_frame(&meta) {
+                    Step::Keep => {
+                        return Ok(SliceOutcome::Kept(meta, slice.discarded(), readback));
+                    }
+                    step => step,
+                }
+            }
+            Err(CameraError::Disconnected(e)) => return Ok(SliceOutcome::Disconnected(e)),
+            Err(e) => {
+                counters.camera_errors += 1;
+                if let Some(suppressed) = error_log.allow() {
+                    tracing::warn!(suppressed, "camera frame failed, retrying: {e}");
+                }
+                match slice.on_error() {
+                    Step::Reconnect => {
+                        return Ok(SliceOutcome::Disconnected(format!(
+                            "{MAX_CONSECUTIVE_ERRORS} consecutive frame errors, last: {e}"
+                        )));
+                    }
+                    step => step,
+                }
+            }
+        };
+        match step {
+            Step::Discard(Discard::Corrupt) => counters.frames_corrupt += 1,
+            Step::Discard(Discard::Stale) => {
+                counters.frames_stale += 1;
+                counters.frames_discarded += 1;
+            }
+            Step::Discard(Discard::Settling) => counters.frames_discarded += 1,
+            Step::Retry | Step::Keep | Step::Reconnect => {}
+        }
+        if terminated() {
+            return Ok(SliceOutcome::Terminated);
+        }
+    }
+}
+
 fn bytemuck_f32(bytes: &mut [u8]) -> Result<&mut [f32], bytemuck::PodCastError> {
     bytemuck::try_cast_slice_mut(bytes)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use focusd_core::device::{CameraInfo, ControlRange};
+
+    /// A webcam with the timing of a UVC camera: a control transfer takes milliseconds, and the
+    /// sensor keeps exposing meanwhile. Like the V4L2 backend, it converts only frames that
+    /// started after the control change returned, and reports the others as stale.
+    struct SlowControlCamera {
+        /// Frames whose exposure starts this long after the control request was issued.
+        frame_offsets_nanos: Vec<u64>,
+        /// How long the control transfer takes.
+        control_nanos: u64,
+        request_nanos: u64,
+        changed_nanos: u64,
+        next: usize,
+    }
+
+    impl Camera for SlowControlCamera {
+        fn info(&self) -> CameraInfo {
+            CameraInfo {
+                description: "slow-control test camera".into(),
+                width: 4,
+                height: 2,
+                fps: 30.0,
+                sweep_control: ControlRange {
+                    min: 0,
+                    max: 250,
+                    step: 5,
+                    default: 0,
+                },
+                intrinsics: None,
+            }
+        }
+
+        fn set_sweep_control(&mut self, value: i32) -> Result<i32, CameraError> {
+            self.request_nanos = now_nanos();
+            std::thread::sleep(Duration::from_nanos(self.control_nanos));
+            self.changed_nanos = now_nanos();
+            Ok(value)
+        }
+
+        fn next_frame(&mut self, out: &mut [u8]) -> Result<FrameMeta, CameraError> {
+            let start = self.request_nanos + self.frame_offsets_nanos[self.next];
+            self.next += 1;
+            let stale = start < self.changed_nanos;
+            if !stale {
+                out.fill(200);
+            }
+            Ok(FrameMeta {
+                timestamp_nanos: start,
+                sequence: self.next as u64,
+                stale,
+                ..FrameMeta::default()
+            })
+        }
+
+        fn reopen(&mut self) -> Result<(), CameraError> {
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn a_frame_exposed_during_the_control_change_is_never_published_unconverted() {
+        // The first frame starts 2 ms into a 10 ms control transfer, the next one a frame later.
+        let mut cam = SlowControlCamera {
+            frame_offsets_nanos: vec![2_000_000, 35_000_000],
+            control_nanos: 10_000_000,
+            request_nanos: 0,
+            changed_nanos: 0,
+            next: 0,
+        };
+        let mut out = [0u8; 4 * 2 * 3];
+        let mut counters = Counters::default();
+        let mut log = RateLimiter::new(Duration::from_secs(5));
+        let outcome = capture_slice(&mut cam, 0, 100, &mut out, &mut counters, &mut log, &|| {
+            false
+        })
+        .unwrap();
+        let SliceOutcome::Kept(meta, discarded, readback) = outcome else {
+            panic!("the camera did not disconnect");
+        };
+        assert_eq!(readback, 100);
+        assert!(
+            out.iter().all(|&b| b == 200),
+            "the kept frame (sequence {}) was never converted: {out:?}",
+            meta.sequence
+        );
+        assert_eq!((meta.sequence, discarded), (2, 1));
+        assert_eq!((counters.frames_stale, counters.frames_discarded), (1, 1));
+    }
 }

@@ -88,6 +88,12 @@ pub struct CameraInfo {
 }
 
 /// Metadata of one delivered frame.
+///
+/// A backend owns the one rule that decides which frames saw the focus it was last asked for:
+/// a frame whose exposure began before the last [`Camera::set_sweep_control`] returned is
+/// `stale` (the lens may have moved while it was exposed). The backend records that instant
+/// itself, after its control call has taken effect, so the rule cannot drift from how long the
+/// call takes (microseconds on vivid, milliseconds for a UVC control transfer).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct FrameMeta {
     /// Buffer timestamp, `CLOCK_MONOTONIC` nanoseconds (start of exposure or driver stamp).
@@ -98,8 +104,12 @@ pub struct FrameMeta {
     pub dropped_before: u32,
     /// Exposure in microseconds in effect for this frame.
     pub exposure_micros: u32,
-    /// The driver flagged this buffer as corrupt (`V4L2_BUF_FLAG_ERROR`): never publish it.
+    /// The driver flagged this buffer as corrupt (`V4L2_BUF_FLAG_ERROR`), or it could not be
+    /// decoded: never publish it (`out` may hold part of it).
     pub corrupt: bool,
+    /// Exposure began before the last [`Camera::set_sweep_control`] returned: the frame may
+    /// show the old focus, and `out` was **not** written.
+    pub stale: bool,
 }
 
 /// Why a camera call failed. The daemon reacts per variant.
@@ -129,7 +139,8 @@ pub trait Camera: Send {
     fn set_sweep_control(&mut self, value: i32) -> Result<i32, CameraError>;
 
     /// Blocks for the next frame and writes it as packed RGB24 (`width * 3` bytes a row) into
-    /// `out`, which is exactly `width * height * 3` bytes.
+    /// `out`, which is exactly `width * height * 3` bytes — unless the frame is
+    /// [`FrameMeta::stale`], which leaves `out` as it was.
     ///
     /// # Errors
     /// [`CameraError`] when the device fails or is gone.

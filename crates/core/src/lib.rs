@@ -6,6 +6,7 @@
 //! shim or ONNX Runtime.
 #![forbid(unsafe_code)]
 
+pub mod capture;
 pub mod config;
 pub mod device;
 pub mod optics;

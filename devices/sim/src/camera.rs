@@ -101,6 +101,8 @@ pub struct SimCamera {
     control: i32,
     from_control: i32,
     frames_since_change: u32,
+    /// `CLOCK_MONOTONIC` when the last `set_sweep_control` returned.
+    changed_nanos: u64,
     blend_scratch: Vec<u16>,
     unplugged: bool,
     reopen_failures_left: u32,
@@ -151,6 +153,7 @@ impl SimCamera {
             control: default,
             from_control: default,
             frames_since_change: u32::MAX,
+            changed_nanos: 0,
             blend_scratch: Vec::new(),
             unplugged: false,
             reopen_failures_left: 0,
@@ -350,6 +353,9 @@ impl Camera for SimCamera {
             return Err(CameraError::Disconnected("simulated unplug".into()));
         }
         let snapped = self.snap(value);
+        // The simulated lens starts moving at once; frames exposed before now saw the old
+        // focus (a realtime reader that fell behind still has some queued).
+        self.changed_nanos = crate::clock::monotonic_nanos();
         if snapped != self.control {
             self.from_control = self.control;
             self.control = snapped;
@@ -384,6 +390,16 @@ impl Camera for SimCamera {
             )));
         }
         let slot = self.pacer.next();
+        if slot.stamp_nanos < self.changed_nanos {
+            return Ok(FrameMeta {
+                timestamp_nanos: slot.stamp_nanos,
+                sequence: slot.index,
+                dropped_before: u32::try_from(slot.skipped).unwrap_or(u32::MAX),
+                exposure_micros: self.cfg.exposure_micros,
+                corrupt: false,
+                stale: true,
+            });
+        }
         let target = self.cached(self.control);
         let settling =
             self.frames_since_change < self.cfg.settle_frames && self.from_control != self.control;
@@ -408,6 +424,7 @@ impl Camera for SimCamera {
             dropped_before: u32::try_from(slot.skipped).unwrap_or(u32::MAX),
             exposure_micros: self.cfg.exposure_micros,
             corrupt: false,
+            stale: false,
         })
     }
 

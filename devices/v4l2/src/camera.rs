@@ -430,8 +430,8 @@ fn enumerate_offers(device: &Device, config: &V4l2Config) -> io::Result<Vec<Form
 }
 
 /// `next_frame` converts every frame except those that started before the last
-/// `set_sweep_control` returned ([`V4l2Camera::last_control_change_nanos`]): those are stale,
-/// the sweep discards them, and `out` is left untouched for them.
+/// `set_sweep_control` returned ([`V4l2Camera::last_control_change_nanos`]): those are
+/// reported [`FrameMeta::stale`] and `out` is left untouched for them.
 impl Camera for V4l2Camera {
     fn info(&self) -> CameraInfo {
         self.info.clone()
@@ -501,8 +501,8 @@ impl Camera for V4l2Camera {
         let start_nanos =
             frame_start_nanos(buffer.timestamp_nanos, buffer.flags, opened.interval_nanos);
         let mut corrupt = buffer.flags & sys::BUF_FLAG_ERROR != 0;
-        // A frame that started before the last control change is stale: the sweep discards
-        // it, so it is not converted (`out` keeps what it held).
+        // A frame that started before the last control change is stale: it is reported so and
+        // not converted (`out` keeps what it held). This is the only place the rule lives.
         let stale = start_nanos < self.last_change_nanos;
         if !corrupt && !stale {
             let converted = convert::to_rgb24(
@@ -523,15 +523,12 @@ impl Camera for V4l2Camera {
             .map_err(|e| os_error(&format!("VIDIOC_QBUF on {}", opened.description), &e))?;
         let step = self.seq.observe(buffer.sequence);
         Ok(FrameMeta {
-            timestamp_nanos: frame_start_nanos(
-                buffer.timestamp_nanos,
-                buffer.flags,
-                opened.interval_nanos,
-            ),
+            timestamp_nanos: start_nanos,
             sequence: step.sequence,
             dropped_before: step.dropped_before,
             exposure_micros: self.exposure_micros,
             corrupt,
+            stale,
         })
     }
 

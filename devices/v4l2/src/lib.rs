@@ -8,9 +8,9 @@
 //!
 //! Time base: `FrameMeta::timestamp_nanos` is the frame's start from the buffer timestamp
 //! (`CLOCK_MONOTONIC`, checked from the buffer flags; an end-of-frame stamp is moved back one
-//! frame interval, a start-of-exposure stamp kept). The daemon discards a frame as stale when its timestamp is earlier
-//! than [`monotonic_nanos`] read right after `set_sweep_control` returned (the backend records
-//! the same instant as [`V4l2Camera::last_control_change_nanos`]).
+//! frame interval, a start-of-exposure stamp kept). A frame whose start is earlier than
+//! [`monotonic_nanos`] read right after `set_sweep_control` returned
+//! ([`V4l2Camera::last_control_change_nanos`]) is reported `FrameMeta::stale` and not converted.
 //!
 //! The pure parts (format choice, sequence-gap accounting, control locking and restore,
 //! conversion) are unit-tested on the host; the device path is verified against the kernel's

@@ -96,3 +96,52 @@ fn bad_configs_are_refused_with_the_key_and_the_fix() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/focusd.toml"));
 }
+
+/// Newest modification time of the `.rs` and `Cargo.toml` files under `dir` that go into a
+/// binary (tests, benches, examples and fuzz targets do not).
+fn newest_source(dir: &std::path::Path) -> std::time::SystemTime {
+    let mut newest = std::time::SystemTime::UNIX_EPOCH;
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let path = entry.unwrap().path();
+        let t = if path.is_dir() {
+            if path.file_name().is_some_and(|n| {
+                ["tests", "benches", "examples", "fuzz", "target"]
+                    .iter()
+                    .any(|x| n == *x)
+            }) {
+                continue;
+            }
+            newest_source(&path)
+        } else if path.extension().is_some_and(|e| e == "rs")
+            || path.file_name().is_some_and(|n| n == "Cargo.toml")
+        {
+            std::fs::metadata(&path).unwrap().modified().unwrap()
+        } else {
+            continue;
+        };
+        newest = newest.max(t);
+    }
+    newest
+}
+
+#[test]
+fn the_binaries_under_test_are_newer_than_their_sources() {
+    // An end-to-end test must never run a daemon built before the last edit: `bin` rebuilds.
+    let root = repo_root();
+    for (name, sources) in [
+        ("focusd", "daemon"),
+        ("focus-dff", "consumers"),
+        ("focusctl", "tools/focusctl"),
+    ] {
+        let built = std::fs::metadata(bin(name)).unwrap().modified().unwrap();
+        let newest = ["crates", "shm-schema", "devices/sim", sources]
+            .iter()
+            .map(|d| newest_source(&root.join(d)))
+            .max()
+            .unwrap();
+        assert!(
+            built >= newest,
+            "{name} is older than its sources: the test would run a stale binary"
+        );
+    }
+}

@@ -186,25 +186,65 @@ impl Drop for Proc {
     }
 }
 
-/// Path of a workspace binary (built by `cargo build --workspace --bins` or `cargo test`).
+/// Path of a workspace binary, freshly built.
+///
+/// The first call in a test process runs `cargo build --bins` for the workspace's default
+/// members in the test's own profile, so a test can never run a binary older than the sources
+/// it was meant to test (after an edit, `cargo test -p focusd-e2e` alone rebuilds the daemon).
+/// Up to date, that build is a no-op of well under a second.
 ///
 /// # Panics
-/// When it has not been built, with the command that builds it.
+/// When the build fails (with cargo's output) or the binary is not a default member's.
 #[must_use]
 pub fn bin(name: &str) -> PathBuf {
-    let exe = std::env::current_exe().expect("current exe");
-    // target/<profile>/deps/<test> → target/<profile>/<name>
-    let dir = exe
-        .parent()
-        .and_then(Path::parent)
-        .expect("test binary lives in target/<profile>/deps");
+    static BUILT: std::sync::OnceLock<Result<PathBuf, String>> = std::sync::OnceLock::new();
+    let dir = match BUILT.get_or_init(build_default_bins) {
+        Ok(dir) => dir,
+        Err(e) => panic!("{e}"),
+    };
     let p = dir.join(name);
     assert!(
         p.exists(),
-        "{} is missing: run `cargo build --workspace --bins` before the end-to-end tests",
+        "{} is not a binary of the workspace's default members",
         p.display()
     );
     p
+}
+
+/// Builds every binary of the default members into the target directory this test binary lies
+/// in; returns that directory.
+fn build_default_bins() -> Result<PathBuf, String> {
+    let exe = std::env::current_exe().map_err(|e| format!("current exe: {e}"))?;
+    // target/<profile>/deps/<test> → target/<profile>
+    let dir = exe
+        .parent()
+        .and_then(Path::parent)
+        .ok_or("test binary does not lie in target/<profile>/deps")?
+        .to_owned();
+    let profile = match dir.file_name().and_then(|n| n.to_str()) {
+        Some("debug") => "dev".to_owned(),
+        Some(other) => other.to_owned(),
+        None => return Err(format!("no profile directory in {}", dir.display())),
+    };
+    let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
+    let out = Command::new(&cargo)
+        .arg("build")
+        .arg("--bins")
+        .arg("--profile")
+        .arg(&profile)
+        .arg("--manifest-path")
+        .arg(repo_root().join("Cargo.toml"))
+        .stdin(Stdio::null())
+        .output()
+        .map_err(|e| format!("cannot run {}: {e}", Path::new(&cargo).display()))?;
+    if !out.status.success() {
+        return Err(format!(
+            "`cargo build --bins --profile {profile}` failed ({}):\n{}",
+            out.status,
+            String::from_utf8_lossy(&out.stderr)
+        ));
+    }
+    Ok(dir)
 }
 
 /// The repository root.

@@ -16,6 +16,7 @@ use std::process::ExitCode;
 use std::time::Duration;
 
 use anyhow::{bail, Context as _, Result};
+use focusd_core::capture::{Discard, SliceCapture, Step};
 use focusd_core::device::{Camera, CameraError, FrameMeta};
 use focusd_v4l2::{get_control_on, set_control_on, NamedControl, V4l2Camera, V4l2Config};
 
@@ -88,35 +89,32 @@ impl Rig {
         self.camera.next_frame(&mut self.frame)
     }
 
-    /// What the daemon does per slice. `inject` runs right after the control change.
+    /// One slice by the daemon's own rules ([`SliceCapture`]). `inject` runs right after the
+    /// control change.
     fn slice(&mut self, value: i32, settle: u32, inject: &dyn Fn()) -> Result<Slice> {
         let readback = self.camera.set_sweep_control(value)?;
         let change_nanos = self.camera.last_control_change_nanos();
         inject();
-        let (mut stale, mut corrupt_retaken, mut settle_left) = (0, 0, settle);
+        let (mut stale, mut corrupt_retaken) = (0, 0);
+        let mut capture = SliceCapture::new(settle);
         for _ in 0..64 {
             let meta = self.frame()?;
-            if meta.timestamp_nanos < change_nanos {
-                stale += 1;
-                continue;
+            match capture.on_frame(&meta) {
+                Step::Discard(Discard::Stale) => stale += 1,
+                Step::Discard(Discard::Corrupt) => corrupt_retaken += 1,
+                Step::Discard(Discard::Settling) | Step::Retry | Step::Reconnect => {}
+                Step::Keep => {
+                    return Ok(Slice {
+                        value,
+                        readback,
+                        luma: mean_luma(&self.frame),
+                        meta,
+                        change_nanos,
+                        stale,
+                        corrupt_retaken,
+                    })
+                }
             }
-            if meta.corrupt {
-                corrupt_retaken += 1;
-                continue;
-            }
-            if settle_left > 0 {
-                settle_left -= 1;
-                continue;
-            }
-            return Ok(Slice {
-                value,
-                readback,
-                luma: mean_luma(&self.frame),
-                meta,
-                change_nanos,
-                stale,
-                corrupt_retaken,
-            });
         }
         bail!("no usable frame for {value} within 64 frames")
     }
