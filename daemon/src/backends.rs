@@ -1,31 +1,40 @@
 //! Opens the configured camera and depth sensor. The simulator is always built; hardware
 //! backends left out by a feature fail with "built without feature `…`".
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use focusd_core::config::{CameraBackend, Config, DepthBackend};
 use focusd_core::device::{Camera, DepthSensor};
-use focusd_sim::{LensPreset, SimCamera, SimKinect};
+use focusd_sim::{SimCamera, SimKinect, SimRig};
 
-/// The simulator configuration the `[sim]` and `[camera]` sections describe.
+/// The simulated rig the `[sim]` and `[camera]` sections describe.
 #[must_use]
-pub fn sim_config(cfg: &Config) -> focusd_sim::SimConfig {
-    focusd_sim::SimConfig {
+pub fn sim_rig(cfg: &Config) -> SimRig {
+    SimRig {
         seed: cfg.sim.seed,
         width: cfg.camera.width,
         height: cfg.camera.height,
-        preset: if cfg.sim.preset == "c920" {
-            LensPreset::C920
-        } else {
-            LensPreset::Dslr
-        },
+        preset: cfg.sim.preset,
         fps: cfg.camera.fps,
         realtime: cfg.sim.realtime,
         settle_frames: cfg.sim.lens_settle_frames,
         focus_breathing: cfg.sim.focus_breathing,
         unplug_every_frames: cfg.sim.unplug_every_frames,
         unplug_reopen_failures: cfg.sim.unplug_reopen_failures,
-        ..focusd_sim::SimConfig::default()
+        ..SimRig::default()
     }
+}
+
+/// The backends this binary was built with.
+#[must_use]
+pub fn built() -> Vec<&'static str> {
+    let mut b = vec!["sim"];
+    if cfg!(feature = "v4l2") {
+        b.push("v4l2");
+    }
+    if cfg!(feature = "kinect2") {
+        b.push("kinect2");
+    }
+    b
 }
 
 /// Opens the webcam.
@@ -34,55 +43,38 @@ pub fn sim_config(cfg: &Config) -> focusd_sim::SimConfig {
 /// When the device is missing or lacks a control, or the backend was not built.
 pub fn open_camera(cfg: &Config) -> Result<Box<dyn Camera>> {
     match cfg.camera.backend {
-        CameraBackend::Sim => {
-            let sc = sim_config(cfg);
-            let mut cam = SimCamera::new(&sc).context("cannot start the simulated webcam")?;
-            // Render the positions the sweep will visit now, so the first sweep runs in real
-            // time instead of dropping frames while the cache fills.
-            if let Ok(values) = focusd_core::sweep::plan_positions(
-                sc.sweep_control(),
-                cfg.sweep.slices,
-                &cfg.sweep.values,
-            ) {
-                cam.prewarm_values(&values);
-            }
-            Ok(Box::new(cam))
-        }
+        CameraBackend::Sim => Ok(Box::new(
+            SimCamera::new(&sim_rig(cfg)).context("cannot start the simulated webcam")?,
+        )),
         CameraBackend::V4l2 => open_v4l2(cfg),
     }
 }
 
 /// The V4L2 backend's settings from `[camera]`.
 #[cfg(feature = "v4l2")]
-fn v4l2_config(cfg: &Config) -> Result<focusd_v4l2::V4l2Config> {
-    use focusd_v4l2::{DeviceSelector, ExposureSetting, PixelFormat, V4l2Config};
+fn v4l2_config(cfg: &Config) -> focusd_v4l2::V4l2Config {
+    use focusd_core::format::CaptureFormat;
+    use focusd_v4l2::{DeviceSelector, ExposureSetting, V4l2Config};
     let c = &cfg.camera;
     let device = if c.serial.is_empty() {
         DeviceSelector::Path(c.device.clone())
     } else {
         DeviceSelector::Serial(c.serial.clone())
     };
-    let preferred = PixelFormat::parse(&c.pixel_format).with_context(|| {
-        format!(
-            "camera.pixel-format {:?} is not a format the V4L2 backend reads",
-            c.pixel_format
-        )
-    })?;
     // The configured format first, the others as fallbacks (the error lists what the device
     // offers when none fits).
-    let mut pixel_formats = vec![preferred];
+    let mut pixel_formats = vec![c.pixel_format];
     pixel_formats.extend(
-        V4l2Config::default()
-            .pixel_formats
+        CaptureFormat::ALL
             .into_iter()
-            .filter(|f| *f != preferred),
+            .filter(|f| *f != c.pixel_format),
     );
     let exposure = match c.exposure_micros {
         // exposure_time_absolute counts 100 µs units.
         Some(us) => ExposureSetting::Fixed(i32::try_from(us.div_ceil(100)).unwrap_or(i32::MAX)),
         None => ExposureSetting::LockCurrent,
     };
-    Ok(V4l2Config {
+    V4l2Config {
         device,
         width_px: c.width,
         height_px: c.height,
@@ -92,21 +84,22 @@ fn v4l2_config(cfg: &Config) -> Result<focusd_v4l2::V4l2Config> {
         exposure,
         buffers: c.buffers,
         ..V4l2Config::default()
-    })
+    }
 }
 
 #[cfg(feature = "v4l2")]
 fn open_v4l2(cfg: &Config) -> Result<Box<dyn Camera>> {
-    let cam = focusd_v4l2::V4l2Camera::open(v4l2_config(cfg)?)
+    let cam = focusd_v4l2::V4l2Camera::open(v4l2_config(cfg))
         .with_context(|| format!("cannot open webcam {}", cfg.camera.device.display()))?;
     Ok(Box::new(cam))
 }
 
 #[cfg(not(feature = "v4l2"))]
 fn open_v4l2(_cfg: &Config) -> Result<Box<dyn Camera>> {
-    bail!(
+    anyhow::bail!(
         "camera.backend = \"v4l2\" but this focusd was built without feature `v4l2`; rebuild with \
-         `cargo build --release -p focusd --features v4l2` or set camera.backend = \"sim\""
+         `cargo build --release -p focusd --features v4l2` (needs libclang-dev) or set \
+         camera.backend = \"sim\""
     )
 }
 
@@ -120,13 +113,13 @@ pub fn open_depth(cfg: &Config) -> Result<Option<Box<dyn DepthSensor>>> {
         DepthBackend::Sim => {
             // The simulated Kinect always paces at its 30 Hz, even when the webcam runs as fast
             // as possible, so it never steals a core from the sweep.
-            let mut sc = sim_config(cfg);
-            sc.realtime = true;
+            let mut rig = sim_rig(cfg);
+            rig.realtime = true;
             Ok(Some(Box::new(
-                SimKinect::new(&sc).context("cannot start the simulated Kinect")?,
+                SimKinect::new(&rig).context("cannot start the simulated Kinect")?,
             )))
         }
-        DepthBackend::Kinect2 => bail!(
+        DepthBackend::Kinect2 => anyhow::bail!(
             "depth-sensor.backend = \"kinect2\" but this focusd was built without feature \
              `kinect2`; rebuild with `--features kinect2` (needs libfreenect2) or set \
              depth-sensor.backend = \"sim\" or \"none\""

@@ -5,10 +5,12 @@
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use focusd_core::config::Config;
-use focusd_core::device::CameraError;
+use focusd_core::config::{edit, Config};
+use focusd_core::device::{Camera, CameraError};
+use focusd_core::luma::sample_luma;
 use focusd_core::settle::{settle_frames, settle_frames_for_step};
 use focusd_core::sweep::plan_positions;
+use focusd_node::process::{Exit, Failure, OrExit};
 
 use crate::backends;
 
@@ -20,30 +22,11 @@ fn mean_abs_diff(a: &[f32], b: &[f32]) -> f64 {
     s / n
 }
 
-/// Luma of every 2nd pixel of every 2nd row.
-fn sample_luma(rgb: &[u8], width: usize) -> Vec<f32> {
-    rgb.chunks_exact(width * 3)
-        .step_by(2)
-        .flat_map(|row| {
-            row.chunks_exact(3).step_by(2).map(|p| {
-                0.299 * f32::from(p[0]) + 0.587 * f32::from(p[1]) + 0.114 * f32::from(p[2])
-            })
-        })
-        .collect()
-}
-
-/// Runs the measurement; returns the settle count.
-///
-/// # Errors
-/// When the camera fails or the configuration cannot be written.
-pub fn run(cfg: &Config, frames_per_step: usize, write_to: Option<&Path>) -> Result<usize> {
-    let mut cam = backends::open_camera(cfg)?;
+/// The frames each step of the sweep needs; prints a line per step.
+fn measure(cam: &mut dyn Camera, positions: &[i32], frames_per_step: usize) -> Result<Vec<usize>> {
     let info = cam.info();
-    let positions = plan_positions(info.sweep_control, cfg.sweep.slices, &cfg.sweep.values)
-        .context("cannot plan the sweep")?;
     let width = info.width as usize;
     let mut buf = vec![0u8; width * info.height as usize * 3];
-    let frames_per_step = frames_per_step.max(6);
     println!("step  focus  frames_to_settle  changes (mean |Δluma| between consecutive frames)");
     let mut per_step = Vec::with_capacity(positions.len());
     for (i, &value) in positions.iter().enumerate() {
@@ -53,7 +36,7 @@ pub fn run(cfg: &Config, frames_per_step: usize, write_to: Option<&Path>) -> Res
         while frames.len() < frames_per_step {
             match cam.next_frame(&mut buf) {
                 Ok(meta) if meta.corrupt || meta.stale => {}
-                Ok(_) => frames.push(sample_luma(&buf, width)),
+                Ok(_) => frames.push(sample_luma(&buf, width, 2)),
                 Err(CameraError::Disconnected(e)) => anyhow::bail!("camera lost: {e}"),
                 Err(e) => tracing::warn!("frame failed, retrying: {e}"),
             }
@@ -67,37 +50,43 @@ pub fn run(cfg: &Config, frames_per_step: usize, write_to: Option<&Path>) -> Res
         println!("{i:>4}  {value:>5}  {n:>16}  {}", shown.join(" "));
         per_step.push(n);
     }
+    Ok(per_step)
+}
+
+/// Runs the measurement and, with `write_to`, stores `sweep.settle-frames` there.
+///
+/// # Errors
+/// [`Exit::Device`] when the camera fails, [`Exit::Config`] when the sweep cannot be planned
+/// or the edited file would be invalid, [`Exit::Runtime`] when it cannot be written.
+pub fn run(cfg: &Config, frames_per_step: usize, write_to: Option<&Path>) -> Result<(), Failure> {
+    let mut cam = backends::open_camera(cfg).or_exit(Exit::Device)?;
+    let info = cam.info();
+    let positions = plan_positions(info.sweep_control, cfg.sweep.slices, &cfg.sweep.values)
+        .context("cannot plan the sweep")
+        .or_exit(Exit::Config)?;
+    let per_step =
+        measure(cam.as_mut(), &positions, frames_per_step.max(6)).or_exit(Exit::Device)?;
     let settle = settle_frames(&per_step);
     println!(
         "settle-frames = {settle}  (the largest over {} steps)",
         per_step.len()
     );
     if let Some(path) = write_to {
-        write_settle(path, settle)?;
+        let value = i64::try_from(settle).unwrap_or(i64::MAX);
+        edit::edit(path, |doc| {
+            edit::table(doc, "sweep")["settle-frames"] = edit::integer(value);
+        })
+        .map_err(|e| {
+            let exit = match e {
+                edit::EditError::Io { .. } => Exit::Runtime,
+                edit::EditError::Syntax { .. } | edit::EditError::Invalid { .. } => Exit::Config,
+            };
+            Failure::new(exit, e)
+        })?;
         println!(
             "wrote sweep.settle-frames = {settle} into {}",
             path.display()
         );
     }
-    Ok(settle)
-}
-
-/// Sets `sweep.settle-frames` in a TOML file, keeping every other line and comment.
-fn write_settle(path: &Path, settle: usize) -> Result<()> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    let mut doc: toml_edit::DocumentMut = text
-        .parse()
-        .with_context(|| format!("{} is not valid TOML", path.display()))?;
-    if !doc.contains_table("sweep") {
-        doc["sweep"] = toml_edit::table();
-    }
-    doc["sweep"]["settle-frames"] = toml_edit::value(i64::try_from(settle).unwrap_or(i64::MAX));
-    let new_text = doc.to_string();
-    // Refuse to write something the daemon would then reject.
-    Config::from_toml(&new_text, path)?;
-    let tmp = path.with_extension("toml.tmp");
-    std::fs::write(&tmp, new_text).with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("cannot replace {}", path.display()))?;
     Ok(())
 }

@@ -1,19 +1,22 @@
 //! The sweep loop: set focus, discard stale and settling frames, write each kept frame straight
-//! into the loaned shared-memory sample, attach depth and ground truth, publish.
+//! into the loaned shared-memory sample through its write view, attach depth and ground truth,
+//! publish.
+//!
+//! The rules of one slice (stale, settle, corrupt, give-up) are `focusd_core::capture`'s; the
+//! loop only performs what they decide. It knows nothing of the configuration file: it gets
+//! resolved [`SweepSettings`] and the header template with the camera facts.
 
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use focusd_core::capture::{Discard, SliceCapture, Step, MAX_CONSECUTIVE_ERRORS};
-use focusd_core::config::{Config, SweepMode};
+use focusd_core::clock::monotonic_nanos;
+use focusd_core::config::SweepMode;
 use focusd_core::device::{Camera, CameraError, FrameMeta};
-use focusd_core::sweep::{plan_positions, RollingWindow, SweepOrder};
-use focusd_node::convert::{intrinsics_to_schema, lens_to_schema, transform_to_schema};
-use focusd_node::ipc::{now_nanos, termination_requested, Ipc};
+use focusd_core::sweep::{Direction, RollingWindow, SweepOrder};
+use focusd_node::ipc::{termination_requested, Ipc};
 use focusd_node::{systemd, RateLimiter, StatsPublisher};
-use focusd_shm_schema::{
-    SliceMeta, StackHeader, StackLayout, FLAG_CHECKSUM, FLAG_INTRINSICS, FLAG_LENS, FLAG_ROLLING,
-};
+use focusd_shm_schema::{SliceMeta, StackHeader, StackMut, FLAG_CHECKSUM, MAX_SLICES};
 use iceoryx2::prelude::*;
 
 use crate::depth::{DepthAggregator, DepthThread};
@@ -54,6 +57,25 @@ pub struct Counters {
     pub last_sequence: u64,
 }
 
+/// What the sweep loop needs to know, resolved from the configuration once.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SweepSettings {
+    /// Focus positions of one stack, ascending (the planned sweep).
+    pub positions: Vec<i32>,
+    /// Order of the visits.
+    pub direction: Direction,
+    /// One stack per sweep, or a rolling window.
+    pub mode: SweepMode,
+    /// Frames discarded after each focus change, on top of stale ones.
+    pub settle_frames: u32,
+    /// Stop after this many stacks (0 = never).
+    pub max_stacks: u64,
+    /// Statistics period.
+    pub stats_interval: Duration,
+    /// The camera's frame rate (for the sweep efficiency).
+    pub fps: f64,
+}
+
 /// How a capture attempt for one slice ended.
 enum SliceOutcome {
     /// Frame metadata, frames discarded before it, focus value read back.
@@ -63,89 +85,63 @@ enum SliceOutcome {
     Terminated,
 }
 
+/// How one sweep into a stack ended.
+enum SweepEnd {
+    Complete,
+    Aborted(String),
+    Terminated,
+}
+
 /// The running capture loop and its state.
 pub struct Capture<'a> {
-    cfg: &'a Config,
     node: &'a Node<Ipc>,
+    settings: SweepSettings,
     camera: Box<dyn Camera>,
     depth: Option<DepthThread>,
     publisher: StackPublisher,
     stats: StatsPublisher,
-    layout: StackLayout,
-    positions: Vec<i32>,
     template: StackHeader,
     counters: Counters,
     sequence: u64,
+    metas: [SliceMeta; MAX_SLICES],
     error_log: RateLimiter,
 }
 
 impl std::fmt::Debug for Capture<'_> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Capture")
-            .field("positions", &self.positions)
+            .field("settings", &self.settings)
             .field("counters", &self.counters)
             .finish_non_exhaustive()
     }
 }
 
 impl<'a> Capture<'a> {
-    /// Plans the sweep and prepares the header template.
-    ///
-    /// # Errors
-    /// When the sweep cannot be planned on this camera's control.
+    /// A capture loop for `settings`, publishing stacks that start from `template` (layout,
+    /// camera facts and flags filled in).
+    #[must_use]
     pub fn new(
-        cfg: &'a Config,
         node: &'a Node<Ipc>,
+        settings: SweepSettings,
         camera: Box<dyn Camera>,
         depth: Option<DepthThread>,
         publisher: StackPublisher,
         stats: StatsPublisher,
-        layout: StackLayout,
-    ) -> Result<Self> {
-        let info = camera.info();
-        let positions = plan_positions(info.sweep_control, cfg.sweep.slices, &cfg.sweep.values)
-            .with_context(|| format!("cannot plan the sweep on camera {}", info.description))?;
-        let mut template = StackHeader::default();
-        layout.write_into(&mut template).context("stack layout")?;
-        if let Some(k) = &info.intrinsics {
-            template.intrinsics = intrinsics_to_schema(k);
-            template.flags |= FLAG_INTRINSICS;
-        }
-        if let Some(m) = camera.lens_model() {
-            template.lens = lens_to_schema(&m);
-            template.flags |= FLAG_LENS;
-        }
-        if let Some(d) = &depth {
-            template.depth_meta.ir_intrinsics = intrinsics_to_schema(&d.info.intrinsics);
-            template.depth_meta.webcam_from_kinect =
-                transform_to_schema(&d.info.webcam_from_kinect);
-        }
-        if cfg.sweep.mode == SweepMode::Rolling {
-            template.flags |= FLAG_ROLLING;
-        }
-        if cfg.publish.checksum {
-            template.flags |= FLAG_CHECKSUM;
-        }
-        Ok(Self {
-            cfg,
+        template: &StackHeader,
+    ) -> Self {
+        Self {
             node,
+            settings,
             camera,
             depth,
             publisher,
             stats,
-            layout,
-            positions,
-            template,
+            template: *template,
             counters: Counters::default(),
             sequence: 0,
+            metas: [SliceMeta::default(); MAX_SLICES],
             error_log: RateLimiter::new(Duration::from_secs(5)),
-        })
-    }
-
-    /// Focus positions of one stack, ascending.
-    #[must_use]
-    pub fn positions(&self) -> &[i32] {
-        &self.positions
+        }
     }
 
     /// Counters so far.
@@ -154,16 +150,12 @@ impl<'a> Capture<'a> {
         &self.counters
     }
 
-    fn slice_bytes(&self) -> usize {
-        usize::try_from(self.layout.slice_bytes()).unwrap_or(0)
-    }
-
     /// Captures one slice at `value` into `out`, discarding stale, settling and corrupt frames.
     fn capture_slice(&mut self, value: i32, out: &mut [u8]) -> Result<SliceOutcome> {
         let node = self.node;
         capture_slice(
             self.camera.as_mut(),
-            self.cfg.sweep.settle_frames,
+            self.settings.settle_frames,
             value,
             out,
             &mut self.counters,
@@ -175,6 +167,7 @@ impl<'a> Capture<'a> {
     /// Closes and reopens the camera with backoff until it is back (or SIGTERM).
     /// Returns false when terminated.
     fn reconnect(&mut self, why: &str) -> bool {
+        self.counters.stacks_aborted += 1;
         tracing::warn!("camera lost ({why}); reopening with backoff until it is back");
         let mut backoff = Duration::from_millis(100);
         loop {
@@ -233,7 +226,7 @@ impl<'a> Capture<'a> {
             ("publish_s", c.publish_s),
             ("sweep_efficiency", c.sweep_efficiency),
             ("last_sequence", f(c.last_sequence)),
-            ("slices", f(self.positions.len() as u64)),
+            ("slices", f(self.settings.positions.len() as u64)),
         ];
         if let Some(d) = &self.depth {
             use std::sync::atomic::Ordering::Relaxed;
@@ -270,220 +263,254 @@ impl<'a> Capture<'a> {
         systemd::status(&line);
     }
 
+    fn warn_dropped(&mut self, e: &anyhow::Error) {
+        self.counters.stacks_dropped += 1;
+        if let Some(suppressed) = self.error_log.allow() {
+            tracing::warn!(suppressed, "{e:#}");
+        }
+    }
+
     /// Runs until SIGTERM/SIGINT or `sweep.max-stacks`.
     ///
     /// # Errors
     /// On a failure retrying cannot fix.
-    #[expect(
-        clippy::too_many_lines,
-        reason = "the sweep loop reads best in one piece: loan, capture N slices, send"
-    )]
     pub fn run(&mut self) -> Result<()> {
-        let n = self.positions.len();
-        let n_f64 = f64::from(u32::try_from(n).unwrap_or(u32::MAX));
-        let slice_bytes = self.slice_bytes();
-        let info = self.camera.info();
-        let mut order = SweepOrder::new(n, self.cfg.sweep.direction.into());
-        let mut agg = self
-            .depth
-            .as_ref()
-            .map(|d| DepthAggregator::new(d.info.intrinsics.width, d.info.intrinsics.height));
-        let rolling = self.cfg.sweep.mode == SweepMode::Rolling;
-        let mut window = RollingWindow::new(n);
-        let mut ring = if rolling {
-            vec![0u8; self.publisher.payload_len()]
-        } else {
-            Vec::new()
+        let result = match self.settings.mode {
+            SweepMode::Sweep => self.run_sweeps(),
+            SweepMode::Rolling => self.run_rolling(),
         };
-        let mut metas = [SliceMeta::default(); focusd_shm_schema::MAX_SLICES];
-        let stats_every = Duration::from_millis(self.cfg.publish.stats_interval_ms);
+        self.report();
+        result
+    }
+
+    fn new_aggregator(&self) -> Option<DepthAggregator> {
+        self.depth
+            .as_ref()
+            .map(|d| DepthAggregator::new(d.info.intrinsics.width, d.info.intrinsics.height))
+    }
+
+    /// Sweep mode: one loaned sample per sweep, every slice written straight into it.
+    fn run_sweeps(&mut self) -> Result<()> {
+        let mut order = SweepOrder::new(self.settings.positions.len(), self.settings.direction);
+        let mut agg = self.new_aggregator();
         let mut last_stats = Instant::now();
-        let ideal_s = n_f64 * f64::from(self.cfg.sweep.settle_frames + 1) / info.fps;
-        'sweeps: loop {
-            if termination_requested(self.node) {
-                break;
-            }
-            let mut sample = if rolling {
-                None
-            } else {
-                match self.publisher.loan_zeroed() {
-                    Ok(s) => Some(s),
-                    Err(e) => {
-                        self.counters.stacks_dropped += 1;
-                        if let Some(suppressed) = self.error_log.allow() {
-                            tracing::warn!(suppressed, "{e:#}");
-                        }
-                        if self.node.wait(Duration::from_millis(20)).is_err() {
-                            break;
-                        }
-                        continue;
+        while !termination_requested(self.node) {
+            let mut sample = match self.publisher.loan_zeroed() {
+                Ok(s) => s,
+                Err(e) => {
+                    self.warn_dropped(&e);
+                    if self.node.wait(Duration::from_millis(20)).is_err() {
+                        break;
                     }
+                    continue;
                 }
             };
             if let Some(a) = agg.as_mut() {
-                if !rolling {
-                    a.reset();
-                }
+                a.reset();
             }
-            let sweep_start = now_nanos();
-            let t0 = Instant::now();
-            let mut capture_s = 0.0;
-            for _ in 0..n {
-                let (idx, _) = order.next_index();
-                let value = self.positions[idx];
-                let t_slice = Instant::now();
-                let outcome = {
-                    let range = idx * slice_bytes..(idx + 1) * slice_bytes;
-                    let out: &mut [u8] = match sample.as_mut() {
-                        Some(s) => &mut s.payload_mut()[range],
-                        None => &mut ring[range],
-                    };
-                    self.capture_slice(value, out)?
-                };
-                capture_s += t_slice.elapsed().as_secs_f64();
-                match outcome {
-                    SliceOutcome::Kept(meta, discarded, readback) => {
-                        metas[idx] = SliceMeta {
-                            focus_requested: value,
-                            focus_readback: readback,
-                            exposure_micros: meta.exposure_micros,
-                            frames_discarded: discarded,
-                            timestamp_nanos: meta.timestamp_nanos,
-                            camera_sequence: meta.sequence,
-                        };
-                        window.update(idx, meta.timestamp_nanos);
-                    }
-                    SliceOutcome::Terminated => break 'sweeps,
-                    SliceOutcome::Disconnected(why) => {
-                        self.counters.stacks_aborted += 1;
-                        drop(sample.take());
-                        if !self.reconnect(&why) {
-                            break 'sweeps;
-                        }
-                        continue 'sweeps;
-                    }
+            let mut header = self.template;
+            let t_sent = Instant::now();
+            let end = {
+                let mut stack = StackMut::new(&mut header, sample.payload_mut())
+                    .context("internal: the stack layout does not fit its sample")?;
+                let sweep_start = monotonic_nanos();
+                let end = self.sweep(&mut order, &mut stack, &mut agg, &mut last_stats, None)?;
+                if matches!(end, SweepEnd::Complete) {
+                    self.finish(&mut stack, sweep_start, agg.as_ref());
                 }
-                self.drain_depth(&mut agg);
-                systemd::watchdog();
-                if last_stats.elapsed() >= stats_every {
-                    self.report();
-                    last_stats = Instant::now();
-                }
-                if rolling && window.complete() {
-                    let start = window.oldest_nanos().unwrap_or(sweep_start);
-                    self.publish_rolling(&ring, &metas, start, agg.as_ref());
+                end
+            };
+            match end {
+                SweepEnd::Complete => {
+                    *sample.user_header_mut() = header;
+                    self.send(sample, &header, t_sent);
                     if self.done() {
-                        break 'sweeps;
+                        break;
                     }
                 }
-                if termination_requested(self.node) {
-                    break 'sweeps;
+                SweepEnd::Aborted(why) => {
+                    drop(sample);
+                    if !self.reconnect(&why) {
+                        break;
+                    }
                 }
-            }
-            let period = t0.elapsed().as_secs_f64();
-            self.counters.sweep_period_s = period;
-            self.counters.capture_s_per_slice = capture_s / n_f64;
-            self.counters.sweep_efficiency = if ideal_s > 0.0 { period / ideal_s } else { 0.0 };
-            if let Some(s) = sample.take() {
-                self.finish_and_send(s, &metas, sweep_start, agg.as_ref());
-                if self.done() {
-                    break;
-                }
+                SweepEnd::Terminated => break,
             }
         }
-        self.report();
         Ok(())
     }
 
-    fn done(&self) -> bool {
-        self.cfg.sweep.max_stacks > 0 && self.counters.stacks_published >= self.cfg.sweep.max_stacks
+    /// Rolling mode: the latest slice of every position in a private buffer with the stack's
+    /// layout, copied into a fresh sample after every new slice once all are filled.
+    fn run_rolling(&mut self) -> Result<()> {
+        let n = self.settings.positions.len();
+        let mut order = SweepOrder::new(n, self.settings.direction);
+        let mut agg = self.new_aggregator();
+        let mut last_stats = Instant::now();
+        let mut ring = vec![0u8; self.publisher.payload_len()];
+        let mut ring_header = self.template;
+        let mut window = RollingWindow::new(n);
+        let mut ring_stack = StackMut::new(&mut ring_header, &mut ring)
+            .context("internal: the stack layout does not fit the rolling buffer")?;
+        while !termination_requested(self.node) {
+            match self.sweep(
+                &mut order,
+                &mut ring_stack,
+                &mut agg,
+                &mut last_stats,
+                Some(&mut window),
+            )? {
+                SweepEnd::Complete => {
+                    if self.done() {
+                        break;
+                    }
+                }
+                SweepEnd::Aborted(why) => {
+                    if !self.reconnect(&why) {
+                        break;
+                    }
+                }
+                SweepEnd::Terminated => break,
+            }
+        }
+        Ok(())
     }
 
-    fn fill_header(
-        &self,
-        h: &mut StackHeader,
-        metas: &[SliceMeta; focusd_shm_schema::MAX_SLICES],
-        sweep_start: u64,
-        payload: &mut [u8],
-        agg: Option<&DepthAggregator>,
-    ) {
-        *h = self.template;
+    /// One sweep over every position into `stack`; in rolling mode (`window`) a stack is
+    /// published after every slice once the window is full.
+    fn sweep(
+        &mut self,
+        order: &mut SweepOrder,
+        stack: &mut StackMut<'_>,
+        agg: &mut Option<DepthAggregator>,
+        last_stats: &mut Instant,
+        mut window: Option<&mut RollingWindow>,
+    ) -> Result<SweepEnd> {
+        let n = self.settings.positions.len();
+        let n_f64 = f64::from(u32::try_from(n).unwrap_or(u32::MAX));
+        let ideal_s = n_f64 * f64::from(self.settings.settle_frames + 1) / self.settings.fps;
+        let t0 = Instant::now();
+        let sweep_start = monotonic_nanos();
+        let mut capture_s = 0.0;
+        for _ in 0..n {
+            let (idx, _) = order.next_index();
+            let value = self.settings.positions[idx];
+            let t_slice = Instant::now();
+            let out = stack
+                .slice_mut(idx)
+                .context("internal: a sweep position outside the stack")?;
+            let outcome = self.capture_slice(value, out)?;
+            capture_s += t_slice.elapsed().as_secs_f64();
+            match outcome {
+                SliceOutcome::Kept(meta, discarded, readback) => {
+                    self.metas[idx] = SliceMeta {
+                        focus_requested: value,
+                        focus_readback: readback,
+                        exposure_micros: meta.exposure_micros,
+                        frames_discarded: discarded,
+                        timestamp_nanos: meta.timestamp_nanos,
+                        camera_sequence: meta.sequence,
+                    };
+                    if let Some(w) = window.as_deref_mut() {
+                        w.update(idx, meta.timestamp_nanos);
+                    }
+                }
+                SliceOutcome::Terminated => return Ok(SweepEnd::Terminated),
+                SliceOutcome::Disconnected(why) => return Ok(SweepEnd::Aborted(why)),
+            }
+            self.drain_depth(agg);
+            systemd::watchdog();
+            if last_stats.elapsed() >= self.settings.stats_interval {
+                self.report();
+                *last_stats = Instant::now();
+            }
+            if let Some(w) = window.as_deref_mut() {
+                if w.complete() {
+                    let start = w.oldest_nanos().unwrap_or(sweep_start);
+                    self.publish_rolling(stack, start, agg.as_ref());
+                    if self.done() {
+                        return Ok(SweepEnd::Complete);
+                    }
+                }
+            }
+            if termination_requested(self.node) {
+                return Ok(SweepEnd::Terminated);
+            }
+        }
+        let period = t0.elapsed().as_secs_f64();
+        self.counters.sweep_period_s = period;
+        self.counters.capture_s_per_slice = capture_s / n_f64;
+        self.counters.sweep_efficiency = if ideal_s > 0.0 { period / ideal_s } else { 0.0 };
+        Ok(SweepEnd::Complete)
+    }
+
+    fn done(&self) -> bool {
+        self.settings.max_stacks > 0 && self.counters.stacks_published >= self.settings.max_stacks
+    }
+
+    /// Fills the header's per-stack fields and the depth and ground-truth blocks, then the
+    /// checksum.
+    fn finish(&self, stack: &mut StackMut<'_>, sweep_start: u64, agg: Option<&DepthAggregator>) {
+        let n = self.settings.positions.len();
+        let h = stack.header_mut();
         h.sequence = self.sequence;
         h.sweep_start_nanos = sweep_start;
-        h.sweep_end_nanos = metas[..self.positions.len()]
+        h.sweep_end_nanos = self.metas[..n]
             .iter()
             .map(|m| m.timestamp_nanos)
             .max()
             .unwrap_or(sweep_start);
-        h.slice_meta = *metas;
+        h.slice_meta = self.metas;
         h.frames_dropped_total = self.counters.frames_dropped;
         h.stacks_dropped_total = self.counters.stacks_dropped;
-        if let Some(a) = agg {
-            let r = h.depth;
-            let block = &mut payload[usize::try_from(r.offset).unwrap_or(0)
-                ..usize::try_from(r.offset + r.length).unwrap_or(0)];
-            if let Ok(out) = bytemuck_f32(block) {
-                if let Some((frames, first, last)) = a.write_mean(out) {
-                    h.depth_meta.frames_aggregated = frames;
-                    h.depth_meta.first_timestamp_nanos = first;
-                    h.depth_meta.last_timestamp_nanos = last;
-                }
+        if let (Some(a), Some(out)) = (agg, stack.depth_m_mut()) {
+            let aggregated = a.write_mean(out);
+            let h = stack.header_mut();
+            let (frames, first, last) = aggregated.unwrap_or((0, 0, 0));
+            h.depth_meta.frames_aggregated = frames;
+            h.depth_meta.first_timestamp_nanos = first;
+            h.depth_meta.last_timestamp_nanos = last;
+        }
+        if let (Some(gt), Some(out)) = (
+            self.camera.ground_truth_depth_m(),
+            stack.ground_truth_m_mut(),
+        ) {
+            // Both are width × height of the same camera; a mismatch leaves zeros (invalid).
+            if out.len() == gt.len() {
+                out.copy_from_slice(gt);
             }
         }
-        if let Some(gt) = self.camera.ground_truth_depth_m() {
-            let r = h.ground_truth;
-            if r.length != 0 {
-                let block = &mut payload[usize::try_from(r.offset).unwrap_or(0)
-                    ..usize::try_from(r.offset + r.length).unwrap_or(0)];
-                if let Ok(out) = bytemuck_f32(block) {
-                    if out.len() == gt.len() {
-                        out.copy_from_slice(gt);
-                    }
-                }
-            }
+        if stack.header().flags & FLAG_CHECKSUM != 0 {
+            let crc = crc32fast::hash(stack.payload());
+            stack.header_mut().payload_crc32 = crc;
         }
-        if h.flags & FLAG_CHECKSUM != 0 {
-            h.payload_crc32 = crc32fast::hash(payload);
-        }
-        h.publish_nanos = now_nanos();
-    }
-
-    fn finish_and_send(
-        &mut self,
-        mut sample: iceoryx2::sample_mut::SampleMut<Ipc, [u8], StackHeader>,
-        metas: &[SliceMeta; focusd_shm_schema::MAX_SLICES],
-        sweep_start: u64,
-        agg: Option<&DepthAggregator>,
-    ) {
-        let t = Instant::now();
-        let mut h = StackHeader::default();
-        self.fill_header(&mut h, metas, sweep_start, sample.payload_mut(), agg);
-        *sample.user_header_mut() = h;
-        self.send(sample, &h, t);
+        stack.header_mut().publish_nanos = monotonic_nanos();
     }
 
     fn publish_rolling(
         &mut self,
-        ring: &[u8],
-        metas: &[SliceMeta; focusd_shm_schema::MAX_SLICES],
+        ring: &StackMut<'_>,
         sweep_start: u64,
         agg: Option<&DepthAggregator>,
     ) {
         let t = Instant::now();
-        let mut sample = match self.publisher.loan_from(ring) {
+        let mut sample = match self.publisher.loan_from(ring.payload()) {
             Ok(s) => s,
             Err(e) => {
-                self.counters.stacks_dropped += 1;
-                if let Some(suppressed) = self.error_log.allow() {
-                    tracing::warn!(suppressed, "{e:#}");
-                }
+                self.warn_dropped(&e);
                 return;
             }
         };
-        let mut h = StackHeader::default();
-        self.fill_header(&mut h, metas, sweep_start, sample.payload_mut(), agg);
-        *sample.user_header_mut() = h;
-        self.send(sample, &h, t);
+        let mut header = self.template;
+        match StackMut::new(&mut header, sample.payload_mut()) {
+            Ok(mut stack) => self.finish(&mut stack, sweep_start, agg),
+            Err(e) => {
+                self.warn_dropped(&anyhow::Error::new(e).context("internal: rolling stack"));
+                return;
+            }
+        }
+        *sample.user_header_mut() = header;
+        self.send(sample, &header, t);
     }
 
     fn send(
@@ -507,12 +534,7 @@ impl<'a> Capture<'a> {
                     tracing::debug!(sequence = h.sequence, "published stack");
                 }
             }
-            Err(e) => {
-                self.counters.stacks_dropped += 1;
-                if let Some(suppressed) = self.error_log.allow() {
-                    tracing::warn!(suppressed, "{e:#}");
-                }
-            }
+            Err(e) => self.warn_dropped(&e),
         }
         self.sequence += 1;
     }
@@ -578,10 +600,6 @@ fn capture_slice(
     }
 }
 
-fn bytemuck_f32(bytes: &mut [u8]) -> Result<&mut [f32], bytemuck::PodCastError> {
-    bytemuck::try_cast_slice_mut(bytes)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -614,13 +632,15 @@ mod tests {
                     default: 0,
                 },
                 intrinsics: None,
+                lens: None,
+                breathing_per_control: None,
             }
         }
 
         fn set_sweep_control(&mut self, value: i32) -> Result<i32, CameraError> {
-            self.request_nanos = now_nanos();
+            self.request_nanos = monotonic_nanos();
             std::thread::sleep(Duration::from_nanos(self.control_nanos));
-            self.changed_nanos = now_nanos();
+            self.changed_nanos = monotonic_nanos();
             Ok(value)
         }
 

@@ -2,43 +2,38 @@
 //!
 //! Sweeps a webcam's focus (V4L2, or the physically based simulator), reads a depth sensor
 //! (Kinect V2, or its simulation) and publishes every focal stack zero-copy on
-//! `{prefix}/stack` over iceoryx2 shared memory. Lifecycle: logging → config → devices →
-//! services → `READY=1` → watchdog pings from the capture loop → clean exit on SIGTERM.
+//! `{prefix}/stack` over iceoryx2 shared memory, each with the camera facts (intrinsics, lens
+//! model, focus breathing, depth-sensor pose) in its header. Lifecycle: logging → config →
+//! devices → room in /dev/shm → services → `READY=1` → watchdog pings from the capture loop →
+//! clean exit on SIGTERM. Exit codes are `focusd_node::process`'s.
 #![forbid(unsafe_code)]
 
 mod backends;
 mod calibrate;
 mod capture;
 mod depth;
+mod facts;
 mod publisher;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
+use std::time::Duration;
 
-use anyhow::{Context, Result};
+use anyhow::Context as _;
 use clap::{Parser, Subcommand};
-use focusd_core::config::{CameraBackend, Config, DepthBackend, SweepMode};
-use focusd_node::ipc::create_node;
+use focusd_core::config::{CameraBackend, Config, DepthBackend, FrameSize, LensPreset, SweepMode};
+use focusd_core::sweep::plan_positions;
+use focusd_node::process::{self, Exit, Failure, OrExit};
 use focusd_node::{systemd, StatsPublisher};
-use focusd_shm_schema::{ServiceNames, StackLayout, FOURCC_RGB24};
+use focusd_shm_schema::{
+    LensMeta, ServiceNames, StackHeader, StackLayout, FLAG_CHECKSUM, FLAG_DEPTH_POSE,
+    FLAG_INTRINSICS, FLAG_LENS, FLAG_ROLLING, FOURCC_RGB24,
+};
 
-/// Default configuration file.
-const DEFAULT_CONFIG: &str = "/etc/focusd/focusd.toml";
-
-/// Exit codes.
-mod exit {
-    /// Bad configuration or command line.
-    pub const CONFIG: u8 = 2;
-    /// A device could not be opened.
-    pub const DEVICE: u8 = 3;
-    /// Shared memory could not be set up (no space, another daemon on the prefix).
-    pub const IPC: u8 = 4;
-    /// Failure while running.
-    pub const RUNTIME: u8 = 1;
-}
+use crate::facts::{CameraFacts, DepthFacts, Origin};
 
 #[derive(Debug, Parser)]
-#[command(name = "focusd", version = VERSION, about = "Focal-stack capture daemon")]
+#[command(name = "focusd", version = version(), about = "Focal-stack capture daemon")]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -46,14 +41,16 @@ struct Cli {
 
 /// `focusd --version`: the version and the backends this binary was built with (the simulator
 /// always; the hardware ones by feature), so an installed binary says what it can drive.
-#[cfg(all(feature = "v4l2", feature = "kinect2"))]
-const VERSION: &str = concat!(env!("CARGO_PKG_VERSION"), " (backends: sim, v4l2, kinect2)");
-#[cfg(all(feature = "v4l2", not(feature = "kinect2")))]
-const VERSION: &str = concat!(env!("CARGO_PKG_VERSION"), " (backends: sim, v4l2)");
-#[cfg(all(not(feature = "v4l2"), feature = "kinect2"))]
-const VERSION: &str = concat!(env!("CARGO_PKG_VERSION"), " (backends: sim, kinect2)");
-#[cfg(not(any(feature = "v4l2", feature = "kinect2")))]
-const VERSION: &str = concat!(env!("CARGO_PKG_VERSION"), " (backends: sim)");
+fn version() -> &'static str {
+    static VERSION: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    VERSION.get_or_init(|| {
+        format!(
+            "{} (backends: {})",
+            env!("CARGO_PKG_VERSION"),
+            backends::built().join(", ")
+        )
+    })
+}
 
 #[derive(Debug, Subcommand)]
 enum Command {
@@ -86,75 +83,50 @@ struct RunArgs {
     /// Override publish.prefix.
     #[arg(long)]
     prefix: Option<String>,
-    /// Override camera.backend (sim or v4l2).
-    #[arg(long, value_parser = ["sim", "v4l2"])]
-    camera: Option<String>,
-    /// Override depth-sensor.backend (none, sim or kinect2).
-    #[arg(long, value_parser = ["none", "sim", "kinect2"])]
-    depth_sensor: Option<String>,
-    /// Override sweep.slices.
+    /// Override camera.backend.
+    #[arg(long, value_enum)]
+    camera: Option<CameraBackend>,
+    /// Override depth-sensor.backend.
+    #[arg(long, value_enum)]
+    depth_sensor: Option<DepthBackend>,
+    /// Override sweep.slices (and clear sweep.values).
     #[arg(long)]
     slices: Option<usize>,
-    /// Override sweep.mode (sweep or rolling).
-    #[arg(long, value_parser = ["sweep", "rolling"])]
-    mode: Option<String>,
+    /// Override sweep.mode.
+    #[arg(long, value_enum)]
+    mode: Option<SweepMode>,
     /// Override sweep.max-stacks (exit after that many stacks).
     #[arg(long)]
     max_stacks: Option<u64>,
     /// Override sim.realtime.
     #[arg(long)]
     realtime: Option<bool>,
-    /// Override sim.preset (dslr or c920).
-    #[arg(long)]
-    preset: Option<String>,
+    /// Override sim.preset.
+    #[arg(long, value_enum)]
+    preset: Option<LensPreset>,
     /// Override camera.width and camera.height, e.g. 320x240.
     #[arg(long)]
-    size: Option<String>,
+    size: Option<FrameSize>,
     /// Override publish.checksum.
     #[arg(long)]
     checksum: Option<bool>,
 }
 
-fn load_config(args: &RunArgs) -> Result<Config> {
-    let mut cfg = match &args.config {
-        Some(p) => Config::load(p)?,
-        None if std::path::Path::new(DEFAULT_CONFIG).exists() => {
-            Config::load(std::path::Path::new(DEFAULT_CONFIG))?
-        }
-        None => {
-            tracing::info!(
-                "no --config and no {DEFAULT_CONFIG}: using built-in defaults (simulator)"
-            );
-            Config::default()
-        }
-    };
-    if let Some(p) = &args.prefix {
-        cfg.publish.prefix.clone_from(p);
+/// The configuration with the command line's overrides, validated as a whole.
+fn load_config(args: &RunArgs) -> Result<Config, Failure> {
+    let mut cfg = process::load_config(args.config.as_deref(), args.prefix.as_deref())?;
+    if let Some(c) = args.camera {
+        cfg.camera.backend = c;
     }
-    if let Some(c) = &args.camera {
-        cfg.camera.backend = if c == "v4l2" {
-            CameraBackend::V4l2
-        } else {
-            CameraBackend::Sim
-        };
-    }
-    if let Some(d) = &args.depth_sensor {
-        cfg.depth_sensor.backend = match d.as_str() {
-            "none" => DepthBackend::None,
-            "kinect2" => DepthBackend::Kinect2,
-            _ => DepthBackend::Sim,
-        };
+    if let Some(d) = args.depth_sensor {
+        cfg.depth_sensor.backend = d;
     }
     if let Some(n) = args.slices {
         cfg.sweep.slices = n;
         cfg.sweep.values.clear();
     }
-    if let Some(m) = &args.mode {
-        cfg.sweep.mode = if m == "rolling" {
-            SweepMode::Rolling
-        } else {
-            SweepMode::Sweep
-        };
+    if let Some(m) = args.mode {
+        cfg.sweep.mode = m;
     }
     if let Some(n) = args.max_stacks {
         cfg.sweep.max_stacks = n;
@@ -162,32 +134,97 @@ fn load_config(args: &RunArgs) -> Result<Config> {
     if let Some(r) = args.realtime {
         cfg.sim.realtime = r;
     }
-    if let Some(p) = &args.preset {
-        cfg.sim.preset.clone_from(p);
+    if let Some(p) = args.preset {
+        cfg.sim.preset = p;
     }
-    if let Some(s) = &args.size {
-        let (w, h) = s
-            .split_once('x')
-            .and_then(|(w, h)| Some((w.parse().ok()?, h.parse().ok()?)))
-            .with_context(|| format!("--size {s:?} is not WIDTHxHEIGHT, e.g. 640x480"))?;
-        cfg.camera.width = w;
-        cfg.camera.height = h;
+    if let Some(s) = args.size {
+        cfg.camera.width = s.width;
+        cfg.camera.height = s.height;
     }
     if let Some(c) = args.checksum {
         cfg.publish.checksum = c;
     }
-    cfg.validate()?;
+    cfg.validate()
+        .context("the command line's overrides")
+        .or_exit(Exit::Config)?;
     Ok(cfg)
 }
 
-/// A failure with the exit code it maps to.
-struct Failure(u8, anyhow::Error);
+/// The header every stack starts from: layout, camera facts and mode flags.
+fn header_template(
+    layout: &StackLayout,
+    camera: &CameraFacts,
+    depth: Option<&DepthFacts>,
+    cfg: &Config,
+) -> anyhow::Result<StackHeader> {
+    let mut h = StackHeader::default();
+    layout.write_into(&mut h).context("stack layout")?;
+    if let Some(k) = camera.intrinsics {
+        h.intrinsics = k.into();
+        h.flags |= FLAG_INTRINSICS;
+    }
+    if let Some(l) = camera.lens {
+        h.lens = LensMeta::new(l, camera.breathing_per_control);
+        h.flags |= FLAG_LENS;
+    }
+    if let Some(d) = depth {
+        h.depth_meta.ir_intrinsics = d.intrinsics.into();
+        if let Some(p) = d.webcam_from_kinect {
+            h.depth_meta.webcam_from_kinect = p.into();
+            h.flags |= FLAG_DEPTH_POSE;
+        }
+    }
+    if cfg.sweep.mode == SweepMode::Rolling {
+        h.flags |= FLAG_ROLLING;
+    }
+    if cfg.publish.checksum {
+        h.flags |= FLAG_CHECKSUM;
+    }
+    Ok(h)
+}
+
+fn log_facts(camera: &CameraFacts, depth: Option<&DepthFacts>) {
+    let said = |o: Origin| match o {
+        Origin::Config => "from the configuration",
+        Origin::Device => "from the device",
+        Origin::Lens => "a pinhole from the lens's focal length and pixel pitch",
+        Origin::Unknown => "unknown",
+    };
+    tracing::info!(
+        intrinsics = said(camera.intrinsics_origin),
+        lens = said(camera.lens_origin),
+        breathing_per_control = camera.breathing_per_control,
+        "camera facts stamped into every stack"
+    );
+    if camera.lens.is_none() {
+        tracing::warn!(
+            "the stacks carry no lens focus model, so depth from focus cannot run: calibrate it \
+             with `focus-dff calibrate --config FILE --write` (needs a depth sensor) or write \
+             [camera.lens] by hand"
+        );
+    }
+    if camera.intrinsics.is_none() {
+        tracing::warn!(
+            "the stacks carry no webcam intrinsics: set [camera.intrinsics] or \
+             camera.intrinsics-file (a ROS camera_info YAML) from a camera calibration"
+        );
+    }
+    if let Some(d) = depth {
+        if d.webcam_from_kinect.is_none() {
+            tracing::warn!(
+                "the depth sensor's pose relative to the webcam is unknown, so its depth cannot \
+                 be registered into the webcam grid: set [depth-sensor.pose] (webcam_from_kinect)"
+            );
+        } else {
+            tracing::info!(pose = said(d.pose_origin), "depth-sensor pose");
+        }
+    }
+}
 
 fn run(args: &RunArgs) -> Result<(), Failure> {
-    let cfg = load_config(args).map_err(|e| Failure(exit::CONFIG, e))?;
-    let names =
-        ServiceNames::new(&cfg.publish.prefix).map_err(|e| Failure(exit::CONFIG, e.into()))?;
-    let camera = backends::open_camera(&cfg).map_err(|e| Failure(exit::DEVICE, e))?;
+    let cfg = load_config(args)?;
+    let names = ServiceNames::new(&cfg.publish.prefix).or_exit(Exit::Config)?;
+    let mut camera = backends::open_camera(&cfg).or_exit(Exit::Device)?;
     let info = camera.info();
     tracing::info!(
         camera = %info.description,
@@ -197,47 +234,56 @@ fn run(args: &RunArgs) -> Result<(), Failure> {
         control = %info.sweep_control,
         "camera open"
     );
-    let depth = backends::open_depth(&cfg)
-        .map_err(|e| Failure(exit::DEVICE, e))?
-        .map(|s| depth::DepthThread::spawn(s, cfg.depth_sensor.queue_frames))
-        .transpose()
-        .map_err(|e| Failure(exit::RUNTIME, anyhow::Error::new(e).context("depth thread")))?;
-
-    let (node, cleaned) = create_node("focusd", &cfg).map_err(|e| Failure(exit::IPC, e.into()))?;
-    if cleaned > 0 {
-        tracing::info!(
-            cleaned,
-            "removed the shared-memory leftovers of dead processes"
-        );
-    }
-    let slices =
-        focusd_core::sweep::plan_positions(info.sweep_control, cfg.sweep.slices, &cfg.sweep.values)
-            .map_err(|e| Failure(exit::CONFIG, e.into()))?
-            .len();
+    let positions = plan_positions(info.sweep_control, cfg.sweep.slices, &cfg.sweep.values)
+        .with_context(|| format!("cannot plan the sweep on camera {}", info.description))
+        .or_exit(Exit::Config)?;
+    let camera_facts = facts::camera(&cfg, &info);
+    let sensor = backends::open_depth(&cfg).or_exit(Exit::Device)?;
+    let depth_facts = sensor.as_ref().map(|s| facts::depth(&cfg, &s.info()));
+    log_facts(&camera_facts, depth_facts.as_ref());
     let layout = StackLayout {
-        slice_count: u32::try_from(slices).unwrap_or(0),
+        slice_count: u32::try_from(positions.len()).or_exit(Exit::Config)?,
         width: info.width,
         height: info.height,
         row_stride_bytes: info.width * 3,
         pixel_format: FOURCC_RGB24,
-        depth_size: depth
+        depth_size: depth_facts
             .as_ref()
-            .map(|d| (d.info.intrinsics.width, d.info.intrinsics.height)),
+            .map(|d| (d.intrinsics.width, d.intrinsics.height)),
         ground_truth: camera.ground_truth_depth_m().is_some(),
     };
-    let publisher = publisher::StackPublisher::new(&node, &names, &layout, &cfg.publish)
-        .map_err(|e| Failure(exit::IPC, e))?;
-    let stats = StatsPublisher::new(&node, &names, "focusd")
-        .map_err(|e| Failure(exit::IPC, anyhow::anyhow!(e)))?;
-    let mut capture = capture::Capture::new(&cfg, &node, camera, depth, publisher, stats, layout)
-        .map_err(|e| Failure(exit::CONFIG, e))?;
+    let template = header_template(&layout, &camera_facts, depth_facts.as_ref(), &cfg)
+        .or_exit(Exit::Config)?;
+    // Before any shared memory is touched: a full /dev/shm must be an error, not a SIGBUS.
+    publisher::check_room(&layout, &cfg.publish).or_exit(Exit::Ipc)?;
+    let node = process::node("focusd", &cfg)?;
+    let publisher =
+        publisher::StackPublisher::new(&node, &names, &layout, &cfg.publish).or_exit(Exit::Ipc)?;
+    let stats = StatsPublisher::new(&node, &names, "focusd").or_exit(Exit::Ipc)?;
+    camera.prepare_sweep(&positions);
+    let depth = sensor
+        .map(|s| depth::DepthThread::spawn(s, cfg.depth_sensor.queue_frames))
+        .transpose()
+        .context("cannot start the depth-sensor thread")
+        .or_exit(Exit::Runtime)?;
     tracing::info!(
         prefix = %names.prefix(),
-        slices,
-        positions = ?capture.positions(),
+        slices = positions.len(),
+        ?positions,
         mode = ?cfg.sweep.mode,
         "services created; sweeping"
     );
+    let settings = capture::SweepSettings {
+        positions,
+        direction: cfg.sweep.direction.into(),
+        mode: cfg.sweep.mode,
+        settle_frames: cfg.sweep.settle_frames,
+        max_stacks: cfg.sweep.max_stacks,
+        stats_interval: Duration::from_millis(cfg.publish.stats_interval_ms),
+        fps: info.fps,
+    };
+    let mut capture =
+        capture::Capture::new(&node, settings, camera, depth, publisher, stats, &template);
     systemd::ready();
     let result = capture.run();
     systemd::stopping();
@@ -248,55 +294,35 @@ fn run(args: &RunArgs) -> Result<(), Failure> {
         stacks_dropped = c.stacks_dropped,
         "focusd stopped"
     );
-    result.map_err(|e| Failure(exit::RUNTIME, e))
+    result.or_exit(Exit::Runtime)
 }
 
 fn main() -> ExitCode {
-    focusd_node::logging::init("info");
     let cli = Cli::parse();
-    match cli.command {
-        Command::Validate { file } => match Config::load(&file) {
-            Ok(_) => {
-                println!("{}: ok", file.display());
-                ExitCode::SUCCESS
-            }
-            Err(e) => {
-                eprintln!("focusd: {e:#}");
-                ExitCode::from(exit::CONFIG)
-            }
-        },
+    process::main("info", || match cli.command {
+        Command::Validate { file } => {
+            Config::load(&file).or_exit(Exit::Config)?;
+            println!("{}: ok", file.display());
+            Ok(())
+        }
         Command::CalibrateSettle {
             run: args,
             frames_per_step,
             write,
         } => {
-            let cfg = match load_config(&args) {
-                Ok(c) => c,
-                Err(e) => {
-                    eprintln!("focusd: {e:#}");
-                    return ExitCode::from(exit::CONFIG);
-                }
+            let cfg = load_config(&args)?;
+            let target = if write {
+                Some(args.config.as_deref().ok_or_else(|| {
+                    Failure::new(
+                        Exit::Config,
+                        anyhow::anyhow!("--write needs --config FILE to write into"),
+                    )
+                })?)
+            } else {
+                None
             };
-            if write && args.config.is_none() {
-                eprintln!("focusd: --write needs --config FILE to write into");
-                return ExitCode::from(exit::CONFIG);
-            }
-            let target = if write { args.config.as_deref() } else { None };
-            match calibrate::run(&cfg, frames_per_step, target) {
-                Ok(_) => ExitCode::SUCCESS,
-                Err(e) => {
-                    eprintln!("focusd: {e:#}");
-                    ExitCode::from(exit::DEVICE)
-                }
-            }
+            calibrate::run(&cfg, frames_per_step, target)
         }
-        Command::Run(args) => match run(&args) {
-            Ok(()) => ExitCode::SUCCESS,
-            Err(Failure(code, e)) => {
-                tracing::error!("{e:#}");
-                eprintln!("focusd: {e:#}");
-                ExitCode::from(code)
-            }
-        },
-    }
+        Command::Run(args) => run(&args),
+    })
 }

@@ -30,8 +30,17 @@ pub fn shm_bytes_needed(p: &PublishConfig, payload_len: u64) -> u64 {
     u64::try_from(chunk_count(p)).unwrap_or(u64::MAX) * per_chunk
 }
 
-/// Refuses to start when /dev/shm cannot hold the service (iceoryx2 would die later with
-/// SIGBUS when a page cannot be backed).
+/// Refuses to start when /dev/shm cannot hold the stack service of `layout` (iceoryx2 would
+/// die later with SIGBUS when a page cannot be backed). Run before any iceoryx2 node exists.
+///
+/// # Errors
+/// A message saying how much is needed and how to get it.
+pub fn check_room(layout: &StackLayout, p: &PublishConfig) -> Result<()> {
+    let payload_len = layout.payload_len().context("stack geometry")?;
+    check_shm_space(Path::new("/dev/shm"), shm_bytes_needed(p, payload_len), p)
+}
+
+/// Refuses when `dir` has less than `needed` bytes free.
 ///
 /// # Errors
 /// A message saying how much is needed and how to get it.
@@ -80,11 +89,10 @@ impl StackPublisher {
         p: &PublishConfig,
     ) -> Result<Self> {
         let payload_len = layout.payload_len().context("stack geometry")?;
-        check_shm_space(Path::new("/dev/shm"), shm_bytes_needed(p, payload_len), p)?;
         let payload_len = usize::try_from(payload_len).context("stack larger than memory")?;
         let stack = names.stack();
         let svc = node
-            .service_builder(&service_name(&stack).map_err(anyhow::Error::msg)?)
+            .service_builder(&service_name(&stack)?)
             .publish_subscribe::<[u8]>()
             .user_header::<StackHeader>()
             // No `payload_alignment`: for a `[u8]` payload iceoryx2 0.10 pads every element to
@@ -118,7 +126,7 @@ impl StackPublisher {
             })?;
         let ready = names.stack_ready();
         let notifier = node
-            .service_builder(&service_name(&ready).map_err(anyhow::Error::msg)?)
+            .service_builder(&service_name(&ready)?)
             .event()
             .open_or_create()
             .map_err(|e| anyhow::anyhow!("cannot create event service {ready}: {e:?}"))?

@@ -1,7 +1,7 @@
 //! Depth maps (from focus measures or a network) and the obstacle summary derived from them.
 //!
 //! Every depth producer publishes the same [`DepthHeader`] + `[u8]` payload on
-//! `{prefix}/depth/{method}`: payload = `depth` block (`f32` metres, [`crate::DEPTH_INVALID_M`]
+//! `{prefix}/depth/{method}`: payload = `depth` block (`f32` metres, [`focusd_core::depthmap::INVALID_DEPTH_M`]
 //! where invalid) followed by a `confidence` block (`f32` in `[0, 1]`), each `width * height`
 //! values row-major, each 64-byte aligned.
 
@@ -240,6 +240,54 @@ impl<'a> DepthView<'a> {
     }
 }
 
+/// A depth message being written: header and loaned payload validated together, so the depth
+/// and confidence blocks are written without an offset computed by hand.
+#[derive(Debug)]
+pub struct DepthMut<'a> {
+    header: &'a mut DepthHeader,
+    depth: &'a mut [f32],
+    confidence: &'a mut [f32],
+}
+
+impl<'a> DepthMut<'a> {
+    /// Validates `header` (filled by [`DepthLayout::write_into`]) against `payload`.
+    ///
+    /// # Errors
+    /// [`DepthError`] when they disagree or the payload is not 4-byte aligned.
+    pub fn new(header: &'a mut DepthHeader, payload: &'a mut [u8]) -> Result<Self, DepthError> {
+        header.validate(payload.len())?;
+        let (d, c) = (header.depth, header.confidence);
+        let range = |r: BlockRef| -> Result<(usize, usize), DepthError> {
+            let start = usize::try_from(r.offset).map_err(|_| DepthError::Misaligned)?;
+            let end = usize::try_from(r.offset + r.length).map_err(|_| DepthError::Misaligned)?;
+            Ok((start, end))
+        };
+        let ((d0, d1), (c0, c1)) = (range(d)?, range(c)?);
+        // validate() has checked both blocks fit and do not overlap; split between them.
+        let (depth, confidence) = if d0 < c0 {
+            let (a, b) = payload.split_at_mut(c0);
+            (&mut a[d0..d1], &mut b[..c1 - c0])
+        } else {
+            let (a, b) = payload.split_at_mut(d0);
+            (&mut b[..d1 - d0], &mut a[c0..c1])
+        };
+        let cast = |b: &'a mut [u8]| -> Result<&'a mut [f32], DepthError> {
+            bytemuck::try_cast_slice_mut(b).map_err(|_| DepthError::Misaligned)
+        };
+        Ok(Self {
+            header,
+            depth: cast(depth)?,
+            confidence: cast(confidence)?,
+        })
+    }
+
+    /// The header (to fill in sequence, timestamps and intrinsics), the depth block (metres)
+    /// and the confidence block (0..1), `width * height` values each.
+    pub fn parts_mut(&mut self) -> (&mut DepthHeader, &mut [f32], &mut [f32]) {
+        (self.header, self.depth, self.confidence)
+    }
+}
+
 /// Nearest confident depth per vertical image band, like a laser scan, for an avoidance loop.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[type_name("focusd::ObstacleScan")]
@@ -263,7 +311,7 @@ pub struct ObstacleScan {
     pub angle_max_rad: f32,
     /// `CLOCK_MONOTONIC` ns when sent.
     pub published_nanos: u64,
-    /// Nearest confident depth per band, metres; [`crate::DEPTH_INVALID_M`] when none.
+    /// Nearest confident depth per band, metres; [`focusd_core::depthmap::INVALID_DEPTH_M`] when none.
     pub nearest_m: [f32; MAX_BANDS],
     /// Fraction of the band's pixels that were confident.
     pub coverage: [f32; MAX_BANDS],

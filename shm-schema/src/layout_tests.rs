@@ -61,6 +61,78 @@ fn view_exposes_slices_and_depth() {
     assert_eq!(v.ground_truth_m().unwrap().len(), 32);
 }
 
+#[test]
+fn what_the_write_views_write_the_read_views_read() {
+    let (mut h, len) = good();
+    let mut words = vec![0u32; len / 4];
+    let bytes: &mut [u8] = bytemuck::cast_slice_mut(&mut words);
+    {
+        let mut w = StackMut::new(&mut h, bytes).unwrap();
+        assert_eq!(w.len(), 3);
+        w.slice_mut(2).unwrap().fill(9);
+        assert!(w.slice_mut(3).is_none());
+        w.depth_m_mut().unwrap().fill(2.5);
+        w.ground_truth_m_mut().unwrap()[31] = 4.0;
+        w.header_mut().sequence = 11;
+    }
+    let v = StackView::new(&h, bytes).unwrap();
+    assert_eq!(v.header().sequence, 11);
+    assert!(v.slice(2).unwrap().iter().all(|&b| b == 9));
+    assert!(v.slice(1).unwrap().iter().all(|&b| b == 0));
+    assert!(v
+        .depth_m()
+        .unwrap()
+        .iter()
+        .all(|&d| (d - 2.5).abs() < f32::EPSILON));
+    assert!((v.ground_truth_m().unwrap()[31] - 4.0).abs() < f32::EPSILON);
+    // A header that does not describe the buffer is refused, not written around.
+    let (mut h2, _) = good();
+    assert!(matches!(
+        StackMut::new(&mut h2, &mut bytes[..len - 4]),
+        Err(StackError::BlockBounds { .. })
+    ));
+    let (mut h3, _) = good();
+    assert_eq!(
+        StackMut::new(&mut h3, &mut bytes[1..=len - 3]).unwrap_err(),
+        StackError::BlockBounds {
+            block: "ground_truth",
+            offset: 384,
+            length: 128,
+            payload_len: (len - 3) as u64
+        }
+    );
+}
+
+#[test]
+fn the_depth_write_view_fills_both_blocks() {
+    let layout = DepthLayout {
+        width: 3,
+        height: 2,
+    };
+    let (_, _, len) = layout.blocks();
+    let mut words = vec![0u32; usize::try_from(len).unwrap() / 4];
+    let bytes: &mut [u8] = bytemuck::cast_slice_mut(&mut words);
+    let mut h = DepthHeader::default();
+    layout.write_into(&mut h, "test");
+    {
+        let mut w = DepthMut::new(&mut h, bytes).unwrap();
+        let (header, d, c) = w.parts_mut();
+        assert_eq!((d.len(), c.len()), (6, 6));
+        d.fill(1.25);
+        c.fill(0.5);
+        header.source_sequence = 3;
+    }
+    let v = DepthView::new(&h, bytes).unwrap();
+    assert_eq!(v.header().source_sequence, 3);
+    assert!(v.depth_m().iter().all(|&x| (x - 1.25).abs() < f32::EPSILON));
+    assert!(v
+        .confidence()
+        .iter()
+        .all(|&x| (x - 0.5).abs() < f32::EPSILON));
+    let mut unlaid = DepthHeader::default();
+    assert!(DepthMut::new(&mut unlaid, bytes).is_err());
+}
+
 type Mutation = Box<dyn Fn(&mut StackHeader)>;
 
 #[test]
@@ -75,7 +147,7 @@ fn crafted_bad_headers_are_rejected_with_the_field_named() {
         ("height", Box::new(|h| h.height = 9000), len),
         (
             "pixel format",
-            Box::new(|h| h.pixel_format = fourcc(b"MJPG")),
+            Box::new(|h| h.pixel_format = focusd_core::format::fourcc(b"MJPG")),
             len,
         ),
         ("row stride", Box::new(|h| h.row_stride_bytes = 23), len),
@@ -114,7 +186,10 @@ fn crafted_bad_headers_are_rejected_with_the_field_named() {
                 "{what}: {msg}"
             ),
             "truncated" => assert!(msg.contains("payload"), "{what}: {msg}"),
-            "version" => assert!(msg.contains("99") && msg.contains('1'), "{msg}"),
+            "version" => assert!(
+                msg.contains("99") && msg.contains(&LAYOUT_VERSION.to_string()),
+                "{msg}"
+            ),
             other => assert!(msg.contains(other), "{what}: {msg}"),
         }
     }
@@ -213,7 +288,7 @@ pub(crate) fn layout_table() -> String {
     );
     rows!(
         o,
-        LensModel,
+        LensMeta,
         [
             focal_length_mm,
             f_number,
@@ -221,7 +296,8 @@ pub(crate) fn layout_table() -> String {
             sensor_distance_at_min_mm,
             sensor_distance_at_max_mm,
             control_min,
-            control_max
+            control_max,
+            breathing_per_control
         ]
     );
     rows!(o, Transform, [rotation, translation_m]);
@@ -338,10 +414,11 @@ pub(crate) fn layout_table() -> String {
 
 #[test]
 fn python_ctypes_mirror_has_the_same_layout() {
-    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/python/focusd_shm.py");
+    // The mirror is module `focusd.shm` of the Python package in `python/` (stdlib only).
+    let package = concat!(env!("CARGO_MANIFEST_DIR"), "/../python");
     let out = std::process::Command::new("python3")
-        .arg(script)
-        .arg("--layout")
+        .args(["-m", "focusd.shm", "--layout"])
+        .env("PYTHONPATH", package)
         .output()
         .expect("python3 is needed to check the Python mirror (apt-get install python3)");
     assert!(

@@ -28,32 +28,46 @@
 //! * `slices`: `slice_count` images, slice-major `[N][height][row_stride_bytes]`, pixels as given
 //!   by `pixel_format` (RGB24 canonical: `[N][H][W][3]` when `row_stride_bytes == 3 * width`);
 //! * `depth` (flag [`FLAG_DEPTH`]): depth-sensor depth in its own frame, `f32` little-endian
-//!   metres, `depth_meta.width * depth_meta.height` values row-major, [`DEPTH_INVALID_M`] where
-//!   invalid;
+//!   metres, `depth_meta.width * depth_meta.height` values row-major,
+//!   [`focusd_core::depthmap::INVALID_DEPTH_M`] where invalid;
 //! * `ground_truth` (flag [`FLAG_GROUND_TRUTH`], simulator only): exact depth in the webcam frame,
 //!   `f32` metres, `width * height` values.
 //!
 //! All integers and floats are little-endian (the only byte order iceoryx2 shares memory in
-//! practice). The Python mirror of every struct is `shm-schema/python/focusd_shm.py`; the unit
+//! practice). The Python mirror of every struct is `python/focusd/shm.py`; the unit
 //! test `layout_table` prints the offsets both sides are checked against.
+//!
+//! # Reading and writing
+//!
+//! Readers get validated views ([`StackView`], [`DepthView`]); writers fill messages through
+//! validated write views ([`StackMut`], [`DepthMut`]), so no producer computes an offset by
+//! hand. The conversions between these wire structs and the working types of `focusd-core`
+//! (intrinsics, lens model, transforms, obstacle bands) are `From` impls here.
 #![deny(unsafe_code)]
 
 use core::fmt;
 
 use iceoryx2::prelude::ZeroCopySend;
 
+mod convert;
 mod depth;
 mod names;
 mod stack;
 mod stats;
 
-pub use depth::{DepthError, DepthHeader, DepthLayout, DepthView, ObstacleScan, MAX_BANDS};
+pub use depth::{DepthError, DepthHeader, DepthLayout, DepthMut, DepthView, ObstacleScan};
+pub use focusd_core::depthmap::MAX_BANDS;
+pub use focusd_core::format::{fourcc_name, FOURCC_RGB24, FOURCC_YUYV};
+pub use focusd_core::sweep::{MAX_IMAGE_SIDE, MAX_SLICES};
 pub use names::{ServiceNameError, ServiceNames};
-pub use stack::{StackError, StackLayout, StackView};
+pub use stack::{StackError, StackLayout, StackMut, StackView};
 pub use stats::{StatEntry, StatsMessage, MAX_STAT_ENTRIES};
 
 /// Version of every layout in this crate; bumped on any change of a `#[repr(C)]` struct.
-pub const LAYOUT_VERSION: u32 = 1;
+///
+/// 2: [`LensMeta::breathing_per_control`] and [`FLAG_DEPTH_POSE`] (camera facts travel with
+/// every stack).
+pub const LAYOUT_VERSION: u32 = 2;
 /// Magic of a [`StackHeader`]: `b"FDST"` little-endian.
 pub const STACK_MAGIC: u32 = u32::from_le_bytes(*b"FDST");
 /// Magic of a [`StatsMessage`]: `b"FDSS"`.
@@ -62,24 +76,8 @@ pub const STATS_MAGIC: u32 = u32::from_le_bytes(*b"FDSS");
 pub const DEPTH_MAGIC: u32 = u32::from_le_bytes(*b"FDDP");
 /// Magic of an [`ObstacleScan`]: `b"FDOB"`.
 pub const OBSTACLE_MAGIC: u32 = u32::from_le_bytes(*b"FDOB");
-/// Most slices a stack can carry (the paper used 52).
-pub const MAX_SLICES: usize = 64;
-/// Largest accepted image side, in pixels.
-pub const MAX_IMAGE_SIDE: u32 = 8192;
 /// Alignment of every block's offset inside a payload.
 pub const PAYLOAD_ALIGNMENT: usize = 64;
-/// The one invalid depth value, in every message and file (metres).
-pub const DEPTH_INVALID_M: f32 = 0.0;
-
-/// Builds a V4L2 fourcc code.
-#[must_use]
-pub const fn fourcc(code: &[u8; 4]) -> u32 {
-    u32::from_le_bytes(*code)
-}
-/// Packed 8-bit RGB, 3 bytes a pixel (V4L2 `RGB3`): the canonical slice format.
-pub const FOURCC_RGB24: u32 = fourcc(b"RGB3");
-/// Raw YUYV 4:2:2, 2 bytes a pixel.
-pub const FOURCC_YUYV: u32 = fourcc(b"YUYV");
 
 /// The stack is a rolling window (latest slice per focus position), not one sweep.
 pub const FLAG_ROLLING: u32 = 1 << 0;
@@ -93,30 +91,15 @@ pub const FLAG_DEPTH: u32 = 1 << 3;
 pub const FLAG_GROUND_TRUTH: u32 = 1 << 4;
 /// `payload_crc32` holds the CRC-32 (zlib polynomial) of the whole payload.
 pub const FLAG_CHECKSUM: u32 = 1 << 5;
+/// `depth_meta.webcam_from_kinect` is known (calibrated, or exact on the simulator); without
+/// it the depth block cannot be registered into the webcam grid.
+pub const FLAG_DEPTH_POSE: u32 = 1 << 6;
 
 /// Bytes per pixel of a supported pixel format, or `None`.
 #[must_use]
 pub fn bytes_per_pixel(pixel_format: u32) -> Option<u32> {
-    match pixel_format {
-        FOURCC_RGB24 => Some(3),
-        FOURCC_YUYV => Some(2),
-        _ => None,
-    }
-}
-
-/// Renders a fourcc as text (`RGB3`), escaping non-printable bytes.
-#[must_use]
-pub fn fourcc_name(code: u32) -> String {
-    code.to_le_bytes()
-        .iter()
-        .map(|&b| {
-            if b.is_ascii_graphic() {
-                char::from(b).to_string()
-            } else {
-                format!("\\x{b:02x}")
-            }
-        })
-        .collect()
+    focusd_core::format::SliceFormat::from_fourcc(pixel_format)
+        .and_then(|f| u32::try_from(f.bytes_per_pixel()).ok())
 }
 
 /// Location of a block inside a payload.
@@ -151,11 +134,13 @@ pub struct CameraIntrinsics {
     pub height: u32,
 }
 
-/// Thin-lens focus model: the focus control maps linearly to the lens-to-sensor distance.
+/// The lens of a stack's camera: thin-lens constants and the focus model (the focus control
+/// maps linearly to the lens-to-sensor distance); the wire form of
+/// [`focusd_core::optics::LensModel`].
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("focusd::LensModel")]
+#[type_name("focusd::LensMeta")]
 #[repr(C)]
-pub struct LensModel {
+pub struct LensMeta {
     /// Focal length, mm.
     pub focal_length_mm: f64,
     /// Aperture f-number.
@@ -170,6 +155,9 @@ pub struct LensModel {
     pub control_min: i32,
     /// Focus control value of the second calibration point.
     pub control_max: i32,
+    /// Focus breathing: relative image magnification per focus-control unit from
+    /// `control_min` (0 = none).
+    pub breathing_per_control: f64,
 }
 
 /// A rigid transform `a_from_b`: `p_a = R · p_b + t`.
@@ -271,7 +259,7 @@ pub struct StackHeader {
     /// Webcam intrinsics (flag [`FLAG_INTRINSICS`]).
     pub intrinsics: CameraIntrinsics,
     /// Lens focus model (flag [`FLAG_LENS`]).
-    pub lens: LensModel,
+    pub lens: LensMeta,
     /// Depth-sensor metadata (flag [`FLAG_DEPTH`]).
     pub depth_meta: DepthMeta,
     /// Metadata of slices `0..slice_count`; the rest is zero.
@@ -303,7 +291,7 @@ impl Default for StackHeader {
             depth: BlockRef::default(),
             ground_truth: BlockRef::default(),
             intrinsics: CameraIntrinsics::default(),
-            lens: LensModel::default(),
+            lens: LensMeta::default(),
             depth_meta: DepthMeta::default(),
             slice_meta: [SliceMeta::default(); MAX_SLICES],
         }

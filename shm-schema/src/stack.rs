@@ -1,8 +1,13 @@
 //! Layout computation and validation of focal-stack messages.
 
+use focusd_core::format::SliceFormat;
+use focusd_core::geometry::{Intrinsics, RigidTransform};
+use focusd_core::optics::LensModel;
+
 use crate::{
     align_up, bytes_per_pixel, fourcc_name, BlockRef, SliceMeta, StackHeader, FLAG_DEPTH,
-    FLAG_GROUND_TRUTH, LAYOUT_VERSION, MAX_IMAGE_SIDE, MAX_SLICES, STACK_MAGIC,
+    FLAG_DEPTH_POSE, FLAG_GROUND_TRUTH, FLAG_INTRINSICS, FLAG_LENS, LAYOUT_VERSION, MAX_IMAGE_SIDE,
+    MAX_SLICES, STACK_MAGIC,
 };
 
 /// Why a stack message was rejected. Every variant names the field and the values involved.
@@ -430,6 +435,169 @@ impl<'a> StackView<'a> {
     pub fn payload(&self) -> &'a [u8] {
         self.payload
     }
+
+    /// The slices' pixel format (validated: RGB24 or YUYV).
+    #[must_use]
+    pub fn slice_format(&self) -> SliceFormat {
+        SliceFormat::from_fourcc(self.header.pixel_format).unwrap_or_default()
+    }
+
+    /// The webcam intrinsics the stack carries ([`FLAG_INTRINSICS`]), at the slices' size.
+    #[must_use]
+    pub fn intrinsics(&self) -> Option<Intrinsics> {
+        let k = Intrinsics::from(self.header.intrinsics);
+        (self.header.flags & FLAG_INTRINSICS != 0 && k.is_usable() && k.width > 0 && k.height > 0)
+            .then(|| k.scaled_to(self.header.width, self.header.height))
+    }
+
+    /// The lens focus model and its focus breathing per control unit ([`FLAG_LENS`]).
+    #[must_use]
+    pub fn lens(&self) -> Option<(LensModel, f64)> {
+        (self.header.flags & FLAG_LENS != 0).then(|| {
+            (
+                LensModel::from(self.header.lens),
+                self.header.lens.breathing_per_control,
+            )
+        })
+    }
+
+    /// The depth camera's intrinsics, when the stack carries depth.
+    #[must_use]
+    pub fn depth_intrinsics(&self) -> Option<Intrinsics> {
+        (self.header.flags & FLAG_DEPTH != 0)
+            .then(|| Intrinsics::from(self.header.depth_meta.ir_intrinsics))
+    }
+
+    /// `webcam_from_kinect`, when the stack carries depth and the pose is known
+    /// ([`FLAG_DEPTH_POSE`]).
+    #[must_use]
+    pub fn depth_pose(&self) -> Option<RigidTransform> {
+        (self.header.flags & (FLAG_DEPTH | FLAG_DEPTH_POSE) == FLAG_DEPTH | FLAG_DEPTH_POSE)
+            .then(|| RigidTransform::from(self.header.depth_meta.webcam_from_kinect))
+    }
+
+    /// The focus control each slice was taken at, as the device read it back.
+    #[must_use]
+    pub fn focus_controls(&self) -> Vec<i32> {
+        self.slice_meta().iter().map(|m| m.focus_readback).collect()
+    }
+}
+
+/// A stack being written: its header (normally a local copy, stored into the sample when done)
+/// and its payload (the loaned shared-memory sample, or a private buffer of the same layout),
+/// validated together once, so that every block is written without an offset computed by
+/// hand and an impossible layout is an error here, never a silently empty block.
+///
+/// The block table is taken from the header at construction; header fields changed later
+/// through [`StackMut::header_mut`] (sequence, timestamps, metadata) do not move the blocks.
+#[derive(Debug)]
+pub struct StackMut<'a> {
+    header: &'a mut StackHeader,
+    payload: &'a mut [u8],
+    slices: BlockRef,
+    slice_len: usize,
+    count: usize,
+    depth: Option<BlockRef>,
+    ground_truth: Option<BlockRef>,
+}
+
+impl<'a> StackMut<'a> {
+    /// Validates `header` against `payload` (as a reader would) and returns the write view.
+    ///
+    /// # Errors
+    /// [`StackError`] when the header does not describe this payload, or the payload is not
+    /// 4-byte aligned while it carries `f32` blocks.
+    pub fn new(header: &'a mut StackHeader, payload: &'a mut [u8]) -> Result<Self, StackError> {
+        header.validate(payload.len())?;
+        if header.flags & (FLAG_DEPTH | FLAG_GROUND_TRUTH) != 0
+            && payload.as_ptr().align_offset(4) != 0
+        {
+            return Err(StackError::Misaligned);
+        }
+        let count = header.slice_count as usize;
+        #[expect(
+            clippy::cast_possible_truncation,
+            reason = "validate() has checked the block fits the payload, a usize"
+        )]
+        let slice_len = header.slices.length as usize / count;
+        Ok(Self {
+            slices: header.slices,
+            slice_len,
+            count,
+            depth: (header.flags & FLAG_DEPTH != 0).then_some(header.depth),
+            ground_truth: (header.flags & FLAG_GROUND_TRUTH != 0).then_some(header.ground_truth),
+            header,
+            payload,
+        })
+    }
+
+    /// The header.
+    #[must_use]
+    pub fn header(&self) -> &StackHeader {
+        self.header
+    }
+
+    /// The header, to fill in the fields that do not describe the layout.
+    pub fn header_mut(&mut self) -> &mut StackHeader {
+        self.header
+    }
+
+    /// Number of slices.
+    #[must_use]
+    pub fn len(&self) -> usize {
+        self.count
+    }
+
+    /// Always false: a valid stack has at least one slice.
+    #[must_use]
+    pub fn is_empty(&self) -> bool {
+        self.count == 0
+    }
+
+    /// Slice `i` (`row_stride_bytes * height` bytes), or `None` past the end.
+    pub fn slice_mut(&mut self, i: usize) -> Option<&mut [u8]> {
+        if i >= self.count {
+            return None;
+        }
+        let slices = block_mut(self.payload, self.slices);
+        slices.get_mut(i * self.slice_len..(i + 1) * self.slice_len)
+    }
+
+    /// The depth-sensor block (metres), when the layout carries one.
+    pub fn depth_m_mut(&mut self) -> Option<&mut [f32]> {
+        self.depth.map(|r| as_f32_mut(block_mut(self.payload, r)))
+    }
+
+    /// The ground-truth block (metres), when the layout carries one.
+    pub fn ground_truth_m_mut(&mut self) -> Option<&mut [f32]> {
+        self.ground_truth
+            .map(|r| as_f32_mut(block_mut(self.payload, r)))
+    }
+
+    /// The whole payload (for its checksum).
+    #[must_use]
+    pub fn payload(&self) -> &[u8] {
+        self.payload
+    }
+
+    /// The whole payload, writable (to copy a complete stack in at once).
+    pub fn payload_mut(&mut self) -> &mut [u8] {
+        self.payload
+    }
+}
+
+#[expect(
+    clippy::cast_possible_truncation,
+    reason = "validate() has checked offset + length <= payload.len(), a usize"
+)]
+fn block_mut(payload: &mut [u8], r: BlockRef) -> &mut [u8] {
+    &mut payload[r.offset as usize..(r.offset + r.length) as usize]
+}
+
+fn as_f32_mut(bytes: &mut [u8]) -> &mut [f32] {
+    // Offsets are multiples of 64 and the payload start was checked to be 4-aligned; length is
+    // a multiple of 4 by construction.
+    bytemuck::cast_slice_mut(bytes)
 }
 
 #[expect(

@@ -6,6 +6,8 @@
 
 use std::fmt;
 
+use crate::geometry::{Intrinsics, RigidTransform};
+
 /// Range of an integer V4L2-style control, as the driver reports it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ControlRange {
@@ -17,57 +19,6 @@ pub struct ControlRange {
     pub step: i32,
     /// The driver's default value.
     pub default: i32,
-}
-
-/// Pinhole intrinsics plus plumb-bob distortion, `OpenCV` convention.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Intrinsics {
-    /// Image width in pixels the intrinsics describe.
-    pub width: u32,
-    /// Image height in pixels.
-    pub height: u32,
-    /// Focal length in pixels, x.
-    pub fx: f64,
-    /// Focal length in pixels, y.
-    pub fy: f64,
-    /// Principal point x in pixels.
-    pub cx: f64,
-    /// Principal point y in pixels.
-    pub cy: f64,
-    /// k1, k2, p1, p2, k3.
-    pub distortion: [f64; 5],
-}
-
-/// A rigid transform `a_from_b`: `p_a = rotation * p_b + translation_m`.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct RigidTransform {
-    /// Row-major 3x3 rotation.
-    pub rotation: [[f64; 3]; 3],
-    /// Translation in metres.
-    pub translation_m: [f64; 3],
-}
-
-impl RigidTransform {
-    /// The identity transform.
-    #[must_use]
-    pub const fn identity() -> Self {
-        Self {
-            rotation: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
-            translation_m: [0.0; 3],
-        }
-    }
-
-    /// Applies the transform to a point.
-    #[must_use]
-    pub fn apply(&self, p: [f64; 3]) -> [f64; 3] {
-        let r = &self.rotation;
-        let t = &self.translation_m;
-        [
-            r[0][0] * p[0] + r[0][1] * p[1] + r[0][2] * p[2] + t[0],
-            r[1][0] * p[0] + r[1][1] * p[1] + r[1][2] * p[2] + t[1],
-            r[2][0] * p[0] + r[2][1] * p[1] + r[2][2] * p[2] + t[2],
-        ]
-    }
 }
 
 /// What a camera backend reports about itself once opened.
@@ -83,8 +34,15 @@ pub struct CameraInfo {
     pub fps: f64,
     /// Range of the control the sweep drives (normally `focus_absolute`).
     pub sweep_control: ControlRange,
-    /// Calibrated intrinsics, when known (the simulator always knows them).
+    /// Intrinsics, when the device knows them (the simulator does; a webcam's come from
+    /// `[camera.intrinsics]`, which overrides these).
     pub intrinsics: Option<Intrinsics>,
+    /// The lens focus model, when the device knows it (the simulator does; a webcam's comes
+    /// from `[camera.lens]`, which overrides this).
+    pub lens: Option<crate::optics::LensModel>,
+    /// Focus breathing per control unit from the lens model's `control_min`, when the device
+    /// knows it (the simulator does; `camera.breathing-per-control` overrides it).
+    pub breathing_per_control: Option<f64>,
 }
 
 /// Metadata of one delivered frame.
@@ -146,20 +104,19 @@ pub trait Camera: Send {
     /// [`CameraError`] when the device fails or is gone.
     fn next_frame(&mut self, out: &mut [u8]) -> Result<FrameMeta, CameraError>;
 
+    /// The focus positions the sweep will visit, told once before the first sweep: a backend
+    /// may get ready for them (the simulator renders each one now, so the first sweep runs in
+    /// real time). The default does nothing.
+    fn prepare_sweep(&mut self, _positions: &[i32]) {}
+
     /// Closes every handle and opens the device again (after an unplug).
     ///
     /// # Errors
     /// [`CameraError::Disconnected`] while the device is still absent.
     fn reopen(&mut self) -> Result<(), CameraError>;
 
-    /// The exact lens model, where the backend knows it (the simulator). Real cameras get
-    /// theirs from the calibrated configuration instead.
-    fn lens_model(&self) -> Option<crate::optics::LensModel> {
-        None
-    }
-
-    /// Exact depth in metres in the webcam frame for every pixel of the last frame, row-major
-    /// (simulator only: real cameras return `None`).
+    /// Exact depth in metres in the webcam frame for every pixel of the last frame, row-major:
+    /// only a simulator knows it (real cameras keep the default `None`).
     fn ground_truth_depth_m(&self) -> Option<&[f32]> {
         None
     }
@@ -180,13 +137,14 @@ pub struct DepthFrame {
     pub depth_m: Vec<f32>,
 }
 
-/// Geometry of a depth sensor relative to the webcam.
+/// Geometry of a depth sensor.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DepthSensorInfo {
-    /// IR camera intrinsics and distortion.
+    /// IR camera intrinsics and distortion (`[depth-sensor.intrinsics]` overrides them).
     pub intrinsics: Intrinsics,
-    /// Maps points in the depth sensor's frame into the webcam's frame.
-    pub webcam_from_kinect: RigidTransform,
+    /// Maps points in the depth sensor's frame into the webcam's frame, when the device knows
+    /// it (the simulator does; a real sensor does not: `[depth-sensor.pose]` gives it).
+    pub webcam_from_kinect: Option<RigidTransform>,
 }
 
 /// Why a depth sensor call failed.

@@ -7,8 +7,13 @@
 #![forbid(unsafe_code)]
 
 pub mod capture;
+pub mod clock;
 pub mod config;
+pub mod depthmap;
 pub mod device;
+pub mod format;
+pub mod geometry;
+pub mod luma;
 pub mod optics;
 pub mod settle;
 pub mod sweep;

@@ -44,8 +44,11 @@ pub enum SweepError {
     Duplicate(i32),
 }
 
-/// Most slices a stack can carry (mirrors `focusd_shm_schema::MAX_SLICES`).
+/// Most slices a stack can carry (the paper used 52).
 pub const MAX_SLICES: usize = 64;
+
+/// Largest image side, pixels, anywhere in the project (stacks, depth maps, configuration).
+pub const MAX_IMAGE_SIDE: u32 = 8192;
 
 /// Plans the focus positions of one stack, in ascending order.
 ///

@@ -3,7 +3,7 @@
 //! two processes.
 //!
 //! Why it exists: the project moves ≈ 48 MB stacks to several consumer processes; this bench
-//! shows what shared memory buys over the obvious copying alternative (issue 2, "Benchmark").
+//! shows what shared memory buys over the obvious copying alternative.
 //!
 //! The bench re-executes itself (`current_exe`) with [`CHILD_ARG`] to become the receiving
 //! process. The iceoryx2 publisher writes only the user header and the first and last payload
@@ -20,7 +20,7 @@ use std::process::{Child, ChildStdout, Command, ExitCode, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, ensure, Context, Result};
-use focusd_node::ipc::now_nanos;
+use focusd_core::clock::monotonic_nanos as now_nanos;
 use iceoryx2::prelude::*;
 
 /// First argument that turns this binary into the receiving process.

@@ -1,6 +1,11 @@
-//! The depth message every depth producer (focus measures, ONNX inference) sends.
+//! The depth message every depth producer (focus measures, ONNX inference, registered depth
+//! sensor) sends, with its obstacle scan.
 
-use focusd_shm_schema::{DepthHeader, DepthLayout, DepthView, ObstacleScan, ServiceNames};
+use focusd_core::clock::monotonic_nanos;
+use focusd_core::depthmap::ObstacleBands;
+use focusd_shm_schema::{
+    DepthHeader, DepthLayout, DepthMut, DepthView, ObstacleScan, ServiceNames,
+};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -8,38 +13,69 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 
-use crate::ipc::{now_nanos, service_name, Ipc};
+use crate::error::detail;
+use crate::ipc::{service_name, Ipc};
+use crate::{OpenError, ReceiveError, SendError};
 
 /// Publishes depth maps on `{prefix}/depth/{method}` and obstacle scans on
 /// `{prefix}/obstacles/{method}`, notifying `{prefix}/depth/{method}/ready`.
 #[derive(Debug)]
 pub struct DepthPublisher {
     method: String,
+    service: String,
     layout: DepthLayout,
     publisher: Publisher<Ipc, [u8], DepthHeader>,
     obstacles: Publisher<Ipc, ObstacleScan, ()>,
     notifier: Notifier<Ipc>,
+    zeros: Vec<u8>,
 }
 
-fn open_err(service: &str, e: impl core::fmt::Debug) -> String {
-    format!("cannot open depth service {service}: {e:?}")
+fn service_err(service: &str) -> impl FnOnce(&dyn core::fmt::Debug) -> OpenError + '_ {
+    move |e| OpenError::Service {
+        service: service.to_owned(),
+        detail: format!("{e:?}"),
+    }
+}
+
+fn port_err<'a>(
+    role: &'static str,
+    service: &'a str,
+    hint: &'static str,
+) -> impl FnOnce(&dyn core::fmt::Debug) -> OpenError + 'a {
+    move |e| OpenError::Port {
+        role,
+        service: service.to_owned(),
+        detail: format!("{e:?}"),
+        hint,
+    }
+}
+
+/// An event service's listener (readers) on `name`.
+fn listener(node: &Node<Ipc>, name: &str) -> Result<Listener<Ipc>, OpenError> {
+    node.service_builder(&service_name(name)?)
+        .event()
+        .open_or_create()
+        .map_err(|e| service_err(name)(&e))?
+        .listener_builder()
+        .create()
+        .map_err(|e| port_err("listen on", name, "")(&e))
 }
 
 impl DepthPublisher {
     /// Creates the services for `method` with maps of `layout`'s size.
     ///
     /// # Errors
-    /// A sentence naming the service when iceoryx2 refuses (for example a second producer
+    /// [`OpenError`] naming the service when iceoryx2 refuses (for example a second producer
     /// with the same method on the same prefix).
     pub fn new(
         node: &Node<Ipc>,
         names: &ServiceNames,
         method: &str,
         layout: DepthLayout,
-    ) -> Result<Self, String> {
-        let name = names.depth(method).map_err(|e| e.to_string())?;
+    ) -> Result<Self, OpenError> {
+        let name = names.depth(method)?;
         let (_, _, len) = layout.blocks();
-        let len = usize::try_from(len).map_err(|e| e.to_string())?;
+        let len = usize::try_from(len).map_err(|e| service_err(&name)(&e))?;
         let publisher = node
             .service_builder(&service_name(&name)?)
             .publish_subscribe::<[u8]>()
@@ -50,98 +86,124 @@ impl DepthPublisher {
             .subscriber_max_buffer_size(2)
             .history_size(0)
             .open_or_create()
-            .map_err(|e| open_err(&name, e))?
+            .map_err(|e| service_err(&name)(&e))?
             .publisher_builder()
             .initial_max_slice_len(len)
             .allocation_strategy(AllocationStrategy::Static)
             .create()
             .map_err(|e| {
-                format!("cannot publish on {name} (is another producer with method {method:?} running on this prefix?): {e:?}")
+                port_err(
+                    "publish on",
+                    &name,
+                    "; is another producer with the same method running on this prefix?",
+                )(&e)
             })?;
-        let obs_name = names.obstacles(method).map_err(|e| e.to_string())?;
+        let obs_name = names.obstacles(method)?;
         let obstacles = node
             .service_builder(&service_name(&obs_name)?)
             .publish_subscribe::<ObstacleScan>()
             .history_size(1)
             .subscriber_max_buffer_size(4)
             .open_or_create()
-            .map_err(|e| open_err(&obs_name, e))?
+            .map_err(|e| service_err(&obs_name)(&e))?
             .publisher_builder()
             .create()
-            .map_err(|e| open_err(&obs_name, e))?;
-        let ready = names.depth_ready(method).map_err(|e| e.to_string())?;
+            .map_err(|e| port_err("publish on", &obs_name, "")(&e))?;
+        let ready = names.depth_ready(method)?;
         let notifier = node
             .service_builder(&service_name(&ready)?)
             .event()
             .open_or_create()
-            .map_err(|e| open_err(&ready, e))?
+            .map_err(|e| service_err(&ready)(&e))?
             .notifier_builder()
             .create()
-            .map_err(|e| open_err(&ready, e))?;
+            .map_err(|e| port_err("notify on", &ready, "")(&e))?;
         Ok(Self {
             method: method.to_owned(),
+            service: name,
             layout,
             publisher,
             obstacles,
             notifier,
+            zeros: vec![0; len],
         })
+    }
+
+    /// The depth map size this publisher sends.
+    #[must_use]
+    pub fn layout(&self) -> DepthLayout {
+        self.layout
     }
 
     /// Loans a depth message, lets `fill` write header fields, depth and confidence straight
     /// into shared memory, then sends it and notifies listeners. Magic, layout, method and
-    /// `published_nanos` are set here.
+    /// `published_nanos` are set here; the blocks start zeroed (invalid, confidence 0).
     ///
     /// # Errors
-    /// A sentence when no sample can be loaned or the send fails.
-    pub fn publish<F>(&self, fill: F) -> Result<(), String>
+    /// [`SendError`] when no sample can be loaned or the send fails.
+    pub fn publish<F>(&self, fill: F) -> Result<(), SendError>
     where
         F: FnOnce(&mut DepthHeader, &mut [f32], &mut [f32]),
     {
-        let (depth_ref, conf_ref, len) = self.layout.blocks();
-        let len = usize::try_from(len).map_err(|e| e.to_string())?;
         let sample = self
             .publisher
-            .loan_slice_uninit(len)
-            .map_err(|e| format!("cannot loan a depth sample: {e:?}"))?;
-        let mut sample = sample.write_from_fn(|_| 0u8);
+            .loan_slice_uninit(self.zeros.len())
+            .map_err(|e| SendError::Loan {
+                service: self.service.clone(),
+                detail: detail(e),
+            })?;
+        let mut sample = sample.write_from_slice(&self.zeros);
         let mut header = DepthHeader::default();
-        {
-            let bytes = sample.payload_mut();
-            let (d, c) = bytes.split_at_mut(usize::try_from(conf_ref.offset).unwrap_or(0));
-            let d_len = usize::try_from(depth_ref.length).unwrap_or(0);
-            let depth: &mut [f32] = bytemuck::try_cast_slice_mut(&mut d[..d_len])
-                .map_err(|e| format!("depth block misaligned: {e:?}"))?;
-            let conf: &mut [f32] = bytemuck::try_cast_slice_mut(&mut c[..d_len])
-                .map_err(|e| format!("confidence block misaligned: {e:?}"))?;
-            fill(&mut header, depth, conf);
-        }
         self.layout.write_into(&mut header, &self.method);
-        header.published_nanos = now_nanos();
+        {
+            let mut msg = DepthMut::new(&mut header, sample.payload_mut()).map_err(|source| {
+                SendError::Layout {
+                    service: self.service.clone(),
+                    source,
+                }
+            })?;
+            let (h, depth, confidence) = msg.parts_mut();
+            fill(h, depth, confidence);
+        }
+        // Whatever `fill` wrote, the layout stays the one the blocks were written in.
+        self.layout.write_into(&mut header, &self.method);
+        header.published_nanos = monotonic_nanos();
         *sample.user_header_mut() = header;
-        sample
-            .send()
-            .map_err(|e| format!("cannot send a depth map: {e:?}"))?;
+        sample.send().map_err(|e| SendError::Send {
+            service: self.service.clone(),
+            detail: detail(e),
+        })?;
+        // A failed wake-up only delays readers until their timeout; the map is delivered.
         let _ = self.notifier.notify();
         Ok(())
     }
 
-    /// Sends an obstacle scan.
+    /// Sends the obstacle scan of the depth map computed from stack `source_sequence`.
     ///
     /// # Errors
-    /// A sentence when the send fails.
-    pub fn publish_obstacles(&self, mut scan: ObstacleScan) -> Result<(), String> {
+    /// [`SendError::Send`] when the send fails.
+    pub fn publish_obstacles(
+        &self,
+        source_sequence: u64,
+        bands: &ObstacleBands,
+    ) -> Result<(), SendError> {
+        let mut scan = ObstacleScan::from_bands(source_sequence, bands);
         scan.method = focusd_shm_schema::fixed_str(&self.method);
-        scan.published_nanos = now_nanos();
+        scan.published_nanos = monotonic_nanos();
         self.obstacles
             .send_copy(scan)
             .map(|_| ())
-            .map_err(|e| format!("cannot send an obstacle scan: {e:?}"))
+            .map_err(|e| SendError::Send {
+                service: format!("the obstacle service of {}", self.method),
+                detail: detail(e),
+            })
     }
 }
 
 /// Receives depth maps of one method (used by tests, `focusctl` and robot-side readers).
 #[derive(Debug)]
 pub struct DepthSubscriber {
+    service: String,
     subscriber: Subscriber<Ipc, [u8], DepthHeader>,
     listener: Listener<Ipc>,
 }
@@ -150,28 +212,21 @@ impl DepthSubscriber {
     /// Opens `{prefix}/depth/{method}`; fails while no producer has created it.
     ///
     /// # Errors
-    /// A sentence naming the service.
-    pub fn open(node: &Node<Ipc>, names: &ServiceNames, method: &str) -> Result<Self, String> {
-        let name = names.depth(method).map_err(|e| e.to_string())?;
+    /// [`OpenError`] naming the service.
+    pub fn open(node: &Node<Ipc>, names: &ServiceNames, method: &str) -> Result<Self, OpenError> {
+        let name = names.depth(method)?;
         let subscriber = node
             .service_builder(&service_name(&name)?)
             .publish_subscribe::<[u8]>()
             .user_header::<DepthHeader>()
             .open()
-            .map_err(|e| open_err(&name, e))?
+            .map_err(|e| service_err(&name)(&e))?
             .subscriber_builder()
             .create()
-            .map_err(|e| open_err(&name, e))?;
-        let ready = names.depth_ready(method).map_err(|e| e.to_string())?;
-        let listener = node
-            .service_builder(&service_name(&ready)?)
-            .event()
-            .open_or_create()
-            .map_err(|e| open_err(&ready, e))?
-            .listener_builder()
-            .create()
-            .map_err(|e| open_err(&ready, e))?;
+            .map_err(|e| port_err("subscribe to", &name, "")(&e))?;
+        let listener = listener(node, &names.depth_ready(method)?)?;
         Ok(Self {
+            service: name,
             subscriber,
             listener,
         })
@@ -180,19 +235,28 @@ impl DepthSubscriber {
     /// Waits up to `timeout` for the next depth map; validates it.
     ///
     /// # Errors
-    /// A sentence when the message is malformed or iceoryx2 fails.
+    /// [`ReceiveError`] when the message is malformed or iceoryx2 fails.
     pub fn next(
         &self,
         timeout: core::time::Duration,
-    ) -> Result<Option<Sample<Ipc, [u8], DepthHeader>>, String> {
-        let mut s = self.subscriber.receive().map_err(|e| format!("{e:?}"))?;
+    ) -> Result<Option<Sample<Ipc, [u8], DepthHeader>>, ReceiveError> {
+        let ipc = |e| ReceiveError::Ipc {
+            service: self.service.clone(),
+            detail: detail(e),
+        };
+        let mut s = self.subscriber.receive().map_err(ipc)?;
         if s.is_none() && !timeout.is_zero() {
             // iceoryx2 0.10 treats a zero timeout as "wait forever": only wait for real ones.
             let _ = self.listener.timed_wait(|_| {}, timeout);
-            s = self.subscriber.receive().map_err(|e| format!("{e:?}"))?;
+            s = self.subscriber.receive().map_err(ipc)?;
         }
         if let Some(sample) = &s {
-            DepthView::new(sample.user_header(), sample.payload()).map_err(|e| e.to_string())?;
+            DepthView::new(sample.user_header(), sample.payload()).map_err(|source| {
+                ReceiveError::Malformed {
+                    service: self.service.clone(),
+                    source,
+                }
+            })?;
         }
         Ok(s)
     }

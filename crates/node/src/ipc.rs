@@ -36,13 +36,6 @@ pub enum NodeError {
     },
 }
 
-/// `CLOCK_MONOTONIC` in nanoseconds: the time base of every message.
-#[must_use]
-pub fn now_nanos() -> u64 {
-    let t = rustix::time::clock_gettime(rustix::time::ClockId::Monotonic);
-    u64::try_from(t.tv_sec).unwrap_or(0) * 1_000_000_000 + u64::try_from(t.tv_nsec).unwrap_or(0)
-}
-
 /// The iceoryx2 configuration for `cfg` (its root directory).
 ///
 /// # Errors
@@ -123,8 +116,11 @@ pub fn termination_requested(node: &Node<Ipc>) -> bool {
 /// Builds an iceoryx2 service name.
 ///
 /// # Errors
-/// [`NodeError`] is never returned for names made by [`focusd_shm_schema::ServiceNames`]; the
+/// Never for names made by [`focusd_shm_schema::ServiceNames`] (they are checked there); the
 /// error path exists for hand-made names.
-pub fn service_name(name: &str) -> Result<ServiceName, String> {
-    ServiceName::new(name).map_err(|e| format!("invalid service name {name:?}: {e:?}"))
+pub fn service_name(name: &str) -> Result<ServiceName, crate::OpenError> {
+    ServiceName::new(name).map_err(|e| crate::OpenError::Service {
+        service: name.to_owned(),
+        detail: format!("not a valid service name: {e:?}"),
+    })
 }

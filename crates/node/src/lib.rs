@@ -4,22 +4,24 @@
 //! `focusctl`) and the daemon itself use it, so that node setup, the iceoryx2 root directory,
 //! dead-node cleanup, the time base, sequence-gap counting and statistics are done one way.
 //!
-//! * [`ipc`]: the monotonic clock, node creation under the configured root, cleanup.
+//! * [`ipc`]: node creation under the configured root, cleanup.
 //! * [`StackSubscriber`]: blocks on the stack event, validates every message, counts sequence
 //!   gaps and publisher restarts, keeps working across a daemon restart.
 //! * [`StatsPublisher`]: named counters on `{prefix}/stats/{name}`.
 //! * [`DepthPublisher`]: the depth message every depth producer sends.
+//! * [`process`]: logging, configuration, exit codes and error reporting for every binary.
 #![forbid(unsafe_code)]
 
-pub mod convert;
 mod depth;
+mod error;
 pub mod ipc;
 pub mod logging;
-pub mod pictures;
+pub mod process;
 mod stats;
 mod subscriber;
 pub mod systemd;
 
 pub use depth::{DepthPublisher, DepthSubscriber};
+pub use error::{OpenError, ReceiveError, SendError};
 pub use stats::{RateLimiter, StatsPublisher};
 pub use subscriber::{ConsumerError, Next, ReceivedStack, StackSubscriber, SubscriberCounters};

@@ -6,7 +6,11 @@ use focusd_shm_schema::{ServiceNames, StatsMessage};
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::prelude::*;
 
-use crate::ipc::{now_nanos, service_name, Ipc};
+use focusd_core::clock::monotonic_nanos;
+
+use crate::error::detail;
+use crate::ipc::{service_name, Ipc};
+use crate::{OpenError, SendError};
 
 /// Publishes a process's named counters on `{prefix}/stats/{name}`. The service keeps the
 /// latest message as history, so `focusctl status` sees it as soon as it subscribes.
@@ -21,9 +25,9 @@ impl StatsPublisher {
     /// Creates (or opens) the stats service for process `name`.
     ///
     /// # Errors
-    /// A sentence naming the service when iceoryx2 refuses.
-    pub fn new(node: &Node<Ipc>, names: &ServiceNames, name: &str) -> Result<Self, String> {
-        let svc_name = names.stats(name).map_err(|e| e.to_string())?;
+    /// [`OpenError`] naming the service when iceoryx2 refuses.
+    pub fn new(node: &Node<Ipc>, names: &ServiceNames, name: &str) -> Result<Self, OpenError> {
+        let svc_name = names.stats(name)?;
         let publisher = node
             .service_builder(&service_name(&svc_name)?)
             .publish_subscribe::<StatsMessage>()
@@ -31,10 +35,18 @@ impl StatsPublisher {
             .subscriber_max_buffer_size(1)
             .max_subscribers(16)
             .open_or_create()
-            .map_err(|e| format!("cannot open stats service {svc_name}: {e:?}"))?
+            .map_err(|e| OpenError::Service {
+                service: svc_name.clone(),
+                detail: detail(e),
+            })?
             .publisher_builder()
             .create()
-            .map_err(|e| format!("cannot publish on stats service {svc_name}: {e:?}"))?;
+            .map_err(|e| OpenError::Port {
+                role: "publish on",
+                service: svc_name.clone(),
+                detail: detail(e),
+                hint: "",
+            })?;
         Ok(Self {
             name: name.to_owned(),
             publisher,
@@ -45,16 +57,23 @@ impl StatsPublisher {
     /// Sends one message with `entries`.
     ///
     /// # Errors
-    /// A sentence when the send fails.
-    pub fn publish(&self, entries: &[(&str, f64)]) -> Result<(), String> {
+    /// [`SendError::Send`] when the send fails.
+    pub fn publish(&self, entries: &[(&str, f64)]) -> Result<(), SendError> {
         let mut m = StatsMessage::new(&self.name, entries);
         m.process_id = std::process::id();
-        m.timestamp_nanos = now_nanos();
+        m.timestamp_nanos = monotonic_nanos();
         m.uptime_s = self.started.elapsed().as_secs_f64();
         self.publisher
             .send_copy(m)
             .map(|_| ())
-            .map_err(|e| format!("cannot send stats: {e:?}"))
+            .map_err(|e| SendError::Send {
+                service: self.publisher_service(),
+                detail: detail(e),
+            })
+    }
+
+    fn publisher_service(&self) -> String {
+        format!("the stats service of {}", self.name)
     }
 }
 

@@ -8,8 +8,12 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 
-use crate::ipc::{now_nanos, service_name, termination_requested, Ipc};
+use focusd_core::clock::monotonic_nanos;
+
+use crate::error::detail;
+use crate::ipc::{service_name, termination_requested, Ipc};
 use crate::stats::RateLimiter;
+use crate::OpenError;
 
 /// Why a consumer stopped.
 #[derive(Debug, thiserror::Error)]
@@ -129,30 +133,46 @@ impl StackSubscriber {
         self.port.is_some()
     }
 
-    fn connect(&mut self, node: &Node<Ipc>) -> Result<(), String> {
+    fn connect(&mut self, node: &Node<Ipc>) -> Result<(), OpenError> {
         let stack = self.names.stack();
         let svc = node
             .service_builder(&service_name(&stack)?)
             .publish_subscribe::<[u8]>()
             .user_header::<StackHeader>()
             .open()
-            .map_err(|e| format!("{e:?}"))?;
+            .map_err(|e| OpenError::Service {
+                service: stack.clone(),
+                detail: detail(e),
+            })?;
         // Ask for no more than the daemon configured (publish.subscriber-buffer).
         let max = svc.static_config().subscriber_max_buffer_size();
         let subscriber = svc
             .subscriber_builder()
             .buffer_size(self.buffer.min(max))
             .create()
-            .map_err(|e| format!("{e:?}"))?;
+            .map_err(|e| OpenError::Port {
+                role: "subscribe to",
+                service: stack.clone(),
+                detail: detail(e),
+                hint: "",
+            })?;
         let ready = self.names.stack_ready();
         let listener = node
             .service_builder(&service_name(&ready)?)
             .event()
             .open_or_create()
-            .map_err(|e| format!("{e:?}"))?
+            .map_err(|e| OpenError::Service {
+                service: ready.clone(),
+                detail: detail(e),
+            })?
             .listener_builder()
             .create()
-            .map_err(|e| format!("{e:?}"))?;
+            .map_err(|e| OpenError::Port {
+                role: "listen on",
+                service: ready.clone(),
+                detail: detail(e),
+                hint: "",
+            })?;
         self.port = Some((subscriber, listener));
         self.counters.connects += 1;
         Ok(())
@@ -209,11 +229,11 @@ impl StackSubscriber {
                 Err(e) => {
                     return Err(ConsumerError::Ipc {
                         service: self.names.stack(),
-                        detail: format!("{e:?}"),
+                        detail: detail(e),
                     })
                 }
             };
-            let received_nanos = now_nanos();
+            let received_nanos = monotonic_nanos();
             if let Err(e) = StackView::new(sample.user_header(), sample.payload()) {
                 self.counters.malformed += 1;
                 self.log_malformed(&e);

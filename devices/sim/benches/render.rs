@@ -6,8 +6,9 @@
 use std::hint::black_box;
 use std::time::Instant;
 
+use focusd_core::config::LensPreset;
 use focusd_core::device::Camera;
-use focusd_sim::{LensPreset, SimCamera, SimConfig};
+use focusd_sim::{SimCamera, SimRig};
 
 fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
@@ -40,14 +41,14 @@ fn main() {
     }
     let memcpy_ms = ms(t) / f64::from(reps);
     for preset in [LensPreset::C920, LensPreset::Dslr] {
-        let cfg = SimConfig {
+        let cfg = SimRig {
             seed: 7,
             width,
             height,
             preset,
             realtime: false,
             settle_frames: 2,
-            ..SimConfig::default()
+            ..SimRig::default()
         };
         let t = Instant::now();
         let mut cam = SimCamera::new(&cfg).expect("bench config is valid");

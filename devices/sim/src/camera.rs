@@ -3,7 +3,8 @@
 use std::collections::{HashMap, VecDeque};
 use std::sync::Arc;
 
-use focusd_core::device::{Camera, CameraError, CameraInfo, FrameMeta, Intrinsics};
+use focusd_core::device::{Camera, CameraError, CameraInfo, FrameMeta};
+use focusd_core::geometry::Intrinsics;
 use focusd_core::optics::LensModel;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -13,7 +14,7 @@ use crate::noise::{to_mean_u16, SensorNoise};
 use crate::render::{blur_margin_px, magnify, magnify_nearest, LayeredRenderer, View};
 use crate::rgbd::RgbdImage;
 use crate::scene::{Scene, FAR_WALL_DEPTH_M, OBJECT_MIN_DEPTH_M};
-use crate::{SceneKind, SimConfig, SimError};
+use crate::{SceneKind, SimError, SimRig};
 
 /// The world both simulated sensors look at: the webcam's all-in-focus view and, for
 /// procedural scenes, the geometry itself.
@@ -27,7 +28,7 @@ pub(crate) struct World {
     pub(crate) intrinsics: Intrinsics,
 }
 
-pub(crate) fn build_world(cfg: &SimConfig) -> Result<World, SimError> {
+pub(crate) fn build_world(cfg: &SimRig) -> Result<World, SimError> {
     cfg.validate()?;
     let intrinsics = cfg.webcam_intrinsics();
     let lens = cfg.lens_model();
@@ -83,10 +84,10 @@ pub(crate) fn build_world(cfg: &SimConfig) -> Result<World, SimError> {
 /// A webcam whose frames are rendered with thin-lens defocus for the commanded focus value.
 ///
 /// Implements [`Camera`]; see the crate docs for the model. Noise-free renderings are cached
-/// per control value (up to [`SimConfig::cache_slices`]), so after one sweep every frame
+/// per control value (up to [`SimRig::cache_slices`]), so after one sweep every frame
 /// costs only noise and quantisation.
 pub struct SimCamera {
-    cfg: SimConfig,
+    cfg: SimRig,
     lens: LensModel,
     intrinsics: Intrinsics,
     view: View,
@@ -106,7 +107,7 @@ pub struct SimCamera {
     blend_scratch: Vec<u16>,
     unplugged: bool,
     reopen_failures_left: u32,
-    /// Frames left before the next scheduled unplug ([`SimConfig::unplug_every_frames`]).
+    /// Frames left before the next scheduled unplug ([`SimRig::unplug_every_frames`]).
     frames_until_unplug: u64,
 }
 
@@ -127,7 +128,7 @@ impl SimCamera {
     ///
     /// # Errors
     /// [`SimError`] for an invalid configuration or unreadable RGB-D input.
-    pub fn new(cfg: &SimConfig) -> Result<Self, SimError> {
+    pub fn new(cfg: &SimRig) -> Result<Self, SimError> {
         let world = build_world(cfg)?;
         let lens = cfg.lens_model();
         let renderer = LayeredRenderer::with_margin(
@@ -165,7 +166,7 @@ impl SimCamera {
 
     /// The configuration this camera was built from.
     #[must_use]
-    pub fn config(&self) -> &SimConfig {
+    pub fn config(&self) -> &SimRig {
         &self.cfg
     }
 
@@ -197,6 +198,14 @@ impl SimCamera {
     #[must_use]
     pub fn control(&self) -> i32 {
         self.control
+    }
+
+    /// Focus breathing per control unit from the lens model's `control_min` (the exact value
+    /// of [`SimCamera::magnification`]'s slope).
+    #[must_use]
+    pub fn breathing_per_control(&self) -> f64 {
+        let f = self.lens.focus;
+        self.cfg.focus_breathing / f64::from(f.control_max - f.control_min)
     }
 
     /// Image magnification at `control` relative to control min (focus breathing).
@@ -239,7 +248,7 @@ impl SimCamera {
     }
 
     /// Renders every value of the sweep range into the cache now (so the first sweep runs
-    /// at full rate). Values beyond [`SimConfig::cache_slices`] evict the oldest.
+    /// at full rate). Values beyond [`SimRig::cache_slices`] evict the oldest.
     pub fn prewarm(&mut self) {
         let values = self.every_control();
         self.prewarm_values(&values);
@@ -345,6 +354,8 @@ impl Camera for SimCamera {
             fps: self.cfg.fps,
             sweep_control: self.cfg.sweep_control(),
             intrinsics: Some(self.intrinsics),
+            lens: Some(self.lens),
+            breathing_per_control: Some(self.breathing_per_control()),
         }
     }
 
@@ -355,7 +366,7 @@ impl Camera for SimCamera {
         let snapped = self.snap(value);
         // The simulated lens starts moving at once; frames exposed before now saw the old
         // focus (a realtime reader that fell behind still has some queued).
-        self.changed_nanos = crate::clock::monotonic_nanos();
+        self.changed_nanos = focusd_core::clock::monotonic_nanos();
         if snapped != self.control {
             self.from_control = self.control;
             self.control = snapped;
@@ -436,11 +447,13 @@ impl Camera for SimCamera {
             ));
         }
         self.unplugged = false;
+        // Streaming starts afresh, as after a real reopen: nothing queued from before.
+        self.pacer = Pacer::new(self.cfg.fps, self.cfg.realtime);
         Ok(())
     }
 
-    fn lens_model(&self) -> Option<LensModel> {
-        Some(self.lens)
+    fn prepare_sweep(&mut self, positions: &[i32]) {
+        self.prewarm_values(positions);
     }
 
     fn ground_truth_depth_m(&self) -> Option<&[f32]> {
@@ -454,18 +467,18 @@ mod tests {
     use crate::{LensPreset, SimKinect};
     use focusd_core::device::DepthSensor;
 
-    fn small(seed: u64, preset: LensPreset) -> SimConfig {
-        SimConfig {
+    fn small(seed: u64, preset: LensPreset) -> SimRig {
+        SimRig {
             seed,
             width: 160,
             height: 120,
             preset,
             realtime: false,
-            ..SimConfig::default()
+            ..SimRig::default()
         }
     }
 
-    fn frames(cfg: &SimConfig, controls: &[i32]) -> Vec<Vec<u8>> {
+    fn frames(cfg: &SimRig, controls: &[i32]) -> Vec<Vec<u8>> {
         let mut cam = SimCamera::new(cfg).unwrap();
         let mut out = Vec::new();
         for &c in controls {
@@ -503,7 +516,7 @@ mod tests {
         );
         assert_eq!(info.sweep_control.default, 0);
         assert!(info.intrinsics.is_some());
-        assert_eq!(cam.lens_model(), Some(LensPreset::C920.lens_model(160)));
+        assert_eq!(cam.info().lens, Some(LensPreset::C920.lens_model(160)));
         for (ask, got) in [(7, 5), (8, 10), (2, 0), (-10, 0), (999, 250), (125, 125)] {
             assert_eq!(cam.set_sweep_control(ask).unwrap(), got, "asked {ask}");
         }
@@ -516,7 +529,7 @@ mod tests {
 
     #[test]
     fn frames_after_a_focus_change_blend_until_the_lens_settles() {
-        let cfg = SimConfig {
+        let cfg = SimRig {
             read_noise: 0.0,
             shot_noise: false,
             settle_frames: 3,
@@ -604,7 +617,7 @@ mod tests {
             let hit = scene.cast([0.0; 3], dir).unwrap();
             assert!((f64::from(gt[y * 160 + x]) - hit.point_m[2]).abs() < 1e-6);
         }
-        let mut breathing = SimCamera::new(&SimConfig {
+        let mut breathing = SimCamera::new(&SimRig {
             focus_breathing: 0.05,
             ..cfg
         })
@@ -659,7 +672,9 @@ mod tests {
                 }
                 let p = crate::kinect_pixel_to_webcam(
                     &info.intrinsics,
-                    &info.webcam_from_kinect,
+                    &info
+                        .webcam_from_kinect
+                        .expect("the simulator knows its pose"),
                     u as f64,
                     v as f64,
                     f64::from(z),
@@ -687,7 +702,7 @@ mod tests {
         reason = "one end-to-end scenario over both depth formats"
     )]
     fn rgbd_input_renders_like_the_scene_it_came_from() {
-        let cfg = SimConfig {
+        let cfg = SimRig {
             read_noise: 0.0,
             shot_noise: false,
             ..small(6, LensPreset::Dslr)
@@ -717,9 +732,10 @@ mod tests {
             .save(&depth_png)
             .unwrap();
         let depth_npy = dir.join("depth.npy");
-        crate::write_npy_f32(&depth_npy, 160, 120, &view.depth_m).unwrap();
+        let depth = ndarray::Array2::from_shape_vec((120, 160), view.depth_m.clone()).unwrap();
+        ndarray_npy::write_npy(&depth_npy, &depth).unwrap();
         for depth in [depth_png, depth_npy] {
-            let rgbd_cfg = SimConfig {
+            let rgbd_cfg = SimRig {
                 scene: SceneKind::Rgbd {
                     rgb: rgb_path.clone(),
                     depth: depth.clone(),
@@ -790,7 +806,7 @@ mod tests {
                 diffs[diffs.len() / 2]
             );
         }
-        let missing = SimConfig {
+        let missing = SimRig {
             scene: SceneKind::Rgbd {
                 rgb: dir.join("nope.png"),
                 depth: dir.join("depth.png"),

@@ -1,26 +1,7 @@
-//! `CLOCK_MONOTONIC` time base shared with the daemon and the real backends.
+//! Frame pacing of the simulated sensors on the project's time base
+//! ([`focusd_core::clock`]).
 
-use std::time::Duration;
-
-/// `CLOCK_MONOTONIC` now, in nanoseconds (the same clock V4L2 stamps buffers with).
-#[must_use]
-pub fn monotonic_nanos() -> u64 {
-    let t = rustix::time::clock_gettime(rustix::time::ClockId::Monotonic);
-    let secs = u64::try_from(t.tv_sec).unwrap_or(0);
-    let nanos = u64::try_from(t.tv_nsec).unwrap_or(0);
-    secs * 1_000_000_000 + nanos
-}
-
-/// Sleeps until `CLOCK_MONOTONIC` reaches `deadline_nanos` (returns at once if it has).
-pub(crate) fn sleep_until(deadline_nanos: u64) {
-    loop {
-        let now = monotonic_nanos();
-        if now >= deadline_nanos {
-            return;
-        }
-        std::thread::sleep(Duration::from_nanos(deadline_nanos - now));
-    }
-}
+use focusd_core::clock::{monotonic_nanos, sleep_until};
 
 /// Frame pacing against a fixed slot grid `start + n * period`, as a free-running sensor
 /// does: if the reader is late, whole slots are skipped and counted.

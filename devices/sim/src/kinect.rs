@@ -15,9 +15,8 @@
 //! points are splatted into the Kinect image with a z-buffer instead: pixels the webcam did
 //! not see (outside its view, disocclusions) are invalid, and only range limits apply.
 
-use focusd_core::device::{
-    DepthFrame, DepthSensor, DepthSensorError, DepthSensorInfo, Intrinsics, RigidTransform,
-};
+use focusd_core::device::{DepthFrame, DepthSensor, DepthSensorError, DepthSensorInfo};
+use focusd_core::geometry::{distort, Intrinsics, RigidTransform};
 use rand::RngCore;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -27,7 +26,7 @@ use crate::clock::Pacer;
 use crate::noise::normal_quantiles;
 use crate::render::View;
 use crate::scene::{dot, Scene};
-use crate::{SimConfig, SimError};
+use crate::{SimError, SimRig};
 
 /// Kinect V2-like IR camera intrinsics at 512×424: `fx = fy = 365.5`, principal point
 /// near the centre and the mild barrel distortion typical of factory calibrations.
@@ -97,53 +96,8 @@ pub(crate) enum PixelState {
     Shadow,
 }
 
-/// Applies plumb-bob distortion to normalised coordinates.
-pub(crate) fn distort(k: &[f64; 5], x: f64, y: f64) -> (f64, f64) {
-    let [k1, k2, p1, p2, k3] = *k;
-    let r2 = x * x + y * y;
-    let radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3));
-    (
-        x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x),
-        y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y,
-    )
-}
-
-/// Inverts [`distort`] by fixed-point iteration.
-pub(crate) fn undistort(k: &[f64; 5], xd: f64, yd: f64) -> (f64, f64) {
-    let (mut x, mut y) = (xd, yd);
-    for _ in 0..30 {
-        let (dx, dy) = distort(k, x, y);
-        x += xd - dx;
-        y += yd - dy;
-    }
-    (x, y)
-}
-
-fn rotate(r: &[[f64; 3]; 3], v: [f64; 3]) -> [f64; 3] {
-    [
-        r[0][0] * v[0] + r[0][1] * v[1] + r[0][2] * v[2],
-        r[1][0] * v[0] + r[1][1] * v[1] + r[1][2] * v[2],
-        r[2][0] * v[0] + r[2][1] * v[1] + r[2][2] * v[2],
-    ]
-}
-
-/// `b_from_a` given `a_from_b`.
-pub(crate) fn inverse(t: &RigidTransform) -> RigidTransform {
-    let r = t.rotation;
-    let rt = [
-        [r[0][0], r[1][0], r[2][0]],
-        [r[0][1], r[1][1], r[2][1]],
-        [r[0][2], r[1][2], r[2][2]],
-    ];
-    let p = rotate(&rt, t.translation_m);
-    RigidTransform {
-        rotation: rt,
-        translation_m: [-p[0], -p[1], -p[2]],
-    }
-}
-
 /// Noise-free depth and per-pixel state of a procedural scene.
-fn cast_scene(scene: &Scene, cfg: &SimConfig) -> (Vec<f32>, Vec<PixelState>) {
+fn cast_scene(scene: &Scene, cfg: &SimRig) -> (Vec<f32>, Vec<PixelState>) {
     let kc = &cfg.kinect;
     let k = &kc.intrinsics;
     let pose = &cfg.kinect_pose;
@@ -154,8 +108,8 @@ fn cast_scene(scene: &Scene, cfg: &SimConfig) -> (Vec<f32>, Vec<PixelState>) {
     let mut depth = vec![0.0f32; w * h];
     let mut state = vec![PixelState::NoHit; w * h];
     let ray = |u: f64, v: f64| {
-        let (x, y) = undistort(&k.distortion, (u - k.cx) / k.fx, (v - k.cy) / k.fy);
-        rotate(&pose.rotation, [x, y, 1.0])
+        let (x, y) = k.ray(u, v);
+        pose.rotate([x, y, 1.0])
     };
     for v in 0..h {
         for u in 0..w {
@@ -196,10 +150,10 @@ fn cast_scene(scene: &Scene, cfg: &SimConfig) -> (Vec<f32>, Vec<PixelState>) {
 }
 
 /// Noise-free depth of an RGB-D scene: the webcam's points splatted with a z-buffer.
-fn splat_view(view: &View, webcam: &Intrinsics, cfg: &SimConfig) -> (Vec<f32>, Vec<PixelState>) {
+fn splat_view(view: &View, webcam: &Intrinsics, cfg: &SimRig) -> (Vec<f32>, Vec<PixelState>) {
     let kc = &cfg.kinect;
     let k = &kc.intrinsics;
-    let kinect_from_webcam = inverse(&cfg.kinect_pose);
+    let kinect_from_webcam = cfg.kinect_pose.inverse();
     let (w, h) = (k.width as usize, k.height as usize);
     let mut zbuf = vec![f64::INFINITY; w * h];
     for y in 0..view.height {
@@ -244,7 +198,7 @@ fn splat_view(view: &View, webcam: &Intrinsics, cfg: &SimConfig) -> (Vec<f32>, V
 /// A Kinect V2 looking at the same scene as the [`crate::SimCamera`] built from the same
 /// config. Implements [`DepthSensor`].
 pub struct SimKinect {
-    cfg: SimConfig,
+    cfg: SimRig,
     depth_m: Vec<f32>,
     state: Vec<PixelState>,
     gauss: Vec<f32>,
@@ -267,7 +221,7 @@ impl SimKinect {
     ///
     /// # Errors
     /// [`SimError`] for an invalid configuration or unreadable RGB-D input.
-    pub fn new(cfg: &SimConfig) -> Result<Self, SimError> {
+    pub fn new(cfg: &SimRig) -> Result<Self, SimError> {
         let kc = &cfg.kinect;
         if !(kc.rate_hz.is_finite() && kc.rate_hz > 0.0) {
             return Err(SimError::InvalidConfig(format!(
@@ -340,7 +294,7 @@ impl DepthSensor for SimKinect {
     fn info(&self) -> DepthSensorInfo {
         DepthSensorInfo {
             intrinsics: self.cfg.kinect.intrinsics,
-            webcam_from_kinect: self.cfg.kinect_pose,
+            webcam_from_kinect: Some(self.cfg.kinect_pose),
         }
     }
 
@@ -369,7 +323,7 @@ pub fn kinect_pixel_to_webcam(
     v: f64,
     z_m: f64,
 ) -> [f64; 3] {
-    let (x, y) = undistort(&k.distortion, (u - k.cx) / k.fx, (v - k.cy) / k.fy);
+    let (x, y) = k.ray(u, v);
     webcam_from_kinect.apply([x * z_m, y * z_m, z_m])
 }
 
@@ -403,36 +357,17 @@ mod tests {
     use crate::scene::Plane;
     use crate::texture::{Texture, TextureKind};
 
-    fn quiet_config() -> SimConfig {
-        let mut cfg = SimConfig {
+    fn quiet_config() -> SimRig {
+        let mut cfg = SimRig {
             seed: 21,
             width: 160,
             height: 120,
             realtime: false,
-            ..SimConfig::default()
+            ..SimRig::default()
         };
         cfg.kinect.noise_base_m = 0.0;
         cfg.kinect.noise_quadratic_per_m = 0.0;
         cfg
-    }
-
-    #[test]
-    fn distortion_round_trips() {
-        let k = kinect_v2_intrinsics().distortion;
-        for (x, y) in [(0.0, 0.0), (0.5, -0.4), (-0.7, 0.55), (0.2, 0.1)] {
-            let (xd, yd) = distort(&k, x, y);
-            let (xu, yu) = undistort(&k, xd, yd);
-            assert!((xu - x).abs() < 1e-9 && (yu - y).abs() < 1e-9, "({x},{y})");
-        }
-        let p = RigidTransform {
-            rotation: [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]],
-            translation_m: [0.1, 0.2, 0.3],
-        };
-        let q = inverse(&p).apply(p.apply([1.0, 2.0, 3.0]));
-        assert!(q
-            .iter()
-            .zip([1.0, 2.0, 3.0])
-            .all(|(a, b)| (a - b).abs() < 1e-12));
     }
 
     #[test]
@@ -468,7 +403,7 @@ mod tests {
             .enumerate()
             .filter(|&(i, _)| {
                 let (u, v) = ((i % w) as f64, (i / w) as f64);
-                let (x, y) = undistort(&k.distortion, (u - k.cx) / k.fx, (v - k.cy) / k.fy);
+                let (x, y) = k.ray(u, v);
                 scene
                     .cast(cfg.kinect_pose.translation_m, [x, y, 1.0])
                     .is_some_and(|hit| hit.plane == 0)
@@ -554,7 +489,7 @@ mod tests {
         let mut grazed = 0;
         for (i, s) in state.iter().enumerate() {
             let (u, vv) = ((i % w) as f64, (i / w) as f64);
-            let (x, y) = undistort(&k.distortion, (u - k.cx) / k.fx, (vv - k.cy) / k.fy);
+            let (x, y) = k.ray(u, vv);
             let Some(hit) = scene.cast(cfg.kinect_pose.translation_m, [x, y, 1.0]) else {
                 continue;
             };

@@ -50,54 +50,17 @@ mod texture;
 
 use std::path::PathBuf;
 
-use focusd_core::device::{ControlRange, Intrinsics, RigidTransform};
+use focusd_core::config::LensPreset;
+use focusd_core::device::ControlRange;
+use focusd_core::geometry::{Intrinsics, RigidTransform};
 use focusd_core::optics::LensModel;
 
 pub use camera::SimCamera;
-pub use clock::monotonic_nanos;
-pub use io::{read_npy_f32, write_npy_f32};
+pub use io::read_npy_f32;
 pub use kinect::{
     distance_to_scene, kinect_pixel_to_webcam, kinect_v2_intrinsics, KinectConfig, SimKinect,
 };
 pub use rgbd::RgbdImage;
-
-/// Which lens the simulated webcam has.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum LensPreset {
-    /// [`LensModel::c920`]: a Logitech C920 (3.7 mm, f/2.0): little blur.
-    C920,
-    /// [`LensModel::dslr`]: 50 mm f/1.8 on APS-C: shallow depth of field.
-    Dslr,
-    /// Any lens; used exactly as given (the pixel pitch must be the one at the output width).
-    Custom(LensModel),
-}
-
-impl LensPreset {
-    /// The lens model at an output `width` in pixels. The presets are defined at 640 px
-    /// across; at other widths their pixel pitch scales so the field of view stays the same.
-    #[must_use]
-    pub fn lens_model(&self, width: u32) -> LensModel {
-        let scale_to = |mut m: LensModel| {
-            m.lens.pixel_pitch_um *= 640.0 / f64::from(width.max(1));
-            m
-        };
-        match self {
-            Self::C920 => scale_to(LensModel::c920()),
-            Self::Dslr => scale_to(LensModel::dslr()),
-            Self::Custom(m) => *m,
-        }
-    }
-
-    /// Short name for logs and file metadata.
-    #[must_use]
-    pub fn name(&self) -> &'static str {
-        match self {
-            Self::C920 => "c920",
-            Self::Dslr => "dslr",
-            Self::Custom(_) => "custom",
-        }
-    }
-}
 
 /// What the cameras look at.
 #[derive(Debug, Clone, PartialEq)]
@@ -122,7 +85,7 @@ pub enum SceneKind {
 /// Everything that defines a simulated rig. Two objects built from equal configs produce
 /// byte-identical frames for the same call sequence.
 #[derive(Debug, Clone, PartialEq)]
-pub struct SimConfig {
+pub struct SimRig {
     /// Seed of the scene and of every noise stream.
     pub seed: u64,
     /// Webcam output width in pixels (must match the image for [`SceneKind::Rgbd`]).
@@ -174,7 +137,7 @@ pub struct SimConfig {
     pub unplug_reopen_failures: u32,
 }
 
-impl Default for SimConfig {
+impl Default for SimRig {
     fn default() -> Self {
         Self {
             seed: 0,
@@ -204,7 +167,7 @@ impl Default for SimConfig {
     }
 }
 
-impl SimConfig {
+impl SimRig {
     /// The webcam's lens model at the configured width.
     #[must_use]
     pub fn lens_model(&self) -> LensModel {

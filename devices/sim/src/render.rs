@@ -708,7 +708,7 @@ mod tests {
     use crate::scene::{Plane, Scene};
     use crate::texture::{Texture, TextureKind};
     use crate::LensPreset;
-    use focusd_core::device::Intrinsics;
+    use focusd_core::geometry::Intrinsics;
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
 

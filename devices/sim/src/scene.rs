@@ -1,7 +1,7 @@
 //! Scene geometry: textured planar rectangles and unbounded walls in the webcam frame
 //! (`OpenCV` convention: x right, y down, z forward, metres), ray-cast for exact depth.
 
-use focusd_core::device::Intrinsics;
+use focusd_core::geometry::Intrinsics;
 use rand::Rng;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;

@@ -15,8 +15,9 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, ExitCode};
 use std::time::Instant;
 
+use focusd_core::format::CaptureFormat as PixelFormat;
 use focusd_v4l2::convert::{to_rgb24, yuyv_to_rgb24_yuv_crate, YuvColorimetry};
-use focusd_v4l2::{yuyv_simd, PixelFormat};
+use focusd_v4l2::yuyv_simd;
 
 const WIDTH: u32 = 640;
 const HEIGHT: u32 = 480;

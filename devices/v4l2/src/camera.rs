@@ -9,10 +9,11 @@ use v4l::{Device, Format, FourCC, Fraction};
 
 use crate::config::{DeviceSelector, V4l2Config};
 use crate::controls::{self, ControlDesc, ControlError, ControlState, SweepControl};
-use crate::convert::{self, PixelFormat, YuvColorimetry};
+use crate::convert::{self, YuvColorimetry};
 use crate::select::{self, FormatOffer, Interval, IntervalRange, Selection, SizeOffer, SizeRange};
 use crate::seq::{frame_start_nanos, SequenceTracker};
 use crate::sys::{self, FdControls, MmapQueue};
+use focusd_core::format::CaptureFormat;
 
 const SYSFS_VIDEO: &str = "/sys/class/video4linux";
 
@@ -68,7 +69,7 @@ impl std::fmt::Debug for V4l2Camera {
 /// Stale frames: [`FrameMeta::timestamp_nanos`] is the frame's start on `CLOCK_MONOTONIC`
 /// (end-of-frame buffer stamps are moved back one frame interval, see
 /// [`crate::seq::frame_start_nanos`]), the same clock as
-/// [`V4l2Camera::last_control_change_nanos`] and [`crate::monotonic_nanos`]; a frame whose
+/// [`V4l2Camera::last_control_change_nanos`] and [`focusd_core::clock::monotonic_nanos`]; a frame whose
 /// timestamp is earlier than the last change was (at least partly) captured before it.
 pub struct V4l2Camera {
     config: V4l2Config,
@@ -115,6 +116,8 @@ impl V4l2Camera {
                     default: 0,
                 },
                 intrinsics: None,
+                lens: None,
+                breathing_per_control: None,
             },
             seq: SequenceTracker::new(),
             last_change_nanos: 0,
@@ -266,7 +269,10 @@ impl V4l2Camera {
             height: selection.height_px,
             fps: got.fps(),
             sweep_control: sweep.range,
+            // A webcam knows none of these: they come from calibration, in `[camera]`.
             intrinsics: None,
+            lens: None,
+            breathing_per_control: None,
         };
         self.sweep = sweep;
         self.seq.reset();
@@ -302,7 +308,7 @@ fn negotiate(
     )
     .map_err(|e| CameraError::Unsupported(format!("{shown}: {e}")))?;
 
-    let fourcc = FourCC::new(&selection.pixel_format.fourcc());
+    let fourcc = FourCC::new(&selection.pixel_format.code());
     let set = device
         .set_format(&Format::new(
             selection.width_px,
@@ -367,7 +373,7 @@ fn enumerate_offers(device: &Device, config: &V4l2Config) -> io::Result<Vec<Form
     for desc in device.enum_formats()? {
         let fourcc = desc.fourcc.repr;
         let mut sizes = Vec::new();
-        if PixelFormat::from_fourcc(fourcc).is_some() {
+        if CaptureFormat::from_code(fourcc).is_some() {
             for size in device.enum_framesizes(desc.fourcc).unwrap_or_default() {
                 let (range, probe) = match size.size {
                     v4l::framesize::FrameSizeEnum::Discrete(d) => (
@@ -448,7 +454,7 @@ impl Camera for V4l2Camera {
             .controls
             .set_sweep(&mut io, &self.sweep, value)
             .map_err(|e| control_error(&e))?;
-        self.last_change_nanos = sys::monotonic_nanos();
+        self.last_change_nanos = focusd_core::clock::monotonic_nanos();
         Ok(got)
     }
 

@@ -3,7 +3,7 @@
 use std::fmt;
 use std::path::PathBuf;
 
-use crate::convert::PixelFormat;
+use focusd_core::format::CaptureFormat;
 
 /// Which device node to open.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -61,7 +61,7 @@ pub struct V4l2Config {
     /// Requested frame rate; the device must offer it within 1 %.
     pub fps: f64,
     /// Pixel formats to try, most preferred first.
-    pub pixel_formats: Vec<PixelFormat>,
+    pub pixel_formats: Vec<CaptureFormat>,
     /// Name of the swept control as the driver reports it (`v4l2-ctl -L` spelling).
     pub sweep_control: String,
     /// Exposure lock.
@@ -80,10 +80,10 @@ impl Default for V4l2Config {
             height_px: 480,
             fps: 30.0,
             pixel_formats: vec![
-                PixelFormat::Yuyv,
-                PixelFormat::Mjpeg,
-                PixelFormat::Rgb3,
-                PixelFormat::Grey,
+                CaptureFormat::Yuyv,
+                CaptureFormat::Mjpg,
+                CaptureFormat::Rgb3,
+                CaptureFormat::Grey,
             ],
             sweep_control: "focus_absolute".to_owned(),
             exposure: ExposureSetting::LockCurrent,

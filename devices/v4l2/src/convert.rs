@@ -4,7 +4,7 @@
 //! `yuv` crate (successor of `yuvutils-rs`; SSE/AVX2/NEON, runtime dispatch); MJPEG through `zune-jpeg`
 //! (which supplies the default Huffman tables webcams leave out); GREY and RGB3 are copies.
 
-use std::fmt;
+use focusd_core::format::CaptureFormat;
 
 use crate::yuyv_simd;
 
@@ -13,70 +13,6 @@ use zune_jpeg::zune_core::bytestream::ZCursor;
 use zune_jpeg::zune_core::colorspace::ColorSpace;
 use zune_jpeg::zune_core::options::DecoderOptions;
 use zune_jpeg::JpegDecoder;
-
-/// A capture format this backend can turn into RGB24.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum PixelFormat {
-    /// Packed 4:2:2 `Y0 U Y1 V` (`YUYV`).
-    Yuyv,
-    /// Motion JPEG (`MJPG`), one JPEG per buffer.
-    Mjpeg,
-    /// 8-bit luma only (`GREY`).
-    Grey,
-    /// Packed `R G B` (`RGB3`).
-    Rgb3,
-}
-
-impl PixelFormat {
-    /// The V4L2 four-character code.
-    #[must_use]
-    pub const fn fourcc(self) -> [u8; 4] {
-        match self {
-            Self::Yuyv => *b"YUYV",
-            Self::Mjpeg => *b"MJPG",
-            Self::Grey => *b"GREY",
-            Self::Rgb3 => *b"RGB3",
-        }
-    }
-
-    /// The format for a four-character code, when the backend can convert it.
-    #[must_use]
-    pub fn from_fourcc(fourcc: [u8; 4]) -> Option<Self> {
-        [Self::Yuyv, Self::Mjpeg, Self::Grey, Self::Rgb3]
-            .into_iter()
-            .find(|f| f.fourcc() == fourcc)
-    }
-
-    /// Parses a config spelling (`yuyv`, `mjpeg`/`mjpg`, `grey`/`gray`, `rgb3`/`rgb24`).
-    #[must_use]
-    pub fn parse(text: &str) -> Option<Self> {
-        match text.to_ascii_lowercase().as_str() {
-            "yuyv" => Some(Self::Yuyv),
-            "mjpeg" | "mjpg" => Some(Self::Mjpeg),
-            "grey" | "gray" => Some(Self::Grey),
-            "rgb3" | "rgb24" => Some(Self::Rgb3),
-            _ => None,
-        }
-    }
-
-    /// Smallest number of bytes a row of `width_px` pixels occupies (0 for compressed).
-    #[must_use]
-    pub const fn min_bytes_per_line(self, width_px: u32) -> usize {
-        let w = width_px as usize;
-        match self {
-            Self::Yuyv => w * 2,
-            Self::Mjpeg => 0,
-            Self::Grey => w,
-            Self::Rgb3 => w * 3,
-        }
-    }
-}
-
-impl fmt::Display for PixelFormat {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(&crate::select::fourcc_text(self.fourcc()))
-    }
-}
 
 /// How YUV maps to RGB (from the negotiated format's colorimetry).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -104,7 +40,7 @@ pub enum ConvertError {
     #[error("the {format} buffer holds {got} bytes but {width_px}x{height_px} needs {need}; the driver sent a short frame")]
     ShortBuffer {
         /// Pixel format.
-        format: PixelFormat,
+        format: CaptureFormat,
         /// Bytes in the buffer.
         got: usize,
         /// Bytes needed.
@@ -150,7 +86,7 @@ pub enum ConvertError {
 /// # Errors
 /// [`ConvertError`] for short buffers, a wrong output size or an undecodable JPEG.
 pub fn to_rgb24(
-    format: PixelFormat,
+    format: CaptureFormat,
     colorimetry: YuvColorimetry,
     src: &[u8],
     bytes_per_line: usize,
@@ -159,13 +95,13 @@ pub fn to_rgb24(
     out: &mut [u8],
 ) -> Result<(), ConvertError> {
     check_output(out, width_px, height_px)?;
-    if format == PixelFormat::Mjpeg {
+    if format == CaptureFormat::Mjpg {
         return decode_jpeg(src, width_px, height_px, out);
     }
     let stride = check_source(format, src, bytes_per_line, width_px, height_px)?;
     let w = width_px as usize;
     match format {
-        PixelFormat::Yuyv => {
+        CaptureFormat::Yuyv => {
             if w % 2 == 1 || !yuyv_simd::avx512_available() {
                 return yuyv_with_yuv_crate(colorimetry, src, stride, width_px, height_px, out);
             }
@@ -183,7 +119,7 @@ pub fn to_rgb24(
             }
             Ok(())
         }
-        PixelFormat::Grey => {
+        CaptureFormat::Grey => {
             for (row_out, row_in) in out.chunks_exact_mut(w * 3).zip(src.chunks(stride)) {
                 for (px, &y) in row_out.chunks_exact_mut(3).zip(&row_in[..w]) {
                     px.fill(y);
@@ -191,13 +127,13 @@ pub fn to_rgb24(
             }
             Ok(())
         }
-        PixelFormat::Rgb3 => {
+        CaptureFormat::Rgb3 => {
             for (row_out, row_in) in out.chunks_exact_mut(w * 3).zip(src.chunks(stride)) {
                 row_out.copy_from_slice(&row_in[..w * 3]);
             }
             Ok(())
         }
-        PixelFormat::Mjpeg => unreachable!("handled above"),
+        CaptureFormat::Mjpg => unreachable!("handled above"),
     }
 }
 
@@ -215,7 +151,13 @@ pub fn yuyv_to_rgb24_yuv_crate(
     out: &mut [u8],
 ) -> Result<(), ConvertError> {
     check_output(out, width_px, height_px)?;
-    let stride = check_source(PixelFormat::Yuyv, src, bytes_per_line, width_px, height_px)?;
+    let stride = check_source(
+        CaptureFormat::Yuyv,
+        src,
+        bytes_per_line,
+        width_px,
+        height_px,
+    )?;
     yuyv_with_yuv_crate(colorimetry, src, stride, width_px, height_px, out)
 }
 
@@ -235,7 +177,7 @@ fn check_output(out: &[u8], width_px: u32, height_px: u32) -> Result<(), Convert
 
 /// The row stride to use, once `src` is known to hold every row.
 fn check_source(
-    format: PixelFormat,
+    format: CaptureFormat,
     src: &[u8],
     bytes_per_line: usize,
     width_px: u32,
@@ -337,35 +279,6 @@ fn decode_jpeg(
         .map_err(|e| jpeg_err(format!("{e:?}")))
 }
 
-/// Mean BT.601 luma of a packed RGB24 image.
-#[must_use]
-pub fn mean_luma(rgb: &[u8]) -> f64 {
-    mean_luma_sampled(rgb, rgb.len() / 3, 1)
-}
-
-/// Mean BT.601 luma of a packed RGB24 image `width_px` wide over every `step`-th pixel of every
-/// `step`-th row (the vivid guest runs under TCG, where a full-frame mean in a debug build costs
-/// more than a frame period).
-#[must_use]
-pub fn mean_luma_sampled(rgb: &[u8], width_px: usize, step: usize) -> f64 {
-    let (mut sum, mut n) = (0u64, 0u64);
-    if width_px > 0 {
-        let step = step.max(1);
-        for row in rgb.chunks_exact(width_px * 3).step_by(step) {
-            for px in row.chunks_exact(3).step_by(step) {
-                sum += 299 * u64::from(px[0]) + 587 * u64::from(px[1]) + 114 * u64::from(px[2]);
-                n += 1;
-            }
-        }
-    }
-    if n == 0 {
-        return 0.0;
-    }
-    #[expect(clippy::cast_precision_loss, reason = "image sums are far below 2^52")]
-    let mean = sum as f64 / (n as f64 * 1000.0);
-    mean
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -392,7 +305,7 @@ mod tests {
         }
         let mut out = vec![0u8; (w * h * 3) as usize];
         to_rgb24(
-            PixelFormat::Yuyv,
+            CaptureFormat::Yuyv,
             YuvColorimetry::default(),
             &src,
             stride,
@@ -439,7 +352,7 @@ mod tests {
         let mut whole = vec![0u8; (w * h * 3) as usize];
         let mut by_row = whole.clone();
         to_rgb24(
-            PixelFormat::Yuyv,
+            CaptureFormat::Yuyv,
             YuvColorimetry::default(),
             &packed,
             140,
@@ -449,7 +362,7 @@ mod tests {
         )
         .unwrap();
         to_rgb24(
-            PixelFormat::Yuyv,
+            CaptureFormat::Yuyv,
             YuvColorimetry::default(),
             &padded,
             152,
@@ -504,7 +417,7 @@ mod tests {
         let mut ours = vec![0u8; (w * h * 3) as usize];
         let mut theirs = ours.clone();
         let colorimetry = YuvColorimetry::default();
-        to_rgb24(PixelFormat::Yuyv, colorimetry, &src, 140, w, h, &mut ours).unwrap();
+        to_rgb24(CaptureFormat::Yuyv, colorimetry, &src, 140, w, h, &mut ours).unwrap();
         yuyv_to_rgb24_yuv_crate(colorimetry, &src, 140, w, h, &mut theirs).unwrap();
         let max_diff = ours
             .iter()
@@ -523,7 +436,7 @@ mod tests {
         let src = [1u8, 2, 0, 3, 4, 0];
         let mut out = vec![0u8; 12];
         to_rgb24(
-            PixelFormat::Grey,
+            CaptureFormat::Grey,
             YuvColorimetry::default(),
             &src,
             3,
@@ -536,7 +449,7 @@ mod tests {
         let src = [1u8, 2, 3, 4, 5, 6, 9, 7, 8, 9, 10, 11, 12, 9];
         let mut out = vec![0u8; 12];
         to_rgb24(
-            PixelFormat::Rgb3,
+            CaptureFormat::Rgb3,
             YuvColorimetry::default(),
             &src,
             7,
@@ -552,7 +465,7 @@ mod tests {
     fn short_buffers_and_wrong_outputs_are_errors() {
         let mut out = vec![0u8; 4 * 2 * 3];
         let err = to_rgb24(
-            PixelFormat::Yuyv,
+            CaptureFormat::Yuyv,
             YuvColorimetry::default(),
             &[0; 10],
             8,
@@ -566,7 +479,7 @@ mod tests {
             "{err}"
         );
         let err = to_rgb24(
-            PixelFormat::Grey,
+            CaptureFormat::Grey,
             YuvColorimetry::default(),
             &[0; 8],
             4,
@@ -600,7 +513,7 @@ mod tests {
             .unwrap();
         let mut out = vec![0u8; rgb.len()];
         to_rgb24(
-            PixelFormat::Mjpeg,
+            CaptureFormat::Mjpg,
             YuvColorimetry::default(),
             &jpeg,
             0,
@@ -618,7 +531,7 @@ mod tests {
         assert!(max_err < 24, "max error {max_err}");
         let mut small = vec![0u8; 16 * 16 * 3];
         let err = to_rgb24(
-            PixelFormat::Mjpeg,
+            CaptureFormat::Mjpg,
             YuvColorimetry::default(),
             &jpeg,
             0,
@@ -628,29 +541,5 @@ mod tests {
         )
         .unwrap_err();
         assert!(err.to_string().contains("the frame is 32x16"), "{err}");
-    }
-
-    #[test]
-    fn mean_luma_of_known_colours() {
-        assert!((mean_luma(&[255, 255, 255, 0, 0, 0]) - 127.5).abs() < 1e-9);
-        assert!((mean_luma(&[0, 255, 0]) - 149.685).abs() < 1e-9);
-        // 2×2 image, step 2: only the top-left pixel counts.
-        let img = [255, 255, 255, 0, 0, 0, 0, 0, 0, 0, 0, 0];
-        assert!((mean_luma_sampled(&img, 2, 2) - 255.0).abs() < 1e-9);
-        assert!((mean_luma_sampled(&img, 2, 1) - 63.75).abs() < 1e-9);
-    }
-
-    #[test]
-    fn fourcc_round_trip_and_parse() {
-        for f in [
-            PixelFormat::Yuyv,
-            PixelFormat::Mjpeg,
-            PixelFormat::Grey,
-            PixelFormat::Rgb3,
-        ] {
-            assert_eq!(PixelFormat::from_fourcc(f.fourcc()), Some(f));
-        }
-        assert_eq!(PixelFormat::parse("MJPEG"), Some(PixelFormat::Mjpeg));
-        assert_eq!(PixelFormat::parse("h264"), None);
     }
 }

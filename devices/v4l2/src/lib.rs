@@ -9,7 +9,7 @@
 //! Time base: `FrameMeta::timestamp_nanos` is the frame's start from the buffer timestamp
 //! (`CLOCK_MONOTONIC`, checked from the buffer flags; an end-of-frame stamp is moved back one
 //! frame interval, a start-of-exposure stamp kept). A frame whose start is earlier than
-//! [`monotonic_nanos`] read right after `set_sweep_control` returned
+//! `focusd_core::clock::monotonic_nanos` read right after `set_sweep_control` returned
 //! ([`V4l2Camera::last_control_change_nanos`]) is reported `FrameMeta::stale` and not converted.
 //!
 //! The pure parts (format choice, sequence-gap accounting, control locking and restore,
@@ -37,5 +37,3 @@ pub mod yuyv_simd;
 
 pub use camera::{get_control_on, set_control_on, NamedControl, V4l2Camera};
 pub use config::{DeviceSelector, ExposureSetting, V4l2Config};
-pub use convert::PixelFormat;
-pub use sys::monotonic_nanos;

@@ -4,7 +4,7 @@
 use std::fmt::{self, Write as _};
 use std::path::{Path, PathBuf};
 
-use crate::convert::PixelFormat;
+use focusd_core::format::{fourcc_name, CaptureFormat};
 
 /// A frame interval in seconds, `numerator / denominator`, as V4L2 spells it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -186,7 +186,7 @@ pub struct FormatOffer {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Selection {
     /// Pixel format (and so the converter).
-    pub pixel_format: PixelFormat,
+    pub pixel_format: CaptureFormat,
     /// Width in pixels.
     pub width_px: u32,
     /// Height in pixels.
@@ -202,13 +202,13 @@ pub struct Selection {
 /// A sentence stating the request and listing every format × size × rate the device offers.
 pub fn select_format(
     offers: &[FormatOffer],
-    preferences: &[PixelFormat],
+    preferences: &[CaptureFormat],
     width_px: u32,
     height_px: u32,
     fps: f64,
 ) -> Result<Selection, String> {
     for &pixel_format in preferences {
-        let Some(offer) = offers.iter().find(|o| o.fourcc == pixel_format.fourcc()) else {
+        let Some(offer) = offers.iter().find(|o| o.fourcc == pixel_format.code()) else {
             continue;
         };
         for size in offer
@@ -235,7 +235,11 @@ pub fn select_format(
 
 /// The error text: what was asked and everything that is offered.
 #[must_use]
-pub fn describe_offers(offers: &[FormatOffer], preferences: &[PixelFormat], asked: &str) -> String {
+pub fn describe_offers(
+    offers: &[FormatOffer],
+    preferences: &[CaptureFormat],
+    asked: &str,
+) -> String {
     let wanted: Vec<String> = preferences.iter().map(ToString::to_string).collect();
     let mut text = format!(
         "the device offers none of the formats {} at {asked}; set [camera] width, height, fps or \
@@ -244,14 +248,14 @@ pub fn describe_offers(offers: &[FormatOffer], preferences: &[PixelFormat], aske
     );
     let mut others = Vec::new();
     for offer in offers {
-        if PixelFormat::from_fourcc(offer.fourcc).is_none() {
-            others.push(fourcc_text(offer.fourcc));
+        if CaptureFormat::from_code(offer.fourcc).is_none() {
+            others.push(fourcc_name(u32::from_le_bytes(offer.fourcc)));
             continue;
         }
         let _ = write!(
             text,
             "\n  {} ({}):",
-            fourcc_text(offer.fourcc),
+            fourcc_name(u32::from_le_bytes(offer.fourcc)),
             offer.description
         );
         for size in &offer.sizes {
@@ -267,23 +271,6 @@ pub fn describe_offers(offers: &[FormatOffer], preferences: &[PixelFormat], aske
         );
     }
     text
-}
-
-/// A four-character code as text (`YUYV`), non-printable bytes as `?`.
-#[must_use]
-pub fn fourcc_text(fourcc: [u8; 4]) -> String {
-    fourcc
-        .iter()
-        .map(|&b| {
-            if b.is_ascii_graphic() || b == b' ' {
-                char::from(b)
-            } else {
-                '?'
-            }
-        })
-        .collect::<String>()
-        .trim_end()
-        .to_owned()
 }
 
 /// Video nodes (`video3`, …) under `class_dir` (normally `/sys/class/video4linux`) whose USB
@@ -392,9 +379,9 @@ mod tests {
 
     #[test]
     fn preference_order_wins_when_both_formats_fit() {
-        let prefs = [PixelFormat::Yuyv, PixelFormat::Mjpeg];
+        let prefs = [CaptureFormat::Yuyv, CaptureFormat::Mjpg];
         let s = select_format(&offers(), &prefs, 640, 480, 30.0).unwrap();
-        assert_eq!(s.pixel_format, PixelFormat::Yuyv);
+        assert_eq!(s.pixel_format, CaptureFormat::Yuyv);
         assert_eq!(
             s.interval,
             Interval {
@@ -407,14 +394,14 @@ mod tests {
     #[test]
     fn falls_back_to_the_next_format_that_offers_the_rate() {
         // YUYV offers 1080p only at 5 fps; MJPEG has 30.
-        let prefs = [PixelFormat::Yuyv, PixelFormat::Mjpeg];
+        let prefs = [CaptureFormat::Yuyv, CaptureFormat::Mjpg];
         let s = select_format(&offers(), &prefs, 1920, 1080, 30.0).unwrap();
-        assert_eq!(s.pixel_format, PixelFormat::Mjpeg);
+        assert_eq!(s.pixel_format, CaptureFormat::Mjpg);
     }
 
     #[test]
     fn impossible_request_lists_formats_sizes_and_rates() {
-        let prefs = [PixelFormat::Yuyv, PixelFormat::Mjpeg];
+        let prefs = [CaptureFormat::Yuyv, CaptureFormat::Mjpg];
         let err = select_format(&offers(), &prefs, 1280, 720, 60.0).unwrap_err();
         assert!(err.contains("1280x720 at 60 fps"), "{err}");
         assert!(
@@ -451,7 +438,7 @@ mod tests {
                 }],
             }],
         };
-        let prefs = [PixelFormat::Grey];
+        let prefs = [CaptureFormat::Grey];
         let s = select_format(std::slice::from_ref(&offer), &prefs, 640, 480, 12.5).unwrap();
         assert_eq!(
             s.interval,

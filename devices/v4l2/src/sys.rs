@@ -40,19 +40,6 @@ fn zeroed<T: Copy>() -> T {
     unsafe { mem::zeroed() }
 }
 
-/// `CLOCK_MONOTONIC` now, nanoseconds: the time base of V4L2 buffer timestamps.
-#[must_use]
-pub fn monotonic_nanos() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: `ts` is a valid timespec to write into; CLOCK_MONOTONIC always exists on Linux.
-    let rc = unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &raw mut ts) };
-    debug_assert_eq!(rc, 0);
-    u64::try_from(ts.tv_sec).unwrap_or(0) * 1_000_000_000 + u64::try_from(ts.tv_nsec).unwrap_or(0)
-}
-
 /// Every control the driver reports, class markers included, any type.
 ///
 /// # Errors

@@ -1,6 +1,6 @@
 //! YUYV → RGB24 with AVX-512BW + VBMI, because the `yuv` crate has no AVX-512 path on stable
 //! Rust (its `nightly_avx512` feature needs `#![feature]`), and its AVX2 path is slower than
-//! `OpenCV`'s `cvtColor` (issue 4, item 5).
+//! `OpenCV`'s `cvtColor` (the speed goal of this conversion, measured by `benches/yuyv_to_rgb.rs`).
 //!
 //! The arithmetic is 16-bit fixed point with 6 fractional bits, defined once by
 //! [`Coefficients::pixel`] (the scalar code, used for the tail of every row and on CPUs without

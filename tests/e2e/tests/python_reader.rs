@@ -1,4 +1,4 @@
-//! The Python reader (`consumers/python/focusd_reader.py`, Python package `iceoryx2==0.10.0`)
+//! The Python reader (`python -m focusd.reader`, from `python/`; `PyPI` `iceoryx2==0.10.0`)
 //! receives stacks from the real daemon in another process: header fields as configured, a CRC-32 it
 //! computes over the shared-memory payload that equals both the header's and the one the
 //! daemon logged, and numpy arrays that are views of shared memory rather than copies.
@@ -38,7 +38,7 @@ fn python() -> Option<PathBuf> {
     };
     let msg = format!(
         "python interpreter {} is unusable: {problem}; set FOCUSD_PYTHON to an interpreter with \
-         `pip install -r consumers/python/requirements.txt`",
+         `pip install -r python/requirements.txt`",
         python.display()
     );
     assert!(
@@ -97,12 +97,13 @@ fn numbers(line: &str, key: &str) -> Vec<i64> {
 
 /// Runs the reader for [`STACKS`] stacks against `env`'s daemon; its JSON lines.
 fn run_reader(env: &TestEnv, python: &Path, daemon: &Proc) -> Vec<String> {
-    let script = repo_root().join("consumers/python/focusd_reader.py");
+    let package = repo_root().join("python");
     let out_path = env.dir.join("reader.jsonl");
     let log = env.dir.join("reader.log");
     let count = STACKS.to_string();
     let child = Command::new(python)
-        .arg(&script)
+        .args(["-m", "focusd.reader"])
+        .env("PYTHONPATH", &package)
         .args([
             "--prefix",
             &env.prefix,

@@ -13,7 +13,6 @@ use std::time::{Duration, Instant};
 
 use focusd_core::device::ControlRange;
 use focusd_core::sweep::plan_positions;
-use focusd_node::convert::lens_from_schema;
 use focusd_node::ipc::{create_node, IpcNode};
 use focusd_node::{Next, ReceivedStack, StackSubscriber};
 use focusd_shm_schema::{ServiceNames, FLAG_DEPTH, FLAG_GROUND_TRUTH, FLAG_LENS};
@@ -153,7 +152,7 @@ fn check_sharpest_slice_matches_depth(v: &focusd_shm_schema::StackView<'_>) {
     let h = v.header();
     let (w, ht) = (h.width as usize, h.height as usize);
     let gt = v.ground_truth_m().unwrap();
-    let lens = lens_from_schema(&h.lens);
+    let (lens, _) = v.lens().expect("the simulator stamps its lens");
     let dioptre: Vec<f64> = v
         .slice_meta()
         .iter()

@@ -10,6 +10,8 @@ use std::time::{Duration, Instant};
 
 use focusd_core::config::Config;
 
+pub mod conformance;
+
 static COUNTER: AtomicU32 = AtomicU32::new(0);
 
 /// A private test environment: a prefix and an iceoryx2 root nobody else uses.
@@ -214,6 +216,16 @@ pub fn bin(name: &str) -> PathBuf {
 /// Builds every binary of the default members into the target directory this test binary lies
 /// in; returns that directory.
 fn build_default_bins() -> Result<PathBuf, String> {
+    build_bins(&[])
+}
+
+/// Runs `cargo build --bins` with `args` (e.g. `["-p", "focusd", "--features", "focusd/v4l2"]`;
+/// none: the default members) in this test binary's profile, into its target directory;
+/// returns that directory (`target/<profile>`).
+///
+/// # Errors
+/// A sentence with cargo's output when the build fails.
+pub fn build_bins(args: &[&str]) -> Result<PathBuf, String> {
     let exe = std::env::current_exe().map_err(|e| format!("current exe: {e}"))?;
     // target/<profile>/deps/<test> → target/<profile>
     let dir = exe
@@ -234,12 +246,14 @@ fn build_default_bins() -> Result<PathBuf, String> {
         .arg(&profile)
         .arg("--manifest-path")
         .arg(repo_root().join("Cargo.toml"))
+        .args(args)
         .stdin(Stdio::null())
         .output()
         .map_err(|e| format!("cannot run {}: {e}", Path::new(&cargo).display()))?;
     if !out.status.success() {
         return Err(format!(
-            "`cargo build --bins --profile {profile}` failed ({}):\n{}",
+            "`cargo build --bins --profile {profile} {}` failed ({}):\n{}",
+            args.join(" "),
             out.status,
             String::from_utf8_lossy(&out.stderr)
         ));

@@ -5,14 +5,17 @@
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitCode, Stdio};
+use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
-use focusd_core::config::Config;
-use focusd_node::ipc::create_node;
-use focusd_node::pictures::{create_private_dir, depth_picture, save_png_private};
+use focusd_core::config::{Config, LensPreset};
+use focusd_core::depthmap::score;
+use focusd_node::process::{self, Exit, Failure, OrExit};
 use focusd_node::{DepthSubscriber, Next, StackSubscriber};
+use focusd_record::files::{create_private_dir, save_png_private};
+use focusd_record::pictures::depth_picture;
+use focusd_record::Record;
 use focusd_shm_schema::{DepthView, ServiceNames};
 
 #[derive(Debug, clap::Args)]
@@ -27,8 +30,8 @@ pub struct DemoArgs {
     #[arg(long, default_value_t = 16)]
     slices: usize,
     /// Lens preset: dslr (shallow depth of field) or c920 (the paper's webcam).
-    #[arg(long, default_value = "dslr")]
-    preset: String,
+    #[arg(long, value_enum, default_value = "dslr")]
+    preset: LensPreset,
 }
 
 /// A child process that is sent SIGTERM (then waited for) when dropped.
@@ -54,7 +57,7 @@ fn sibling(name: &str) -> Option<PathBuf> {
 
 fn spawn(name: &str, args: &[String], log: &Path) -> Result<ChildGuard> {
     let bin = sibling(name).with_context(|| {
-        format!("{name} is not installed beside focusctl; build the workspace first (cargo build --release --workspace)")
+        format!("{name} is not installed beside focusctl; build it first (cargo build --release)")
     })?;
     let log_file = {
         use std::os::unix::fs::OpenOptionsExt;
@@ -81,29 +84,15 @@ fn spawn(name: &str, args: &[String], log: &Path) -> Result<ChildGuard> {
     Ok(ChildGuard(name.to_owned(), child))
 }
 
-/// Absolute relative error over confident pixels and their coverage.
-fn score(depth: &DepthView<'_>, truth: &[f32], min_conf: f32) -> (f64, f64) {
-    let (mut sum, mut n) = (0.0f64, 0usize);
-    for ((&d, &c), &t) in depth.depth_m().iter().zip(depth.confidence()).zip(truth) {
-        if d > 0.0 && c >= min_conf && t > 0.0 {
-            sum += f64::from((d - t).abs() / t);
-            n += 1;
-        }
-    }
-    #[expect(clippy::cast_precision_loss, reason = "pixel counts")]
-    let cov = n as f64 / truth.len().max(1) as f64;
-    #[expect(clippy::cast_precision_loss, reason = "pixel counts")]
-    let absrel = if n == 0 { f64::NAN } else { sum / n as f64 };
-    (absrel, cov)
-}
-
 #[expect(
     clippy::too_many_lines,
     reason = "a linear script: start, watch, write, stop"
 )]
-pub fn run(base: &Config, config_path: Option<&Path>, args: &DemoArgs) -> Result<ExitCode> {
+pub fn run(base: &Config, config_path: Option<&Path>, args: &DemoArgs) -> Result<(), Failure> {
+    let seconds = crate::seconds("--seconds", args.seconds)?.as_secs_f64();
     create_private_dir(&args.out)
-        .with_context(|| format!("cannot create {}", args.out.display()))?;
+        .with_context(|| format!("cannot create {}", args.out.display()))
+        .or_exit(Exit::Runtime)?;
     let prefix = format!("demo-{}", std::process::id());
     let mut cfg = base.clone();
     cfg.publish.prefix.clone_from(&prefix);
@@ -119,22 +108,19 @@ pub fn run(base: &Config, config_path: Option<&Path>, args: &DemoArgs) -> Result
         "--slices".to_owned(),
         args.slices.to_string(),
         "--preset".to_owned(),
-        args.preset.clone(),
+        args.preset.name().to_owned(),
     ]);
-    let daemon = spawn("focusd", &daemon_args, &args.out.join("focusd.log"))?;
+    let daemon =
+        spawn("focusd", &daemon_args, &args.out.join("focusd.log")).or_exit(Exit::Runtime)?;
     let dff = if sibling("focus-dff").is_some() {
-        Some(spawn(
-            "focus-dff",
-            &common,
-            &args.out.join("focus-dff.log"),
-        )?)
+        Some(spawn("focus-dff", &common, &args.out.join("focus-dff.log")).or_exit(Exit::Runtime)?)
     } else {
         println!("focus-dff is not built: running without live depth");
         None
     };
 
-    let (node, _) = create_node(&format!("focusctl-demo-{}", std::process::id()), &cfg)?;
-    let names = ServiceNames::new(&prefix)?;
+    let node = process::node(&format!("focusctl-demo-{}", std::process::id()), &cfg)?;
+    let names = ServiceNames::new(&prefix).or_exit(Exit::Config)?;
     let mut stacks = StackSubscriber::new(names.clone(), 2);
     let mut depth_sub: Option<DepthSubscriber> = None;
     let start = Instant::now();
@@ -145,10 +131,10 @@ pub fn run(base: &Config, config_path: Option<&Path>, args: &DemoArgs) -> Result
     let (mut received_at_print, mut depth_count) = (0u64, 0u64);
     println!(
         "demo on prefix {prefix} for {} s; pictures go to {}",
-        args.seconds,
+        seconds,
         args.out.display()
     );
-    while start.elapsed().as_secs_f64() < args.seconds {
+    while start.elapsed().as_secs_f64() < seconds {
         match stacks.next(&node, Duration::from_millis(100)) {
             Ok(Next::Stack(s)) => {
                 let view = s.view();
@@ -156,11 +142,16 @@ pub fn run(base: &Config, config_path: Option<&Path>, args: &DemoArgs) -> Result
                     truth = view.ground_truth_m().map(<[f32]>::to_vec);
                 }
                 if !wrote_stack || s.header().sequence % 5 == 0 {
-                    crate::dump::write_stack(&view, &args.out.join("stack"))?;
+                    Record::from_stack(&view, "focusctl demo")
+                        .and_then(|r| r.write(&args.out.join("stack")))
+                        .context("cannot write the stack record")
+                        .or_exit(Exit::Runtime)?;
                     std::fs::copy(
                         args.out.join("stack/contact_sheet.png"),
                         args.out.join("contact-sheet.png"),
-                    )?;
+                    )
+                    .context("cannot copy the contact sheet")
+                    .or_exit(Exit::Runtime)?;
                     wrote_stack = true;
                 }
             }
@@ -178,7 +169,13 @@ pub fn run(base: &Config, config_path: Option<&Path>, args: &DemoArgs) -> Result
                 depth_count += 1;
                 let h = view.header();
                 if let Some(t) = &truth {
-                    let (absrel, cov) = score(&view, t, cfg.dff.min_confidence);
+                    let s = score(
+                        view.depth_m(),
+                        Some(view.confidence()),
+                        cfg.dff.min_confidence,
+                        t,
+                    );
+                    let (absrel, cov) = (s.abs_rel, s.coverage);
                     let latency_ms =
                         h.published_nanos.saturating_sub(h.stack_sent_nanos) / 1_000_000;
                     last_depth = Some((absrel, cov, latency_ms));
@@ -186,7 +183,9 @@ pub fn run(base: &Config, config_path: Option<&Path>, args: &DemoArgs) -> Result
                 save_png_private(
                     &depth_picture(view.depth_m(), h.width, h.height, Some((0.4, 4.5))),
                     &args.out.join("depth.png"),
-                )?;
+                )
+                .context("cannot write depth.png")
+                .or_exit(Exit::Runtime)?;
             }
         }
         if last_print.elapsed() >= Duration::from_secs(1) {
@@ -224,11 +223,13 @@ pub fn run(base: &Config, config_path: Option<&Path>, args: &DemoArgs) -> Result
         args.out.join("contact-sheet.png").display()
     );
     if c.received == 0 {
-        eprintln!(
-            "focusctl: no stack arrived; see {}",
-            args.out.join("focusd.log").display()
-        );
-        return Ok(ExitCode::from(1));
+        return Err(Failure::new(
+            Exit::Runtime,
+            anyhow::anyhow!(
+                "no stack arrived; see {}",
+                args.out.join("focusd.log").display()
+            ),
+        ));
     }
-    Ok(ExitCode::SUCCESS)
+    Ok(())
 }

@@ -1,8 +1,8 @@
 //! `focusctl`: look into a running focusd from the command line.
 //!
 //! * `status`: the figures every focusd process publishes on `{prefix}/stats/*`;
-//! * `dump`: receive one stack and write its slices, depth and ground truth as PNG plus the
-//!   metadata as JSON;
+//! * `dump`: receive one stack and write it as a stack record (`focusd_record`): slices as PNG,
+//!   depth and ground truth as `.npy` with previews, the header's facts as `stack.json`;
 //! * `demo`: the README's quick start — start the daemon on the simulator (and the depth
 //!   consumers that are installed beside it), print live rates and drops, write pictures.
 #![forbid(unsafe_code)]
@@ -14,7 +14,10 @@ mod status;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+use std::time::Duration;
+
 use clap::{Parser, Subcommand};
+use focusd_node::process::{self, Exit, Failure};
 
 #[derive(Debug, Parser)]
 #[command(name = "focusctl", version, about = "Inspect a running focusd")]
@@ -40,9 +43,9 @@ enum Command {
         #[arg(long, default_value_t = 4.0)]
         wait: f64,
     },
-    /// Receive one stack and write it as PNG + JSON.
+    /// Receive one stack and write it as a stack record (PNG slices, .npy depth, stack.json).
     Dump {
-        /// Output directory (created).
+        /// Output directory (created, or replaced whole).
         #[arg(long, short, default_value = "focusd-dump")]
         out: PathBuf,
         /// Seconds to wait for a stack.
@@ -53,35 +56,28 @@ enum Command {
     Demo(demo::DemoArgs),
 }
 
-/// Loads the config named on the command line, else /etc/focusd/focusd.toml, else defaults.
-fn load_config(cli: &Cli) -> anyhow::Result<focusd_core::config::Config> {
-    use focusd_core::config::Config;
-    let mut cfg = match &cli.config {
-        Some(p) => Config::load(p)?,
-        None if std::path::Path::new("/etc/focusd/focusd.toml").exists() => {
-            Config::load(std::path::Path::new("/etc/focusd/focusd.toml"))?
-        }
-        None => Config::default(),
-    };
-    if let Some(p) = &cli.prefix {
-        cfg.publish.prefix.clone_from(p);
+/// A duration of `value` seconds from the command line's `flag`.
+///
+/// # Errors
+/// [`Exit::Config`] for a negative, infinite or NaN value, or one beyond a day.
+pub fn seconds(flag: &str, value: f64) -> Result<Duration, Failure> {
+    if !(value.is_finite() && (0.0..=86_400.0).contains(&value)) {
+        return Err(Failure::new(
+            Exit::Config,
+            anyhow::anyhow!("{flag} {value} is not a number of seconds from 0 to 86400"),
+        ));
     }
-    Ok(cfg)
+    Ok(Duration::from_secs_f64(value))
 }
 
 fn main() -> ExitCode {
-    focusd_node::logging::init("warn");
     let cli = Cli::parse();
-    let result = load_config(&cli).and_then(|cfg| match &cli.command {
-        Command::Status { json, wait } => status::run(&cfg, *json, *wait),
-        Command::Dump { out, timeout } => dump::run(&cfg, out, *timeout),
-        Command::Demo(args) => demo::run(&cfg, cli.config.as_deref(), args),
-    });
-    match result {
-        Ok(code) => code,
-        Err(e) => {
-            eprintln!("focusctl: {e:#}");
-            ExitCode::from(1)
+    process::main("warn", || {
+        let cfg = process::load_config(cli.config.as_deref(), cli.prefix.as_deref())?;
+        match &cli.command {
+            Command::Status { json, wait } => status::run(&cfg, *json, *wait),
+            Command::Dump { out, timeout } => dump::run(&cfg, out, *timeout),
+            Command::Demo(args) => demo::run(&cfg, cli.config.as_deref(), args),
         }
-    }
+    })
 }

@@ -1,12 +1,12 @@
 //! `focusctl status`.
 
 use std::collections::BTreeMap;
-use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use focusd_core::config::Config;
-use focusd_node::ipc::{create_node, iceoryx_config, service_name, Ipc};
+use focusd_node::ipc::{iceoryx_config, service_name, Ipc};
+use focusd_node::process::{self, Exit, Failure, OrExit};
 use focusd_shm_schema::StatsMessage;
 use iceoryx2::prelude::*;
 
@@ -33,13 +33,24 @@ pub fn stats_services(cfg: &Config) -> Result<Vec<String>> {
 }
 
 /// Subscribes to every stats service and collects one message from each (or times out).
-pub fn collect(cfg: &Config, wait_s: f64) -> Result<BTreeMap<String, Option<StatsMessage>>> {
-    let (node, _) = create_node(&format!("focusctl-{}", std::process::id()), cfg)?;
-    let services = stats_services(cfg)?;
+pub fn collect(
+    cfg: &Config,
+    wait: Duration,
+) -> Result<BTreeMap<String, Option<StatsMessage>>, Failure> {
+    let node = process::node(&format!("focusctl-{}", std::process::id()), cfg)?;
+    let services = stats_services(cfg).or_exit(Exit::Ipc)?;
+    collect_from(&node, &services, wait).or_exit(Exit::Runtime)
+}
+
+fn collect_from(
+    node: &focusd_node::ipc::IpcNode,
+    services: &[String],
+    wait: Duration,
+) -> Result<BTreeMap<String, Option<StatsMessage>>> {
     let mut subs = Vec::new();
-    for s in &services {
+    for s in services {
         let sub = node
-            .service_builder(&service_name(s).map_err(anyhow::Error::msg)?)
+            .service_builder(&service_name(s)?)
             .publish_subscribe::<StatsMessage>()
             .open()
             .map_err(|e| anyhow::anyhow!("cannot open {s}: {e:?}"))?
@@ -50,7 +61,7 @@ pub fn collect(cfg: &Config, wait_s: f64) -> Result<BTreeMap<String, Option<Stat
     }
     let mut out: BTreeMap<String, Option<StatsMessage>> =
         services.iter().map(|s| (s.clone(), None)).collect();
-    let deadline = Instant::now() + Duration::from_secs_f64(wait_s.max(0.0));
+    let deadline = Instant::now() + wait;
     while Instant::now() < deadline && out.values().any(Option::is_none) {
         for (name, sub) in &subs {
             while let Ok(Some(sample)) = sub.receive() {
@@ -66,15 +77,18 @@ pub fn collect(cfg: &Config, wait_s: f64) -> Result<BTreeMap<String, Option<Stat
     Ok(out)
 }
 
-pub fn run(cfg: &Config, json: bool, wait_s: f64) -> Result<ExitCode> {
-    let all = collect(cfg, wait_s).context("cannot read focusd statistics")?;
+pub fn run(cfg: &Config, json: bool, wait_s: f64) -> Result<(), Failure> {
+    let wait = crate::seconds("--wait", wait_s)?;
+    let all = collect(cfg, wait)?;
     if all.is_empty() {
-        eprintln!(
-            "focusctl: no focusd process publishes on prefix {:?} (is focusd running? \
-             `systemctl status focusd`; run as the focusd user or root, the shared memory is private)",
-            cfg.publish.prefix
-        );
-        return Ok(ExitCode::from(3));
+        return Err(Failure::new(
+            Exit::Device,
+            anyhow::anyhow!(
+                "no focusd process publishes on prefix {:?} (is focusd running? `systemctl \
+                 status focusd`; run as the focusd user or root, the shared memory is private)",
+                cfg.publish.prefix
+            ),
+        ));
     }
     if json {
         let v: BTreeMap<String, serde_json::Value> = all
@@ -92,8 +106,13 @@ pub fn run(cfg: &Config, json: bool, wait_s: f64) -> Result<ExitCode> {
                 (k.clone(), v)
             })
             .collect();
-        println!("{}", serde_json::to_string_pretty(&v)?);
-        return Ok(ExitCode::SUCCESS);
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&v)
+                .context("statistics as JSON")
+                .or_exit(Exit::Runtime)?
+        );
+        return Ok(());
     }
     for (service, m) in &all {
         match m {
@@ -111,7 +130,7 @@ pub fn run(cfg: &Config, json: bool, wait_s: f64) -> Result<ExitCode> {
             }
         }
     }
-    Ok(ExitCode::SUCCESS)
+    Ok(())
 }
 
 fn format_value(v: f64) -> String {

@@ -1,0 +1,107 @@
+//! What the consumer loop and the calibrations share: the stack checks that turn a received
+//! stack into the algorithm's input, and the wait for calibration stacks.
+
+use anyhow::{bail, Result};
+use focusd_core::optics::LensModel;
+use focusd_dff::{FocalStack, SliceAlignment};
+use focusd_node::ipc::IpcNode;
+use focusd_node::{ConsumerError, Next, ReceivedStack, StackSubscriber};
+use focusd_shm_schema::StackView;
+
+/// The focus control of each slice (the value the device reported back), checked: at least
+/// three slices sweeping in one direction.
+pub fn controls(view: &StackView<'_>) -> Result<Vec<i32>> {
+    let c = view.focus_controls();
+    if c.len() < 3 {
+        bail!(
+            "the stack has {} slices; depth from focus needs at least 3 (raise sweep.slices)",
+            c.len()
+        );
+    }
+    let up = c[1] > c[0];
+    if let Some(i) = c
+        .windows(2)
+        .position(|p| if up { p[1] <= p[0] } else { p[1] >= p[0] })
+    {
+        bail!(
+            "focus readbacks {:?} do not sweep in one direction (slice {} is {} after {}); depth \
+             from focus needs distinct, monotonic focus positions",
+            c,
+            i + 1,
+            c[i + 1],
+            c[i]
+        );
+    }
+    Ok(c)
+}
+
+/// The algorithm's view of a stack's slices at `controls`.
+pub fn focal_stack<'a>(view: &StackView<'a>, controls: &'a [i32]) -> Result<FocalStack<'a>> {
+    let h = view.header();
+    Ok(FocalStack::with_format(
+        view.slices_bytes(),
+        h.width,
+        h.height,
+        h.row_stride_bytes as usize,
+        controls,
+        view.slice_format(),
+    )?)
+}
+
+/// The lens model a stack carries, or the sentence that says how to give it one.
+pub fn lens(view: &StackView<'_>) -> Result<(LensModel, f64)> {
+    view.lens().ok_or_else(|| {
+        anyhow::anyhow!(
+            "the stack carries no lens focus model (FLAG_LENS): calibrate it with `focus-dff \
+             calibrate --config FILE --write` (needs a depth sensor) or write [camera.lens] by \
+             hand, then restart focusd"
+        )
+    })
+}
+
+/// The focus-breathing alignment a stack's lens asks for, about the principal point (the
+/// image centre without intrinsics), from the lens model's `control_min`; `None` without
+/// breathing.
+pub fn breathing_alignment(
+    view: &StackView<'_>,
+    lens: &LensModel,
+    breathing_per_control: f64,
+    controls: &[i32],
+) -> Option<SliceAlignment> {
+    if breathing_per_control == 0.0 {
+        return None;
+    }
+    let h = view.header();
+    let (cx, cy) = view
+        .intrinsics()
+        .map_or((f64::from(h.width) / 2.0, f64::from(h.height) / 2.0), |k| {
+            (k.cx, k.cy)
+        });
+    #[expect(clippy::cast_possible_truncation, reason = "pixel coordinates")]
+    Some(SliceAlignment::for_breathing(
+        [cx as f32, cy as f32],
+        breathing_per_control,
+        lens.focus.control_min,
+        controls,
+    ))
+}
+
+/// The next stack for a calibration command, waiting at most until `deadline`. `Ok(None)`:
+/// nothing yet, call again. After the deadline the error is `too_late()`'s sentence (what did
+/// not arrive and what to check); SIGTERM/SIGINT end the wait with "interrupted".
+pub fn next_calibration_stack(
+    sub: &mut StackSubscriber,
+    node: &IpcNode,
+    deadline: std::time::Instant,
+    too_late: impl FnOnce() -> String,
+) -> Result<Option<ReceivedStack>> {
+    if std::time::Instant::now() > deadline {
+        bail!("{}", too_late());
+    }
+    match sub.next(node, std::time::Duration::from_millis(500)) {
+        Ok(Next::Stack(s)) => Ok(Some(s)),
+        Ok(Next::Idle) => Ok(None),
+        Err(ConsumerError::Terminated) => bail!("interrupted before the fit"),
+        Err(e) => Err(e.into()),
+    }
+}

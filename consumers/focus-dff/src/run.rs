@@ -1,0 +1,377 @@
+//! The consumer loop: stacks in, depth maps and obstacle scans out, statistics beside.
+
+use std::time::{Duration, Instant};
+
+use anyhow::anyhow;
+use focusd_core::clock::monotonic_nanos;
+use focusd_core::config::Config;
+use focusd_core::depthmap::{score, ObstacleScanner, Score};
+use focusd_core::optics::LensModel;
+use focusd_dff::{DepthFromFocus, DffParams, DffStats};
+use focusd_node::ipc::IpcNode;
+use focusd_node::process::{self, Exit, Failure, OrExit};
+use focusd_node::{
+    systemd, ConsumerError, DepthPublisher, Next, RateLimiter, ReceivedStack, StackSubscriber,
+    StatsPublisher,
+};
+use focusd_shm_schema::{DepthLayout, ServiceNames, StackView};
+
+use crate::common;
+
+/// Depth workspace and publisher for one stack geometry.
+struct Pipeline {
+    width: u32,
+    height: u32,
+    dff: DepthFromFocus,
+    publisher: DepthPublisher,
+}
+
+/// Running totals published as statistics.
+#[derive(Debug, Default)]
+struct Totals {
+    processed: u64,
+    skipped: u64,
+    geometry_changes: u64,
+    compute_ms: f64,
+    latency_ms: f64,
+    coverage: f64,
+    abs_rel: f64,
+    gt_stacks: u64,
+    gt_abs_rel: f64,
+    gt_coverage: f64,
+}
+
+impl Totals {
+    fn record(&mut self, compute_nanos: u64, latency_nanos: u64, coverage: f64, gt: Option<Score>) {
+        self.processed += 1;
+        #[expect(clippy::cast_precision_loss, reason = "nanosecond spans")]
+        {
+            self.compute_ms = compute_nanos as f64 / 1e6;
+            self.latency_ms = latency_nanos as f64 / 1e6;
+        }
+        self.coverage = coverage;
+        if let Some(g) = gt {
+            self.abs_rel = g.abs_rel;
+            self.gt_stacks += 1;
+            self.gt_abs_rel += g.abs_rel;
+            self.gt_coverage += g.coverage;
+        }
+    }
+}
+
+struct Warnings {
+    no_lens: RateLimiter,
+    bad_stack: RateLimiter,
+    publish: RateLimiter,
+    bands: RateLimiter,
+}
+
+/// The consumer process.
+struct Consumer<'a> {
+    cfg: &'a Config,
+    method: &'a str,
+    node: &'a IpcNode,
+    names: ServiceNames,
+    pipeline: Option<Pipeline>,
+    scanner: ObstacleScanner,
+    totals: Totals,
+    warn: Warnings,
+    last_breathing: Option<f64>,
+}
+
+fn warn_limited(limiter: &mut RateLimiter, seq: u64, e: &dyn std::fmt::Display) {
+    if let Some(suppressed) = limiter.allow() {
+        tracing::warn!(sequence = seq, suppressed, "{e}");
+    }
+}
+
+impl Consumer<'_> {
+    /// Makes `self.pipeline` the depth workspace for `width × height`; `Ok(false)` (warned)
+    /// when the algorithm cannot run at that size, an error only when the depth service cannot
+    /// be created.
+    fn ensure_pipeline(&mut self, width: u32, height: u32) -> Result<bool, Failure> {
+        let stale = self
+            .pipeline
+            .as_ref()
+            .is_some_and(|p| (p.width, p.height) != (width, height));
+        if stale {
+            self.totals.geometry_changes += 1;
+            tracing::warn!(
+                width,
+                height,
+                "the stack size changed; recreating the depth service"
+            );
+            // The old publisher must go first: the service admits one publisher.
+            self.pipeline = None;
+        }
+        if self.pipeline.is_none() {
+            let dff =
+                match DepthFromFocus::new(width, height, DffParams::from_config(&self.cfg.dff)) {
+                    Ok(d) => d,
+                    Err(e) => {
+                        warn_limited(
+                            &mut self.warn.bad_stack,
+                            0,
+                            &format!("cannot run depth from focus on {width}×{height} stacks: {e}"),
+                        );
+                        return Ok(false);
+                    }
+                };
+            let publisher = DepthPublisher::new(
+                self.node,
+                &self.names,
+                self.method,
+                DepthLayout { width, height },
+            )
+            .or_exit(Exit::Ipc)?;
+            tracing::info!(
+                width,
+                height,
+                service = %self.names.depth(self.method).unwrap_or_default(),
+                "depth service ready"
+            );
+            self.pipeline = Some(Pipeline {
+                width,
+                height,
+                dff,
+                publisher,
+            });
+        }
+        Ok(true)
+    }
+
+    /// The checks before a stack is computed: a lens model and usable focus positions. `None`
+    /// (with a rate-limited warning naming the fix) skips the stack.
+    fn admit(&mut self, view: &StackView<'_>) -> Option<(LensModel, f64, Vec<i32>)> {
+        let seq = view.header().sequence;
+        let (lens, breathing) = match common::lens(view) {
+            Ok(l) => l,
+            Err(e) => {
+                self.totals.skipped += 1;
+                warn_limited(
+                    &mut self.warn.no_lens,
+                    seq,
+                    &format!("skipping stack: {e:#}"),
+                );
+                return None;
+            }
+        };
+        if self.last_breathing != Some(breathing) {
+            tracing::info!(focus = ?lens.focus, focal_length_mm = lens.lens.focal_length_mm, breathing_per_control = breathing, "lens of the stacks");
+            self.last_breathing = Some(breathing);
+        }
+        match common::controls(view) {
+            Ok(c) => Some((lens, breathing, c)),
+            Err(e) => {
+                self.totals.skipped += 1;
+                warn_limited(
+                    &mut self.warn.bad_stack,
+                    seq,
+                    &format!("skipping stack: {e:#}"),
+                );
+                None
+            }
+        }
+    }
+
+    /// Processes one stack; `Err` only for failures that end the process.
+    fn process(&mut self, stack: &ReceivedStack) -> Result<(), Failure> {
+        let view = stack.view();
+        let h = view.header();
+        let seq = h.sequence;
+        let Some((lens, breathing, controls)) = self.admit(&view) else {
+            return Ok(());
+        };
+        let sv = match common::focal_stack(&view, &controls) {
+            Ok(sv) => sv,
+            Err(e) => {
+                self.totals.skipped += 1;
+                warn_limited(
+                    &mut self.warn.bad_stack,
+                    seq,
+                    &format!("skipping stack: {e:#}"),
+                );
+                return Ok(());
+            }
+        };
+        let cam = view.intrinsics();
+        let truth = view.ground_truth_m();
+        let (width, height) = (h.width, h.height);
+        let received = stack.received_nanos;
+        let alignment = common::breathing_alignment(&view, &lens, breathing, &controls);
+        let ready = self.ensure_pipeline(width, height)?;
+        let (Some(p), true) = (self.pipeline.as_mut(), ready) else {
+            self.totals.skipped += 1;
+            return Ok(());
+        };
+        p.dff.set_alignment(alignment);
+        let mut outcome: Option<(Result<DffStats, focusd_dff::DffError>, u64)> = None;
+        let mut gt = None;
+        let mut bands = None;
+        let scanner = &mut self.scanner;
+        let published = p.publisher.publish(|hdr, depth, conf| {
+            let t0 = monotonic_nanos();
+            let r = p.dff.compute(&sv, &lens, depth, conf);
+            let t1 = monotonic_nanos();
+            hdr.source_sequence = seq;
+            hdr.stack_sent_nanos = h.publish_nanos;
+            hdr.stack_received_nanos = received;
+            hdr.computed_nanos = t1;
+            if let Some(k) = &cam {
+                hdr.intrinsics = (*k).into();
+            }
+            if r.is_ok() {
+                bands = Some(scanner.scan(depth, width, height, cam.as_ref()));
+                gt = truth.map(|t| score(depth, None, 0.0, t));
+            }
+            outcome = Some((r, t1 - t0));
+        });
+        let done = monotonic_nanos();
+        if let Err(e) = published {
+            warn_limited(&mut self.warn.publish, seq, &e);
+            return Ok(());
+        }
+        let Some((result, compute_nanos)) = outcome else {
+            return Ok(());
+        };
+        let stats = match result {
+            Ok(s) => s,
+            Err(e) => {
+                self.totals.skipped += 1;
+                warn_limited(
+                    &mut self.warn.bad_stack,
+                    seq,
+                    &format!("depth from focus failed ({e}); an all-invalid map was sent"),
+                );
+                return Ok(());
+            }
+        };
+        if let Some(b) = &bands {
+            if b.clamped {
+                warn_limited(
+                    &mut self.warn.bands,
+                    seq,
+                    &format!(
+                        "dff.bands = {} is more than a {width}-pixel-wide stack has columns; \
+                         publishing {} bands",
+                        self.cfg.dff.bands,
+                        b.nearest_m.len()
+                    ),
+                );
+            }
+            if let Err(e) = p.publisher.publish_obstacles(seq, b) {
+                warn_limited(&mut self.warn.publish, seq, &e);
+            }
+        }
+        self.totals.record(
+            compute_nanos,
+            done.saturating_sub(h.publish_nanos),
+            stats.coverage(),
+            gt,
+        );
+        tracing::debug!(
+            sequence = seq,
+            compute_ms = self.totals.compute_ms,
+            coverage = stats.coverage(),
+            "depth published"
+        );
+        Ok(())
+    }
+
+    fn stats(&self, sub: &StackSubscriber) -> Vec<(&'static str, f64)> {
+        let c = sub.counters();
+        let t = &self.totals;
+        #[expect(clippy::cast_precision_loss, reason = "counters")]
+        let mut v = vec![
+            ("stacks_received", c.received as f64),
+            ("stacks_processed", t.processed as f64),
+            ("stacks_skipped", t.skipped as f64),
+            ("stacks_missed", c.missed as f64),
+            ("publisher_restarts", c.publisher_restarts as f64),
+            ("malformed", c.malformed as f64),
+            ("geometry_changes", t.geometry_changes as f64),
+            ("compute_ms", t.compute_ms),
+            ("latency_ms", t.latency_ms),
+            ("coverage", t.coverage),
+        ];
+        if t.gt_stacks > 0 {
+            #[expect(clippy::cast_precision_loss, reason = "counters")]
+            let n = t.gt_stacks as f64;
+            v.push(("gt_abs_rel", t.abs_rel));
+            v.push(("gt_abs_rel_mean", t.gt_abs_rel / n));
+            v.push(("gt_coverage_mean", t.gt_coverage / n));
+        }
+        v
+    }
+}
+
+/// `focus-dff` (the consumer).
+pub fn run(cfg: &Config, method: &str) -> Result<(), Failure> {
+    let names = ServiceNames::new(&cfg.publish.prefix).or_exit(Exit::Config)?;
+    names
+        .depth(method)
+        .map_err(|e| anyhow!(e).context("--method"))
+        .or_exit(Exit::Config)?;
+    let node = process::node(&format!("focus-dff-{method}"), cfg)?;
+    let stats = StatsPublisher::new(&node, &names, "focus-dff").or_exit(Exit::Ipc)?;
+    let mut sub = StackSubscriber::new(names.clone(), cfg.publish.subscriber_buffer);
+    let mut consumer = Consumer {
+        cfg,
+        method,
+        node: &node,
+        names,
+        pipeline: None,
+        scanner: ObstacleScanner::new(cfg.dff.band_config()),
+        totals: Totals::default(),
+        warn: Warnings {
+            no_lens: RateLimiter::new(Duration::from_secs(10)),
+            bad_stack: RateLimiter::new(Duration::from_secs(5)),
+            publish: RateLimiter::new(Duration::from_secs(5)),
+            bands: RateLimiter::new(Duration::from_secs(60)),
+        },
+        last_breathing: None,
+    };
+    // Create the depth service at the configured camera size now, so readers can open it before
+    // the first stack; a stack of another size recreates it.
+    consumer.ensure_pipeline(cfg.camera.width, cfg.camera.height)?;
+    tracing::info!(
+        prefix = %cfg.publish.prefix,
+        method,
+        measure = %cfg.dff.measure,
+        window_px = cfg.dff.window_px,
+        "services created; waiting for stacks"
+    );
+    systemd::ready();
+    let interval = Duration::from_millis(cfg.publish.stats_interval_ms);
+    let mut last_stats = Instant::now();
+    let result = loop {
+        match sub.next(&node, Duration::from_secs(1)) {
+            Ok(Next::Stack(s)) => {
+                if let Err(f) = consumer.process(&s) {
+                    break Err(f);
+                }
+            }
+            Ok(Next::Idle) => {}
+            Err(ConsumerError::Terminated) => break Ok(()),
+            Err(e) => break Err(Failure::new(Exit::Runtime, e)),
+        }
+        systemd::watchdog();
+        if last_stats.elapsed() >= interval {
+            last_stats = Instant::now();
+            if let Err(e) = stats.publish(&consumer.stats(&sub)) {
+                tracing::warn!("cannot publish statistics: {e}");
+            }
+        }
+    };
+    systemd::stopping();
+    let _ = stats.publish(&consumer.stats(&sub));
+    let c = sub.counters();
+    tracing::info!(
+        received = c.received,
+        processed = consumer.totals.processed,
+        missed = c.missed,
+        skipped = consumer.totals.skipped,
+        "focus-dff stopped"
+    );
+    result
+}

@@ -1,0 +1,130 @@
+//! `[depth-sensor]`: the ground-truth depth sensor and where it sits relative to the webcam.
+
+use serde::{Deserialize, Serialize};
+
+use super::camera::IntrinsicsKeys;
+use super::{invalid, ConfigError, IntrinsicsConfig};
+use crate::geometry::RigidTransform;
+
+/// Which depth sensor.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
+pub enum DepthBackend {
+    /// No depth sensor: stacks carry no depth block.
+    None,
+    /// The simulated Kinect V2 (always built).
+    #[default]
+    Sim,
+    /// A Kinect V2 through libfreenect2 (feature `kinect2`).
+    Kinect2,
+}
+
+/// `[depth-sensor]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields, rename_all = "kebab-case")]
+pub struct DepthSensorConfig {
+    /// `none`, `sim` or `kinect2`.
+    pub backend: DepthBackend,
+    /// Kinect serial; empty = first found.
+    pub serial: String,
+    /// Depth frames queued between the sensor thread and the sweep (oldest dropped, counted).
+    pub queue_frames: usize,
+    /// `webcam_from_kinect`: where the depth sensor sits relative to the webcam (extrinsic
+    /// calibration). Absent: the backend's own (the simulator knows it exactly; a real sensor
+    /// does not, and stacks then say the pose is unknown).
+    pub pose: Option<PoseConfig>,
+    /// The depth camera's intrinsics, overriding what the device reports.
+    pub intrinsics: Option<IntrinsicsConfig>,
+}
+
+impl Default for DepthSensorConfig {
+    fn default() -> Self {
+        Self {
+            backend: DepthBackend::Sim,
+            serial: String::new(),
+            queue_frames: 4,
+            pose: None,
+            intrinsics: None,
+        }
+    }
+}
+
+/// `[depth-sensor.pose]`: a rigid transform `webcam_from_kinect` (`p_webcam = R · p_kinect +
+/// t`), `OpenCV` frames (x right, y down, z forward).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+pub struct PoseConfig {
+    /// Row-major 3×3 rotation (orthonormal).
+    pub rotation: [[f64; 3]; 3],
+    /// Translation, metres.
+    pub translation_m: [f64; 3],
+}
+
+impl From<PoseConfig> for RigidTransform {
+    fn from(p: PoseConfig) -> Self {
+        Self {
+            rotation: p.rotation,
+            translation_m: p.translation_m,
+        }
+    }
+}
+
+impl From<RigidTransform> for PoseConfig {
+    fn from(t: RigidTransform) -> Self {
+        Self {
+            rotation: t.rotation,
+            translation_m: t.translation_m,
+        }
+    }
+}
+
+const SENSOR_INTRINSICS_KEYS: IntrinsicsKeys = IntrinsicsKeys {
+    width: "depth-sensor.intrinsics.width",
+    height: "depth-sensor.intrinsics.height",
+    fx: "depth-sensor.intrinsics.fx",
+    fy: "depth-sensor.intrinsics.fy",
+    cx: "depth-sensor.intrinsics.cx",
+    cy: "depth-sensor.intrinsics.cy",
+    distortion: "depth-sensor.intrinsics.distortion",
+};
+
+impl DepthSensorConfig {
+    pub(crate) fn validate(&self) -> Result<(), ConfigError> {
+        if !(1..=64).contains(&self.queue_frames) {
+            return invalid(
+                "depth-sensor.queue-frames",
+                format!("is {}; use 1–64", self.queue_frames),
+            );
+        }
+        if let Some(p) = &self.pose {
+            let t = RigidTransform::from(*p);
+            let err = t.orthonormality_error();
+            if err.is_nan() || err >= 1e-3 {
+                return invalid(
+                    "depth-sensor.pose.rotation",
+                    format!(
+                        "is not a rotation (RᵀR differs from the identity by {err:.3}); give an \
+                         orthonormal row-major 3×3 matrix"
+                    ),
+                );
+            }
+            if p.translation_m
+                .iter()
+                .any(|v| !(v.is_finite() && v.abs() < 10.0))
+            {
+                return invalid(
+                    "depth-sensor.pose.translation-m",
+                    format!(
+                        "is {:?}; give the sensor's offset from the webcam in metres (|t| < 10)",
+                        p.translation_m
+                    ),
+                );
+            }
+        }
+        if let Some(k) = &self.intrinsics {
+            k.validate(&SENSOR_INTRINSICS_KEYS)?;
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,244 @@
+//! `[dff]`: the classical depth-from-focus consumer, and the focus measures it offers.
+
+use serde::{Deserialize, Serialize};
+
+use super::{invalid, ConfigError};
+use crate::depthmap::{BandConfig, MAX_BANDS};
+
+/// A focus measure operator (Pertuz et al. 2013), by its configuration name.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+pub enum FocusMeasure {
+    /// Modified Laplacian summed over the window (`sml`: Nayar's sum-modified-Laplacian,
+    /// Pertuz `LAPM`): `|2I − I(x−1) − I(x+1)| + |2I − I(y−1) − I(y+1)|`.
+    #[default]
+    #[serde(rename = "sml")]
+    ModifiedLaplacian,
+    /// Tenengrad (`tenengrad`, Pertuz `TENG`): Sobel gradient energy `Gx² + Gy²`.
+    #[serde(rename = "tenengrad")]
+    Tenengrad,
+    /// Variance of the 4-neighbour Laplacian over the window (`laplacian-variance`, Pertuz
+    /// `LAPV`).
+    #[serde(rename = "laplacian-variance")]
+    VarianceOfLaplacian,
+    /// Grey-level variance over the window (`grey-variance`, Pertuz `GLVA`).
+    #[serde(rename = "grey-variance")]
+    GreyLevelVariance,
+}
+
+impl FocusMeasure {
+    /// Every measure, in a fixed order (benchmarks and tests iterate over it).
+    pub const ALL: [Self; 4] = [
+        Self::ModifiedLaplacian,
+        Self::Tenengrad,
+        Self::VarianceOfLaplacian,
+        Self::GreyLevelVariance,
+    ];
+
+    /// The name in the configuration (`sml`, `tenengrad`, `laplacian-variance`,
+    /// `grey-variance`).
+    #[must_use]
+    pub const fn name(self) -> &'static str {
+        match self {
+            Self::ModifiedLaplacian => "sml",
+            Self::Tenengrad => "tenengrad",
+            Self::VarianceOfLaplacian => "laplacian-variance",
+            Self::GreyLevelVariance => "grey-variance",
+        }
+    }
+
+    /// The abbreviation of Pertuz et al. (`LAPM`, `TENG`, `LAPV`, `GLVA`), which the
+    /// benchmark's independent reference implementation names them by.
+    #[must_use]
+    pub const fn pertuz_name(self) -> &'static str {
+        match self {
+            Self::ModifiedLaplacian => "LAPM",
+            Self::Tenengrad => "TENG",
+            Self::VarianceOfLaplacian => "LAPV",
+            Self::GreyLevelVariance => "GLVA",
+        }
+    }
+
+    /// A noise floor for the peak focus energy (luma in 0–255 grey levels): roughly the response
+    /// of the measure to sensor noise of 1–1.5 grey levels standard deviation on a flat patch
+    /// (`dff.min-energy` when that is left out).
+    #[must_use]
+    pub const fn default_min_energy(self) -> f32 {
+        match self {
+            // E|ML| of white noise σ: 2·σ·√6·√(2/π) ≈ 3.9σ.
+            Self::ModifiedLaplacian => 6.0,
+            // E[Gx² + Gy²] of white noise σ: 24σ².
+            Self::Tenengrad => 50.0,
+            // Var[L] of white noise σ: 20σ².
+            Self::VarianceOfLaplacian => 40.0,
+            Self::GreyLevelVariance => 2.0,
+        }
+    }
+}
+
+impl std::fmt::Display for FocusMeasure {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for FocusMeasure {
+    type Err = String;
+
+    /// The configuration name, or the Pertuz abbreviation (any case).
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Self::ALL
+            .into_iter()
+            .find(|m| m.name() == s || m.pertuz_name().eq_ignore_ascii_case(s))
+            .ok_or_else(|| {
+                format!("{s:?} is not a focus measure; use sml, tenengrad, laplacian-variance or grey-variance")
+            })
+    }
+}
+
+/// Allowed focus window sides, pixels (odd).
+pub const WINDOW_PX: std::ops::RangeInclusive<u32> = 1..=63;
+/// Allowed tap distances of the modified Laplacian, pixels.
+pub const STEP_PX: std::ops::RangeInclusive<u32> = 1..=4;
+
+/// `[dff]`: the classical depth-from-focus consumer.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields, rename_all = "kebab-case")]
+pub struct DffConfig {
+    /// Focus measure: `sml`, `tenengrad`, `laplacian-variance` or `grey-variance`.
+    pub measure: FocusMeasure,
+    /// Window side in pixels (odd, 1–63).
+    pub window_px: u32,
+    /// Pixels below this confidence are published as invalid.
+    pub min_confidence: f32,
+    /// Vertical bands of the obstacle summary (at most 32; fewer on a narrower image).
+    pub bands: u32,
+    /// Tap distance of the modified Laplacian in pixels (1–4); larger steps see coarser texture.
+    pub step_px: u32,
+    /// Noise floor on the peak focus energy (window mean, grey levels); absent = the measure's
+    /// own default. Raise it for noisy sensors.
+    pub min_energy: Option<f32>,
+    /// Which quantile of a band's valid depths the obstacle summary reports (0 = minimum).
+    pub band_quantile: f32,
+    /// Valid pixels a band needs before it reports a depth.
+    pub band_min_pixels: u32,
+    /// Worker threads of the depth computation (0 = one per core).
+    pub threads: usize,
+}
+
+impl Default for DffConfig {
+    fn default() -> Self {
+        Self {
+            measure: FocusMeasure::ModifiedLaplacian,
+            window_px: 9,
+            min_confidence: 0.4,
+            bands: 16,
+            step_px: 2,
+            min_energy: None,
+            band_quantile: 0.05,
+            band_min_pixels: 50,
+            threads: 2,
+        }
+    }
+}
+
+impl DffConfig {
+    /// The obstacle bands this section asks for.
+    #[must_use]
+    pub fn band_config(&self) -> BandConfig {
+        BandConfig {
+            count: self.bands,
+            quantile: self.band_quantile,
+            min_pixels: self.band_min_pixels,
+            rows: None,
+        }
+    }
+
+    /// The noise floor in use: `min-energy`, else the measure's default.
+    #[must_use]
+    pub fn min_energy(&self) -> f32 {
+        self.min_energy
+            .unwrap_or_else(|| self.measure.default_min_energy())
+    }
+
+    pub(crate) fn validate(&self) -> Result<(), ConfigError> {
+        if self.window_px.is_multiple_of(2) || !WINDOW_PX.contains(&self.window_px) {
+            return invalid(
+                "dff.window-px",
+                format!(
+                    "is {}; use an odd size {}–{}",
+                    self.window_px,
+                    WINDOW_PX.start(),
+                    WINDOW_PX.end()
+                ),
+            );
+        }
+        if !(0.0..=1.0).contains(&self.min_confidence) {
+            return invalid(
+                "dff.min-confidence",
+                format!("is {}; use 0–1", self.min_confidence),
+            );
+        }
+        if !(1..=MAX_BANDS).contains(&(self.bands as usize)) {
+            return invalid("dff.bands", format!("is {}; use 1–{MAX_BANDS}", self.bands));
+        }
+        if !STEP_PX.contains(&self.step_px) {
+            return invalid(
+                "dff.step-px",
+                format!(
+                    "is {}; use {}–{}",
+                    self.step_px,
+                    STEP_PX.start(),
+                    STEP_PX.end()
+                ),
+            );
+        }
+        if self
+            .min_energy
+            .is_some_and(|e| !(e.is_finite() && (0.0..1e6).contains(&e)))
+        {
+            return invalid(
+                "dff.min-energy",
+                format!(
+                    "is {:?}; use a finite value ≥ 0 or leave it out",
+                    self.min_energy
+                ),
+            );
+        }
+        if !(0.0..=1.0).contains(&self.band_quantile) {
+            return invalid(
+                "dff.band-quantile",
+                format!("is {}; use 0–1 (0.05 is a good start)", self.band_quantile),
+            );
+        }
+        if self.band_min_pixels > 1 << 24 {
+            return invalid(
+                "dff.band-min-pixels",
+                format!("is {}; use at most 16777216", self.band_min_pixels),
+            );
+        }
+        if self.threads > 256 {
+            return invalid("dff.threads", format!("is {}; use 0–256", self.threads));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn measures_have_one_name_each_and_parse_from_it() {
+        for m in FocusMeasure::ALL {
+            assert_eq!(m.name().parse::<FocusMeasure>(), Ok(m));
+            assert_eq!(
+                m.pertuz_name().to_lowercase().parse::<FocusMeasure>(),
+                Ok(m)
+            );
+            let toml = format!("measure = \"{m}\"\n");
+            let d: DffConfig = toml::from_str(&toml).unwrap();
+            assert_eq!(d.measure, m);
+        }
+        assert!("fft".parse::<FocusMeasure>().is_err());
+    }
+}

@@ -1,0 +1,287 @@
+//! What every depth producer derives from a depth map, written once: the invalid value, the
+//! obstacle bands the robot's avoidance loop reads (nearest confident depth, coverage and
+//! angles per vertical band, like a laser scan), and the score against ground truth.
+//!
+//! "Nearest" is a low percentile of the valid depths in a band rather than the minimum, so a
+//! handful of wrong pixels (a mis-focused edge, a reflection) cannot stop the robot.
+
+use crate::geometry::Intrinsics;
+
+/// The one invalid depth value, in every message and file (metres).
+pub const INVALID_DEPTH_M: f32 = 0.0;
+
+/// Whether `d` is a usable depth: finite and above [`INVALID_DEPTH_M`].
+#[inline]
+#[must_use]
+pub fn is_valid(d: f32) -> bool {
+    d.is_finite() && d > INVALID_DEPTH_M
+}
+
+/// Most bands an obstacle scan carries.
+pub const MAX_BANDS: usize = 32;
+
+/// Obstacle band settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BandConfig {
+    /// Number of vertical bands across the image (0 turns the summary off; at most
+    /// [`MAX_BANDS`], and never more than the image has columns).
+    pub count: u32,
+    /// Which quantile of a band's valid depths is reported, in `[0, 1]` (0 is the minimum).
+    pub quantile: f32,
+    /// A band needs at least this many valid pixels, else it reports [`INVALID_DEPTH_M`].
+    pub min_pixels: u32,
+    /// Rows `[first, last)` to look at (e.g. leave out the floor); `None` is every row.
+    pub rows: Option<(u32, u32)>,
+}
+
+impl Default for BandConfig {
+    fn default() -> Self {
+        Self {
+            count: 16,
+            quantile: 0.05,
+            min_pixels: 50,
+            rows: None,
+        }
+    }
+}
+
+/// The obstacle summary of one depth map.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ObstacleBands {
+    /// Per band, left to right: the configured low quantile of its valid depths (metres), or
+    /// [`INVALID_DEPTH_M`] where too few pixels are valid.
+    pub nearest_m: Vec<f32>,
+    /// Per band: the fraction of its pixels (all rows) with a valid depth.
+    pub coverage: Vec<f32>,
+    /// Horizontal angle of the left image edge, radians (0 when the intrinsics are unknown).
+    pub angle_min_rad: f32,
+    /// Horizontal angle of the right image edge, radians (0 when the intrinsics are unknown).
+    pub angle_max_rad: f32,
+    /// The configured band count was larger than the image is wide (or than [`MAX_BANDS`])
+    /// and was lowered to fit.
+    pub clamped: bool,
+}
+
+/// Computes [`ObstacleBands`] from depth maps; keeps its scratch between calls so the steady
+/// state does not allocate.
+#[derive(Debug, Clone, Default)]
+pub struct ObstacleScanner {
+    cfg: BandConfig,
+    scratch: Vec<f32>,
+}
+
+impl ObstacleScanner {
+    /// A scanner with these settings.
+    #[must_use]
+    pub fn new(cfg: BandConfig) -> Self {
+        Self {
+            cfg,
+            scratch: Vec::new(),
+        }
+    }
+
+    /// The settings.
+    #[must_use]
+    pub fn config(&self) -> &BandConfig {
+        &self.cfg
+    }
+
+    /// The bands of a `width × height` depth map (row-major, metres). Band `k` of `K` covers
+    /// columns `[k·W/K, (k+1)·W/K)`; `K` is the configured count, lowered to the width and to
+    /// [`MAX_BANDS`] when larger (reported in [`ObstacleBands::clamped`]).
+    ///
+    /// # Panics
+    /// When `depth_m` is shorter than `width · height`.
+    #[must_use]
+    pub fn scan(
+        &mut self,
+        depth_m: &[f32],
+        width: u32,
+        height: u32,
+        intrinsics: Option<&Intrinsics>,
+    ) -> ObstacleBands {
+        let wanted = self
+            .cfg
+            .count
+            .min(u32::try_from(MAX_BANDS).unwrap_or(u32::MAX));
+        let bands = wanted.min(width) as usize;
+        let (cols, rows) = (width as usize, height as usize);
+        let (first_row, end_row) = self.cfg.rows.map_or((0, rows), |(a, b)| {
+            ((a as usize).min(rows), (b as usize).min(rows))
+        });
+        let mut out = ObstacleBands {
+            nearest_m: vec![INVALID_DEPTH_M; bands],
+            coverage: vec![0.0; bands],
+            clamped: bands != self.cfg.count as usize,
+            ..ObstacleBands::default()
+        };
+        for band in 0..bands {
+            let (x0, x1) = (band * cols / bands, (band + 1) * cols / bands);
+            let valid = &mut self.scratch;
+            valid.clear();
+            let mut valid_all_rows = 0usize;
+            for y in 0..rows {
+                let row = &depth_m[y * cols + x0..y * cols + x1];
+                if (first_row..end_row).contains(&y) {
+                    valid.extend(row.iter().copied().filter(|&d| is_valid(d)));
+                }
+                valid_all_rows += row.iter().filter(|&&d| is_valid(d)).count();
+            }
+            #[expect(clippy::cast_precision_loss, reason = "pixel counts")]
+            {
+                out.coverage[band] = valid_all_rows as f32 / ((x1 - x0) * rows).max(1) as f32;
+            }
+            if valid.is_empty() || valid.len() < self.cfg.min_pixels as usize {
+                continue;
+            }
+            #[expect(
+                clippy::cast_precision_loss,
+                clippy::cast_possible_truncation,
+                clippy::cast_sign_loss,
+                reason = "a rank inside the band's pixel count"
+            )]
+            let rank =
+                ((valid.len() - 1) as f32 * self.cfg.quantile.clamp(0.0, 1.0)).round() as usize;
+            let (_, v, _) = valid.select_nth_unstable_by(rank, f32::total_cmp);
+            out.nearest_m[band] = *v;
+        }
+        if let Some(cam) = intrinsics.filter(|c| c.is_usable()) {
+            let (lo, hi) = cam.scaled_to(width, height).horizontal_extent_rad();
+            #[expect(clippy::cast_possible_truncation, reason = "angles in f32")]
+            {
+                out.angle_min_rad = lo as f32;
+                out.angle_max_rad = hi as f32;
+            }
+        }
+        out
+    }
+}
+
+/// A depth map scored against ground truth.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Score {
+    /// Mean of |d − t| / t over pixels with both a depth and a ground truth (NaN when none).
+    pub abs_rel: f64,
+    /// Pixels with a depth over all pixels.
+    pub coverage: f64,
+    /// Pixels scored (with both).
+    pub scored: u64,
+}
+
+/// Scores `depth` against `truth` ([`INVALID_DEPTH_M`] or non-finite: invalid in both).
+/// Pixels whose `confidence` (when given) is below `min_confidence` count as having no depth.
+#[must_use]
+pub fn score(
+    depth: &[f32],
+    confidence: Option<&[f32]>,
+    min_confidence: f32,
+    truth: &[f32],
+) -> Score {
+    let (mut err, mut scored, mut covered) = (0.0_f64, 0_u64, 0_u64);
+    for (i, (&d, &t)) in depth.iter().zip(truth).enumerate() {
+        let confident = confidence.is_none_or(|c| c.get(i).is_some_and(|&c| c >= min_confidence));
+        if !is_valid(d) || !confident {
+            continue;
+        }
+        covered += 1;
+        if is_valid(t) {
+            err += f64::from((d - t).abs() / t);
+            scored += 1;
+        }
+    }
+    #[expect(clippy::cast_precision_loss, reason = "pixel counts")]
+    Score {
+        abs_rel: if scored == 0 {
+            f64::NAN
+        } else {
+            err / scored as f64
+        },
+        coverage: covered as f64 / depth.len().max(1) as f64,
+        scored,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scanner(
+        count: u32,
+        quantile: f32,
+        min_pixels: u32,
+        rows: Option<(u32, u32)>,
+    ) -> ObstacleScanner {
+        ObstacleScanner::new(BandConfig {
+            count,
+            quantile,
+            min_pixels,
+            rows,
+        })
+    }
+
+    #[test]
+    fn bands_report_a_low_quantile_and_ignore_outliers() {
+        let (w, h) = (40, 10);
+        let mut depth = vec![3.0_f32; w * h];
+        // Band 1 (x 10..20): an obstacle at 1.0 m over half of it, plus two bogus 0.1 m pixels.
+        for y in 0..h {
+            for x in 10..15 {
+                depth[y * w + x] = 1.0;
+            }
+        }
+        depth[12] = 0.1;
+        depth[w + 13] = 0.1;
+        // Band 3 (x 30..40): nothing valid.
+        for y in 0..h {
+            for x in 30..40 {
+                depth[y * w + x] = INVALID_DEPTH_M;
+            }
+        }
+        let bands = scanner(4, 0.05, 10, None).scan(&depth, 40, 10, None);
+        assert_eq!(bands.nearest_m, vec![3.0, 1.0, 3.0, INVALID_DEPTH_M]);
+        assert_eq!(bands.coverage, vec![1.0, 1.0, 1.0, 0.0]);
+        assert!(!bands.clamped);
+        let min = scanner(4, 0.0, 10, None).scan(&depth, 40, 10, None);
+        assert!((min.nearest_m[1] - 0.1).abs() < 1e-6);
+    }
+
+    #[test]
+    fn row_range_limits_the_depths_but_not_the_coverage() {
+        let (w, h) = (8, 10);
+        let mut depth = vec![2.0_f32; w * h];
+        depth[9 * w..].fill(0.5); // the floor row
+        depth[..4].fill(INVALID_DEPTH_M);
+        let bands = scanner(2, 0.0, 1, Some((0, 9))).scan(&depth, 8, 10, None);
+        assert_eq!(bands.nearest_m, vec![2.0, 2.0]);
+        assert!(
+            (bands.coverage[0] - 0.9).abs() < 1e-6,
+            "{:?}",
+            bands.coverage
+        );
+    }
+
+    #[test]
+    fn more_bands_than_columns_are_clamped_not_refused() {
+        let bands = scanner(32, 0.05, 1, None).scan(&[1.5], 1, 1, None);
+        assert_eq!(bands.nearest_m, vec![1.5]);
+        assert!(bands.clamped);
+    }
+
+    #[test]
+    fn angles_come_from_the_intrinsics_at_the_map_size() {
+        let k = Intrinsics::pinhole(640, 480, 320.0);
+        let bands = scanner(4, 0.0, 1, None).scan(&[1.0; 32 * 24], 32, 24, Some(&k));
+        let quarter = std::f32::consts::FRAC_PI_4;
+        assert!((bands.angle_min_rad + quarter).abs() < 1e-6);
+        assert!((bands.angle_max_rad - quarter).abs() < 1e-6);
+    }
+
+    #[test]
+    fn score_counts_invalid_and_unconfident_as_uncovered() {
+        let s = score(&[1.0, 0.0, 2.2, 0.0], None, 0.0, &[1.0, 1.0, 2.0, 0.0]);
+        assert!((s.abs_rel - 0.05).abs() < 1e-6, "{s:?}");
+        assert!((s.coverage - 0.5).abs() < 1e-9);
+        let s = score(&[1.0, 3.0], Some(&[0.9, 0.1]), 0.5, &[1.0, 1.0]);
+        assert!(s.abs_rel.abs() < 1e-9 && (s.coverage - 0.5).abs() < 1e-9 && s.scored == 1);
+    }
+}

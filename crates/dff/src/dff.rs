@@ -1,0 +1,1661 @@
+//! The depth-from-focus driver: fused per-slice focus measure and running argmax, sub-slice
+//! peak interpolation, confidence, and the control → metric depth map.
+//!
+//! # Memory and streaming
+//!
+//! The image is cut into horizontal strips (a few dozen rows). Each strip is one parallel task:
+//! it walks every slice of the stack, computes that slice's focus measure for its rows (plus a
+//! halo of `window/2 + 1` rows of luma and energy) and folds it into per-pixel running state:
+//! the largest value so far, its slice index, the value one slice before it, the value one slice
+//! after it (filled in when the next slice arrives) and the running sum. That is everything the
+//! peak fit and the confidence need, so no full measure image is ever stored and the strip's
+//! state (six `f32`/`u32` per pixel) stays in the core's cache for the whole stack.
+//!
+//! # Peak interpolation
+//!
+//! With the focus values `f−, f0, f+` at the best slice and its neighbours, the Gaussian fit
+//! (Nayar & Nakagawa's choice) fits `ln f = a − (i − μ)² / 2σ²` through the three points:
+//! `δ = (ln f− − ln f+) / (2 (ln f− − 2 ln f0 + ln f+))`. It needs all three values positive
+//! and a strictly concave log-curve; otherwise, and when asked for, the parabolic fit
+//! `δ = (f− − f+) / (2 (f− − 2 f0 + f+))` is used. `δ` is clamped to `[−½, ½]` (with `f0` the
+//! maximum both fits stay inside that range anyway). The fractional slice index `i0 + δ` maps
+//! to a control by linear interpolation between the neighbouring slices' controls and then to
+//! metres through [`LensModel::in_focus_distance_m`].
+//!
+//! # Confidence
+//!
+//! `confidence = 1 − mean(f) / max(f)` over the focus curve of the pixel: 0 for a flat curve
+//! (no focus cue: textureless, or noise only), approaching 1 for a single sharp peak over a
+//! dark background. A pixel is invalid — depth [`INVALID_DEPTH_M`] and confidence 0 — when its
+//! peak energy is below the noise floor `min_energy`, when the peak lies on the first or last
+//! slice (the true focus may be beyond the sweep; configurable), when the confidence is below
+//! `min_confidence`, or when the lens model puts the focus at infinity.
+
+#![expect(
+    clippy::inline_always,
+    reason = "the kernels must be inlined into the pulp-dispatched strip pass to be compiled \
+              with its SIMD target features; a plain #[inline] leaves them at the SSE2 baseline"
+)]
+
+use focusd_core::config::{self, FocusMeasure};
+use focusd_core::depthmap::INVALID_DEPTH_M;
+use focusd_core::format::SliceFormat;
+use focusd_core::optics::LensModel;
+use rayon::prelude::*;
+
+use crate::measure::{measure_strip, ImageGeom, RowSink, StripScratch};
+
+/// How the focus curve's peak is refined between slices.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub enum PeakInterpolation {
+    /// The best slice as it is.
+    None,
+    /// Parabola through the peak and its two neighbours.
+    Parabolic,
+    /// Gaussian through the peak and its two neighbours (parabola in `ln f`), falling back to
+    /// the parabola where the logarithm is undefined or not concave.
+    #[default]
+    Gaussian,
+}
+
+/// Focus-breathing alignment: slice `n` is resampled at `c + scale[n] · (p − c)` (bilinear)
+/// before measuring, where `c` is the principal point. `scale[n]` is the slice's magnification
+/// relative to the reference slice (a calibrated input; `1.0` leaves a slice as it is).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SliceAlignment {
+    /// Principal point x in pixels.
+    pub cx_px: f32,
+    /// Principal point y in pixels.
+    pub cy_px: f32,
+    /// Magnification per slice, in stack order; each in `[0.8, 1.25]`.
+    pub scale: Vec<f32>,
+}
+
+/// Depth-from-focus settings: the `[dff]` section ([`DffParams::from_config`]) plus the knobs
+/// a configuration file does not set (interpolation, edge peaks, the breathing alignment).
+#[derive(Debug, Clone, PartialEq)]
+pub struct DffParams {
+    /// Focus measure operator.
+    pub measure: FocusMeasure,
+    /// Side of the square focus window in pixels; odd, within [`config::WINDOW_PX`].
+    pub window_px: u32,
+    /// Tap distance of the modified Laplacian (Nayar's `step`), 1–4 pixels: larger steps
+    /// respond to coarser texture, which survives better in smooth or low-contrast surfaces.
+    pub step_px: u32,
+    /// Peak refinement between slices.
+    pub interpolation: PeakInterpolation,
+    /// Noise floor on the peak focus energy (window mean, luma in grey levels); pixels below it
+    /// are textureless and invalid.
+    pub min_energy: f32,
+    /// Pixels with a lower confidence get [`INVALID_DEPTH_M`] and confidence 0.
+    pub min_confidence: f32,
+    /// Accept peaks on the first or last slice (depth clamped to that slice's focus distance).
+    pub accept_edge_peaks: bool,
+    /// Focus-breathing alignment, when calibrated.
+    pub alignment: Option<SliceAlignment>,
+    /// Worker threads (0: one per core).
+    pub threads: usize,
+}
+
+impl DffParams {
+    /// The settings a `[dff]` section gives (the consumer process and offline runs use
+    /// exactly this mapping); Gaussian interpolation, no edge peaks, no alignment.
+    #[must_use]
+    pub fn from_config(d: &config::DffConfig) -> Self {
+        Self {
+            measure: d.measure,
+            window_px: d.window_px,
+            step_px: d.step_px,
+            interpolation: PeakInterpolation::Gaussian,
+            min_energy: d.min_energy(),
+            min_confidence: d.min_confidence,
+            accept_edge_peaks: false,
+            alignment: None,
+            threads: d.threads,
+        }
+    }
+
+    /// Defaults for a measure: 9-pixel window, modified-Laplacian step 2, Gaussian
+    /// interpolation, the measure's noise floor, confidence ≥ 0.4, two threads (the best
+    /// trade-off measured on the simulator's `dslr` scenes; see the `sim_accuracy` example).
+    #[must_use]
+    pub fn for_measure(measure: FocusMeasure) -> Self {
+        Self {
+            measure,
+            window_px: 9,
+            step_px: 2,
+            interpolation: PeakInterpolation::Gaussian,
+            min_energy: measure.default_min_energy(),
+            min_confidence: 0.4,
+            accept_edge_peaks: false,
+            alignment: None,
+            threads: 2,
+        }
+    }
+}
+
+impl Default for DffParams {
+    fn default() -> Self {
+        Self::for_measure(FocusMeasure::default())
+    }
+}
+
+/// A focal stack borrowed from a shared-memory sample or a buffer.
+#[derive(Debug, Clone, Copy)]
+pub struct FocalStack<'a> {
+    pixels: &'a [u8],
+    width: u32,
+    height: u32,
+    row_stride_bytes: usize,
+    controls: &'a [i32],
+    format: SliceFormat,
+}
+
+/// Why a [`FocalStack`] could not be made.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum FocalStackError {
+    /// Zero width or height.
+    #[error("the stack is {width}x{height} pixels; both sides must be at least 1")]
+    Empty {
+        /// Width.
+        width: u32,
+        /// Height.
+        height: u32,
+    },
+    /// A row stride shorter than a packed row.
+    #[error("row stride {stride} bytes is shorter than one {format:?} row of {width} pixels ({} bytes); pass at least that", format.bytes_per_pixel() as u64 * u64::from(*width))]
+    Stride {
+        /// Given stride.
+        stride: usize,
+        /// Width.
+        width: u32,
+        /// Pixel format.
+        format: SliceFormat,
+    },
+    /// YUYV with an odd width (a 4:2:2 pair would be split).
+    #[error("a YUYV stack must have an even width, not {width}; configure an even capture width")]
+    OddYuyvWidth {
+        /// Width.
+        width: u32,
+    },
+    /// The pixel buffer does not hold `slices` images.
+    #[error("the stack buffer holds {got} bytes but {slices} slices of {height} rows at {stride} bytes need {expected}; pass one control per slice and the whole buffer")]
+    Size {
+        /// Bytes given.
+        got: usize,
+        /// Bytes needed.
+        expected: usize,
+        /// Slices (one per control).
+        slices: usize,
+        /// Rows per slice.
+        height: u32,
+        /// Row stride.
+        stride: usize,
+    },
+}
+
+impl<'a> FocalStack<'a> {
+    /// A stack of `controls.len()` slices, slice-major `[N][height][row_stride_bytes]` with
+    /// packed RGB24 pixels; `controls[n]` is the focus control value slice `n` was taken at.
+    ///
+    /// # Errors
+    /// [`FocalStackError`] when the sizes do not add up.
+    pub fn new(
+        pixels: &'a [u8],
+        width: u32,
+        height: u32,
+        row_stride_bytes: usize,
+        controls: &'a [i32],
+    ) -> Result<Self, FocalStackError> {
+        Self::with_format(
+            pixels,
+            width,
+            height,
+            row_stride_bytes,
+            controls,
+            SliceFormat::Rgb24,
+        )
+    }
+
+    /// Like [`FocalStack::new`] for slices in `format`.
+    ///
+    /// # Errors
+    /// [`FocalStackError`] when the sizes do not add up, or a YUYV width is odd.
+    pub fn with_format(
+        pixels: &'a [u8],
+        width: u32,
+        height: u32,
+        row_stride_bytes: usize,
+        controls: &'a [i32],
+        format: SliceFormat,
+    ) -> Result<Self, FocalStackError> {
+        if width == 0 || height == 0 {
+            return Err(FocalStackError::Empty { width, height });
+        }
+        if format == SliceFormat::Yuyv && width % 2 == 1 {
+            return Err(FocalStackError::OddYuyvWidth { width });
+        }
+        if row_stride_bytes < format.bytes_per_pixel() * width as usize {
+            return Err(FocalStackError::Stride {
+                stride: row_stride_bytes,
+                width,
+                format,
+            });
+        }
+        let expected = controls.len() * height as usize * row_stride_bytes;
+        if pixels.len() < expected {
+            return Err(FocalStackError::Size {
+                got: pixels.len(),
+                expected,
+                slices: controls.len(),
+                height,
+                stride: row_stride_bytes,
+            });
+        }
+        Ok(Self {
+            pixels,
+            width,
+            height,
+            row_stride_bytes,
+            controls,
+            format,
+        })
+    }
+
+    /// A packed stack (`row_stride_bytes == 3 · width`).
+    ///
+    /// # Errors
+    /// [`FocalStackError`] when the sizes do not add up.
+    pub fn packed(
+        pixels: &'a [u8],
+        width: u32,
+        height: u32,
+        controls: &'a [i32],
+    ) -> Result<Self, FocalStackError> {
+        Self::new(pixels, width, height, 3 * width as usize, controls)
+    }
+
+    /// Number of slices.
+    #[must_use]
+    pub fn slices(&self) -> usize {
+        self.controls.len()
+    }
+
+    /// Width in pixels.
+    #[must_use]
+    pub fn width(&self) -> u32 {
+        self.width
+    }
+
+    /// Height in pixels.
+    #[must_use]
+    pub fn height(&self) -> u32 {
+        self.height
+    }
+
+    /// Focus control per slice.
+    #[must_use]
+    pub fn controls(&self) -> &'a [i32] {
+        self.controls
+    }
+
+    /// Pixel format of the slices.
+    #[must_use]
+    pub fn format(&self) -> SliceFormat {
+        self.format
+    }
+
+    /// Bytes from one row to the next.
+    #[must_use]
+    pub fn row_stride_bytes(&self) -> usize {
+        self.row_stride_bytes
+    }
+
+    /// The bytes of slice `n` (`height` rows of `row_stride_bytes`).
+    ///
+    /// # Panics
+    /// When `n` is not below [`FocalStack::slices`].
+    #[must_use]
+    #[inline(always)]
+    pub fn slice_bytes(&self, n: usize) -> &'a [u8] {
+        let bytes = self.height as usize * self.row_stride_bytes;
+        &self.pixels[n * bytes..(n + 1) * bytes]
+    }
+}
+
+/// Why a [`DepthFromFocus`] could not be set up.
+#[derive(Debug, thiserror::Error)]
+pub enum DffParamsError {
+    /// Zero-sized image.
+    #[error("the image is {width}x{height} pixels; both sides must be at least 1")]
+    Empty {
+        /// Width.
+        width: u32,
+        /// Height.
+        height: u32,
+    },
+    /// Even or out-of-range window.
+    #[error("focus window {0} px is not allowed; use an odd size from {lo} to {hi}", lo = config::WINDOW_PX.start(), hi = config::WINDOW_PX.end())]
+    Window(u32),
+    /// Laplacian step out of range.
+    #[error("modified-Laplacian step {0} px is not allowed; use {lo} to {hi}", lo = config::STEP_PX.start(), hi = config::STEP_PX.end())]
+    Step(u32),
+    /// A threshold that is not a finite number in range.
+    #[error("dff.{name} = {value} is not allowed; use a finite value {range}")]
+    Threshold {
+        /// Key name.
+        name: &'static str,
+        /// Value given.
+        value: f32,
+        /// Allowed range in words.
+        range: &'static str,
+    },
+    /// A bad alignment table.
+    #[error("focus-breathing scale {value} for slice {slice} is outside [0.8, 1.25]; recalibrate the alignment")]
+    AlignmentScale {
+        /// Slice index.
+        slice: usize,
+        /// Value given.
+        value: f32,
+    },
+    /// The worker pool could not start.
+    #[error("could not start {threads} depth-from-focus worker threads: {source}")]
+    ThreadPool {
+        /// Threads asked for.
+        threads: usize,
+        /// Cause.
+        source: rayon::ThreadPoolBuildError,
+    },
+}
+
+/// Why one [`DepthFromFocus::compute`] failed.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum DffError {
+    /// Stack size differs from the workspace's.
+    #[error("the stack is {got_width}x{got_height} but this depth-from-focus workspace was made for {width}x{height}; make a new one for the new size")]
+    Geometry {
+        /// Stack width.
+        got_width: u32,
+        /// Stack height.
+        got_height: u32,
+        /// Workspace width.
+        width: u32,
+        /// Workspace height.
+        height: u32,
+    },
+    /// Too few slices for a peak.
+    #[error("the stack has {0} slices; depth from focus needs at least 3")]
+    TooFewSlices(usize),
+    /// Controls that do not sweep in one direction.
+    #[error("focus controls must be strictly increasing or strictly decreasing along the stack, but slice {index} has {value} after {previous}; sort the slices by focus")]
+    NotMonotonic {
+        /// Slice index.
+        index: usize,
+        /// Its control.
+        value: i32,
+        /// The previous slice's control.
+        previous: i32,
+    },
+    /// Output buffer of the wrong size.
+    #[error("the {name} output holds {got} values but the image has {expected} pixels")]
+    Output {
+        /// Which output.
+        name: &'static str,
+        /// Values given.
+        got: usize,
+        /// Pixels.
+        expected: usize,
+    },
+    /// Alignment table of the wrong length.
+    #[error("the focus-breathing alignment has {got} scales but the stack has {slices} slices; calibrate it for this sweep")]
+    AlignmentLength {
+        /// Scales configured.
+        got: usize,
+        /// Slices in the stack.
+        slices: usize,
+    },
+}
+
+/// Pixel counts of one depth map.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct DffStats {
+    /// Pixels in the image.
+    pub pixels: u64,
+    /// Pixels with a depth.
+    pub valid: u64,
+    /// Peak focus energy below the noise floor (textureless).
+    pub below_noise_floor: u64,
+    /// Peak on the first or last slice (rejected).
+    pub edge_peaks: u64,
+    /// Confidence below `min_confidence`.
+    pub low_confidence: u64,
+    /// Focus at or beyond infinity according to the lens model.
+    pub out_of_range: u64,
+}
+
+impl DffStats {
+    /// Fraction of pixels with a depth.
+    #[must_use]
+    #[expect(clippy::cast_precision_loss, reason = "a ratio of pixel counts")]
+    pub fn coverage(&self) -> f64 {
+        if self.pixels == 0 {
+            0.0
+        } else {
+            self.valid as f64 / self.pixels as f64
+        }
+    }
+
+    fn add(&mut self, o: &Self) {
+        self.pixels += o.pixels;
+        self.valid += o.valid;
+        self.below_noise_floor += o.below_noise_floor;
+        self.edge_peaks += o.edge_peaks;
+        self.low_confidence += o.low_confidence;
+        self.out_of_range += o.out_of_range;
+    }
+}
+
+/// Running per-pixel state of one strip.
+#[derive(Debug, Default)]
+struct Strip {
+    r0: usize,
+    r1: usize,
+    scratch: StripScratch,
+    best: Vec<f32>,
+    best_idx: Vec<u32>,
+    left: Vec<f32>,
+    right: Vec<f32>,
+    prev: Vec<f32>,
+    sum: Vec<f32>,
+    /// Measure rows of one slice in its own (breathing) geometry, before the warp.
+    warp: Vec<f32>,
+}
+
+impl Strip {
+    /// The sink that folds slice `s`'s measure rows into this strip's state, and the scratch
+    /// the measure needs (borrowed apart).
+    #[inline(always)]
+    fn state_sink(&mut self, width: usize, s: usize) -> (StateSink<'_>, &mut StripScratch) {
+        let Self {
+            r0,
+            scratch,
+            best,
+            best_idx,
+            left,
+            right,
+            prev,
+            sum,
+            ..
+        } = self;
+        (
+            StateSink {
+                width,
+                r0: *r0,
+                slice: u32::try_from(s).unwrap_or(u32::MAX),
+                best,
+                best_idx,
+                left,
+                right,
+                prev,
+                sum,
+            },
+            scratch,
+        )
+    }
+}
+
+/// Rows per strip: small enough that a strip's state and scratch stay in a core's L2, large
+/// enough that the halo (window/2 + 1 rows above and below) is a small overhead.
+const STRIP_ROWS: usize = 64;
+
+/// A reusable depth-from-focus workspace for one image size.
+#[derive(Debug)]
+pub struct DepthFromFocus {
+    width: usize,
+    height: usize,
+    cfg: DffParams,
+    strips: Vec<Strip>,
+    pool: rayon::ThreadPool,
+    /// SIMD level detected at construction.
+    arch: pulp::Arch,
+    /// Per-slice column tables for the alignment: left source column and right weight.
+    align_x0: Vec<u32>,
+    align_fx: Vec<f32>,
+    peak_control: Vec<f32>,
+    depth_lut: DepthLut,
+}
+
+impl DepthFromFocus {
+    /// A workspace for `width × height` stacks.
+    ///
+    /// # Errors
+    /// [`DffParamsError`] for an unusable configuration.
+    pub fn new(width: u32, height: u32, cfg: DffParams) -> Result<Self, DffParamsError> {
+        if width == 0 || height == 0 {
+            return Err(DffParamsError::Empty { width, height });
+        }
+        if cfg.window_px.is_multiple_of(2) || !config::WINDOW_PX.contains(&cfg.window_px) {
+            return Err(DffParamsError::Window(cfg.window_px));
+        }
+        if !config::STEP_PX.contains(&cfg.step_px) {
+            return Err(DffParamsError::Step(cfg.step_px));
+        }
+        if !(cfg.min_energy.is_finite() && cfg.min_energy >= 0.0) {
+            return Err(DffParamsError::Threshold {
+                name: "min-energy",
+                value: cfg.min_energy,
+                range: "≥ 0",
+            });
+        }
+        if !(0.0..=1.0).contains(&cfg.min_confidence) {
+            return Err(DffParamsError::Threshold {
+                name: "min-confidence",
+                value: cfg.min_confidence,
+                range: "in [0, 1]",
+            });
+        }
+        if let Some(a) = &cfg.alignment {
+            if let Some((slice, &value)) = a
+                .scale
+                .iter()
+                .enumerate()
+                .find(|(_, s)| !(0.8..=1.25).contains(*s))
+            {
+                return Err(DffParamsError::AlignmentScale { slice, value });
+            }
+        }
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(cfg.threads)
+            .thread_name(|i| format!("focus-dff-{i}"))
+            .build()
+            .map_err(|source| DffParamsError::ThreadPool {
+                threads: cfg.threads,
+                source,
+            })?;
+        let (w, h) = (width as usize, height as usize);
+        let strips = (0..h.div_ceil(STRIP_ROWS))
+            .map(|i| {
+                let r0 = i * STRIP_ROWS;
+                let r1 = (r0 + STRIP_ROWS).min(h);
+                let n = (r1 - r0) * w;
+                Strip {
+                    r0,
+                    r1,
+                    best: vec![0.0; n],
+                    best_idx: vec![0; n],
+                    left: vec![0.0; n],
+                    right: vec![0.0; n],
+                    prev: vec![0.0; n],
+                    sum: vec![0.0; n],
+                    ..Strip::default()
+                }
+            })
+            .collect();
+        Ok(Self {
+            width: w,
+            height: h,
+            cfg,
+            strips,
+            pool,
+            arch: pulp::Arch::new(),
+            align_x0: Vec::new(),
+            align_fx: Vec::new(),
+            peak_control: vec![f32::NAN; w * h],
+            depth_lut: DepthLut::default(),
+        })
+    }
+
+    /// Replaces the focus-breathing alignment (per stack, when the sweep changes). Checked by
+    /// the next [`DepthFromFocus::compute`].
+    pub fn set_alignment(&mut self, alignment: Option<SliceAlignment>) {
+        self.cfg.alignment = alignment;
+    }
+
+    /// The configuration in use.
+    #[must_use]
+    pub fn config(&self) -> &DffParams {
+        &self.cfg
+    }
+
+    /// Image width in pixels.
+    #[must_use]
+    pub fn width(&self) -> u32 {
+        u32::try_from(self.width).unwrap_or(u32::MAX)
+    }
+
+    /// Image height in pixels.
+    #[must_use]
+    pub fn height(&self) -> u32 {
+        u32::try_from(self.height).unwrap_or(u32::MAX)
+    }
+
+    /// The interpolated focus control at each pixel's peak from the last
+    /// [`compute`](Self::compute) (NaN where the depth is invalid): the input of the lens focus
+    /// calibration.
+    #[must_use]
+    pub fn peak_control(&self) -> &[f32] {
+        &self.peak_control
+    }
+
+    /// Computes depth and confidence for one stack into the caller's buffers (e.g. a loaned
+    /// shared-memory sample), each `width · height` values row-major.
+    ///
+    /// # Errors
+    /// [`DffError`] when the stack or the buffers do not fit this workspace.
+    pub fn compute(
+        &mut self,
+        stack: &FocalStack<'_>,
+        lens: &LensModel,
+        out_depth_m: &mut [f32],
+        out_confidence: &mut [f32],
+    ) -> Result<DffStats, DffError> {
+        let (w, h) = (self.width, self.height);
+        if stack.width as usize != w || stack.height as usize != h {
+            return Err(DffError::Geometry {
+                got_width: stack.width,
+                got_height: stack.height,
+                width: self.width(),
+                height: self.height(),
+            });
+        }
+        let n = stack.slices();
+        if n < 3 {
+            return Err(DffError::TooFewSlices(n));
+        }
+        check_monotonic(stack.controls)?;
+        for (name, got) in [
+            ("depth", out_depth_m.len()),
+            ("confidence", out_confidence.len()),
+        ] {
+            if got != w * h {
+                return Err(DffError::Output {
+                    name,
+                    got,
+                    expected: w * h,
+                });
+            }
+        }
+        let aligned = self.prepare_alignment(n)?;
+        let alignment = self
+            .cfg
+            .alignment
+            .as_ref()
+            .filter(|_| aligned)
+            .map(|a| (a.cy_px, a.scale.as_slice()));
+        let geom = ImageGeom {
+            width: w,
+            height: h,
+            row_stride_bytes: stack.row_stride_bytes,
+            format: stack.format,
+        };
+        let cfg = &self.cfg;
+        let half = (cfg.window_px / 2) as usize;
+        let (x0_all, fx_all) = (&self.align_x0, &self.align_fx);
+        let chunk = STRIP_ROWS * w;
+        let strips = &mut self.strips;
+        let arch = self.arch;
+        self.depth_lut.fill(stack.controls, lens);
+        let depth_lut = &self.depth_lut;
+        let stats = self.pool.install(|| {
+            strips
+                .par_iter_mut()
+                .zip(out_depth_m.par_chunks_mut(chunk))
+                .zip(out_confidence.par_chunks_mut(chunk))
+                .zip(self.peak_control.par_chunks_mut(chunk))
+                .map(|(((strip, depth), conf), peak)| {
+                    arch.dispatch(StripPass {
+                        strip: &mut *strip,
+                        stack,
+                        geom,
+                        measure: cfg.measure,
+                        half,
+                        step: cfg.step_px as usize,
+                        alignment,
+                        x0_all,
+                        fx_all,
+                    });
+                    finish_strip(strip, w, cfg, stack.controls, depth_lut, depth, conf, peak)
+                })
+                .reduce(DffStats::default, |mut a, b| {
+                    a.add(&b);
+                    a
+                })
+        });
+        Ok(stats)
+    }
+
+    /// Fills the column tables for the alignment; returns whether to align.
+    fn prepare_alignment(&mut self, slices: usize) -> Result<bool, DffError> {
+        let Some(a) = &self.cfg.alignment else {
+            return Ok(false);
+        };
+        if a.scale.len() != slices {
+            return Err(DffError::AlignmentLength {
+                got: a.scale.len(),
+                slices,
+            });
+        }
+        let w = self.width;
+        self.align_x0.resize(slices * w, 0);
+        self.align_fx.resize(slices * w, 0.0);
+        for (s, &scale) in a.scale.iter().enumerate() {
+            for x in 0..w {
+                #[expect(clippy::cast_precision_loss, reason = "pixel indices < 2^24")]
+                let xs = a.cx_px + scale * (x as f32 - a.cx_px);
+                let (x0, _, t) = crate::measure::bilinear_tap(xs, w);
+                self.align_x0[s * w + x] = u32::try_from(x0).unwrap_or(u32::MAX);
+                self.align_fx[s * w + x] = t;
+            }
+        }
+        Ok(true)
+    }
+}
+
+fn check_monotonic(controls: &[i32]) -> Result<(), DffError> {
+    let increasing = controls[1] > controls[0];
+    for (i, pair) in controls.windows(2).enumerate() {
+        let ok = if increasing {
+            pair[1] > pair[0]
+        } else {
+            pair[1] < pair[0]
+        };
+        if !ok {
+            return Err(DffError::NotMonotonic {
+                index: i + 1,
+                value: pair[1],
+                previous: pair[0],
+            });
+        }
+    }
+    Ok(())
+}
+
+/// One strip over every slice of a stack: the unit of parallel work. Dispatched through
+/// [`pulp::Arch::dispatch`] so that it and every kernel inlined into it are compiled once per
+/// SIMD level (AVX2 + FMA where the CPU has it; the crate's baseline target is plain SSE2).
+struct StripPass<'a> {
+    strip: &'a mut Strip,
+    stack: &'a FocalStack<'a>,
+    geom: ImageGeom,
+    measure: FocusMeasure,
+    half: usize,
+    step: usize,
+    alignment: Option<(f32, &'a [f32])>,
+    x0_all: &'a [u32],
+    fx_all: &'a [f32],
+}
+
+impl pulp::WithSimd for StripPass<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _simd: S) {
+        let w = self.geom.width;
+        for s in 0..self.stack.slices() {
+            match self.alignment {
+                Some((cy, scales)) if (scales[s] - 1.0).abs() > f32::EPSILON => {
+                    warp_slice(
+                        self.strip,
+                        self.stack.slice_bytes(s),
+                        self.geom,
+                        self.measure,
+                        self.half,
+                        self.step,
+                        s,
+                        (
+                            scales[s],
+                            cy,
+                            &self.x0_all[s * w..(s + 1) * w],
+                            &self.fx_all[s * w..(s + 1) * w],
+                        ),
+                    );
+                }
+                _ => run_slice(
+                    self.strip,
+                    self.stack.slice_bytes(s),
+                    self.geom,
+                    self.measure,
+                    self.half,
+                    self.step,
+                    s,
+                ),
+            }
+        }
+    }
+}
+
+/// Collects measure rows `[r0, r1)` of one slice into a buffer.
+struct BufferSink<'a> {
+    out: &'a mut [f32],
+    width: usize,
+    r0: usize,
+}
+
+impl RowSink for BufferSink<'_> {
+    #[inline(always)]
+    fn row(&mut self, y: usize, row: &[f32]) {
+        let o = (y - self.r0) * self.width;
+        self.out[o..o + self.width].copy_from_slice(row);
+    }
+}
+
+/// Folds a breathing slice into the strip: its focus measure is computed on its own pixels
+/// (no resampling of the image, whose interpolation would smooth away the very detail the
+/// measure responds to, by an amount that varies with the sub-pixel phase) and the
+/// window-averaged measure, which is smooth on the scale of a pixel, is resampled (bilinear) at
+/// `c + scale · (p − c)` into the reference grid.
+#[inline(always)]
+#[expect(clippy::too_many_arguments, reason = "internal kernel entry")]
+fn warp_slice(
+    strip: &mut Strip,
+    slice: &[u8],
+    geom: ImageGeom,
+    measure: FocusMeasure,
+    half: usize,
+    step: usize,
+    s: usize,
+    (scale, cy, x0, fx): (f32, f32, &[u32], &[f32]),
+) {
+    let (w, h) = (geom.width, geom.height);
+    let (r0, r1) = (strip.r0, strip.r1);
+    #[expect(clippy::cast_precision_loss, reason = "row indices are far below 2^24")]
+    let src_y = |y: usize| crate::measure::bilinear_tap(cy + scale * (y as f32 - cy), h);
+    let (first, _, _) = src_y(r0);
+    let (_, last, _) = src_y(r1 - 1);
+    let (sr0, sr1) = (first.min(last), first.max(last) + 1);
+    let rows = sr1 - sr0;
+    let mut warp = std::mem::take(&mut strip.warp);
+    warp.resize(rows * w, 0.0);
+    let mut sink = BufferSink {
+        out: &mut warp,
+        width: w,
+        r0: sr0,
+    };
+    measure_strip(
+        slice,
+        geom,
+        measure,
+        half,
+        step,
+        sr0,
+        sr1,
+        &mut strip.scratch,
+        &mut sink,
+    );
+    let (mut state, scratch) = strip.state_sink(w, s);
+    let row = scratch.row_buffer(w);
+    for y in r0..r1 {
+        let (ya, yb, ty) = src_y(y);
+        let ra = &warp[(ya - sr0) * w..(ya - sr0 + 1) * w];
+        let rb = &warp[(yb - sr0) * w..(yb - sr0 + 1) * w];
+        for ((o, &xa), &tx) in row.iter_mut().zip(x0).zip(fx) {
+            let xa = xa as usize;
+            let xb = (xa + 1).min(w - 1);
+            let top = ra[xa] + tx * (ra[xb] - ra[xa]);
+            let bot = rb[xa] + tx * (rb[xb] - rb[xa]);
+            *o = top + ty * (bot - top);
+        }
+        state.row(y, row);
+    }
+    strip.warp = warp;
+}
+
+/// Folds slice `s` of the stack into the strip's running state.
+#[inline(always)]
+fn run_slice(
+    strip: &mut Strip,
+    slice: &[u8],
+    geom: ImageGeom,
+    measure: FocusMeasure,
+    half: usize,
+    step: usize,
+    s: usize,
+) {
+    let (r0, r1) = (strip.r0, strip.r1);
+    let (mut sink, scratch) = strip.state_sink(geom.width, s);
+    measure_strip(slice, geom, measure, half, step, r0, r1, scratch, &mut sink);
+}
+
+/// Folds measure rows into the running per-pixel state.
+struct StateSink<'a> {
+    width: usize,
+    r0: usize,
+    slice: u32,
+    best: &'a mut [f32],
+    best_idx: &'a mut [u32],
+    left: &'a mut [f32],
+    right: &'a mut [f32],
+    prev: &'a mut [f32],
+    sum: &'a mut [f32],
+}
+
+impl RowSink for StateSink<'_> {
+    #[inline(always)]
+    fn row(&mut self, y: usize, row: &[f32]) {
+        let o = (y - self.r0) * self.width;
+        let range = o..o + self.width;
+        if self.slice == 0 {
+            self.best[range.clone()].copy_from_slice(row);
+            self.best_idx[range.clone()].fill(0);
+            self.left[range.clone()].copy_from_slice(row);
+            self.right[range.clone()].copy_from_slice(row);
+            self.prev[range.clone()].copy_from_slice(row);
+            self.sum[range].copy_from_slice(row);
+            return;
+        }
+        update_row(
+            row,
+            self.slice,
+            &mut self.best[range.clone()],
+            &mut self.best_idx[range.clone()],
+            &mut self.left[range.clone()],
+            &mut self.right[range.clone()],
+            &mut self.prev[range.clone()],
+            &mut self.sum[range],
+        );
+    }
+}
+
+/// The streaming argmax step for one row; branch-free so it vectorises.
+#[expect(clippy::too_many_arguments, reason = "one slice per state array")]
+#[inline(always)]
+fn update_row(
+    row: &[f32],
+    s: u32,
+    best: &mut [f32],
+    best_idx: &mut [u32],
+    left: &mut [f32],
+    right: &mut [f32],
+    prev: &mut [f32],
+    sum: &mut [f32],
+) {
+    let n = row.len();
+    let (best, best_idx, left, right, prev, sum) = (
+        &mut best[..n],
+        &mut best_idx[..n],
+        &mut left[..n],
+        &mut right[..n],
+        &mut prev[..n],
+        &mut sum[..n],
+    );
+    // Selects as bit masks: the compiler keeps them branch-free and vectorises the loop
+    // (with `if`s it emits unpredictable branches).
+    let pick = |mask: u32, yes: f32, no: f32| {
+        f32::from_bits((yes.to_bits() & mask) | (no.to_bits() & !mask))
+    };
+    for i in 0..n {
+        let f = row[i];
+        let next_mask = 0_u32.wrapping_sub(u32::from(best_idx[i].wrapping_add(1) == s));
+        let better = 0_u32.wrapping_sub(u32::from(f > best[i]));
+        let r = pick(next_mask, f, right[i]);
+        left[i] = pick(better, prev[i], left[i]);
+        right[i] = pick(better, f, r);
+        best[i] = pick(better, f, best[i]);
+        best_idx[i] = (s & better) | (best_idx[i] & !better);
+        prev[i] = f;
+        sum[i] += f;
+    }
+}
+
+/// Sub-slice offset of the peak from the focus values at the best slice and its neighbours.
+#[must_use]
+pub fn peak_offset(left: f32, peak: f32, right: f32, method: PeakInterpolation) -> f32 {
+    let parabolic = || {
+        let den = left - 2.0 * peak + right;
+        if den < 0.0 {
+            (0.5 * (left - right) / den).clamp(-0.5, 0.5)
+        } else {
+            0.0
+        }
+    };
+    match method {
+        PeakInterpolation::None => 0.0,
+        PeakInterpolation::Parabolic => parabolic(),
+        PeakInterpolation::Gaussian => {
+            if left > 0.0 && peak > 0.0 && right > 0.0 {
+                let (a, b, c) = (left.ln(), peak.ln(), right.ln());
+                let den = a - 2.0 * b + c;
+                if den < 0.0 {
+                    return (0.5 * (a - c) / den).clamp(-0.5, 0.5);
+                }
+            }
+            parabolic()
+        }
+    }
+}
+
+/// Focus control at a fractional slice index (linear between neighbouring slices).
+fn control_at(controls: &[i32], index: f32) -> f64 {
+    let last = controls.len() - 1;
+    #[expect(clippy::cast_precision_loss, reason = "slice counts are tiny")]
+    let pos = f64::from(index).clamp(0.0, last as f64);
+    #[expect(
+        clippy::cast_possible_truncation,
+        clippy::cast_sign_loss,
+        reason = "pos is clamped to [0, last]"
+    )]
+    let i0 = (pos.floor() as usize).min(last.saturating_sub(1));
+    #[expect(clippy::cast_precision_loss, reason = "slice counts are tiny")]
+    let t = pos - i0 as f64;
+    let (a, b) = (f64::from(controls[i0]), f64::from(controls[i0 + 1]));
+    a + t * (b - a)
+}
+
+/// Depth at fractional slice positions, sampled finely enough that linear interpolation is
+/// exact to far below the depth-from-focus error, so the per-pixel work has no division.
+#[derive(Debug, Default)]
+struct DepthLut {
+    /// `depth[k]` is the in-focus distance at slice position `k / STEPS` (NaN where the lens
+    /// model focuses at or beyond infinity).
+    depth: Vec<f32>,
+}
+
+impl DepthLut {
+    const STEPS: usize = 64;
+
+    fn fill(&mut self, controls: &[i32], lens: &LensModel) {
+        let len = (controls.len() - 1) * Self::STEPS + 1;
+        self.depth.clear();
+        #[expect(
+            clippy::cast_precision_loss,
+            clippy::cast_possible_truncation,
+            reason = "small table indices; depths far inside f32 range"
+        )]
+        self.depth.extend((0..len).map(|k| {
+            let pos = k as f32 / Self::STEPS as f32;
+            let d = lens.in_focus_distance_m(control_at(controls, pos));
+            if d.is_finite() && d > 0.0 {
+                d as f32
+            } else {
+                f32::NAN
+            }
+        }));
+    }
+
+    #[inline]
+    fn at(&self, pos: f32) -> f32 {
+        #[expect(clippy::cast_precision_loss, reason = "small table sizes")]
+        let t = (pos * Self::STEPS as f32).clamp(0.0, (self.depth.len() - 1) as f32);
+        #[expect(
+            clippy::cast_possible_truncation,
+            clippy::cast_sign_loss,
+            reason = "t is clamped to the table"
+        )]
+        let k = (t as usize).min(self.depth.len() - 2);
+        #[expect(clippy::cast_precision_loss, reason = "small table sizes")]
+        let frac = t - k as f32;
+        let (a, b) = (self.depth[k], self.depth[k + 1]);
+        a + frac * (b - a)
+    }
+}
+
+/// Turns a strip's running state into depth, confidence and peak control.
+#[expect(clippy::too_many_arguments, reason = "one output per buffer")]
+fn finish_strip(
+    strip: &Strip,
+    w: usize,
+    cfg: &DffParams,
+    controls: &[i32],
+    depth_lut: &DepthLut,
+    depth: &mut [f32],
+    conf: &mut [f32],
+    peak_control: &mut [f32],
+) -> DffStats {
+    let n = controls.len();
+    let last = u32::try_from(n - 1).unwrap_or(u32::MAX);
+    #[expect(clippy::cast_precision_loss, reason = "slice counts are tiny")]
+    let inv_n = 1.0 / n as f32;
+    // The running state holds window sums; the noise floor is on the window mean.
+    #[expect(clippy::cast_precision_loss, reason = "window areas are small")]
+    let min_sum = cfg.min_energy * (cfg.window_px * cfg.window_px) as f32;
+    let pixels = (strip.r1 - strip.r0) * w;
+    let mut stats = DffStats {
+        pixels: pixels as u64,
+        ..DffStats::default()
+    };
+    for i in 0..pixels {
+        depth[i] = INVALID_DEPTH_M;
+        conf[i] = 0.0;
+        peak_control[i] = f32::NAN;
+        let f0 = strip.best[i];
+        if f0.is_nan() || f0 <= min_sum || f0 <= 0.0 {
+            stats.below_noise_floor += 1;
+            continue;
+        }
+        let idx = strip.best_idx[i];
+        let c = (1.0 - strip.sum[i] * inv_n / f0).clamp(0.0, 1.0);
+        if c < cfg.min_confidence {
+            stats.low_confidence += 1;
+            continue;
+        }
+        let edge = idx == 0 || idx == last;
+        if edge && !cfg.accept_edge_peaks {
+            stats.edge_peaks += 1;
+            continue;
+        }
+        let delta = if edge {
+            0.0
+        } else {
+            peak_offset(strip.left[i], f0, strip.right[i], cfg.interpolation)
+        };
+        #[expect(clippy::cast_precision_loss, reason = "slice counts are tiny")]
+        let control = control_at(controls, idx as f32 + delta);
+        #[expect(clippy::cast_precision_loss, reason = "slice counts are tiny")]
+        let d = depth_lut.at(idx as f32 + delta);
+        if !(d.is_finite() && d > 0.0) {
+            stats.out_of_range += 1;
+            continue;
+        }
+        depth[i] = d;
+        #[expect(
+            clippy::cast_possible_truncation,
+            reason = "controls are far inside f32 range"
+        )]
+        {
+            peak_control[i] = control as f32;
+        }
+        conf[i] = c;
+        stats.valid += 1;
+    }
+    stats
+}
+
+#[cfg(test)]
+#[expect(
+    clippy::cast_precision_loss,
+    clippy::cast_possible_truncation,
+    clippy::many_single_char_names,
+    clippy::float_cmp,
+    clippy::cast_sign_loss,
+    reason = "test arithmetic on small images"
+)]
+mod tests {
+    use super::*;
+    use focusd_core::depthmap::{BandConfig, ObstacleScanner};
+
+    #[test]
+    fn gaussian_offset_is_exact_on_a_sampled_gaussian() {
+        for mu in [-0.4_f32, -0.1, 0.0, 0.25, 0.45] {
+            let g = |i: f32| 5.0 * (-(i - mu).powi(2) / (2.0 * 1.3_f32.powi(2))).exp();
+            let d = peak_offset(g(-1.0), g(0.0), g(1.0), PeakInterpolation::Gaussian);
+            assert!((d - mu).abs() < 1e-4, "mu {mu}: {d}");
+        }
+    }
+
+    #[test]
+    fn parabolic_offset_is_exact_on_a_parabola_and_gaussian_falls_back() {
+        let p = |i: f32| 10.0 - (i - 0.3).powi(2);
+        let d = peak_offset(p(-1.0), p(0.0), p(1.0), PeakInterpolation::Parabolic);
+        assert!((d - 0.3).abs() < 1e-5, "{d}");
+        // A zero neighbour has no logarithm: the Gaussian fit falls back to the parabola.
+        let d = peak_offset(0.0, 4.0, 2.0, PeakInterpolation::Gaussian);
+        let e = peak_offset(0.0, 4.0, 2.0, PeakInterpolation::Parabolic);
+        assert!((d - e).abs() < 1e-6 && d > 0.0, "{d} {e}");
+        // Flat curve: no offset.
+        assert!(peak_offset(3.0, 3.0, 3.0, PeakInterpolation::Gaussian).abs() < 1e-9);
+        assert!(peak_offset(1.0, 3.0, 2.0, PeakInterpolation::None).abs() < 1e-9);
+    }
+
+    #[test]
+    fn streaming_argmax_keeps_the_neighbours_of_the_peak() {
+        let curves: [&[f32]; 4] = [
+            &[1.0, 3.0, 7.0, 4.0, 2.0],
+            &[9.0, 3.0, 7.0, 4.0, 2.0],
+            &[1.0, 3.0, 2.0, 4.0, 8.0],
+            &[1.0, 5.0, 5.0, 4.0, 2.0],
+        ];
+        let expect = [(2, 3.0, 4.0), (0, 9.0, 3.0), (4, 4.0, 8.0), (1, 1.0, 5.0)];
+        let k = curves.len();
+        let (mut best, mut idx, mut left, mut right, mut prev, mut sum) = (
+            vec![0.0; k],
+            vec![0_u32; k],
+            vec![0.0; k],
+            vec![0.0; k],
+            vec![0.0; k],
+            vec![0.0; k],
+        );
+        for s in 0..5 {
+            let row: Vec<f32> = curves.iter().map(|c| c[s]).collect();
+            if s == 0 {
+                best.copy_from_slice(&row);
+                left.copy_from_slice(&row);
+                right.copy_from_slice(&row);
+                prev.copy_from_slice(&row);
+                sum.copy_from_slice(&row);
+            } else {
+                update_row(
+                    &row, s as u32, &mut best, &mut idx, &mut left, &mut right, &mut prev, &mut sum,
+                );
+            }
+        }
+        for (p, &(i, l, r)) in expect.iter().enumerate() {
+            assert_eq!(idx[p], i, "curve {p}");
+            if i != 0 {
+                assert_eq!(left[p], l, "curve {p} left");
+            }
+            if i != 4 {
+                assert_eq!(right[p], r, "curve {p} right");
+            }
+            let total: f32 = curves[p].iter().sum();
+            assert!((sum[p] - total).abs() < 1e-6);
+        }
+    }
+
+    #[test]
+    fn control_interpolation_follows_the_sweep_either_way() {
+        assert!((control_at(&[0, 10, 30], 1.5) - 20.0).abs() < 1e-9);
+        assert!((control_at(&[30, 10, 0], 0.25) - 25.0).abs() < 1e-9);
+        assert!((control_at(&[0, 10, 30], 2.0) - 30.0).abs() < 1e-9);
+    }
+
+    use crate::synthetic;
+
+    /// A fast lens over 10 µm pixels: focus from about 3 m (control 0) to 0.3 m (control 100).
+    fn test_lens() -> LensModel {
+        synthetic::lens(100)
+    }
+
+    fn sweep(n: i32) -> Vec<i32> {
+        (0..n).map(|i| i * 100 / (n - 1)).collect()
+    }
+
+    fn run(
+        cfg: DffParams,
+        w: usize,
+        h: usize,
+        depth: &[f32],
+        tex: &[f32],
+        controls: &[i32],
+    ) -> (Vec<f32>, Vec<f32>, DffStats, DepthFromFocus) {
+        let lens = test_lens();
+        let stack = synthetic::render_stack(tex, w, h, depth, &lens, controls, 1.0, 3);
+        let mut dff = DepthFromFocus::new(w as u32, h as u32, cfg).expect("config");
+        let view = FocalStack::packed(&stack, w as u32, h as u32, controls).expect("view");
+        let (mut d, mut c) = (vec![0.0; w * h], vec![0.0; w * h]);
+        let stats = dff.compute(&view, &lens, &mut d, &mut c).expect("compute");
+        (d, c, stats, dff)
+    }
+
+    fn abs_rel(depth: &[f32], truth: &[f32], mask: impl Fn(usize) -> bool) -> (f64, usize) {
+        let (mut sum, mut n) = (0.0, 0);
+        for (i, (&d, &t)) in depth.iter().zip(truth).enumerate() {
+            if mask(i) && d > 0.0 {
+                sum += f64::from((d - t).abs() / t);
+                n += 1;
+            }
+        }
+        (sum / n.max(1) as f64, n)
+    }
+
+    /// Mean absolute peak-control error in units of the slice spacing.
+    fn control_err_slices(depth: &[f32], truth: &[f32], spacing: f64) -> f64 {
+        let lens = test_lens();
+        let (mut sum, mut n) = (0.0, 0);
+        for (&d, &t) in depth.iter().zip(truth) {
+            if d > 0.0 {
+                sum += (lens.control_for_distance(f64::from(d))
+                    - lens.control_for_distance(f64::from(t)))
+                .abs();
+                n += 1;
+            }
+        }
+        sum / f64::from(n.max(1)) / spacing
+    }
+
+    #[test]
+    fn plane_depths_are_recovered_for_every_measure() {
+        let (w, h) = (48, 40);
+        let tex = synthetic::texture(w, h, 11);
+        let controls = sweep(26);
+        for plane_m in [0.45_f32, 0.9, 1.6] {
+            let depth = vec![plane_m; w * h];
+            for measure in FocusMeasure::ALL {
+                let cfg = DffParams::for_measure(measure);
+                let (d, c, stats, _) = run(cfg, w, h, &depth, &tex, &controls);
+                let (err, n) = abs_rel(&d, &depth, |_| true);
+                assert!(
+                    stats.coverage() > 0.9,
+                    "{measure} at {plane_m} m: coverage {stats:?}"
+                );
+                // Within a quarter of the slice spacing on average, and 5 % in depth.
+                let slices = control_err_slices(&d, &depth, 4.0);
+                assert!(slices < 0.25, "{measure} at {plane_m} m: {slices} slices");
+                assert!(
+                    err < 0.05,
+                    "{measure} at {plane_m} m: AbsRel {err} over {n}"
+                );
+                assert!(c.iter().zip(&d).all(|(&c, &d)| (d > 0.0) == (c > 0.0)));
+                let bands = ObstacleScanner::new(BandConfig {
+                    count: 4,
+                    ..BandConfig::default()
+                })
+                .scan(&d, 48, 40, None);
+                for &b in &bands.nearest_m {
+                    assert!((b - plane_m).abs() < 0.06 * plane_m, "{measure}: band {b}");
+                }
+            }
+        }
+    }
+
+    /// Packed RGB24 grey slices → YUYV with BT.601 limited-range luma and neutral chroma.
+    fn rgb_to_yuyv(rgb: &[u8]) -> Vec<u8> {
+        rgb.chunks_exact(3)
+            .flat_map(|px| {
+                let y = 16.0
+                    + 219.0 / 255.0
+                        * (0.299 * f32::from(px[0])
+                            + 0.587 * f32::from(px[1])
+                            + 0.114 * f32::from(px[2]));
+                [y.round() as u8, 128]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn yuyv_stacks_give_the_depth_of_the_same_rgb_stack() {
+        let (w, h) = (48, 40);
+        let tex = synthetic::texture(w, h, 4);
+        let controls = sweep(26);
+        let lens = test_lens();
+        let depth: Vec<f32> = (0..w * h)
+            .map(|i| if i % w < w / 2 { 0.6 } else { 1.3 })
+            .collect();
+        let rgb = synthetic::render_stack(&tex, w, h, &depth, &lens, &controls, 1.0, 3);
+        let yuyv = rgb_to_yuyv(&rgb);
+        let cfg = DffParams::default();
+        let (mut d_rgb, mut c_rgb) = (vec![0.0; w * h], vec![0.0; w * h]);
+        let (mut d_yuv, mut c_yuv) = (vec![0.0; w * h], vec![0.0; w * h]);
+        let mut dff = DepthFromFocus::new(w as u32, h as u32, cfg).expect("config");
+        let rgb_view = FocalStack::packed(&rgb, w as u32, h as u32, &controls).expect("view");
+        dff.compute(&rgb_view, &lens, &mut d_rgb, &mut c_rgb)
+            .expect("rgb");
+        let yuv_view = FocalStack::with_format(
+            &yuyv,
+            w as u32,
+            h as u32,
+            2 * w,
+            &controls,
+            SliceFormat::Yuyv,
+        )
+        .expect("view");
+        assert_eq!(yuv_view.format(), SliceFormat::Yuyv);
+        let stats = dff
+            .compute(&yuv_view, &lens, &mut d_yuv, &mut c_yuv)
+            .expect("yuyv");
+        assert!(stats.coverage() > 0.8, "{stats:?}");
+        let (err, n) = abs_rel(&d_yuv, &depth, |_| true);
+        assert!(err < 0.05, "YUYV AbsRel {err} over {n}");
+        // Same luma up to 8-bit rounding: the depths agree pixel by pixel.
+        let (mut both, mut close) = (0, 0);
+        for (&a, &b) in d_rgb.iter().zip(&d_yuv) {
+            if a > 0.0 && b > 0.0 {
+                both += 1;
+                close += usize::from((a - b).abs() < 0.02 * a);
+            }
+        }
+        assert!(
+            both > w * h * 3 / 4 && close * 100 > both * 95,
+            "{close}/{both}"
+        );
+        // The chroma bytes are never read: changing them changes nothing.
+        let tinted: Vec<u8> = yuyv
+            .iter()
+            .enumerate()
+            .map(|(i, &v)| if i % 2 == 1 { (i * 37 % 256) as u8 } else { v })
+            .collect();
+        let view = FocalStack::with_format(
+            &tinted,
+            w as u32,
+            h as u32,
+            2 * w,
+            &controls,
+            SliceFormat::Yuyv,
+        )
+        .expect("view");
+        let (mut d2, mut c2) = (vec![0.0; w * h], vec![0.0; w * h]);
+        dff.compute(&view, &lens, &mut d2, &mut c2).expect("tinted");
+        assert_eq!(d2, d_yuv);
+        // Odd widths and short strides are refused with the reason.
+        let e = FocalStack::with_format(&yuyv, 47, 40, 2 * w, &controls, SliceFormat::Yuyv)
+            .expect_err("odd");
+        assert!(e.to_string().contains("even width"), "{e}");
+        let e = FocalStack::with_format(&yuyv, 48, 40, 2 * w - 2, &controls, SliceFormat::Yuyv)
+            .expect_err("stride");
+        assert!(e.to_string().contains("96 bytes"), "{e}");
+    }
+
+    #[test]
+    fn interpolation_beats_the_bare_argmax_between_slices() {
+        let (w, h) = (40, 32);
+        let tex = synthetic::texture(w, h, 5);
+        let controls = sweep(11);
+        // 0.7 m focuses between two slices of this coarse sweep.
+        let depth = vec![0.7_f32; w * h];
+        let mut errs = Vec::new();
+        for interpolation in [PeakInterpolation::None, PeakInterpolation::Gaussian] {
+            let cfg = DffParams {
+                interpolation,
+                ..DffParams::default()
+            };
+            let (d, _, _, _) = run(cfg, w, h, &depth, &tex, &controls);
+            errs.push(abs_rel(&d, &depth, |_| true).0);
+        }
+        assert!(
+            errs[1] < 0.6 * errs[0],
+            "argmax {} vs gaussian {}",
+            errs[0],
+            errs[1]
+        );
+        assert!(errs[1] < 0.03, "{errs:?}");
+    }
+
+    #[test]
+    fn two_planes_and_a_textureless_patch() {
+        let (w, h) = (64, 40);
+        let mut tex = synthetic::texture(w, h, 9);
+        let mut depth = vec![0.5_f32; w * h];
+        for y in 0..h {
+            for x in w / 2..w {
+                depth[y * w + x] = 1.5;
+            }
+        }
+        // A flat grey patch in the middle of the left plane.
+        for y in 12..28 {
+            for x in 6..24 {
+                tex[y * w + x] = 120.0;
+            }
+        }
+        let controls = sweep(21);
+        let (d, c, stats, _) = run(DffParams::default(), w, h, &depth, &tex, &controls);
+        // Inside the patch (away from its textured border by more than the window).
+        for y in 18..22 {
+            for x in 12..18 {
+                let i = y * w + x;
+                assert_eq!(d[i], INVALID_DEPTH_M, "patch pixel ({x},{y}) got {}", d[i]);
+                assert_eq!(c[i], 0.0);
+            }
+        }
+        assert!(
+            stats.below_noise_floor + stats.low_confidence > 0,
+            "{stats:?}"
+        );
+        let left = |i: usize| i % w < 24 && !(6..30).contains(&(i % w)) || i / w < 8;
+        let (err_l, _) = abs_rel(&d, &depth, |i| i % w < w / 2 - 6 && left(i));
+        let (err_r, n_r) = abs_rel(&d, &depth, |i| i % w >= w / 2 + 6);
+        // 1.5 m is far for this lens: one slice step is about 0.35 m there.
+        assert!(err_l < 0.04, "left plane AbsRel {err_l}");
+        assert!(
+            err_r < 0.07 && n_r > 300,
+            "right plane AbsRel {err_r} over {n_r}"
+        );
+        // Confident pixels beat the textureless ones.
+        let mean_conf = c.iter().filter(|&&v| v > 0.0).sum::<f32>()
+            / c.iter().filter(|&&v| v > 0.0).count() as f32;
+        assert!(mean_conf > 0.5, "{mean_conf}");
+    }
+
+    #[test]
+    fn flat_noise_only_stack_is_invalid_everywhere() {
+        let (w, h) = (32, 24);
+        let tex = vec![100.0; w * h];
+        let depth = vec![1.0_f32; w * h];
+        let (d, c, stats, _) = run(DffParams::default(), w, h, &depth, &tex, &sweep(12));
+        assert_eq!(stats.valid, 0, "{stats:?}");
+        assert!(d.iter().all(|&v| v == INVALID_DEPTH_M));
+        assert!(c.iter().all(|&v| v == 0.0));
+    }
+
+    #[test]
+    fn reversed_sweep_gives_the_same_depth() {
+        let (w, h) = (40, 24);
+        let tex = synthetic::texture(w, h, 21);
+        let depth = vec![0.8_f32; w * h];
+        let mut controls = sweep(16);
+        let (d_up, _, _, _) = run(DffParams::default(), w, h, &depth, &tex, &controls);
+        controls.reverse();
+        let (d_down, _, _, _) = run(DffParams::default(), w, h, &depth, &tex, &controls);
+        let (e_up, _) = abs_rel(&d_up, &depth, |_| true);
+        let (e_down, _) = abs_rel(&d_down, &depth, |_| true);
+        assert!(e_up < 0.03 && e_down < 0.03, "{e_up} {e_down}");
+    }
+
+    #[test]
+    fn unit_alignment_changes_nothing() {
+        let (w, h) = (40, 24);
+        let tex = synthetic::texture(w, h, 8);
+        let depth = vec![0.8_f32; w * h];
+        let controls = sweep(12);
+        let (plain, _, _, _) = run(DffParams::default(), w, h, &depth, &tex, &controls);
+        let cfg = DffParams {
+            alignment: Some(SliceAlignment {
+                cx_px: 20.0,
+                cy_px: 12.0,
+                scale: vec![1.0; controls.len()],
+            }),
+            ..DffParams::default()
+        };
+        let (aligned, _, _, _) = run(cfg, w, h, &depth, &tex, &controls);
+        assert_eq!(plain, aligned);
+    }
+
+    #[test]
+    fn breathing_alignment_restores_the_depth_of_a_breathing_stack() {
+        // Vertical bands 16 px wide at alternating depths; 15 % magnification over the sweep
+        // moves the outer band edges by ~6 px between the first and last slice.
+        let (w, h) = (96, 72);
+        let tex = synthetic::texture(w, h, 12);
+        let lens = test_lens();
+        let depth: Vec<f32> = (0..w * h)
+            .map(|i| if (i % w / 16) % 2 == 0 { 0.6 } else { 1.4 })
+            .collect();
+        let controls = sweep(26);
+        let still = synthetic::render_stack(&tex, w, h, &depth, &lens, &controls, 1.0, 5);
+        let k = 0.15 / 100.0;
+        let (cx, cy) = (47.5_f32, 35.5_f32);
+        let frame = w * h * 3;
+        let mut breathing = Vec::with_capacity(still.len());
+        for (slice, &c) in still.chunks_exact(frame).zip(&controls) {
+            let img: Vec<[f32; 3]> = slice
+                .chunks_exact(3)
+                .map(|p| [f32::from(p[0]), f32::from(p[1]), f32::from(p[2])])
+                .collect();
+            let m = 1.0 + k * f64::from(c);
+            let big = focusd_sim::render::magnify(&img, w, h, f64::from(cx), f64::from(cy), m);
+            breathing.extend(
+                big.iter()
+                    .flat_map(|p| p.map(|v| v.round().clamp(0.0, 255.0) as u8)),
+            );
+        }
+        let view = FocalStack::packed(&breathing, w as u32, h as u32, &controls).expect("view");
+        let n = w * h;
+        let mut errors = Vec::new();
+        for alignment in [
+            None,
+            Some(SliceAlignment::for_breathing([cx, cy], k, 0, &controls)),
+        ] {
+            let mut dff =
+                DepthFromFocus::new(w as u32, h as u32, DffParams::default()).expect("config");
+            dff.set_alignment(alignment);
+            let (mut d, mut c) = (vec![0.0; n], vec![0.0; n]);
+            dff.compute(&view, &lens, &mut d, &mut c).expect("compute");
+            // Score inside the magnified field (the border rows/columns leave the frame).
+            let (err, count) = abs_rel(&d, &depth, |i| {
+                let (x, y) = (i % w, i / w);
+                (8..w - 8).contains(&x) && (8..h - 8).contains(&y)
+            });
+            errors.push((err, count));
+        }
+        let ((plain, _), (aligned, count)) = (errors[0], errors[1]);
+        assert!(count > n / 2, "coverage {count}");
+        // Measured 0.103 plain → 0.064 aligned (the rest: windows straddling band edges,
+        // which every 16 px has).
+        assert!(aligned < 0.08, "aligned AbsRel {aligned}");
+        assert!(aligned < 0.7 * plain, "aligned {aligned} vs plain {plain}");
+    }
+
+    #[test]
+    fn bad_inputs_are_refused_with_errors() {
+        let lens = test_lens();
+        let cfg = DffParams::default();
+        let mut dff = DepthFromFocus::new(8, 4, cfg.clone()).expect("config");
+        let px = vec![0_u8; 8 * 4 * 3 * 3];
+        let (mut d, mut c) = (vec![0.0; 32], vec![0.0; 32]);
+        let view = FocalStack::packed(&px, 8, 4, &[0, 1, 2]).expect("view");
+        assert!(dff.compute(&view, &lens, &mut d, &mut c).is_ok());
+        let view = FocalStack::packed(&px, 8, 4, &[0, 1]).expect("view");
+        assert_eq!(
+            dff.compute(&view, &lens, &mut d, &mut c),
+            Err(DffError::TooFewSlices(2))
+        );
+        let view = FocalStack::packed(&px, 8, 4, &[0, 1, 2]).expect("view");
+        assert!(matches!(
+            dff.compute(&view, &lens, &mut d[..10], &mut c),
+            Err(DffError::Output { .. })
+        ));
+        assert!(FocalStack::packed(&px, 8, 4, &[0, 1, 2, 3]).is_err());
+        let view = FocalStack::packed(&px[..48 * 3], 4, 4, &[0, 1, 2]).expect("view");
+        assert!(matches!(
+            dff.compute(&view, &lens, &mut d, &mut c),
+            Err(DffError::Geometry { .. })
+        ));
+        assert!(matches!(
+            DepthFromFocus::new(
+                8,
+                4,
+                DffParams {
+                    window_px: 4,
+                    ..cfg.clone()
+                }
+            ),
+            Err(DffParamsError::Window(4))
+        ));
+    }
+
+    #[test]
+    fn depth_table_matches_the_lens_model() {
+        let lens = test_lens();
+        let controls = sweep(26);
+        let mut lut = DepthLut::default();
+        lut.fill(&controls, &lens);
+        for k in 0..=2500 {
+            let pos = k as f32 / 100.0;
+            let exact = lens.in_focus_distance_m(control_at(&controls, pos));
+            let got = f64::from(lut.at(pos));
+            assert!(
+                ((got - exact) / exact).abs() < 1e-5,
+                "{pos}: {got} vs {exact}"
+            );
+        }
+    }
+
+    #[test]
+    fn non_monotonic_controls_are_refused() {
+        assert!(check_monotonic(&[1, 2, 3]).is_ok());
+        assert!(check_monotonic(&[3, 2, 1]).is_ok());
+        assert!(matches!(
+            check_monotonic(&[1, 3, 2]),
+            Err(DffError::NotMonotonic { index: 2, .. })
+        ));
+        assert!(check_monotonic(&[1, 1, 2]).is_err());
+    }
+}

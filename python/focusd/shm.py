@@ -1,0 +1,271 @@
+"""ctypes mirror of focusd's shared-memory message layouts (crate `focusd-shm-schema`).
+
+Every Structure here has the same size, field order and offsets as its `#[repr(C)]` Rust
+counterpart; `python3 -m focusd.shm --layout` prints the table the Rust test compares against.
+`type_name()` returns the explicit iceoryx2 type name, so iceoryx2's Python binding can open
+the services the daemon creates.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import sys
+import zlib
+
+LAYOUT_VERSION = 2
+STACK_MAGIC = int.from_bytes(b"FDST", "little")
+STATS_MAGIC = int.from_bytes(b"FDSS", "little")
+DEPTH_MAGIC = int.from_bytes(b"FDDP", "little")
+OBSTACLE_MAGIC = int.from_bytes(b"FDOB", "little")
+MAX_SLICES = 64
+MAX_STAT_ENTRIES = 32
+MAX_BANDS = 32
+PAYLOAD_ALIGNMENT = 64
+DEPTH_INVALID_M = 0.0
+FOURCC_RGB24 = int.from_bytes(b"RGB3", "little")
+FOURCC_YUYV = int.from_bytes(b"YUYV", "little")
+
+FLAG_ROLLING = 1 << 0
+FLAG_INTRINSICS = 1 << 1
+FLAG_LENS = 1 << 2
+FLAG_DEPTH = 1 << 3
+FLAG_GROUND_TRUTH = 1 << 4
+FLAG_CHECKSUM = 1 << 5
+FLAG_DEPTH_POSE = 1 << 6
+
+
+class _Named(ctypes.Structure):
+    _type_name = ""
+
+    @staticmethod
+    def _name(cls) -> str:
+        return cls._type_name
+
+    @classmethod
+    def type_name(cls) -> str:
+        return cls._type_name
+
+
+class BlockRef(_Named):
+    _type_name = "focusd::BlockRef"
+    _fields_ = [("offset", ctypes.c_uint64), ("length", ctypes.c_uint64)]
+
+
+class CameraIntrinsics(_Named):
+    _type_name = "focusd::CameraIntrinsics"
+    _fields_ = [
+        ("fx", ctypes.c_double),
+        ("fy", ctypes.c_double),
+        ("cx", ctypes.c_double),
+        ("cy", ctypes.c_double),
+        ("distortion", ctypes.c_double * 5),
+        ("width", ctypes.c_uint32),
+        ("height", ctypes.c_uint32),
+    ]
+
+
+class LensMeta(_Named):
+    _type_name = "focusd::LensMeta"
+    _fields_ = [
+        ("focal_length_mm", ctypes.c_double),
+        ("f_number", ctypes.c_double),
+        ("pixel_pitch_um", ctypes.c_double),
+        ("sensor_distance_at_min_mm", ctypes.c_double),
+        ("sensor_distance_at_max_mm", ctypes.c_double),
+        ("control_min", ctypes.c_int32),
+        ("control_max", ctypes.c_int32),
+        ("breathing_per_control", ctypes.c_double),
+    ]
+
+
+class Transform(_Named):
+    _type_name = "focusd::Transform"
+    _fields_ = [("rotation", ctypes.c_double * 9), ("translation_m", ctypes.c_double * 3)]
+
+
+class DepthMeta(_Named):
+    _type_name = "focusd::DepthMeta"
+    _fields_ = [
+        ("width", ctypes.c_uint32),
+        ("height", ctypes.c_uint32),
+        ("frames_aggregated", ctypes.c_uint32),
+        ("reserved", ctypes.c_uint32),
+        ("first_timestamp_nanos", ctypes.c_uint64),
+        ("last_timestamp_nanos", ctypes.c_uint64),
+        ("ir_intrinsics", CameraIntrinsics),
+        ("webcam_from_kinect", Transform),
+    ]
+
+
+class SliceMeta(_Named):
+    _type_name = "focusd::SliceMeta"
+    _fields_ = [
+        ("focus_requested", ctypes.c_int32),
+        ("focus_readback", ctypes.c_int32),
+        ("exposure_micros", ctypes.c_uint32),
+        ("frames_discarded", ctypes.c_uint32),
+        ("timestamp_nanos", ctypes.c_uint64),
+        ("camera_sequence", ctypes.c_uint64),
+    ]
+
+
+class StackHeader(_Named):
+    _type_name = "focusd::StackHeader"
+    _fields_ = [
+        ("magic", ctypes.c_uint32),
+        ("layout_version", ctypes.c_uint32),
+        ("sequence", ctypes.c_uint64),
+        ("sweep_start_nanos", ctypes.c_uint64),
+        ("sweep_end_nanos", ctypes.c_uint64),
+        ("publish_nanos", ctypes.c_uint64),
+        ("slice_count", ctypes.c_uint32),
+        ("width", ctypes.c_uint32),
+        ("height", ctypes.c_uint32),
+        ("row_stride_bytes", ctypes.c_uint32),
+        ("pixel_format", ctypes.c_uint32),
+        ("flags", ctypes.c_uint32),
+        ("frames_dropped_total", ctypes.c_uint64),
+        ("stacks_dropped_total", ctypes.c_uint64),
+        ("payload_crc32", ctypes.c_uint32),
+        ("reserved", ctypes.c_uint32),
+        ("slices", BlockRef),
+        ("depth", BlockRef),
+        ("ground_truth", BlockRef),
+        ("intrinsics", CameraIntrinsics),
+        ("lens", LensMeta),
+        ("depth_meta", DepthMeta),
+        ("slice_meta", SliceMeta * MAX_SLICES),
+    ]
+
+
+class StatEntry(_Named):
+    _type_name = "focusd::StatEntry"
+    _fields_ = [("key", ctypes.c_uint8 * 24), ("value", ctypes.c_double)]
+
+
+class StatsMessage(_Named):
+    _type_name = "focusd::StatsMessage"
+    _fields_ = [
+        ("magic", ctypes.c_uint32),
+        ("layout_version", ctypes.c_uint32),
+        ("process_id", ctypes.c_uint32),
+        ("entry_count", ctypes.c_uint32),
+        ("timestamp_nanos", ctypes.c_uint64),
+        ("uptime_s", ctypes.c_double),
+        ("name", ctypes.c_uint8 * 32),
+        ("entries", StatEntry * MAX_STAT_ENTRIES),
+    ]
+
+
+class DepthHeader(_Named):
+    _type_name = "focusd::DepthHeader"
+    _fields_ = [
+        ("magic", ctypes.c_uint32),
+        ("layout_version", ctypes.c_uint32),
+        ("source_sequence", ctypes.c_uint64),
+        ("method", ctypes.c_uint8 * 16),
+        ("width", ctypes.c_uint32),
+        ("height", ctypes.c_uint32),
+        ("flags", ctypes.c_uint32),
+        ("reserved", ctypes.c_uint32),
+        ("depth", BlockRef),
+        ("confidence", BlockRef),
+        ("stack_sent_nanos", ctypes.c_uint64),
+        ("stack_received_nanos", ctypes.c_uint64),
+        ("computed_nanos", ctypes.c_uint64),
+        ("published_nanos", ctypes.c_uint64),
+        ("intrinsics", CameraIntrinsics),
+    ]
+
+
+class ObstacleScan(_Named):
+    _type_name = "focusd::ObstacleScan"
+    _fields_ = [
+        ("magic", ctypes.c_uint32),
+        ("layout_version", ctypes.c_uint32),
+        ("source_sequence", ctypes.c_uint64),
+        ("method", ctypes.c_uint8 * 16),
+        ("band_count", ctypes.c_uint32),
+        ("reserved", ctypes.c_uint32),
+        ("angle_min_rad", ctypes.c_float),
+        ("angle_max_rad", ctypes.c_float),
+        ("published_nanos", ctypes.c_uint64),
+        ("nearest_m", ctypes.c_float * MAX_BANDS),
+        ("coverage", ctypes.c_float * MAX_BANDS),
+    ]
+
+
+class StackError(ValueError):
+    """A malformed or truncated stack message."""
+
+
+def validate_stack(h: StackHeader, payload_len: int) -> None:
+    """Python twin of `StackHeader::validate`: raises StackError naming the bad field."""
+    if h.magic != STACK_MAGIC:
+        raise StackError(f"stack header magic is {h.magic:#010x}, expected FDST")
+    if h.layout_version != LAYOUT_VERSION:
+        raise StackError(
+            f"stack layout version {h.layout_version} is not supported (this reader reads {LAYOUT_VERSION})"
+        )
+    if not 1 <= h.slice_count <= MAX_SLICES:
+        raise StackError(f"slice_count {h.slice_count} outside 1..={MAX_SLICES}")
+    bpp = {FOURCC_RGB24: 3, FOURCC_YUYV: 2}.get(h.pixel_format)
+    if bpp is None or h.row_stride_bytes < h.width * bpp or h.width == 0 or h.height == 0:
+        raise StackError("bad geometry or pixel format")
+    blocks = [("slices", h.slices, h.row_stride_bytes * h.height * h.slice_count)]
+    if h.flags & FLAG_DEPTH:
+        blocks.append(("depth", h.depth, h.depth_meta.width * h.depth_meta.height * 4))
+    if h.flags & FLAG_GROUND_TRUTH:
+        blocks.append(("ground_truth", h.ground_truth, h.width * h.height * 4))
+    for name, b, expected in blocks:
+        if b.length != expected or b.offset + b.length > payload_len or b.offset % PAYLOAD_ALIGNMENT:
+            raise StackError(f"stack block `{name}` does not fit the {payload_len}-byte payload")
+
+
+def stack_arrays(h: StackHeader, payload):
+    """Zero-copy numpy views: (slices [N,H,W,C] uint8, depth f32 or None, ground truth f32 or None).
+
+    `payload` is any buffer (memoryview, ctypes array). The views borrow it: keep the sample
+    alive while using them.
+    """
+    import numpy as np
+
+    buf = np.frombuffer(payload, dtype=np.uint8)
+    validate_stack(h, buf.size)
+    n, height, stride = h.slice_count, h.height, h.row_stride_bytes
+    bpp = 3 if h.pixel_format == FOURCC_RGB24 else 2
+    sl = buf[h.slices.offset : h.slices.offset + h.slices.length]
+    sl = np.lib.stride_tricks.as_strided(
+        sl, shape=(n, height, h.width, bpp), strides=(stride * height, stride, bpp, 1), writeable=False
+    )
+    depth = gt = None
+    if h.flags & FLAG_DEPTH:
+        d = buf[h.depth.offset : h.depth.offset + h.depth.length].view(np.float32)
+        depth = d.reshape(h.depth_meta.height, h.depth_meta.width)
+    if h.flags & FLAG_GROUND_TRUTH:
+        g = buf[h.ground_truth.offset : h.ground_truth.offset + h.ground_truth.length].view(np.float32)
+        gt = g.reshape(h.height, h.width)
+    return sl, depth, gt
+
+
+def crc32(payload) -> int:
+    """CRC-32 (zlib polynomial) as the daemon writes into `payload_crc32`."""
+    return zlib.crc32(memoryview(payload)) & 0xFFFFFFFF
+
+
+def layout_table() -> str:
+    out = []
+    for t in (BlockRef, CameraIntrinsics, LensMeta, Transform, DepthMeta, SliceMeta, StackHeader,
+              StatEntry, StatsMessage, DepthHeader, ObstacleScan):
+        out.append(f"{t.__name__} size {ctypes.sizeof(t)}")
+        for name, _ in t._fields_:
+            out.append(f"{t.__name__}.{name} {getattr(t, name).offset}")
+    return "\n".join(out) + "\n"
+
+
+if __name__ == "__main__":
+    if sys.argv[1:] == ["--layout"]:
+        sys.stdout.write(layout_table())
+    else:
+        sys.stderr.write("usage: python3 -m focusd.shm --layout\n")
+        sys.exit(2)

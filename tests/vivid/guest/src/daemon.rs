@@ -1,0 +1,294 @@
+//! The `daemon` check: the real `focusd` binary (built with feature `v4l2`) sweeping vivid's
+//! brightness, watched by the real `focusctl`.
+//!
+//! Both binaries come from the directory given with `--daemon` (the host test has the harness
+//! put them in `/opt/focusd/bin` through `FOCUSD_VIVID_EXTRA_BINS`). Steps: tmpfs on
+//! `/dev/shm`, `focusd validate`, `focusd run` with `camera.backend = "v4l2"` on the device,
+//! `focusctl status --json` until stacks arrive, `focusctl dump` of one stack (mean luma of each
+//! slice PNG must increase with its brightness value), and SIGTERM: exit code 0 and brightness
+//! back to its value before.
+
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, ensure, Context as _, Result};
+use focusd_v4l2::get_control_on;
+
+const WORK: &str = "/tmp/focusd-vivid";
+const SLICES: usize = 6;
+const FPS: f64 = 10.0;
+/// Stacks to see published before dumping one.
+const MIN_STACKS: f64 = 3.0;
+
+fn config_text(device: &Path) -> String {
+    format!(
+        r#"[camera]
+backend = "v4l2"
+device = "{device}"
+width = 640
+height = 480
+fps = {FPS:.1}
+pixel-format = "YUYV"
+sweep-control = "brightness"
+buffers = 4
+
+[sweep]
+slices = {SLICES}
+direction = "up"
+mode = "sweep"
+settle-frames = 0
+
+[depth-sensor]
+backend = "none"
+
+[publish]
+prefix = "vivid"
+ipc-root = "{WORK}/ipc"
+max-subscribers = 2
+subscriber-buffer = 1
+subscriber-borrowed = 1
+stats-interval-ms = 1000
+"#,
+        device = device.display()
+    )
+}
+
+/// Runs a command to completion; its stdout, or an error with its stderr.
+fn output(cmd: &mut Command) -> Result<String> {
+    let out = cmd
+        .output()
+        .with_context(|| format!("cannot run {cmd:?}"))?;
+    if !out.status.success() {
+        bail!(
+            "{cmd:?} exited with {}: {}",
+            out.status,
+            String::from_utf8_lossy(&out.stderr).trim()
+        );
+    }
+    Ok(String::from_utf8_lossy(&out.stdout).into_owned())
+}
+
+/// The daemon's figures from `focusctl status --json` (`{prefix}/stats/focusd`).
+fn daemon_stats(focusctl: &Path, config: &Path) -> Result<serde_json::Value> {
+    let text = output(
+        Command::new(focusctl)
+            .arg("--config")
+            .arg(config)
+            .args(["status", "--json", "--wait", "3"]),
+    )?;
+    let all: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("status is not JSON: {text}"))?;
+    all.as_object()
+        .and_then(|m| m.iter().find(|(k, _)| k.ends_with("/stats/focusd")))
+        .map(|(_, v)| v.clone())
+        .filter(|v| !v.is_null())
+        .with_context(|| format!("no report from focusd in {text}"))
+}
+
+fn field(stats: &serde_json::Value, key: &str) -> f64 {
+    stats
+        .get(key)
+        .and_then(serde_json::Value::as_f64)
+        .unwrap_or(f64::NAN)
+}
+
+/// `(brightness requested, read back, luma, frame start ns)` of every slice of the dumped
+/// stack record, in order (luma: BT.601 mean over every 4th pixel of every 4th row).
+fn dumped_slices(dir: &Path) -> Result<Vec<(i64, i64, f64, u64)>> {
+    let record = focusd_record::Record::read(dir).context("reading the dumped stack record")?;
+    let m = &record.meta;
+    Ok(record
+        .slices
+        .iter()
+        .zip(&m.slices)
+        .map(|(pixels, s)| {
+            #[expect(clippy::cast_possible_truncation, reason = "integer controls")]
+            let readback = s.focus_control.round() as i64;
+            (
+                i64::from(s.focus_requested),
+                readback,
+                focusd_core::luma::mean_luma(pixels, m.width as usize, 4),
+                s.timestamp_nanos,
+            )
+        })
+        .collect())
+}
+
+/// SIGTERM (busybox `kill`), then the exit code within `limit` (None: still running, killed).
+fn terminate(child: &mut Child, limit: Duration) -> Result<Option<i32>> {
+    output(Command::new("kill").args(["-TERM", &child.id().to_string()]))?;
+    let t0 = Instant::now();
+    while t0.elapsed() < limit {
+        if let Some(status) = child.try_wait()? {
+            return Ok(Some(status.code().unwrap_or(-1)));
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+    Ok(None)
+}
+
+fn log_tail(path: &Path) -> String {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let lines: Vec<&str> = text.lines().collect();
+    lines[lines.len().saturating_sub(15)..].join("\n")
+}
+
+/// The whole check; prints `VIVID check=daemon ...` and returns whether it passed.
+pub fn check_daemon(device: &Path, bin_dir: &Path) -> Result<bool> {
+    let (focusd, focusctl) = (bin_dir.join("focusd"), bin_dir.join("focusctl"));
+    for bin in [&focusd, &focusctl] {
+        ensure!(
+            bin.is_file(),
+            "{} is missing: --daemon names the directory that holds focusd and focusctl",
+            bin.display()
+        );
+    }
+    let work = PathBuf::from(WORK);
+    std::fs::create_dir_all(&work)?;
+    std::fs::create_dir_all("/dev/shm")?;
+    output(Command::new("mount").args(["-t", "tmpfs", "-o", "size=128m", "shm", "/dev/shm"]))
+        .context("mounting /dev/shm for iceoryx2")?;
+    let config = work.join("focusd.toml");
+    std::fs::write(&config, config_text(device))?;
+    output(Command::new(&focusd).arg("validate").arg(&config)).context("focusd validate")?;
+
+    let before = get_control_on(device, "brightness")?;
+    let log_path = work.join("focusd.log");
+    let log = File::create(&log_path)?;
+    let t0 = Instant::now();
+    let mut child = Command::new(&focusd)
+        .arg("run")
+        .arg("--config")
+        .arg(&config)
+        .env("RUST_LOG", "info")
+        .stdin(Stdio::null())
+        .stdout(log.try_clone()?)
+        .stderr(log)
+        .spawn()
+        .context("starting focusd run")?;
+    let result = watch(&focusctl, &config, &work, &mut child, t0);
+    let exit = terminate(&mut child, Duration::from_secs(10))?;
+    let after = get_control_on(device, "brightness")?;
+    for line in log_tail(&log_path).lines() {
+        println!("VIVID info focusd_log={}", super::no_spaces(line));
+    }
+    let (fields, watched_ok) = match result {
+        Ok((fields, ok)) => (fields, ok),
+        Err(e) => (
+            format!("reason={}", super::no_spaces(&format!("{e:#}"))),
+            false,
+        ),
+    };
+    let ok = watched_ok && exit == Some(0) && after == before;
+    Ok(super::report(
+        "daemon",
+        ok,
+        &format!(
+            "{fields} exit_code={} brightness_before={before} brightness_after={after}",
+            exit.map_or_else(|| "none_killed".to_owned(), |c| c.to_string())
+        ),
+    ))
+}
+
+/// From start to a dumped stack: the result fields and whether they pass.
+fn watch(
+    focusctl: &Path,
+    config: &Path,
+    work: &Path,
+    child: &mut Child,
+    t0: Instant,
+) -> Result<(String, bool)> {
+    // Under TCG every focusctl start costs the daemon CPU: let it sweep undisturbed first,
+    // then ask, then poll.
+    std::thread::sleep(Duration::from_secs(6));
+    let first;
+    loop {
+        if let Some(status) = child.try_wait()? {
+            bail!("focusd exited early with {status}");
+        }
+        let stats = daemon_stats(focusctl, config).ok();
+        if let Some(s) = stats
+            .as_ref()
+            .filter(|s| field(s, "stacks_published") >= MIN_STACKS)
+        {
+            first = (Instant::now(), field(s, "stacks_published"));
+            break;
+        }
+        ensure!(
+            t0.elapsed() < Duration::from_secs(40),
+            "fewer than {MIN_STACKS} stacks within 40 s (last stats {stats:?})"
+        );
+        std::thread::sleep(Duration::from_secs(1));
+    }
+    let first_stats_s = t0.elapsed().as_secs_f64();
+    let dump = work.join("dump");
+    output(
+        Command::new(focusctl)
+            .arg("--config")
+            .arg(config)
+            .arg("dump")
+            .arg("--out")
+            .arg(&dump)
+            .args(["--timeout", "20"]),
+    )
+    .context("focusctl dump")?;
+    let slices = dumped_slices(&dump)?;
+    let stats = daemon_stats(focusctl, config)?;
+    // Stack cadence between the two reports (loan, sweep and publish), and the sweep within
+    // the dumped stack from its frame timestamps: N−1 frame intervals from first to last slice.
+    let stack_interval_s =
+        first.0.elapsed().as_secs_f64() / (field(&stats, "stacks_published") - first.1).max(1.0);
+    let timestamps: Vec<u64> = slices.iter().map(|s| s.3).collect();
+    #[expect(clippy::cast_precision_loss, reason = "nanosecond spans")]
+    let frame_efficiency = timestamps
+        .first()
+        .zip(timestamps.last())
+        .map_or(f64::NAN, |(a, b)| {
+            b.saturating_sub(*a) as f64 * 1e-9 * FPS / (slices.len().max(2) - 1) as f64
+        });
+    let mut sorted = slices.clone();
+    sorted.sort_by_key(|s| s.0);
+    let monotonic = sorted
+        .windows(2)
+        .all(|w| w[0].0 < w[1].0 && w[0].2 < w[1].2);
+    let readback = slices.iter().all(|s| s.0 == s.1);
+    let spread = sorted
+        .first()
+        .zip(sorted.last())
+        .is_some_and(|(a, b)| b.0 - a.0 >= 200);
+    let efficiency = field(&stats, "sweep_efficiency");
+    let published = field(&stats, "stacks_published");
+    let values: Vec<String> = slices.iter().map(|s| s.0.to_string()).collect();
+    let lumas: Vec<String> = slices.iter().map(|s| format!("{:.1}", s.2)).collect();
+    let ok = slices.len() == SLICES
+        && monotonic
+        && readback
+        && spread
+        && published >= MIN_STACKS
+        && field(&stats, "frames_corrupt") == 0.0
+        && efficiency > 0.0;
+    Ok((
+        format!(
+            "stacks_published={published} sweep_efficiency={efficiency:.3} sweep_period_s={:.3} frame_timestamp_efficiency={frame_efficiency:.3} stack_interval_s={stack_interval_s:.3} capture_s_per_slice={:.3} publish_s={:.3} frames_captured={} frames_dropped={} frames_discarded={} frames_corrupt={} stacks_dropped={} reconnects={} slices={} values={} lumas={} readback_equal={} first_stats_s={first_stats_s:.1} run_s={:.1}",
+            field(&stats, "sweep_period_s"),
+            field(&stats, "capture_s_per_slice"),
+            field(&stats, "publish_s"),
+            field(&stats, "frames_captured"),
+            field(&stats, "frames_dropped"),
+            field(&stats, "frames_discarded"),
+            field(&stats, "frames_corrupt"),
+            field(&stats, "stacks_dropped"),
+            field(&stats, "reconnects"),
+            slices.len(),
+            values.join(","),
+            lumas.join(","),
+            u8::from(readback),
+            t0.elapsed().as_secs_f64(),
+        ),
+        ok,
+    ))
+}

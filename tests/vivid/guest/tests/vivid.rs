@@ -1,0 +1,232 @@
+//! The backend against the kernel's real `vivid` driver: boots a stock Debian kernel under
+//! qemu (`tests/vivid/run-vivid.sh`), runs `focusd-vivid-check` in the
+//! guest and asserts every result line it prints.
+//!
+//! The last check (`daemon`) runs the real `focusd` (feature `v4l2`) and `focusctl` binaries
+//! in the guest, built fresh by this test: copies without debug info go to the harness in
+//! `FOCUSD_VIVID_EXTRA_BINS`, which puts them (and their libraries) in `/opt/focusd/bin`, and
+//! the guest program gets `--daemon /opt/focusd/bin`. When they cannot be built the check is
+//! skipped with a message, or fails when `FOCUSD_REQUIRE_VIVID` is set.
+//!
+//! Skipped (with a message) when qemu, busybox-static or the kernel cannot be had, unless
+//! `FOCUSD_REQUIRE_VIVID` is set (CI sets it and installs them through `.ci/vivid`).
+
+use std::collections::BTreeMap;
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+const REQUIRED: [&str; 11] = [
+    "missing_control",
+    "bad_format",
+    "capture",
+    "sweep",
+    "sweep_settle",
+    "drops",
+    "buf_error",
+    "fatal_error",
+    "disconnect",
+    "conformance",
+    "restore",
+];
+
+/// Where the harness puts the executables named in `FOCUSD_VIVID_EXTRA_BINS`.
+const GUEST_BIN_DIR: &str = "/opt/focusd/bin";
+
+/// `binary` without debug info (`objcopy --strip-debug`) in `dir`, or `binary` itself when
+/// objcopy is missing or fails: debug builds are large and the initramfs is packed every run.
+fn stripped(binary: &Path, dir: &Path) -> PathBuf {
+    let dst = dir.join(binary.file_name().expect("a binary has a file name"));
+    let ok = Command::new("objcopy")
+        .arg("--strip-debug")
+        .arg(binary)
+        .arg(&dst)
+        .status()
+        .is_ok_and(|s| s.success());
+    if ok {
+        dst
+    } else {
+        binary.to_owned()
+    }
+}
+
+/// The guest program and the value of `FOCUSD_VIVID_EXTRA_BINS` (stripped `focusd` and
+/// `focusctl`, freshly built, `focusd` with the V4L2 backend), written to `dir`; the reason
+/// when they cannot be built.
+fn daemon_bins(check: &Path, dir: &Path) -> Result<(PathBuf, String), String> {
+    let target = focusd_test_support::build_bins(&[
+        "-p",
+        "focusd",
+        "--features",
+        "focusd/v4l2",
+        "-p",
+        "focusctl",
+    ])?;
+    let bins = [target.join("focusd"), target.join("focusctl")];
+    // The version line names the backends the binary has.
+    let version = Command::new(&bins[0])
+        .arg("--version")
+        .output()
+        .map(|o| String::from_utf8_lossy(&o.stdout).into_owned())
+        .unwrap_or_default();
+    if !version.contains("v4l2") {
+        return Err(format!(
+            "{} was built without feature `v4l2` (its --version says {:?}); cargo build -p focusd --features v4l2 --bin focusd",
+            bins[0].display(),
+            version.trim()
+        ));
+    }
+    std::fs::create_dir_all(dir).expect("the temp directory is writable");
+    let extra: Vec<String> = bins
+        .iter()
+        .map(|b| stripped(b, dir).to_string_lossy().into_owned())
+        .collect();
+    assert!(
+        extra.iter().all(|p| !p.contains(char::is_whitespace)),
+        "FOCUSD_VIVID_EXTRA_BINS is split at spaces: {extra:?}"
+    );
+    Ok((stripped(check, dir), extra.join(" ")))
+}
+
+fn harness() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../run-vivid.sh")
+}
+
+/// `check name -> (ok, fields)` from the guest's `VIVID check=... ok=...` lines.
+fn parse(log: &str) -> BTreeMap<String, (bool, BTreeMap<String, String>)> {
+    let mut checks = BTreeMap::new();
+    for line in log.lines() {
+        let Some(rest) = line
+            .find("VIVID check=")
+            .map(|at| &line[at + "VIVID check=".len()..])
+        else {
+            continue;
+        };
+        let mut words = rest.split_whitespace();
+        let name = words.next().unwrap_or_default().to_owned();
+        let fields: BTreeMap<String, String> = words
+            .filter_map(|w| w.split_once('='))
+            .map(|(k, v)| (k.to_owned(), v.to_owned()))
+            .collect();
+        let ok = fields.get("ok").is_some_and(|v| v == "1");
+        checks.insert(name, (ok, fields));
+    }
+    checks
+}
+
+#[test]
+fn vivid_backend_checks_pass_in_the_guest() {
+    let script = harness();
+    let required = std::env::var_os("FOCUSD_REQUIRE_VIVID").is_some();
+    let check = Command::new("bash")
+        .arg(&script)
+        .arg("--check")
+        .output()
+        .unwrap();
+    if !check.status.success() {
+        let why = String::from_utf8_lossy(&check.stderr);
+        assert!(
+            !required,
+            "FOCUSD_REQUIRE_VIVID is set but the vivid harness cannot run: {why}"
+        );
+        // Written to the stderr handle directly: libtest captures `eprintln!`, and a skip
+        // must be visible in a plain `cargo test`.
+        let _ = writeln!(
+            std::io::stderr(),
+            "SKIPPED vivid_backend_checks_pass_in_the_guest: {}; set FOCUSD_REQUIRE_VIVID=1 to make this a failure (.ci/vivid installs what is missing)",
+            why.trim()
+        );
+        return;
+    }
+
+    let check_bin = Path::new(env!("CARGO_BIN_EXE_focusd-vivid-check"));
+    let dir = std::env::temp_dir().join(format!("focusd-vivid-guest-{}", std::process::id()));
+    let mut guest = check_bin.to_owned();
+    let mut extra_bins = String::new();
+    let mut guest_args = vec!["--fps", "10", "--settle", "0"];
+    match daemon_bins(check_bin, &dir) {
+        Ok((check_stripped, bins)) => {
+            guest = check_stripped;
+            extra_bins = bins;
+            guest_args.extend(["--daemon", GUEST_BIN_DIR]);
+        }
+        Err(why) => {
+            assert!(!required, "FOCUSD_REQUIRE_VIVID is set but {why}");
+            let _ = writeln!(
+                std::io::stderr(),
+                "SKIPPED the daemon check of vivid_backend_checks_pass_in_the_guest: {why}"
+            );
+        }
+    }
+    let with_daemon = !extra_bins.is_empty();
+    let out = Command::new("bash")
+        .arg(&script)
+        .arg(&guest)
+        .args(&guest_args)
+        .env("FOCUSD_VIVID_EXTRA_BINS", &extra_bins)
+        .output()
+        .unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+    let log = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    for line in log.lines().filter(|l| l.contains("VIVID ")) {
+        println!("{}", line.trim());
+    }
+    assert!(
+        out.status.success(),
+        "the harness failed ({}): {stderr}\n--- guest log ---\n{log}",
+        out.status
+    );
+
+    let checks = parse(&log);
+    let mut failed = Vec::new();
+    let daemon = with_daemon.then_some("daemon");
+    for name in REQUIRED.into_iter().chain(daemon) {
+        match checks.get(name) {
+            Some((true, _)) => {}
+            Some((false, fields)) => failed.push(format!("{name} failed: {fields:?}")),
+            None => failed.push(format!("{name} did not report")),
+        }
+    }
+    assert!(
+        failed.is_empty(),
+        "vivid checks failed:\n{}\n--- guest log ---\n{log}",
+        failed.join("\n")
+    );
+    assert!(
+        log.lines().any(|l| l.trim() == "VIVID done ok=1"),
+        "the guest did not finish cleanly:\n{log}"
+    );
+
+    // Exact drop accounting: the backend's sum equals the gaps in the sequence numbers.
+    let drops = &checks["drops"].1;
+    assert_eq!(drops["counted"], drops["missing"]);
+    for name in ["sweep", "sweep_settle"] {
+        let fields = &checks[name].1;
+        println!(
+            "sweep efficiency ({name}, settle {}): {} (period {} ms, ideal {} ms)",
+            fields["settle"], fields["efficiency"], fields["period_ms"], fields["ideal_ms"]
+        );
+    }
+    if with_daemon {
+        let fields = &checks["daemon"].1;
+        println!(
+            "focusd on vivid: {} stacks, sweep efficiency {} (period {} s), frames dropped {}, exit code {}",
+            fields["stacks_published"],
+            fields["sweep_efficiency"],
+            fields["sweep_period_s"],
+            fields["frames_dropped"],
+            fields["exit_code"]
+        );
+    }
+}
+
+#[test]
+fn result_lines_parse_into_checks() {
+    let log = "junk\r\nVIVID check=drops ok=1 counted=7 missing=7\nVIVID check=sweep ok=0 efficiency=1.3\nVIVID done ok=0\n";
+    let checks = parse(log);
+    assert_eq!(checks.len(), 2);
+    assert!(checks["drops"].0);
+    assert_eq!(checks["drops"].1["counted"], "7");
+    assert!(!checks["sweep"].0);
+}

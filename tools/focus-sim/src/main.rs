@@ -1,0 +1,281 @@
+//! `focus-sim`: renders a focal stack of the simulated rig as a stack record (`focusd_record`:
+//! slice PNGs, exact ground-truth depth and one fake Kinect frame as `.npy` float32 metres with
+//! previews, the exact calibration in `stack.json`) from a seeded procedural scene or from any
+//! RGB-D pair.
+//!
+//! ```text
+//! focus-sim render --preset dslr --slices 52 --seed 7 --out DIR
+//! focus-sim render --rgb X.png --depth D.png --preset dslr --out DIR
+//! ```
+
+#![forbid(unsafe_code)]
+#![expect(
+    clippy::cast_possible_truncation,
+    reason = "a rounded focus control fits an i32"
+)]
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand};
+use focusd_core::config::LensPreset;
+use focusd_core::device::{Camera, DepthSensor};
+use focusd_core::geometry::Intrinsics;
+use focusd_node::process::{self, Exit, Failure, OrExit};
+use focusd_record::{
+    slice_file, DepthSensorRecord, LensRecord, Record, RecordMeta, SliceRecord, TransformRecord,
+};
+use focusd_sim::{SceneKind, SimCamera, SimKinect, SimRig};
+
+#[derive(Parser)]
+#[command(
+    version,
+    about = "Render focal stacks with exact ground truth from the focusd simulator"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Render a focal stack plus ground truth and calibration into a directory.
+    Render(RenderArgs),
+}
+
+#[derive(clap::Args)]
+struct RenderArgs {
+    /// Lens preset: c920 (a Logitech C920, 3.7 mm f/2.0: little blur) or dslr (50 mm f/1.8
+    /// on APS-C: shallow depth of field).
+    #[arg(long, value_enum, default_value = "c920")]
+    preset: LensPreset,
+    /// Number of slices, evenly spaced over the focus control range (fractional controls).
+    #[arg(long, default_value_t = 52)]
+    slices: u32,
+    /// Snap slice controls to the device's integer step (5), as a real sweep would.
+    #[arg(long)]
+    snap: bool,
+    /// Seed of the scene and the noise.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output width (procedural scenes; RGB-D input uses the image's size).
+    #[arg(long)]
+    width: Option<u32>,
+    /// Output height (procedural scenes; RGB-D input uses the image's size).
+    #[arg(long)]
+    height: Option<u32>,
+    /// All-in-focus 8-bit PNG of an RGB-D pair (needs --depth).
+    #[arg(long)]
+    rgb: Option<PathBuf>,
+    /// Depth of the RGB-D pair: 16-bit PNG in mm or .npy float32 in m (needs --rgb).
+    #[arg(long)]
+    depth: Option<PathBuf>,
+    /// Focal length in px of the RGB-D image (default: the lens preset's).
+    #[arg(long)]
+    fx: Option<f64>,
+    /// Principal point x of the RGB-D image (default: image centre).
+    #[arg(long)]
+    cx: Option<f64>,
+    /// Principal point y of the RGB-D image (default: image centre).
+    #[arg(long)]
+    cy: Option<f64>,
+    /// Write noise-free slices (no shot or read noise, only 8-bit rounding).
+    #[arg(long)]
+    no_noise: bool,
+    /// Focus breathing: magnification change across the control range (e.g. 0.02).
+    #[arg(long, default_value_t = 0.0)]
+    breathing: f64,
+    /// Output directory (created if missing).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    process::main("warn", || match &cli.command {
+        Command::Render(args) => render(args),
+    })
+}
+
+fn build_config(a: &RenderArgs) -> Result<SimRig> {
+    let mut cfg = SimRig {
+        seed: a.seed,
+        preset: a.preset,
+        realtime: false,
+        focus_breathing: a.breathing,
+        ..SimRig::default()
+    };
+    if a.no_noise {
+        cfg.read_noise = 0.0;
+        cfg.shot_noise = false;
+        cfg.kinect.noise_base_m = 0.0;
+        cfg.kinect.noise_quadratic_per_m = 0.0;
+    }
+    match (&a.rgb, &a.depth) {
+        (None, None) => {
+            if a.fx.is_some() || a.cx.is_some() || a.cy.is_some() {
+                bail!("--fx/--cx/--cy describe an RGB-D input; pass them with --rgb and --depth");
+            }
+            cfg.width = a.width.unwrap_or(640);
+            cfg.height = a.height.unwrap_or(480);
+        }
+        (Some(rgb), Some(depth)) => {
+            let (w, h) = image::image_dimensions(rgb).with_context(|| {
+                format!(
+                    "--rgb {}: cannot read the PNG header; pass an 8-bit PNG",
+                    rgb.display()
+                )
+            })?;
+            if a.width.is_some_and(|x| x != w) || a.height.is_some_and(|y| y != h) {
+                bail!(
+                    "--width/--height disagree with --rgb {} ({w}x{h}); drop them, the size \
+                     comes from the image",
+                    rgb.display()
+                );
+            }
+            cfg.width = w;
+            cfg.height = h;
+            let f =
+                a.fx.unwrap_or_else(|| cfg.lens_model().lens.focal_length_px());
+            let intrinsics = Intrinsics {
+                width: w,
+                height: h,
+                fx: f,
+                fy: f,
+                cx: a.cx.unwrap_or((f64::from(w) - 1.0) / 2.0),
+                cy: a.cy.unwrap_or((f64::from(h) - 1.0) / 2.0),
+                distortion: [0.0; 5],
+            };
+            cfg.scene = SceneKind::Rgbd {
+                rgb: rgb.clone(),
+                depth: depth.clone(),
+                intrinsics: Some(intrinsics),
+            };
+        }
+        (Some(_), None) => bail!("--rgb needs --depth D.png (16-bit mm) or D.npy (float32 m)"),
+        (None, Some(_)) => bail!("--depth needs --rgb X.png (the all-in-focus image)"),
+    }
+    if a.slices == 0 {
+        bail!("--slices must be at least 1");
+    }
+    Ok(cfg)
+}
+
+#[expect(
+    clippy::too_many_lines,
+    clippy::many_single_char_names,
+    reason = "one linear recipe (render every slice, the ground truth and a Kinect frame, \
+              write), with the textbook w, h, n"
+)]
+fn render(a: &RenderArgs) -> Result<(), Failure> {
+    let cfg = build_config(a).or_exit(Exit::Config)?;
+    let mut cam = SimCamera::new(&cfg)
+        .context("cannot build the simulated webcam")
+        .or_exit(Exit::Config)?;
+    let mut kinect = SimKinect::new(&cfg)
+        .context("cannot build the simulated Kinect")
+        .or_exit(Exit::Config)?;
+    let info = cam.info();
+    let lens = info
+        .lens
+        .context("the simulator always knows its lens")
+        .or_exit(Exit::Runtime)?;
+    let breathing = info.breathing_per_control.unwrap_or(0.0);
+    let (w, h) = (info.width, info.height);
+    let range = info.sweep_control;
+    let n = a.slices;
+    let mut slices = Vec::new();
+    let mut slice_meta = Vec::new();
+    let mut buf = vec![0u8; (w * h * 3) as usize];
+    for i in 0..n {
+        let t = if n == 1 {
+            0.0
+        } else {
+            f64::from(i) / f64::from(n - 1)
+        };
+        let mut control = f64::from(range.min) + t * f64::from(range.max - range.min);
+        if a.snap {
+            control = f64::from(range.min)
+                + ((control - f64::from(range.min)) / f64::from(range.step)).round()
+                    * f64::from(range.step);
+        }
+        let img = cam.render_noise_free(control);
+        cam.expose_image(&img, &mut buf);
+        slices.push(std::borrow::Cow::Owned(buf.clone()));
+        slice_meta.push(SliceRecord {
+            file: slice_file(i as usize),
+            focus_requested: control.round() as i32,
+            focus_control: control,
+            in_focus_distance_m: Some(lens.in_focus_distance_m(control)).filter(|d| d.is_finite()),
+            exposure_micros: cfg.exposure_micros,
+            frames_discarded: 0,
+            timestamp_nanos: 0,
+            camera_sequence: u64::from(i),
+        });
+        eprint!("\rfocus-sim: slice {}/{n}", i + 1);
+    }
+    eprintln!();
+    let view = cam.all_in_focus();
+    let frame = kinect
+        .next_frame()
+        .context("fake Kinect frame")
+        .or_exit(Exit::Runtime)?;
+    let kinfo = kinect.info();
+    let scene = match &cfg.scene {
+        SceneKind::Planes => "planes scene".to_owned(),
+        SceneKind::Rgbd { rgb, .. } => format!("RGB-D scene {}", rgb.display()),
+    };
+    let record = Record {
+        meta: RecordMeta {
+            format: focusd_record::FORMAT.to_owned(),
+            version: focusd_record::VERSION,
+            source: format!(
+                "focus-sim render (preset {}, seed {}, {scene}, read noise {} DN, shot noise {})",
+                cfg.preset.name(),
+                cfg.seed,
+                cfg.read_noise,
+                if cfg.shot_noise { "on" } else { "off" }
+            ),
+            sequence: 0,
+            sweep_start_nanos: 0,
+            sweep_end_nanos: 0,
+            publish_nanos: 0,
+            width: w,
+            height: h,
+            rolling: false,
+            frames_dropped_total: 0,
+            stacks_dropped_total: 0,
+            slices: slice_meta,
+            intrinsics: Some(cam.intrinsics().into()),
+            lens: Some(LensRecord::new(&lens, breathing)),
+            depth_sensor: Some(DepthSensorRecord {
+                width: frame.width,
+                height: frame.height,
+                frames_aggregated: 1,
+                first_timestamp_nanos: frame.timestamp_nanos,
+                last_timestamp_nanos: frame.timestamp_nanos,
+                intrinsics: kinfo.intrinsics.into(),
+                webcam_from_kinect: kinfo.webcam_from_kinect.map(|p| TransformRecord {
+                    rotation: p.rotation,
+                    translation_m: p.translation_m,
+                }),
+            }),
+            ground_truth: true,
+            depth_method: None,
+        },
+        slices,
+        ground_truth_m: Some(std::borrow::Cow::Borrowed(&view.depth_m)),
+        depth_sensor_m: Some(std::borrow::Cow::Borrowed(&frame.depth_m)),
+        depth: None,
+    };
+    record
+        .write(&a.out)
+        .with_context(|| format!("--out {}: cannot write the record", a.out.display()))
+        .or_exit(Exit::Runtime)?;
+    println!(
+        "focus-sim: wrote a stack record of {n} slices with ground truth to {}",
+        a.out.display()
+    );
+    Ok(())
+}
