@@ -56,9 +56,7 @@ pub fn camera(cfg: &Config, info: &CameraInfo) -> CameraFacts {
         (None, Some(l)) => (Some(l), Origin::Device),
         (None, None) => (None, Origin::Unknown),
     };
-    let configured = c
-        .intrinsics
-        .map(|k| Intrinsics::from(k).scaled_to(info.width, info.height));
+    let configured = c.intrinsics.map(|k| k.scaled_to(info.width, info.height));
     let from_lens = lens.and_then(|l| {
         let f_px = l.lens.focal_length_px();
         (f_px.is_finite() && f_px > 0.0).then(|| Intrinsics::pinhole(info.width, info.height, f_px))
@@ -95,7 +93,7 @@ pub fn depth(cfg: &Config, info: &DepthSensorInfo) -> DepthFacts {
         (None, None) => (None, Origin::Unknown),
     };
     DepthFacts {
-        intrinsics: d.intrinsics.map_or(info.intrinsics, Intrinsics::from),
+        intrinsics: d.intrinsics.unwrap_or(info.intrinsics),
         webcam_from_kinect,
         pose_origin,
     }
@@ -104,7 +102,7 @@ pub fn depth(cfg: &Config, info: &DepthSensorInfo) -> DepthFacts {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use focusd_core::config::{IntrinsicsConfig, LensConfig, PoseConfig};
+    use focusd_core::config::{LensConfig, PoseConfig};
     use focusd_core::device::ControlRange;
 
     fn webcam(intrinsics: Option<Intrinsics>, lens: Option<LensModel>) -> CameraInfo {
@@ -128,7 +126,7 @@ mod tests {
     #[test]
     fn calibration_in_the_config_wins_over_the_device() {
         let mut cfg = Config::default();
-        cfg.camera.intrinsics = Some(IntrinsicsConfig {
+        cfg.camera.intrinsics = Some(Intrinsics {
             width: 1280,
             height: 960,
             fx: 1200.0,

@@ -85,6 +85,13 @@ fn warn_limited(limiter: &mut RateLimiter, seq: u64, e: &dyn std::fmt::Display) 
     }
 }
 
+/// Counts a stack that was not processed and says why (rate-limited): nothing is dropped
+/// silently.
+fn skip(totals: &mut Totals, limiter: &mut RateLimiter, seq: u64, why: &dyn std::fmt::Display) {
+    totals.skipped += 1;
+    warn_limited(limiter, seq, why);
+}
+
 impl Consumer<'_> {
     /// Makes `self.pipeline` the depth workspace for `width × height`; `Ok(false)` (warned)
     /// when the algorithm cannot run at that size, an error only when the depth service cannot
@@ -147,8 +154,8 @@ impl Consumer<'_> {
         let (lens, breathing) = match common::lens(view) {
             Ok(l) => l,
             Err(e) => {
-                self.totals.skipped += 1;
-                warn_limited(
+                skip(
+                    &mut self.totals,
                     &mut self.warn.no_lens,
                     seq,
                     &format!("skipping stack: {e:#}"),
@@ -163,8 +170,8 @@ impl Consumer<'_> {
         match common::controls(view) {
             Ok(c) => Some((lens, breathing, c)),
             Err(e) => {
-                self.totals.skipped += 1;
-                warn_limited(
+                skip(
+                    &mut self.totals,
                     &mut self.warn.bad_stack,
                     seq,
                     &format!("skipping stack: {e:#}"),
@@ -185,8 +192,8 @@ impl Consumer<'_> {
         let sv = match common::focal_stack(&view, &controls) {
             Ok(sv) => sv,
             Err(e) => {
-                self.totals.skipped += 1;
-                warn_limited(
+                skip(
+                    &mut self.totals,
                     &mut self.warn.bad_stack,
                     seq,
                     &format!("skipping stack: {e:#}"),
@@ -237,8 +244,8 @@ impl Consumer<'_> {
         let stats = match result {
             Ok(s) => s,
             Err(e) => {
-                self.totals.skipped += 1;
-                warn_limited(
+                skip(
+                    &mut self.totals,
                     &mut self.warn.bad_stack,
                     seq,
                     &format!("depth from focus failed ({e}); an all-invalid map was sent"),

@@ -8,8 +8,10 @@
 //! functions and the calibration and registration consumers undo them, so both sides agree by
 //! construction.
 
-/// Pinhole intrinsics plus plumb-bob distortion, `OpenCV` convention.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// Pinhole intrinsics plus plumb-bob distortion, `OpenCV` convention. The same keys in the
+/// configuration (`[camera.intrinsics]`) and in a stack record's JSON.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Intrinsics {
     /// Image width in pixels the intrinsics describe.
     pub width: u32,
@@ -23,7 +25,8 @@ pub struct Intrinsics {
     pub cx: f64,
     /// Principal point y in pixels.
     pub cy: f64,
-    /// k1, k2, p1, p2, k3.
+    /// k1, k2, p1, p2, k3 (zero when left out).
+    #[serde(default)]
     pub distortion: [f64; 5],
 }
 

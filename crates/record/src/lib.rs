@@ -9,6 +9,6 @@ pub mod pictures;
 mod record;
 
 pub use record::{
-    slice_file, DepthMap, DepthSensorRecord, IntrinsicsRecord, LensRecord, Record, RecordError,
-    RecordMeta, SliceRecord, TransformRecord, FORMAT, VERSION,
+    slice_file, DepthMap, DepthSensorRecord, LensRecord, Record, RecordError, RecordMeta,
+    SliceRecord, TransformRecord, FORMAT, VERSION,
 };

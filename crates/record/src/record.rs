@@ -65,7 +65,7 @@ pub struct RecordMeta {
     /// Every slice, in stack order.
     pub slices: Vec<SliceRecord>,
     /// Webcam intrinsics at the slices' size.
-    pub intrinsics: Option<IntrinsicsRecord>,
+    pub intrinsics: Option<Intrinsics>,
     /// The lens focus model.
     pub lens: Option<LensRecord>,
     /// The depth sensor's block.
@@ -98,54 +98,6 @@ pub struct SliceRecord {
     pub timestamp_nanos: u64,
     /// Device frame sequence number.
     pub camera_sequence: u64,
-}
-
-/// Pinhole intrinsics plus plumb-bob distortion (`OpenCV` order k1, k2, p1, p2, k3).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct IntrinsicsRecord {
-    /// Image width the intrinsics describe.
-    pub width: u32,
-    /// Image height.
-    pub height: u32,
-    /// Focal length x, pixels.
-    pub fx: f64,
-    /// Focal length y, pixels.
-    pub fy: f64,
-    /// Principal point x.
-    pub cx: f64,
-    /// Principal point y.
-    pub cy: f64,
-    /// k1, k2, p1, p2, k3.
-    pub distortion: [f64; 5],
-}
-
-impl From<Intrinsics> for IntrinsicsRecord {
-    fn from(k: Intrinsics) -> Self {
-        Self {
-            width: k.width,
-            height: k.height,
-            fx: k.fx,
-            fy: k.fy,
-            cx: k.cx,
-            cy: k.cy,
-            distortion: k.distortion,
-        }
-    }
-}
-
-impl From<IntrinsicsRecord> for Intrinsics {
-    fn from(k: IntrinsicsRecord) -> Self {
-        Self {
-            width: k.width,
-            height: k.height,
-            fx: k.fx,
-            fy: k.fy,
-            cx: k.cx,
-            cy: k.cy,
-            distortion: k.distortion,
-        }
-    }
 }
 
 /// The lens focus model and its focus breathing.
@@ -231,7 +183,7 @@ pub struct DepthSensorRecord {
     /// Last aggregated frame.
     pub last_timestamp_nanos: u64,
     /// The depth camera's intrinsics.
-    pub intrinsics: IntrinsicsRecord,
+    pub intrinsics: Intrinsics,
     /// `webcam_from_kinect`, when known.
     pub webcam_from_kinect: Option<TransformRecord>,
 }
@@ -374,7 +326,7 @@ impl<'a> Record<'a> {
                     camera_sequence: m.camera_sequence,
                 })
                 .collect(),
-            intrinsics: view.intrinsics().map(IntrinsicsRecord::from),
+            intrinsics: view.intrinsics(),
             lens: lens.map(|(l, b)| LensRecord::new(&l, b)),
             depth_sensor: view.depth_intrinsics().map(|k| {
                 let dm = &h.depth_meta;
@@ -384,7 +336,7 @@ impl<'a> Record<'a> {
                     frames_aggregated: dm.frames_aggregated,
                     first_timestamp_nanos: dm.first_timestamp_nanos,
                     last_timestamp_nanos: dm.last_timestamp_nanos,
-                    intrinsics: k.into(),
+                    intrinsics: k,
                     webcam_from_kinect: view.depth_pose().map(|p: RigidTransform| {
                         TransformRecord {
                             rotation: p.rotation,
@@ -664,7 +616,7 @@ mod tests {
                         camera_sequence: 5,
                     })
                     .collect(),
-                intrinsics: Some(Intrinsics::pinhole(w, h, 10.0).into()),
+                intrinsics: Some(Intrinsics::pinhole(w, h, 10.0)),
                 lens: Some(LensRecord::new(&lens, 1e-4)),
                 depth_sensor: None,
                 ground_truth: true,

@@ -149,49 +149,42 @@ fn the_binaries_under_test_are_newer_than_their_sources() {
 #[test]
 fn a_fatal_error_is_reported_once_with_its_exit_code() {
     let env = TestEnv::new("once");
-    // The daemon without the V4L2 backend (the default build), asked for a V4L2 camera: a
-    // missing device backend (exit 3), said once on stderr, which is the journal under systemd.
-    let out = Command::new(bin("focusd"))
-        .args(["run", "--prefix", &env.prefix, "--camera", "v4l2"])
-        .env("FOCUSD_IPC_ROOT", &env.ipc_root)
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(3), "{err}");
-    assert_eq!(
-        err.matches("built without feature `v4l2`").count(),
-        1,
-        "reported exactly once:\n{err}"
-    );
-    // A consumer with a bad configuration: exit 2, once.
     let path = env.dir.join("bad.toml");
     std::fs::write(&path, "[dff]\nwindow-px = 8\n").unwrap();
-    let out = Command::new(bin("focus-dff"))
-        .arg("--config")
-        .arg(&path)
-        .env("FOCUSD_IPC_ROOT", &env.ipc_root)
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(2), "{err}");
-    assert_eq!(
-        err.matches("dff.window-px").count(),
-        1,
-        "reported exactly once:\n{err}"
-    );
-    // A tool with nothing to talk to: exit 3, once.
-    let out = Command::new(bin("focusctl"))
-        .args(["--prefix", &env.prefix, "dump", "--timeout", "0.5"])
-        .env("FOCUSD_IPC_ROOT", &env.ipc_root)
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(3), "{err}");
-    assert_eq!(
-        err.matches("no stack on prefix").count(),
-        1,
-        "reported exactly once:\n{err}"
-    );
+    let path = path.display().to_string();
+    let cases: [(&str, &[&str], i32, &str); 3] = [
+        // The daemon without the V4L2 backend (the default build), asked for a V4L2 camera.
+        (
+            "focusd",
+            &["run", "--prefix", &env.prefix, "--camera", "v4l2"],
+            3,
+            "built without feature `v4l2`",
+        ),
+        // A consumer with a bad configuration.
+        ("focus-dff", &["--config", &path], 2, "dff.window-px"),
+        // A tool with nothing to talk to.
+        (
+            "focusctl",
+            &["--prefix", &env.prefix, "dump", "--timeout", "0.5"],
+            3,
+            "no stack on prefix",
+        ),
+    ];
+    for (name, args, code, needle) in cases {
+        let out = Command::new(bin(name))
+            .args(args)
+            .env("FOCUSD_IPC_ROOT", &env.ipc_root)
+            .output()
+            .unwrap();
+        // Once on stderr: once in the journal under systemd.
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(code), "{name}: {err}");
+        assert_eq!(
+            err.matches(needle).count(),
+            1,
+            "{name} reports it exactly once:\n{err}"
+        );
+    }
 }
 
 #[test]

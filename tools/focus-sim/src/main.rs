@@ -247,7 +247,7 @@ fn render(a: &RenderArgs) -> Result<(), Failure> {
             frames_dropped_total: 0,
             stacks_dropped_total: 0,
             slices: slice_meta,
-            intrinsics: Some(cam.intrinsics().into()),
+            intrinsics: Some(cam.intrinsics()),
             lens: Some(LensRecord::new(&lens, breathing)),
             depth_sensor: Some(DepthSensorRecord {
                 width: frame.width,
@@ -255,7 +255,7 @@ fn render(a: &RenderArgs) -> Result<(), Failure> {
                 frames_aggregated: 1,
                 first_timestamp_nanos: frame.timestamp_nanos,
                 last_timestamp_nanos: frame.timestamp_nanos,
-                intrinsics: kinfo.intrinsics.into(),
+                intrinsics: kinfo.intrinsics,
                 webcam_from_kinect: kinfo.webcam_from_kinect.map(|p| TransformRecord {
                     rotation: p.rotation,
                     translation_m: p.translation_m,

@@ -48,7 +48,7 @@ pub struct CameraConfig {
     pub buffers: u32,
     /// Calibrated intrinsics (pinhole + plumb-bob distortion) at some resolution; scaled to the
     /// capture size. Absent: the backend's own (the simulator knows them exactly).
-    pub intrinsics: Option<IntrinsicsConfig>,
+    pub intrinsics: Option<Intrinsics>,
     /// A ROS `camera_info` YAML file (as `camera_calibration` writes it) with the intrinsics,
     /// instead of `[camera.intrinsics]`; relative to this file's directory.
     pub intrinsics_file: Option<PathBuf>,
@@ -82,102 +82,43 @@ impl Default for CameraConfig {
     }
 }
 
-/// Pinhole intrinsics plus plumb-bob distortion, `OpenCV` convention (`[camera.intrinsics]`,
-/// `[depth-sensor.intrinsics]`).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, rename_all = "kebab-case")]
-pub struct IntrinsicsConfig {
-    /// Width of the image the calibration was made at, pixels.
-    pub width: u32,
-    /// Height of that image.
-    pub height: u32,
-    /// Focal length x, pixels.
-    pub fx: f64,
-    /// Focal length y, pixels.
-    pub fy: f64,
-    /// Principal point x, pixels.
-    pub cx: f64,
-    /// Principal point y, pixels.
-    pub cy: f64,
-    /// k1, k2, p1, p2, k3 (`OpenCV` order).
-    #[serde(default)]
-    pub distortion: [f64; 5],
-}
-
-impl From<IntrinsicsConfig> for Intrinsics {
-    fn from(k: IntrinsicsConfig) -> Self {
-        Self {
-            width: k.width,
-            height: k.height,
-            fx: k.fx,
-            fy: k.fy,
-            cx: k.cx,
-            cy: k.cy,
-            distortion: k.distortion,
-        }
+/// Checks intrinsics from the configuration; `keys` names their table in messages.
+pub(crate) fn validate_intrinsics(
+    k: &Intrinsics,
+    keys: &IntrinsicsKeys,
+) -> Result<(), ConfigError> {
+    if !(1..=crate::sweep::MAX_IMAGE_SIDE).contains(&k.width) {
+        return invalid(keys.width, format!("is {}; use 1–8192 pixels", k.width));
     }
-}
-
-impl From<Intrinsics> for IntrinsicsConfig {
-    fn from(k: Intrinsics) -> Self {
-        Self {
-            width: k.width,
-            height: k.height,
-            fx: k.fx,
-            fy: k.fy,
-            cx: k.cx,
-            cy: k.cy,
-            distortion: k.distortion,
-        }
+    if !(1..=crate::sweep::MAX_IMAGE_SIDE).contains(&k.height) {
+        return invalid(keys.height, format!("is {}; use 1–8192 pixels", k.height));
     }
-}
-
-impl IntrinsicsConfig {
-    /// Checks the values; `section` is the dotted table name used in messages.
-    pub(crate) fn validate(&self, keys: &IntrinsicsKeys) -> Result<(), ConfigError> {
-        if !(1..=crate::sweep::MAX_IMAGE_SIDE).contains(&self.width) {
-            return invalid(keys.width, format!("is {}; use 1–8192 pixels", self.width));
-        }
-        if !(1..=crate::sweep::MAX_IMAGE_SIDE).contains(&self.height) {
+    for (key, v) in [(keys.fx, k.fx), (keys.fy, k.fy)] {
+        if !(v.is_finite() && v > 0.0) {
             return invalid(
-                keys.height,
-                format!("is {}; use 1–8192 pixels", self.height),
+                key,
+                format!("is {v}; a focal length is a positive number of pixels"),
             );
         }
-        for (key, v) in [(keys.fx, self.fx), (keys.fy, self.fy)] {
-            if !(v.is_finite() && v > 0.0) {
-                return invalid(
-                    key,
-                    format!("is {v}; a focal length is a positive number of pixels"),
-                );
-            }
-        }
-        for (key, v, side) in [
-            (keys.cx, self.cx, self.width),
-            (keys.cy, self.cy, self.height),
-        ] {
-            if !(v.is_finite() && (0.0..=f64::from(side)).contains(&v)) {
-                return invalid(
-                    key,
-                    format!("is {v}; the principal point lies inside the image (0–{side})"),
-                );
-            }
-        }
-        if self
-            .distortion
-            .iter()
-            .any(|d| !d.is_finite() || d.abs() > 100.0)
-        {
+    }
+    for (key, v, side) in [(keys.cx, k.cx, k.width), (keys.cy, k.cy, k.height)] {
+        if !(v.is_finite() && (0.0..=f64::from(side)).contains(&v)) {
             return invalid(
-                keys.distortion,
-                format!(
-                    "is {:?}; give finite plumb-bob coefficients",
-                    self.distortion
-                ),
+                key,
+                format!("is {v}; the principal point lies inside the image (0–{side})"),
             );
         }
-        Ok(())
     }
+    if k.distortion
+        .iter()
+        .any(|d| !d.is_finite() || d.abs() > 100.0)
+    {
+        return invalid(
+            keys.distortion,
+            format!("is {:?}; give finite plumb-bob coefficients", k.distortion),
+        );
+    }
+    Ok(())
 }
 
 /// Dotted keys of an intrinsics table, for messages.
@@ -342,7 +283,7 @@ impl CameraConfig {
     #[must_use]
     pub fn intrinsics_at_capture_size(&self) -> Option<Intrinsics> {
         self.intrinsics
-            .map(|k| Intrinsics::from(k).scaled_to(self.width, self.height))
+            .map(|k| k.scaled_to(self.width, self.height))
     }
 
     pub(crate) fn validate(&self) -> Result<(), ConfigError> {
@@ -384,7 +325,7 @@ impl CameraConfig {
             );
         }
         if let Some(k) = &self.intrinsics {
-            k.validate(&CAMERA_INTRINSICS_KEYS)?;
+            validate_intrinsics(k, &CAMERA_INTRINSICS_KEYS)?;
             let (a, b) = (
                 f64::from(k.width) / f64::from(k.height),
                 f64::from(self.width) / f64::from(self.height),

@@ -4,7 +4,7 @@
 
 use serde::Deserialize;
 
-use super::IntrinsicsConfig;
+use crate::geometry::Intrinsics;
 
 #[derive(Deserialize)]
 struct Matrix {
@@ -23,7 +23,7 @@ struct CameraInfo {
 }
 
 /// Parses the YAML text; the error is a sentence fragment naming the field.
-pub(crate) fn parse(text: &str) -> Result<IntrinsicsConfig, String> {
+pub(crate) fn parse(text: &str) -> Result<Intrinsics, String> {
     let info: CameraInfo = serde_yaml_ng::from_str(text)
         .map_err(|e| format!("is not a ROS camera_info YAML file: {e}"))?;
     let m = &info.camera_matrix.data;
@@ -50,7 +50,7 @@ pub(crate) fn parse(text: &str) -> Result<IntrinsicsConfig, String> {
         }
         distortion[..d.data.len()].copy_from_slice(&d.data);
     }
-    Ok(IntrinsicsConfig {
+    Ok(Intrinsics {
         width: info.image_width,
         height: info.image_height,
         fx: m[0],

@@ -2,9 +2,9 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::camera::IntrinsicsKeys;
-use super::{invalid, ConfigError, IntrinsicsConfig};
-use crate::geometry::RigidTransform;
+use super::camera::{validate_intrinsics, IntrinsicsKeys};
+use super::{invalid, ConfigError};
+use crate::geometry::{Intrinsics, RigidTransform};
 
 /// Which depth sensor.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -35,7 +35,7 @@ pub struct DepthSensorConfig {
     /// does not, and stacks then say the pose is unknown).
     pub pose: Option<PoseConfig>,
     /// The depth camera's intrinsics, overriding what the device reports.
-    pub intrinsics: Option<IntrinsicsConfig>,
+    pub intrinsics: Option<Intrinsics>,
 }
 
 impl Default for DepthSensorConfig {
@@ -123,7 +123,7 @@ impl DepthSensorConfig {
             }
         }
         if let Some(k) = &self.intrinsics {
-            k.validate(&SENSOR_INTRINSICS_KEYS)?;
+            validate_intrinsics(k, &SENSOR_INTRINSICS_KEYS)?;
         }
         Ok(())
     }

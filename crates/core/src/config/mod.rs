@@ -26,7 +26,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-pub use camera::{CameraBackend, CameraConfig, IntrinsicsConfig, LensConfig};
+pub use camera::{CameraBackend, CameraConfig, LensConfig};
 pub use depth_sensor::{DepthBackend, DepthSensorConfig, PoseConfig};
 pub use dff::{DffConfig, FocusMeasure, STEP_PX, WINDOW_PX};
 pub use publish::PublishConfig;
