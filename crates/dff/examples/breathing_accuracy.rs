@@ -14,16 +14,8 @@ use focusd_dff::{DepthFromFocus, DffParams, FocalStack, SliceAlignment};
 use focusd_sim::{SimCamera, SimRig};
 
 fn score(depth: &[f32], truth: &[f32]) -> (f64, f64) {
-    let (mut err, mut n) = (0.0, 0_u32);
-    for (&d, &t) in depth.iter().zip(truth) {
-        if d > 0.0 && t > 0.0 {
-            err += f64::from((d - t).abs() / t);
-            n += 1;
-        }
-    }
-    #[expect(clippy::cast_precision_loss, reason = "pixel counts")]
-    let coverage = f64::from(n) / depth.len() as f64;
-    (err / f64::from(n.max(1)), coverage)
+    let s = focusd_core::depthmap::score(depth, None, 0.0, truth);
+    (s.abs_rel, s.coverage)
 }
 
 fn main() {

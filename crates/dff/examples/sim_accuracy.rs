@@ -10,31 +10,15 @@
 #![forbid(unsafe_code)]
 
 use focusd_core::config::LensPreset;
+use focusd_core::depthmap::Score;
 use focusd_core::device::Camera;
 use focusd_core::optics::LensModel;
 use focusd_dff::calib::{collect_samples, fit_focus_model, model_depth_error, FocusFitConfig};
 use focusd_dff::{DepthFromFocus, DffParams, FocalStack, FocusMeasure};
 use focusd_sim::{SimCamera, SimRig};
 
-struct Score {
-    abs_rel: f64,
-    coverage: f64,
-}
-
 fn score(depth: &[f32], conf: &[f32], truth: &[f32], min_conf: f32) -> Score {
-    let (mut err, mut n) = (0.0, 0_u32);
-    for ((&d, &c), &t) in depth.iter().zip(conf).zip(truth) {
-        if d > 0.0 && c >= min_conf && t > 0.0 {
-            err += f64::from((d - t).abs() / t);
-            n += 1;
-        }
-    }
-    #[expect(clippy::cast_precision_loss, reason = "pixel counts")]
-    let coverage = f64::from(n) / depth.len() as f64;
-    Score {
-        abs_rel: err / f64::from(n.max(1)),
-        coverage,
-    }
+    focusd_core::depthmap::score(depth, Some(conf), min_conf, truth)
 }
 
 struct Capture {

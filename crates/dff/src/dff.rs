@@ -1276,15 +1276,15 @@ mod tests {
         (d, c, stats, dff)
     }
 
+    /// `AbsRel` and the pixel count over the pixels `mask` keeps.
     fn abs_rel(depth: &[f32], truth: &[f32], mask: impl Fn(usize) -> bool) -> (f64, usize) {
-        let (mut sum, mut n) = (0.0, 0);
-        for (i, (&d, &t)) in depth.iter().zip(truth).enumerate() {
-            if mask(i) && d > 0.0 {
-                sum += f64::from((d - t).abs() / t);
-                n += 1;
-            }
-        }
-        (sum / n.max(1) as f64, n)
+        let masked: Vec<f32> = depth
+            .iter()
+            .enumerate()
+            .map(|(i, &d)| if mask(i) { d } else { INVALID_DEPTH_M })
+            .collect();
+        let s = focusd_core::depthmap::score(&masked, None, 0.0, truth);
+        (s.abs_rel, usize::try_from(s.scored).unwrap_or(usize::MAX))
     }
 
     /// Mean absolute peak-control error in units of the slice spacing.
@@ -1341,12 +1341,10 @@ mod tests {
     fn rgb_to_yuyv(rgb: &[u8]) -> Vec<u8> {
         rgb.chunks_exact(3)
             .flat_map(|px| {
-                let y = 16.0
-                    + 219.0 / 255.0
-                        * (0.299 * f32::from(px[0])
-                            + 0.587 * f32::from(px[1])
-                            + 0.114 * f32::from(px[2]));
-                [y.round() as u8, 128]
+                [
+                    focusd_core::luma::limited_y(focusd_core::luma::luma(px[0], px[1], px[2])),
+                    128,
+                ]
             })
             .collect()
     }

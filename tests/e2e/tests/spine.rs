@@ -12,11 +12,12 @@
 use std::time::{Duration, Instant};
 
 use focusd_core::device::ControlRange;
+use focusd_core::luma::sample_luma;
 use focusd_core::sweep::plan_positions;
 use focusd_node::ipc::{create_node, IpcNode};
 use focusd_node::{Next, ReceivedStack, StackSubscriber};
 use focusd_shm_schema::{ServiceNames, FLAG_DEPTH, FLAG_GROUND_TRUTH, FLAG_LENS};
-use focusd_test_support::{luma, TestEnv};
+use focusd_test_support::TestEnv;
 use rustix::process::Signal;
 
 const C920_RANGE: ControlRange = ControlRange {
@@ -168,7 +169,7 @@ fn check_sharpest_slice_matches_depth(v: &focusd_shm_schema::StackView<'_>) {
             .unwrap()
     };
     let energies: Vec<Vec<f32>> = (0..v.len())
-        .map(|i| focus_energy(&luma(v.slice(i).unwrap()), w, ht, 4))
+        .map(|i| focus_energy(&sample_luma(v.slice(i).unwrap(), w, 1), w, ht, 4))
         .collect();
     let r = 10;
     let mut groups: Vec<Vec<usize>> = vec![Vec::new(); v.len()];

@@ -272,11 +272,3 @@ pub fn repo_root() -> PathBuf {
         .canonicalize()
         .expect("repo root")
 }
-
-/// Luma of packed RGB24 as f32.
-#[must_use]
-pub fn luma(rgb: &[u8]) -> Vec<f32> {
-    rgb.chunks_exact(3)
-        .map(|p| 0.299 * f32::from(p[0]) + 0.587 * f32::from(p[1]) + 0.114 * f32::from(p[2]))
-        .collect()
-}
