@@ -128,14 +128,16 @@ fn newest_source(dir: &std::path::Path) -> std::time::SystemTime {
 fn the_binaries_under_test_are_newer_than_their_sources() {
     // An end-to-end test must never run a daemon built before the last edit: `bin` rebuilds.
     let root = repo_root();
-    for (name, sources) in [
-        ("focusd", "daemon"),
-        ("focus-dff", "consumers"),
-        ("focusctl", "tools/focusctl"),
+    let shared = ["crates/core", "crates/node", "shm-schema"];
+    for (name, own) in [
+        ("focusd", &["daemon", "devices/sim"][..]),
+        ("focus-dff", &["consumers/focus-dff", "crates/dff"][..]),
+        ("focusctl", &["tools/focusctl", "crates/record"][..]),
     ] {
         let built = std::fs::metadata(bin(name)).unwrap().modified().unwrap();
-        let newest = ["crates", "shm-schema", "devices/sim", sources]
+        let newest = shared
             .iter()
+            .chain(own)
             .map(|d| newest_source(&root.join(d)))
             .max()
             .unwrap();
