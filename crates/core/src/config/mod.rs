@@ -383,6 +383,36 @@ mod tests {
     }
 
     #[test]
+    fn intrinsics_come_from_a_ros_camera_info_file_beside_the_config() {
+        let dir = std::env::temp_dir().join(format!("focusd-caminfo-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(
+            dir.join("webcam.yaml"),
+            "image_width: 1280\nimage_height: 960\ncamera_matrix:\n  rows: 3\n  cols: 3\n  \
+             data: [1200.0, 0.0, 640.0, 0.0, 1201.0, 480.0, 0.0, 0.0, 1.0]\n\
+             distortion_model: plumb_bob\ndistortion_coefficients:\n  rows: 1\n  cols: 5\n  \
+             data: [0.1, -0.2, 0.0, 0.0, 0.0]\n",
+        )
+        .unwrap();
+        let toml = dir.join("focusd.toml");
+        std::fs::write(&toml, "[camera]\nintrinsics-file = \"webcam.yaml\"\n").unwrap();
+        let cfg = Config::load(&toml).unwrap();
+        let k = cfg.camera.intrinsics_at_capture_size().unwrap();
+        assert_eq!((k.width, k.height), (640, 480));
+        assert!(
+            (k.fx - 600.0).abs() < 1e-9 && (k.cy - 240.0).abs() < 1e-9,
+            "{k:?}"
+        );
+        std::fs::write(&toml, "[camera]\nintrinsics-file = \"missing.yaml\"\n").unwrap();
+        let err = Config::load(&toml).unwrap_err().to_string();
+        assert!(
+            err.contains("camera.intrinsics-file") && err.contains("missing.yaml"),
+            "{err}"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
     fn a_config_that_is_not_a_regular_file_is_refused() {
         let err = Config::load(Path::new("/")).unwrap_err().to_string();
         assert!(err.contains("not a regular file"), "{err}");
