@@ -105,6 +105,7 @@ pub struct Capture<'a> {
     sequence: u64,
     metas: [SliceMeta; MAX_SLICES],
     error_log: RateLimiter,
+    reconnect_log: RateLimiter,
 }
 
 impl std::fmt::Debug for Capture<'_> {
@@ -141,6 +142,7 @@ impl<'a> Capture<'a> {
             sequence: 0,
             metas: [SliceMeta::default(); MAX_SLICES],
             error_log: RateLimiter::new(Duration::from_secs(5)),
+            reconnect_log: RateLimiter::new(Duration::from_secs(10)),
         }
     }
 
@@ -168,7 +170,14 @@ impl<'a> Capture<'a> {
     /// Returns false when terminated.
     fn reconnect(&mut self, why: &str) -> bool {
         self.counters.stacks_aborted += 1;
-        tracing::warn!("camera lost ({why}); reopening with backoff until it is back");
+        let logged = self.reconnect_log.allow();
+        if let Some(suppressed) = logged {
+            tracing::warn!(
+                suppressed,
+                reconnects = self.counters.reconnects,
+                "camera lost ({why}); reopening with backoff until it is back"
+            );
+        }
         let mut backoff = Duration::from_millis(100);
         loop {
             systemd::watchdog();
@@ -179,7 +188,9 @@ impl<'a> Capture<'a> {
             match self.camera.reopen() {
                 Ok(()) => {
                     self.counters.reconnects += 1;
-                    tracing::info!("camera is back; resuming the sweep");
+                    if logged.is_some() {
+                        tracing::info!("camera is back; resuming the sweep");
+                    }
                     return true;
                 }
                 Err(e) => {

@@ -23,6 +23,7 @@ use anyhow::Context as _;
 use clap::{Parser, Subcommand};
 use focusd_core::config::{CameraBackend, Config, DepthBackend, FrameSize, LensPreset, SweepMode};
 use focusd_core::sweep::plan_positions;
+use focusd_node::ipc::reserve_segments;
 use focusd_node::process::{self, Exit, Failure, OrExit};
 use focusd_node::{systemd, StatsPublisher};
 use focusd_shm_schema::{
@@ -255,11 +256,14 @@ fn run(args: &RunArgs) -> Result<(), Failure> {
     let template = header_template(&layout, &camera_facts, depth_facts.as_ref(), &cfg)
         .or_exit(Exit::Config)?;
     // Before any shared memory is touched: a full /dev/shm must be an error, not a SIGBUS.
-    publisher::check_room(&layout, &cfg.publish).or_exit(Exit::Ipc)?;
+    publisher::check_room(&cfg, &layout).or_exit(Exit::Ipc)?;
     let node = process::node("focusd", &cfg)?;
     let publisher =
         publisher::StackPublisher::new(&node, &names, &layout, &cfg.publish).or_exit(Exit::Ipc)?;
     let stats = StatsPublisher::new(&node, &names, "focusd").or_exit(Exit::Ipc)?;
+    // Every chunk backed by memory now: a /dev/shm that fills later cannot SIGBUS the sweep.
+    let reserved = reserve_segments(&cfg, "the stack service").or_exit(Exit::Ipc)?;
+    tracing::info!(reserved_mib = reserved >> 20, "shared memory reserved");
     camera.prepare_sweep(&positions);
     let depth = sensor
         .map(|s| depth::DepthThread::spawn(s, cfg.depth_sensor.queue_frames))

@@ -1,11 +1,9 @@
 //! The stack service: sized deliberately, checked against /dev/shm before creation, one
 //! publisher per prefix, and an event so consumers block instead of spinning.
 
-use std::path::Path;
-
 use anyhow::{bail, Context, Result};
-use focusd_core::config::PublishConfig;
-use focusd_node::ipc::{service_name, Ipc};
+use focusd_core::config::{Config, PublishConfig};
+use focusd_node::ipc::{check_shm_room, service_name, Ipc, NODE_SHM_BYTES};
 use focusd_shm_schema::{ServiceNames, StackHeader, StackLayout, PAYLOAD_ALIGNMENT};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -30,38 +28,30 @@ pub fn shm_bytes_needed(p: &PublishConfig, payload_len: u64) -> u64 {
     u64::try_from(chunk_count(p)).unwrap_or(u64::MAX) * per_chunk
 }
 
-/// Refuses to start when /dev/shm cannot hold the stack service of `layout` (iceoryx2 would
-/// die later with SIGBUS when a page cannot be backed). Run before any iceoryx2 node exists.
+/// Refuses to start when /dev/shm cannot hold the stack service of `layout` and this process's
+/// node (iceoryx2 would die later with SIGBUS when a page cannot be backed). Run before any
+/// iceoryx2 node exists.
 ///
 /// # Errors
 /// A message saying how much is needed and how to get it.
-pub fn check_room(layout: &StackLayout, p: &PublishConfig) -> Result<()> {
+pub fn check_room(cfg: &Config, layout: &StackLayout) -> Result<()> {
+    let p = &cfg.publish;
     let payload_len = layout.payload_len().context("stack geometry")?;
-    check_shm_space(Path::new("/dev/shm"), shm_bytes_needed(p, payload_len), p)
-}
-
-/// Refuses when `dir` has less than `needed` bytes free.
-///
-/// # Errors
-/// A message saying how much is needed and how to get it.
-pub fn check_shm_space(dir: &Path, needed: u64, p: &PublishConfig) -> Result<()> {
-    let st = rustix::fs::statvfs(dir)
-        .with_context(|| format!("cannot inspect {} (is /dev/shm mounted?)", dir.display()))?;
-    let free = st.f_bavail.saturating_mul(st.f_frsize);
-    if free < needed {
-        bail!(
-            "{} has {} MiB free but the stack service needs {} MiB ({} chunks of one stack: \
-             publish.max-subscribers={} × (subscriber-buffer={} + subscriber-borrowed={}) + 1); \
-             lower those keys or sweep.slices, or enlarge it (mount -o remount,size=4G /dev/shm)",
-            dir.display(),
-            free >> 20,
-            needed.div_ceil(1 << 20),
-            chunk_count(p),
-            p.max_subscribers,
-            p.subscriber_buffer,
-            p.subscriber_borrowed,
-        );
-    }
+    let what = format!(
+        "the stack service ({} chunks of one {} MiB stack: publish.max-subscribers={} × \
+         (subscriber-buffer={} + subscriber-borrowed={}) + 1; lower those keys, sweep.slices or \
+         the frame size)",
+        chunk_count(p),
+        payload_len.div_ceil(1 << 20),
+        p.max_subscribers,
+        p.subscriber_buffer,
+        p.subscriber_borrowed,
+    );
+    check_shm_room(
+        cfg,
+        shm_bytes_needed(p, payload_len) + NODE_SHM_BYTES,
+        &what,
+    )?;
     Ok(())
 }
 
@@ -209,10 +199,21 @@ mod tests {
     }
 
     #[test]
-    fn too_little_space_is_refused_with_the_amount() {
-        let p = PublishConfig::default();
-        let err = check_shm_space(Path::new("/"), u64::MAX / 2, &p).unwrap_err();
-        let msg = format!("{err:#}");
+    fn too_little_space_is_refused_with_the_amount_and_the_keys() {
+        let mut cfg = Config::default();
+        cfg.camera.width = 8192;
+        cfg.camera.height = 8192;
+        let layout = StackLayout {
+            slice_count: 64,
+            width: 8192,
+            height: 8192,
+            row_stride_bytes: 8192 * 3,
+            pixel_format: focusd_shm_schema::FOURCC_RGB24,
+            depth_size: None,
+            ground_truth: false,
+        };
+        // 33 chunks of 12 GiB: no /dev/shm has that.
+        let msg = format!("{:#}", check_room(&cfg, &layout).unwrap_err());
         assert!(
             msg.contains("MiB free") && msg.contains("publish.max-subscribers=8"),
             "{msg}"

@@ -49,6 +49,7 @@ pub fn calibrate_breathing(cfg: &Config, opts: &BreathingOptions) -> Result<(), 
             anyhow!("--stacks must be at least 1"),
         ));
     }
+    crate::check_timeout(opts.timeout)?;
     let names = ServiceNames::new(&cfg.publish.prefix).or_exit(Exit::Config)?;
     let node = process::node("focus-dff-breathing", cfg)?;
     let mut sub = StackSubscriber::new(names, cfg.publish.subscriber_buffer);

@@ -321,6 +321,24 @@ pub fn calibrate(cfg: &Config, opts: &CalibrateOptions) -> Result<(), Failure> {
             anyhow!("--stacks and --stride must be at least 1"),
         ));
     }
+    crate::check_timeout(opts.timeout)?;
+    if !(opts.inlier_threshold.is_finite() && opts.inlier_threshold > 0.0) {
+        return Err(Failure::new(
+            Exit::Config,
+            anyhow!(
+                "--inlier-threshold {} is not a positive number of focus-control units (3 is a good start)",
+                opts.inlier_threshold
+            ),
+        ));
+    }
+    if let Some(f) = opts.focal_length_mm {
+        if !(f.is_finite() && f > 0.0 && f < 1000.0) {
+            return Err(Failure::new(
+                Exit::Config,
+                anyhow!("--focal-length-mm {f} is not a focal length in mm (e.g. 3.67 for a Logitech C920)"),
+            ));
+        }
+    }
     tracing::info!(stacks = opts.stacks, prefix = %cfg.publish.prefix, "collecting stacks with depth-sensor depth");
     let collected = collect(cfg, opts)?;
     let focal = focal_length(opts, collected.stack_lens.as_ref()).or_exit(Exit::Config)?;

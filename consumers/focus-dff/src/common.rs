@@ -48,15 +48,49 @@ pub fn focal_stack<'a>(view: &StackView<'a>, controls: &'a [i32]) -> Result<Foca
     )?)
 }
 
-/// The lens model a stack carries, or the sentence that says how to give it one.
+/// The lens model a stack carries, or the sentence that says how to give it one. A model
+/// that puts none of the stack's focus controls at a finite distance is refused as well: its
+/// depth map would be all invalid.
 pub fn lens(view: &StackView<'_>) -> Result<(LensModel, f64)> {
-    view.lens().ok_or_else(|| {
+    let (lens, breathing) = view.lens().ok_or_else(|| {
         anyhow::anyhow!(
             "the stack carries no lens focus model (FLAG_LENS): calibrate it with `focus-dff \
              calibrate --config FILE --write` (needs a depth sensor) or write [camera.lens] by \
              hand, then restart focusd"
         )
-    })
+    })?;
+    let any_finite = view.focus_controls().iter().any(|&c| {
+        let d = lens.in_focus_distance_m(f64::from(c));
+        d.is_finite() && d > 0.0
+    });
+    if !(lens.lens.focal_length_mm.is_finite() && lens.lens.focal_length_mm > 0.0 && any_finite) {
+        bail!(
+            "the stack's lens model (focal length {} mm, sensor distance {} – {} mm over \
+             controls {} – {}) puts none of its focus controls at a finite distance: \
+             recalibrate with `focus-dff calibrate --config FILE --write`",
+            lens.lens.focal_length_mm,
+            lens.focus.sensor_distance_at_min_mm,
+            lens.focus.sensor_distance_at_max_mm,
+            lens.focus.control_min,
+            lens.focus.control_max
+        );
+    }
+    Ok((lens, breathing))
+}
+
+/// The focus controls of `controls` outside the range the lens model was fitted over (their
+/// distances are extrapolated), as `(lowest, highest)` of the offenders.
+pub fn outside_lens_range(lens: &LensModel, controls: &[i32]) -> Option<(i32, i32)> {
+    let (lo, hi) = (
+        lens.focus.control_min.min(lens.focus.control_max),
+        lens.focus.control_min.max(lens.focus.control_max),
+    );
+    let out: Vec<i32> = controls
+        .iter()
+        .copied()
+        .filter(|c| !(lo..=hi).contains(c))
+        .collect();
+    Some((*out.iter().min()?, *out.iter().max()?))
 }
 
 /// The focus-breathing alignment a stack's lens asks for, about the principal point (the

@@ -84,6 +84,26 @@ enum Command {
     },
 }
 
+/// Longest wait a calibration accepts, seconds.
+const MAX_TIMEOUT_S: u64 = 86_400;
+
+/// Refuses a `--timeout-s` beyond a day (it would overflow the deadline).
+///
+/// # Errors
+/// [`Exit::Config`] naming the flag.
+pub fn check_timeout(timeout: Duration) -> Result<(), Failure> {
+    if timeout.as_secs() > MAX_TIMEOUT_S {
+        return Err(Failure::new(
+            Exit::Config,
+            anyhow::anyhow!(
+                "--timeout-s {} is more than a day; use 1–{MAX_TIMEOUT_S}",
+                timeout.as_secs()
+            ),
+        ));
+    }
+    Ok(())
+}
+
 /// The config file `--write` writes `what` into: `--config`, which it needs.
 fn write_target(cli: &Cli, write: bool, what: &str) -> Result<Option<PathBuf>, Failure> {
     if !write {

@@ -8,7 +8,7 @@ use focusd_core::config::Config;
 use focusd_core::depthmap::{score, ObstacleScanner, Score};
 use focusd_core::optics::LensModel;
 use focusd_dff::{DepthFromFocus, DffParams, DffStats};
-use focusd_node::ipc::IpcNode;
+use focusd_node::ipc::{check_shm_room, reserve_segments, IpcNode};
 use focusd_node::process::{self, Exit, Failure, OrExit};
 use focusd_node::{
     systemd, ConsumerError, DepthPublisher, Next, RateLimiter, ReceivedStack, StackSubscriber,
@@ -61,6 +61,7 @@ impl Totals {
 
 struct Warnings {
     no_lens: RateLimiter,
+    extrapolated: RateLimiter,
     bad_stack: RateLimiter,
     publish: RateLimiter,
     bands: RateLimiter,
@@ -124,13 +125,16 @@ impl Consumer<'_> {
                         return Ok(false);
                     }
                 };
-            let publisher = DepthPublisher::new(
-                self.node,
-                &self.names,
-                self.method,
-                DepthLayout { width, height },
+            let layout = DepthLayout { width, height };
+            check_shm_room(
+                self.cfg,
+                DepthPublisher::shm_bytes_needed(layout),
+                "the depth service",
             )
             .or_exit(Exit::Ipc)?;
+            let publisher = DepthPublisher::new(self.node, &self.names, self.method, layout)
+                .or_exit(Exit::Ipc)?;
+            reserve_segments(self.cfg, "the depth service").or_exit(Exit::Ipc)?;
             tracing::info!(
                 width,
                 height,
@@ -168,7 +172,20 @@ impl Consumer<'_> {
             self.last_breathing = Some(breathing);
         }
         match common::controls(view) {
-            Ok(c) => Some((lens, breathing, c)),
+            Ok(c) => {
+                if let Some((a, b)) = common::outside_lens_range(&lens, &c) {
+                    warn_limited(
+                        &mut self.warn.extrapolated,
+                        seq,
+                        &format!(
+                            "focus controls {a}–{b} lie outside the lens model's range {}–{}: their \
+                             distances are extrapolated; recalibrate over the whole sweep",
+                            lens.focus.control_min, lens.focus.control_max
+                        ),
+                    );
+                }
+                Some((lens, breathing, c))
+            }
             Err(e) => {
                 skip(
                     &mut self.totals,
@@ -296,6 +313,9 @@ impl Consumer<'_> {
             ("stacks_missed", c.missed as f64),
             ("publisher_restarts", c.publisher_restarts as f64),
             ("malformed", c.malformed as f64),
+            ("checksum_mismatches", c.checksum_mismatches as f64),
+            ("sequence_regressions", c.sequence_regressions as f64),
+            ("sequence_jumps", c.sequence_jumps as f64),
             ("geometry_changes", t.geometry_changes as f64),
             ("compute_ms", t.compute_ms),
             ("latency_ms", t.latency_ms),
@@ -332,6 +352,7 @@ pub fn run(cfg: &Config, method: &str) -> Result<(), Failure> {
         totals: Totals::default(),
         warn: Warnings {
             no_lens: RateLimiter::new(Duration::from_secs(10)),
+            extrapolated: RateLimiter::new(Duration::from_secs(60)),
             bad_stack: RateLimiter::new(Duration::from_secs(5)),
             publish: RateLimiter::new(Duration::from_secs(5)),
             bands: RateLimiter::new(Duration::from_secs(60)),

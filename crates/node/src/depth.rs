@@ -61,7 +61,21 @@ fn listener(node: &Node<Ipc>, name: &str) -> Result<Listener<Ipc>, OpenError> {
         .map_err(|e| port_err("listen on", name, "")(&e))
 }
 
+/// Subscribers a depth service admits.
+const DEPTH_SUBSCRIBERS: usize = 8;
+/// Depth maps queued per subscriber.
+const DEPTH_BUFFER: usize = 2;
+
 impl DepthPublisher {
+    /// Bytes of `/dev/shm` a depth service of `layout` needs at the least: its services'
+    /// bookkeeping and one map. (iceoryx2 sizes the data segment itself; `reserve_segments`
+    /// backs all of it with memory once it exists, and says so when it cannot.)
+    #[must_use]
+    pub fn shm_bytes_needed(layout: DepthLayout) -> u64 {
+        let (_, _, len) = layout.blocks();
+        crate::ipc::NODE_SHM_BYTES + len
+    }
+
     /// Creates the services for `method` with maps of `layout`'s size.
     ///
     /// # Errors
@@ -82,8 +96,8 @@ impl DepthPublisher {
             .user_header::<DepthHeader>()
             // No payload_alignment: iceoryx2 0.10 pads each `u8` element to it.
             .max_publishers(1)
-            .max_subscribers(8)
-            .subscriber_max_buffer_size(2)
+            .max_subscribers(DEPTH_SUBSCRIBERS)
+            .subscriber_max_buffer_size(DEPTH_BUFFER)
             .history_size(0)
             .open_or_create()
             .map_err(|e| service_err(&name)(&e))?

@@ -2,7 +2,7 @@
 
 use std::time::Duration;
 
-use focusd_shm_schema::{ServiceNames, StackError, StackHeader, StackView};
+use focusd_shm_schema::{ServiceNames, StackHeader, StackView, FLAG_CHECKSUM};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
@@ -31,20 +31,77 @@ pub enum ConsumerError {
     },
 }
 
-/// Figures a subscriber keeps; published by its process on its stats service.
+/// Figures a subscriber keeps; published by its process on its stats service. Every message
+/// counts in exactly one of `received`, `malformed` and `checksum_mismatches`; `missed` counts
+/// sequence numbers that never arrived at all. All saturate.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct SubscriberCounters {
     /// Valid stacks received.
     pub received: u64,
     /// Stacks missed: sequence gaps from the same publisher (the subscriber's buffer
-    /// overflowed and the oldest was replaced, or the daemon dropped them).
+    /// overflowed and the oldest was replaced, or the daemon dropped them), not counting the
+    /// messages that arrived but were refused.
     pub missed: u64,
     /// Times a new publisher (a restarted daemon) appeared.
     pub publisher_restarts: u64,
     /// Messages rejected by `validate()`.
     pub malformed: u64,
+    /// Messages whose payload does not match the CRC-32 their header carries
+    /// (`FLAG_CHECKSUM`); refused.
+    pub checksum_mismatches: u64,
+    /// Sequence numbers that went backwards within one publisher.
+    pub sequence_regressions: u64,
+    /// Sequence numbers that jumped forward by more than [`MAX_GAP`] within one publisher
+    /// (counted here, not as missed: no publisher drops that many).
+    pub sequence_jumps: u64,
     /// Times the subscriber (re)connected to the stack service.
     pub connects: u64,
+}
+
+/// The largest forward jump of the sequence counted as missed stacks (about nine hours of
+/// stacks at 30 Hz); larger ones are [`SubscriberCounters::sequence_jumps`].
+pub const MAX_GAP: u64 = 1 << 20;
+
+/// Sequence bookkeeping of one stream, free of I/O: what a valid message's sequence says
+/// about the stacks before it.
+#[derive(Debug, Clone, Default)]
+struct Sequence {
+    last: Option<u64>,
+    refused_since: u64,
+}
+
+impl Sequence {
+    /// A message was refused (malformed or failing its checksum): it is no missed stack.
+    fn refused(&mut self) {
+        self.refused_since = self.refused_since.saturating_add(1);
+    }
+
+    /// A valid message with sequence `seq`; a new publisher starts counting afresh. Returns the
+    /// stacks missed just before it.
+    fn valid(&mut self, seq: u64, new_publisher: bool, c: &mut SubscriberCounters) -> u64 {
+        let refused = std::mem::take(&mut self.refused_since);
+        let missed = match self.last {
+            Some(last) if !new_publisher => {
+                if seq <= last {
+                    c.sequence_regressions = c.sequence_regressions.saturating_add(1);
+                    0
+                } else {
+                    let gap = seq - last - 1;
+                    if gap > MAX_GAP {
+                        c.sequence_jumps = c.sequence_jumps.saturating_add(1);
+                        0
+                    } else {
+                        gap.saturating_sub(refused)
+                    }
+                }
+            }
+            _ => 0,
+        };
+        c.missed = c.missed.saturating_add(missed);
+        c.received = c.received.saturating_add(1);
+        self.last = Some(seq);
+        missed
+    }
 }
 
 /// One received, validated stack. Holds the shared-memory sample: drop it promptly, since
@@ -91,7 +148,9 @@ pub struct StackSubscriber {
     names: ServiceNames,
     buffer: usize,
     port: Option<StackPorts>,
-    last: Option<(String, u64)>,
+    not_connected: Option<String>,
+    origin: Option<String>,
+    sequence: Sequence,
     counters: SubscriberCounters,
     malformed_log: RateLimiter,
     connect_log: RateLimiter,
@@ -114,7 +173,9 @@ impl StackSubscriber {
             names,
             buffer: buffer.max(1),
             port: None,
-            last: None,
+            not_connected: None,
+            origin: None,
+            sequence: Sequence::default(),
             counters: SubscriberCounters::default(),
             malformed_log: RateLimiter::new(Duration::from_secs(5)),
             connect_log: RateLimiter::new(Duration::from_secs(10)),
@@ -133,7 +194,15 @@ impl StackSubscriber {
         self.port.is_some()
     }
 
+    /// Why the subscriber is not connected, as a sentence: after [`StackSubscriber::next`]
+    /// returned [`Next::Idle`] without a connection.
+    #[must_use]
+    pub fn not_connected_because(&self) -> Option<&str> {
+        self.not_connected.as_deref()
+    }
+
     fn connect(&mut self, node: &Node<Ipc>) -> Result<(), OpenError> {
+        use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError as E;
         let stack = self.names.stack();
         let svc = node
             .service_builder(&service_name(&stack)?)
@@ -142,7 +211,15 @@ impl StackSubscriber {
             .open()
             .map_err(|e| OpenError::Service {
                 service: stack.clone(),
-                detail: detail(e),
+                detail: match e {
+                    E::DoesNotExist => "it does not exist: is focusd running on this prefix and iceoryx2 root?".into(),
+                    E::IncompatibleTypes | E::IncompatibleMessagingPattern | E::IncompatibleAttributes => format!(
+                        "it exists but carries something else than focusd stacks ({e:?}): another program uses this publish.prefix; give focusd another one"
+                    ),
+                    E::InsufficientPermissions => "it belongs to another user: run as the user focusd runs as (sudo -u focusd …) or as root".into(),
+                    E::ExceedsMaxNumberOfNodes => "it admits no more processes: stop one of its readers".into(),
+                    other => detail(other),
+                },
             })?;
         // Ask for no more than the daemon configured (publish.subscriber-buffer).
         let max = svc.static_config().subscriber_max_buffer_size();
@@ -154,7 +231,7 @@ impl StackSubscriber {
                 role: "subscribe to",
                 service: stack.clone(),
                 detail: detail(e),
-                hint: "",
+                hint: "; it admits no more subscribers (publish.max-subscribers of the daemon): stop one of its readers or raise the key",
             })?;
         let ready = self.names.stack_ready();
         let listener = node
@@ -191,14 +268,15 @@ impl StackSubscriber {
                 if self.connect_log.allow().is_some() {
                     tracing::info!(
                         connected_before = self.counters.connects,
-                        service = %self.names.stack(),
-                        "waiting for the focusd daemon to create its stack service ({e})"
+                        "waiting for the stack service: {e}"
                     );
                 }
+                self.not_connected = Some(e.to_string());
                 node.wait(timeout.min(Duration::from_millis(100)))
                     .map_err(|_| ConsumerError::Terminated)?;
                 return Ok(Next::Idle);
             }
+            self.not_connected = None;
         }
         if let Some(s) = self.try_receive()? {
             return Ok(Next::Stack(s));
@@ -234,28 +312,40 @@ impl StackSubscriber {
                 }
             };
             let received_nanos = monotonic_nanos();
-            if let Err(e) = StackView::new(sample.user_header(), sample.payload()) {
-                self.counters.malformed += 1;
-                self.log_malformed(&e);
+            let h = sample.user_header();
+            if let Err(e) = StackView::new(h, sample.payload()) {
+                self.counters.malformed = self.counters.malformed.saturating_add(1);
+                self.sequence.refused();
+                self.log_malformed(&e.to_string());
                 continue;
             }
-            let origin = format!("{:?}", sample.origin());
-            let seq = sample.user_header().sequence;
-            let missed_before = match &self.last {
-                Some((o, last)) if *o == origin => seq.saturating_sub(last + 1),
-                Some(_) => {
-                    self.counters.publisher_restarts += 1;
-                    tracing::warn!(
-                        sequence = seq,
-                        "the stack publisher changed (daemon restarted); continuing with its stacks"
-                    );
-                    0
+            if h.flags & FLAG_CHECKSUM != 0 {
+                let crc = crc32fast::hash(sample.payload());
+                if crc != h.payload_crc32 {
+                    self.counters.checksum_mismatches =
+                        self.counters.checksum_mismatches.saturating_add(1);
+                    self.sequence.refused();
+                    self.log_malformed(&format!(
+                        "stack {} fails its checksum (payload CRC-32 {crc:08x}, header says {:08x}): \
+                         the payload changed after it was sent",
+                        h.sequence, h.payload_crc32
+                    ));
+                    continue;
                 }
-                None => 0,
-            };
-            self.counters.missed += missed_before;
-            self.counters.received += 1;
-            self.last = Some((origin, seq));
+            }
+            let origin = format!("{:?}", sample.origin());
+            let seq = h.sequence;
+            let new_publisher = self.origin.as_ref().is_some_and(|o| *o != origin);
+            if new_publisher {
+                self.counters.publisher_restarts =
+                    self.counters.publisher_restarts.saturating_add(1);
+                tracing::warn!(
+                    sequence = seq,
+                    "the stack publisher changed (daemon restarted); continuing with its stacks"
+                );
+            }
+            let missed_before = self.sequence.valid(seq, new_publisher, &mut self.counters);
+            self.origin = Some(origin);
             return Ok(Some(ReceivedStack {
                 sample,
                 received_nanos,
@@ -264,13 +354,66 @@ impl StackSubscriber {
         }
     }
 
-    fn log_malformed(&mut self, e: &StackError) {
+    fn log_malformed(&mut self, e: &str) {
         if let Some(suppressed) = self.malformed_log.allow() {
             tracing::warn!(
                 suppressed,
-                total = self.counters.malformed,
-                "dropped a malformed stack message: {e}"
+                malformed = self.counters.malformed,
+                checksum_mismatches = self.counters.checksum_mismatches,
+                "dropped a stack message: {e}"
             );
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn run(events: &[(Option<u64>, bool)]) -> SubscriberCounters {
+        // (Some(seq), new publisher) for a valid message, (None, _) for a refused one.
+        let mut s = Sequence::default();
+        let mut c = SubscriberCounters::default();
+        for &(seq, new) in events {
+            match seq {
+                Some(q) => {
+                    s.valid(q, new, &mut c);
+                }
+                None => s.refused(),
+            }
+        }
+        c
+    }
+
+    #[test]
+    fn gaps_are_missed_but_refused_messages_are_not() {
+        let c = run(&[
+            (Some(0), false),
+            (Some(3), false),
+            (None, false),
+            (Some(5), false),
+        ]);
+        // 1 and 2 never arrived; 4 arrived malformed.
+        assert_eq!((c.received, c.missed), (3, 2));
+    }
+
+    #[test]
+    fn a_huge_jump_and_a_regression_are_counted_apart_from_missed() {
+        let c = run(&[
+            (Some(10), false),
+            (Some(1 << 62), false),
+            (Some(3), false),
+            (Some(4), false),
+        ]);
+        assert_eq!(
+            (c.missed, c.sequence_jumps, c.sequence_regressions),
+            (0, 1, 1)
+        );
+        let restart = run(&[(Some(100), false), (Some(0), true), (Some(1), false)]);
+        assert_eq!(
+            (restart.missed, restart.sequence_regressions),
+            (0, 0),
+            "a restarted daemon starts again at 0"
+        );
     }
 }

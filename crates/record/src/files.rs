@@ -1,9 +1,68 @@
 //! Writing files that hold camera data: owner-only (directories 0700, files 0600), whole or
 //! not at all.
 
+use std::os::unix::fs::{MetadataExt, PermissionsExt};
 use std::path::{Path, PathBuf};
 
 use image::RgbImage;
+
+/// Why an output directory is refused: a sentence fragment after its path.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
+pub struct UnsafeTarget(pub String);
+
+/// Refuses an output directory that someone else could have planted or could change under
+/// us: an existing path that is a symbolic link, not a directory, not owned by this user, or
+/// writable by its group or others; or a parent directory that others can write without the
+/// sticky bit (so they could swap the path). A missing directory is fine (it will be made
+/// privately).
+///
+/// # Errors
+/// [`UnsafeTarget`] saying what is wrong and what to do.
+pub fn check_output_dir(dir: &Path) -> Result<(), UnsafeTarget> {
+    let euid = rustix::process::geteuid().as_raw();
+    if let Ok(meta) = std::fs::symlink_metadata(dir) {
+        if meta.file_type().is_symlink() {
+            return Err(UnsafeTarget(
+                "is a symbolic link; give the directory itself".into(),
+            ));
+        }
+        if !meta.is_dir() {
+            return Err(UnsafeTarget(
+                "exists and is not a directory; give a new or an own directory".into(),
+            ));
+        }
+        if meta.uid() != euid {
+            return Err(UnsafeTarget(format!(
+                "belongs to uid {} (you are uid {euid}): camera frames are private, so \
+                 focusd writes only into its own directories; give a new path",
+                meta.uid()
+            )));
+        }
+        let mode = meta.permissions().mode();
+        if mode & 0o022 != 0 {
+            return Err(UnsafeTarget(format!(
+                "is writable by others (mode {:o}); chmod go-w it or give a new path",
+                mode & 0o7777
+            )));
+        }
+    }
+    let parent = dir
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    if let Ok(meta) = std::fs::metadata(parent) {
+        let mode = meta.permissions().mode();
+        if mode & 0o002 != 0 && mode & 0o1000 == 0 {
+            return Err(UnsafeTarget(format!(
+                "lies in {}, which every user can write and which has no sticky bit (anyone \
+                 could replace it); write elsewhere",
+                parent.display()
+            )));
+        }
+    }
+    Ok(())
+}
 
 /// Creates `dir` (and parents) readable by its owner only: camera frames are private data.
 ///

@@ -24,7 +24,7 @@ use focusd_shm_schema::{StackView, FLAG_ROLLING};
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
-use crate::files::{create_private_dir, png_bytes, sibling, write_new_private};
+use crate::files::{check_output_dir, create_private_dir, png_bytes, sibling, write_new_private};
 use crate::{npy, pictures};
 
 /// `format` of every `stack.json`.
@@ -228,6 +228,14 @@ pub enum RecordError {
     /// The stack cannot be stored as a record.
     #[error("{0}")]
     Unsupported(String),
+    /// The output directory is not safe to write into.
+    #[error("output directory {path} {why}")]
+    Unsafe {
+        /// The directory.
+        path: PathBuf,
+        /// What is wrong with it and what to do.
+        why: String,
+    },
     /// A PNG could not be encoded or decoded.
     #[error("PNG {path}: {source}")]
     Png {
@@ -404,13 +412,24 @@ impl<'a> Record<'a> {
     /// [`RecordError`]; nothing at `dir` changes then.
     pub fn write(&self, dir: &Path) -> Result<(), RecordError> {
         self.check()?;
+        check_output_dir(dir).map_err(|e| RecordError::Unsafe {
+            path: dir.to_owned(),
+            why: e.0,
+        })?;
         let parent = dir
             .parent()
             .filter(|p| !p.as_os_str().is_empty())
             .unwrap_or(Path::new("."));
         create_private_dir(parent).map_err(io("create", parent))?;
-        let tmp = sibling(dir, &format!("partial-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&tmp);
+        // A fresh name: created exclusively, so nothing planted there can be written through.
+        let tmp = sibling(
+            dir,
+            &format!(
+                "partial-{}-{}",
+                std::process::id(),
+                focusd_core::clock::monotonic_nanos()
+            ),
+        );
         {
             use std::os::unix::fs::DirBuilderExt;
             std::fs::DirBuilder::new()

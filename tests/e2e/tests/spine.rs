@@ -274,17 +274,20 @@ fn a_consumer_survives_kill_9_of_the_daemon_and_stale_files_are_removed() {
 
 /// Port ids of the `focusd` node in the test's iceoryx2 root (from its node directory).
 fn daemon_ports(env: &TestEnv) -> Vec<String> {
+    // Every file iceoryx2 makes starts with the deployment's prefix.
+    let prefix = focusd_node::ipc::shm_prefix(&env.ipc_root);
     let mut ports = Vec::new();
     for e in std::fs::read_dir(env.ipc_root.join("nodes")).unwrap() {
         let dir = e.unwrap().path();
-        let details = std::fs::read_to_string(dir.join("iox2_node.details")).unwrap_or_default();
+        let details =
+            std::fs::read_to_string(dir.join(format!("{prefix}node.details"))).unwrap_or_default();
         if !dir.is_dir() || !details.contains("focusd") || details.contains("e2e-") {
             continue;
         }
         for f in std::fs::read_dir(&dir).unwrap() {
             let name = f.unwrap().file_name().to_string_lossy().into_owned();
             if let Some(id) = name
-                .strip_prefix("iox2_")
+                .strip_prefix(&prefix)
                 .and_then(|n| n.strip_suffix(".port_tag"))
             {
                 ports.push(id.to_owned());

@@ -16,6 +16,10 @@ use focusd_shm_schema::ServiceNames;
 /// [`Exit::Device`] when no stack arrives within `timeout_s`, else what failed.
 pub fn run(cfg: &Config, out: &Path, timeout_s: f64) -> Result<(), Failure> {
     let timeout = crate::seconds("--timeout", timeout_s)?;
+    // Refused before waiting for a stack, not after.
+    focusd_record::files::check_output_dir(out)
+        .map_err(|e| anyhow::anyhow!("--out {} {e}", out.display()))
+        .or_exit(Exit::Config)?;
     let node = process::node(&format!("focusctl-{}", std::process::id()), cfg)?;
     let names = ServiceNames::new(&cfg.publish.prefix).or_exit(Exit::Config)?;
     let mut sub = StackSubscriber::new(names, 1);
@@ -41,11 +45,17 @@ pub fn run(cfg: &Config, out: &Path, timeout_s: f64) -> Result<(), Failure> {
             return Ok(());
         }
     }
+    let why = sub.not_connected_because().map_or_else(
+        || {
+            "the stack service exists but sent nothing (is the daemon stalled? `focusctl status`)"
+                .to_owned()
+        },
+        str::to_owned,
+    );
     Err(Failure::new(
         Exit::Device,
         anyhow::anyhow!(
-            "no stack on prefix {:?} within {timeout_s} s (is focusd running? `systemctl status \
-             focusd`; run as the focusd user or root, the shared memory is private)",
+            "no stack on prefix {:?} within {timeout_s} s: {why}",
             cfg.publish.prefix
         ),
     ))

@@ -33,10 +33,23 @@ pub fn stats_services(cfg: &Config) -> Result<Vec<String>> {
 }
 
 /// Subscribes to every stats service and collects one message from each (or times out).
-pub fn collect(
-    cfg: &Config,
-    wait: Duration,
-) -> Result<BTreeMap<String, Option<StatsMessage>>, Failure> {
+/// What one statistics service said.
+#[derive(Debug, Clone)]
+pub enum Report {
+    /// Its latest message.
+    Message(Box<StatsMessage>),
+    /// Nothing within the wait.
+    Silent,
+    /// It cannot be read as focusd statistics (another type, or refused): why.
+    Unreadable(String),
+}
+
+/// Subscribes to every stats service and collects one message from each (or times out); a
+/// service that cannot be read is reported as such, not fatal.
+///
+/// # Errors
+/// When the node cannot be created or the services cannot be listed.
+pub fn collect(cfg: &Config, wait: Duration) -> Result<BTreeMap<String, Report>, Failure> {
     let node = process::node(&format!("focusctl-{}", std::process::id()), cfg)?;
     let services = stats_services(cfg).or_exit(Exit::Ipc)?;
     collect_from(&node, &services, wait).or_exit(Exit::Runtime)
@@ -46,27 +59,46 @@ fn collect_from(
     node: &focusd_node::ipc::IpcNode,
     services: &[String],
     wait: Duration,
-) -> Result<BTreeMap<String, Option<StatsMessage>>> {
+) -> Result<BTreeMap<String, Report>> {
     let mut subs = Vec::new();
+    let mut out: BTreeMap<String, Report> = BTreeMap::new();
     for s in services {
         let sub = node
             .service_builder(&service_name(s)?)
             .publish_subscribe::<StatsMessage>()
             .open()
-            .map_err(|e| anyhow::anyhow!("cannot open {s}: {e:?}"))?
-            .subscriber_builder()
-            .create()
-            .map_err(|e| anyhow::anyhow!("cannot subscribe to {s}: {e:?}"))?;
-        subs.push((s.clone(), sub));
+            .map_err(|e| format!("{e:?}"))
+            .and_then(|svc| {
+                svc.subscriber_builder()
+                    .create()
+                    .map_err(|e| format!("{e:?}"))
+            });
+        match sub {
+            Ok(sub) => {
+                out.insert(s.clone(), Report::Silent);
+                subs.push((s.clone(), sub));
+            }
+            Err(e) => {
+                out.insert(
+                    s.clone(),
+                    Report::Unreadable(format!(
+                        "not focusd statistics ({e}): another program uses this prefix"
+                    )),
+                );
+            }
+        }
     }
-    let mut out: BTreeMap<String, Option<StatsMessage>> =
-        services.iter().map(|s| (s.clone(), None)).collect();
     let deadline = Instant::now() + wait;
-    while Instant::now() < deadline && out.values().any(Option::is_none) {
+    while Instant::now() < deadline && out.values().any(|r| matches!(r, Report::Silent)) {
         for (name, sub) in &subs {
             while let Ok(Some(sample)) = sub.receive() {
                 if sample.is_valid() {
-                    out.insert(name.clone(), Some(*sample));
+                    out.insert(name.clone(), Report::Message(Box::new(*sample)));
+                } else {
+                    out.insert(
+                        name.clone(),
+                        Report::Unreadable("sent a malformed statistics message".into()),
+                    );
                 }
             }
         }
@@ -93,16 +125,20 @@ pub fn run(cfg: &Config, json: bool, wait_s: f64) -> Result<(), Failure> {
     if json {
         let v: BTreeMap<String, serde_json::Value> = all
             .iter()
-            .map(|(k, m)| {
-                let v = m.as_ref().map_or(serde_json::Value::Null, |m| {
-                    let mut o = serde_json::Map::new();
-                    o.insert("pid".into(), m.process_id.into());
-                    o.insert("uptime_s".into(), m.uptime_s.into());
-                    for (k, v) in m.entries() {
-                        o.insert(k, v.into());
+            .map(|(k, r)| {
+                let v = match r {
+                    Report::Message(m) => {
+                        let mut o = serde_json::Map::new();
+                        o.insert("pid".into(), m.process_id.into());
+                        o.insert("uptime_s".into(), m.uptime_s.into());
+                        for (k, v) in m.entries() {
+                            o.insert(k, v.into());
+                        }
+                        serde_json::Value::Object(o)
                     }
-                    serde_json::Value::Object(o)
-                });
+                    Report::Silent => serde_json::Value::Null,
+                    Report::Unreadable(why) => serde_json::json!({ "error": why }),
+                };
                 (k.clone(), v)
             })
             .collect();
@@ -114,23 +150,35 @@ pub fn run(cfg: &Config, json: bool, wait_s: f64) -> Result<(), Failure> {
         );
         return Ok(());
     }
-    for (service, m) in &all {
-        match m {
-            None => println!("{service}: no report within {wait_s} s (process stalled or gone)"),
-            Some(m) => {
+    for (service, r) in &all {
+        let service = printable(service);
+        match r {
+            Report::Silent => {
+                println!("{service}: no report within {wait_s} s (process stalled or gone)");
+            }
+            Report::Unreadable(why) => println!("{service}: cannot be read: {}", printable(why)),
+            Report::Message(m) => {
                 println!(
                     "{} (pid {}, up {:.0} s)",
-                    m.name(),
+                    printable(&m.name()),
                     m.process_id,
                     m.uptime_s
                 );
                 for (k, v) in m.entries() {
-                    println!("  {k:<22} {}", format_value(v));
+                    println!("  {:<22} {}", printable(&k), format_value(v));
                 }
             }
         }
     }
     Ok(())
+}
+
+/// `text` with control characters (terminal escape sequences among them) shown as `?`: names
+/// come from other processes.
+fn printable(text: &str) -> String {
+    text.chars()
+        .map(|c| if c.is_control() { '?' } else { c })
+        .collect()
 }
 
 fn format_value(v: f64) -> String {

@@ -73,6 +73,15 @@ impl PublishConfig {
                 ),
             );
         }
+        if std::fs::metadata(&self.ipc_root).is_ok_and(|m| !m.is_dir()) {
+            return invalid(
+                "publish.ipc-root",
+                format!(
+                    "is {}, which exists and is not a directory; give a directory",
+                    self.ipc_root.display()
+                ),
+            );
+        }
         for (key, v, max) in [
             ("publish.max-subscribers", self.max_subscribers, 64),
             ("publish.subscriber-buffer", self.subscriber_buffer, 16),
