@@ -4,8 +4,10 @@ Why it exists: Python consumers (notebooks, prototypes, OpenCV experiments) get 
 focal stacks as the Rust consumers, zero-copy, as numpy arrays that point straight into the
 daemon's shared memory. It mirrors the Rust consumer library's subscriber: it waits on the
 `{prefix}/stack/ready` event instead of spinning, validates every header before it touches
-the payload (malformed messages are skipped and counted), counts sequence gaps per
-publisher, and keeps working across a daemon restart.
+the payload (malformed messages and checksum failures are skipped and counted), counts
+sequence gaps, regressions and jumps per publisher with the Rust subscriber's rules, retries a
+wait interrupted by a signal (SIGSTOP/SIGCONT, a debugger), and keeps working across a daemon
+restart.
 
 Library::
 
@@ -91,20 +93,143 @@ class ReceivedStack:
         return bool(ok)
 
 
+def default_root() -> str:
+    """The root a focusd process uses when none is configured: $XDG_RUNTIME_DIR/focusd, else
+    /tmp/focusd-<uid> (as `focusd_node::ipc::root_dir`)."""
+    xdg = os.environ.get("XDG_RUNTIME_DIR")
+    if xdg and os.path.isabs(xdg) and os.path.isdir(xdg):
+        return os.path.join(xdg, "focusd")
+    return f"/tmp/focusd-{os.geteuid()}"
+
+
+def shm_prefix(root: str) -> str:
+    """The prefix of the deployment's files in /dev/shm: "fd", FNV-1a (32 bit) of the root path
+    without a trailing "/" in 8 hex digits, "_" (as `focusd_node::ipc::shm_prefix`)."""
+    h = 0x811C9DC5
+    for b in root.rstrip("/").encode():
+        h = ((h ^ b) * 0x01000193) & 0xFFFFFFFF
+    return f"fd{h:08x}_"
+
+
+def check_root(root: str) -> None:
+    """Refuses a root another user could tamper with, as `focusd_node::ipc::check_root`: it
+    must be a directory, not writable by others, owned by this user (or, for root, by
+    anyone when its parent is not world-writable)."""
+    import stat
+
+    st = os.lstat(root)
+    if not stat.S_ISDIR(st.st_mode):
+        raise ReaderError(f"iceoryx2 root {root} is not a directory; set {ENV_IPC_ROOT} to the daemon's "
+                          "publish.ipc-root, or remove the file")
+    if st.st_mode & 0o002:
+        raise ReaderError(f"iceoryx2 root {root} is writable by every user, so another user could "
+                          f"replace the daemon's services; chmod o-w {root}")
+    euid = os.geteuid()
+    if st.st_uid != euid:
+        parent = os.lstat(os.path.dirname(root.rstrip("/")) or "/")
+        if euid != 0 or parent.st_mode & 0o002:
+            raise ReaderError(f"iceoryx2 root {root} belongs to uid {st.st_uid}, not to this user "
+                              f"(uid {euid}); run as the daemon's user or use a root of your own")
+
+
 def ipc_config(root: str | None):
-    """iceoryx2 config whose root directory is `root` (default: $FOCUSD_IPC_ROOT, else iceoryx2's)."""
-    root = root if root is not None else os.environ.get(ENV_IPC_ROOT)
-    config = iox.config.default()
-    if root:
-        if not os.path.isabs(root):
-            raise ReaderError(
-                f"iceoryx2 root directory {root!r} is not an absolute path; "
-                f"pass the daemon's publish.ipc-root (or set {ENV_IPC_ROOT}) as an absolute directory"
-            )
+    """iceoryx2 config of the deployment whose root directory is `root` (default:
+    $FOCUSD_IPC_ROOT, else the user's default root)."""
+    root = root if root is not None else os.environ.get(ENV_IPC_ROOT) or default_root()
+    if not os.path.isabs(root):
+        raise ReaderError(
+            f"iceoryx2 root directory {root!r} is not an absolute path; "
+            f"pass the daemon's publish.ipc-root (or set {ENV_IPC_ROOT}) as an absolute directory"
+        )
+    try:
         os.makedirs(root, mode=0o700, exist_ok=True)
-        # The daemon sets the same path with a trailing slash; iceoryx2 joins names onto it.
-        config.global_cfg.root_path = iox.Path.new(root.rstrip("/") + "/")
+    except FileExistsError:
+        pass
+    except OSError as e:
+        raise ReaderError(f"cannot create iceoryx2 root directory {root}: {e.strerror}; "
+                          f"set {ENV_IPC_ROOT} to the daemon's publish.ipc-root") from None
+    check_root(root)
+    config = iox.config.default()
+    # The daemon sets the same path with a trailing slash; iceoryx2 joins names onto it.
+    config.global_cfg.root_path = iox.Path.new(root.rstrip("/") + "/")
+    config.global_cfg.prefix = iox.FileName.new(shm_prefix(root))
     return config
+
+
+MAX_GAP = 1 << 20
+"""The largest forward jump of the sequence counted as missed stacks (as the Rust subscriber's
+`MAX_GAP`); larger ones are counted as `sequence_jumps`."""
+
+_U64 = (1 << 64) - 1
+
+
+def _sat_add(a: int, b: int) -> int:
+    return min(_U64, a + b)
+
+
+class Sequence:
+    """Sequence bookkeeping of one stream, free of I/O, with the Rust subscriber's rules: a
+    refused message (malformed, bad checksum) is no missed stack; a sequence going backwards
+    is a regression and a forward jump above MAX_GAP a jump, neither counted as missed; every
+    counter saturates at 2^64-1."""
+
+    def __init__(self) -> None:
+        self.last: int | None = None
+        self.refused_since = 0
+
+    def refused(self) -> None:
+        self.refused_since = _sat_add(self.refused_since, 1)
+
+    def valid(self, seq: int, new_publisher: bool, counters: dict) -> int:
+        """Records a valid message; returns the stacks missed just before it and updates
+        `counters` (keys missed, received, sequence_regressions, sequence_jumps)."""
+        refused, self.refused_since = self.refused_since, 0
+        missed = 0
+        if self.last is not None and not new_publisher:
+            if seq <= self.last:
+                counters["sequence_regressions"] = _sat_add(counters["sequence_regressions"], 1)
+            else:
+                gap = seq - self.last - 1
+                if gap > MAX_GAP:
+                    counters["sequence_jumps"] = _sat_add(counters["sequence_jumps"], 1)
+                else:
+                    missed = max(0, gap - refused)
+        counters["missed"] = _sat_add(counters["missed"], missed)
+        counters["received"] = _sat_add(counters["received"], 1)
+        self.last = seq
+        return missed
+
+
+class _RateLimit:
+    def __init__(self, every_s: float) -> None:
+        self.every_s = every_s
+        self.next_at = 0.0
+        self.suppressed = 0
+
+    def allow(self) -> int | None:
+        """None when suppressed, else how many were suppressed since the last allowed."""
+        now = time.monotonic()
+        if now < self.next_at:
+            self.suppressed += 1
+            return None
+        self.next_at = now + self.every_s
+        n, self.suppressed = self.suppressed, 0
+        return n
+
+
+def _open_problem(service: str, e: Exception) -> str:
+    kind = e.args[0] if e.args else repr(e)
+    if kind == "DoesNotExist":
+        return f"{service} does not exist: is focusd running on this prefix and iceoryx2 root?"
+    if kind in ("IncompatibleTypes", "IncompatibleMessagingPattern", "IncompatibleAttributes"):
+        return (f"{service} exists but carries something else than focusd stacks ({kind}): another "
+                "program uses this prefix; give focusd another publish.prefix")
+    if kind == "InsufficientPermissions":
+        return (f"{service} belongs to another user: run as the user focusd runs as "
+                "(sudo -u focusd ...) or as root")
+    if kind == "ExceedsMaxNumberOfNodes":
+        return f"{service} admits no more processes: stop one of its readers"
+    return f"{service}: {kind}"
 
 
 class StackReader:
@@ -121,18 +246,33 @@ class StackReader:
         self.received = 0
         self.missed = 0
         self.malformed = 0
+        self.checksum_mismatches = 0
+        self.sequence_regressions = 0
+        self.sequence_jumps = 0
         self.publisher_restarts = 0
         self.connects = 0
+        self.interrupted_waits = 0
         self.last_error: str | None = None
-        self._last: tuple[int, int] | None = None
+        self._sequence = Sequence()
+        self._origin = None
+        self._malformed_log = _RateLimit(5.0)
         self._port = None
-        self._node = (
-            iox.NodeBuilder.new()
-            .name(iox.NodeName.new(node_name))
-            .config(ipc_config(root))
-            .signal_handling_mode(iox.SignalHandlingMode.HandleTerminationRequests)
-            .create(iox.ServiceType.Ipc)
-        )
+        config = ipc_config(root)
+        prefix = shm_prefix(root if root is not None else os.environ.get(ENV_IPC_ROOT) or default_root())
+        try:
+            self._node = (
+                iox.NodeBuilder.new()
+                .name(iox.NodeName.new(node_name))
+                .config(config)
+                .signal_handling_mode(iox.SignalHandlingMode.HandleTerminationRequests)
+                .create(iox.ServiceType.Ipc)
+            )
+        except iox.NodeCreationFailure as e:
+            raise ReaderError(
+                f"cannot create an iceoryx2 node ({e.args[0] if e.args else e!r}): /dev/shm may be "
+                f"full (df -h /dev/shm), or /dev/shm/{prefix}*global_mgmt belongs to another user "
+                "or is half-written; start focusd (it names the file to remove) or remove it"
+            ) from None
 
     @property
     def stack_service(self) -> str:
@@ -151,17 +291,32 @@ class StackReader:
                 .open()
             )
         except iox.PublishSubscribeOpenError as e:
-            self.last_error = f"{self.stack_service}: {e!r}"
+            self.last_error = _open_problem(self.stack_service, e)
             return False
         limit = service.static_config.subscriber_max_buffer_size
-        subscriber = service.subscriber_builder().buffer_size(min(self.buffer, limit)).create()
-        listener = (
-            self._node.service_builder(iox.ServiceName.new(self.ready_service))
-            .event()
-            .open_or_create()
-            .listener_builder()
-            .create()
-        )
+        try:
+            subscriber = service.subscriber_builder().buffer_size(min(self.buffer, limit)).create()
+        except iox.SubscriberCreateError as e:
+            self.last_error = (
+                f"cannot subscribe to {self.stack_service} ({e.args[0] if e.args else e!r}): it "
+                "admits no more subscribers (publish.max-subscribers of the daemon); stop one of "
+                "its readers or raise the key"
+            )
+            return False
+        try:
+            listener = (
+                self._node.service_builder(iox.ServiceName.new(self.ready_service))
+                .event()
+                .open_or_create()
+                .listener_builder()
+                .create()
+            )
+        except (iox.EventOpenOrCreateError, iox.ListenerCreateError) as e:
+            self.last_error = (
+                f"cannot listen on {self.ready_service} ({e.args[0] if e.args else e!r}); "
+                "it admits no more listeners or is not an event service: stop one of its readers"
+            )
+            return False
         self._port = (service, subscriber, listener)
         self.connects += 1
         return True
@@ -195,8 +350,10 @@ class StackReader:
                 return None
             try:
                 self._port[2].timed_wait(iox.Duration.from_secs_f64(min(left, 0.5)))
-            except iox.ListenerWaitError as e:
-                raise Terminated(str(e)) from None
+            except iox.ListenerWaitError:
+                # A signal interrupted the wait (SIGSTOP/SIGCONT, a debugger, SIGWINCH): only
+                # SIGTERM/SIGINT end the stream, and _check_terminated tells them apart.
+                self.interrupted_waits += 1
 
     def _try_receive(self) -> ReceivedStack | None:
         subscriber = self._port[1]
@@ -219,29 +376,49 @@ class StackReader:
             payload_slice = sample.payload()
             payload_len = payload_slice.len()
             try:
-                shm.validate_stack(header, payload_len)
+                shm.validate_stack(header, payload_len, payload_slice.as_ptr())
             except shm.StackError as e:
-                self.malformed += 1
-                self.last_error = f"dropped a malformed stack message: {e}"
-                print(f"focusd.reader: {self.last_error} (total {self.malformed})", file=sys.stderr)
+                self.malformed = _sat_add(self.malformed, 1)
+                self._sequence.refused()
+                self._refuse(f"dropped a malformed stack message: {e}", self.malformed)
                 sample.delete()
                 continue
             raw = (ctypes.c_uint8 * payload_len).from_address(payload_slice.as_ptr())
             raw._iox2_sample = sample
             payload = np.frombuffer(raw, dtype=np.uint8)
             payload.flags.writeable = False
-            origin = sample.header.publisher_id.value
             seq = int(header.sequence)
-            missed_before = 0
-            if self._last is not None:
-                if self._last[0] == origin:
-                    missed_before = max(0, seq - (self._last[1] + 1))
-                else:
-                    self.publisher_restarts += 1
-            self.missed += missed_before
-            self.received += 1
-            self._last = (origin, seq)
+            if header.flags & shm.FLAG_CHECKSUM:
+                crc = shm.crc32(payload)
+                if crc != header.payload_crc32:
+                    self.checksum_mismatches = _sat_add(self.checksum_mismatches, 1)
+                    self._sequence.refused()
+                    self._refuse(
+                        f"dropped stack {seq}: its payload CRC-32 is {crc:08x} but its header says "
+                        f"{int(header.payload_crc32):08x} (the payload changed after it was sent)",
+                        self.checksum_mismatches,
+                    )
+                    del payload, raw
+                    sample.delete()
+                    continue
+            origin = sample.header.publisher_id.value
+            new_publisher = self._origin is not None and self._origin != origin
+            if new_publisher:
+                self.publisher_restarts = _sat_add(self.publisher_restarts, 1)
+            self._origin = origin
+            c = {"missed": self.missed, "received": self.received,
+                 "sequence_regressions": self.sequence_regressions, "sequence_jumps": self.sequence_jumps}
+            missed_before = self._sequence.valid(seq, new_publisher, c)
+            self.missed, self.received = c["missed"], c["received"]
+            self.sequence_regressions, self.sequence_jumps = c["sequence_regressions"], c["sequence_jumps"]
             return ReceivedStack(sample, header, payload, missed_before, received_nanos)
+
+    def _refuse(self, message: str, total: int) -> None:
+        self.last_error = message
+        suppressed = self._malformed_log.allow()
+        if suppressed is not None:
+            more = f", {suppressed} more not shown" if suppressed else ""
+            print(f"focusd.reader: {message} (total {total}{more})", file=sys.stderr)
 
     def counters(self) -> dict:
         return {
@@ -249,7 +426,11 @@ class StackReader:
             "missed": self.missed,
             "publisher_restarts": self.publisher_restarts,
             "malformed": self.malformed,
+            "checksum_mismatches": self.checksum_mismatches,
+            "sequence_regressions": self.sequence_regressions,
+            "sequence_jumps": self.sequence_jumps,
             "connects": self.connects,
+            "interrupted_waits": self.interrupted_waits,
         }
 
 
@@ -290,7 +471,7 @@ def stack_record(s: ReceivedStack) -> dict:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description="Receive focusd focal stacks over iceoryx2.")
     p.add_argument("--prefix", required=True, help="service prefix of the daemon (publish.prefix)")
-    p.add_argument("--root", help=f"iceoryx2 root directory (default: ${ENV_IPC_ROOT}, else iceoryx2's)")
+    p.add_argument("--root", help=f"iceoryx2 root directory (default: ${ENV_IPC_ROOT}, else $XDG_RUNTIME_DIR/focusd, else /tmp/focusd-UID)")
     p.add_argument("--count", type=int, default=1, help="stacks to receive (0: until SIGTERM)")
     p.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for all stacks")
     p.add_argument("--json", action="store_true", help="one JSON line per stack on stdout")

@@ -199,8 +199,37 @@ class StackError(ValueError):
     """A malformed or truncated stack message."""
 
 
-def validate_stack(h: StackHeader, payload_len: int) -> None:
-    """Python twin of `StackHeader::validate`: raises StackError naming the bad field."""
+MAX_IMAGE_SIDE = 8192
+
+
+def _check_side(field: str, v: int) -> None:
+    if not 1 <= v <= MAX_IMAGE_SIDE:
+        raise StackError(f"stack header field `{field}` is {v}, outside the accepted range 1..=8192")
+
+
+def _check_block(name: str, b: BlockRef, expected: int, payload_len: int) -> None:
+    if b.length != expected:
+        raise StackError(f"stack block `{name}` is {b.length} bytes long, but its geometry needs {expected}")
+    if b.offset + b.length > payload_len or b.offset % PAYLOAD_ALIGNMENT:
+        raise StackError(
+            f"stack block `{name}` at offset {b.offset} with length {b.length} does not fit a "
+            f"payload of {payload_len} bytes aligned to 64"
+        )
+
+
+def _flagged(name: str, flag_set: bool, b: BlockRef) -> bool:
+    present = b.length != 0 or b.offset != 0
+    if flag_set and not present:
+        raise StackError(f"stack block `{name}` is absent but its flag says set")
+    if present and not flag_set:
+        raise StackError(f"stack block `{name}` is present but its flag says clear")
+    return present
+
+
+def validate_stack(h: StackHeader, payload_len: int, payload_address: int | None = None) -> None:
+    """Python twin of `StackHeader::validate` (and `StackView::new`'s alignment check when
+    `payload_address` is given): raises StackError naming the first bad field. A Rust test runs
+    both over the same corpus of crafted and random headers."""
     if h.magic != STACK_MAGIC:
         raise StackError(f"stack header magic is {h.magic:#010x}, expected FDST")
     if h.layout_version != LAYOUT_VERSION:
@@ -208,18 +237,67 @@ def validate_stack(h: StackHeader, payload_len: int) -> None:
             f"stack layout version {h.layout_version} is not supported (this reader reads {LAYOUT_VERSION})"
         )
     if not 1 <= h.slice_count <= MAX_SLICES:
-        raise StackError(f"slice_count {h.slice_count} outside 1..={MAX_SLICES}")
+        raise StackError(f"stack header field `slice_count` is {h.slice_count}, outside 1..={MAX_SLICES}")
+    _check_side("width", h.width)
+    _check_side("height", h.height)
     bpp = {FOURCC_RGB24: 3, FOURCC_YUYV: 2}.get(h.pixel_format)
-    if bpp is None or h.row_stride_bytes < h.width * bpp or h.width == 0 or h.height == 0:
-        raise StackError("bad geometry or pixel format")
-    blocks = [("slices", h.slices, h.row_stride_bytes * h.height * h.slice_count)]
-    if h.flags & FLAG_DEPTH:
-        blocks.append(("depth", h.depth, h.depth_meta.width * h.depth_meta.height * 4))
-    if h.flags & FLAG_GROUND_TRUTH:
-        blocks.append(("ground_truth", h.ground_truth, h.width * h.height * 4))
-    for name, b, expected in blocks:
-        if b.length != expected or b.offset + b.length > payload_len or b.offset % PAYLOAD_ALIGNMENT:
-            raise StackError(f"stack block `{name}` does not fit the {payload_len}-byte payload")
+    if bpp is None:
+        raise StackError(f"stack pixel format {h.pixel_format:#010x} is not supported (expected RGB3 or YUYV)")
+    if h.row_stride_bytes < h.width * bpp:
+        raise StackError(
+            f"stack row stride {h.row_stride_bytes} bytes is smaller than a row of {h.width} pixels × {bpp} bytes"
+        )
+    _check_block("slices", h.slices, h.row_stride_bytes * h.height * h.slice_count, payload_len)
+    if _flagged("depth", bool(h.flags & FLAG_DEPTH), h.depth):
+        _check_side("depth_meta.width", h.depth_meta.width)
+        _check_side("depth_meta.height", h.depth_meta.height)
+        _check_block("depth", h.depth, h.depth_meta.width * h.depth_meta.height * 4, payload_len)
+    if _flagged("ground_truth", bool(h.flags & FLAG_GROUND_TRUTH), h.ground_truth):
+        _check_block("ground_truth", h.ground_truth, h.width * h.height * 4, payload_len)
+    blocks = [("slices", h.slices), ("depth", h.depth), ("ground_truth", h.ground_truth)]
+    for i, (na, a) in enumerate(blocks):
+        for nb, b in blocks[i + 1:]:
+            if a.length and b.length and a.offset < b.offset + b.length and b.offset < a.offset + a.length:
+                raise StackError(f"stack blocks `{na}` and `{nb}` overlap")
+    if (
+        payload_address is not None
+        and h.flags & (FLAG_DEPTH | FLAG_GROUND_TRUTH)
+        and payload_address % 4
+    ):
+        raise StackError("stack payload is not 4-byte aligned in memory, so its f32 blocks cannot be read in place")
+
+
+CORPUS_FIELDS = (
+    "magic", "layout_version", "slice_count", "width", "height", "row_stride_bytes",
+    "pixel_format", "flags", "slices.offset", "slices.length", "depth.offset", "depth.length",
+    "ground_truth.offset", "ground_truth.length", "depth_meta.width", "depth_meta.height",
+)
+
+
+def validate_corpus(path: str) -> str:
+    """Verdicts on a corpus file (the Rust layout test writes it): records of little-endian
+    u64s, the header fields CORPUS_FIELDS names and then the payload length. One line per
+    record: `ok` or `err <message>`."""
+    import struct
+
+    data = open(path, "rb").read()
+    per = len(CORPUS_FIELDS) + 1
+    out = []
+    for at in range(0, len(data) - per * 8 + 1, per * 8):
+        values = struct.unpack_from(f"<{per}Q", data, at)
+        h = StackHeader()
+        for name, v in zip(CORPUS_FIELDS, values):
+            target = h
+            *path_, last = name.split(".")
+            for part in path_:
+                target = getattr(target, part)
+            setattr(target, last, v)
+        try:
+            validate_stack(h, values[-1])
+            out.append("ok")
+        except StackError as e:
+            out.append(f"err {e}")
+    return "\n".join(out) + "\n"
 
 
 def stack_arrays(h: StackHeader, payload):
@@ -231,7 +309,7 @@ def stack_arrays(h: StackHeader, payload):
     import numpy as np
 
     buf = np.frombuffer(payload, dtype=np.uint8)
-    validate_stack(h, buf.size)
+    validate_stack(h, buf.size, buf.ctypes.data)
     n, height, stride = h.slice_count, h.height, h.row_stride_bytes
     bpp = 3 if h.pixel_format == FOURCC_RGB24 else 2
     sl = buf[h.slices.offset : h.slices.offset + h.slices.length]
@@ -266,6 +344,8 @@ def layout_table() -> str:
 if __name__ == "__main__":
     if sys.argv[1:] == ["--layout"]:
         sys.stdout.write(layout_table())
+    elif len(sys.argv) == 3 and sys.argv[1] == "--validate":
+        sys.stdout.write(validate_corpus(sys.argv[2]))
     else:
-        sys.stderr.write("usage: python3 -m focusd.shm --layout\n")
+        sys.stderr.write("usage: python3 -m focusd.shm --layout | --validate CORPUS\n")
         sys.exit(2)

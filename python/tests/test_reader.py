@@ -13,7 +13,11 @@ from __future__ import annotations
 import ctypes
 import gc
 import os
+import signal
+import subprocess
+import sys
 import tempfile
+import time
 import unittest
 import zlib
 
@@ -40,7 +44,7 @@ def payload_layout(ground_truth: bool) -> tuple[int, int]:
 class Publisher:
     """A stand-in for focusd: same service names and types, crafted headers."""
 
-    def __init__(self, root: str, prefix: str) -> None:
+    def __init__(self, root: str, prefix: str, max_subscribers: int = 4) -> None:
         self.node = (
             iox.NodeBuilder.new()
             .name(iox.NodeName.new("test-publisher"))
@@ -52,6 +56,7 @@ class Publisher:
             .publish_subscribe(iox.Slice[ctypes.c_uint8])
             .user_header(shm.StackHeader)
             .max_publishers(1)
+            .max_subscribers(max_subscribers)
             .subscriber_max_buffer_size(8)
             .subscriber_max_borrowed_samples(BORROWED)
             .history_size(0)
@@ -97,6 +102,8 @@ class Publisher:
             h.magic = 0
         elif corrupt == "overflow":
             h.ground_truth.offset = total  # block past the end of the payload
+        elif corrupt == "crc":
+            h.payload_crc32 ^= 1
         ctypes.memmove(sample.payload().as_ptr(), bytes(data), total)
         sample.assume_init().send()
         self.notifier.notify()
@@ -160,6 +167,107 @@ class ReaderTest(unittest.TestCase):
         self.assertEqual(missed, [0, 0, 2, 0, 3])
         self.assertEqual(self.reader.missed, 5)
         self.assertEqual(self.reader.publisher_restarts, 0)
+
+    def test_refused_messages_are_not_missed(self) -> None:
+        self.pub.send(0)
+        self.pub.send(1, corrupt="magic")
+        self.pub.send(2, corrupt="crc")
+        self.pub.send(3)
+        got = []
+        for _ in range(2):
+            s = self.reader.next(timeout_s=2.0)
+            got.append((s.sequence, s.missed_before))
+            del s
+        self.assertEqual(got, [(0, 0), (3, 0)])
+        c = self.reader.counters()
+        self.assertEqual((c["received"], c["missed"], c["malformed"], c["checksum_mismatches"]), (2, 0, 1, 1))
+
+    def test_a_wrong_checksum_is_refused(self) -> None:
+        self.pub.send(7, corrupt="crc")
+        self.assertIsNone(self.reader.next(timeout_s=0.3))
+        self.assertEqual(self.reader.checksum_mismatches, 1)
+        self.assertIn("CRC-32", self.reader.last_error)
+
+    def test_jumps_and_regressions_are_counted_apart_from_missed(self) -> None:
+        for seq in (10, 1 << 62, 5, 6):
+            self.pub.send(seq)
+        for _ in range(4):
+            s = self.reader.next(timeout_s=2.0)
+            self.assertEqual(s.missed_before, 0)
+            del s
+        c = self.reader.counters()
+        self.assertEqual((c["missed"], c["sequence_jumps"], c["sequence_regressions"]), (0, 1, 1))
+
+    def test_sequence_rules_saturate(self) -> None:
+        seq = fr.Sequence()
+        c = {"missed": (1 << 64) - 2, "received": 0, "sequence_regressions": 0, "sequence_jumps": 0}
+        seq.valid(0, False, c)
+        self.assertEqual(seq.valid(fr.MAX_GAP + 1, False, c), fr.MAX_GAP)
+        self.assertEqual(c["missed"], (1 << 64) - 1)
+        self.assertEqual(seq.valid(fr.MAX_GAP + 3, True, c), 0)  # a new publisher starts afresh
+
+    def test_a_full_service_is_explained(self) -> None:
+        prefix = self.prefix + "-full"
+        pub = Publisher(self.root, prefix, max_subscribers=1)
+        first = fr.StackReader(prefix, root=self.root)
+        self.assertIsNone(first.next(timeout_s=0.05))
+        second = fr.StackReader(prefix, root=self.root, node_name="second")
+        self.assertIsNone(second.next(timeout_s=0.05))
+        self.assertEqual(second.connects, 0)
+        self.assertIn("admits no more subscribers", second.last_error)
+        del first, second, pub
+
+    def test_a_service_of_another_type_is_explained(self) -> None:
+        prefix = self.prefix + "-other"
+        other = (
+            self.pub.node.service_builder(iox.ServiceName.new(f"{prefix}/stack"))
+            .publish_subscribe(ctypes.c_uint64)
+            .create()
+        )
+        r = fr.StackReader(prefix, root=self.root, node_name="typed")
+        self.assertIsNone(r.next(timeout_s=0.05))
+        self.assertIn("something else than focusd stacks", r.last_error)
+        del r, other
+
+    def test_a_root_others_can_write_is_refused(self) -> None:
+        bad = os.path.join(self.tmp.name, "open")
+        os.mkdir(bad)
+        os.chmod(bad, 0o777)
+        with self.assertRaisesRegex(fr.ReaderError, "writable by every user"):
+            fr.ipc_config(bad)
+        plain = os.path.join(self.tmp.name, "file")
+        open(plain, "w").close()
+        with self.assertRaisesRegex(fr.ReaderError, "not a directory"):
+            fr.ipc_config(plain)
+
+    def test_stop_and_continue_do_not_end_the_stream(self) -> None:
+        env = dict(os.environ, PYTHONPATH=os.path.dirname(os.path.dirname(os.path.abspath(fr.__file__))))
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "focusd.reader", "--prefix", self.prefix, "--root", self.root,
+             "--count", "2", "--timeout", "20", "--json"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, text=True,
+        )
+        try:
+            deadline = time.monotonic() + 10
+            while self.pub.service.dynamic_config.number_of_subscribers < 2:  # ours and its
+                self.assertLess(time.monotonic(), deadline, "the reader did not subscribe")
+                time.sleep(0.05)
+            time.sleep(0.2)  # let it enter its wait
+            for _ in range(3):
+                os.kill(proc.pid, signal.SIGSTOP)
+                time.sleep(0.05)
+                os.kill(proc.pid, signal.SIGCONT)
+                time.sleep(0.05)
+            self.assertIsNone(proc.poll(), "the reader ended its stream after SIGSTOP/SIGCONT")
+            self.pub.send(1)
+            self.pub.send(2)
+            out, err = proc.communicate(timeout=20)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        self.assertEqual(proc.returncode, 0, err)
+        self.assertEqual([__import__("json").loads(l)["sequence"] for l in out.splitlines()], [1, 2])
+        self.assertIn('"interrupted_waits": ', err)
 
     def test_arrays_keep_the_sample_alive(self) -> None:
         for seq in range(BORROWED + 1):

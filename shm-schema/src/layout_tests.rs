@@ -458,3 +458,151 @@ fn type_names_are_explicit() {
         ]
     );
 }
+
+/// Headers both validators must judge: the crafted bad cases, the ones the Python validator
+/// once let through, and random mutations of a good header (deterministic xorshift).
+fn shared_corpus() -> Vec<(StackHeader, u64)> {
+    let (base, len) = good();
+    let len = len as u64;
+    let mut out = vec![(base, len), (base, len - 1), (base, 10)];
+    let crafted: Vec<Mutation> = vec![
+        Box::new(|h| h.magic = 0xdead_beef),
+        Box::new(|h| h.layout_version = 1),
+        Box::new(|h| h.slice_count = 0),
+        Box::new(|h| h.slice_count = 65),
+        Box::new(|h| h.width = 8193),
+        Box::new(|h| h.height = 0),
+        Box::new(|h| h.row_stride_bytes = 23),
+        Box::new(|h| h.slices.length += 1),
+        // Overlaps of each pair of blocks.
+        Box::new(|h| h.depth.offset = 0),
+        Box::new(|h| h.ground_truth.offset = 0),
+        Box::new(|h| {
+            h.depth.offset = 384;
+            h.ground_truth.offset = 320;
+        }),
+        // A block present with its flag clear, and a flag set with its block absent.
+        Box::new(|h| h.flags &= !FLAG_DEPTH),
+        Box::new(|h| h.flags &= !FLAG_GROUND_TRUTH),
+        Box::new(|h| h.depth = BlockRef::default()),
+        // FLAG_DEPTH with a 0×0 depth size (and a block to match it).
+        Box::new(|h| {
+            h.depth_meta.width = 0;
+            h.depth_meta.height = 0;
+            h.depth.length = 0;
+        }),
+        Box::new(|h| h.depth_meta.width = 9000),
+        Box::new(|h| h.depth.offset = 321),
+        Box::new(|h| h.depth.offset = u64::MAX - 8),
+    ];
+    for mutate in &crafted {
+        let mut h = base;
+        mutate(&mut h);
+        out.push((h, len));
+    }
+    let mut state = 0x2545_f491_4f6c_dd1d_u64;
+    let mut next = move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        state
+    };
+    for _ in 0..4000 {
+        let mut h = base;
+        for _ in 0..=next() % 3 {
+            let small = next() % 600;
+            let tiny = u32::try_from(next() % 12).unwrap();
+            match next() % 14 {
+                0 => h.slices.offset = small & !63,
+                1 => h.slices.length = small,
+                2 => h.depth.offset = small,
+                3 => h.depth.length = small & !3,
+                4 => h.ground_truth.offset = small & !63,
+                5 => h.ground_truth.length = small,
+                6 => h.flags = u32::try_from(next() % 128).unwrap(),
+                7 => h.depth_meta.width = tiny,
+                8 => h.depth_meta.height = tiny,
+                9 => h.width = tiny + 6,
+                10 => h.slice_count = tiny,
+                11 => h.row_stride_bytes = tiny + 20,
+                // Flags that need no block: a valid header stays valid.
+                _ => {
+                    h.flags ^= [FLAG_ROLLING, FLAG_INTRINSICS, FLAG_LENS, FLAG_CHECKSUM]
+                        [tiny as usize % 4];
+                }
+            }
+        }
+        let plen = if next() % 4 == 0 {
+            next() % (len + 64)
+        } else {
+            len + next() % 64
+        };
+        out.push((h, plen));
+    }
+    out
+}
+
+#[test]
+fn python_validate_agrees_with_rust_on_every_header() {
+    let corpus = shared_corpus();
+    let mut file = Vec::new();
+    for (h, plen) in &corpus {
+        // The fields either validator reads, in the order `focusd.shm.CORPUS_FIELDS` names.
+        let fields = [
+            u64::from(h.magic),
+            u64::from(h.layout_version),
+            u64::from(h.slice_count),
+            u64::from(h.width),
+            u64::from(h.height),
+            u64::from(h.row_stride_bytes),
+            u64::from(h.pixel_format),
+            u64::from(h.flags),
+            h.slices.offset,
+            h.slices.length,
+            h.depth.offset,
+            h.depth.length,
+            h.ground_truth.offset,
+            h.ground_truth.length,
+            u64::from(h.depth_meta.width),
+            u64::from(h.depth_meta.height),
+            *plen,
+        ];
+        for f in fields {
+            file.extend_from_slice(&f.to_le_bytes());
+        }
+    }
+    let path = std::env::temp_dir().join(format!("focusd-corpus-{}.bin", std::process::id()));
+    std::fs::write(&path, &file).unwrap();
+    let package = concat!(env!("CARGO_MANIFEST_DIR"), "/../python");
+    let out = std::process::Command::new("python3")
+        .args(["-m", "focusd.shm", "--validate"])
+        .arg(&path)
+        .env("PYTHONPATH", package)
+        .output()
+        .expect("python3 is needed to check the Python mirror (apt-get install python3)");
+    let _ = std::fs::remove_file(&path);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let py = String::from_utf8(out.stdout).unwrap();
+    let verdicts: Vec<&str> = py.lines().collect();
+    assert_eq!(verdicts.len(), corpus.len());
+    let mut accepted = 0;
+    for (i, ((h, plen), py)) in corpus.iter().zip(&verdicts).enumerate() {
+        let rust = h.validate(usize::try_from(*plen).unwrap());
+        assert_eq!(
+            rust.is_ok(),
+            *py == "ok",
+            "header {i} (payload {plen} B): Rust says {rust:?}, Python says {py}; header {h:?}"
+        );
+        accepted += usize::from(rust.is_ok());
+    }
+    // Both outcomes are well represented, so agreement means something.
+    assert!(
+        accepted > 200 && accepted < corpus.len() - 1000,
+        "{accepted} of {}",
+        corpus.len()
+    );
+}
