@@ -222,9 +222,82 @@ fn log_facts(camera: &CameraFacts, depth: Option<&DepthFacts>) {
     }
 }
 
+/// What the configuration alone says about the stacks. `validate` and `run` share it, and
+/// `run` checks it before any device is opened or any memory touched, so a geometry that
+/// cannot fit is refused at once instead of after the simulator has rendered it.
+struct Preflight {
+    /// The largest stack the configuration asks for (the device may settle on less).
+    layout: StackLayout,
+    /// Whether `layout` is what the daemon will publish (the simulator), rather than what it
+    /// asks a device for.
+    exact: bool,
+}
+
+fn preflight(cfg: &Config) -> Result<Preflight, Failure> {
+    let (slices, exact) = match cfg.camera.backend {
+        CameraBackend::Sim => {
+            let rig = backends::sim_rig(cfg);
+            rig.validate()
+                .context("the simulated webcam ([camera] and [sim])")
+                .or_exit(Exit::Config)?;
+            let positions =
+                plan_positions(rig.sweep_control(), cfg.sweep.slices, &cfg.sweep.values)
+                    .context("cannot plan the sweep on the simulated webcam")
+                    .or_exit(Exit::Config)?;
+            (positions.len(), true)
+        }
+        // The device's control range is known once it is open; `run` plans then.
+        CameraBackend::V4l2 if cfg.sweep.values.is_empty() => (cfg.sweep.slices, false),
+        CameraBackend::V4l2 => (cfg.sweep.values.len(), false),
+    };
+    // Both depth backends deliver the Kinect V2's 512×424 depth image.
+    let kinect = focusd_sim::kinect_v2_intrinsics();
+    let layout = StackLayout {
+        slice_count: u32::try_from(slices).or_exit(Exit::Config)?,
+        width: cfg.camera.width,
+        height: cfg.camera.height,
+        row_stride_bytes: cfg.camera.width.saturating_mul(3),
+        pixel_format: FOURCC_RGB24,
+        depth_size: (cfg.depth_sensor.backend != DepthBackend::None)
+            .then_some((kinect.width, kinect.height)),
+        ground_truth: cfg.camera.backend == CameraBackend::Sim,
+    };
+    layout
+        .payload_len()
+        .context("the configured stack geometry")
+        .or_exit(Exit::Config)?;
+    Ok(Preflight { layout, exact })
+}
+
+fn validate(file: &std::path::Path) -> Result<(), Failure> {
+    let cfg = Config::load(file).or_exit(Exit::Config)?;
+    let pre = preflight(&cfg)?;
+    let stack_mib = pre.layout.payload_len().map_or(0, |n| n.div_ceil(1 << 20));
+    println!(
+        "{}: ok ({} slices of {}x{}{}, {stack_mib} MiB per stack)",
+        file.display(),
+        pre.layout.slice_count,
+        pre.layout.width,
+        pre.layout.height,
+        if pre.exact {
+            ""
+        } else {
+            " at most, as the device allows"
+        },
+    );
+    if let Err(e) = publisher::check_room(&cfg, &pre.layout) {
+        // The file may be meant for another machine: say so, but it is not invalid.
+        println!("note: on this machine: {e:#}");
+    }
+    Ok(())
+}
+
 fn run(args: &RunArgs) -> Result<(), Failure> {
     let cfg = load_config(args)?;
     let names = ServiceNames::new(&cfg.publish.prefix).or_exit(Exit::Config)?;
+    // Everything the configuration alone decides, before any device is opened.
+    let pre = preflight(&cfg)?;
+    publisher::check_room(&cfg, &pre.layout).or_exit(Exit::Ipc)?;
     let mut camera = backends::open_camera(&cfg).or_exit(Exit::Device)?;
     let info = camera.info();
     tracing::info!(
@@ -304,11 +377,7 @@ fn run(args: &RunArgs) -> Result<(), Failure> {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     process::main("info", || match cli.command {
-        Command::Validate { file } => {
-            Config::load(&file).or_exit(Exit::Config)?;
-            println!("{}: ok", file.display());
-            Ok(())
-        }
+        Command::Validate { file } => validate(&file),
         Command::CalibrateSettle {
             run: args,
             frames_per_step,

@@ -66,7 +66,7 @@ pub enum NodeError {
         fix: String,
     },
     /// `/dev/shm` cannot hold what this process needs.
-    #[error("{dir} has {free_mib} MiB free but {what} needs {need_mib} MiB; free it (stale focusd files start with {prefix}) or enlarge it (mount -o remount,size=1G /dev/shm; in a container docker run --shm-size=1g)")]
+    #[error("{dir} has {free_mib} MiB free but {what} needs {need_mib} MiB; free it (stale focusd files start with {prefix}) or enlarge it to at least {size_gib} GiB (mount -o remount,size={size_gib}G /dev/shm; in a container docker run --shm-size={size_gib}g)")]
     NoRoom {
         /// The directory.
         dir: &'static str,
@@ -78,6 +78,8 @@ pub enum NodeError {
         what: String,
         /// This deployment's file prefix.
         prefix: String,
+        /// The size `/dev/shm` would need, GiB.
+        size_gib: u64,
     },
     /// iceoryx2 refused.
     #[error("cannot create iceoryx2 node {name:?}: {detail}")]
@@ -248,6 +250,17 @@ fn tighten_mgmt_segment(prefix: &str, root: &Path) {
     }
 }
 
+/// The size of the file system `st` describes if it had `needed` more bytes free than now.
+fn size_needed_gib(st: &rustix::fs::StatVfs, needed: u64) -> u64 {
+    let total = st.f_blocks.saturating_mul(st.f_frsize);
+    let free = st.f_bavail.saturating_mul(st.f_frsize);
+    total
+        .saturating_sub(free)
+        .saturating_add(needed)
+        .div_ceil(1 << 30)
+        .max(1)
+}
+
 /// Refuses to go on when `/dev/shm` has less than `needed` bytes free (iceoryx2 would die
 /// with SIGBUS when a page of a segment cannot be backed). Run before the node exists.
 ///
@@ -265,6 +278,7 @@ pub fn check_shm_room(cfg: &Config, needed: u64, what: &str) -> Result<(), NodeE
             need_mib: needed.div_ceil(1 << 20),
             what: what.to_owned(),
             prefix: shm_prefix(&root_dir(cfg)),
+            size_gib: size_needed_gib(&st, needed),
         });
     }
     Ok(())
@@ -303,6 +317,8 @@ pub fn reserve_segments(cfg: &Config, what: &str) -> Result<u64, NodeError> {
                     need_mib: meta.len().div_ceil(1 << 20),
                     what: format!("{what} (to back {} with memory)", file.display()),
                     prefix,
+                    size_gib: rustix::fs::statvfs(SHM_DIR)
+                        .map_or(1, |st| size_needed_gib(&st, meta.len())),
                 });
             }
             Err(_) => {}

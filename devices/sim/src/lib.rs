@@ -209,7 +209,11 @@ impl SimRig {
         }
     }
 
-    fn validate(&self) -> Result<(), SimError> {
+    /// Checks the rig's parameters, as [`SimCamera::new`] does before building its world.
+    ///
+    /// # Errors
+    /// [`SimError::InvalidConfig`] naming the bad parameter.
+    pub fn validate(&self) -> Result<(), SimError> {
         let bad = |what: String| Err(SimError::InvalidConfig(what));
         if self.width < 8 || self.height < 8 || self.width > 8192 || self.height > 8192 {
             return bad(format!(

@@ -77,6 +77,40 @@ fn bad_configs_are_refused_with_the_key_and_the_fix() {
         ("[kinect]\n", &["unknown field", "kinect"]),
         ("[sweep]\nslices = \"ten\"\n", &["slices", "invalid type"]),
         ("[sweep\nslices = 3\n", &["bad-17.toml"]),
+        // Values that parse but that `run` would refuse, or that make no sense.
+        (
+            "[sweep]\nvalues = [10, 10, 20]\n",
+            &["sweep.values", "twice"],
+        ),
+        (
+            "[sweep]\nvalues = [0, 255]\n",
+            &["sweep.values", "255", "[0, 250]"],
+        ),
+        (
+            "[publish]\nipc-root = \"relative/dir\"\n",
+            &["publish.ipc-root", "absolute"],
+        ),
+        (
+            "[publish]\nipc-root = \"/etc/hostname\"\n",
+            &["publish.ipc-root", "not a directory"],
+        ),
+        (
+            "[sim]\nlens-settle-frames = 4294967295\n",
+            &["sim.lens-settle-frames", "0–100"],
+        ),
+        (
+            "[publish]\nstats-interval-ms = 9223372036854775807\n",
+            &["publish.stats-interval-ms", "3600000"],
+        ),
+        (
+            "[dff]\nband-min-pixels = 4294967295\n",
+            &["dff.band-min-pixels", "at most"],
+        ),
+        (
+            "[camera.lens]\nfocal-length-mm = 4.0\ncontrol-min = 0\ncontrol-max = 250\n\
+             sensor-distance-at-min-mm = 1e308\nsensor-distance-at-max-mm = 1e308\n",
+            &["camera.lens.sensor-distance-at-min-mm", "1e308"],
+        ),
     ];
     for (n, (text, needles)) in cases.iter().enumerate() {
         let (code, err) = validate(text, &env, n);
@@ -87,7 +121,46 @@ fn bad_configs_are_refused_with_the_key_and_the_fix() {
                 "{text:?}: {needle:?} missing from {err:?}"
             );
         }
+        // `run` refuses the same file with the same check, before opening anything.
+        let mut run = Command::new(bin("focusd"))
+            .arg("run")
+            .arg("--config")
+            .arg(env.dir.join(format!("bad-{n}.toml")))
+            .env("FOCUSD_IPC_ROOT", &env.ipc_root)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
+        let status = loop {
+            if let Some(s) = run.try_wait().unwrap() {
+                break s;
+            }
+            if std::time::Instant::now() > deadline {
+                let _ = run.kill();
+                panic!("`focusd run` on {text:?} did not refuse it within 20 s");
+            }
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        };
+        assert_eq!(status.code(), Some(2), "`focusd run` on {text:?}");
     }
+    // A FIFO as the config is refused at once instead of blocking forever.
+    let fifo = env.dir.join("fifo.toml");
+    rustix::fs::mknodat(
+        rustix::fs::CWD,
+        &fifo,
+        rustix::fs::FileType::Fifo,
+        rustix::fs::Mode::from_raw_mode(0o600),
+        0,
+    )
+    .unwrap();
+    let out = Command::new(bin("focusd"))
+        .arg("validate")
+        .arg(&fifo)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("not a regular file"));
     // A missing file names the file.
     let out = Command::new(bin("focusd"))
         .args(["validate", "/nonexistent/focusd.toml"])
@@ -186,6 +259,68 @@ fn a_fatal_error_is_reported_once_with_its_exit_code() {
             1,
             "{name} reports it exactly once:\n{err}"
         );
+    }
+}
+
+#[test]
+fn numbers_on_the_command_line_are_checked_not_panicked_on() {
+    let env = TestEnv::new("numbers");
+    let out_dir = env.dir.join("dump").display().to_string();
+    let cases: &[(&str, &[&str], &str)] = &[
+        ("focusctl", &["status", "--wait", "inf"], "--wait inf"),
+        ("focusctl", &["status", "--wait", "nan"], "--wait NaN"),
+        (
+            "focusctl",
+            &["dump", "--out", &out_dir, "--timeout", "inf"],
+            "--timeout inf",
+        ),
+        (
+            "focusctl",
+            &["dump", "--out", &out_dir, "--timeout", "nan"],
+            "--timeout NaN",
+        ),
+        (
+            "focusctl",
+            &["dump", "--out", &out_dir, "--timeout=-1"],
+            "--timeout -1",
+        ),
+        (
+            "focusctl",
+            &["dump", "--out", &out_dir, "--timeout", "1e19"],
+            "--timeout 1",
+        ),
+        ("focusctl", &["demo", "--seconds", "nan"], "--seconds NaN"),
+        (
+            "focus-dff",
+            &["calibrate", "--timeout-s", "18446744073709551615"],
+            "--timeout-s",
+        ),
+        (
+            "focus-dff",
+            &["calibrate-breathing", "--timeout-s", "18446744073709551615"],
+            "--timeout-s",
+        ),
+        (
+            "focus-dff",
+            &["calibrate", "--inlier-threshold", "nan"],
+            "--inlier-threshold",
+        ),
+        (
+            "focus-dff",
+            &["calibrate", "--focal-length-mm=-1"],
+            "--focal-length-mm",
+        ),
+    ];
+    for (name, args, needle) in cases {
+        let out = Command::new(bin(name))
+            .args(*args)
+            .env("FOCUSD_IPC_ROOT", &env.ipc_root)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{name} {args:?}: {err}");
+        assert!(err.contains(needle), "{name} {args:?}: {needle:?} in {err}");
+        assert!(!err.contains("panicked"), "{name} {args:?}: {err}");
     }
 }
 

@@ -235,7 +235,7 @@ impl LensConfig {
                 return invalid(
                     key,
                     format!(
-                        "is {v}; a lens-to-sensor distance is at least the focal length ({f} mm) \
+                        "is {v:?}; a lens-to-sensor distance is at least the focal length ({f} mm) \
                          and not far beyond it: run `focus-dff calibrate --write`"
                     ),
                 );

@@ -43,12 +43,12 @@ pub const IPC_ROOT_ENV: &str = "FOCUSD_IPC_ROOT";
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     /// The file could not be read.
-    #[error("cannot read config file {path}: {source}")]
+    #[error("cannot read config file {path}: {io}")]
     Read {
         /// The file.
         path: PathBuf,
-        /// The I/O error.
-        source: std::io::Error,
+        /// The I/O error (in the message, so not also a `source`).
+        io: std::io::Error,
     },
     /// TOML syntax error, unknown key or wrong type.
     #[error("config file {path} is invalid{at}: {message}")]
@@ -196,9 +196,9 @@ impl Config {
     /// # Errors
     /// [`ConfigError`] naming the file and key.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let text = read_regular_file(path).map_err(|source| ConfigError::Read {
+        let text = read_regular_file(path).map_err(|io| ConfigError::Read {
             path: path.to_owned(),
-            source,
+            io,
         })?;
         Self::from_toml(&text, path)
     }
