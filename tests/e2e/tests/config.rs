@@ -122,45 +122,13 @@ fn bad_configs_are_refused_with_the_key_and_the_fix() {
             );
         }
         // `run` refuses the same file with the same check, before opening anything.
-        let mut run = Command::new(bin("focusd"))
-            .arg("run")
-            .arg("--config")
-            .arg(env.dir.join(format!("bad-{n}.toml")))
-            .env("FOCUSD_IPC_ROOT", &env.ipc_root)
-            .stdout(std::process::Stdio::null())
-            .stderr(std::process::Stdio::piped())
-            .spawn()
-            .unwrap();
-        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
-        let status = loop {
-            if let Some(s) = run.try_wait().unwrap() {
-                break s;
-            }
-            if std::time::Instant::now() > deadline {
-                let _ = run.kill();
-                panic!("`focusd run` on {text:?} did not refuse it within 20 s");
-            }
-            std::thread::sleep(std::time::Duration::from_millis(20));
-        };
-        assert_eq!(status.code(), Some(2), "`focusd run` on {text:?}");
+        assert_eq!(
+            run_exit_code(&env.dir.join(format!("bad-{n}.toml")), &env),
+            Some(2),
+            "`focusd run` on {text:?}"
+        );
     }
-    // A FIFO as the config is refused at once instead of blocking forever.
-    let fifo = env.dir.join("fifo.toml");
-    rustix::fs::mknodat(
-        rustix::fs::CWD,
-        &fifo,
-        rustix::fs::FileType::Fifo,
-        rustix::fs::Mode::from_raw_mode(0o600),
-        0,
-    )
-    .unwrap();
-    let out = Command::new(bin("focusd"))
-        .arg("validate")
-        .arg(&fifo)
-        .output()
-        .unwrap();
-    assert_eq!(out.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("not a regular file"));
+
     // A missing file names the file.
     let out = Command::new(bin("focusd"))
         .args(["validate", "/nonexistent/focusd.toml"])
@@ -260,6 +228,55 @@ fn a_fatal_error_is_reported_once_with_its_exit_code() {
             "{name} reports it exactly once:\n{err}"
         );
     }
+}
+
+/// `focusd run --config path`'s exit code (it must end within 20 s).
+fn run_exit_code(path: &std::path::Path, env: &TestEnv) -> Option<i32> {
+    let mut run = Command::new(bin("focusd"))
+        .arg("run")
+        .arg("--config")
+        .arg(path)
+        .env("FOCUSD_IPC_ROOT", &env.ipc_root)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
+    loop {
+        if let Some(s) = run.try_wait().unwrap() {
+            return s.code();
+        }
+        if std::time::Instant::now() > deadline {
+            let _ = run.kill();
+            panic!(
+                "`focusd run --config {}` did not end within 20 s",
+                path.display()
+            );
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+}
+
+#[test]
+fn a_fifo_as_the_config_is_refused_at_once() {
+    let env = TestEnv::new("fifo");
+    // A FIFO as the config is refused at once instead of blocking forever.
+    let fifo = env.dir.join("fifo.toml");
+    rustix::fs::mknodat(
+        rustix::fs::CWD,
+        &fifo,
+        rustix::fs::FileType::Fifo,
+        rustix::fs::Mode::from_raw_mode(0o600),
+        0,
+    )
+    .unwrap();
+    let out = Command::new(bin("focusd"))
+        .arg("validate")
+        .arg(&fifo)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("not a regular file"));
 }
 
 #[test]
