@@ -125,11 +125,37 @@ def check_root(root: str) -> None:
         raise ReaderError(f"iceoryx2 root {root} is writable by every user, so another user could "
                           f"replace the daemon's services; chmod o-w {root}")
     euid = os.geteuid()
+    if not os.access(root, os.W_OK | os.X_OK):
+        raise ReaderError(f"iceoryx2 root {root} belongs to uid {st.st_uid} and you (uid {euid}) cannot "
+                          "write it; run as the daemon's user or as root, or use a root of your own")
     if st.st_uid != euid:
         parent = os.lstat(os.path.dirname(root.rstrip("/")) or "/")
         if euid != 0 or parent.st_mode & 0o002:
             raise ReaderError(f"iceoryx2 root {root} belongs to uid {st.st_uid}, not to this user "
                               f"(uid {euid}); run as the daemon's user or use a root of your own")
+
+
+def node_counter_files(root: str) -> list[str]:
+    """iceoryx2's node counter(s) of the deployment at `root` in /dev/shm."""
+    prefix = shm_prefix(root)
+    try:
+        names = os.listdir("/dev/shm")
+    except OSError:
+        return []
+    return [os.path.join("/dev/shm", n) for n in names
+            if n.startswith(prefix) and n.endswith(".global_mgmt")]
+
+
+def tighten_node_counter(root: str) -> None:
+    """iceoryx2 creates its node counter readable and writable by every user; make ours the
+    owner's only (as `focusd_node::ipc` does after creating a node)."""
+    for path in node_counter_files(root):
+        try:
+            st = os.lstat(path)
+            if st.st_uid == os.geteuid() and st.st_mode & 0o077:
+                os.chmod(path, 0o600)
+        except OSError:
+            pass
 
 
 def ipc_config(root: str | None):
@@ -155,6 +181,9 @@ def ipc_config(root: str | None):
     config.global_cfg.prefix = iox.FileName.new(shm_prefix(root))
     return config
 
+
+CONNECT_SHM_BYTES = 1 << 20
+"""Room a subscriber needs in /dev/shm to connect (as `focusd_node::ipc::CONNECT_SHM_BYTES`)."""
 
 MAX_GAP = 1 << 20
 """The largest forward jump of the sequence counted as missed stacks (as the Rust subscriber's
@@ -258,7 +287,8 @@ class StackReader:
         self._malformed_log = _RateLimit(5.0)
         self._port = None
         config = ipc_config(root)
-        prefix = shm_prefix(root if root is not None else os.environ.get(ENV_IPC_ROOT) or default_root())
+        self.root = root if root is not None else os.environ.get(ENV_IPC_ROOT) or default_root()
+        prefix = shm_prefix(self.root)
         try:
             self._node = (
                 iox.NodeBuilder.new()
@@ -273,6 +303,7 @@ class StackReader:
                 f"full (df -h /dev/shm), or /dev/shm/{prefix}*global_mgmt belongs to another user "
                 "or is half-written; start focusd (it names the file to remove) or remove it"
             ) from None
+        tighten_node_counter(self.root)
 
     @property
     def stack_service(self) -> str:
@@ -283,6 +314,16 @@ class StackReader:
         return f"{self.prefix}/stack/ready"
 
     def _connect(self) -> bool:
+        # iceoryx2 writes a connection segment into /dev/shm while connecting: on a full one
+        # that write is a SIGBUS, so wait for room instead (as the Rust subscriber does).
+        try:
+            st = os.statvfs("/dev/shm")
+            if st.f_bavail * st.f_frsize < CONNECT_SHM_BYTES:
+                self.last_error = (f"/dev/shm has only {st.f_bavail * st.f_frsize} bytes free, too "
+                                   "little to connect; free some of it")
+                return False
+        except OSError:
+            pass
         try:
             service = (
                 self._node.service_builder(iox.ServiceName.new(self.stack_service))

@@ -123,6 +123,9 @@ class ReaderTest(unittest.TestCase):
     def tearDown(self) -> None:
         del self.reader, self.pub
         gc.collect()
+        # The root goes away with the temporary directory; so does its node counter.
+        for path in fr.node_counter_files(self.root):
+            os.remove(path)
         self.tmp.cleanup()
 
     def test_zero_copy_views_match_what_was_sent(self) -> None:
@@ -268,6 +271,11 @@ class ReaderTest(unittest.TestCase):
         self.assertEqual(proc.returncode, 0, err)
         self.assertEqual([__import__("json").loads(l)["sequence"] for l in out.splitlines()], [1, 2])
         self.assertIn('"interrupted_waits": ', err)
+
+    def test_the_node_counter_is_the_owners_only(self) -> None:
+        files = fr.node_counter_files(self.root)
+        self.assertEqual(len(files), 1)
+        self.assertEqual(os.stat(files[0]).st_mode & 0o777, 0o600)
 
     def test_arrays_keep_the_sample_alive(self) -> None:
         for seq in range(BORROWED + 1):

@@ -339,6 +339,15 @@ pub fn read_fixed_str(bytes: &[u8]) -> String {
     String::from_utf8_lossy(&bytes[..end]).into_owned()
 }
 
+/// `text` with every control character (terminal escape sequences among them) shown as `?`:
+/// for names and keys other processes wrote, before they reach a terminal or a log.
+#[must_use]
+pub fn printable(text: &str) -> String {
+    text.chars()
+        .map(|c| if c.is_control() { '?' } else { c })
+        .collect()
+}
+
 /// Rounds `n` up to the next multiple of [`PAYLOAD_ALIGNMENT`], or `None` on overflow.
 #[must_use]
 pub fn align_up(n: u64) -> Option<u64> {

@@ -399,6 +399,10 @@ pub fn run(cfg: &Config, method: &str) -> Result<(), Failure> {
         processed = consumer.totals.processed,
         missed = c.missed,
         skipped = consumer.totals.skipped,
+        malformed = c.malformed,
+        checksum_mismatches = c.checksum_mismatches,
+        sequence_jumps = c.sequence_jumps,
+        sequence_regressions = c.sequence_regressions,
         "focus-dff stopped"
     );
     result

@@ -65,15 +65,21 @@ fn listener(node: &Node<Ipc>, name: &str) -> Result<Listener<Ipc>, OpenError> {
 const DEPTH_SUBSCRIBERS: usize = 8;
 /// Depth maps queued per subscriber.
 const DEPTH_BUFFER: usize = 2;
+/// Depth maps each subscriber may hold at once.
+const DEPTH_BORROWED: usize = 2;
+/// Chunks the depth service's data segment holds: every subscriber's queue and borrowed maps,
+/// the publisher's loans (iceoryx2's default of 2) and one being written.
+const DEPTH_CHUNKS: u64 = (DEPTH_SUBSCRIBERS * (DEPTH_BUFFER + DEPTH_BORROWED) + 2 + 1) as u64;
 
 impl DepthPublisher {
-    /// Bytes of `/dev/shm` a depth service of `layout` needs at the least: its services'
-    /// bookkeeping and one map. (iceoryx2 sizes the data segment itself; `reserve_segments`
-    /// backs all of it with memory once it exists, and says so when it cannot.)
+    /// Bytes of `/dev/shm` a depth service of `layout` needs: its services' bookkeeping and
+    /// every chunk of its data segment (each a map, its header and padding), which
+    /// `reserve_segments` backs with memory once the service exists.
     #[must_use]
     pub fn shm_bytes_needed(layout: DepthLayout) -> u64 {
         let (_, _, len) = layout.blocks();
-        crate::ipc::NODE_SHM_BYTES + len
+        let per_chunk = len + std::mem::size_of::<DepthHeader>() as u64 + 2 * 64 + 256;
+        crate::ipc::NODE_SHM_BYTES + DEPTH_CHUNKS * per_chunk
     }
 
     /// Creates the services for `method` with maps of `layout`'s size.
@@ -98,6 +104,7 @@ impl DepthPublisher {
             .max_publishers(1)
             .max_subscribers(DEPTH_SUBSCRIBERS)
             .subscriber_max_buffer_size(DEPTH_BUFFER)
+            .subscriber_max_borrowed_samples(DEPTH_BORROWED)
             .history_size(0)
             .open_or_create()
             .map_err(|e| service_err(&name)(&e))?

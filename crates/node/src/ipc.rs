@@ -147,6 +147,17 @@ fn check_root(root: &Path) -> Result<(), NodeError> {
     }
     let euid = rustix::process::geteuid().as_raw();
     let owner = meta.uid();
+    if rustix::fs::access(
+        root,
+        rustix::fs::Access::WRITE_OK | rustix::fs::Access::EXEC_OK,
+    )
+    .is_err()
+    {
+        return Err(untrusted(
+            format!("belongs to uid {owner} and you (uid {euid}) cannot write it"),
+            "run as its owner (sudo -u focusd …) or as root, or point FOCUSD_IPC_ROOT at a directory of yours",
+        ));
+    }
     if owner == euid || owner == 0 {
         return Ok(());
     }
@@ -249,6 +260,18 @@ fn tighten_mgmt_segment(prefix: &str, root: &Path) {
         }
     }
 }
+
+/// Bytes free in `/dev/shm` (`None` when it cannot be asked).
+#[must_use]
+pub fn shm_free_bytes() -> Option<u64> {
+    rustix::fs::statvfs(SHM_DIR)
+        .ok()
+        .map(|st| st.f_bavail.saturating_mul(st.f_frsize))
+}
+
+/// Room a subscriber needs to connect: iceoryx2 writes a connection segment per publisher
+/// and subscriber pair (a few KiB; with margin).
+pub const CONNECT_SHM_BYTES: u64 = 1 << 20;
 
 /// The size of the file system `st` describes if it had `needed` more bytes free than now.
 fn size_needed_gib(st: &rustix::fs::StatVfs, needed: u64) -> u64 {

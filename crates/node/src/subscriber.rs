@@ -204,6 +204,19 @@ impl StackSubscriber {
     fn connect(&mut self, node: &Node<Ipc>) -> Result<(), OpenError> {
         use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError as E;
         let stack = self.names.stack();
+        // iceoryx2 writes a connection segment into /dev/shm while connecting; on a full one
+        // that write would be a SIGBUS. Wait for room instead (and say so).
+        if let Some(free) = crate::ipc::shm_free_bytes() {
+            if free < crate::ipc::CONNECT_SHM_BYTES {
+                return Err(OpenError::Service {
+                    service: stack,
+                    detail: format!(
+                        "{} has only {free} bytes free, too little to connect; free some of it",
+                        crate::ipc::SHM_DIR
+                    ),
+                });
+            }
+        }
         let svc = node
             .service_builder(&service_name(&stack)?)
             .publish_subscribe::<[u8]>()

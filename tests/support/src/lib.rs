@@ -86,25 +86,27 @@ impl TestEnv {
 
 impl Drop for TestEnv {
     fn drop(&mut self) {
-        // The test's processes are gone by now (a `Proc` is killed when dropped, before its
-        // environment): a node of our own removes what any of them left in /dev/shm, which
-        // nothing could find once the root directory is deleted.
-        drop(focusd_node::ipc::create_node(
-            "test-cleanup",
-            &self.config(),
-        ));
-        // iceoryx2's node counter outlives every node; this root's is of no use to anyone now.
-        let prefix = focusd_node::ipc::shm_prefix(&self.ipc_root);
-        if let Ok(dir) = std::fs::read_dir(focusd_node::ipc::SHM_DIR) {
-            for e in dir.flatten() {
-                let name = e.file_name().to_string_lossy().into_owned();
-                if name.starts_with(&prefix) && name.ends_with(".global_mgmt") {
-                    let _ = std::fs::remove_file(e.path());
-                }
-            }
-        }
+        forget_root(&self.config());
         if std::env::var_os("FOCUSD_KEEP_TEST_DIRS").is_none() {
             let _ = std::fs::remove_dir_all(&self.dir);
+        }
+    }
+}
+
+/// Removes what the processes of a test left in `/dev/shm` under `cfg`'s IPC root, for a root
+/// about to be deleted (nothing could find those files afterwards). The test's processes are
+/// gone by then (a `Proc` is killed when dropped, before its environment).
+pub fn forget_root(cfg: &Config) {
+    // A node of our own removes the resources of every dead node of the root.
+    drop(focusd_node::ipc::create_node("test-cleanup", cfg));
+    // iceoryx2's node counter outlives every node; this root's is of no use to anyone now.
+    let prefix = focusd_node::ipc::shm_prefix(&focusd_node::ipc::root_dir(cfg));
+    if let Ok(dir) = std::fs::read_dir(focusd_node::ipc::SHM_DIR) {
+        for e in dir.flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            if name.starts_with(&prefix) && name.ends_with(".global_mgmt") {
+                let _ = std::fs::remove_file(e.path());
+            }
         }
     }
 }

@@ -7,7 +7,7 @@ use anyhow::{Context, Result};
 use focusd_core::config::Config;
 use focusd_node::ipc::{iceoryx_config, service_name, Ipc};
 use focusd_node::process::{self, Exit, Failure, OrExit};
-use focusd_shm_schema::StatsMessage;
+use focusd_shm_schema::{printable, StatsMessage};
 use iceoryx2::prelude::*;
 
 /// Every `{prefix}/stats/{name}` service that exists now.
@@ -171,14 +171,6 @@ pub fn run(cfg: &Config, json: bool, wait_s: f64) -> Result<(), Failure> {
         }
     }
     Ok(())
-}
-
-/// `text` with control characters (terminal escape sequences among them) shown as `?`: names
-/// come from other processes.
-fn printable(text: &str) -> String {
-    text.chars()
-        .map(|c| if c.is_control() { '?' } else { c })
-        .collect()
 }
 
 fn format_value(v: f64) -> String {

@@ -418,3 +418,25 @@ mod tests {
         assert!(err.contains("not a regular file"), "{err}");
     }
 }
+
+#[cfg(test)]
+mod round_trip {
+    use super::*;
+
+    #[test]
+    fn a_config_written_back_reads_the_same() {
+        let shipped = concat!(env!("CARGO_MANIFEST_DIR"), "/../../daemon/focusd.toml");
+        let text = std::fs::read_to_string(shipped).unwrap();
+        for t in [
+            text.as_str(),
+            "",
+            "[sweep]\nvalues = [0, 50]\n[camera]\nbackend = \"v4l2\"\n",
+        ] {
+            let cfg = Config::from_toml(t, Path::new("/nonexistent/x.toml")).unwrap();
+            let back = toml::to_string(&cfg).unwrap();
+            let again = Config::from_toml(&back, Path::new("/nonexistent/x.toml"))
+                .unwrap_or_else(|e| panic!("{e}\n{back}"));
+            assert_eq!(cfg, again, "{back}");
+        }
+    }
+}

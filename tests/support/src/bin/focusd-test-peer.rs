@@ -4,8 +4,10 @@
 //!
 //! ```text
 //! focusd-test-peer hold  PREFIX SUBSCRIBERS SECONDS
-//! focusd-test-peer stacks PREFIX CASE COUNT      CASE: tiny | narrow | bad-crc | malformed | seq-jump
+//! focusd-test-peer stacks PREFIX CASE COUNT
+//!     CASE: tiny | narrow | bad-crc | malformed | seq-jump | bad-lens | outside-lens
 //! focusd-test-peer wrong-stats PREFIX NAME SECONDS
+//! focusd-test-peer odd-stats PREFIX SECONDS      (a statistics key with a terminal escape)
 //! ```
 //! The iceoryx2 root is `FOCUSD_IPC_ROOT`, as for every focusd process. It prints `ready` once
 //! its ports exist, and what it did as `key=value` lines.
@@ -24,7 +26,7 @@ use focusd_shm_schema::{
 };
 
 fn usage() -> ! {
-    eprintln!("usage: focusd-test-peer hold PREFIX SUBSCRIBERS SECONDS | stacks PREFIX CASE COUNT | wrong-stats PREFIX NAME SECONDS");
+    eprintln!("usage: focusd-test-peer hold PREFIX SUBSCRIBERS SECONDS | stacks PREFIX CASE COUNT | wrong-stats PREFIX NAME SECONDS | odd-stats PREFIX SECONDS");
     std::process::exit(2)
 }
 
@@ -49,9 +51,20 @@ fn hold(prefix: &str, subscribers: usize, seconds: f64) {
     let mut subs: Vec<(StackSubscriber, VecDeque<focusd_node::ReceivedStack>)> = (0..subscribers)
         .map(|_| (StackSubscriber::new(names.clone(), 2), VecDeque::new()))
         .collect();
+    // Ready once every subscriber is connected (or after 10 s, when the service never came).
+    let connecting = Instant::now() + Duration::from_secs(10);
+    while Instant::now() < connecting && subs.iter().any(|(s, _)| s.counters().connects == 0) {
+        for (sub, held) in &mut subs {
+            if sub.counters().connects == 0 {
+                if let Ok(Next::Stack(s)) = sub.next(&node, Duration::from_millis(5)) {
+                    held.push_back(s);
+                }
+            }
+        }
+    }
+    let mut received = subs.iter().map(|(_, h)| h.len() as u64).sum::<u64>();
     println!("ready");
     let deadline = Instant::now() + Duration::from_secs_f64(seconds);
-    let mut received = 0u64;
     while Instant::now() < deadline {
         for (sub, held) in &mut subs {
             if let Ok(Next::Stack(s)) = sub.next(&node, Duration::from_millis(5)) {
@@ -118,7 +131,11 @@ fn stacks(prefix: &str, case: &str, count: u64) {
         layout
             .write_into(&mut header)
             .unwrap_or_else(|e| panic!("{e}"));
-        header.lens = LensMeta::new(LensModel::dslr(), 0.0);
+        let mut lens = LensModel::dslr();
+        if case == "bad-lens" {
+            lens.lens.focal_length_mm = f64::NAN;
+        }
+        header.lens = LensMeta::new(lens, 0.0);
         header.flags |= FLAG_LENS;
         header.sequence = match case {
             "seq-jump" if i > 0 => (1 << 62) + i,
@@ -126,6 +143,9 @@ fn stacks(prefix: &str, case: &str, count: u64) {
         };
         for (k, m) in header.slice_meta[..3].iter_mut().enumerate() {
             m.focus_requested = 50 * i32::try_from(k).unwrap_or(0);
+            if case == "outside-lens" {
+                m.focus_requested += lens.focus.control_min.max(lens.focus.control_max) + 1000;
+            }
             m.focus_readback = m.focus_requested;
         }
         {
@@ -171,6 +191,19 @@ fn wrong_stats(prefix: &str, name: &str, seconds: f64) {
     std::thread::sleep(Duration::from_secs_f64(seconds));
 }
 
+/// `{prefix}/stats/odd`, a valid statistics service whose key carries a terminal escape.
+fn odd_stats(prefix: &str, seconds: f64) {
+    let (node, names, _) = node(prefix);
+    let stats =
+        focusd_node::StatsPublisher::new(&node, &names, "odd").unwrap_or_else(|e| panic!("{e}"));
+    println!("ready");
+    let deadline = Instant::now() + Duration::from_secs_f64(seconds);
+    while Instant::now() < deadline {
+        let _ = stats.publish(&[("\u{1b}[2Jcleared", 1.0)]);
+        std::thread::sleep(Duration::from_millis(200));
+    }
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let arg = |i: usize| args.get(i).map_or_else(|| usage(), String::as_str);
@@ -195,6 +228,7 @@ fn main() {
             stacks(arg(1), arg(2), n);
         }
         "wrong-stats" => wrong_stats(arg(1), arg(2), number(3)),
+        "odd-stats" => odd_stats(arg(1), number(2)),
         _ => usage(),
     }
 }
