@@ -24,4 +24,6 @@ pub mod systemd;
 pub use depth::{DepthPublisher, DepthSubscriber};
 pub use error::{OpenError, ReceiveError, SendError};
 pub use stats::{RateLimiter, StatsPublisher};
-pub use subscriber::{ConsumerError, Next, ReceivedStack, StackSubscriber, SubscriberCounters};
+pub use subscriber::{
+    ConsumerError, Next, ReceivedStack, StackSubscriber, SubscriberCounters, MAX_GAP,
+};
