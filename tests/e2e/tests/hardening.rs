@@ -40,14 +40,22 @@ fn privileged(test: &str) -> bool {
     false
 }
 
+/// A test environment for a privileged test, or `None` (after saying why) to skip it.
+fn privileged_env(test: &str, tag: &str) -> Option<TestEnv> {
+    privileged(test).then(|| TestEnv::new(tag))
+}
+
 /// Runs the bash `script` in a private mount namespace whose `/dev/shm` is a new tmpfs of
 /// `shm_kib` KiB. The script sees `FOCUSD`, `DFF`, `CTL`, `PEER` (the binaries), `PREFIX`,
-/// `W` (the scratch directory), `FOCUSD_IPC_ROOT`, and a `wait_log FILE TEXT` function.
+/// `W` (the scratch directory), `FOCUSD_IPC_ROOT`, a `wait_log FILE TEXT` function and
+/// `start_daemon ARGS…` (the daemon on the simulator in the background as `$D`, logging to
+/// `$W/daemon.log`, returning once its services exist).
 fn in_private_shm(env: &TestEnv, shm_kib: u64, script: &str) -> String {
     let body = format!(
         "set -u\n\
          mount -t tmpfs -o size={shm_kib}k,mode=1777 tmpfs /dev/shm || exit 90\n\
          wait_log() {{ for _ in $(seq 400); do grep -q \"$2\" \"$1\" && return 0; sleep 0.05; done; echo \"timeout waiting for $2 in $1\"; cat \"$1\"; return 1; }}\n\
+         start_daemon() {{ $FOCUSD run --prefix $PREFIX --camera sim --depth-sensor none \"$@\" > $W/daemon.log 2>&1 & D=$!; wait_log $W/daemon.log 'services created'; }}\n\
          {script}"
     );
     let out: Output = Command::new("unshare")
@@ -103,6 +111,24 @@ fn run(env: &TestEnv, name: &str, args: &[&str]) -> (Option<i32>, String) {
     )
 }
 
+/// `focusctl dump --out out --timeout timeout_s` on `env`'s prefix.
+fn dump(env: &TestEnv, out: &Path, timeout_s: &str) -> (Option<i32>, String) {
+    let out = out.display().to_string();
+    run(
+        env,
+        "focusctl",
+        &[
+            "--prefix",
+            &env.prefix,
+            "dump",
+            "--out",
+            &out,
+            "--timeout",
+            timeout_s,
+        ],
+    )
+}
+
 /// A `key=value` field of the last log line containing `line`.
 fn log_field(log: &str, line: &str, key: &str) -> u64 {
     let l = log
@@ -121,12 +147,26 @@ fn log_field(log: &str, line: &str, key: &str) -> u64 {
         .unwrap()
 }
 
+/// The daemon on the simulator at 64×48, 3 slices, no depth sensor, with `config` (TOML) as its
+/// configuration file when given; returned once its services exist.
+fn small_daemon(env: &TestEnv, config: Option<&str>) -> focusd_test_support::Proc {
+    let mut args = vec!["--size", "64x48", "--slices", "3", "--depth-sensor", "none"];
+    let path = env.dir.join("daemon.toml");
+    let path_arg = path.display().to_string();
+    if let Some(text) = config {
+        std::fs::write(&path, text).unwrap();
+        args.extend(["--config", path_arg.as_str()]);
+    }
+    let mut daemon = env.spawn_daemon("daemon", &args);
+    daemon.wait_for_log("services created", Duration::from_secs(30));
+    daemon
+}
+
 #[test]
 fn a_full_shm_is_an_error_at_start_not_a_sigbus_and_nothing_stays_stuck() {
-    if !privileged("a_full_shm_is_an_error_at_start") {
+    let Some(env) = privileged_env("a_full_shm_is_an_error_at_start", "shm-full") else {
         return;
-    }
-    let env = TestEnv::new("shm-full");
+    };
     let out = in_private_shm(
         &env,
         16 * 1024,
@@ -166,17 +206,14 @@ fn a_full_shm_is_an_error_at_start_not_a_sigbus_and_nothing_stays_stuck() {
 
 #[test]
 fn a_shm_that_fills_after_start_is_survived_and_late_consumers_are_refused() {
-    if !privileged("a_shm_that_fills_after_start") {
+    let Some(env) = privileged_env("a_shm_that_fills_after_start", "shm-fill") else {
         return;
-    }
-    let env = TestEnv::new("shm-fill");
+    };
     let out = in_private_shm(
         &env,
         96 * 1024,
-        r#"
-        $FOCUSD run --prefix $PREFIX --camera sim --size 320x240 --slices 8 --realtime false --depth-sensor none > $W/daemon.log 2>&1 &
-        D=$!
-        wait_log $W/daemon.log "services created" || exit 1
+        r"
+        start_daemon --size 320x240 --slices 8 --realtime false || exit 1
         # Fill /dev/shm but for 6 MiB (room for a node, not for the stacks held below)...
         FREE=$(df -k /dev/shm | awk 'NR==2 {print $4}')
         head -c $(( (FREE - 6144) * 1024 )) /dev/zero > /dev/shm/fill
@@ -195,7 +232,7 @@ fn a_shm_that_fills_after_start_is_survived_and_late_consumers_are_refused() {
         kill -TERM $D
         wait $D
         echo daemon_exit=$?
-        "#,
+        ",
     );
     let daemon = read(&env.dir.join("daemon.log"));
     assert_eq!(value(&out, "shm_free_kib"), "0", "the fill filled it");
@@ -234,10 +271,9 @@ fn node_counter(env: &TestEnv) -> PathBuf {
 
 #[test]
 fn the_node_counter_is_private_and_a_foreign_or_broken_one_is_named_or_recovered() {
-    if !privileged("the_node_counter_is_private") {
+    let Some(env) = privileged_env("the_node_counter_is_private", "counter") else {
         return;
-    }
-    let env = TestEnv::new("counter");
+    };
     let other = TestEnv::new("counter-other");
     let status = ["--prefix", env.prefix.as_str(), "status", "--wait", "0"];
     let (code, err) = run(&env, "focusctl", &status);
@@ -278,10 +314,9 @@ fn the_node_counter_is_private_and_a_foreign_or_broken_one_is_named_or_recovered
 
 #[test]
 fn ipc_roots_another_user_could_tamper_with_are_refused() {
-    if !privileged("ipc_roots_another_user_could_tamper_with") {
+    let Some(env) = privileged_env("ipc_roots_another_user_could_tamper_with", "roots") else {
         return;
-    }
-    let env = TestEnv::new("roots");
+    };
     let status = ["--prefix", env.prefix.as_str(), "status", "--wait", "0"];
     let file = env.dir.join("a-file");
     std::fs::write(&file, "").unwrap();
@@ -353,15 +388,10 @@ fn ipc_roots_another_user_could_tamper_with_are_refused() {
 
 #[test]
 fn a_dump_refuses_directories_others_control_and_never_follows_a_planted_link() {
-    if !privileged("a_dump_refuses_directories_others_control") {
+    let Some(env) = privileged_env("a_dump_refuses_directories_others_control", "dump-safe") else {
         return;
-    }
-    let env = TestEnv::new("dump-safe");
-    let mut daemon = env.spawn_daemon(
-        "daemon",
-        &["--size", "64x48", "--slices", "3", "--depth-sensor", "none"],
-    );
-    daemon.wait_for_log("services created", Duration::from_secs(30));
+    };
+    let mut daemon = small_daemon(&env, None);
     let victim = env.dir.join("victim");
     std::fs::write(&victim, "precious").unwrap();
     let look = env.dir.join("look");
@@ -387,40 +417,14 @@ fn a_dump_refuses_directories_others_control_and_never_follows_a_planted_link() 
         (&yours, "belongs to uid 65534"),
         (&link, "symbolic link"),
     ] {
-        let out_arg = out.display().to_string();
-        let (code, err) = run(
-            &env,
-            "focusctl",
-            &[
-                "--prefix",
-                &env.prefix,
-                "dump",
-                "--out",
-                &out_arg,
-                "--timeout",
-                "10",
-            ],
-        );
-        assert_eq!(code, Some(2), "{out_arg}: {err}");
+        let (code, err) = dump(&env, out, "10");
+        assert_eq!(code, Some(2), "{}: {err}", out.display());
         assert!(err.contains(needle), "{needle:?} in {err}");
     }
     assert_eq!(read(&victim), "precious");
     // A directory of one's own works, and what it writes is private.
     let good = env.dir.join("good");
-    let good_arg = good.display().to_string();
-    let (code, err) = run(
-        &env,
-        "focusctl",
-        &[
-            "--prefix",
-            &env.prefix,
-            "dump",
-            "--out",
-            &good_arg,
-            "--timeout",
-            "10",
-        ],
-    );
+    let (code, err) = dump(&env, &good, "10");
     assert_eq!(code, Some(0), "{err}");
     for e in std::fs::read_dir(&good).unwrap() {
         let mode = e.unwrap().metadata().unwrap().mode() & 0o777;
@@ -431,17 +435,14 @@ fn a_dump_refuses_directories_others_control_and_never_follows_a_planted_link() 
 
 #[test]
 fn a_dump_that_fails_for_want_of_space_leaves_the_earlier_one_whole() {
-    if !privileged("a_dump_that_fails_for_want_of_space") {
+    let Some(env) = privileged_env("a_dump_that_fails_for_want_of_space", "dump-full") else {
         return;
-    }
-    let env = TestEnv::new("dump-full");
+    };
     let out = in_private_shm(
         &env,
         64 * 1024,
         r#"
-        $FOCUSD run --prefix $PREFIX --camera sim --size 96x72 --slices 4 --depth-sensor none > $W/daemon.log 2>&1 &
-        D=$!
-        wait_log $W/daemon.log "services created" || exit 1
+        start_daemon --size 96x72 --slices 4 || exit 1
         $CTL --prefix $PREFIX dump --out $W/probe --timeout 10 > $W/probe.log 2>&1 || { cat $W/probe.log; exit 1; }
         KIB=$(du -sk $W/probe | cut -f1)
         mkdir -m 0700 $W/disk
@@ -588,11 +589,7 @@ fn focus_dff_skips_and_counts_every_stack_it_cannot_use() {
 #[test]
 fn status_skips_a_wrongly_typed_service_and_escapes_what_others_wrote() {
     let env = TestEnv::new("status-odd");
-    let mut daemon = env.spawn_daemon(
-        "daemon",
-        &["--size", "64x48", "--slices", "3", "--depth-sensor", "none"],
-    );
-    daemon.wait_for_log("services created", Duration::from_secs(30));
+    let mut daemon = small_daemon(&env, None);
     let mut wrong = env.spawn(
         "focusd-test-peer",
         "wrong",
@@ -622,29 +619,7 @@ fn status_skips_a_wrongly_typed_service_and_escapes_what_others_wrote() {
 #[test]
 fn a_full_stack_service_is_explained_to_dump() {
     let env = TestEnv::new("dump-full-svc");
-    let cfg = env.dir.join("one.toml");
-    std::fs::write(&cfg, "[publish]\nmax-subscribers = 1\n").unwrap();
-    let cfg_arg = cfg.display().to_string();
-    let mut daemon = env.spawn(
-        "focusd",
-        "daemon",
-        &[
-            "run",
-            "--config",
-            &cfg_arg,
-            "--prefix",
-            &env.prefix,
-            "--camera",
-            "sim",
-            "--size",
-            "64x48",
-            "--slices",
-            "3",
-            "--depth-sensor",
-            "none",
-        ],
-    );
-    daemon.wait_for_log("services created", Duration::from_secs(30));
+    let mut daemon = small_daemon(&env, Some("[publish]\nmax-subscribers = 1\n"));
     let mut holder = env.spawn(
         "focusd-test-peer",
         "hold",
@@ -652,20 +627,7 @@ fn a_full_stack_service_is_explained_to_dump() {
     );
     holder.wait_for_log("ready", Duration::from_secs(10));
     std::thread::sleep(Duration::from_millis(500));
-    let out_dir = env.dir.join("dump").display().to_string();
-    let (code, err) = run(
-        &env,
-        "focusctl",
-        &[
-            "--prefix",
-            &env.prefix,
-            "dump",
-            "--out",
-            &out_dir,
-            "--timeout",
-            "2",
-        ],
-    );
+    let (code, err) = dump(&env, &env.dir.join("dump"), "2");
     assert_eq!(code, Some(3), "{err}");
     assert!(err.contains("admits no more subscribers"), "{err}");
     assert!(err.contains("max-subscribers"), "{err}");
@@ -675,29 +637,7 @@ fn a_full_stack_service_is_explained_to_dump() {
 #[test]
 fn a_camera_that_comes_and_goes_every_frame_is_logged_at_a_bounded_rate() {
     let env = TestEnv::new("unplug-log");
-    let cfg = env.dir.join("unplug.toml");
-    std::fs::write(&cfg, "[sim]\nunplug-every-frames = 1\n").unwrap();
-    let cfg_arg = cfg.display().to_string();
-    let mut daemon = env.spawn(
-        "focusd",
-        "daemon",
-        &[
-            "run",
-            "--config",
-            &cfg_arg,
-            "--prefix",
-            &env.prefix,
-            "--camera",
-            "sim",
-            "--size",
-            "64x48",
-            "--slices",
-            "3",
-            "--depth-sensor",
-            "none",
-        ],
-    );
-    daemon.wait_for_log("services created", Duration::from_secs(30));
+    let mut daemon = small_daemon(&env, Some("[sim]\nunplug-every-frames = 1\n"));
     std::thread::sleep(Duration::from_secs(5));
     daemon.terminate_cleanly(Duration::from_secs(10));
     let log = daemon.log_text();

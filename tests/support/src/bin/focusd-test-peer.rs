@@ -208,25 +208,14 @@ fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let arg = |i: usize| args.get(i).map_or_else(|| usage(), String::as_str);
     let number = |i: usize| arg(i).parse::<f64>().unwrap_or_else(|_| usage());
+    let count = |i: usize| arg(i).parse::<u64>().unwrap_or_else(|_| usage());
     match arg(0) {
-        "hold" => {
-            #[expect(
-                clippy::cast_possible_truncation,
-                clippy::cast_sign_loss,
-                reason = "a small count"
-            )]
-            let n = number(2) as usize;
-            hold(arg(1), n, number(3));
-        }
-        "stacks" => {
-            #[expect(
-                clippy::cast_possible_truncation,
-                clippy::cast_sign_loss,
-                reason = "a small count"
-            )]
-            let n = number(3) as u64;
-            stacks(arg(1), arg(2), n);
-        }
+        "hold" => hold(
+            arg(1),
+            usize::try_from(count(2)).unwrap_or_else(|_| usage()),
+            number(3),
+        ),
+        "stacks" => stacks(arg(1), arg(2), count(3)),
         "wrong-stats" => wrong_stats(arg(1), arg(2), number(3)),
         "odd-stats" => odd_stats(arg(1), number(2)),
         _ => usage(),
