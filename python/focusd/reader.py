@@ -135,6 +135,15 @@ def check_root(root: str) -> None:
                               f"(uid {euid}); run as the daemon's user or use a root of your own")
 
 
+def shm_free_bytes() -> int | None:
+    """Bytes free in /dev/shm (None when it cannot be asked)."""
+    try:
+        st = os.statvfs("/dev/shm")
+    except OSError:
+        return None
+    return st.f_bavail * st.f_frsize
+
+
 def node_counter_files(root: str) -> list[str]:
     """iceoryx2's node counter(s) of the deployment at `root` in /dev/shm."""
     prefix = shm_prefix(root)
@@ -181,6 +190,10 @@ def ipc_config(root: str | None):
     config.global_cfg.prefix = iox.FileName.new(shm_prefix(root))
     return config
 
+
+NODE_SHM_BYTES = 4 << 20
+"""Room a node needs in /dev/shm before it is created (as `focusd_node::ipc::NODE_SHM_BYTES`):
+iceoryx2 writes its segments right away, and a write into a full /dev/shm is a SIGBUS."""
 
 CONNECT_SHM_BYTES = 1 << 20
 """Room a subscriber needs in /dev/shm to connect (as `focusd_node::ipc::CONNECT_SHM_BYTES`)."""
@@ -289,6 +302,13 @@ class StackReader:
         config = ipc_config(root)
         self.root = root if root is not None else os.environ.get(ENV_IPC_ROOT) or default_root()
         prefix = shm_prefix(self.root)
+        free = shm_free_bytes()
+        if free is not None and free < NODE_SHM_BYTES:
+            raise ReaderError(
+                f"/dev/shm has {free >> 20} MiB free but a reader needs {NODE_SHM_BYTES >> 20} MiB; "
+                f"free it (stale focusd files start with {prefix}) or enlarge it (mount -o "
+                "remount,size=1G /dev/shm; in a container docker run --shm-size=1g)"
+            )
         try:
             self._node = (
                 iox.NodeBuilder.new()
@@ -316,14 +336,10 @@ class StackReader:
     def _connect(self) -> bool:
         # iceoryx2 writes a connection segment into /dev/shm while connecting: on a full one
         # that write is a SIGBUS, so wait for room instead (as the Rust subscriber does).
-        try:
-            st = os.statvfs("/dev/shm")
-            if st.f_bavail * st.f_frsize < CONNECT_SHM_BYTES:
-                self.last_error = (f"/dev/shm has only {st.f_bavail * st.f_frsize} bytes free, too "
-                                   "little to connect; free some of it")
-                return False
-        except OSError:
-            pass
+        free = shm_free_bytes()
+        if free is not None and free < CONNECT_SHM_BYTES:
+            self.last_error = f"/dev/shm has only {free} bytes free, too little to connect; free some of it"
+            return False
         try:
             service = (
                 self._node.service_builder(iox.ServiceName.new(self.stack_service))

@@ -40,6 +40,17 @@ fn privileged(test: &str) -> bool {
     false
 }
 
+/// The interpreter with the Python reader's requirements (`FOCUSD_PYTHON`), when one is given;
+/// `FOCUSD_REQUIRE_PYTHON=1` makes its absence a failure.
+fn python() -> Option<PathBuf> {
+    let p = std::env::var_os("FOCUSD_PYTHON").map(PathBuf::from);
+    assert!(
+        p.is_some() || std::env::var("FOCUSD_REQUIRE_PYTHON").as_deref() != Ok("1"),
+        "FOCUSD_REQUIRE_PYTHON=1 but FOCUSD_PYTHON is not set"
+    );
+    p
+}
+
 /// A test environment for a privileged test, or `None` (after saying why) to skip it.
 fn privileged_env(test: &str, tag: &str) -> Option<TestEnv> {
     privileged(test).then(|| TestEnv::new(tag))
@@ -64,6 +75,8 @@ fn in_private_shm(env: &TestEnv, shm_kib: u64, script: &str) -> String {
         .env("DFF", bin("focus-dff"))
         .env("CTL", bin("focusctl"))
         .env("PEER", bin("focusd-test-peer"))
+        .env("PY", python().unwrap_or_default())
+        .env("REPO", focusd_test_support::repo_root())
         .env("PREFIX", &env.prefix)
         .env("W", &env.dir)
         .env("FOCUSD_IPC_ROOT", &env.ipc_root)
@@ -170,7 +183,7 @@ fn a_full_shm_is_an_error_at_start_not_a_sigbus_and_nothing_stays_stuck() {
     let out = in_private_shm(
         &env,
         16 * 1024,
-        r"
+        r#"
         head -c 16M /dev/zero > /dev/shm/fill 2>/dev/null
         $FOCUSD run --prefix $PREFIX --camera sim --size 64x48 --slices 3 --max-stacks 1 --depth-sensor none > $W/daemon-full.log 2>&1
         echo daemon_full=$?
@@ -178,18 +191,27 @@ fn a_full_shm_is_an_error_at_start_not_a_sigbus_and_nothing_stays_stuck() {
         echo dff_full=$?
         $CTL --prefix $PREFIX dump --out $W/dump --timeout 2 > $W/ctl-full.log 2>&1
         echo ctl_full=$?
+        if [ -n "$PY" ]; then
+          PYTHONPATH=$REPO/python $PY -m focusd.reader --prefix $PREFIX --timeout 2 > $W/py-full.log 2>&1
+          echo py_full=$?
+        fi
         rm /dev/shm/fill
         $FOCUSD run --prefix $PREFIX --camera sim --size 64x48 --slices 3 --max-stacks 2 --depth-sensor none > $W/daemon-freed.log 2>&1
         echo daemon_freed=$?
-        ",
+        "#,
     );
-    for (key, log) in [
-        ("daemon_full", "daemon-full.log"),
-        ("dff_full", "dff-full.log"),
-        ("ctl_full", "ctl-full.log"),
-    ] {
+    let mut cases = vec![
+        ("daemon_full", "daemon-full.log", "4"),
+        ("dff_full", "dff-full.log", "4"),
+        ("ctl_full", "ctl-full.log", "4"),
+    ];
+    if python().is_some() {
+        // The Python reader's "cannot start" exit code.
+        cases.push(("py_full", "py-full.log", "2"));
+    }
+    for (key, log, code) in cases {
         let text = read(&env.dir.join(log));
-        assert_eq!(value(&out, key), "4", "{key}: {text}");
+        assert_eq!(value(&out, key), code, "{key}: {text}");
         assert!(
             text.contains("/dev/shm has") && text.contains("MiB free"),
             "{key} says how much room it needs: {text}"
