@@ -9,7 +9,6 @@ use focusd_core::config::{edit, Config};
 use focusd_core::device::{Camera, CameraError};
 use focusd_core::luma::sample_luma;
 use focusd_core::settle::{settle_frames, settle_frames_for_step};
-use focusd_core::sweep::plan_positions;
 use focusd_node::process::{Exit, Failure, OrExit};
 
 use crate::backends;
@@ -61,9 +60,13 @@ fn measure(cam: &mut dyn Camera, positions: &[i32], frames_per_step: usize) -> R
 pub fn run(cfg: &Config, frames_per_step: usize, write_to: Option<&Path>) -> Result<(), Failure> {
     let mut cam = backends::open_camera(cfg).or_exit(Exit::Device)?;
     let info = cam.info();
-    let positions = plan_positions(info.sweep_control, cfg.sweep.slices, &cfg.sweep.values)
+    let lens = crate::facts::camera(cfg, &info).lens;
+    let positions = cfg
+        .sweep
+        .plan(info.sweep_control, lens.as_ref())
         .context("cannot plan the sweep")
-        .or_exit(Exit::Config)?;
+        .or_exit(Exit::Config)?
+        .controls;
     let per_step =
         measure(cam.as_mut(), &positions, frames_per_step.max(6)).or_exit(Exit::Device)?;
     let settle = settle_frames(&per_step);

@@ -22,7 +22,8 @@ use std::time::Duration;
 use anyhow::Context as _;
 use clap::{Parser, Subcommand};
 use focusd_core::config::{CameraBackend, Config, DepthBackend, FrameSize, LensPreset, SweepMode};
-use focusd_core::sweep::plan_positions;
+use focusd_core::optics::LensModel;
+use focusd_core::sweep::SweepPlan;
 use focusd_node::ipc::reserve_segments;
 use focusd_node::process::{self, Exit, Failure, OrExit};
 use focusd_node::{systemd, StatsPublisher};
@@ -184,6 +185,46 @@ fn header_template(
     Ok(h)
 }
 
+/// The plan's controls and distances, for `validate`.
+fn print_plan(plan: &SweepPlan) {
+    let at = |i: usize| {
+        plan.in_focus_m
+            .as_ref()
+            .map_or_else(String::new, |m| match m[i] {
+                d if d.is_finite() => format!(" ({d:.2} m)"),
+                _ => " (infinity)".to_owned(),
+            })
+    };
+    let shown: Vec<String> = plan
+        .controls
+        .iter()
+        .enumerate()
+        .map(|(i, c)| format!("{c}{}", at(i)))
+        .collect();
+    println!("sweep: focus {}", shown.join(", "));
+    if let Some(n) = plan.slices_needed {
+        println!("sweep: the depth range needs {n} slices for its depths of field to meet");
+    }
+    for w in &plan.warnings {
+        println!("warning: {w}");
+    }
+}
+
+/// The plan, at start.
+fn log_plan(plan: &SweepPlan) {
+    tracing::info!(
+        controls = ?plan.controls,
+        in_focus_m = ?plan.in_focus_m.as_ref().map(|m| {
+            m.iter().map(|d| (d * 100.0).round() / 100.0).collect::<Vec<_>>()
+        }),
+        slices_needed = plan.slices_needed,
+        "sweep planned"
+    );
+    for w in &plan.warnings {
+        tracing::warn!("{w}");
+    }
+}
+
 fn log_facts(camera: &CameraFacts, depth: Option<&DepthFacts>) {
     let said = |o: Origin| match o {
         Origin::Config => "from the configuration",
@@ -228,27 +269,32 @@ fn log_facts(camera: &CameraFacts, depth: Option<&DepthFacts>) {
 struct Preflight {
     /// The largest stack the configuration asks for (the device may settle on less).
     layout: StackLayout,
-    /// Whether `layout` is what the daemon will publish (the simulator), rather than what it
-    /// asks a device for.
-    exact: bool,
+    /// The sweep, when the configuration alone decides it (the simulator); then `layout` is
+    /// what the daemon will publish rather than what it asks a device for.
+    plan: Option<SweepPlan>,
 }
 
 fn preflight(cfg: &Config) -> Result<Preflight, Failure> {
-    let (slices, exact) = match cfg.camera.backend {
+    let (slices, plan) = match cfg.camera.backend {
         CameraBackend::Sim => {
             let rig = backends::sim_rig(cfg);
             rig.validate()
                 .context("the simulated webcam ([camera] and [sim])")
                 .or_exit(Exit::Config)?;
-            let positions =
-                plan_positions(rig.sweep_control(), cfg.sweep.slices, &cfg.sweep.values)
-                    .context("cannot plan the sweep on the simulated webcam")
-                    .or_exit(Exit::Config)?;
-            (positions.len(), true)
+            let lens = cfg
+                .camera
+                .lens
+                .map_or_else(|| rig.lens_model(), LensModel::from);
+            let plan = cfg
+                .sweep
+                .plan(rig.sweep_control(), Some(&lens))
+                .context("cannot plan the sweep on the simulated webcam")
+                .or_exit(Exit::Config)?;
+            (plan.controls.len(), Some(plan))
         }
         // The device's control range is known once it is open; `run` plans then.
-        CameraBackend::V4l2 if cfg.sweep.values.is_empty() => (cfg.sweep.slices, false),
-        CameraBackend::V4l2 => (cfg.sweep.values.len(), false),
+        CameraBackend::V4l2 if cfg.sweep.values.is_empty() => (cfg.sweep.slices, None),
+        CameraBackend::V4l2 => (cfg.sweep.values.len(), None),
     };
     // Both depth backends deliver the Kinect V2's 512×424 depth image.
     let kinect = focusd_sim::kinect_v2_intrinsics();
@@ -266,7 +312,7 @@ fn preflight(cfg: &Config) -> Result<Preflight, Failure> {
         .payload_len()
         .context("the configured stack geometry")
         .or_exit(Exit::Config)?;
-    Ok(Preflight { layout, exact })
+    Ok(Preflight { layout, plan })
 }
 
 fn validate(file: &std::path::Path) -> Result<(), Failure> {
@@ -279,12 +325,15 @@ fn validate(file: &std::path::Path) -> Result<(), Failure> {
         pre.layout.slice_count,
         pre.layout.width,
         pre.layout.height,
-        if pre.exact {
+        if pre.plan.is_some() {
             ""
         } else {
             " at most, as the device allows"
         },
     );
+    if let Some(plan) = &pre.plan {
+        print_plan(plan);
+    }
     if let Err(e) = publisher::check_room(&cfg, &pre.layout) {
         // The file may be meant for another machine: say so, but it is not invalid.
         println!("note: on this machine: {e:#}");
@@ -308,10 +357,14 @@ fn run(args: &RunArgs) -> Result<(), Failure> {
         control = %info.sweep_control,
         "camera open"
     );
-    let positions = plan_positions(info.sweep_control, cfg.sweep.slices, &cfg.sweep.values)
+    let camera_facts = facts::camera(&cfg, &info);
+    let plan = cfg
+        .sweep
+        .plan(info.sweep_control, camera_facts.lens.as_ref())
         .with_context(|| format!("cannot plan the sweep on camera {}", info.description))
         .or_exit(Exit::Config)?;
-    let camera_facts = facts::camera(&cfg, &info);
+    log_plan(&plan);
+    let positions = plan.controls;
     let sensor = backends::open_depth(&cfg).or_exit(Exit::Device)?;
     let depth_facts = sensor.as_ref().map(|s| facts::depth(&cfg, &s.info()));
     log_facts(&camera_facts, depth_facts.as_ref());

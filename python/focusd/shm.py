@@ -33,6 +33,11 @@ FLAG_GROUND_TRUTH = 1 << 4
 FLAG_CHECKSUM = 1 << 5
 FLAG_DEPTH_POSE = 1 << 6
 
+# DepthHeader.flags: far_bound_m holds the lower bound of the pixels whose confidence is
+# DEPTH_FARTHER_THAN_BOUND (no depth, but at least that far).
+DEPTH_FLAG_FAR_BOUND = 1 << 0
+DEPTH_FARTHER_THAN_BOUND = -1.0
+
 
 class _Named(ctypes.Structure):
     _type_name = ""
@@ -167,7 +172,7 @@ class DepthHeader(_Named):
         ("width", ctypes.c_uint32),
         ("height", ctypes.c_uint32),
         ("flags", ctypes.c_uint32),
-        ("reserved", ctypes.c_uint32),
+        ("far_bound_m", ctypes.c_float),
         ("depth", BlockRef),
         ("confidence", BlockRef),
         ("stack_sent_nanos", ctypes.c_uint64),

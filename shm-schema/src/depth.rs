@@ -2,8 +2,9 @@
 //!
 //! Every depth producer publishes the same [`DepthHeader`] + `[u8]` payload on
 //! `{prefix}/depth/{method}`: payload = `depth` block (`f32` metres, [`focusd_core::depthmap::INVALID_DEPTH_M`]
-//! where invalid) followed by a `confidence` block (`f32` in `[0, 1]`), each `width * height`
-//! values row-major, each 64-byte aligned.
+//! where invalid) followed by a `confidence` block (`f32` in `[0, 1]`, or
+//! [`DEPTH_FARTHER_THAN_BOUND`] for a pixel known only to be farther than the header's
+//! `far_bound_m`), each `width * height` values row-major, each 64-byte aligned.
 
 use iceoryx2::prelude::ZeroCopySend;
 
@@ -11,6 +12,15 @@ use crate::{
     align_up, fixed_str, read_fixed_str, BlockRef, CameraIntrinsics, DEPTH_MAGIC, LAYOUT_VERSION,
     MAX_IMAGE_SIDE, OBSTACLE_MAGIC,
 };
+
+/// [`DepthHeader::flags`]: `far_bound_m` holds the lower bound of the pixels marked
+/// [`DEPTH_FARTHER_THAN_BOUND`].
+pub const DEPTH_FLAG_FAR_BOUND: u32 = 1;
+
+/// The confidence of a pixel with no depth that is known to lie at least
+/// [`DepthHeader::far_bound_m`] away (its focus is beyond the sweep's farthest slice); its
+/// depth is [`focusd_core::depthmap::INVALID_DEPTH_M`] like any other pixel without a depth.
+pub const DEPTH_FARTHER_THAN_BOUND: f32 = focusd_core::depthmap::FARTHER_THAN_BOUND;
 
 /// Most bands an [`ObstacleScan`] carries.
 pub const MAX_BANDS: usize = 32;
@@ -32,10 +42,11 @@ pub struct DepthHeader {
     pub width: u32,
     /// Height, pixels.
     pub height: u32,
-    /// Reserved, zero.
+    /// [`DEPTH_FLAG_FAR_BOUND`] or zero.
     pub flags: u32,
-    /// Reserved, zero.
-    pub reserved: u32,
+    /// With [`DEPTH_FLAG_FAR_BOUND`]: every pixel whose confidence is
+    /// [`DEPTH_FARTHER_THAN_BOUND`] is at least this far, metres (finite, > 0); else zero.
+    pub far_bound_m: f32,
     /// Depth block (`f32` metres).
     pub depth: BlockRef,
     /// Confidence block (`f32`, 0..1).
@@ -53,7 +64,7 @@ pub struct DepthHeader {
 }
 
 /// Why a depth message was rejected.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum DepthError {
     /// Wrong magic.
     #[error("depth header magic is {0:#010x}, expected \"FDDP\": the publisher is not a focusd depth producer")]
@@ -93,6 +104,12 @@ pub enum DepthError {
         "depth payload is not 4-byte aligned in memory, so its f32 blocks cannot be read in place"
     )]
     Misaligned,
+    /// Flags this reader does not know.
+    #[error("depth header flags {0:#x} hold bits this reader does not know (it knows DEPTH_FLAG_FAR_BOUND = 1)")]
+    Flags(u32),
+    /// A far bound that is not a distance, or one without its flag.
+    #[error("depth header far_bound_m is {0}: it must be a finite distance > 0 with DEPTH_FLAG_FAR_BOUND set and 0 without")]
+    FarBound(f32),
 }
 
 /// Geometry of a depth map message.
@@ -179,6 +196,17 @@ impl DepthHeader {
                     payload_len,
                 });
             }
+        }
+        if self.flags & !DEPTH_FLAG_FAR_BOUND != 0 {
+            return Err(DepthError::Flags(self.flags));
+        }
+        let bound_ok = if self.flags & DEPTH_FLAG_FAR_BOUND == 0 {
+            self.far_bound_m == 0.0
+        } else {
+            self.far_bound_m.is_finite() && self.far_bound_m > 0.0
+        };
+        if !bound_ok {
+            return Err(DepthError::FarBound(self.far_bound_m));
         }
         let (d, c) = (self.depth, self.confidence);
         if d.offset < c.offset + c.length && c.offset < d.offset + d.length {

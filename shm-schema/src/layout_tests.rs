@@ -133,6 +133,32 @@ fn the_depth_write_view_fills_both_blocks() {
     assert!(DepthMut::new(&mut unlaid, bytes).is_err());
 }
 
+#[test]
+fn a_far_bound_needs_its_flag_and_a_distance() {
+    let layout = DepthLayout {
+        width: 3,
+        height: 2,
+    };
+    let (_, _, len) = layout.blocks();
+    let len = usize::try_from(len).unwrap();
+    let mut h = DepthHeader::default();
+    layout.write_into(&mut h, "test");
+    assert!(h.validate(len).is_ok());
+    h.flags = crate::DEPTH_FLAG_FAR_BOUND;
+    for bad in [0.0, -1.0, f32::NAN, f32::INFINITY] {
+        h.far_bound_m = bad;
+        let e = h.validate(len).unwrap_err();
+        assert!(e.to_string().contains("far_bound_m"), "{e}");
+    }
+    h.far_bound_m = 3.5;
+    assert!(h.validate(len).is_ok());
+    h.flags = 0;
+    assert!(matches!(h.validate(len), Err(DepthError::FarBound(_))));
+    h.flags = 2;
+    h.far_bound_m = 0.0;
+    assert!(matches!(h.validate(len), Err(DepthError::Flags(2))));
+}
+
 type Mutation = Box<dyn Fn(&mut StackHeader)>;
 
 #[test]
@@ -382,7 +408,7 @@ pub(crate) fn layout_table() -> String {
             width,
             height,
             flags,
-            reserved,
+            far_bound_m,
             depth,
             confidence,
             stack_sent_nanos,

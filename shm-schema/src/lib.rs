@@ -55,7 +55,10 @@ mod names;
 mod stack;
 mod stats;
 
-pub use depth::{DepthError, DepthHeader, DepthLayout, DepthMut, DepthView, ObstacleScan};
+pub use depth::{
+    DepthError, DepthHeader, DepthLayout, DepthMut, DepthView, ObstacleScan,
+    DEPTH_FARTHER_THAN_BOUND, DEPTH_FLAG_FAR_BOUND,
+};
 pub use focusd_core::depthmap::MAX_BANDS;
 pub use focusd_core::format::{fourcc_name, FOURCC_RGB24, FOURCC_YUYV};
 pub use focusd_core::sweep::{MAX_IMAGE_SIDE, MAX_SLICES};

@@ -5,7 +5,7 @@ use std::time::{Duration, Instant};
 use anyhow::anyhow;
 use focusd_core::clock::monotonic_nanos;
 use focusd_core::config::Config;
-use focusd_core::depthmap::{score, ObstacleScanner, Score};
+use focusd_core::depthmap::{score, ObstacleBands, ObstacleScanner, Score};
 use focusd_core::optics::LensModel;
 use focusd_dff::{DepthFromFocus, DffParams, DffStats};
 use focusd_node::ipc::{check_shm_room, reserve_segments, IpcNode};
@@ -14,7 +14,7 @@ use focusd_node::{
     systemd, ConsumerError, DepthPublisher, Next, RateLimiter, ReceivedStack, StackSubscriber,
     StatsPublisher,
 };
-use focusd_shm_schema::{DepthLayout, ServiceNames, StackView};
+use focusd_shm_schema::{DepthLayout, ServiceNames, StackView, DEPTH_FLAG_FAR_BOUND};
 
 use crate::common;
 
@@ -35,6 +35,10 @@ struct Totals {
     compute_ms: f64,
     latency_ms: f64,
     coverage: f64,
+    /// Pixels of the last stack marked farther than its far bound, as a fraction.
+    farther: f64,
+    /// The last stack's noise estimate, luma grey levels (NaN when not estimated).
+    noise_sigma_dn: f64,
     abs_rel: f64,
     gt_stacks: u64,
     gt_abs_rel: f64,
@@ -42,8 +46,20 @@ struct Totals {
 }
 
 impl Totals {
-    fn record(&mut self, compute_nanos: u64, latency_nanos: u64, coverage: f64, gt: Option<Score>) {
+    fn record(
+        &mut self,
+        compute_nanos: u64,
+        latency_nanos: u64,
+        (stats, noise_sigma): (&DffStats, Option<f32>),
+        gt: Option<Score>,
+    ) {
         self.processed += 1;
+        #[expect(clippy::cast_precision_loss, reason = "pixel counts")]
+        {
+            self.farther = stats.farther as f64 / stats.pixels.max(1) as f64;
+        }
+        self.noise_sigma_dn = noise_sigma.map_or(f64::NAN, f64::from);
+        let coverage = stats.coverage();
         #[expect(clippy::cast_precision_loss, reason = "nanosecond spans")]
         {
             self.compute_ms = compute_nanos as f64 / 1e6;
@@ -78,6 +94,32 @@ struct Consumer<'a> {
     totals: Totals,
     warn: Warnings,
     last_breathing: Option<f64>,
+}
+
+/// Publishes a stack's obstacle scan, warning (rate-limited) when its bands were clamped to
+/// the image or the send failed.
+fn send_obstacles(
+    publisher: &DepthPublisher,
+    warn: &mut Warnings,
+    seq: u64,
+    bands_wanted: u32,
+    width: u32,
+    b: &ObstacleBands,
+) {
+    if b.clamped {
+        warn_limited(
+            &mut warn.bands,
+            seq,
+            &format!(
+                "dff.bands = {bands_wanted} is more than a {width}-pixel-wide stack has \
+                 columns; publishing {} bands",
+                b.nearest_m.len()
+            ),
+        );
+    }
+    if let Err(e) = publisher.publish_obstacles(seq, b) {
+        warn_limited(&mut warn.publish, seq, &e);
+    }
 }
 
 fn warn_limited(limiter: &mut RateLimiter, seq: u64, e: &dyn std::fmt::Display) {
@@ -244,6 +286,10 @@ impl Consumer<'_> {
             if let Some(k) = &cam {
                 hdr.intrinsics = (*k).into();
             }
+            if let Some(bound) = p.dff.far_bound_m().filter(|_| r.is_ok()) {
+                hdr.flags |= DEPTH_FLAG_FAR_BOUND;
+                hdr.far_bound_m = bound;
+            }
             if r.is_ok() {
                 bands = Some(scanner.scan(depth, width, height, cam.as_ref()));
                 gt = truth.map(|t| score(depth, None, 0.0, t));
@@ -271,26 +317,12 @@ impl Consumer<'_> {
             }
         };
         if let Some(b) = &bands {
-            if b.clamped {
-                warn_limited(
-                    &mut self.warn.bands,
-                    seq,
-                    &format!(
-                        "dff.bands = {} is more than a {width}-pixel-wide stack has columns; \
-                         publishing {} bands",
-                        self.cfg.dff.bands,
-                        b.nearest_m.len()
-                    ),
-                );
-            }
-            if let Err(e) = p.publisher.publish_obstacles(seq, b) {
-                warn_limited(&mut self.warn.publish, seq, &e);
-            }
+            send_obstacles(&p.publisher, &mut self.warn, seq, self.cfg.dff.bands, width, b);
         }
         self.totals.record(
             compute_nanos,
             done.saturating_sub(h.publish_nanos),
-            stats.coverage(),
+            (&stats, p.dff.noise_sigma()),
             gt,
         );
         tracing::debug!(
@@ -320,7 +352,11 @@ impl Consumer<'_> {
             ("compute_ms", t.compute_ms),
             ("latency_ms", t.latency_ms),
             ("coverage", t.coverage),
+            ("farther_fraction", t.farther),
         ];
+        if t.noise_sigma_dn.is_finite() {
+            v.push(("noise_sigma_dn", t.noise_sigma_dn));
+        }
         if t.gt_stacks > 0 {
             #[expect(clippy::cast_precision_loss, reason = "counters")]
             let n = t.gt_stacks as f64;

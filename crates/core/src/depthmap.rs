@@ -10,6 +10,11 @@ use crate::geometry::Intrinsics;
 /// The one invalid depth value, in every message and file (metres).
 pub const INVALID_DEPTH_M: f32 = 0.0;
 
+/// The confidence of a pixel with no depth ([`INVALID_DEPTH_M`]) that is known to lie at least
+/// a stated bound away: its focus is beyond the sweep's farthest finite slice. The bound
+/// travels with the map (`DepthHeader::far_bound_m`).
+pub const FARTHER_THAN_BOUND: f32 = -1.0;
+
 /// Whether `d` is a usable depth: finite and above [`INVALID_DEPTH_M`].
 #[inline]
 #[must_use]
@@ -166,6 +171,16 @@ pub struct Score {
     pub coverage: f64,
     /// Pixels scored (with both).
     pub scored: u64,
+    /// Root mean squared error, metres.
+    pub rmse_m: f64,
+    /// Mean absolute error, metres.
+    pub mae_m: f64,
+    /// Mean squared error, square metres.
+    pub mse_m2: f64,
+    /// Fraction of scored pixels with `max(d/t, t/d) < 1.25`.
+    pub delta_1_25: f64,
+    /// Mean of (d − t) / t: negative when the depth reads too near.
+    pub signed_rel: f64,
 }
 
 /// Scores `depth` against `truth` ([`INVALID_DEPTH_M`] or non-finite: invalid in both).
@@ -177,27 +192,53 @@ pub fn score(
     min_confidence: f32,
     truth: &[f32],
 ) -> Score {
-    let (mut err, mut scored, mut covered) = (0.0_f64, 0_u64, 0_u64);
+    score_where(depth, confidence, min_confidence, truth, |_| true)
+}
+
+/// [`score`] over the pixels whose true depth `keep` accepts (coverage over those pixels).
+#[must_use]
+pub fn score_where(
+    depth: &[f32],
+    confidence: Option<&[f32]>,
+    min_confidence: f32,
+    truth: &[f32],
+    keep: impl Fn(f32) -> bool,
+) -> Score {
+    let (mut rel, mut signed, mut abs, mut sq, mut within) = (0.0_f64, 0.0, 0.0, 0.0, 0_u64);
+    let (mut scored, mut covered, mut considered) = (0_u64, 0_u64, 0_u64);
     for (i, (&d, &t)) in depth.iter().zip(truth).enumerate() {
+        if is_valid(t) && !keep(t) {
+            continue;
+        }
+        considered += 1;
         let confident = confidence.is_none_or(|c| c.get(i).is_some_and(|&c| c >= min_confidence));
         if !is_valid(d) || !confident {
             continue;
         }
         covered += 1;
         if is_valid(t) {
-            err += f64::from((d - t).abs() / t);
+            let (d, t) = (f64::from(d), f64::from(t));
+            rel += (d - t).abs() / t;
+            signed += (d - t) / t;
+            abs += (d - t).abs();
+            sq += (d - t) * (d - t);
+            within += u64::from((d / t).max(t / d) < 1.25);
             scored += 1;
         }
     }
     #[expect(clippy::cast_precision_loss, reason = "pixel counts")]
+    let (n, all) = (scored as f64, considered.max(1) as f64);
+    let mean = |v: f64| if scored == 0 { f64::NAN } else { v / n };
+    #[expect(clippy::cast_precision_loss, reason = "pixel counts")]
     Score {
-        abs_rel: if scored == 0 {
-            f64::NAN
-        } else {
-            err / scored as f64
-        },
-        coverage: covered as f64 / depth.len().max(1) as f64,
+        abs_rel: mean(rel),
+        coverage: covered as f64 / all,
         scored,
+        rmse_m: mean(sq).sqrt(),
+        mae_m: mean(abs),
+        mse_m2: mean(sq),
+        delta_1_25: mean(within as f64),
+        signed_rel: mean(signed),
     }
 }
 

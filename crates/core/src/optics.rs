@@ -92,6 +92,34 @@ impl LensModel {
             + (v - m.sensor_distance_at_min_mm) / dv * f64::from(m.control_max - m.control_min)
     }
 
+    /// The (fractional) control value that focuses at inverse distance `inverse_m` (1/m; `0`
+    /// is infinity): the thin-lens equation solved for the sensor distance, `v = 1 / (1/f − u)`.
+    #[must_use]
+    pub fn control_for_inverse_distance(&self, inverse_m: f64) -> f64 {
+        let f = self.lens.focal_length_mm;
+        let v = 1.0 / (1.0 / f - inverse_m / 1000.0);
+        let m = &self.focus;
+        let dv = m.sensor_distance_at_max_mm - m.sensor_distance_at_min_mm;
+        f64::from(m.control_min)
+            + (v - m.sensor_distance_at_min_mm) / dv * f64::from(m.control_max - m.control_min)
+    }
+
+    /// In-focus inverse distance (1/m) of a control value: `1/f − 1/v`, negative when the
+    /// sensor sits inside the focal length ("beyond infinity").
+    #[must_use]
+    pub fn in_focus_inverse_m(&self, control: f64) -> f64 {
+        (1.0 / self.lens.focal_length_mm - 1.0 / self.sensor_distance_mm(control)) * 1000.0
+    }
+
+    /// Half-width of the depth of field in inverse distance (1/m) with the focus at `control`,
+    /// for a circle of confusion of `coc_px` pixels: blur is `A · v · |1/s − 1/d|`, so the
+    /// objects blurred by less than `coc_px` lie within `coc_px · pitch / (A · v)` of `1/s`.
+    #[must_use]
+    pub fn depth_of_field_half_width_inverse_m(&self, control: f64, coc_px: f64) -> f64 {
+        coc_px * self.lens.pixel_pitch_um
+            / (self.lens.aperture_mm() * self.sensor_distance_mm(control))
+    }
+
     /// Blur-circle diameter in pixels of an object at `depth_m` with the focus control at
     /// `control`.
     #[must_use]

@@ -14,22 +14,33 @@
 //! # Peak interpolation
 //!
 //! With the focus values `f−, f0, f+` at the best slice and its neighbours, the Gaussian fit
-//! (Nayar & Nakagawa's choice) fits `ln f = a − (i − μ)² / 2σ²` through the three points:
-//! `δ = (ln f− − ln f+) / (2 (ln f− − 2 ln f0 + ln f+))`. It needs all three values positive
-//! and a strictly concave log-curve; otherwise, and when asked for, the parabolic fit
-//! `δ = (f− − f+) / (2 (f− − 2 f0 + f+))` is used. `δ` is clamped to `[−½, ½]` (with `f0` the
-//! maximum both fits stay inside that range anyway). The fractional slice index `i0 + δ` maps
-//! to a control by linear interpolation between the neighbouring slices' controls and then to
-//! metres through [`LensModel::in_focus_distance_m`].
+//! (Nayar & Nakagawa's choice) fits `ln f = a − (u − μ)² / 2σ²` through the three points at
+//! the slices' own in-focus inverse distances `u` ([`peak_inverse_distance`]): blur is linear
+//! in inverse distance, so the focus curve is symmetric there, and a sweep snapped to its
+//! control's step (unevenly spaced slices) is fitted where its slices really are. It needs all
+//! three values positive and a concave log-curve; otherwise, and when asked for, a parabola
+//! through `f` is used. The vertex is clamped to halfway towards each neighbour; depth is
+//! `1 / μ`. The peak control for the lens calibration uses the index-space offset
+//! ([`peak_offset`]) between the neighbouring controls, which needs no lens model.
 //!
-//! # Confidence
+//! # Noise and confidence
 //!
-//! `confidence = 1 − mean(f) / max(f)` over the focus curve of the pixel: 0 for a flat curve
-//! (no focus cue: textureless, or noise only), approaching 1 for a single sharp peak over a
-//! dark background. A pixel is invalid — depth [`INVALID_DEPTH_M`] and confidence 0 — when its
-//! peak energy is below the noise floor `min_energy`, when the peak lies on the first or last
-//! slice (the true focus may be beyond the sweep; configurable), when the confidence is below
-//! `min_confidence`, or when the lens model puts the focus at infinity.
+//! Each stack's sensor noise `σ` is estimated from the stack itself ([`crate::noise`]) and the
+//! measure's response to it, `E(σ)`, taken off the focus curve:
+//! `confidence = 1 − (mean(f) − E) / (max(f) − E)`: 0 for a flat curve (no focus cue:
+//! textureless, or noise only), approaching 1 for a single sharp peak, and the same on a noisy
+//! sensor as on a clean one (a raw `1 − mean/max` drops with every grey level of noise). A
+//! pixel is invalid — depth [`INVALID_DEPTH_M`] and confidence 0 — when its peak less `E` is
+//! below the floor `min_energy` or the peak below [`crate::noise::noise_floor_ratio`] `· E`,
+//! when the confidence is below `min_confidence`, or when the peak lies on the nearest slice
+//! (the true focus may be nearer; configurable).
+//!
+//! # Beyond the farthest slice
+//!
+//! A pixel whose peak lies on the farthest slice, or (with the farthest slice at infinity)
+//! beyond the last finite one, has no depth but a known lower bound: its confidence is
+//! [`FARTHER_THAN_BOUND`] and [`DepthFromFocus::far_bound_m`] says how far it is at least.
+//! It is never given a number the sweep cannot support.
 
 #![expect(
     clippy::inline_always,
@@ -38,12 +49,17 @@
 )]
 
 use focusd_core::config::{self, FocusMeasure};
-use focusd_core::depthmap::INVALID_DEPTH_M;
+use focusd_core::depthmap::{FARTHER_THAN_BOUND, INVALID_DEPTH_M};
 use focusd_core::format::SliceFormat;
 use focusd_core::optics::LensModel;
 use rayon::prelude::*;
 
 use crate::measure::{measure_strip, ImageGeom, RowSink, StripScratch};
+use crate::noise::{estimate_sigma, noise_floor_ratio, noise_response, pair_sigma, NoiseScratch};
+
+/// How far, in units of the noise's own response, a peak must stand above the mean of its
+/// focus curve (with the noise estimate on): less is the curve wandering with the noise.
+pub const PEAK_PROMINENCE: f32 = 0.3;
 
 /// How the focus curve's peak is refined between slices.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
@@ -85,8 +101,13 @@ pub struct DffParams {
     /// Peak refinement between slices.
     pub interpolation: PeakInterpolation,
     /// Noise floor on the peak focus energy (window mean, luma in grey levels); pixels below it
-    /// are textureless and invalid.
+    /// are textureless and invalid. With `estimate_noise` the floor applies to the peak less the
+    /// measure's response to the stack's own noise, and the peak must also exceed
+    /// [`crate::noise::noise_floor_ratio`] times that response.
     pub min_energy: f32,
+    /// Estimate the sensor noise from every stack ([`crate::noise`]), subtract its response
+    /// from the focus curve before the confidence and raise the noise floor with it.
+    pub estimate_noise: bool,
     /// Pixels with a lower confidence get [`INVALID_DEPTH_M`] and confidence 0.
     pub min_confidence: f32,
     /// Accept peaks on the first or last slice (depth clamped to that slice's focus distance).
@@ -108,6 +129,7 @@ impl DffParams {
             step_px: d.step_px,
             interpolation: PeakInterpolation::Gaussian,
             min_energy: d.min_energy(),
+            estimate_noise: d.estimate_noise,
             min_confidence: d.min_confidence,
             accept_edge_peaks: false,
             alignment: None,
@@ -116,7 +138,8 @@ impl DffParams {
     }
 
     /// Defaults for a measure: 9-pixel window, modified-Laplacian step 2, Gaussian
-    /// interpolation, the measure's noise floor, confidence ≥ 0.4, two threads (the best
+    /// interpolation, the measure's noise floor (no noise estimate), confidence ≥ 0.4, two
+    /// threads (the best
     /// trade-off measured on the simulator's `dslr` scenes; see the `sim_accuracy` example).
     #[must_use]
     pub fn for_measure(measure: FocusMeasure) -> Self {
@@ -126,6 +149,7 @@ impl DffParams {
             step_px: 2,
             interpolation: PeakInterpolation::Gaussian,
             min_energy: measure.default_min_energy(),
+            estimate_noise: false,
             min_confidence: 0.4,
             accept_edge_peaks: false,
             alignment: None,
@@ -431,6 +455,9 @@ pub struct DffStats {
     pub low_confidence: u64,
     /// Focus at or beyond infinity according to the lens model.
     pub out_of_range: u64,
+    /// Focus beyond the farthest finite slice: no depth, marked [`FARTHER_THAN_BOUND`] in the
+    /// confidence (see [`DepthFromFocus::far_bound_m`]).
+    pub farther: u64,
 }
 
 impl DffStats {
@@ -452,6 +479,7 @@ impl DffStats {
         self.edge_peaks += o.edge_peaks;
         self.low_confidence += o.low_confidence;
         self.out_of_range += o.out_of_range;
+        self.farther += o.farther;
     }
 }
 
@@ -522,7 +550,14 @@ pub struct DepthFromFocus {
     align_x0: Vec<u32>,
     align_fx: Vec<f32>,
     peak_control: Vec<f32>,
-    depth_lut: DepthLut,
+    /// In-focus inverse distance (1/m) of every slice of the last stack.
+    inverse_m: Vec<f32>,
+    /// Noise estimate (luma grey levels) of every slice of the last stack.
+    slice_noise: Vec<f32>,
+    noise_scratch: Vec<NoiseScratch>,
+    pair_samples: Vec<f32>,
+    noise_sigma: Option<f32>,
+    far_bound_m: Option<f32>,
 }
 
 impl DepthFromFocus {
@@ -601,7 +636,12 @@ impl DepthFromFocus {
             align_x0: Vec::new(),
             align_fx: Vec::new(),
             peak_control: vec![f32::NAN; w * h],
-            depth_lut: DepthLut::default(),
+            inverse_m: Vec::new(),
+            slice_noise: Vec::new(),
+            noise_scratch: Vec::new(),
+            pair_samples: Vec::new(),
+            noise_sigma: None,
+            far_bound_m: None,
         })
     }
 
@@ -635,6 +675,29 @@ impl DepthFromFocus {
     #[must_use]
     pub fn peak_control(&self) -> &[f32] {
         &self.peak_control
+    }
+
+    /// The stack's noise from the last [`compute`](Self::compute): the smallest per-slice
+    /// estimate, luma grey levels (`None` without `estimate_noise`).
+    #[must_use]
+    pub fn noise_sigma(&self) -> Option<f32> {
+        self.noise_sigma
+    }
+
+    /// Every slice's own noise estimate from the last [`compute`](Self::compute).
+    #[must_use]
+    pub fn slice_noise_sigma(&self) -> &[f32] {
+        &self.slice_noise
+    }
+
+    /// The lower bound, metres, of every pixel the last [`compute`](Self::compute) marked
+    /// [`FARTHER_THAN_BOUND`]: the pixel is at least this far. With the farthest slice at a
+    /// finite distance it is the distance halfway (in inverse distance) between that slice and
+    /// its neighbour, beyond which the farthest slice is the sharpest; with the farthest slice
+    /// at infinity, the last finite slice's distance. `None` when no such bound exists.
+    #[must_use]
+    pub fn far_bound_m(&self) -> Option<f32> {
+        self.far_bound_m
     }
 
     /// Computes depth and confidence for one stack into the caller's buffers (e.g. a loaned
@@ -676,26 +739,50 @@ impl DepthFromFocus {
             }
         }
         let aligned = self.prepare_alignment(n)?;
-        let alignment = self
-            .cfg
-            .alignment
-            .as_ref()
-            .filter(|_| aligned)
-            .map(|a| (a.cy_px, a.scale.as_slice()));
         let geom = ImageGeom {
             width: w,
             height: h,
             row_stride_bytes: stack.row_stride_bytes,
             format: stack.format,
         };
+        let noise_sum = self.estimate_noise(stack, geom);
+        self.inverse_m.clear();
+        #[expect(
+            clippy::cast_possible_truncation,
+            reason = "inverse distances are small"
+        )]
+        self.inverse_m.extend(
+            stack
+                .controls
+                .iter()
+                .map(|&c| lens.in_focus_inverse_m(f64::from(c)) as f32),
+        );
+        let far = FarEnd::new(&self.inverse_m);
+        self.far_bound_m = far.bound_m;
+        let alignment = self
+            .cfg
+            .alignment
+            .as_ref()
+            .filter(|_| aligned)
+            .map(|a| (a.cy_px, a.scale.as_slice()));
         let cfg = &self.cfg;
         let half = (cfg.window_px / 2) as usize;
         let (x0_all, fx_all) = (&self.align_x0, &self.align_fx);
         let chunk = STRIP_ROWS * w;
         let strips = &mut self.strips;
         let arch = self.arch;
-        self.depth_lut.fill(stack.controls, lens);
-        let depth_lut = &self.depth_lut;
+        #[expect(clippy::cast_precision_loss, reason = "window areas are small")]
+        let area = (cfg.window_px * cfg.window_px) as f32;
+        let finish = Finish {
+            // The floor holds for the signal (the peak less the noise's response), and the
+            // peak must stand clear of what noise alone can reach.
+            floor_sum: (cfg.min_energy * area + noise_sum)
+                .max(noise_floor_ratio(cfg.measure) * noise_sum),
+            noise_sum,
+            inverse_m: &self.inverse_m,
+            far,
+            interpolation: cfg.interpolation,
+        };
         let stats = self.pool.install(|| {
             strips
                 .par_iter_mut()
@@ -714,7 +801,7 @@ impl DepthFromFocus {
                         x0_all,
                         fx_all,
                     });
-                    finish_strip(strip, w, cfg, stack.controls, depth_lut, depth, conf, peak)
+                    finish_strip(strip, w, cfg, stack.controls, &finish, depth, conf, peak)
                 })
                 .reduce(DffStats::default, |mut a, b| {
                     a.add(&b);
@@ -722,6 +809,59 @@ impl DepthFromFocus {
                 })
         });
         Ok(stats)
+    }
+
+    /// Estimates every slice's noise (in parallel) and returns the measure's response to the
+    /// stack's noise in window-sum units (0 without `estimate_noise`).
+    fn estimate_noise(&mut self, stack: &FocalStack<'_>, geom: ImageGeom) -> f32 {
+        self.slice_noise.clear();
+        self.noise_sigma = None;
+        if !self.cfg.estimate_noise {
+            return 0.0;
+        }
+        let n = stack.slices();
+        self.noise_scratch.resize_with(n, NoiseScratch::default);
+        self.slice_noise.resize(n, f32::NAN);
+        let (scratch, out) = (&mut self.noise_scratch, &mut self.slice_noise);
+        self.pool.install(|| {
+            scratch
+                .par_iter_mut()
+                .zip(out.par_iter_mut())
+                .enumerate()
+                .for_each(|(s, (scratch, out))| {
+                    *out = estimate_sigma(stack.slice_bytes(s), geom, scratch).unwrap_or(f32::NAN);
+                });
+        });
+        let mut pairs = Vec::with_capacity(n);
+        for s in 0..n.saturating_sub(1) {
+            let (head, tail) = self.noise_scratch.split_at_mut(s + 1);
+            if let Some(p) =
+                pair_sigma(&head[s].response, &tail[0].response, &mut self.pair_samples)
+            {
+                self.slice_noise[s] = self.slice_noise[s].min(p);
+                self.slice_noise[s + 1] = self.slice_noise[s + 1].min(p);
+                pairs.push(p);
+            }
+        }
+        // The stack's noise: the median over neighbouring pairs (robust to the few pairs whose
+        // focus change altered much of the image), else the smallest single-slice estimate.
+        let sigma = if pairs.is_empty() {
+            self.slice_noise
+                .iter()
+                .copied()
+                .filter(|v| v.is_finite())
+                .fold(f32::INFINITY, f32::min)
+        } else {
+            let mid = pairs.len() / 2;
+            *pairs.select_nth_unstable_by(mid, f32::total_cmp).1
+        };
+        if !sigma.is_finite() {
+            return 0.0;
+        }
+        self.noise_sigma = Some(sigma);
+        #[expect(clippy::cast_precision_loss, reason = "window areas are small")]
+        let area = (self.cfg.window_px * self.cfg.window_px) as f32;
+        noise_response(self.cfg.measure, sigma) * area
     }
 
     /// Fills the column tables for the alignment; returns whether to align.
@@ -1041,62 +1181,104 @@ fn control_at(controls: &[i32], index: f32) -> f64 {
     a + t * (b - a)
 }
 
-/// Depth at fractional slice positions, sampled finely enough that linear interpolation is
-/// exact to far below the depth-from-focus error, so the per-pixel work has no division.
-#[derive(Debug, Default)]
-struct DepthLut {
-    /// `depth[k]` is the in-focus distance at slice position `k / STEPS` (NaN where the lens
-    /// model focuses at or beyond infinity).
-    depth: Vec<f32>,
+/// Which end of a stack focuses farthest, and what a pixel that peaks beyond it is known to be.
+#[derive(Debug, Clone, Copy)]
+struct FarEnd {
+    /// Index of the slice focused farthest.
+    index: u32,
+    /// Whether that slice focuses at (or beyond) infinity.
+    infinite: bool,
+    /// Inverse distance of the farthest finite slice (its neighbour when `infinite`).
+    last_finite_inverse_m: f32,
+    /// The lower bound of pixels marked farther.
+    bound_m: Option<f32>,
 }
 
-impl DepthLut {
-    const STEPS: usize = 64;
+impl FarEnd {
+    fn new(inverse_m: &[f32]) -> Self {
+        let n = inverse_m.len();
+        let (index, nb) = if inverse_m[0] <= inverse_m[n - 1] {
+            (0, 1)
+        } else {
+            (n - 1, n - 2)
+        };
+        let (u_e, u_nb) = (inverse_m[index], inverse_m[nb]);
+        let infinite = u_e <= 0.0;
+        let bound_m = if infinite {
+            (u_nb > 0.0).then(|| 1.0 / u_nb)
+        } else {
+            Some(2.0 / (u_e + u_nb))
+        };
+        Self {
+            index: u32::try_from(index).unwrap_or(u32::MAX),
+            infinite,
+            last_finite_inverse_m: if infinite { u_nb } else { u_e },
+            bound_m,
+        }
+    }
+}
 
-    fn fill(&mut self, controls: &[i32], lens: &LensModel) {
-        let len = (controls.len() - 1) * Self::STEPS + 1;
-        self.depth.clear();
-        #[expect(
-            clippy::cast_precision_loss,
-            clippy::cast_possible_truncation,
-            reason = "small table indices; depths far inside f32 range"
-        )]
-        self.depth.extend((0..len).map(|k| {
-            let pos = k as f32 / Self::STEPS as f32;
-            let d = lens.in_focus_distance_m(control_at(controls, pos));
-            if d.is_finite() && d > 0.0 {
-                d as f32
+/// Per-stack inputs of [`finish_strip`].
+struct Finish<'a> {
+    /// Noise floor on the peak window sum.
+    floor_sum: f32,
+    /// The noise's own response, window-sum units, subtracted from the focus curve.
+    noise_sum: f32,
+    /// In-focus inverse distance of every slice, 1/m.
+    inverse_m: &'a [f32],
+    far: FarEnd,
+    interpolation: PeakInterpolation,
+}
+
+/// Inverse distance of the focus curve's peak: the vertex of the parabola (in `ln f` for the
+/// Gaussian fit) through the best slice and its neighbours at their own inverse distances, so
+/// unevenly spaced slices (a plan snapped to the control's step) are fitted where they are.
+/// Blur is linear in inverse distance, so the curve is symmetric there. Clamped to halfway
+/// towards each neighbour; the best slice itself when no concave fit exists.
+#[must_use]
+pub fn peak_inverse_distance(
+    inverse_m: [f32; 3],
+    focus: [f32; 3],
+    method: PeakInterpolation,
+) -> f32 {
+    let [xm, x0, xp] = inverse_m;
+    let vertex = |[ym, y0, yp]: [f32; 3]| {
+        let (a, b) = (x0 - xm, x0 - xp);
+        let den = a * (y0 - yp) - b * (y0 - ym);
+        // Concave (a maximum) exactly when the second divided difference is negative.
+        let curvature = ((yp - y0) / (xp - x0) - (y0 - ym) / (x0 - xm)) / (xp - xm);
+        (curvature < 0.0 && den != 0.0)
+            .then(|| x0 - 0.5 * (a * a * (y0 - yp) - b * b * (y0 - ym)) / den)
+            .filter(|v| v.is_finite())
+    };
+    let parabolic = || vertex(focus);
+    let v = match method {
+        PeakInterpolation::None => None,
+        PeakInterpolation::Parabolic => parabolic(),
+        PeakInterpolation::Gaussian => {
+            if focus.iter().all(|&f| f > 0.0) {
+                vertex(focus.map(f32::ln)).or_else(parabolic)
             } else {
-                f32::NAN
+                parabolic()
             }
-        }));
-    }
-
-    #[inline]
-    fn at(&self, pos: f32) -> f32 {
-        #[expect(clippy::cast_precision_loss, reason = "small table sizes")]
-        let t = (pos * Self::STEPS as f32).clamp(0.0, (self.depth.len() - 1) as f32);
-        #[expect(
-            clippy::cast_possible_truncation,
-            clippy::cast_sign_loss,
-            reason = "t is clamped to the table"
-        )]
-        let k = (t as usize).min(self.depth.len() - 2);
-        #[expect(clippy::cast_precision_loss, reason = "small table sizes")]
-        let frac = t - k as f32;
-        let (a, b) = (self.depth[k], self.depth[k + 1]);
-        a + frac * (b - a)
-    }
+        }
+    };
+    let (lo, hi) = (0.5 * (xm + x0), 0.5 * (x0 + xp));
+    v.map_or(x0, |v| v.clamp(lo.min(hi), lo.max(hi)))
 }
 
 /// Turns a strip's running state into depth, confidence and peak control.
-#[expect(clippy::too_many_arguments, reason = "one output per buffer")]
+#[expect(
+    clippy::too_many_arguments,
+    clippy::many_single_char_names,
+    reason = "one output per buffer; the textbook w, n, u, c, k of the fit"
+)]
 fn finish_strip(
     strip: &Strip,
     w: usize,
     cfg: &DffParams,
     controls: &[i32],
-    depth_lut: &DepthLut,
+    finish: &Finish<'_>,
     depth: &mut [f32],
     conf: &mut [f32],
     peak_control: &mut [f32],
@@ -1105,9 +1287,10 @@ fn finish_strip(
     let last = u32::try_from(n - 1).unwrap_or(u32::MAX);
     #[expect(clippy::cast_precision_loss, reason = "slice counts are tiny")]
     let inv_n = 1.0 / n as f32;
-    // The running state holds window sums; the noise floor is on the window mean.
-    #[expect(clippy::cast_precision_loss, reason = "window areas are small")]
-    let min_sum = cfg.min_energy * (cfg.window_px * cfg.window_px) as f32;
+    let (floor, noise) = (finish.floor_sum, finish.noise_sum);
+    let prominence = PEAK_PROMINENCE;
+    let u = finish.inverse_m;
+    let far = finish.far;
     let pixels = (strip.r1 - strip.r0) * w;
     let mut stats = DffStats {
         pixels: pixels as u64,
@@ -1118,35 +1301,44 @@ fn finish_strip(
         conf[i] = 0.0;
         peak_control[i] = f32::NAN;
         let f0 = strip.best[i];
-        if f0.is_nan() || f0 <= min_sum || f0 <= 0.0 {
+        if f0.is_nan() || f0 <= floor || f0 <= 0.0 {
             stats.below_noise_floor += 1;
             continue;
         }
         let idx = strip.best_idx[i];
-        let c = (1.0 - strip.sum[i] * inv_n / f0).clamp(0.0, 1.0);
-        if c < cfg.min_confidence {
+        // The noise lifts every slice of the curve by its own response: take it off, so a
+        // noisy sensor's flat tails do not read as a flatter curve.
+        let raw_mean = strip.sum[i] * inv_n;
+        let mean = (raw_mean - noise).max(0.0);
+        let c = (1.0 - mean / (f0 - noise)).clamp(0.0, 1.0);
+        // A peak that stands above the curve's mean by less than the noise makes the curve
+        // wander by is no peak (a deep depth of field seen through a noisy sensor).
+        if c < cfg.min_confidence || f0 - raw_mean < prominence * noise {
             stats.low_confidence += 1;
             continue;
         }
         let edge = idx == 0 || idx == last;
         if edge && !cfg.accept_edge_peaks {
-            stats.edge_peaks += 1;
+            if idx == far.index && far.bound_m.is_some() {
+                conf[i] = FARTHER_THAN_BOUND;
+                stats.farther += 1;
+            } else {
+                stats.edge_peaks += 1;
+            }
             continue;
         }
-        let delta = if edge {
-            0.0
+        let k = idx as usize;
+        let (u_peak, delta) = if edge {
+            (u[k], 0.0)
         } else {
-            peak_offset(strip.left[i], f0, strip.right[i], cfg.interpolation)
+            let (l, r) = (strip.left[i], strip.right[i]);
+            (
+                peak_inverse_distance([u[k - 1], u[k], u[k + 1]], [l, f0, r], finish.interpolation),
+                peak_offset(l, f0, r, cfg.interpolation),
+            )
         };
         #[expect(clippy::cast_precision_loss, reason = "slice counts are tiny")]
         let control = control_at(controls, idx as f32 + delta);
-        #[expect(clippy::cast_precision_loss, reason = "slice counts are tiny")]
-        let d = depth_lut.at(idx as f32 + delta);
-        if !(d.is_finite() && d > 0.0) {
-            stats.out_of_range += 1;
-            continue;
-        }
-        depth[i] = d;
         #[expect(
             clippy::cast_possible_truncation,
             reason = "controls are far inside f32 range"
@@ -1154,6 +1346,16 @@ fn finish_strip(
         {
             peak_control[i] = control as f32;
         }
+        if far.infinite && u_peak < far.last_finite_inverse_m && far.bound_m.is_some() {
+            conf[i] = FARTHER_THAN_BOUND;
+            stats.farther += 1;
+            continue;
+        }
+        if !(u_peak.is_finite() && u_peak > 0.0) {
+            stats.out_of_range += 1;
+            continue;
+        }
+        depth[i] = 1.0 / u_peak;
         conf[i] = c;
         stats.valid += 1;
     }
@@ -1464,7 +1666,14 @@ mod tests {
             }
         }
         let controls = sweep(21);
-        let (d, c, stats, _) = run(DffParams::default(), w, h, &depth, &tex, &controls);
+        let cfg = DffParams {
+            estimate_noise: true,
+            ..DffParams::default()
+        };
+        let (d, c, stats, dff) = run(cfg, w, h, &depth, &tex, &controls);
+        // The test stack's noise is σ = 1 on every channel (luma σ 1): the estimate finds it.
+        let sigma = dff.noise_sigma().unwrap();
+        assert!((0.75..1.15).contains(&sigma), "{sigma}");
         // Inside the patch (away from its textured border by more than the window).
         for y in 18..22 {
             for x in 12..18 {
@@ -1630,20 +1839,164 @@ mod tests {
     }
 
     #[test]
-    fn depth_table_matches_the_lens_model() {
-        let lens = test_lens();
-        let controls = sweep(26);
-        let mut lut = DepthLut::default();
-        lut.fill(&controls, &lens);
-        for k in 0..=2500 {
-            let pos = k as f32 / 100.0;
-            let exact = lens.in_focus_distance_m(control_at(&controls, pos));
-            let got = f64::from(lut.at(pos));
-            assert!(
-                ((got - exact) / exact).abs() < 1e-5,
-                "{pos}: {got} vs {exact}"
-            );
+    fn the_peak_fit_is_exact_on_unevenly_spaced_slices() {
+        // A Gaussian focus curve in inverse distance, sampled at slices 0.6 and 0.9 1/m either
+        // side of the best one (a plan snapped to the control's step is uneven like this).
+        for mu in [1.2_f32, 1.3, 1.5, 1.7] {
+            let g = |u: f32| 7.0 * (-(u - mu).powi(2) / (2.0 * 0.5_f32.powi(2))).exp();
+            let u = [0.6, 1.5, 2.4 - 0.3];
+            let got = peak_inverse_distance(u, u.map(g), PeakInterpolation::Gaussian);
+            assert!((got - mu).abs() < 1e-3, "mu {mu}: {got}");
+            // The index-space fit, mapped linearly between the slices, is biased here.
+            let delta = peak_offset(g(u[0]), g(u[1]), g(u[2]), PeakInterpolation::Gaussian);
+            let index_space = if delta < 0.0 {
+                u[1] + delta * (u[1] - u[0])
+            } else {
+                u[1] + delta * (u[2] - u[1])
+            };
+            if (mu - 1.5).abs() > 0.1 {
+                assert!((index_space - mu).abs() > 5.0 * (got - mu).abs(), "mu {mu}");
+            }
         }
+        // No concave fit: the best slice; a fit beyond halfway is clamped there.
+        assert_eq!(
+            peak_inverse_distance(
+                [1.0, 2.0, 3.0],
+                [1.0, 1.0, 1.0],
+                PeakInterpolation::Gaussian
+            ),
+            2.0
+        );
+        assert_eq!(
+            peak_inverse_distance([1.0, 2.0, 3.0], [0.0, 5.0, 4.99], PeakInterpolation::None),
+            2.0
+        );
+        let v = peak_inverse_distance(
+            [1.0, 2.0, 3.0],
+            [0.0, 5.0, 4.999],
+            PeakInterpolation::Parabolic,
+        );
+        assert!(v > 2.0 && v <= 2.5, "{v}");
+        // Descending inverse distances (controls that focus farther as they grow) work alike.
+        let g = |u: f32| (-(u - 1.2_f32).powi(2)).exp();
+        let got = peak_inverse_distance(
+            [2.0, 1.0, 0.5],
+            [g(2.0), g(1.0), g(0.5)],
+            PeakInterpolation::Gaussian,
+        );
+        assert!((got - 1.2).abs() < 1e-3, "{got}");
+    }
+
+    #[test]
+    fn the_far_end_and_its_bound_follow_the_farthest_slices() {
+        // Finite far end: halfway (in inverse distance) to its neighbour.
+        let f = FarEnd::new(&[0.25, 0.5, 1.0]);
+        assert_eq!((f.index, f.infinite), (0, false));
+        assert!((f.bound_m.unwrap() - 2.0 / 0.75).abs() < 1e-6);
+        // Far end at infinity, controls in the other order: the last finite slice.
+        let f = FarEnd::new(&[2.0, 0.5, 0.0]);
+        assert_eq!((f.index, f.infinite), (2, true));
+        assert!((f.bound_m.unwrap() - 2.0).abs() < 1e-6);
+        assert!((f.last_finite_inverse_m - 0.5).abs() < 1e-6);
+    }
+
+    #[test]
+    fn a_plane_beyond_the_farthest_slice_is_marked_farther_never_given_a_depth() {
+        let (w, h) = (64, 40);
+        let tex = synthetic::texture(w, h, 4);
+        let depth: Vec<f32> = (0..w * h)
+            .map(|i| if i % w < w / 2 { 0.6 } else { 20.0 })
+            .collect();
+        let controls = sweep(21);
+        let far_half = |i: usize| i % w >= w / 2 + 8;
+        let finite = synthetic::lens(100);
+        let mut infinite = finite;
+        // The same lens with control 0 focused at infinity.
+        infinite.focus.sensor_distance_at_min_mm = infinite.lens.focal_length_mm;
+        for lens in [finite, infinite] {
+            let stack = synthetic::render_stack(&tex, w, h, &depth, &lens, &controls, 1.0, 3);
+            let mut dff = DepthFromFocus::new(w as u32, h as u32, DffParams::default()).unwrap();
+            let view = FocalStack::packed(&stack, w as u32, h as u32, &controls).unwrap();
+            let (mut d, mut c) = (vec![0.0; w * h], vec![0.0; w * h]);
+            let stats = dff.compute(&view, &lens, &mut d, &mut c).unwrap();
+            let bound = dff.far_bound_m().unwrap();
+            let (u0, u1) = (
+                lens.in_focus_inverse_m(0.0) as f32,
+                lens.in_focus_inverse_m(5.0) as f32,
+            );
+            let expected = if u0 <= 0.0 { 1.0 / u1 } else { 2.0 / (u0 + u1) };
+            assert!(
+                (bound - expected).abs() < 1e-3 * expected,
+                "{bound} vs {expected}"
+            );
+            let mut marked = 0;
+            for i in (0..w * h).filter(|&i| far_half(i)) {
+                // Never a finite depth for the 20 m plane; every cue it gives is the mark.
+                assert_eq!(d[i], INVALID_DEPTH_M, "pixel {i}: {} m", d[i]);
+                if c[i] == FARTHER_THAN_BOUND {
+                    marked += 1;
+                }
+            }
+            let n_far = (0..w * h).filter(|&i| far_half(i)).count();
+            assert!(
+                marked * 10 >= n_far * 9,
+                "{marked} of {n_far} marked: {stats:?}"
+            );
+            assert!(stats.farther >= marked as u64);
+            // The near plane keeps its depth.
+            let (err, n) = abs_rel(&d, &depth, |i| i % w < w / 2 - 8);
+            assert!(err < 0.05 && n > 400, "{err} over {n}");
+        }
+    }
+
+    #[test]
+    fn the_noise_aware_confidence_keeps_the_coverage_of_a_noise_free_stack() {
+        let (w, h) = (96, 64);
+        // Low-contrast texture (a dim or hazy scene), where the noise matters.
+        let tex: Vec<f32> = synthetic::texture(w, h, 8)
+            .iter()
+            .map(|t| 128.0 + 0.12 * (t - 128.0))
+            .collect();
+        // Four planes (the synthetic renderer takes a few discrete depths).
+        let depth: Vec<f32> = (0..w * h)
+            .map(|i| [0.45, 0.7, 1.0, 1.35][(i % w) * 4 / w])
+            .collect();
+        let controls = sweep(26);
+        let lens = test_lens();
+        let measure = |noise: f32, estimate_noise: bool| {
+            let stack = synthetic::render_stack(&tex, w, h, &depth, &lens, &controls, noise, 5);
+            let cfg = DffParams {
+                estimate_noise,
+                ..DffParams::default()
+            };
+            let mut dff = DepthFromFocus::new(w as u32, h as u32, cfg).unwrap();
+            let view = FocalStack::packed(&stack, w as u32, h as u32, &controls).unwrap();
+            let (mut d, mut c) = (vec![0.0; w * h], vec![0.0; w * h]);
+            let stats = dff.compute(&view, &lens, &mut d, &mut c).unwrap();
+            let (err, _) = abs_rel(&d, &depth, |_| true);
+            (stats.coverage(), err, dff.noise_sigma())
+        };
+        let (clean, clean_err, _) = measure(0.0, true);
+        let (noisy, noisy_err, sigma) = measure(3.0, true);
+        let (fixed, fixed_err, _) = measure(3.0, false);
+        // The estimate finds the stack's noise (σ 3 on every channel: luma σ 3).
+        let sigma = sigma.unwrap();
+        assert!((2.6..3.4).contains(&sigma), "{sigma}");
+        assert!(
+            clean - noisy < 0.05,
+            "coverage {clean:.3} clean vs {noisy:.3} noisy"
+        );
+        // It keeps the pixels the raw confidence threw away at about the same error (noise
+        // itself costs accuracy at this contrast, with or without the estimate).
+        assert!(
+            noisy_err < 1.25 * fixed_err,
+            "{noisy_err} vs {fixed_err} (clean {clean_err})"
+        );
+        // A fixed noise floor and the raw confidence lose far more of the noisy stack.
+        assert!(
+            clean - fixed > 2.0 * (clean - noisy).max(0.02),
+            "{fixed} vs {noisy}"
+        );
     }
 
     #[test]

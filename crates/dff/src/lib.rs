@@ -27,10 +27,11 @@ pub mod breathing;
 pub mod calib;
 mod dff;
 pub mod measure;
+pub mod noise;
 pub mod synthetic;
 
 pub use dff::{
-    peak_offset, DepthFromFocus, DffError, DffParams, DffParamsError, DffStats, FocalStack,
-    FocalStackError, PeakInterpolation, SliceAlignment,
+    peak_inverse_distance, peak_offset, DepthFromFocus, DffError, DffParams, DffParamsError,
+    DffStats, FocalStack, FocalStackError, PeakInterpolation, SliceAlignment, PEAK_PROMINENCE,
 };
 pub use focusd_core::config::FocusMeasure;

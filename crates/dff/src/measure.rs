@@ -42,7 +42,7 @@ pub(crate) struct ImageGeom {
 impl ImageGeom {
     /// The bytes of row `y` that hold pixels.
     #[inline(always)]
-    fn row<'a>(&self, slice: &'a [u8], y: usize) -> &'a [u8] {
+    pub(crate) fn row<'a>(&self, slice: &'a [u8], y: usize) -> &'a [u8] {
         let o = y * self.row_stride_bytes;
         &slice[o..o + self.format.bytes_per_pixel() * self.width]
     }

@@ -115,8 +115,11 @@ pub struct DffConfig {
     /// Tap distance of the modified Laplacian in pixels (1–4); larger steps see coarser texture.
     pub step_px: u32,
     /// Noise floor on the peak focus energy (window mean, grey levels); absent = the measure's
-    /// own default. Raise it for noisy sensors.
+    /// own default. With `estimate-noise` the floor also rises with the stack's own noise.
     pub min_energy: Option<f32>,
+    /// Estimate the sensor noise from every stack and make the noise floor and the confidence
+    /// follow it (a webcam's noise changes with gain and light).
+    pub estimate_noise: bool,
     /// Which quantile of a band's valid depths the obstacle summary reports (0 = minimum).
     pub band_quantile: f32,
     /// Valid pixels a band needs before it reports a depth.
@@ -134,6 +137,7 @@ impl Default for DffConfig {
             bands: 16,
             step_px: 2,
             min_energy: None,
+            estimate_noise: false,
             band_quantile: 0.05,
             band_min_pixels: 50,
             threads: 2,

@@ -31,7 +31,7 @@ pub use depth_sensor::{DepthBackend, DepthSensorConfig, PoseConfig};
 pub use dff::{DffConfig, FocusMeasure, STEP_PX, WINDOW_PX};
 pub use publish::PublishConfig;
 pub use sim::{LensPreset, SimConfig};
-pub use sweep::{FrameSize, SweepConfig, SweepDirection, SweepMode};
+pub use sweep::{FrameSize, SweepConfig, SweepDirection, SweepMode, SweepPlanKind};
 
 /// The configuration file of an installed robot.
 pub const DEFAULT_PATH: &str = "/etc/focusd/focusd.toml";
