@@ -2,9 +2,10 @@
 //! backends left out by a feature fail with "built without feature `…`".
 
 use anyhow::{Context, Result};
-use focusd_core::config::{CameraBackend, Config, DepthBackend};
+use focusd_core::config::{CameraBackend, Config, DepthBackend, SimScene};
 use focusd_core::device::{Camera, DepthSensor};
-use focusd_sim::{SimCamera, SimKinect, SimRig};
+use focusd_core::geometry::Intrinsics;
+use focusd_sim::{SceneKind, SimCamera, SimKinect, SimRig};
 
 /// The simulated rig the `[sim]` and `[camera]` sections describe.
 #[must_use]
@@ -20,7 +21,34 @@ pub fn sim_rig(cfg: &Config) -> SimRig {
         focus_breathing: cfg.sim.focus_breathing,
         unplug_every_frames: cfg.sim.unplug_every_frames,
         unplug_reopen_failures: cfg.sim.unplug_reopen_failures,
+        scene: sim_scene(cfg),
         ..SimRig::default()
+    }
+}
+
+/// `[sim] scene` (and `[sim.rgbd]`) as the simulator's scene.
+fn sim_scene(cfg: &Config) -> SceneKind {
+    match (&cfg.sim.scene, &cfg.sim.rgbd) {
+        (SimScene::Rgbd, Some(r)) => {
+            let (w, h) = (cfg.camera.width, cfg.camera.height);
+            let f = r
+                .fx_px
+                .unwrap_or_else(|| cfg.sim.preset.lens_model(w).lens.focal_length_px());
+            SceneKind::Rgbd {
+                rgb: r.rgb.clone(),
+                depth: r.depth.clone(),
+                intrinsics: Some(Intrinsics {
+                    width: w,
+                    height: h,
+                    fx: f,
+                    fy: f,
+                    cx: r.cx_px.unwrap_or((f64::from(w) - 1.0) / 2.0),
+                    cy: r.cy_px.unwrap_or((f64::from(h) - 1.0) / 2.0),
+                    distortion: [0.0; 5],
+                }),
+            }
+        }
+        _ => SceneKind::Planes,
     }
 }
 

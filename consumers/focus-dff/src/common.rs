@@ -11,7 +11,11 @@ use focusd_shm_schema::StackView;
 /// The focus control of each slice (the value the device reported back), checked: at least
 /// three slices sweeping in one direction.
 pub fn controls(view: &StackView<'_>) -> Result<Vec<i32>> {
-    let c = view.focus_controls();
+    checked_controls(view.focus_controls())
+}
+
+/// [`controls`]' check on any list of focus controls (a stack's or a record's).
+pub fn checked_controls(c: Vec<i32>) -> Result<Vec<i32>> {
     if c.len() < 3 {
         bail!(
             "the stack has {} slices; depth from focus needs at least 3 (raise sweep.slices)",
@@ -52,14 +56,19 @@ pub fn focal_stack<'a>(view: &StackView<'a>, controls: &'a [i32]) -> Result<Foca
 /// that puts none of the stack's focus controls at a finite distance is refused as well: its
 /// depth map would be all invalid.
 pub fn lens(view: &StackView<'_>) -> Result<(LensModel, f64)> {
-    let (lens, breathing) = view.lens().ok_or_else(|| {
+    checked_lens(view.lens(), &view.focus_controls())
+}
+
+/// [`lens`]' check on any lens model and focus controls (a stack's or a record's).
+pub fn checked_lens(lens: Option<(LensModel, f64)>, controls: &[i32]) -> Result<(LensModel, f64)> {
+    let (lens, breathing) = lens.ok_or_else(|| {
         anyhow::anyhow!(
             "the stack carries no lens focus model (FLAG_LENS): calibrate it with `focus-dff \
              calibrate --config FILE --write` (needs a depth sensor) or write [camera.lens] by \
              hand, then restart focusd"
         )
     })?;
-    let any_finite = view.focus_controls().iter().any(|&c| {
+    let any_finite = controls.iter().any(|&c| {
         let d = lens.in_focus_distance_m(f64::from(c));
         d.is_finite() && d > 0.0
     });
@@ -102,15 +111,25 @@ pub fn breathing_alignment(
     breathing_per_control: f64,
     controls: &[i32],
 ) -> Option<SliceAlignment> {
-    if breathing_per_control == 0.0 {
-        return None;
-    }
     let h = view.header();
-    let (cx, cy) = view
+    let principal = view
         .intrinsics()
         .map_or((f64::from(h.width) / 2.0, f64::from(h.height) / 2.0), |k| {
             (k.cx, k.cy)
         });
+    alignment_about(principal, lens, breathing_per_control, controls)
+}
+
+/// [`breathing_alignment`] about a given principal point (a stack's or a record's).
+pub fn alignment_about(
+    (cx, cy): (f64, f64),
+    lens: &LensModel,
+    breathing_per_control: f64,
+    controls: &[i32],
+) -> Option<SliceAlignment> {
+    if breathing_per_control == 0.0 {
+        return None;
+    }
     #[expect(clippy::cast_possible_truncation, reason = "pixel coordinates")]
     Some(SliceAlignment::for_breathing(
         [cx as f32, cy as f32],

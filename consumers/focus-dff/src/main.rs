@@ -7,6 +7,7 @@
 //! daemon stamps them from `[camera]`. `focus-dff calibrate` fits the lens focus model from
 //! stacks that carry depth-sensor depth and can write it into the config file as
 //! `[camera.lens]`; `calibrate-breathing` does the same for `camera.breathing-per-control`.
+//! `focus-dff offline RECORD… --out DIR` runs the same computation on stack records.
 //! Lifecycle: logging → config → node → services → `READY=1` → a watchdog ping per stack (or
 //! per idle second) → clean exit 0 on SIGTERM. Exit codes are `focusd_node::process`'s.
 #![forbid(unsafe_code)]
@@ -14,6 +15,7 @@
 mod breathing;
 mod calibrate;
 mod common;
+mod offline;
 mod run;
 
 use std::path::PathBuf;
@@ -66,6 +68,17 @@ enum Command {
         /// Give up after this many seconds without enough stacks.
         #[arg(long, default_value_t = 120)]
         timeout_s: u64,
+    },
+    /// Run the consumer's depth from focus on stack records (from `focusctl dump` or
+    /// `focus-sim render`) with this configuration's [dff]; write each record with its depth
+    /// and confidence under --out. `focusctl score` scores the results.
+    Offline {
+        /// Stack record directories.
+        #[arg(required = true)]
+        records: Vec<PathBuf>,
+        /// Output directory: one record per input, named like it.
+        #[arg(long, short)]
+        out: PathBuf,
     },
     /// Measure the lens's focus breathing (image scale against focus control) from the stacks
     /// alone — no depth sensor needed, a textured static scene is; print it (and its error
@@ -142,6 +155,14 @@ fn main_inner(cli: &Cli) -> Result<(), Failure> {
                 },
             )
         }
+        Some(Command::Offline { records, out }) => offline::offline(
+            &cfg,
+            &offline::OfflineOptions {
+                records: records.clone(),
+                out: out.clone(),
+                method: cli.method.clone(),
+            },
+        ),
         Some(Command::CalibrateBreathing {
             stacks,
             write,

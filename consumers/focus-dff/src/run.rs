@@ -317,7 +317,14 @@ impl Consumer<'_> {
             }
         };
         if let Some(b) = &bands {
-            send_obstacles(&p.publisher, &mut self.warn, seq, self.cfg.dff.bands, width, b);
+            send_obstacles(
+                &p.publisher,
+                &mut self.warn,
+                seq,
+                self.cfg.dff.bands,
+                width,
+                b,
+            );
         }
         self.totals.record(
             compute_nanos,

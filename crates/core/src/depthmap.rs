@@ -242,9 +242,58 @@ pub fn score_where(
     }
 }
 
+/// [`score_where`] per true-depth bin `[edges[i], edges[i+1])`, metres: where a method reads
+/// too near or too far (`signed_rel`) and how well it covers each range.
+#[must_use]
+pub fn score_by_depth(
+    depth: &[f32],
+    confidence: Option<&[f32]>,
+    min_confidence: f32,
+    truth: &[f32],
+    edges_m: &[f32],
+) -> Vec<(f32, f32, Score)> {
+    edges_m
+        .windows(2)
+        .map(|e| {
+            let (lo, hi) = (e[0], e[1]);
+            let s = score_where(depth, confidence, min_confidence, truth, |t| {
+                t >= lo && t < hi
+            });
+            (lo, hi, s)
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn scores_count_every_metric_and_split_by_true_depth() {
+        // Truth 1 m and 2 m; depth reads 1.1 m (10 % far), 1.5 m (25 % near), none, 2 m.
+        let truth = [1.0, 2.0, 2.0, 2.0];
+        let depth = [1.1, 1.5, INVALID_DEPTH_M, 2.0];
+        let s = score(&depth, None, 0.0, &truth);
+        assert_eq!(s.scored, 3);
+        assert!((s.coverage - 0.75).abs() < 1e-12);
+        assert!((s.abs_rel - (0.1 + 0.25 + 0.0) / 3.0).abs() < 1e-6, "{s:?}");
+        assert!((s.signed_rel - (0.1 - 0.25) / 3.0).abs() < 1e-6, "{s:?}");
+        assert!((s.mae_m - 0.6 / 3.0).abs() < 1e-6, "{s:?}");
+        assert!((s.mse_m2 - (0.01 + 0.25) / 3.0).abs() < 1e-6, "{s:?}");
+        assert!((s.rmse_m - s.mse_m2.sqrt()).abs() < 1e-12);
+        // 1.1/1 and 2/2 are within 1.25; 2/1.5 = 1.33 is not.
+        assert!((s.delta_1_25 - 2.0 / 3.0).abs() < 1e-12);
+        let bins = score_by_depth(&depth, None, 0.0, &truth, &[0.5, 1.5, 3.0]);
+        assert_eq!(bins.len(), 2);
+        assert_eq!(bins[0].2.scored, 1);
+        assert!((bins[0].2.signed_rel - 0.1).abs() < 1e-6);
+        // The 2 m bin: three pixels, two with a depth.
+        assert!((bins[1].2.coverage - 2.0 / 3.0).abs() < 1e-12);
+        assert!((bins[1].2.signed_rel + 0.125).abs() < 1e-6, "{:?}", bins[1]);
+        assert!(score(&[INVALID_DEPTH_M], None, 0.0, &[1.0])
+            .abs_rel
+            .is_nan());
+    }
 
     fn scanner(
         count: u32,

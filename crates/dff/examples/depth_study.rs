@@ -15,14 +15,15 @@
 #![forbid(unsafe_code)]
 #![expect(
     clippy::many_single_char_names,
-    reason = "the textbook w, h, n, d, c, t of an image and its depth"
+    clippy::cast_precision_loss,
+    reason = "the textbook w, h, n, d, c, t of an image and its depth; pixel counts"
 )]
 
 use focusd_core::config::{DffConfig, LensPreset, SweepConfig, SweepPlanKind};
 use focusd_core::depthmap::{score, Score, FARTHER_THAN_BOUND};
 use focusd_core::device::Camera;
 use focusd_core::optics::LensModel;
-use focusd_dff::{DepthFromFocus, DffParams, FocalStack};
+use focusd_dff::{DepthFromFocus, DffParams, DffStats, FocalStack};
 use focusd_sim::{SimCamera, SimRig};
 
 struct Run {
@@ -34,6 +35,7 @@ struct Run {
     beyond_wrong: u64,
     beyond_marked: u64,
     noise_sigma: Option<f32>,
+    stats: DffStats,
 }
 
 fn run(
@@ -50,7 +52,7 @@ fn run(
     let n = w as usize * h as usize;
     let (mut d, mut c) = (vec![0.0; n], vec![0.0; n]);
     let mut dff = DepthFromFocus::new(w, h, params).expect("dff");
-    dff.compute(&view, lens, &mut d, &mut c).expect("dff");
+    let stats = dff.compute(&view, lens, &mut d, &mut c).expect("dff");
     // Farthest finite slice: the largest finite in-focus distance of the sweep.
     let far_finite = controls
         .iter()
@@ -81,6 +83,7 @@ fn run(
         beyond_wrong: wrong,
         beyond_marked: marked,
         noise_sigma: dff.noise_sigma(),
+        stats,
     }
 }
 
@@ -195,20 +198,26 @@ fn main() {
     println!();
     println!(
         "| preset · seed | estimate | σ̂ noisy (luma DN) | coverage noisy / clean | AbsRel noisy / \
-         clean | AbsRel ratio |"
+         clean | AbsRel ratio | noisy: below floor / low confidence / edge / farther |"
     );
-    println!("|---|---|---:|---:|---:|---:|");
+    println!("|---|---|---:|---:|---:|---:|---:|");
     for (preset, seed, on, clean_on, off, clean_off) in &noise_rows {
         for (label, n, c) in [("on", on, clean_on), ("off (fixed floor)", off, clean_off)] {
+            let pct = |v: u64| 100.0 * v as f64 / n.stats.pixels.max(1) as f64;
             println!(
-                "| {} · {seed} | {label} | {} | {:.1} % / {:.1} % | {:.4} / {:.4} | {:.2} |",
+                "| {} · {seed} | {label} | {} | {:.1} % / {:.1} % | {:.4} / {:.4} | {:.2} | \
+                 {:.1} / {:.1} / {:.1} / {:.1} % |",
                 preset.name(),
                 n.noise_sigma.map_or("–".to_owned(), |s| format!("{s:.2}")),
                 100.0 * n.score.coverage,
                 100.0 * c.score.coverage,
                 n.score.abs_rel,
                 c.score.abs_rel,
-                n.score.abs_rel / c.score.abs_rel
+                n.score.abs_rel / c.score.abs_rel,
+                pct(n.stats.below_noise_floor),
+                pct(n.stats.low_confidence),
+                pct(n.stats.edge_peaks),
+                pct(n.stats.farther),
             );
         }
     }

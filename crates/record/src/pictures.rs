@@ -139,6 +139,55 @@ pub fn depth_picture(
     img
 }
 
+/// Signed relative depth error `(d − t) / t` as a picture: blue where the depth reads too
+/// near, red too far, white right, saturating at ±50 %; black where either has no depth; a
+/// scale bar on the right.
+#[must_use]
+pub fn error_picture(depth_m: &[f32], truth_m: &[f32], width: u32, height: u32) -> RgbImage {
+    let valid = |v: f32| v.is_finite() && v > 0.0;
+    let colour = |e: f32| {
+        let t = (e / 0.5).clamp(-1.0, 1.0);
+        #[expect(
+            clippy::cast_possible_truncation,
+            clippy::cast_sign_loss,
+            reason = "0..=255 by construction"
+        )]
+        let fade = |x: f32| (255.0 * (1.0 - x.abs())).round() as u8;
+        if t < 0.0 {
+            [fade(t), fade(t), 255]
+        } else {
+            [255, fade(t), fade(t)]
+        }
+    };
+    let bar_w = 70u32;
+    let mut img = RgbImage::from_pixel(width + bar_w, height.max(60), Rgb([255, 255, 255]));
+    for y in 0..height {
+        for x in 0..width {
+            let i = (y * width + x) as usize;
+            let (d, t) = (depth_m[i], truth_m[i]);
+            let c = if valid(d) && valid(t) {
+                colour((d - t) / t)
+            } else {
+                [0, 0, 0]
+            };
+            img.put_pixel(x, y, Rgb(c));
+        }
+    }
+    let (x0, y0, y1) = (width + 6, 6u32, height.max(60) - 6);
+    for y in y0..y1 {
+        #[expect(clippy::cast_precision_loss, reason = "small pixel counts")]
+        let t = (y - y0) as f32 / (y1 - y0).max(1) as f32;
+        for x in x0..x0 + 12 {
+            img.put_pixel(x, y, Rgb(colour(t - 0.5)));
+        }
+    }
+    let black = [0, 0, 0];
+    draw_text(&mut img, x0 + 15, y0, "-50%", 2, black);
+    draw_text(&mut img, x0 + 15, y0.midpoint(y1) - 5, "0%", 2, black);
+    draw_text(&mut img, x0 + 15, y1 - 10, "+50%", 2, black);
+    img
+}
+
 /// 2nd and 98th percentiles of the valid values.
 #[must_use]
 pub fn percentile_range(depth_m: &[f32]) -> (f32, f32) {

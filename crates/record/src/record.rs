@@ -74,6 +74,10 @@ pub struct RecordMeta {
     pub ground_truth: bool,
     /// `depth.npy` and `confidence.npy` are present: which method made them.
     pub depth_method: Option<String>,
+    /// Pixels whose confidence is [`focusd_core::depthmap::FARTHER_THAN_BOUND`] are at
+    /// least this far, metres.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub depth_far_bound_m: Option<f32>,
 }
 
 /// One slice.
@@ -355,6 +359,7 @@ impl<'a> Record<'a> {
             }),
             ground_truth: view.ground_truth_m().is_some(),
             depth_method: None,
+            depth_far_bound_m: None,
         };
         Ok(Self {
             meta,
@@ -505,6 +510,12 @@ impl<'a> Record<'a> {
         if let Some(d) = &self.depth {
             array("depth", w, h, &d.depth_m, Some(PREVIEW_RANGE_M))?;
             array("confidence", w, h, &d.confidence, Some((0.0, 1.0)))?;
+            if let Some(g) = &self.ground_truth_m {
+                png(
+                    "depth_error.png",
+                    &pictures::error_picture(&d.depth_m, g, m.width, m.height),
+                )?;
+            }
         }
         let json =
             serde_json::to_vec_pretty(m).map_err(|e| RecordError::Unsupported(e.to_string()))?;
@@ -640,6 +651,7 @@ mod tests {
                 depth_sensor: None,
                 ground_truth: true,
                 depth_method: Some("dff".into()),
+                depth_far_bound_m: Some(4.0),
             },
             slices,
             ground_truth_m: Some(Cow::Owned(vec![1.5; (w * h) as usize])),

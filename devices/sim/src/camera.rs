@@ -26,6 +26,8 @@ pub(crate) struct World {
     pub(crate) margin: usize,
     pub(crate) scene: Option<Scene>,
     pub(crate) intrinsics: Intrinsics,
+    /// Exact depth of every pixel, metres; 0 where an RGB-D input had none.
+    pub(crate) truth_m: Vec<f32>,
 }
 
 pub(crate) fn build_world(cfg: &SimRig) -> Result<World, SimError> {
@@ -45,6 +47,7 @@ pub(crate) fn build_world(cfg: &SimRig) -> Result<World, SimError> {
             let render_view = scene.render_pinhole(&padded);
             let view = render_view.cropped(margin);
             Ok(World {
+                truth_m: view.depth_m.clone(),
                 view,
                 render_view,
                 margin,
@@ -71,6 +74,7 @@ pub(crate) fn build_world(cfg: &SimRig) -> Result<World, SimError> {
             let (near, far) = img.view.depth_range_m();
             let margin = blur_margin_px(&lens, near, far);
             Ok(World {
+                truth_m: img.truth_m,
                 render_view: img.view.padded(margin),
                 view: img.view,
                 margin,
@@ -93,6 +97,8 @@ pub struct SimCamera {
     view: View,
     scene: Option<Scene>,
     renderer: LayeredRenderer,
+    /// Exact depth at control min (0 where unknown).
+    truth_m: Vec<f32>,
     gt_depth_m: Vec<f32>,
     cache: HashMap<i32, Arc<Vec<u16>>>,
     cache_order: VecDeque<i32>,
@@ -142,7 +148,8 @@ impl SimCamera {
             cfg: cfg.clone(),
             lens,
             intrinsics: world.intrinsics,
-            gt_depth_m: world.view.depth_m.clone(),
+            gt_depth_m: world.truth_m.clone(),
+            truth_m: world.truth_m,
             view: world.view,
             scene: world.scene,
             renderer,
@@ -180,6 +187,13 @@ impl SimCamera {
     #[must_use]
     pub fn all_in_focus(&self) -> &View {
         &self.view
+    }
+
+    /// Exact depth of every pixel at control min (no breathing), metres; 0 where an RGB-D
+    /// input had no depth (the all-in-focus view fills those for rendering only).
+    #[must_use]
+    pub fn truth_depth_m(&self) -> &[f32] {
+        &self.truth_m
     }
 
     /// Webcam intrinsics (at control min when focus breathing is on).
@@ -321,10 +335,10 @@ impl SimCamera {
         let m = self.magnification(f64::from(self.control));
         let k = &self.intrinsics;
         self.gt_depth_m = if (m - 1.0).abs() < 1e-12 {
-            self.view.depth_m.clone()
+            self.truth_m.clone()
         } else {
             magnify_nearest(
-                &self.view.depth_m,
+                &self.truth_m,
                 self.view.width,
                 self.view.height,
                 k.cx,

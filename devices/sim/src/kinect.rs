@@ -150,7 +150,12 @@ fn cast_scene(scene: &Scene, cfg: &SimRig) -> (Vec<f32>, Vec<PixelState>) {
 }
 
 /// Noise-free depth of an RGB-D scene: the webcam's points splatted with a z-buffer.
-fn splat_view(view: &View, webcam: &Intrinsics, cfg: &SimRig) -> (Vec<f32>, Vec<PixelState>) {
+fn splat_view(
+    view: &View,
+    truth_m: &[f32],
+    webcam: &Intrinsics,
+    cfg: &SimRig,
+) -> (Vec<f32>, Vec<PixelState>) {
     let kc = &cfg.kinect;
     let k = &kc.intrinsics;
     let kinect_from_webcam = cfg.kinect_pose.inverse();
@@ -158,7 +163,11 @@ fn splat_view(view: &View, webcam: &Intrinsics, cfg: &SimRig) -> (Vec<f32>, Vec<
     let mut zbuf = vec![f64::INFINITY; w * h];
     for y in 0..view.height {
         for x in 0..view.width {
-            let d = f64::from(view.depth_m[y * view.width + x]);
+            let d = f64::from(truth_m[y * view.width + x]);
+            if d <= 0.0 {
+                // A hole in the input: nothing there to measure.
+                continue;
+            }
             let p = [
                 (x as f64 - webcam.cx) / webcam.fx * d,
                 (y as f64 - webcam.cy) / webcam.fy * d,
@@ -237,7 +246,7 @@ impl SimKinect {
         let world = build_world(cfg)?;
         let (depth_m, state) = match &world.scene {
             Some(scene) => cast_scene(scene, cfg),
-            None => splat_view(&world.view, &world.intrinsics, cfg),
+            None => splat_view(&world.view, &world.truth_m, &world.intrinsics, cfg),
         };
         Ok(Self {
             cfg: cfg.clone(),

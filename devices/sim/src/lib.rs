@@ -168,10 +168,23 @@ impl Default for SimRig {
 }
 
 impl SimRig {
-    /// The webcam's lens model at the configured width.
+    /// The webcam's lens model at the configured width (for an RGB-D input with intrinsics,
+    /// the pixel pitch its `fx` implies).
     #[must_use]
     pub fn lens_model(&self) -> LensModel {
-        self.preset.lens_model(self.width)
+        let mut lens = self.preset.lens_model(self.width);
+        // An RGB-D input's focal length in pixels sets the pixel pitch, so the blur in pixels
+        // follows the image's own scale.
+        if let SceneKind::Rgbd {
+            intrinsics: Some(k),
+            ..
+        } = &self.scene
+        {
+            if k.fx.is_finite() && k.fx > 0.0 {
+                lens.lens.pixel_pitch_um = lens.lens.focal_length_mm * 1000.0 / k.fx;
+            }
+        }
+        lens
     }
 
     /// Pinhole intrinsics of the webcam: `fx = fy` from the lens (or the RGB-D input's),

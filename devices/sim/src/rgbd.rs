@@ -10,8 +10,11 @@ use crate::SimError;
 pub struct RgbdImage {
     /// The view (linear radiance taken from the 8-bit values / 255, depth in metres).
     pub view: View,
-    /// Pixels whose input depth was invalid (0 or non-finite) and got the farthest depth.
+    /// Pixels whose input depth was invalid (0 or non-finite): the renderer gives them the
+    /// farthest depth (something must be drawn there), the ground truth keeps them invalid.
     pub invalid_pixels: usize,
+    /// The input depth as ground truth, metres: 0 where the input had none.
+    pub truth_m: Vec<f32>,
 }
 
 impl RgbdImage {
@@ -66,6 +69,10 @@ impl RgbdImage {
         if far.is_nan() {
             return Err(SimError::NoValidDepth(depth.to_path_buf()));
         }
+        let truth_m: Vec<f32> = d
+            .iter()
+            .map(|&v| if v.is_finite() && v > 0.0 { v } else { 0.0 })
+            .collect();
         let mut invalid = 0;
         for v in &mut d {
             if !(v.is_finite() && *v > 0.0) {
@@ -85,6 +92,7 @@ impl RgbdImage {
                 depth_m: d,
             },
             invalid_pixels: invalid,
+            truth_m,
         })
     }
 }

@@ -3,50 +3,21 @@
 //! computes over the shared-memory payload that equals both the header's and the one the
 //! daemon logged, and numpy arrays that are views of shared memory rather than copies.
 //!
-//! The interpreter is `$FOCUSD_PYTHON` (default `/work/venvs/reader/bin/python`). Without a
-//! usable one the test prints a SKIP line, unless `FOCUSD_REQUIRE_PYTHON=1` (CI), where it fails.
+//! The interpreter is `$FOCUSD_PYTHON` ([`python_interpreter`]). Without a usable one the test
+//! prints a SKIP line, unless `FOCUSD_REQUIRE_PYTHON=1` (CI), where it fails.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use focusd_shm_schema::{FLAG_CHECKSUM, FLAG_DEPTH, FLAG_GROUND_TRUTH};
-use focusd_test_support::{repo_root, Proc, TestEnv};
+use focusd_test_support::{python_interpreter, repo_root, Proc, TestEnv};
 
-const DEFAULT_PYTHON: &str = "/work/venvs/reader/bin/python";
 const STACKS: usize = 3;
 
 /// The interpreter to use, or `None` (after printing why) when the test should be skipped.
 fn python() -> Option<PathBuf> {
-    let python =
-        std::env::var_os("FOCUSD_PYTHON").map_or_else(|| DEFAULT_PYTHON.into(), PathBuf::from);
-    let probe = Command::new(&python)
-        .args(["-c", "import iceoryx2, numpy"])
-        .stdin(Stdio::null())
-        .output();
-    let problem = match probe {
-        Ok(out) if out.status.success() => return Some(python),
-        Ok(out) => format!(
-            "it cannot import iceoryx2 and numpy ({}): {}",
-            out.status,
-            String::from_utf8_lossy(&out.stderr)
-                .lines()
-                .last()
-                .unwrap_or("")
-        ),
-        Err(e) => format!("it cannot be started: {e}"),
-    };
-    let msg = format!(
-        "python interpreter {} is unusable: {problem}; set FOCUSD_PYTHON to an interpreter with \
-         `pip install -r python/requirements.txt`",
-        python.display()
-    );
-    assert!(
-        std::env::var("FOCUSD_REQUIRE_PYTHON").as_deref() != Ok("1"),
-        "FOCUSD_REQUIRE_PYTHON=1 but {msg}"
-    );
-    println!("SKIP python_reader: {msg}");
-    None
+    python_interpreter("python_reader", "iceoryx2, numpy")
 }
 
 /// The raw text of `key`'s value in one line of the reader's `json.dumps` output (a flat

@@ -291,3 +291,42 @@ pub fn repo_root() -> PathBuf {
         .canonicalize()
         .expect("repo root")
 }
+
+/// The Python interpreter with `python/requirements.txt` installed: `$FOCUSD_PYTHON`, else
+/// `python3`, checked by importing `imports` (e.g. `"numpy, PIL"`). `None` (after printing a
+/// SKIP line for `test`) when it cannot, unless `FOCUSD_REQUIRE_PYTHON=1` (CI): then it panics
+/// with the reason and the fix.
+///
+/// # Panics
+/// Under `FOCUSD_REQUIRE_PYTHON=1` without a usable interpreter.
+#[must_use]
+pub fn python_interpreter(test: &str, imports: &str) -> Option<PathBuf> {
+    let python = std::env::var_os("FOCUSD_PYTHON").map_or_else(|| "python3".into(), PathBuf::from);
+    let probe = Command::new(&python)
+        .args(["-c", &format!("import {imports}")])
+        .stdin(Stdio::null())
+        .output();
+    let problem = match probe {
+        Ok(out) if out.status.success() => return Some(python),
+        Ok(out) => format!(
+            "it cannot import {imports} ({}): {}",
+            out.status,
+            String::from_utf8_lossy(&out.stderr)
+                .lines()
+                .last()
+                .unwrap_or("")
+        ),
+        Err(e) => format!("it cannot be started: {e}"),
+    };
+    let msg = format!(
+        "python interpreter {} is unusable: {problem}; set FOCUSD_PYTHON to an interpreter with \
+         `pip install -r python/requirements.txt`",
+        python.display()
+    );
+    assert!(
+        std::env::var("FOCUSD_REQUIRE_PYTHON").as_deref() != Ok("1"),
+        "FOCUSD_REQUIRE_PYTHON=1 but {msg}"
+    );
+    println!("SKIP {test}: {msg}");
+    None
+}

@@ -1,25 +1,24 @@
 //! `focus-sim`: renders a focal stack of the simulated rig as a stack record (`focusd_record`:
 //! slice PNGs, exact ground-truth depth and one fake Kinect frame as `.npy` float32 metres with
 //! previews, the exact calibration in `stack.json`) from a seeded procedural scene or from any
-//! RGB-D pair.
+//! RGB-D pair. The focus positions come from the daemon's own sweep planner
+//! (`SweepConfig::plan`, from `--config`'s `[sweep]` and the flags), so a rendered stack holds
+//! what the daemon would publish; `--values` renders explicit controls.
 //!
 //! ```text
-//! focus-sim render --preset dslr --slices 52 --seed 7 --out DIR
-//! focus-sim render --rgb X.png --depth D.png --preset dslr --out DIR
+//! focus-sim render --preset dslr --slices 16 --plan depth-of-field --seed 7 --out DIR
+//! focus-sim render --rgb X.png --depth D.png --fx 525 --preset dslr --out DIR
+//! focus-sim render --values 0,50,100,150,200,250 --out DIR
 //! ```
 
 #![forbid(unsafe_code)]
-#![expect(
-    clippy::cast_possible_truncation,
-    reason = "a rounded focus control fits an i32"
-)]
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
-use focusd_core::config::LensPreset;
+use focusd_core::config::{Config, LensPreset, SweepConfig, SweepPlanKind};
 use focusd_core::device::{Camera, DepthSensor};
 use focusd_core::geometry::Intrinsics;
 use focusd_node::process::{self, Exit, Failure, OrExit};
@@ -50,12 +49,24 @@ struct RenderArgs {
     /// on APS-C: shallow depth of field).
     #[arg(long, value_enum, default_value = "c920")]
     preset: LensPreset,
-    /// Number of slices, evenly spaced over the focus control range (fractional controls).
-    #[arg(long, default_value_t = 52)]
-    slices: u32,
-    /// Snap slice controls to the device's integer step (5), as a real sweep would.
+    /// Daemon configuration whose [sweep] plans the slices (default: the built-in [sweep]).
     #[arg(long)]
-    snap: bool,
+    config: Option<PathBuf>,
+    /// Number of slices (overrides sweep.slices).
+    #[arg(long)]
+    slices: Option<usize>,
+    /// Sweep plan (overrides sweep.plan): even-control or depth-of-field.
+    #[arg(long, value_enum)]
+    plan: Option<SweepPlanKind>,
+    /// Nearest depth of the depth-of-field plan, m (overrides sweep.near-m).
+    #[arg(long)]
+    near_m: Option<f64>,
+    /// Farthest depth of the depth-of-field plan, m (overrides sweep.far-m; inf allowed).
+    #[arg(long)]
+    far_m: Option<f64>,
+    /// Explicit focus controls, comma-separated (overrides the plan), e.g. 0,25,50.
+    #[arg(long, value_delimiter = ',')]
+    values: Vec<i32>,
     /// Seed of the scene and the noise.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -156,17 +167,50 @@ fn build_config(a: &RenderArgs) -> Result<SimRig> {
         (Some(_), None) => bail!("--rgb needs --depth D.png (16-bit mm) or D.npy (float32 m)"),
         (None, Some(_)) => bail!("--depth needs --rgb X.png (the all-in-focus image)"),
     }
-    if a.slices == 0 {
-        bail!("--slices must be at least 1");
-    }
     Ok(cfg)
+}
+
+/// The sweep the daemon would run: `--config`'s [sweep] (or the defaults) with the flags on
+/// top, validated like any configuration.
+fn sweep_config(a: &RenderArgs) -> Result<SweepConfig> {
+    let mut cfg = match &a.config {
+        Some(path) => {
+            Config::load(path)
+                .with_context(|| format!("--config {}", path.display()))?
+                .sweep
+        }
+        None => SweepConfig::default(),
+    };
+    if let Some(n) = a.slices {
+        cfg.slices = n;
+        cfg.values.clear();
+    }
+    if let Some(p) = a.plan {
+        cfg.plan = p;
+    }
+    if let Some(v) = a.near_m {
+        cfg.near_m = v;
+    }
+    if let Some(v) = a.far_m {
+        cfg.far_m = v;
+    }
+    if !a.values.is_empty() {
+        cfg.values.clone_from(&a.values);
+    }
+    let whole = Config {
+        sweep: cfg,
+        ..Config::default()
+    };
+    whole
+        .validate()
+        .context("the sweep asked for (flags over --config)")?;
+    Ok(whole.sweep)
 }
 
 #[expect(
     clippy::too_many_lines,
-    clippy::many_single_char_names,
     reason = "one linear recipe (render every slice, the ground truth and a Kinect frame, \
-              write), with the textbook w, h, n"
+              write)"
 )]
 fn render(a: &RenderArgs) -> Result<(), Failure> {
     let cfg = build_config(a).or_exit(Exit::Config)?;
@@ -183,40 +227,39 @@ fn render(a: &RenderArgs) -> Result<(), Failure> {
         .or_exit(Exit::Runtime)?;
     let breathing = info.breathing_per_control.unwrap_or(0.0);
     let (w, h) = (info.width, info.height);
-    let range = info.sweep_control;
-    let n = a.slices;
+    let plan = sweep_config(a)
+        .and_then(|sweep| {
+            sweep
+                .plan(info.sweep_control, Some(&lens))
+                .context("cannot plan the sweep on the simulated webcam")
+        })
+        .or_exit(Exit::Config)?;
+    for w in &plan.warnings {
+        eprintln!("focus-sim: warning: {w}");
+    }
+    let n = plan.controls.len();
     let mut slices = Vec::new();
     let mut slice_meta = Vec::new();
     let mut buf = vec![0u8; (w * h * 3) as usize];
-    for i in 0..n {
-        let t = if n == 1 {
-            0.0
-        } else {
-            f64::from(i) / f64::from(n - 1)
-        };
-        let mut control = f64::from(range.min) + t * f64::from(range.max - range.min);
-        if a.snap {
-            control = f64::from(range.min)
-                + ((control - f64::from(range.min)) / f64::from(range.step)).round()
-                    * f64::from(range.step);
-        }
-        let img = cam.render_noise_free(control);
+    for (i, &control) in plan.controls.iter().enumerate() {
+        let img = cam.render_noise_free(f64::from(control));
         cam.expose_image(&img, &mut buf);
         slices.push(std::borrow::Cow::Owned(buf.clone()));
         slice_meta.push(SliceRecord {
-            file: slice_file(i as usize),
-            focus_requested: control.round() as i32,
-            focus_control: control,
-            in_focus_distance_m: Some(lens.in_focus_distance_m(control)).filter(|d| d.is_finite()),
+            file: slice_file(i),
+            focus_requested: control,
+            focus_control: f64::from(control),
+            in_focus_distance_m: Some(lens.in_focus_distance_m(f64::from(control)))
+                .filter(|d| d.is_finite()),
             exposure_micros: cfg.exposure_micros,
             frames_discarded: 0,
             timestamp_nanos: 0,
-            camera_sequence: u64::from(i),
+            camera_sequence: i as u64,
         });
         eprint!("\rfocus-sim: slice {}/{n}", i + 1);
     }
     eprintln!();
-    let view = cam.all_in_focus();
+    let truth = cam.truth_depth_m().to_vec();
     let frame = kinect
         .next_frame()
         .context("fake Kinect frame")
@@ -263,9 +306,10 @@ fn render(a: &RenderArgs) -> Result<(), Failure> {
             }),
             ground_truth: true,
             depth_method: None,
+            depth_far_bound_m: None,
         },
         slices,
-        ground_truth_m: Some(std::borrow::Cow::Borrowed(&view.depth_m)),
+        ground_truth_m: Some(std::borrow::Cow::Owned(truth)),
         depth_sensor_m: Some(std::borrow::Cow::Borrowed(&frame.depth_m)),
         depth: None,
     };

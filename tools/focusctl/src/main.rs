@@ -3,12 +3,14 @@
 //! * `status`: the figures every focusd process publishes on `{prefix}/stats/*`;
 //! * `dump`: receive one stack and write it as a stack record (`focusd_record`): slices as PNG,
 //!   depth and ground truth as `.npy` with previews, the header's facts as `stack.json`;
+//! * `score`: score the depth results of stack records against their ground truth;
 //! * `demo`: the README's quick start — start the daemon on the simulator (and the depth
 //!   consumers that are installed beside it), print live rates and drops, write pictures.
 #![forbid(unsafe_code)]
 
 mod demo;
 mod dump;
+mod score;
 mod status;
 
 use std::path::PathBuf;
@@ -54,6 +56,9 @@ enum Command {
     },
     /// Run the simulator demo (the README's quick start).
     Demo(demo::DemoArgs),
+    /// Score depth results in stack records (`focus-dff offline`) against their ground truth:
+    /// `AbsRel`, RMSE, MAE, MSE, δ<1.25, coverage, bias by true depth; Markdown, JSON, pictures.
+    Score(score::ScoreArgs),
 }
 
 /// A duration of `value` seconds from the command line's `flag`.
@@ -78,6 +83,7 @@ fn main() -> ExitCode {
             Command::Status { json, wait } => status::run(&cfg, *json, *wait),
             Command::Dump { out, timeout } => dump::run(&cfg, out, *timeout),
             Command::Demo(args) => demo::run(&cfg, cli.config.as_deref(), args),
+            Command::Score(args) => score::run(args),
         }
     })
 }

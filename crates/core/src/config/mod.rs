@@ -30,7 +30,7 @@ pub use camera::{CameraBackend, CameraConfig, LensConfig};
 pub use depth_sensor::{DepthBackend, DepthSensorConfig, PoseConfig};
 pub use dff::{DffConfig, FocusMeasure, STEP_PX, WINDOW_PX};
 pub use publish::PublishConfig;
-pub use sim::{LensPreset, SimConfig};
+pub use sim::{LensPreset, RgbdSceneConfig, SimConfig, SimScene};
 pub use sweep::{FrameSize, SweepConfig, SweepDirection, SweepMode, SweepPlanKind};
 
 /// The configuration file of an installed robot.

@@ -1,5 +1,7 @@
 //! `[sim]`: the simulated webcam and Kinect.
 
+use std::path::PathBuf;
+
 use serde::{Deserialize, Serialize};
 
 use super::{invalid, ConfigError};
@@ -40,6 +42,34 @@ impl LensPreset {
     }
 }
 
+/// What the simulated webcam looks at (`sim.scene`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SimScene {
+    /// Seeded textured planes over a wall with a doorway, with exact depth.
+    #[default]
+    Procedural,
+    /// An RGB-D pair (`[sim.rgbd]`): an all-in-focus image and its depth.
+    Rgbd,
+}
+
+/// `[sim.rgbd]`: the RGB-D pair the simulator renders when `sim.scene = "rgbd"`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+pub struct RgbdSceneConfig {
+    /// All-in-focus 8-bit PNG, absolute path; `camera.width`/`height` must be its size.
+    pub rgb: PathBuf,
+    /// Its depth: 16-bit PNG in millimetres or `.npy` float32 metres, absolute path; 0 (or
+    /// NaN) where unknown, which stays unknown in the ground truth.
+    pub depth: PathBuf,
+    /// Focal length of the image in pixels (default: the lens preset's).
+    pub fx_px: Option<f64>,
+    /// Principal point x, pixels (default: the image centre).
+    pub cx_px: Option<f64>,
+    /// Principal point y, pixels (default: the image centre).
+    pub cy_px: Option<f64>,
+}
+
 /// `[sim]`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields, rename_all = "kebab-case")]
@@ -58,6 +88,10 @@ pub struct SimConfig {
     pub unplug_every_frames: u64,
     /// Failed reopen attempts after each simulated unplug before the camera is back.
     pub unplug_reopen_failures: u32,
+    /// `procedural` or `rgbd`.
+    pub scene: SimScene,
+    /// The RGB-D pair of `scene = "rgbd"`.
+    pub rgbd: Option<RgbdSceneConfig>,
 }
 
 impl Default for SimConfig {
@@ -70,7 +104,35 @@ impl Default for SimConfig {
             focus_breathing: 0.0,
             unplug_every_frames: 0,
             unplug_reopen_failures: 2,
+            scene: SimScene::Procedural,
+            rgbd: None,
         }
+    }
+}
+
+impl RgbdSceneConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        for (key, p) in [("sim.rgbd.rgb", &self.rgb), ("sim.rgbd.depth", &self.depth)] {
+            if !p.is_absolute() {
+                return invalid(
+                    key,
+                    format!(
+                        "is {}; give an absolute path (the daemon runs as a service, from /)",
+                        p.display()
+                    ),
+                );
+            }
+        }
+        for (key, v) in [
+            ("sim.rgbd.fx-px", self.fx_px),
+            ("sim.rgbd.cx-px", self.cx_px),
+            ("sim.rgbd.cy-px", self.cy_px),
+        ] {
+            if v.is_some_and(|v| !(v.is_finite() && v > 0.0 && v < 1e6)) {
+                return invalid(key, format!("is {v:?}; use a positive number of pixels"));
+            }
+        }
+        Ok(())
     }
 }
 
@@ -91,6 +153,22 @@ impl SimConfig {
                     super::sweep::MAX_SETTLE_FRAMES
                 ),
             );
+        }
+        match (self.scene, &self.rgbd) {
+            (SimScene::Rgbd, None) => {
+                return invalid(
+                    "sim.scene",
+                    "is \"rgbd\" but there is no [sim.rgbd] with rgb = and depth = paths",
+                )
+            }
+            (SimScene::Procedural, Some(_)) => {
+                return invalid(
+                    "sim.rgbd",
+                    "is set but sim.scene is \"procedural\"; set scene = \"rgbd\" to use it",
+                )
+            }
+            (SimScene::Rgbd, Some(r)) => r.validate()?,
+            (SimScene::Procedural, None) => {}
         }
         if self.unplug_reopen_failures > 1000 {
             return invalid(
