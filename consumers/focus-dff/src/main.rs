@@ -70,7 +70,7 @@ enum Command {
         timeout_s: u64,
     },
     /// Run the consumer's depth from focus on stack records (from `focusctl dump` or
-    /// `focus-sim render`) with this configuration's [dff]; write each record with its depth
+    /// `focus-sim render`) with this configuration's `[dff]`; write each record with its depth
     /// and confidence under --out. `focusctl score` scores the results.
     Offline {
         /// Stack record directories.

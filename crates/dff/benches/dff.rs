@@ -1,9 +1,11 @@
 //! Speed of depth from focus per focus measure on 640×480 stacks of 52 and 10 slices, against a
 //! numpy/OpenCV implementation of the same pipeline run in the same process tree.
 //!
-//! Run: `FOCUSD_BENCH_PYTHON=/work/venvs/bench/bin/python cargo bench -p focus-dff --bench dff`
-//! (without the variable the reference column is skipped). The reference script is
-//! `benches/dff_reference.py` (numpy + opencv-python-headless).
+//! Run: `FOCUSD_BENCH_PYTHON=<python with numpy + opencv-python-headless> cargo bench -p
+//! focusd-dff --bench dff` (without the variable the reference column is skipped). The
+//! reference script is `benches/dff_reference.py`. Each measure runs twice: with the fixed
+//! noise floor and with the noise estimated from the stack (`DffParams::estimate_noise`); the
+//! reference is the same for both.
 #![forbid(unsafe_code)]
 
 use std::path::PathBuf;
@@ -161,59 +163,66 @@ fn main() {
             {
                 continue;
             }
-            let cfg = DffParams::for_measure(measure);
-            let mut dff = DepthFromFocus::new(WIDTH_U32, HEIGHT_U32, cfg.clone()).expect("config");
-            let mut depth = vec![0.0; WIDTH * HEIGHT];
-            let mut conf = vec![0.0; WIDTH * HEIGHT];
-            let mut stats = dff
-                .compute(&view, &lens, &mut depth, &mut conf)
-                .expect("dff");
-            let mut times = Vec::with_capacity(reps);
-            for _ in 0..reps {
-                let t0 = Instant::now();
-                stats = dff
+            for estimate_noise in [false, true] {
+                let cfg = DffParams {
+                    estimate_noise,
+                    ..DffParams::for_measure(measure)
+                };
+                let mut dff =
+                    DepthFromFocus::new(WIDTH_U32, HEIGHT_U32, cfg.clone()).expect("config");
+                let mut depth = vec![0.0; WIDTH * HEIGHT];
+                let mut conf = vec![0.0; WIDTH * HEIGHT];
+                let mut stats = dff
                     .compute(&view, &lens, &mut depth, &mut conf)
                     .expect("dff");
-                times.push(t0.elapsed().as_secs_f64() * 1e3);
-            }
-            let (rust_ms, rust_min) = median_min_ms(times);
-            let (mut err, mut n) = (0.0, 0_u32);
-            for (&d, &t) in depth.iter().zip(&truth) {
-                if d > 0.0 {
-                    err += f64::from((d - t).abs() / t);
-                    n += 1;
+                let mut times = Vec::with_capacity(reps);
+                for _ in 0..reps {
+                    let t0 = Instant::now();
+                    stats = dff
+                        .compute(&view, &lens, &mut depth, &mut conf)
+                        .expect("dff");
+                    times.push(t0.elapsed().as_secs_f64() * 1e3);
                 }
-            }
-            let abs_rel = err / f64::from(n.max(1));
-            let reference = python.as_deref().map(|py| {
-                run_reference(
-                    py,
-                    &stack_path,
-                    &controls,
-                    &cfg,
-                    &lens,
-                    (reps / 3).max(3),
-                    dff.peak_control(),
-                    &tmp,
-                )
-            });
-            let (ref_ms, ratio, agree) = match &reference {
-                Some(Ok(r)) => (
-                    format!("{:.1} / {:.1}", r.median_ms, r.min_ms),
-                    format!("{:.2} / {:.2}", rust_ms / r.median_ms, rust_min / r.min_ms),
-                    format!("{:.1} %", 100.0 * r.agreement),
-                ),
-                Some(Err(e)) => {
-                    eprintln!("{e}");
-                    ("error".into(), "-".into(), "-".into())
+                let (rust_ms, rust_min) = median_min_ms(times);
+                let (mut err, mut n) = (0.0, 0_u32);
+                for (&d, &t) in depth.iter().zip(&truth) {
+                    if d > 0.0 {
+                        err += f64::from((d - t).abs() / t);
+                        n += 1;
+                    }
                 }
-                None => ("-".into(), "-".into(), "-".into()),
-            };
-            println!(
-                "| {slices} | {} | {rust_ms:.1} / {rust_min:.1} | {ref_ms} | {ratio} | {agree} | {:.1} % | {abs_rel:.4} |",
+                let abs_rel = err / f64::from(n.max(1));
+                let reference = python.as_deref().map(|py| {
+                    run_reference(
+                        py,
+                        &stack_path,
+                        &controls,
+                        &cfg,
+                        &lens,
+                        (reps / 3).max(3),
+                        dff.peak_control(),
+                        &tmp,
+                    )
+                });
+                let (ref_ms, ratio, agree) = match &reference {
+                    Some(Ok(r)) => (
+                        format!("{:.1} / {:.1}", r.median_ms, r.min_ms),
+                        format!("{:.2} / {:.2}", rust_ms / r.median_ms, rust_min / r.min_ms),
+                        format!("{:.1} %", 100.0 * r.agreement),
+                    ),
+                    Some(Err(e)) => {
+                        eprintln!("{e}");
+                        ("error".into(), "-".into(), "-".into())
+                    }
+                    None => ("-".into(), "-".into(), "-".into()),
+                };
+                println!(
+                "| {slices} | {}{} | {rust_ms:.1} / {rust_min:.1} | {ref_ms} | {ratio} | {agree} | {:.1} % | {abs_rel:.4} |",
                 measure.pertuz_name(),
+                if estimate_noise { " + noise estimate" } else { "" },
                 100.0 * stats.coverage(),
             );
+            }
         }
     }
     let _ = std::fs::remove_dir_all(&tmp);

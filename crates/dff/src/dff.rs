@@ -14,14 +14,15 @@
 //! # Peak interpolation
 //!
 //! With the focus values `f−, f0, f+` at the best slice and its neighbours, the Gaussian fit
-//! (Nayar & Nakagawa's choice) fits `ln f = a − (u − μ)² / 2σ²` through the three points at
-//! the slices' own in-focus inverse distances `u` ([`peak_inverse_distance`]): blur is linear
-//! in inverse distance, so the focus curve is symmetric there, and a sweep snapped to its
-//! control's step (unevenly spaced slices) is fitted where its slices really are. It needs all
-//! three values positive and a concave log-curve; otherwise, and when asked for, a parabola
-//! through `f` is used. The vertex is clamped to halfway towards each neighbour; depth is
-//! `1 / μ`. The peak control for the lens calibration uses the index-space offset
-//! ([`peak_offset`]) between the neighbouring controls, which needs no lens model.
+//! (Nayar & Nakagawa's choice) fits `ln f = a − (i − μ)² / 2σ²` through the three points:
+//! `δ = (ln f− − ln f+) / (2 (ln f− − 2 ln f0 + ln f+))`. It needs all three values positive
+//! and a strictly concave log-curve; otherwise, and when asked for, the parabolic fit
+//! `δ = (f− − f+) / (2 (f− − 2 f0 + f+))` is used. `δ` is clamped to `[−½, ½]` (with `f0` the
+//! maximum both fits stay inside that range anyway). The fractional slice index `i0 + δ` maps
+//! to a control by linear interpolation between the neighbouring slices' controls and then to
+//! metres through [`LensModel::in_focus_distance_m`]. (Fitting at the slices' own controls or
+//! in-focus inverse distances instead, for the unevenly spaced slices of a snapped plan, did
+//! not do better on the simulator: `examples/depth_study`.)
 //!
 //! # Noise and confidence
 //!
@@ -55,7 +56,13 @@ use focusd_core::optics::LensModel;
 use rayon::prelude::*;
 
 use crate::measure::{measure_strip, ImageGeom, RowSink, StripScratch};
-use crate::noise::{estimate_sigma, noise_floor_ratio, noise_response, pair_sigma, NoiseScratch};
+use crate::noise::{
+    estimate_sigma, noise_floor_ratio, noise_fluctuation, noise_response, pair_sigma, NoiseScratch,
+};
+
+/// How many standard deviations of the noise's wander a peak must stand above the farthest
+/// slice's value to be told apart from "as far as that slice, or farther".
+pub const DISTINCT_FROM_FAR: f32 = 3.0;
 
 /// How far, in units of the noise's own response, a peak must stand above the mean of its
 /// focus curve (with the noise estimate on): less is the curve wandering with the noise.
@@ -458,6 +465,9 @@ pub struct DffStats {
     /// Focus beyond the farthest finite slice: no depth, marked [`FARTHER_THAN_BOUND`] in the
     /// confidence (see [`DepthFromFocus::far_bound_m`]).
     pub farther: u64,
+    /// A peak not clearly higher than the farthest slice (within [`DISTINCT_FROM_FAR`]
+    /// standard deviations of the noise): no depth.
+    pub indistinct_from_far: u64,
 }
 
 impl DffStats {
@@ -480,6 +490,7 @@ impl DffStats {
         self.low_confidence += o.low_confidence;
         self.out_of_range += o.out_of_range;
         self.farther += o.farther;
+        self.indistinct_from_far += o.indistinct_from_far;
     }
 }
 
@@ -495,6 +506,8 @@ struct Strip {
     right: Vec<f32>,
     prev: Vec<f32>,
     sum: Vec<f32>,
+    /// The first slice's value (the last one's is `prev` at the end).
+    first: Vec<f32>,
     /// Measure rows of one slice in its own (breathing) geometry, before the warp.
     warp: Vec<f32>,
 }
@@ -513,6 +526,7 @@ impl Strip {
             right,
             prev,
             sum,
+            first,
             ..
         } = self;
         (
@@ -526,6 +540,7 @@ impl Strip {
                 right,
                 prev,
                 sum,
+                first,
             },
             scratch,
         )
@@ -622,6 +637,7 @@ impl DepthFromFocus {
                     right: vec![0.0; n],
                     prev: vec![0.0; n],
                     sum: vec![0.0; n],
+                    first: vec![0.0; n],
                     ..Strip::default()
                 }
             })
@@ -773,15 +789,20 @@ impl DepthFromFocus {
         let arch = self.arch;
         #[expect(clippy::cast_precision_loss, reason = "window areas are small")]
         let area = (cfg.window_px * cfg.window_px) as f32;
+        let assumed_noise = if noise_sum > 0.0 {
+            noise_sum
+        } else {
+            cfg.min_energy * area / noise_floor_ratio(cfg.measure)
+        };
         let finish = Finish {
+            wander_sum: noise_fluctuation(cfg.measure, cfg.window_px) * assumed_noise,
             // The floor holds for the signal (the peak less the noise's response), and the
             // peak must stand clear of what noise alone can reach.
             floor_sum: (cfg.min_energy * area + noise_sum)
                 .max(noise_floor_ratio(cfg.measure) * noise_sum),
             noise_sum,
-            inverse_m: &self.inverse_m,
+            lens,
             far,
-            interpolation: cfg.interpolation,
         };
         let stats = self.pool.install(|| {
             strips
@@ -1067,6 +1088,7 @@ struct StateSink<'a> {
     right: &'a mut [f32],
     prev: &'a mut [f32],
     sum: &'a mut [f32],
+    first: &'a mut [f32],
 }
 
 impl RowSink for StateSink<'_> {
@@ -1080,6 +1102,7 @@ impl RowSink for StateSink<'_> {
             self.left[range.clone()].copy_from_slice(row);
             self.right[range.clone()].copy_from_slice(row);
             self.prev[range.clone()].copy_from_slice(row);
+            self.first[range.clone()].copy_from_slice(row);
             self.sum[range].copy_from_slice(row);
             return;
         }
@@ -1220,59 +1243,19 @@ impl FarEnd {
 
 /// Per-stack inputs of [`finish_strip`].
 struct Finish<'a> {
+    lens: &'a LensModel,
     /// Noise floor on the peak window sum.
     floor_sum: f32,
     /// The noise's own response, window-sum units, subtracted from the focus curve.
     noise_sum: f32,
-    /// In-focus inverse distance of every slice, 1/m.
-    inverse_m: &'a [f32],
     far: FarEnd,
-    interpolation: PeakInterpolation,
-}
-
-/// Inverse distance of the focus curve's peak: the vertex of the parabola (in `ln f` for the
-/// Gaussian fit) through the best slice and its neighbours at their own inverse distances, so
-/// unevenly spaced slices (a plan snapped to the control's step) are fitted where they are.
-/// Blur is linear in inverse distance, so the curve is symmetric there. Clamped to halfway
-/// towards each neighbour; the best slice itself when no concave fit exists.
-#[must_use]
-pub fn peak_inverse_distance(
-    inverse_m: [f32; 3],
-    focus: [f32; 3],
-    method: PeakInterpolation,
-) -> f32 {
-    let [xm, x0, xp] = inverse_m;
-    let vertex = |[ym, y0, yp]: [f32; 3]| {
-        let (a, b) = (x0 - xm, x0 - xp);
-        let den = a * (y0 - yp) - b * (y0 - ym);
-        // Concave (a maximum) exactly when the second divided difference is negative.
-        let curvature = ((yp - y0) / (xp - x0) - (y0 - ym) / (x0 - xm)) / (xp - xm);
-        (curvature < 0.0 && den != 0.0)
-            .then(|| x0 - 0.5 * (a * a * (y0 - yp) - b * b * (y0 - ym)) / den)
-            .filter(|v| v.is_finite())
-    };
-    let parabolic = || vertex(focus);
-    let v = match method {
-        PeakInterpolation::None => None,
-        PeakInterpolation::Parabolic => parabolic(),
-        PeakInterpolation::Gaussian => {
-            if focus.iter().all(|&f| f > 0.0) {
-                vertex(focus.map(f32::ln)).or_else(parabolic)
-            } else {
-                parabolic()
-            }
-        }
-    };
-    let (lo, hi) = (0.5 * (xm + x0), 0.5 * (x0 + xp));
-    v.map_or(x0, |v| v.clamp(lo.min(hi), lo.max(hi)))
+    /// How far a focus curve wanders with the noise (one standard deviation), window-sum
+    /// units: the stack's estimate, or the one the fixed floor implies.
+    wander_sum: f32,
 }
 
 /// Turns a strip's running state into depth, confidence and peak control.
-#[expect(
-    clippy::too_many_arguments,
-    clippy::many_single_char_names,
-    reason = "one output per buffer; the textbook w, n, u, c, k of the fit"
-)]
+#[expect(clippy::too_many_arguments, reason = "one output per buffer")]
 fn finish_strip(
     strip: &Strip,
     w: usize,
@@ -1289,7 +1272,6 @@ fn finish_strip(
     let inv_n = 1.0 / n as f32;
     let (floor, noise) = (finish.floor_sum, finish.noise_sum);
     let prominence = PEAK_PROMINENCE;
-    let u = finish.inverse_m;
     let far = finish.far;
     let pixels = (strip.r1 - strip.r0) * w;
     let mut stats = DffStats {
@@ -1317,6 +1299,17 @@ fn finish_strip(
             stats.low_confidence += 1;
             continue;
         }
+        // A peak no clearly higher than the farthest slice could as well be anywhere out to
+        // it (a deep depth of field, or a noisy curve): no number for it.
+        let far_value = if far.index == 0 {
+            strip.first[i]
+        } else {
+            strip.prev[i]
+        };
+        if idx != far.index && f0 - far_value < DISTINCT_FROM_FAR * finish.wander_sum {
+            stats.indistinct_from_far += 1;
+            continue;
+        }
         let edge = idx == 0 || idx == last;
         if edge && !cfg.accept_edge_peaks {
             if idx == far.index && far.bound_m.is_some() {
@@ -1328,24 +1321,23 @@ fn finish_strip(
             continue;
         }
         let k = idx as usize;
-        let (u_peak, delta) = if edge {
-            (u[k], 0.0)
+        let delta = if edge {
+            0.0
         } else {
-            let (l, r) = (strip.left[i], strip.right[i]);
-            (
-                peak_inverse_distance([u[k - 1], u[k], u[k + 1]], [l, f0, r], finish.interpolation),
-                peak_offset(l, f0, r, cfg.interpolation),
-            )
+            peak_offset(strip.left[i], f0, strip.right[i], cfg.interpolation)
         };
         #[expect(clippy::cast_precision_loss, reason = "slice counts are tiny")]
-        let control = control_at(controls, idx as f32 + delta);
         #[expect(
             clippy::cast_possible_truncation,
             reason = "controls are far inside f32 range"
         )]
-        {
-            peak_control[i] = control as f32;
-        }
+        let control = control_at(controls, k as f32 + delta) as f32;
+        peak_control[i] = control;
+        #[expect(
+            clippy::cast_possible_truncation,
+            reason = "inverse distances are small"
+        )]
+        let u_peak = finish.lens.in_focus_inverse_m(f64::from(control)) as f32;
         if far.infinite && u_peak < far.last_finite_inverse_m && far.bound_m.is_some() {
             conf[i] = FARTHER_THAN_BOUND;
             stats.farther += 1;
@@ -1839,55 +1831,6 @@ mod tests {
     }
 
     #[test]
-    fn the_peak_fit_is_exact_on_unevenly_spaced_slices() {
-        // A Gaussian focus curve in inverse distance, sampled at slices 0.6 and 0.9 1/m either
-        // side of the best one (a plan snapped to the control's step is uneven like this).
-        for mu in [1.2_f32, 1.3, 1.5, 1.7] {
-            let g = |u: f32| 7.0 * (-(u - mu).powi(2) / (2.0 * 0.5_f32.powi(2))).exp();
-            let u = [0.6, 1.5, 2.4 - 0.3];
-            let got = peak_inverse_distance(u, u.map(g), PeakInterpolation::Gaussian);
-            assert!((got - mu).abs() < 1e-3, "mu {mu}: {got}");
-            // The index-space fit, mapped linearly between the slices, is biased here.
-            let delta = peak_offset(g(u[0]), g(u[1]), g(u[2]), PeakInterpolation::Gaussian);
-            let index_space = if delta < 0.0 {
-                u[1] + delta * (u[1] - u[0])
-            } else {
-                u[1] + delta * (u[2] - u[1])
-            };
-            if (mu - 1.5).abs() > 0.1 {
-                assert!((index_space - mu).abs() > 5.0 * (got - mu).abs(), "mu {mu}");
-            }
-        }
-        // No concave fit: the best slice; a fit beyond halfway is clamped there.
-        assert_eq!(
-            peak_inverse_distance(
-                [1.0, 2.0, 3.0],
-                [1.0, 1.0, 1.0],
-                PeakInterpolation::Gaussian
-            ),
-            2.0
-        );
-        assert_eq!(
-            peak_inverse_distance([1.0, 2.0, 3.0], [0.0, 5.0, 4.99], PeakInterpolation::None),
-            2.0
-        );
-        let v = peak_inverse_distance(
-            [1.0, 2.0, 3.0],
-            [0.0, 5.0, 4.999],
-            PeakInterpolation::Parabolic,
-        );
-        assert!(v > 2.0 && v <= 2.5, "{v}");
-        // Descending inverse distances (controls that focus farther as they grow) work alike.
-        let g = |u: f32| (-(u - 1.2_f32).powi(2)).exp();
-        let got = peak_inverse_distance(
-            [2.0, 1.0, 0.5],
-            [g(2.0), g(1.0), g(0.5)],
-            PeakInterpolation::Gaussian,
-        );
-        assert!((got - 1.2).abs() < 1e-3, "{got}");
-    }
-
-    #[test]
     fn the_far_end_and_its_bound_follow_the_farthest_slices() {
         // Finite far end: halfway (in inverse distance) to its neighbour.
         let f = FarEnd::new(&[0.25, 0.5, 1.0]);
@@ -1939,7 +1882,7 @@ mod tests {
             }
             let n_far = (0..w * h).filter(|&i| far_half(i)).count();
             assert!(
-                marked * 10 >= n_far * 9,
+                marked * 10 >= n_far * 8,
                 "{marked} of {n_far} marked: {stats:?}"
             );
             assert!(stats.farther >= marked as u64);

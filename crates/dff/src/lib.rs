@@ -31,7 +31,7 @@ pub mod noise;
 pub mod synthetic;
 
 pub use dff::{
-    peak_inverse_distance, peak_offset, DepthFromFocus, DffError, DffParams, DffParamsError,
-    DffStats, FocalStack, FocalStackError, PeakInterpolation, SliceAlignment, PEAK_PROMINENCE,
+    peak_offset, DepthFromFocus, DffError, DffParams, DffParamsError, DffStats, FocalStack,
+    FocalStackError, PeakInterpolation, SliceAlignment, DISTINCT_FROM_FAR, PEAK_PROMINENCE,
 };
 pub use focusd_core::config::FocusMeasure;

@@ -8,7 +8,7 @@
 //! texture raise only the tail the median ignores, though a slice whose whole view is sharp
 //! and finely textured still reads high. A second estimate per pair of neighbouring slices,
 //! from the difference of their responses, sees no texture wherever the focus change did not
-//! alter the image (see [`pair_sigma`]). Each slice reports the smallest of its own and its two
+//! alter the image (`pair_sigma`). Each slice reports the smallest of its own and its two
 //! pairs' (texture can only raise either); the stack's noise is the median over the pairs,
 //! which the few pairs whose focus change altered most of the image cannot move.
 //!
@@ -137,6 +137,24 @@ pub fn noise_floor_ratio(measure: FocusMeasure) -> f32 {
     }
 }
 
+/// Standard deviation of a focus measure's window mean on white noise, in units of its mean
+/// ([`noise_response`]), for a window of `window_px`: measured at 9 pixels on 300 000 pixels
+/// (modified Laplacian 0.098, Tenengrad 0.22, variance of Laplacian 0.24, grey-level variance
+/// 0.17) and scaled with the window's side (the number of independent samples grows with its
+/// area). How much a focus curve wanders from slice to slice on a noisy sensor.
+#[must_use]
+pub fn noise_fluctuation(measure: FocusMeasure, window_px: u32) -> f32 {
+    let at_9 = match measure {
+        FocusMeasure::ModifiedLaplacian => 0.098,
+        FocusMeasure::Tenengrad => 0.22,
+        FocusMeasure::VarianceOfLaplacian => 0.24,
+        FocusMeasure::GreyLevelVariance => 0.17,
+    };
+    #[expect(clippy::cast_precision_loss, reason = "window sides ≤ 63")]
+    let scale = 9.0 / window_px.max(1) as f32;
+    at_9 * scale
+}
+
 #[cfg(test)]
 #[expect(
     clippy::cast_precision_loss,
@@ -211,6 +229,32 @@ mod tests {
             assert!((est / sigma - 1.0).abs() < 0.2, "textured σ {sigma}: {est}");
         }
         assert_eq!(estimate_sigma(&[0; 6], geom(2, 1), &mut scratch), None);
+    }
+
+    #[test]
+    fn every_measure_wanders_by_its_stated_fluctuation_on_noise() {
+        let (w, h) = (320, 240);
+        let noisy = image(w, h, 4.0, |_, _| 128.0);
+        for measure in FocusMeasure::ALL {
+            for window in [9_usize, 15] {
+                let m = measure_image(&noisy, w, h, measure, window, 2);
+                // Window means on a grid a window apart: independent samples.
+                let v: Vec<f32> = (window..h - window)
+                    .step_by(window)
+                    .flat_map(|y| (window..w - window).step_by(window).map(move |x| (x, y)))
+                    .map(|(x, y)| m[y * w + x])
+                    .collect();
+                let mean = v.iter().sum::<f32>() / v.len() as f32;
+                let sd =
+                    (v.iter().map(|x| (x - mean).powi(2)).sum::<f32>() / v.len() as f32).sqrt();
+                let stated =
+                    noise_fluctuation(measure, window as u32) * noise_response(measure, 4.0);
+                assert!(
+                    (sd / stated - 1.0).abs() < 0.35,
+                    "{measure:?} window {window}: measured {sd}, stated {stated}"
+                );
+            }
+        }
     }
 
     #[test]

@@ -88,7 +88,7 @@ pub struct SliceRecord {
     pub file: String,
     /// Focus control value requested.
     pub focus_requested: i32,
-    /// Focus control value the device read back (fractional for rendered stacks: the exact
+    /// Focus control value the device read back (for rendered stacks: the exact
     /// control the renderer used).
     pub focus_control: f64,
     /// Where the lens focuses at that control, metres (none without a lens model; infinite

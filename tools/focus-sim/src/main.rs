@@ -49,7 +49,7 @@ struct RenderArgs {
     /// on APS-C: shallow depth of field).
     #[arg(long, value_enum, default_value = "c920")]
     preset: LensPreset,
-    /// Daemon configuration whose [sweep] plans the slices (default: the built-in [sweep]).
+    /// Daemon configuration whose `[sweep]` plans the slices (default: the built-in one).
     #[arg(long)]
     config: Option<PathBuf>,
     /// Number of slices (overrides sweep.slices).
@@ -170,7 +170,7 @@ fn build_config(a: &RenderArgs) -> Result<SimRig> {
     Ok(cfg)
 }
 
-/// The sweep the daemon would run: `--config`'s [sweep] (or the defaults) with the flags on
+/// The sweep the daemon would run: `--config`'s `[sweep]` (or the defaults) with the flags on
 /// top, validated like any configuration.
 fn sweep_config(a: &RenderArgs) -> Result<SweepConfig> {
     let mut cfg = match &a.config {

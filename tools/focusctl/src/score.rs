@@ -29,7 +29,7 @@ pub struct ScoreArgs {
         default_value = "0.3,0.5,0.75,1,1.5,2,3,4,6"
     )]
     bins_m: Vec<f32>,
-    /// Also write score.md, score.json and <record>_error.png here.
+    /// Also write `score.md`, `score.json` and `RECORD_error.png` here.
     #[arg(long, short)]
     out: Option<PathBuf>,
 }
