@@ -7,8 +7,12 @@
 //!    RMSE and coverage over every pixel, and the pixels whose true depth lies beyond the
 //!    sweep's farthest finite slice: how many got a finite depth, how many of those were more
 //!    than 25 % wrong, how many were marked "farther than".
-//! 2. **Noise**: the simulator's default noisy sensor against the same scene noise-free, with
-//!    the noise estimate on and off (the default: a fixed noise floor, the raw confidence).
+//! 2. **Noise**: the simulator's default noisy sensor against the same scene noise-free, at
+//!    the default plan and N = 16, with the noise estimate on and off (the default: a fixed
+//!    noise floor, the raw confidence).
+//!
+//! The last plan row of each scene fixes the modified Laplacian's tap at 2 pixels: the
+//! consumer's behaviour before `dff.step-from-sweep`.
 //!
 //! `cargo run --release -p focusd-dff --example depth_study [FIRST_SEED] [SEEDS]`
 //! (default seeds 10, 11, 12: not the ones the defaults were chosen on).
@@ -134,6 +138,10 @@ fn main() {
     let first = args.next().flatten().unwrap_or(10);
     let count = args.next().flatten().unwrap_or(3);
     let defaults = DffParams::from_config(&DffConfig::default());
+    let fixed_step = DffParams {
+        step_from_sweep: false,
+        ..defaults.clone()
+    };
     println!(
         "depth_study: focusd-sim planes scenes, 640x480, seeds {first}..{}; default [dff] \
          (noise estimate off unless said)",
@@ -173,8 +181,14 @@ fn main() {
                 let r = run(&mut cam, &lens, controls, &truth, defaults.clone());
                 row(&format!("{} · {seed} · {name}", preset.name()), &r);
             }
-            // Noise: the depth-of-field plan, noisy vs clean, estimate on and off.
-            let controls = plan(&cam, SweepPlanKind::DepthOfField, 16);
+            // The same even plan with the tap distance fixed at 2 (before step-from-sweep).
+            let r = run(&mut cam, &lens, &plans[0].1, &truth, fixed_step.clone());
+            row(
+                &format!("{} · {seed} · even-control 16, step-px 2", preset.name()),
+                &r,
+            );
+            // Noise: the default plan, noisy vs clean, estimate on and off.
+            let controls = plan(&cam, SweepConfig::default().plan, 16);
             let (fixed, estimated) = (
                 DffParams {
                     estimate_noise: false,
@@ -194,7 +208,7 @@ fn main() {
         }
     }
     println!();
-    println!("## Noise (depth-of-field plan, N = 16)");
+    println!("## Noise (the default plan, N = 16)");
     println!();
     println!(
         "| preset · seed | estimate | σ̂ noisy (luma DN) | coverage noisy / clean | AbsRel noisy / \

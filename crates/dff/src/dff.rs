@@ -105,6 +105,8 @@ pub struct DffParams {
     /// Tap distance of the modified Laplacian (Nayar's `step`), 1–4 pixels: larger steps
     /// respond to coarser texture, which survives better in smooth or low-contrast surfaces.
     pub step_px: u32,
+    /// Replace `step_px` per stack by [`sweep_step_px`] (the sweep's blur change per slice).
+    pub step_from_sweep: bool,
     /// Peak refinement between slices.
     pub interpolation: PeakInterpolation,
     /// Noise floor on the peak focus energy (window mean, luma in grey levels); pixels below it
@@ -134,6 +136,7 @@ impl DffParams {
             measure: d.measure,
             window_px: d.window_px,
             step_px: d.step_px,
+            step_from_sweep: d.step_from_sweep,
             interpolation: PeakInterpolation::Gaussian,
             min_energy: d.min_energy(),
             estimate_noise: d.estimate_noise,
@@ -154,6 +157,7 @@ impl DffParams {
             measure,
             window_px: 9,
             step_px: 2,
+            step_from_sweep: false,
             interpolation: PeakInterpolation::Gaussian,
             min_energy: measure.default_min_energy(),
             estimate_noise: false,
@@ -573,6 +577,7 @@ pub struct DepthFromFocus {
     pair_samples: Vec<f32>,
     noise_sigma: Option<f32>,
     far_bound_m: Option<f32>,
+    step_used: u32,
 }
 
 impl DepthFromFocus {
@@ -658,6 +663,7 @@ impl DepthFromFocus {
             pair_samples: Vec::new(),
             noise_sigma: None,
             far_bound_m: None,
+            step_used: 0,
         })
     }
 
@@ -691,6 +697,12 @@ impl DepthFromFocus {
     #[must_use]
     pub fn peak_control(&self) -> &[f32] {
         &self.peak_control
+    }
+
+    /// The modified Laplacian's tap distance the last [`compute`](Self::compute) used.
+    #[must_use]
+    pub fn step_used_px(&self) -> u32 {
+        self.step_used
     }
 
     /// The stack's noise from the last [`compute`](Self::compute): the smallest per-slice
@@ -762,19 +774,7 @@ impl DepthFromFocus {
             format: stack.format,
         };
         let noise_sum = self.estimate_noise(stack, geom);
-        self.inverse_m.clear();
-        #[expect(
-            clippy::cast_possible_truncation,
-            reason = "inverse distances are small"
-        )]
-        self.inverse_m.extend(
-            stack
-                .controls
-                .iter()
-                .map(|&c| lens.in_focus_inverse_m(f64::from(c)) as f32),
-        );
-        let far = FarEnd::new(&self.inverse_m);
-        self.far_bound_m = far.bound_m;
+        let far = self.far_end(stack.controls, lens);
         let alignment = self
             .cfg
             .alignment
@@ -782,28 +782,18 @@ impl DepthFromFocus {
             .filter(|_| aligned)
             .map(|a| (a.cy_px, a.scale.as_slice()));
         let cfg = &self.cfg;
+        let step = if cfg.step_from_sweep {
+            sweep_step_px(lens, stack.controls)
+        } else {
+            cfg.step_px
+        } as usize;
+        self.step_used = u32::try_from(step).unwrap_or(u32::MAX);
         let half = (cfg.window_px / 2) as usize;
         let (x0_all, fx_all) = (&self.align_x0, &self.align_fx);
         let chunk = STRIP_ROWS * w;
         let strips = &mut self.strips;
         let arch = self.arch;
-        #[expect(clippy::cast_precision_loss, reason = "window areas are small")]
-        let area = (cfg.window_px * cfg.window_px) as f32;
-        let assumed_noise = if noise_sum > 0.0 {
-            noise_sum
-        } else {
-            cfg.min_energy * area / noise_floor_ratio(cfg.measure)
-        };
-        let finish = Finish {
-            wander_sum: noise_fluctuation(cfg.measure, cfg.window_px) * assumed_noise,
-            // The floor holds for the signal (the peak less the noise's response), and the
-            // peak must stand clear of what noise alone can reach.
-            floor_sum: (cfg.min_energy * area + noise_sum)
-                .max(noise_floor_ratio(cfg.measure) * noise_sum),
-            noise_sum,
-            lens,
-            far,
-        };
+        let finish = Finish::new(cfg, noise_sum, lens, far);
         let stats = self.pool.install(|| {
             strips
                 .par_iter_mut()
@@ -817,7 +807,7 @@ impl DepthFromFocus {
                         geom,
                         measure: cfg.measure,
                         half,
-                        step: cfg.step_px as usize,
+                        step,
                         alignment,
                         x0_all,
                         fx_all,
@@ -830,6 +820,23 @@ impl DepthFromFocus {
                 })
         });
         Ok(stats)
+    }
+
+    /// The stack's far end from its slices' in-focus inverse distances (kept for the bound).
+    fn far_end(&mut self, controls: &[i32], lens: &LensModel) -> FarEnd {
+        self.inverse_m.clear();
+        #[expect(
+            clippy::cast_possible_truncation,
+            reason = "inverse distances are small"
+        )]
+        self.inverse_m.extend(
+            controls
+                .iter()
+                .map(|&c| lens.in_focus_inverse_m(f64::from(c)) as f32),
+        );
+        let far = FarEnd::new(&self.inverse_m);
+        self.far_bound_m = far.bound_m;
+        far
     }
 
     /// Estimates every slice's noise (in parallel) and returns the measure's response to the
@@ -910,6 +917,38 @@ impl DepthFromFocus {
         }
         Ok(true)
     }
+}
+
+/// The modified Laplacian's tap distance for a sweep: half the median blur change (pixels)
+/// between neighbouring slices, within 2–4. The measure's response to a point then falls by
+/// about half from one slice to the next, which the three-point peak fit needs: with steps of
+/// ≈ 7 px of blur (16 slices on the `dslr` lens) a 2-pixel tap sees only the in-focus slice,
+/// with ≈ 2 px (51 slices) a 4-pixel tap blurs neighbouring peaks together (measured with
+/// `examples/depth_study`).
+#[must_use]
+pub fn sweep_step_px(lens: &LensModel, controls: &[i32]) -> u32 {
+    let per_inverse_m = lens.blur_px_per_inverse_m();
+    let mut steps: Vec<f64> = controls
+        .windows(2)
+        .map(|w| {
+            let du =
+                lens.in_focus_inverse_m(f64::from(w[1])) - lens.in_focus_inverse_m(f64::from(w[0]));
+            per_inverse_m * du.abs()
+        })
+        .filter(|b| b.is_finite())
+        .collect();
+    if steps.is_empty() {
+        return 2;
+    }
+    let mid = steps.len() / 2;
+    let median = *steps.select_nth_unstable_by(mid, f64::total_cmp).1;
+    #[expect(
+        clippy::cast_possible_truncation,
+        clippy::cast_sign_loss,
+        reason = "clamped to 2–4"
+    )]
+    let step = (median / 2.0).round().clamp(2.0, 4.0) as u32;
+    step
 }
 
 fn check_monotonic(controls: &[i32]) -> Result<(), DffError> {
@@ -1252,6 +1291,30 @@ struct Finish<'a> {
     /// How far a focus curve wanders with the noise (one standard deviation), window-sum
     /// units: the stack's estimate, or the one the fixed floor implies.
     wander_sum: f32,
+}
+
+impl<'a> Finish<'a> {
+    /// The thresholds for one stack: `noise_sum` is the measure's response to the estimated
+    /// noise (window-sum units; 0 without an estimate, when the fixed floor implies one).
+    fn new(cfg: &DffParams, noise_sum: f32, lens: &'a LensModel, far: FarEnd) -> Self {
+        #[expect(clippy::cast_precision_loss, reason = "window areas are small")]
+        let area = (cfg.window_px * cfg.window_px) as f32;
+        let assumed_noise = if noise_sum > 0.0 {
+            noise_sum
+        } else {
+            cfg.min_energy * area / noise_floor_ratio(cfg.measure)
+        };
+        Self {
+            wander_sum: noise_fluctuation(cfg.measure, cfg.window_px) * assumed_noise,
+            // The floor holds for the signal (the peak less the noise's response), and the
+            // peak must stand clear of what noise alone can reach.
+            floor_sum: (cfg.min_energy * area + noise_sum)
+                .max(noise_floor_ratio(cfg.measure) * noise_sum),
+            noise_sum,
+            lens,
+            far,
+        }
+    }
 }
 
 /// Turns a strip's running state into depth, confidence and peak control.
@@ -1828,6 +1891,23 @@ mod tests {
             ),
             Err(DffParamsError::Window(4))
         ));
+    }
+
+    #[test]
+    fn the_tap_distance_follows_the_blur_change_per_slice() {
+        let even = |n: i32| {
+            (0..n)
+                .map(|i| i * 250 / (n - 1) / 5 * 5)
+                .collect::<Vec<_>>()
+        };
+        // dslr: ≈ 107 px of blur over the range; 16 slices ≈ 7 px apart, 51 ≈ 2 px.
+        assert_eq!(sweep_step_px(&LensModel::dslr(), &even(16)), 4);
+        assert_eq!(sweep_step_px(&LensModel::dslr(), &even(51)), 2);
+        assert_eq!(sweep_step_px(&LensModel::dslr(), &even(9)), 4);
+        // c920: ≈ 15 px over the whole range, 1 px per slice at 16.
+        assert_eq!(sweep_step_px(&LensModel::c920(), &even(16)), 2);
+        let mid = sweep_step_px(&LensModel::dslr(), &even(26));
+        assert!((2..=3).contains(&mid), "{mid}");
     }
 
     #[test]

@@ -31,7 +31,8 @@ pub mod noise;
 pub mod synthetic;
 
 pub use dff::{
-    peak_offset, DepthFromFocus, DffError, DffParams, DffParamsError, DffStats, FocalStack,
-    FocalStackError, PeakInterpolation, SliceAlignment, DISTINCT_FROM_FAR, PEAK_PROMINENCE,
+    peak_offset, sweep_step_px, DepthFromFocus, DffError, DffParams, DffParamsError, DffStats,
+    FocalStack, FocalStackError, PeakInterpolation, SliceAlignment, DISTINCT_FROM_FAR,
+    PEAK_PROMINENCE,
 };
 pub use focusd_core::config::FocusMeasure;

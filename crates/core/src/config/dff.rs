@@ -114,6 +114,9 @@ pub struct DffConfig {
     pub bands: u32,
     /// Tap distance of the modified Laplacian in pixels (1–4); larger steps see coarser texture.
     pub step_px: u32,
+    /// Choose the tap distance from the sweep instead: the blur change between neighbouring
+    /// slices, halved, within 2–4 pixels (a sparse sweep wants coarser texture).
+    pub step_from_sweep: bool,
     /// Noise floor on the peak focus energy (window mean, grey levels); absent = the measure's
     /// own default. With `estimate-noise` the floor also rises with the stack's own noise.
     pub min_energy: Option<f32>,
@@ -136,6 +139,7 @@ impl Default for DffConfig {
             min_confidence: 0.4,
             bands: 16,
             step_px: 2,
+            step_from_sweep: true,
             min_energy: None,
             estimate_noise: false,
             band_quantile: 0.05,

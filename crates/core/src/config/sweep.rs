@@ -54,7 +54,7 @@ pub enum SweepPlanKind {
     /// from the camera's lens model; even in control where no lens model is known.
     DepthOfField,
     /// Even in control value over the whole control range (the default until the
-    /// depth-of-field plan also beats it on a webcam's lens; see README, "Depth from focus").
+    /// depth-of-field plan beats it; see README, "Depth from focus").
     #[default]
     EvenControl,
 }
