@@ -4,7 +4,6 @@
 use anyhow::{Context, Result};
 use focusd_core::config::{CameraBackend, Config, DepthBackend, SimScene};
 use focusd_core::device::{Camera, DepthSensor};
-use focusd_core::geometry::Intrinsics;
 use focusd_sim::{SceneKind, SimCamera, SimKinect, SimRig};
 
 /// The simulated rig the `[sim]` and `[camera]` sections describe.
@@ -34,19 +33,13 @@ fn sim_scene(cfg: &Config) -> SceneKind {
             let f = r
                 .fx_px
                 .unwrap_or_else(|| cfg.sim.preset.lens_model(w).lens.focal_length_px());
-            SceneKind::Rgbd {
-                rgb: r.rgb.clone(),
-                depth: r.depth.clone(),
-                intrinsics: Some(Intrinsics {
-                    width: w,
-                    height: h,
-                    fx: f,
-                    fy: f,
-                    cx: r.cx_px.unwrap_or((f64::from(w) - 1.0) / 2.0),
-                    cy: r.cy_px.unwrap_or((f64::from(h) - 1.0) / 2.0),
-                    distortion: [0.0; 5],
-                }),
-            }
+            SceneKind::rgbd(
+                r.rgb.clone(),
+                r.depth.clone(),
+                (w, h),
+                f,
+                (r.cx_px, r.cy_px),
+            )
         }
         _ => SceneKind::Planes,
     }

@@ -83,13 +83,7 @@ impl LensModel {
     /// The (fractional) control value that focuses at `distance_m`.
     #[must_use]
     pub fn control_for_distance(&self, distance_m: f64) -> f64 {
-        let f = self.lens.focal_length_mm;
-        let s = distance_m * 1000.0;
-        let v = f * s / (s - f);
-        let m = &self.focus;
-        let dv = m.sensor_distance_at_max_mm - m.sensor_distance_at_min_mm;
-        f64::from(m.control_min)
-            + (v - m.sensor_distance_at_min_mm) / dv * f64::from(m.control_max - m.control_min)
+        self.control_for_inverse_distance(1.0 / distance_m)
     }
 
     /// The (fractional) control value that focuses at inverse distance `inverse_m` (1/m; `0`

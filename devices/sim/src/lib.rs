@@ -74,12 +74,40 @@ pub enum SceneKind {
         /// 8-bit RGB (or grey) PNG, taken as linear intensity.
         rgb: PathBuf,
         /// Depth: 16-bit PNG in millimetres, or `.npy` float32/float64 in metres, same size
-        /// as `rgb`; `0` (or non-finite) marks invalid pixels, which get the farthest depth.
+        /// as `rgb`; `0` (or non-finite) marks invalid pixels: the renderer draws them at the
+        /// farthest depth, the ground truth and the fake Kinect keep them invalid.
         depth: PathBuf,
         /// Intrinsics of the RGB-D image; `None`: the lens's `fx = fy`, centred principal
         /// point.
         intrinsics: Option<Intrinsics>,
     },
+}
+
+impl SceneKind {
+    /// An RGB-D scene of a `width × height` image with focal length `fx_px` (`fx = fy`) and a
+    /// principal point that defaults to the image centre, no distortion.
+    #[must_use]
+    pub fn rgbd(
+        rgb: PathBuf,
+        depth: PathBuf,
+        (width, height): (u32, u32),
+        fx_px: f64,
+        (cx_px, cy_px): (Option<f64>, Option<f64>),
+    ) -> Self {
+        Self::Rgbd {
+            rgb,
+            depth,
+            intrinsics: Some(Intrinsics {
+                width,
+                height,
+                fx: fx_px,
+                fy: fx_px,
+                cx: cx_px.unwrap_or((f64::from(width) - 1.0) / 2.0),
+                cy: cy_px.unwrap_or((f64::from(height) - 1.0) / 2.0),
+                distortion: [0.0; 5],
+            }),
+        }
+    }
 }
 
 /// Everything that defines a simulated rig. Two objects built from equal configs produce

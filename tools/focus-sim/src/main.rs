@@ -20,7 +20,6 @@ use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 use focusd_core::config::{Config, LensPreset, SweepConfig, SweepPlanKind};
 use focusd_core::device::{Camera, DepthSensor};
-use focusd_core::geometry::Intrinsics;
 use focusd_node::process::{self, Exit, Failure, OrExit};
 use focusd_record::{
     slice_file, DepthSensorRecord, LensRecord, Record, RecordMeta, SliceRecord, TransformRecord,
@@ -149,20 +148,7 @@ fn build_config(a: &RenderArgs) -> Result<SimRig> {
             cfg.height = h;
             let f =
                 a.fx.unwrap_or_else(|| cfg.lens_model().lens.focal_length_px());
-            let intrinsics = Intrinsics {
-                width: w,
-                height: h,
-                fx: f,
-                fy: f,
-                cx: a.cx.unwrap_or((f64::from(w) - 1.0) / 2.0),
-                cy: a.cy.unwrap_or((f64::from(h) - 1.0) / 2.0),
-                distortion: [0.0; 5],
-            };
-            cfg.scene = SceneKind::Rgbd {
-                rgb: rgb.clone(),
-                depth: depth.clone(),
-                intrinsics: Some(intrinsics),
-            };
+            cfg.scene = SceneKind::rgbd(rgb.clone(), depth.clone(), (w, h), f, (a.cx, a.cy));
         }
         (Some(_), None) => bail!("--rgb needs --depth D.png (16-bit mm) or D.npy (float32 m)"),
         (None, Some(_)) => bail!("--depth needs --rgb X.png (the all-in-focus image)"),
