@@ -43,10 +43,11 @@ pub fn offline(cfg: &Config, opts: &OfflineOptions) -> Result<(), Failure> {
             ),
         ));
     }
-    let mut names = HashSet::new();
+    let mut seen = HashSet::new();
+    let mut names = Vec::with_capacity(opts.records.len());
     for r in &opts.records {
         let name = record_name(r).or_exit(Exit::Config)?;
-        if !names.insert(name.clone()) {
+        if !seen.insert(name.clone()) {
             return Err(Failure::new(
                 Exit::Config,
                 anyhow!(
@@ -55,10 +56,11 @@ pub fn offline(cfg: &Config, opts: &OfflineOptions) -> Result<(), Failure> {
                 ),
             ));
         }
+        names.push(name);
     }
     let params = DffParams::from_config(&cfg.dff);
     let mut dff: Option<DepthFromFocus> = None;
-    for path in &opts.records {
+    for (path, name) in opts.records.iter().zip(&names) {
         let rec = Record::read(path)
             .with_context(|| format!("cannot read the stack record {}", path.display()))
             .or_exit(Exit::Config)?;
@@ -71,7 +73,7 @@ pub fn offline(cfg: &Config, opts: &OfflineOptions) -> Result<(), Failure> {
         out.meta.depth_method = Some(opts.method.clone());
         out.meta.depth_far_bound_m = far_bound;
         out.depth = Some(map);
-        let dest = opts.out.join(record_name(path).or_exit(Exit::Config)?);
+        let dest = opts.out.join(name);
         out.write(&dest)
             .with_context(|| format!("cannot write {}", dest.display()))
             .or_exit(Exit::Runtime)?;

@@ -286,7 +286,9 @@ impl Consumer<'_> {
             if let Some(k) = &cam {
                 hdr.intrinsics = (*k).into();
             }
-            if let Some(bound) = p.dff.far_bound_m().filter(|_| r.is_ok()) {
+            // The bound describes the pixels marked farther; without any it says nothing.
+            let marked = r.as_ref().is_ok_and(|s| s.farther > 0);
+            if let Some(bound) = p.dff.far_bound_m().filter(|_| marked) {
                 hdr.flags |= DEPTH_FLAG_FAR_BOUND;
                 hdr.far_bound_m = bound;
             }

@@ -57,7 +57,8 @@ use rayon::prelude::*;
 
 use crate::measure::{measure_strip, ImageGeom, RowSink, StripScratch};
 use crate::noise::{
-    estimate_sigma, noise_floor_ratio, noise_fluctuation, noise_response, pair_sigma, NoiseScratch,
+    estimate_sigma, median, noise_floor_ratio, noise_fluctuation, noise_response, pair_sigma,
+    NoiseScratch,
 };
 
 /// How many standard deviations of the noise's wander a peak must stand above the farthest
@@ -577,7 +578,6 @@ pub struct DepthFromFocus {
     pair_samples: Vec<f32>,
     noise_sigma: Option<f32>,
     far_bound_m: Option<f32>,
-    step_used: u32,
 }
 
 impl DepthFromFocus {
@@ -663,7 +663,6 @@ impl DepthFromFocus {
             pair_samples: Vec::new(),
             noise_sigma: None,
             far_bound_m: None,
-            step_used: 0,
         })
     }
 
@@ -699,23 +698,11 @@ impl DepthFromFocus {
         &self.peak_control
     }
 
-    /// The modified Laplacian's tap distance the last [`compute`](Self::compute) used.
-    #[must_use]
-    pub fn step_used_px(&self) -> u32 {
-        self.step_used
-    }
-
     /// The stack's noise from the last [`compute`](Self::compute): the smallest per-slice
     /// estimate, luma grey levels (`None` without `estimate_noise`).
     #[must_use]
     pub fn noise_sigma(&self) -> Option<f32> {
         self.noise_sigma
-    }
-
-    /// Every slice's own noise estimate from the last [`compute`](Self::compute).
-    #[must_use]
-    pub fn slice_noise_sigma(&self) -> &[f32] {
-        &self.slice_noise
     }
 
     /// The lower bound, metres, of every pixel the last [`compute`](Self::compute) marked
@@ -787,7 +774,6 @@ impl DepthFromFocus {
         } else {
             cfg.step_px
         } as usize;
-        self.step_used = u32::try_from(step).unwrap_or(u32::MAX);
         let half = (cfg.window_px / 2) as usize;
         let (x0_all, fx_all) = (&self.align_x0, &self.align_fx);
         let chunk = STRIP_ROWS * w;
@@ -880,8 +866,7 @@ impl DepthFromFocus {
                 .filter(|v| v.is_finite())
                 .fold(f32::INFINITY, f32::min)
         } else {
-            let mid = pairs.len() / 2;
-            *pairs.select_nth_unstable_by(mid, f32::total_cmp).1
+            median(&mut pairs).unwrap_or(f32::NAN)
         };
         if !sigma.is_finite() {
             return 0.0;
@@ -928,26 +913,28 @@ impl DepthFromFocus {
 #[must_use]
 pub fn sweep_step_px(lens: &LensModel, controls: &[i32]) -> u32 {
     let per_inverse_m = lens.blur_px_per_inverse_m();
-    let mut steps: Vec<f64> = controls
+    #[expect(
+        clippy::cast_possible_truncation,
+        reason = "blur changes in pixels are small"
+    )]
+    let mut steps: Vec<f32> = controls
         .windows(2)
         .map(|w| {
             let du =
                 lens.in_focus_inverse_m(f64::from(w[1])) - lens.in_focus_inverse_m(f64::from(w[0]));
-            per_inverse_m * du.abs()
+            (per_inverse_m * du.abs()) as f32
         })
         .filter(|b| b.is_finite())
         .collect();
-    if steps.is_empty() {
+    let Some(blur_px) = median(&mut steps) else {
         return 2;
-    }
-    let mid = steps.len() / 2;
-    let median = *steps.select_nth_unstable_by(mid, f64::total_cmp).1;
+    };
     #[expect(
         clippy::cast_possible_truncation,
         clippy::cast_sign_loss,
         reason = "clamped to 2–4"
     )]
-    let step = (median / 2.0).round().clamp(2.0, 4.0) as u32;
+    let step = (blur_px / 2.0).round().clamp(2.0, 4.0) as u32;
     step
 }
 

@@ -102,7 +102,8 @@ pub(crate) fn pair_sigma(a: &[f32], b: &[f32], samples: &mut Vec<f32>) -> Option
     median(samples).map(|m| m / (6.0 * MEDIAN_ABS_NORMAL * std::f32::consts::SQRT_2))
 }
 
-fn median(v: &mut [f32]) -> Option<f32> {
+/// The median (upper middle) of `v`, reordering it; `None` when empty.
+pub(crate) fn median(v: &mut [f32]) -> Option<f32> {
     let n = v.len();
     if n == 0 {
         return None;

@@ -62,6 +62,9 @@ fn glyph(c: char) -> [u8; 5] {
         '9' => [0b111, 0b101, 0b111, 0b001, 0b111],
         '.' => [0b000, 0b000, 0b000, 0b000, 0b010],
         'm' => [0b000, 0b000, 0b111, 0b111, 0b101],
+        '-' => [0b000, 0b000, 0b111, 0b000, 0b000],
+        '+' => [0b000, 0b010, 0b111, 0b010, 0b000],
+        '%' => [0b101, 0b001, 0b010, 0b100, 0b101],
         _ => [0; 5],
     }
 }
@@ -240,6 +243,22 @@ pub fn contact_sheet(slices: &[&[u8]], focus: &[i32], width: u32, height: u32) -
 mod tests {
     use super::*;
     use crate::files::{create_private_dir, save_png_private};
+
+    #[test]
+    fn the_error_picture_colours_near_far_and_missing_and_labels_its_scale() {
+        // Truth 2 m; depth reads 1 m (−50 %), 3 m (+50 %), 2 m, none.
+        let truth = [2.0_f32; 4];
+        let depth = [1.0_f32, 3.0, 2.0, 0.0];
+        let img = error_picture(&depth, &truth, 4, 1);
+        assert_eq!(img.get_pixel(0, 0).0, [0, 0, 255]);
+        assert_eq!(img.get_pixel(1, 0).0, [255, 0, 0]);
+        assert_eq!(img.get_pixel(2, 0).0, [255, 255, 255]);
+        assert_eq!(img.get_pixel(3, 0).0, [0, 0, 0]);
+        // Every character of the labels has a glyph (none draws as blank).
+        for c in "-+%0.5m".chars() {
+            assert_ne!(glyph(c), [0; 5], "{c:?} has no glyph");
+        }
+    }
 
     #[test]
     fn turbo_runs_from_dark_blue_through_green_to_dark_red() {
