@@ -6,6 +6,8 @@ use focusd_core::config::{CameraBackend, Config, DepthBackend, SimScene};
 use focusd_core::device::{Camera, DepthSensor};
 use focusd_sim::{SceneKind, SimCamera, SimKinect, SimRig};
 
+use crate::depth::OpenSensor;
+
 /// The simulated rig the `[sim]` and `[camera]` sections describe.
 #[must_use]
 pub fn sim_rig(cfg: &Config) -> SimRig {
@@ -20,6 +22,7 @@ pub fn sim_rig(cfg: &Config) -> SimRig {
         focus_breathing: cfg.sim.focus_breathing,
         unplug_every_frames: cfg.sim.unplug_every_frames,
         unplug_reopen_failures: cfg.sim.unplug_reopen_failures,
+        kinect_unplug_every_frames: cfg.sim.depth_unplug_every_frames,
         scene: sim_scene(cfg),
         ..SimRig::default()
     }
@@ -124,26 +127,57 @@ fn open_v4l2(_cfg: &Config) -> Result<Box<dyn Camera>> {
     )
 }
 
-/// Opens the depth sensor, or `None` when `[depth-sensor] backend = "none"`.
-///
-/// # Errors
-/// When the device is missing or the backend was not built.
-pub fn open_depth(cfg: &Config) -> Result<Option<Box<dyn DepthSensor>>> {
+/// How to open the depth sensor (on the thread that will own it), or `None` when
+/// `[depth-sensor] backend = "none"`. Opening fails when the device is missing or the backend
+/// was not built.
+#[must_use]
+pub fn open_depth(cfg: &Config) -> Option<OpenSensor> {
     match cfg.depth_sensor.backend {
-        DepthBackend::None => Ok(None),
+        DepthBackend::None => None,
         DepthBackend::Sim => {
             // The simulated Kinect always paces at its 30 Hz, even when the webcam runs as fast
             // as possible, so it never steals a core from the sweep.
             let mut rig = sim_rig(cfg);
             rig.realtime = true;
-            Ok(Some(Box::new(
-                SimKinect::new(&rig).context("cannot start the simulated Kinect")?,
-            )))
+            Some(Box::new(move || {
+                let k = SimKinect::new(&rig).context("cannot start the simulated Kinect")?;
+                Ok(Box::new(k) as Box<dyn DepthSensor>)
+            }))
         }
-        DepthBackend::Kinect2 => anyhow::bail!(
-            "depth-sensor.backend = \"kinect2\" but this focusd was built without feature \
-             `kinect2`; rebuild with `--features kinect2` (needs libfreenect2) or set \
-             depth-sensor.backend = \"sim\" or \"none\""
-        ),
+        DepthBackend::Kinect2 => Some(open_kinect2(cfg)),
     }
+}
+
+#[cfg(feature = "kinect2")]
+fn open_kinect2(cfg: &Config) -> OpenSensor {
+    let d = &cfg.depth_sensor;
+    #[expect(
+        clippy::cast_possible_truncation,
+        reason = "ranges validated to ≤ 20 m"
+    )]
+    let k = focusd_kinect2::Kinect2Config {
+        serial: (!d.serial.is_empty()).then(|| d.serial.clone()),
+        index: d.index,
+        pipeline: d.pipeline,
+        min_depth_m: d.min_depth_m as f32,
+        max_depth_m: d.max_depth_m as f32,
+        bilateral_filter: d.bilateral_filter,
+        edge_aware_filter: d.edge_aware_filter,
+        log_level: d.log_level,
+    };
+    Box::new(move || {
+        let s = focusd_kinect2::Kinect2Sensor::open(k).context("cannot open the Kinect V2")?;
+        Ok(Box::new(s) as Box<dyn DepthSensor>)
+    })
+}
+
+#[cfg(not(feature = "kinect2"))]
+fn open_kinect2(_cfg: &Config) -> OpenSensor {
+    Box::new(|| {
+        anyhow::bail!(
+            "depth-sensor.backend = \"kinect2\" but this focusd was built without feature \
+             `kinect2`; rebuild with `cargo build --release -p focusd --features kinect2` (needs \
+             libfreenect2, see the README) or set depth-sensor.backend = \"sim\" or \"none\""
+        )
+    })
 }

@@ -12,6 +12,7 @@ use anyhow::{Context, Result};
 use focusd_core::capture::{Discard, SliceCapture, Step, MAX_CONSECUTIVE_ERRORS};
 use focusd_core::clock::monotonic_nanos;
 use focusd_core::config::SweepMode;
+use focusd_core::depth_sensor::Backoff;
 use focusd_core::device::{Camera, CameraError, FrameMeta};
 use focusd_core::sweep::{Direction, RollingWindow, SweepOrder};
 use focusd_node::ipc::{termination_requested, Ipc};
@@ -19,7 +20,7 @@ use focusd_node::{systemd, RateLimiter, StatsPublisher};
 use focusd_shm_schema::{SliceMeta, StackHeader, StackMut, FLAG_CHECKSUM, MAX_SLICES};
 use iceoryx2::prelude::*;
 
-use crate::depth::{DepthAggregator, DepthThread};
+use crate::depth::{DepthThread, DepthWindow};
 use crate::publisher::StackPublisher;
 
 /// Everything counted by the daemon; published on `{prefix}/stats/focusd`.
@@ -55,6 +56,13 @@ pub struct Counters {
     pub sweep_efficiency: f64,
     /// Sequence of the last stack sent.
     pub last_sequence: u64,
+    /// Stacks sent without depth although a depth sensor is configured (no depth frame
+    /// during their sweep: the sensor was gone or late), flagged `FLAG_DEPTH_MISSING`.
+    pub stacks_without_depth: u64,
+    /// Depth frames in the last stack's median.
+    pub depth_frames_per_stack: u64,
+    /// Time the last stack's depth median took, seconds.
+    pub depth_median_s: f64,
 }
 
 /// What the sweep loop needs to know, resolved from the configuration once.
@@ -98,6 +106,7 @@ pub struct Capture<'a> {
     settings: SweepSettings,
     camera: Box<dyn Camera>,
     depth: Option<DepthThread>,
+    depth_window: Option<DepthWindow>,
     publisher: StackPublisher,
     stats: StatsPublisher,
     template: StackHeader,
@@ -130,11 +139,16 @@ impl<'a> Capture<'a> {
         stats: StatsPublisher,
         template: &StackHeader,
     ) -> Self {
+        let depth_window = depth.as_ref().map(|d| {
+            let k = d.info.intrinsics;
+            DepthWindow::new(k.width, k.height, d.max_frames_per_stack)
+        });
         Self {
             node,
             settings,
             camera,
             depth,
+            depth_window,
             publisher,
             stats,
             template: *template,
@@ -178,11 +192,11 @@ impl<'a> Capture<'a> {
                 "camera lost ({why}); reopening with backoff until it is back"
             );
         }
-        let mut backoff = Duration::from_millis(100);
+        let mut backoff = Backoff::new();
         loop {
             systemd::watchdog();
             systemd::status(&format!("camera lost, reconnecting: {why}"));
-            if self.node.wait(backoff).is_err() {
+            if self.node.wait(backoff.next_pause()).is_err() {
                 return false;
             }
             match self.camera.reopen() {
@@ -195,16 +209,16 @@ impl<'a> Capture<'a> {
                 }
                 Err(e) => {
                     tracing::debug!("camera still absent: {e}");
-                    backoff = (backoff * 2).min(Duration::from_secs(5));
                 }
             }
         }
     }
 
-    fn drain_depth(&self, agg: &mut Option<DepthAggregator>) {
-        if let (Some(d), Some(a)) = (&self.depth, agg.as_mut()) {
+    /// Moves every queued depth frame into the window.
+    fn drain_depth(&mut self) {
+        if let (Some(d), Some(w)) = (&self.depth, self.depth_window.as_mut()) {
             while let Ok(f) = d.rx.try_recv() {
-                a.add(f);
+                w.push(f);
             }
         }
     }
@@ -239,11 +253,21 @@ impl<'a> Capture<'a> {
             ("last_sequence", f(c.last_sequence)),
             ("slices", f(self.settings.positions.len() as u64)),
         ];
-        if let Some(d) = &self.depth {
+        if let (Some(d), Some(w)) = (&self.depth, &self.depth_window) {
             use std::sync::atomic::Ordering::Relaxed;
-            e.push(("depth_frames", f(d.counters.frames.load(Relaxed))));
-            e.push(("depth_dropped", f(d.counters.dropped.load(Relaxed))));
-            e.push(("depth_errors", f(d.counters.errors.load(Relaxed))));
+            let dc = &d.counters;
+            e.push(("depth_frames", f(dc.frames.load(Relaxed))));
+            e.push(("depth_dropped", f(dc.dropped.load(Relaxed))));
+            e.push(("depth_device_dropped", f(dc.device_dropped.load(Relaxed))));
+            e.push(("depth_errors", f(dc.errors.load(Relaxed))));
+            e.push(("depth_reconnects", f(dc.reconnects.load(Relaxed))));
+            e.push(("depth_connected", f(dc.connected.load(Relaxed))));
+            e.push(("depth_frames_per_stack", f(c.depth_frames_per_stack)));
+            e.push(("depth_median_s", c.depth_median_s));
+            e.push(("depth_frames_unpaired", f(w.unpaired)));
+            e.push(("depth_frames_thinned", f(w.thinned)));
+            e.push(("depth_frames_wrong_size", f(w.wrong_size)));
+            e.push(("stacks_without_depth", f(c.stacks_without_depth)));
         }
         e
     }
@@ -294,16 +318,9 @@ impl<'a> Capture<'a> {
         result
     }
 
-    fn new_aggregator(&self) -> Option<DepthAggregator> {
-        self.depth
-            .as_ref()
-            .map(|d| DepthAggregator::new(d.info.intrinsics.width, d.info.intrinsics.height))
-    }
-
     /// Sweep mode: one loaned sample per sweep, every slice written straight into it.
     fn run_sweeps(&mut self) -> Result<()> {
         let mut order = SweepOrder::new(self.settings.positions.len(), self.settings.direction);
-        let mut agg = self.new_aggregator();
         let mut last_stats = Instant::now();
         while !termination_requested(self.node) {
             let mut sample = match self.publisher.loan_zeroed() {
@@ -316,18 +333,19 @@ impl<'a> Capture<'a> {
                     continue;
                 }
             };
-            if let Some(a) = agg.as_mut() {
-                a.reset();
-            }
             let mut header = self.template;
             let t_sent = Instant::now();
             let end = {
                 let mut stack = StackMut::new(&mut header, sample.payload_mut())
                     .context("internal: the stack layout does not fit its sample")?;
                 let sweep_start = monotonic_nanos();
-                let end = self.sweep(&mut order, &mut stack, &mut agg, &mut last_stats, None)?;
+                self.drain_depth();
+                if let Some(w) = self.depth_window.as_mut() {
+                    w.forget_before(sweep_start);
+                }
+                let end = self.sweep(&mut order, &mut stack, &mut last_stats, None)?;
                 if matches!(end, SweepEnd::Complete) {
-                    self.finish(&mut stack, sweep_start, agg.as_ref());
+                    self.finish(&mut stack, sweep_start);
                 }
                 end
             };
@@ -356,7 +374,6 @@ impl<'a> Capture<'a> {
     fn run_rolling(&mut self) -> Result<()> {
         let n = self.settings.positions.len();
         let mut order = SweepOrder::new(n, self.settings.direction);
-        let mut agg = self.new_aggregator();
         let mut last_stats = Instant::now();
         let mut ring = vec![0u8; self.publisher.payload_len()];
         let mut ring_header = self.template;
@@ -367,7 +384,6 @@ impl<'a> Capture<'a> {
             match self.sweep(
                 &mut order,
                 &mut ring_stack,
-                &mut agg,
                 &mut last_stats,
                 Some(&mut window),
             )? {
@@ -393,7 +409,6 @@ impl<'a> Capture<'a> {
         &mut self,
         order: &mut SweepOrder,
         stack: &mut StackMut<'_>,
-        agg: &mut Option<DepthAggregator>,
         last_stats: &mut Instant,
         mut window: Option<&mut RollingWindow>,
     ) -> Result<SweepEnd> {
@@ -429,7 +444,7 @@ impl<'a> Capture<'a> {
                 SliceOutcome::Terminated => return Ok(SweepEnd::Terminated),
                 SliceOutcome::Disconnected(why) => return Ok(SweepEnd::Aborted(why)),
             }
-            self.drain_depth(agg);
+            self.drain_depth();
             systemd::watchdog();
             if last_stats.elapsed() >= self.settings.stats_interval {
                 self.report();
@@ -438,7 +453,11 @@ impl<'a> Capture<'a> {
             if let Some(w) = window.as_deref_mut() {
                 if w.complete() {
                     let start = w.oldest_nanos().unwrap_or(sweep_start);
-                    self.publish_rolling(stack, start, agg.as_ref());
+                    self.publish_rolling(stack, start);
+                    // No later rolling stack starts before this one's oldest slice.
+                    if let Some(w) = self.depth_window.as_mut() {
+                        w.forget_before(start);
+                    }
                     if self.done() {
                         return Ok(SweepEnd::Complete);
                     }
@@ -461,7 +480,7 @@ impl<'a> Capture<'a> {
 
     /// Fills the header's per-stack fields and the depth and ground-truth blocks, then the
     /// checksum.
-    fn finish(&self, stack: &mut StackMut<'_>, sweep_start: u64, agg: Option<&DepthAggregator>) {
+    fn finish(&mut self, stack: &mut StackMut<'_>, sweep_start: u64) {
         let n = self.settings.positions.len();
         let h = stack.header_mut();
         h.sequence = self.sequence;
@@ -474,13 +493,27 @@ impl<'a> Capture<'a> {
         h.slice_meta = self.metas;
         h.frames_dropped_total = self.counters.frames_dropped;
         h.stacks_dropped_total = self.counters.stacks_dropped;
-        if let (Some(a), Some(out)) = (agg, stack.depth_m_mut()) {
-            let aggregated = a.write_mean(out);
-            let h = stack.header_mut();
-            let (frames, first, last) = aggregated.unwrap_or((0, 0, 0));
-            h.depth_meta.frames_aggregated = frames;
-            h.depth_meta.first_timestamp_nanos = first;
-            h.depth_meta.last_timestamp_nanos = last;
+        let sweep_end = h.sweep_end_nanos;
+        self.drain_depth();
+        if let Some(w) = self.depth_window.as_mut() {
+            let t = Instant::now();
+            let span = stack
+                .depth_mut()
+                .and_then(|(depth, valid)| w.median_into(sweep_start, sweep_end, depth, valid));
+            self.counters.depth_median_s = t.elapsed().as_secs_f64();
+            if let Some(s) = span {
+                let m = &mut stack.header_mut().depth_meta;
+                m.frames_aggregated = s.frames;
+                m.first_timestamp_nanos = s.first_nanos;
+                m.last_timestamp_nanos = s.last_nanos;
+                m.first_device_ticks = s.first_device_ticks;
+                m.last_device_ticks = s.last_device_ticks;
+                self.counters.depth_frames_per_stack = u64::from(s.frames);
+            } else {
+                stack.mark_depth_missing();
+                self.counters.stacks_without_depth += 1;
+                self.counters.depth_frames_per_stack = 0;
+            }
         }
         if let (Some(gt), Some(out)) = (
             self.camera.ground_truth_depth_m(),
@@ -498,12 +531,7 @@ impl<'a> Capture<'a> {
         stack.header_mut().publish_nanos = monotonic_nanos();
     }
 
-    fn publish_rolling(
-        &mut self,
-        ring: &StackMut<'_>,
-        sweep_start: u64,
-        agg: Option<&DepthAggregator>,
-    ) {
+    fn publish_rolling(&mut self, ring: &StackMut<'_>, sweep_start: u64) {
         let t = Instant::now();
         let mut sample = match self.publisher.loan_from(ring.payload()) {
             Ok(s) => s,
@@ -514,7 +542,7 @@ impl<'a> Capture<'a> {
         };
         let mut header = self.template;
         match StackMut::new(&mut header, sample.payload_mut()) {
-            Ok(mut stack) => self.finish(&mut stack, sweep_start, agg),
+            Ok(mut stack) => self.finish(&mut stack, sweep_start),
             Err(e) => {
                 self.warn_dropped(&anyhow::Error::new(e).context("internal: rolling stack"));
                 return;

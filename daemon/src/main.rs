@@ -365,8 +365,17 @@ fn run(args: &RunArgs) -> Result<(), Failure> {
         .or_exit(Exit::Config)?;
     log_plan(&plan);
     let positions = plan.controls;
-    let sensor = backends::open_depth(&cfg).or_exit(Exit::Device)?;
-    let depth_facts = sensor.as_ref().map(|s| facts::depth(&cfg, &s.info()));
+    let mut depth = backends::open_depth(&cfg)
+        .map(|open| {
+            depth::DepthThread::spawn(
+                open,
+                cfg.depth_sensor.queue_frames,
+                cfg.depth_sensor.max_frames_per_stack,
+            )
+        })
+        .transpose()
+        .or_exit(Exit::Device)?;
+    let depth_facts = depth.as_ref().map(|d| facts::depth(&cfg, &d.info));
     log_facts(&camera_facts, depth_facts.as_ref());
     let layout = StackLayout {
         slice_count: u32::try_from(positions.len()).or_exit(Exit::Config)?,
@@ -391,11 +400,9 @@ fn run(args: &RunArgs) -> Result<(), Failure> {
     let reserved = reserve_segments(&cfg, "the stack service").or_exit(Exit::Ipc)?;
     tracing::info!(reserved_mib = reserved >> 20, "shared memory reserved");
     camera.prepare_sweep(&positions);
-    let depth = sensor
-        .map(|s| depth::DepthThread::spawn(s, cfg.depth_sensor.queue_frames))
-        .transpose()
-        .context("cannot start the depth-sensor thread")
-        .or_exit(Exit::Runtime)?;
+    if let Some(d) = depth.as_mut() {
+        d.start_reading();
+    }
     tracing::info!(
         prefix = %names.prefix(),
         slices = positions.len(),

@@ -12,7 +12,7 @@ import ctypes
 import sys
 import zlib
 
-LAYOUT_VERSION = 2
+LAYOUT_VERSION = 3
 STACK_MAGIC = int.from_bytes(b"FDST", "little")
 STATS_MAGIC = int.from_bytes(b"FDSS", "little")
 DEPTH_MAGIC = int.from_bytes(b"FDDP", "little")
@@ -32,6 +32,9 @@ FLAG_DEPTH = 1 << 3
 FLAG_GROUND_TRUTH = 1 << 4
 FLAG_CHECKSUM = 1 << 5
 FLAG_DEPTH_POSE = 1 << 6
+# A depth sensor is configured but no depth frame arrived during this stack's sweep: FLAG_DEPTH
+# is clear and the depth blocks are absent.
+FLAG_DEPTH_MISSING = 1 << 7
 
 # DepthHeader.flags: far_bound_m holds the lower bound of the pixels whose confidence is
 # DEPTH_FARTHER_THAN_BOUND (no depth, but at least that far).
@@ -97,6 +100,8 @@ class DepthMeta(_Named):
         ("reserved", ctypes.c_uint32),
         ("first_timestamp_nanos", ctypes.c_uint64),
         ("last_timestamp_nanos", ctypes.c_uint64),
+        ("first_device_ticks", ctypes.c_uint64),
+        ("last_device_ticks", ctypes.c_uint64),
         ("ir_intrinsics", CameraIntrinsics),
         ("webcam_from_kinect", Transform),
     ]
@@ -136,6 +141,7 @@ class StackHeader(_Named):
         ("slices", BlockRef),
         ("depth", BlockRef),
         ("ground_truth", BlockRef),
+        ("depth_valid_frames", BlockRef),
         ("intrinsics", CameraIntrinsics),
         ("lens", LensMeta),
         ("depth_meta", DepthMeta),
@@ -253,13 +259,28 @@ def validate_stack(h: StackHeader, payload_len: int, payload_address: int | None
             f"stack row stride {h.row_stride_bytes} bytes is smaller than a row of {h.width} pixels × {bpp} bytes"
         )
     _check_block("slices", h.slices, h.row_stride_bytes * h.height * h.slice_count, payload_len)
-    if _flagged("depth", bool(h.flags & FLAG_DEPTH), h.depth):
+    depth = bool(h.flags & FLAG_DEPTH)
+    if depth and h.flags & FLAG_DEPTH_MISSING:
+        raise StackError(
+            "stack flags say both that depth is present (FLAG_DEPTH) and that it is missing "
+            "(FLAG_DEPTH_MISSING): the publisher is broken"
+        )
+    present = _flagged("depth", depth, h.depth)
+    _flagged("depth_valid_frames", depth, h.depth_valid_frames)
+    if present:
         _check_side("depth_meta.width", h.depth_meta.width)
         _check_side("depth_meta.height", h.depth_meta.height)
-        _check_block("depth", h.depth, h.depth_meta.width * h.depth_meta.height * 4, payload_len)
+        pixels = h.depth_meta.width * h.depth_meta.height
+        _check_block("depth", h.depth, pixels * 4, payload_len)
+        _check_block("depth_valid_frames", h.depth_valid_frames, pixels * 2, payload_len)
     if _flagged("ground_truth", bool(h.flags & FLAG_GROUND_TRUTH), h.ground_truth):
         _check_block("ground_truth", h.ground_truth, h.width * h.height * 4, payload_len)
-    blocks = [("slices", h.slices), ("depth", h.depth), ("ground_truth", h.ground_truth)]
+    blocks = [
+        ("slices", h.slices),
+        ("depth", h.depth),
+        ("depth_valid_frames", h.depth_valid_frames),
+        ("ground_truth", h.ground_truth),
+    ]
     for i, (na, a) in enumerate(blocks):
         for nb, b in blocks[i + 1:]:
             if a.length and b.length and a.offset < b.offset + b.length and b.offset < a.offset + a.length:
@@ -275,7 +296,8 @@ def validate_stack(h: StackHeader, payload_len: int, payload_address: int | None
 CORPUS_FIELDS = (
     "magic", "layout_version", "slice_count", "width", "height", "row_stride_bytes",
     "pixel_format", "flags", "slices.offset", "slices.length", "depth.offset", "depth.length",
-    "ground_truth.offset", "ground_truth.length", "depth_meta.width", "depth_meta.height",
+    "ground_truth.offset", "ground_truth.length", "depth_valid_frames.offset",
+    "depth_valid_frames.length", "depth_meta.width", "depth_meta.height",
 )
 
 
@@ -329,6 +351,21 @@ def stack_arrays(h: StackHeader, payload):
         g = buf[h.ground_truth.offset : h.ground_truth.offset + h.ground_truth.length].view(np.float32)
         gt = g.reshape(h.height, h.width)
     return sl, depth, gt
+
+
+def depth_valid_frames(h: StackHeader, payload):
+    """Zero-copy uint16 view [depth height, depth width]: per depth pixel, how many of the
+    sweep's depth frames were valid there; None when the stack carries no depth."""
+    import numpy as np
+
+    buf = np.frombuffer(payload, dtype=np.uint8)
+    validate_stack(h, buf.size, buf.ctypes.data)
+    if not h.flags & FLAG_DEPTH:
+        return None
+    b = h.depth_valid_frames
+    return buf[b.offset : b.offset + b.length].view(np.uint16).reshape(
+        h.depth_meta.height, h.depth_meta.width
+    )
 
 
 def crc32(payload) -> int:

@@ -35,9 +35,11 @@ fn layout_places_blocks_aligned_and_in_order() {
     );
     assert_eq!(h.depth.offset, 320);
     assert_eq!(h.depth.length, 5 * 3 * 4);
-    assert_eq!(h.ground_truth.offset, 384);
+    assert_eq!(h.depth_valid_frames.offset, 384);
+    assert_eq!(h.depth_valid_frames.length, 5 * 3 * 2);
+    assert_eq!(h.ground_truth.offset, 448);
     assert_eq!(h.ground_truth.length, 8 * 4 * 4);
-    assert_eq!(len, 384 + 128);
+    assert_eq!(len, 448 + 128);
     assert_eq!(
         h.flags & (FLAG_DEPTH | FLAG_GROUND_TRUTH),
         FLAG_DEPTH | FLAG_GROUND_TRUTH
@@ -71,7 +73,9 @@ fn what_the_write_views_write_the_read_views_read() {
         assert_eq!(w.len(), 3);
         w.slice_mut(2).unwrap().fill(9);
         assert!(w.slice_mut(3).is_none());
-        w.depth_m_mut().unwrap().fill(2.5);
+        let (depth, counts) = w.depth_mut().unwrap();
+        depth.fill(2.5);
+        counts[14] = 7;
         w.ground_truth_m_mut().unwrap()[31] = 4.0;
         w.header_mut().sequence = 11;
     }
@@ -84,6 +88,8 @@ fn what_the_write_views_write_the_read_views_read() {
         .unwrap()
         .iter()
         .all(|&d| (d - 2.5).abs() < f32::EPSILON));
+    let counts = v.depth_valid_frames().unwrap();
+    assert_eq!((counts.len(), counts[14], counts[13]), (15, 7, 0));
     assert!((v.ground_truth_m().unwrap()[31] - 4.0).abs() < f32::EPSILON);
     // A header that does not describe the buffer is refused, not written around.
     let (mut h2, _) = good();
@@ -96,7 +102,7 @@ fn what_the_write_views_write_the_read_views_read() {
         StackMut::new(&mut h3, &mut bytes[1..=len - 3]).unwrap_err(),
         StackError::BlockBounds {
             block: "ground_truth",
-            offset: 384,
+            offset: 448,
             length: 128,
             payload_len: (len - 3) as u64
         }
@@ -183,7 +189,7 @@ fn crafted_bad_headers_are_rejected_with_the_field_named() {
         ("`depth`", Box::new(|h| h.depth.offset = 321), len),
         (
             "`ground_truth`",
-            Box::new(|h| h.ground_truth.offset = 448),
+            Box::new(|h| h.ground_truth.offset = 512),
             len,
         ),
         ("`depth`", Box::new(|h| h.flags &= !FLAG_DEPTH), len),
@@ -198,6 +204,21 @@ fn crafted_bad_headers_are_rejected_with_the_field_named() {
             len,
         ),
         ("overlap", Box::new(|h| h.ground_truth.offset = 320), len),
+        (
+            "`depth_valid_frames`",
+            Box::new(|h| h.depth_valid_frames.length += 2),
+            len,
+        ),
+        (
+            "`depth_valid_frames`",
+            Box::new(|h| h.depth_valid_frames = BlockRef::default()),
+            len,
+        ),
+        (
+            "FLAG_DEPTH_MISSING",
+            Box::new(|h| h.flags |= FLAG_DEPTH_MISSING),
+            len,
+        ),
         ("truncated", Box::new(|_| {}), 10),
     ];
     for (what, mutate, plen) in cases {
@@ -237,25 +258,28 @@ fn random_headers_never_panic() {
     let bytes: &[u8] = bytemuck::cast_slice(&words);
     for _ in 0..20_000 {
         let mut h = base;
-        let fields: [&mut u64; 6] = [
+        let fields: [&mut u64; 8] = [
             &mut h.slices.offset,
             &mut h.slices.length,
             &mut h.depth.offset,
             &mut h.depth.length,
             &mut h.ground_truth.offset,
             &mut h.ground_truth.length,
+            &mut h.depth_valid_frames.offset,
+            &mut h.depth_valid_frames.length,
         ];
-        let pick = usize::try_from(next() % 6).unwrap();
+        let pick = usize::try_from(next() % 8).unwrap();
         *fields[pick] = next() % 1024;
         h.slice_count = u32::try_from(next() % 70).unwrap();
         h.width = u32::try_from(next() % 20).unwrap();
-        h.flags = u32::try_from(next() % 64).unwrap();
+        h.flags = u32::try_from(next() % 256).unwrap();
         let plen = usize::try_from(next() % (len as u64 + 64)).unwrap();
         if let Ok(v) = StackView::new(&h, &bytes[..plen]) {
             for i in 0..v.len() {
                 assert!(v.slice(i).is_some());
             }
             let _ = v.depth_m();
+            let _ = v.depth_valid_frames();
             let _ = v.ground_truth_m();
         }
     }
@@ -337,6 +361,8 @@ pub(crate) fn layout_table() -> String {
             reserved,
             first_timestamp_nanos,
             last_timestamp_nanos,
+            first_device_ticks,
+            last_device_ticks,
             ir_intrinsics,
             webcam_from_kinect
         ]
@@ -376,6 +402,7 @@ pub(crate) fn layout_table() -> String {
             slices,
             depth,
             ground_truth,
+            depth_valid_frames,
             intrinsics,
             lens,
             depth_meta,
@@ -507,6 +534,14 @@ fn shared_corpus() -> Vec<(StackHeader, u64)> {
             h.depth.offset = 384;
             h.ground_truth.offset = 320;
         }),
+        Box::new(|h| h.depth_valid_frames.offset = 320),
+        Box::new(|h| h.depth_valid_frames.length = 0),
+        Box::new(|h| h.flags |= FLAG_DEPTH_MISSING),
+        Box::new(|h| {
+            h.flags = (h.flags & !FLAG_DEPTH) | FLAG_DEPTH_MISSING;
+            h.depth = BlockRef::default();
+            h.depth_valid_frames = BlockRef::default();
+        }),
         // A block present with its flag clear, and a flag set with its block absent.
         Box::new(|h| h.flags &= !FLAG_DEPTH),
         Box::new(|h| h.flags &= !FLAG_GROUND_TRUTH),
@@ -538,14 +573,16 @@ fn shared_corpus() -> Vec<(StackHeader, u64)> {
         for _ in 0..=next() % 3 {
             let small = next() % 600;
             let tiny = u32::try_from(next() % 12).unwrap();
-            match next() % 14 {
+            match next() % 16 {
                 0 => h.slices.offset = small & !63,
                 1 => h.slices.length = small,
                 2 => h.depth.offset = small,
                 3 => h.depth.length = small & !3,
                 4 => h.ground_truth.offset = small & !63,
                 5 => h.ground_truth.length = small,
-                6 => h.flags = u32::try_from(next() % 128).unwrap(),
+                6 => h.flags = u32::try_from(next() % 256).unwrap(),
+                12 => h.depth_valid_frames.offset = small & !7,
+                13 => h.depth_valid_frames.length = small & !1,
                 7 => h.depth_meta.width = tiny,
                 8 => h.depth_meta.height = tiny,
                 9 => h.width = tiny + 6,
@@ -589,6 +626,8 @@ fn python_validate_agrees_with_rust_on_every_header() {
             h.depth.length,
             h.ground_truth.offset,
             h.ground_truth.length,
+            h.depth_valid_frames.offset,
+            h.depth_valid_frames.length,
             u64::from(h.depth_meta.width),
             u64::from(h.depth_meta.height),
             *plen,

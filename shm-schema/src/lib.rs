@@ -29,7 +29,10 @@
 //!   by `pixel_format` (RGB24 canonical: `[N][H][W][3]` when `row_stride_bytes == 3 * width`);
 //! * `depth` (flag [`FLAG_DEPTH`]): depth-sensor depth in its own frame, `f32` little-endian
 //!   metres, `depth_meta.width * depth_meta.height` values row-major,
-//!   [`focusd_core::depthmap::INVALID_DEPTH_M`] where invalid;
+//!   [`focusd_core::depthmap::INVALID_DEPTH_M`] where invalid: the per-pixel temporal median of
+//!   the sensor's frames during the sweep;
+//! * `depth_valid_frames` (with `depth`): per depth pixel, `u16`, how many of those frames
+//!   were valid there (0 where the depth is invalid);
 //! * `ground_truth` (flag [`FLAG_GROUND_TRUTH`], simulator only): exact depth in the webcam frame,
 //!   `f32` metres, `width * height` values.
 //!
@@ -63,14 +66,16 @@ pub use focusd_core::depthmap::MAX_BANDS;
 pub use focusd_core::format::{fourcc_name, FOURCC_RGB24, FOURCC_YUYV};
 pub use focusd_core::sweep::{MAX_IMAGE_SIDE, MAX_SLICES};
 pub use names::{ServiceNameError, ServiceNames};
-pub use stack::{StackError, StackLayout, StackMut, StackView};
+pub use stack::{StackBlocks, StackError, StackLayout, StackMut, StackView};
 pub use stats::{StatEntry, StatsMessage, MAX_STAT_ENTRIES};
 
 /// Version of every layout in this crate; bumped on any change of a `#[repr(C)]` struct.
 ///
 /// 2: [`LensMeta::breathing_per_control`] and [`FLAG_DEPTH_POSE`] (camera facts travel with
 /// every stack).
-pub const LAYOUT_VERSION: u32 = 2;
+/// 3: the depth block is a temporal median with its `depth_valid_frames` block, the device
+/// clock of its first and last frame in [`DepthMeta`], and [`FLAG_DEPTH_MISSING`].
+pub const LAYOUT_VERSION: u32 = 3;
 /// Magic of a [`StackHeader`]: `b"FDST"` little-endian.
 pub const STACK_MAGIC: u32 = u32::from_le_bytes(*b"FDST");
 /// Magic of a [`StatsMessage`]: `b"FDSS"`.
@@ -97,6 +102,10 @@ pub const FLAG_CHECKSUM: u32 = 1 << 5;
 /// `depth_meta.webcam_from_kinect` is known (calibrated, or exact on the simulator); without
 /// it the depth block cannot be registered into the webcam grid.
 pub const FLAG_DEPTH_POSE: u32 = 1 << 6;
+/// A depth sensor is configured but its depth is missing from this stack: no depth frame
+/// arrived during the sweep (the sensor was unplugged or late). [`FLAG_DEPTH`] is clear and
+/// the depth blocks are absent; the daemon counts such stacks (`stacks_without_depth`).
+pub const FLAG_DEPTH_MISSING: u32 = 1 << 7;
 
 /// Bytes per pixel of a supported pixel format, or `None`.
 #[must_use]
@@ -183,14 +192,19 @@ pub struct DepthMeta {
     pub width: u32,
     /// Depth image height, pixels (424 for a Kinect V2).
     pub height: u32,
-    /// Depth frames averaged into this block during the sweep.
+    /// Depth frames whose host stamp fell inside the sweep: the frames of the median.
     pub frames_aggregated: u32,
     /// Reserved, zero.
     pub reserved: u32,
-    /// Timestamp of the first aggregated frame, `CLOCK_MONOTONIC` ns.
+    /// Host stamp of the first of those frames, `CLOCK_MONOTONIC` ns.
     pub first_timestamp_nanos: u64,
-    /// Timestamp of the last aggregated frame, `CLOCK_MONOTONIC` ns.
+    /// Host stamp of the last of those frames, `CLOCK_MONOTONIC` ns.
     pub last_timestamp_nanos: u64,
+    /// The device's own clock at the first of those frames, unwrapped (Kinect V2: ticks of
+    /// 0.125 ms since the device started).
+    pub first_device_ticks: u64,
+    /// The device's own clock at the last of those frames, unwrapped.
+    pub last_device_ticks: u64,
     /// IR camera intrinsics and distortion.
     pub ir_intrinsics: CameraIntrinsics,
     /// Maps points in the depth sensor's frame into the webcam's frame.
@@ -259,6 +273,8 @@ pub struct StackHeader {
     pub depth: BlockRef,
     /// The ground-truth block.
     pub ground_truth: BlockRef,
+    /// Valid frames per depth pixel (`u16`), present with the depth block.
+    pub depth_valid_frames: BlockRef,
     /// Webcam intrinsics (flag [`FLAG_INTRINSICS`]).
     pub intrinsics: CameraIntrinsics,
     /// Lens focus model (flag [`FLAG_LENS`]).
@@ -293,6 +309,7 @@ impl Default for StackHeader {
             slices: BlockRef::default(),
             depth: BlockRef::default(),
             ground_truth: BlockRef::default(),
+            depth_valid_frames: BlockRef::default(),
             intrinsics: CameraIntrinsics::default(),
             lens: LensMeta::default(),
             depth_meta: DepthMeta::default(),
@@ -318,6 +335,7 @@ impl fmt::Debug for StackHeader {
             .field("slices", &self.slices)
             .field("depth", &self.depth)
             .field("ground_truth", &self.ground_truth)
+            .field("depth_valid_frames", &self.depth_valid_frames)
             .field("slice_meta", &&self.slice_meta[..n])
             .finish_non_exhaustive()
     }

@@ -6,8 +6,8 @@ use focusd_core::optics::LensModel;
 
 use crate::{
     align_up, bytes_per_pixel, fourcc_name, BlockRef, SliceMeta, StackHeader, FLAG_DEPTH,
-    FLAG_DEPTH_POSE, FLAG_GROUND_TRUTH, FLAG_INTRINSICS, FLAG_LENS, LAYOUT_VERSION, MAX_IMAGE_SIDE,
-    MAX_SLICES, STACK_MAGIC,
+    FLAG_DEPTH_MISSING, FLAG_DEPTH_POSE, FLAG_GROUND_TRUTH, FLAG_INTRINSICS, FLAG_LENS,
+    LAYOUT_VERSION, MAX_IMAGE_SIDE, MAX_SLICES, STACK_MAGIC,
 };
 
 /// Why a stack message was rejected. Every variant names the field and the values involved.
@@ -89,11 +89,32 @@ pub enum StackError {
         /// "set" or "clear".
         flag: &'static str,
     },
+    /// [`FLAG_DEPTH`] and [`FLAG_DEPTH_MISSING`] are both set.
+    #[error(
+        "stack flags say both that depth is present (FLAG_DEPTH) and that it is missing \
+         (FLAG_DEPTH_MISSING): the publisher is broken"
+    )]
+    DepthFlags,
     /// The payload is not 4-byte aligned in memory, so f32 blocks cannot be viewed in place.
     #[error(
         "stack payload is not 4-byte aligned in memory, so its f32 blocks cannot be read in place"
     )]
     Misaligned,
+}
+
+/// Where every block of a stack payload sits ([`StackLayout::blocks`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StackBlocks {
+    /// The slices.
+    pub slices: BlockRef,
+    /// Depth-sensor depth (empty without a depth sensor).
+    pub depth: BlockRef,
+    /// Valid frames per depth pixel (empty without a depth sensor).
+    pub depth_valid_frames: BlockRef,
+    /// Ground truth (empty unless simulated).
+    pub ground_truth: BlockRef,
+    /// Total payload bytes.
+    pub payload_len: u64,
 }
 
 /// Geometry of one stack, from which every offset follows.
@@ -122,11 +143,11 @@ impl StackLayout {
         u64::from(self.row_stride_bytes) * u64::from(self.height)
     }
 
-    /// The block table `(slices, depth, ground_truth)` and the total payload length.
+    /// The block table and the total payload length.
     ///
     /// # Errors
     /// [`StackError`] when the geometry is out of range.
-    pub fn blocks(&self) -> Result<(BlockRef, BlockRef, BlockRef, u64), StackError> {
+    pub fn blocks(&self) -> Result<StackBlocks, StackError> {
         check_geometry(
             self.slice_count,
             self.width,
@@ -140,20 +161,24 @@ impl StackLayout {
             length: slices_len,
         };
         let mut end = slices_len;
-        let mut depth = BlockRef::default();
-        if let Some((w, h)) = self.depth_size {
-            check_side("depth_meta.width", w)?;
-            check_side("depth_meta.height", h)?;
+        let next = |end: u64, length: u64| {
             let offset = align_up(end).ok_or(StackError::OutOfRange {
                 field: "payload length",
                 value: end,
                 range: "< 2^64",
             })?;
-            depth = BlockRef {
-                offset,
-                length: u64::from(w) * u64::from(h) * 4,
-            };
-            end = offset + depth.length;
+            Ok::<_, StackError>(BlockRef { offset, length })
+        };
+        let mut depth = BlockRef::default();
+        let mut depth_valid_frames = BlockRef::default();
+        if let Some((w, h)) = self.depth_size {
+            check_side("depth_meta.width", w)?;
+            check_side("depth_meta.height", h)?;
+            let pixels = u64::from(w) * u64::from(h);
+            depth = next(end, pixels * 4)?;
+            end = depth.offset + depth.length;
+            depth_valid_frames = next(end, pixels * 2)?;
+            end = depth_valid_frames.offset + depth_valid_frames.length;
         }
         let mut gt = BlockRef::default();
         if self.ground_truth {
@@ -168,7 +193,13 @@ impl StackLayout {
             };
             end = offset + gt.length;
         }
-        Ok((slices, depth, gt, end))
+        Ok(StackBlocks {
+            slices,
+            depth,
+            depth_valid_frames,
+            ground_truth: gt,
+            payload_len: end,
+        })
     }
 
     /// Total payload bytes.
@@ -176,7 +207,7 @@ impl StackLayout {
     /// # Errors
     /// [`StackError`] when the geometry is out of range.
     pub fn payload_len(&self) -> Result<u64, StackError> {
-        Ok(self.blocks()?.3)
+        Ok(self.blocks()?.payload_len)
     }
 
     /// Writes geometry, block table and the matching flags into `header` (leaving every other
@@ -185,7 +216,7 @@ impl StackLayout {
     /// # Errors
     /// [`StackError`] when the geometry is out of range.
     pub fn write_into(&self, header: &mut StackHeader) -> Result<(), StackError> {
-        let (slices, depth, gt, _) = self.blocks()?;
+        let b = self.blocks()?;
         header.magic = STACK_MAGIC;
         header.layout_version = LAYOUT_VERSION;
         header.slice_count = self.slice_count;
@@ -193,10 +224,11 @@ impl StackLayout {
         header.height = self.height;
         header.row_stride_bytes = self.row_stride_bytes;
         header.pixel_format = self.pixel_format;
-        header.slices = slices;
-        header.depth = depth;
-        header.ground_truth = gt;
-        header.flags &= !(FLAG_DEPTH | FLAG_GROUND_TRUTH);
+        header.slices = b.slices;
+        header.depth = b.depth;
+        header.depth_valid_frames = b.depth_valid_frames;
+        header.ground_truth = b.ground_truth;
+        header.flags &= !(FLAG_DEPTH | FLAG_GROUND_TRUTH | FLAG_DEPTH_MISSING);
         if let Some((w, h)) = self.depth_size {
             header.flags |= FLAG_DEPTH;
             header.depth_meta.width = w;
@@ -324,11 +356,23 @@ impl StackHeader {
         let slices_len =
             u64::from(self.row_stride_bytes) * u64::from(self.height) * u64::from(self.slice_count);
         check_block("slices", self.slices, slices_len, payload_len)?;
-        if check_flagged("depth", self.flags & FLAG_DEPTH != 0, self.depth)? {
+        let depth = self.flags & FLAG_DEPTH != 0;
+        if depth && self.flags & FLAG_DEPTH_MISSING != 0 {
+            return Err(StackError::DepthFlags);
+        }
+        let present = check_flagged("depth", depth, self.depth)?;
+        check_flagged("depth_valid_frames", depth, self.depth_valid_frames)?;
+        if present {
             check_side("depth_meta.width", self.depth_meta.width)?;
             check_side("depth_meta.height", self.depth_meta.height)?;
-            let len = u64::from(self.depth_meta.width) * u64::from(self.depth_meta.height) * 4;
-            check_block("depth", self.depth, len, payload_len)?;
+            let pixels = u64::from(self.depth_meta.width) * u64::from(self.depth_meta.height);
+            check_block("depth", self.depth, pixels * 4, payload_len)?;
+            check_block(
+                "depth_valid_frames",
+                self.depth_valid_frames,
+                pixels * 2,
+                payload_len,
+            )?;
         }
         if check_flagged(
             "ground_truth",
@@ -341,6 +385,7 @@ impl StackHeader {
         let blocks = [
             ("slices", self.slices),
             ("depth", self.depth),
+            ("depth_valid_frames", self.depth_valid_frames),
             ("ground_truth", self.ground_truth),
         ];
         for (i, (na, a)) in blocks.iter().enumerate() {
@@ -423,6 +468,14 @@ impl<'a> StackView<'a> {
             .then(|| as_f32(block(self.payload, self.header.depth)))
     }
 
+    /// Per depth pixel, how many of the sweep's depth frames were valid there, when the stack
+    /// carries depth.
+    #[must_use]
+    pub fn depth_valid_frames(&self) -> Option<&'a [u16]> {
+        (self.header.flags & FLAG_DEPTH != 0)
+            .then(|| as_u16(block(self.payload, self.header.depth_valid_frames)))
+    }
+
     /// Exact webcam-frame depth in metres, when present (simulator).
     #[must_use]
     pub fn ground_truth_m(&self) -> Option<&'a [f32]> {
@@ -497,7 +550,7 @@ pub struct StackMut<'a> {
     slices: BlockRef,
     slice_len: usize,
     count: usize,
-    depth: Option<BlockRef>,
+    depth: Option<(BlockRef, BlockRef)>,
     ground_truth: Option<BlockRef>,
 }
 
@@ -524,7 +577,8 @@ impl<'a> StackMut<'a> {
             slices: header.slices,
             slice_len,
             count,
-            depth: (header.flags & FLAG_DEPTH != 0).then_some(header.depth),
+            depth: (header.flags & FLAG_DEPTH != 0)
+                .then_some((header.depth, header.depth_valid_frames)),
             ground_truth: (header.flags & FLAG_GROUND_TRUTH != 0).then_some(header.ground_truth),
             header,
             payload,
@@ -563,9 +617,32 @@ impl<'a> StackMut<'a> {
         slices.get_mut(i * self.slice_len..(i + 1) * self.slice_len)
     }
 
-    /// The depth-sensor block (metres), when the layout carries one.
-    pub fn depth_m_mut(&mut self) -> Option<&mut [f32]> {
-        self.depth.map(|r| as_f32_mut(block_mut(self.payload, r)))
+    /// The depth-sensor block (metres) and its valid-frame counts, when the layout carries
+    /// them.
+    pub fn depth_mut(&mut self) -> Option<(&mut [f32], &mut [u16])> {
+        let (d, n) = self.depth?;
+        // The blocks do not overlap (validated): split the payload between them.
+        let (lo, hi) = self.payload.split_at_mut(usize::try_from(n.offset).ok()?);
+        let depth = as_f32_mut(block_mut(lo, d));
+        let counts = as_u16_mut(block_mut(
+            hi,
+            BlockRef {
+                offset: 0,
+                length: n.length,
+            },
+        ));
+        Some((depth, counts))
+    }
+
+    /// Marks this stack's depth as missing ([`FLAG_DEPTH_MISSING`]): [`FLAG_DEPTH`] cleared and
+    /// both depth blocks dropped from the table (their bytes stay, unreferenced).
+    pub fn mark_depth_missing(&mut self) {
+        self.depth = None;
+        let h = &mut *self.header;
+        h.flags = (h.flags & !FLAG_DEPTH) | FLAG_DEPTH_MISSING;
+        h.depth = BlockRef::default();
+        h.depth_valid_frames = BlockRef::default();
+        h.depth_meta.frames_aggregated = 0;
     }
 
     /// The ground-truth block (metres), when the layout carries one.
@@ -592,6 +669,15 @@ impl<'a> StackMut<'a> {
 )]
 fn block_mut(payload: &mut [u8], r: BlockRef) -> &mut [u8] {
     &mut payload[r.offset as usize..(r.offset + r.length) as usize]
+}
+
+fn as_u16_mut(bytes: &mut [u8]) -> &mut [u16] {
+    // As for f32: 64-aligned offsets in a 4-aligned payload, even lengths by construction.
+    bytemuck::cast_slice_mut(bytes)
+}
+
+fn as_u16(bytes: &[u8]) -> &[u16] {
+    bytemuck::try_cast_slice(bytes).unwrap_or(&[])
 }
 
 fn as_f32_mut(bytes: &mut [u8]) -> &mut [f32] {

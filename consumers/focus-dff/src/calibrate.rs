@@ -193,9 +193,15 @@ fn collect(cfg: &Config, opts: &CalibrateOptions) -> Result<Collected, Failure> 
             Some(kinect) => collector.add(&view, kinect)?,
             None => {
                 if no_depth.allow().is_some() {
+                    let why = if view.header().flags & focusd_shm_schema::FLAG_DEPTH_MISSING != 0 {
+                        "its sweep saw no depth frame (FLAG_DEPTH_MISSING: the depth sensor is \
+                         reconnecting or late)"
+                    } else {
+                        "the daemon runs without a depth sensor (no FLAG_DEPTH)"
+                    };
                     tracing::warn!(
                         sequence = view.header().sequence,
-                        "stack carries no depth-sensor depth (FLAG_DEPTH); waiting for one that does"
+                        "stack carries no depth-sensor depth: {why}; waiting for one that does"
                     );
                 }
             }

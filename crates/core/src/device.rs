@@ -125,10 +125,15 @@ pub trait Camera: Send {
 /// One frame from a depth sensor, in its own (IR camera) frame.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DepthFrame {
-    /// `CLOCK_MONOTONIC` nanoseconds.
+    /// `CLOCK_MONOTONIC` nanoseconds when the frame reached the host (the device clock has
+    /// another origin, so the host stamps every frame on arrival).
     pub timestamp_nanos: u64,
-    /// Device clock (Kinect ticks), kept beside the time base.
-    pub device_timestamp: u64,
+    /// The device's own clock as it sent it: Kinect V2 ticks of
+    /// [`crate::depth_sensor::KINECT_TICK_NANOS`], wrapping at 2^32 (the depth thread unwraps
+    /// it with [`crate::depth_sensor::TickUnwrapper`]).
+    pub device_ticks: u32,
+    /// The device's frame sequence number; gaps are frames the device or the USB link lost.
+    pub device_sequence: u32,
     /// Width in pixels (512 for a Kinect V2).
     pub width: u32,
     /// Height in pixels (424 for a Kinect V2).
@@ -159,15 +164,27 @@ pub enum DepthSensorError {
 }
 
 /// A ground-truth depth sensor (Kinect V2 or its simulation).
-pub trait DepthSensor: Send {
+///
+/// Not `Send`: a sensor is opened by the thread that reads it and never leaves it (libfreenect2's
+/// handles stay in the thread that made them).
+pub trait DepthSensor {
     /// Geometry.
     fn info(&self) -> DepthSensorInfo;
 
-    /// Blocks for the next depth frame.
+    /// Blocks for the next depth frame, or at most about a second: a sensor that delivers
+    /// nothing returns an error rather than hanging, so the thread reading it can stop.
     ///
     /// # Errors
-    /// [`DepthSensorError`] when the device fails or is gone.
+    /// [`DepthSensorError::Disconnected`] when the device is gone (the caller then calls
+    /// [`DepthSensor::reopen`] with backoff); [`DepthSensorError::Io`] for anything else.
     fn next_frame(&mut self) -> Result<DepthFrame, DepthSensorError>;
+
+    /// Closes every handle and opens the device again (after an unplug); its clock and frame
+    /// sequence may restart.
+    ///
+    /// # Errors
+    /// [`DepthSensorError::Disconnected`] while the device is still absent.
+    fn reopen(&mut self) -> Result<(), DepthSensorError>;
 }
 
 impl fmt::Display for ControlRange {

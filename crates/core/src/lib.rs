@@ -9,6 +9,7 @@
 pub mod capture;
 pub mod clock;
 pub mod config;
+pub mod depth_sensor;
 pub mod depthmap;
 pub mod device;
 pub mod format;

@@ -180,12 +180,18 @@ pub struct DepthSensorRecord {
     pub width: u32,
     /// Height of `depth_sensor.npy`.
     pub height: u32,
-    /// Depth frames averaged into it.
+    /// Depth frames in its per-pixel temporal median (those stamped inside the sweep).
     pub frames_aggregated: u32,
-    /// First aggregated frame, `CLOCK_MONOTONIC` ns.
+    /// First of those frames, host `CLOCK_MONOTONIC` ns.
     pub first_timestamp_nanos: u64,
-    /// Last aggregated frame.
+    /// Last of those frames.
     pub last_timestamp_nanos: u64,
+    /// The device clock at the first of those frames (Kinect V2: unwrapped 0.125 ms ticks).
+    #[serde(default)]
+    pub first_device_ticks: u64,
+    /// The device clock at the last of those frames.
+    #[serde(default)]
+    pub last_device_ticks: u64,
     /// The depth camera's intrinsics.
     pub intrinsics: Intrinsics,
     /// `webcam_from_kinect`, when known.
@@ -348,6 +354,8 @@ impl<'a> Record<'a> {
                     frames_aggregated: dm.frames_aggregated,
                     first_timestamp_nanos: dm.first_timestamp_nanos,
                     last_timestamp_nanos: dm.last_timestamp_nanos,
+                    first_device_ticks: dm.first_device_ticks,
+                    last_device_ticks: dm.last_device_ticks,
                     intrinsics: k,
                     webcam_from_kinect: view.depth_pose().map(|p: RigidTransform| {
                         TransformRecord {

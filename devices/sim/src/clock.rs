@@ -36,10 +36,6 @@ impl Pacer {
         }
     }
 
-    pub(crate) fn start_nanos(&self) -> u64 {
-        self.start_nanos
-    }
-
     /// Waits for the next slot (realtime) and returns it; without realtime, slots are
     /// consecutive and stamped with the current (strictly increasing) monotonic time.
     pub(crate) fn next(&mut self) -> Slot {

@@ -8,13 +8,22 @@
 //! when the surface is seen at more than `max_incidence_deg` from its normal, or when the
 //! IR emitter (offset from the IR camera) cannot see the point: the time-of-flight shadow.
 //! Where the 2×2 sub-pixel rays of a pixel land on surfaces more than `flying_edge_m` apart
-//! the pixel mixes them (their mean): the flying pixels of a time-of-flight camera. Fresh
-//! Gaussian noise `σ = noise_base_m + noise_quadratic_per_m · z²` is added to every frame.
+//! the pixel straddles a depth edge: the flying pixels of a time-of-flight camera. In a given
+//! frame such a pixel reads the mix of both surfaces (their mean, a depth where nothing is)
+//! with probability `flying_flicker`, else the surface its centre sees — real flying pixels
+//! come and go from frame to frame with noise and vibration, which is why a per-pixel
+//! temporal median removes them and a mean smears them into phantom surfaces. Fresh Gaussian
+//! noise `σ = noise_base_m + noise_quadratic_per_m · z²` is added to every frame.
+//!
+//! Frames carry a libfreenect2-style device clock (`u32` ticks of 0.125 ms from
+//! `tick_origin`, wrapping) and sequence number, and the sensor can unplug itself
+//! ([`SimRig::kinect_unplug_every_frames`]) like a pulled USB cable.
 //!
 //! For RGB-D scenes there is no geometry beyond the webcam's depth map, so the webcam's
 //! points are splatted into the Kinect image with a z-buffer instead: pixels the webcam did
 //! not see (outside its view, disocclusions) are invalid, and only range limits apply.
 
+use focusd_core::depth_sensor::KINECT_TICK_NANOS;
 use focusd_core::device::{DepthFrame, DepthSensor, DepthSensorError, DepthSensorInfo};
 use focusd_core::geometry::{distort, Intrinsics, RigidTransform};
 use rand::RngCore;
@@ -64,6 +73,13 @@ pub struct KinectConfig {
     pub flying_pixels: bool,
     /// Sub-pixel depth spread (m) above which a pixel counts as straddling an edge.
     pub flying_edge_m: f64,
+    /// Probability that a flying pixel reads the mixed depth in a given frame (else the
+    /// surface at its centre).
+    pub flying_flicker: f64,
+    /// Device clock at the first frame delivered, ticks of 0.125 ms. The default starts one
+    /// second before the `u32` counter wraps, so every simulated run crosses the wrap a real
+    /// Kinect crosses after ≈ 6.2 days (after a reopen the clock restarts at 0).
+    pub tick_origin: u32,
     /// Frame rate in Hz.
     pub rate_hz: f64,
 }
@@ -80,6 +96,8 @@ impl Default for KinectConfig {
             noise_quadratic_per_m: 0.0004,
             flying_pixels: true,
             flying_edge_m: 0.05,
+            flying_flicker: 0.3,
+            tick_origin: u32::MAX - 8_000,
             rate_hz: 30.0,
         }
     }
@@ -96,8 +114,17 @@ pub(crate) enum PixelState {
     Shadow,
 }
 
+/// The noise-free model of every Kinect pixel.
+struct Cast {
+    /// Depth (m, 0 = invalid); for a flying pixel, the mix of the surfaces it straddles.
+    depth_m: Vec<f32>,
+    /// For a flying pixel, the surface its centre sees; else equal to `depth_m`.
+    surface_m: Vec<f32>,
+    state: Vec<PixelState>,
+}
+
 /// Noise-free depth and per-pixel state of a procedural scene.
-fn cast_scene(scene: &Scene, cfg: &SimRig) -> (Vec<f32>, Vec<PixelState>) {
+fn cast_scene(scene: &Scene, cfg: &SimRig) -> Cast {
     let kc = &cfg.kinect;
     let k = &kc.intrinsics;
     let pose = &cfg.kinect_pose;
@@ -106,6 +133,7 @@ fn cast_scene(scene: &Scene, cfg: &SimRig) -> (Vec<f32>, Vec<PixelState>) {
     let cos_limit = kc.max_incidence_deg.to_radians().cos();
     let (w, h) = (k.width as usize, k.height as usize);
     let mut depth = vec![0.0f32; w * h];
+    let mut surface = vec![0.0f32; w * h];
     let mut state = vec![PixelState::NoHit; w * h];
     let ray = |u: f64, v: f64| {
         let (x, y) = k.ray(u, v);
@@ -143,19 +171,23 @@ fn cast_scene(scene: &Scene, cfg: &SimRig) -> (Vec<f32>, Vec<PixelState>) {
             state[i] = st;
             if matches!(st, PixelState::Valid | PixelState::Flying) {
                 depth[i] = z as f32;
+                surface[i] = if st == PixelState::Flying {
+                    hit.t as f32
+                } else {
+                    z as f32
+                };
             }
         }
     }
-    (depth, state)
+    Cast {
+        depth_m: depth,
+        surface_m: surface,
+        state,
+    }
 }
 
 /// Noise-free depth of an RGB-D scene: the webcam's points splatted with a z-buffer.
-fn splat_view(
-    view: &View,
-    truth_m: &[f32],
-    webcam: &Intrinsics,
-    cfg: &SimRig,
-) -> (Vec<f32>, Vec<PixelState>) {
+fn splat_view(view: &View, truth_m: &[f32], webcam: &Intrinsics, cfg: &SimRig) -> Cast {
     let kc = &cfg.kinect;
     let k = &kc.intrinsics;
     let kinect_from_webcam = cfg.kinect_pose.inverse();
@@ -201,7 +233,11 @@ fn splat_view(
             depth[i] = z as f32;
         }
     }
-    (depth, state)
+    Cast {
+        surface_m: depth.clone(),
+        depth_m: depth,
+        state,
+    }
 }
 
 /// A Kinect V2 looking at the same scene as the [`crate::SimCamera`] built from the same
@@ -209,10 +245,19 @@ fn splat_view(
 pub struct SimKinect {
     cfg: SimRig,
     depth_m: Vec<f32>,
+    surface_m: Vec<f32>,
     state: Vec<PixelState>,
     gauss: Vec<f32>,
     rng: ChaCha8Rng,
+    flicker_rng: ChaCha8Rng,
     pacer: Pacer,
+    /// Device clock origin of the current session (restarts at reopen).
+    tick_origin: u32,
+    first_stamp_nanos: Option<u64>,
+    sequence: u32,
+    unplugged: bool,
+    reopen_failures_left: u32,
+    frames_until_unplug: u64,
 }
 
 impl std::fmt::Debug for SimKinect {
@@ -244,18 +289,47 @@ impl SimKinect {
             ));
         }
         let world = build_world(cfg)?;
-        let (depth_m, state) = match &world.scene {
+        if !(0.0..=1.0).contains(&kc.flying_flicker) {
+            return Err(SimError::InvalidConfig(format!(
+                "kinect.flying_flicker {} must be a probability in [0, 1]",
+                kc.flying_flicker
+            )));
+        }
+        let cast = match &world.scene {
             Some(scene) => cast_scene(scene, cfg),
             None => splat_view(&world.view, &world.truth_m, &world.intrinsics, cfg),
         };
         Ok(Self {
             cfg: cfg.clone(),
-            depth_m,
-            state,
+            depth_m: cast.depth_m,
+            surface_m: cast.surface_m,
+            state: cast.state,
             gauss: normal_quantiles(4096),
             rng: ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x4b1e_c700_0000_0002),
+            flicker_rng: ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x4b1e_c700_0000_0003),
             pacer: Pacer::new(kc.rate_hz, cfg.realtime),
+            tick_origin: kc.tick_origin,
+            first_stamp_nanos: None,
+            sequence: 0,
+            unplugged: false,
+            reopen_failures_left: 0,
+            frames_until_unplug: cfg.kinect_unplug_every_frames,
         })
+    }
+
+    /// Simulates an unplug: [`DepthSensor::next_frame`] fails with
+    /// [`DepthSensorError::Disconnected`] until [`DepthSensor::reopen`] succeeds, which it does
+    /// after `reopen_failures` failed attempts.
+    pub fn unplug(&mut self, reopen_failures: u32) {
+        self.unplugged = true;
+        self.reopen_failures_left = reopen_failures;
+    }
+
+    /// The surface each pixel's centre sees (m, 0 = invalid): equal to
+    /// [`Self::noise_free_depth_m`] except at flying pixels, where that holds the mix.
+    #[must_use]
+    pub fn surface_depth_m(&self) -> &[f32] {
+        &self.surface_m
     }
 
     /// Noise-free depth (m, 0 = invalid) in the Kinect frame, row-major.
@@ -279,11 +353,20 @@ impl SimKinect {
         let mut out = Vec::with_capacity(self.depth_m.len());
         let mut bits = 0u64;
         let mut left = 0;
-        for &z in &self.depth_m {
-            if z <= 0.0 {
+        // Flicker draws come from their own stream so the noise of other pixels does not
+        // depend on how many flying pixels there are.
+        let flicker = (kc.flying_flicker * f64::from(u32::MAX)) as u32;
+        for (i, &mixed) in self.depth_m.iter().enumerate() {
+            if mixed <= 0.0 {
                 out.push(0.0);
                 continue;
             }
+            let z = if self.state[i] == PixelState::Flying && self.flicker_rng.next_u32() >= flicker
+            {
+                self.surface_m[i]
+            } else {
+                mixed
+            };
             if left == 0 {
                 bits = self.rng.next_u64();
                 left = 5;
@@ -308,17 +391,60 @@ impl DepthSensor for SimKinect {
     }
 
     fn next_frame(&mut self) -> Result<DepthFrame, DepthSensorError> {
+        if self.unplugged {
+            // Like libfreenect2 after an unplug: nothing arrives. Do not spin.
+            std::thread::sleep(std::time::Duration::from_millis(20));
+            return Err(DepthSensorError::Disconnected("simulated unplug".into()));
+        }
+        let every = self.cfg.kinect_unplug_every_frames;
+        if every > 0 {
+            self.frames_until_unplug = self.frames_until_unplug.saturating_sub(1);
+            if self.frames_until_unplug == 0 {
+                self.frames_until_unplug = every;
+                self.unplug(self.cfg.unplug_reopen_failures);
+                return Err(DepthSensorError::Disconnected("simulated unplug".into()));
+            }
+        }
         let slot = self.pacer.next();
         let depth_m = self.noisy();
         let k = &self.cfg.kinect.intrinsics;
+        // The device clock starts with the first frame delivered (after an open, nothing is
+        // sent before anyone reads).
+        let first = *self.first_stamp_nanos.get_or_insert(slot.stamp_nanos);
+        let ticks = (slot.stamp_nanos - first) / KINECT_TICK_NANOS;
+        // Slots the reader was too late for are frames the device sent and nobody read: the
+        // sequence number skips them, as libfreenect2's does.
+        self.sequence = self
+            .sequence
+            .wrapping_add(u32::try_from(slot.skipped).unwrap_or(u32::MAX));
+        let sequence = self.sequence;
+        self.sequence = self.sequence.wrapping_add(1);
         Ok(DepthFrame {
             timestamp_nanos: slot.stamp_nanos,
-            // libfreenect2-style device clock: 0.1 ms ticks since the sensor started.
-            device_timestamp: (slot.stamp_nanos - self.pacer.start_nanos()) / 100_000,
+            // The device clock wraps at 2^32 ticks: keep only the low 32 bits, as the device.
+            #[expect(clippy::cast_possible_truncation, reason = "the device clock wraps")]
+            device_ticks: self.tick_origin.wrapping_add(ticks as u32),
+            device_sequence: sequence,
             width: k.width,
             height: k.height,
             depth_m,
         })
+    }
+
+    fn reopen(&mut self) -> Result<(), DepthSensorError> {
+        if self.reopen_failures_left > 0 {
+            self.reopen_failures_left -= 1;
+            return Err(DepthSensorError::Disconnected(
+                "simulated unplug: device still absent".into(),
+            ));
+        }
+        self.unplugged = false;
+        // A reopened device starts its clock and sequence afresh.
+        self.pacer = Pacer::new(self.cfg.kinect.rate_hz, self.cfg.realtime);
+        self.tick_origin = 0;
+        self.first_stamp_nanos = None;
+        self.sequence = 0;
+        Ok(())
     }
 }
 
@@ -384,7 +510,11 @@ mod tests {
         let cfg = quiet_config();
         let world = build_world(&cfg).unwrap();
         let scene = world.scene.unwrap();
-        let (depth, state) = cast_scene(&scene, &cfg);
+        let Cast {
+            depth_m: depth,
+            state,
+            ..
+        } = cast_scene(&scene, &cfg);
         let k = cfg.kinect.intrinsics;
         let (w, h) = (k.width as usize, k.height as usize);
         let mut valid = 0;
@@ -462,7 +592,11 @@ mod tests {
             planes: vec![wall, occluder, grazing.clone()],
             textures: vec![flat],
         };
-        let (depth, state) = cast_scene(&scene, &cfg);
+        let Cast {
+            depth_m: depth,
+            state,
+            ..
+        } = cast_scene(&scene, &cfg);
         let w = k.width as usize;
         let v = k.cy.round() as usize; // the row through the principal point
                                        // Emitter is 2.5 cm to the right (+x): the occluder's left edge casts a shadow of
@@ -518,6 +652,53 @@ mod tests {
     }
 
     #[test]
+    fn flying_pixels_flicker_the_device_clock_wraps_and_an_unplug_lasts_until_reopen() {
+        let mut cfg = quiet_config();
+        cfg.kinect.tick_origin = u32::MAX - 5;
+        cfg.unplug_reopen_failures = 1;
+        let mut kinect = SimKinect::new(&cfg).unwrap();
+        let flying: Vec<usize> = (0..kinect.state.len())
+            .filter(|&i| kinect.state[i] == PixelState::Flying && kinect.depth_m[i] > 0.0)
+            .collect();
+        assert!(flying.len() > 50, "{} flying pixels", flying.len());
+        let frames: Vec<DepthFrame> = (0..40).map(|_| kinect.next_frame().unwrap()).collect();
+        // Noise-free: a flying pixel reads either its centre's surface or the mix.
+        let mut mixed = 0usize;
+        for &i in &flying {
+            for f in &frames {
+                let z = f.depth_m[i];
+                if z == kinect.depth_m[i] && z != kinect.surface_m[i] {
+                    mixed += 1;
+                } else {
+                    assert_eq!(z, kinect.surface_m[i]);
+                }
+            }
+        }
+        let share = mixed as f64 / (flying.len() * frames.len()) as f64;
+        assert!((share - 0.3).abs() < 0.05, "mixed in {share:.3} of frames");
+        // 30 Hz at realtime = false still advances the clock by the frame stamps; it wraps.
+        assert!(frames
+            .windows(2)
+            .all(|w| w[1].device_sequence == w[0].device_sequence + 1));
+        assert!(
+            frames.iter().any(|f| f.device_ticks < 1000),
+            "the clock wrapped"
+        );
+        kinect.unplug(1);
+        assert!(matches!(
+            kinect.next_frame(),
+            Err(DepthSensorError::Disconnected(_))
+        ));
+        assert!(kinect.reopen().is_err(), "still absent after one try");
+        kinect.reopen().unwrap();
+        let f = kinect.next_frame().unwrap();
+        assert_eq!(
+            f.device_sequence, 0,
+            "a reopened device restarts its sequence"
+        );
+    }
+
+    #[test]
     fn noise_grows_with_distance_and_frames_are_stamped_at_30_hz_ticks() {
         let mut cfg = quiet_config();
         cfg.kinect.noise_base_m = 0.001;
@@ -526,12 +707,16 @@ mod tests {
         let a = kinect.next_frame().unwrap();
         let b = kinect.next_frame().unwrap();
         assert!(b.timestamp_nanos > a.timestamp_nanos);
-        assert!(b.device_timestamp >= a.device_timestamp);
+        assert_eq!(b.device_sequence, a.device_sequence + 1);
         let clean = kinect.noise_free_depth_m().to_vec();
         let (mut near, mut far) = (Vec::new(), Vec::new());
         for (i, &z) in clean.iter().enumerate() {
             if z <= 0.0 {
                 assert_eq!(a.depth_m[i], 0.0);
+                continue;
+            }
+            if kinect.state[i] == PixelState::Flying {
+                // Flickers between two depths (its own test).
                 continue;
             }
             let r = f64::from(a.depth_m[i] - z);

@@ -161,8 +161,12 @@ pub struct SimRig {
     /// Fault injection: the camera unplugs itself every this many frames (0 = never), like a
     /// USB cable pulled mid-sweep, so the daemon's reconnect path runs on the simulator too.
     pub unplug_every_frames: u64,
-    /// Failed `reopen` attempts after each simulated unplug before the device is back.
+    /// Failed `reopen` attempts after each simulated unplug before the device is back (webcam
+    /// and Kinect alike).
     pub unplug_reopen_failures: u32,
+    /// Fault injection: the fake Kinect unplugs itself every this many depth frames
+    /// (0 = never).
+    pub kinect_unplug_every_frames: u64,
 }
 
 impl Default for SimRig {
@@ -191,6 +195,7 @@ impl Default for SimRig {
             kinect: KinectConfig::default(),
             unplug_every_frames: 0,
             unplug_reopen_failures: 2,
+            kinect_unplug_every_frames: 0,
         }
     }
 }

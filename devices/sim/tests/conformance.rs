@@ -34,6 +34,6 @@ fn the_simulated_webcam_keeps_the_camera_contract() {
 #[test]
 fn the_simulated_kinect_keeps_the_depth_sensor_contract() {
     let mut kinect = SimKinect::new(&rig(false)).expect("simulated Kinect");
-    conformance::depth_frames_match_their_info(&mut kinect, 3, 4.5)
-        .unwrap_or_else(|why| panic!("{why}"));
+    conformance::depth_suite(&mut kinect, 4.5, &mut |k: &mut SimKinect| k.unplug(3))
+        .unwrap_or_else(|(check, why)| panic!("{check}: {why}"));
 }

@@ -16,7 +16,9 @@ use focusd_core::luma::sample_luma;
 use focusd_core::sweep::plan_positions;
 use focusd_node::ipc::{create_node, IpcNode};
 use focusd_node::{Next, ReceivedStack, StackSubscriber};
-use focusd_shm_schema::{ServiceNames, FLAG_DEPTH, FLAG_GROUND_TRUTH, FLAG_LENS};
+use focusd_shm_schema::{
+    ServiceNames, FLAG_DEPTH, FLAG_DEPTH_MISSING, FLAG_GROUND_TRUTH, FLAG_LENS,
+};
 use focusd_test_support::TestEnv;
 use rustix::process::Signal;
 
@@ -134,7 +136,13 @@ fn stacks_reach_a_subscriber_process_with_physics_intact() {
         assert!(h.sweep_start_nanos <= ts[0] && ts[9] <= h.sweep_end_nanos);
         assert!(h.sweep_end_nanos <= h.publish_nanos);
         assert_ne!(h.flags & FLAG_GROUND_TRUTH, 0, "ground truth present");
-        assert_ne!(h.flags & FLAG_DEPTH, 0, "Kinect depth present");
+        // Faster than real time a sweep may see no frame of the 30 Hz fake Kinect: then the
+        // stack says so, and otherwise carries the depth block.
+        assert_ne!(
+            h.flags & (FLAG_DEPTH | FLAG_DEPTH_MISSING),
+            0,
+            "Kinect depth present, or flagged missing"
+        );
         assert_ne!(h.flags & FLAG_LENS, 0, "lens model present");
         if !physics_checked {
             check_sharpest_slice_matches_depth(&v);
@@ -413,6 +421,115 @@ fn the_daemon_survives_camera_unplugs_and_counts_them() {
     assert!(
         aborted >= 1.0,
         "a stack interrupted by the unplug is counted: {stats}"
+    );
+    assert!(
+        d.child.try_wait().unwrap().is_none(),
+        "the daemon keeps running"
+    );
+    d.terminate_cleanly(Duration::from_secs(10));
+}
+
+#[test]
+fn a_depth_sensor_unplug_leaves_stacks_flowing_flagged_and_each_stack_holds_its_sweeps_median() {
+    let env = TestEnv::new("depth-unplug");
+    let cfg_path = env.dir.join("focusd.toml");
+    // The fake Kinect (30 Hz) unplugs after 45 frames (its clock wraps after 30) and is back
+    // after 3 failed reopens (backoff 100 + 200 + 400 + 800 ms); a 4-slice stack takes
+    // ≈ 0.27 s.
+    std::fs::write(
+        &cfg_path,
+        "[sim]\ndepth-unplug-every-frames = 45\nunplug-reopen-failures = 3\n\
+         [publish]\nstats-interval-ms = 200\n",
+    )
+    .unwrap();
+    let cfg_arg = cfg_path.display().to_string();
+    let mut d = env.spawn_daemon(
+        "focusd",
+        &[
+            "--config",
+            &cfg_arg,
+            "--slices",
+            "4",
+            "--size",
+            "64x48",
+            "--depth-sensor",
+            "sim",
+        ],
+    );
+    d.wait_for_log("services created", Duration::from_secs(60));
+    let (node, mut sub) = subscriber(&env, "e2e-depth-unplug");
+    let (mut with, mut without, mut after_wrap) = (0, 0, 0);
+    take(&node, &mut sub, 30, Duration::from_secs(90), |s| {
+        let h = s.header();
+        let v = s.view();
+        if h.flags & FLAG_DEPTH_MISSING != 0 {
+            assert_eq!(h.flags & FLAG_DEPTH, 0);
+            assert!(v.depth_m().is_none() && v.depth_valid_frames().is_none());
+            without += 1;
+            return;
+        }
+        assert_ne!(h.flags & FLAG_DEPTH, 0, "a depth sensor is configured");
+        with += 1;
+        let m = &h.depth_meta;
+        assert!(m.frames_aggregated >= 1);
+        // Every frame of the median was stamped inside the sweep.
+        assert!(
+            h.sweep_start_nanos <= m.first_timestamp_nanos
+                && m.first_timestamp_nanos <= m.last_timestamp_nanos
+                && m.last_timestamp_nanos <= h.sweep_end_nanos,
+            "{m:?} outside [{}, {}]",
+            h.sweep_start_nanos,
+            h.sweep_end_nanos
+        );
+        // The device clock (0.125 ms ticks) spans what the host clock spans, give or take.
+        // The fake Kinect's clock starts a second before its u32 wraps: the unwrapped clock
+        // keeps counting across the wrap.
+        let host_span = m.last_timestamp_nanos - m.first_timestamp_nanos;
+        let device_span = (m.last_device_ticks - m.first_device_ticks) * 125_000;
+        assert!(host_span.abs_diff(device_span) < 2_000_000, "{m:?}");
+        after_wrap += usize::from(m.last_device_ticks > u64::from(u32::MAX));
+        let depth = v.depth_m().unwrap();
+        let counts = v.depth_valid_frames().unwrap();
+        let mut valid = 0usize;
+        for (&z, &n) in depth.iter().zip(counts) {
+            assert!(u32::from(n) <= m.frames_aggregated);
+            assert_eq!(z > 0.0, n > 0, "depth {z} with {n} valid frames");
+            valid += usize::from(n > 0);
+        }
+        assert!(valid > depth.len() / 4, "{valid} valid depth pixels");
+    });
+    assert!(with >= 3, "{with} stacks with depth");
+    assert!(without >= 1, "{without} stacks flagged as missing depth");
+    assert!(after_wrap >= 1, "no stack after the device clock wrapped");
+    let log = d.wait_for_log("depth sensor is back", Duration::from_secs(10));
+    assert!(
+        log.contains("depth sensor lost (simulated unplug)"),
+        "{log}"
+    );
+    let out = std::process::Command::new(focusd_test_support::bin("focusctl"))
+        .args(["--prefix", &env.prefix, "status", "--json", "--wait", "3"])
+        .env("FOCUSD_IPC_ROOT", &env.ipc_root)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let stats = &v[format!("{}/stats/focusd", env.prefix)];
+    assert!(
+        stats["depth_reconnects"].as_f64().unwrap() >= 1.0,
+        "{stats}"
+    );
+    assert!(
+        stats["stacks_without_depth"].as_f64().unwrap() >= 1.0,
+        "{stats}"
+    );
+    assert!(stats["depth_frames"].as_f64().unwrap() >= 20.0, "{stats}");
+    assert!(
+        stats["reconnects"].as_f64().unwrap() < 0.5,
+        "the webcam stayed: {stats}"
     );
     assert!(
         d.child.try_wait().unwrap().is_none(),

@@ -1,6 +1,6 @@
 //! The contract of the device traits, as checks every implementation must pass: the simulator
-//! in its own tests, the V4L2 backend on the kernel's `vivid` driver in the qemu guest, the
-//! Kinect backend next.
+//! in its own tests, the V4L2 backend on the kernel's `vivid` driver in the qemu guest; the
+//! Kinect V2 backend on a device (`depth_suite`).
 //!
 //! Each check returns `Err` with a sentence instead of panicking, so a program in a test guest
 //! can report every check; tests assert `Ok`.
@@ -310,5 +310,115 @@ pub fn depth_frames_match_their_info<S: DepthSensor + ?Sized>(
             return Err(format!("depth frame {i} has no valid pixel"));
         }
     }
+    Ok(())
+}
+
+/// Frame sequence numbers move forward (gaps allowed, they are counted drops) and no call
+/// takes more than `max_call` (a sensor that delivers nothing must return, not hang).
+///
+/// # Errors
+/// What broke the contract.
+pub fn depth_sequence_moves_forward_and_calls_return<S: DepthSensor + ?Sized>(
+    sensor: &mut S,
+    n: usize,
+    max_call: Duration,
+) -> Check {
+    let mut last: Option<u32> = None;
+    for i in 0..n {
+        let t = std::time::Instant::now();
+        let f = sensor
+            .next_frame()
+            .map_err(|e| format!("depth frame {i} failed: {e}"))?;
+        if t.elapsed() > max_call {
+            return Err(format!(
+                "next_frame took {:?}, more than {max_call:?}",
+                t.elapsed()
+            ));
+        }
+        if let Some(l) = last {
+            let step = f.device_sequence.wrapping_sub(l);
+            if step == 0 || step > 1 << 20 {
+                return Err(format!(
+                    "depth frame {i} has sequence {} after {l}",
+                    f.device_sequence
+                ));
+            }
+        }
+        last = Some(f.device_sequence);
+    }
+    Ok(())
+}
+
+/// After `unplug`, `next_frame` reports `DepthSensorError::Disconnected` within 16 calls,
+/// each returning within `max_call`; `reopen` succeeds within 50 tries (only `Disconnected`
+/// before), and frames flow again.
+///
+/// # Errors
+/// What broke the contract.
+pub fn depth_reopen_after_disconnect<S: DepthSensor + ?Sized>(
+    sensor: &mut S,
+    unplug: &mut dyn FnMut(&mut S),
+    max_call: Duration,
+) -> Check {
+    use focusd_core::device::DepthSensorError;
+    unplug(sensor);
+    let mut disconnected = false;
+    for _ in 0..16 {
+        let t = std::time::Instant::now();
+        let r = sensor.next_frame();
+        if t.elapsed() > max_call {
+            return Err(format!(
+                "next_frame of an unplugged sensor took {:?}, more than {max_call:?}",
+                t.elapsed()
+            ));
+        }
+        if let Err(DepthSensorError::Disconnected(_)) = r {
+            disconnected = true;
+            break;
+        }
+    }
+    if !disconnected {
+        return Err("no Disconnected error within 16 frames of the unplug".into());
+    }
+    let mut back = false;
+    for _ in 0..50 {
+        match sensor.reopen() {
+            Ok(()) => {
+                back = true;
+                break;
+            }
+            Err(DepthSensorError::Disconnected(_)) => {
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            Err(e) => {
+                return Err(format!(
+                    "reopen failed with something else than Disconnected: {e}"
+                ))
+            }
+        }
+    }
+    if !back {
+        return Err("reopen did not succeed within 50 tries".into());
+    }
+    depth_sequence_moves_forward_and_calls_return(sensor, 3, max_call)
+        .map_err(|e| format!("after the reopen: {e}"))
+}
+
+/// Every check of a depth sensor, in order; the first failure is returned with its name.
+///
+/// # Errors
+/// `(check name, what broke)`.
+pub fn depth_suite<S: DepthSensor + ?Sized>(
+    sensor: &mut S,
+    max_range_m: f32,
+    unplug: &mut dyn FnMut(&mut S),
+) -> Result<(), (&'static str, String)> {
+    let max_call = Duration::from_secs(2);
+    depth_frames_match_their_info(sensor, 3, max_range_m)
+        .map_err(|e| ("depth_frames_match_their_info", e))?;
+    depth_sequence_moves_forward_and_calls_return(sensor, 5, max_call)
+        .map_err(|e| ("depth_sequence_moves_forward_and_calls_return", e))?;
+    depth_reopen_after_disconnect(sensor, unplug, max_call)
+        .map_err(|e| ("depth_reopen_after_disconnect", e))?;
     Ok(())
 }

@@ -284,6 +284,8 @@ fn render(a: &RenderArgs) -> Result<(), Failure> {
                 frames_aggregated: 1,
                 first_timestamp_nanos: frame.timestamp_nanos,
                 last_timestamp_nanos: frame.timestamp_nanos,
+                first_device_ticks: u64::from(frame.device_ticks),
+                last_device_ticks: u64::from(frame.device_ticks),
                 intrinsics: kinfo.intrinsics,
                 webcam_from_kinect: kinfo.webcam_from_kinect.map(|p| TransformRecord {
                     rotation: p.rotation,

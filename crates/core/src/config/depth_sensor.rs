@@ -4,6 +4,7 @@ use serde::{Deserialize, Serialize};
 
 use super::camera::{validate_intrinsics, IntrinsicsKeys};
 use super::{invalid, ConfigError};
+use crate::depth_sensor::PacketPipeline;
 use crate::geometry::{Intrinsics, RigidTransform};
 
 /// Which depth sensor.
@@ -26,10 +27,29 @@ pub enum DepthBackend {
 pub struct DepthSensorConfig {
     /// `none`, `sim` or `kinect2`.
     pub backend: DepthBackend,
-    /// Kinect serial; empty = first found.
+    /// Kinect serial; empty = the device at `index`.
     pub serial: String,
+    /// Which Kinect when `serial` is empty: its position in libfreenect2's enumeration.
+    pub index: u32,
+    /// libfreenect2 depth packet pipeline: `auto` (fastest compiled in), `cpu`, `gl`, `cl`,
+    /// `cuda`.
+    pub pipeline: PacketPipeline,
+    /// Depth nearer than this is invalid (libfreenect2's depth configuration), metres.
+    pub min_depth_m: f64,
+    /// Depth farther than this is invalid, metres (the Kinect V2 reaches ≈ 4.5 m reliably).
+    pub max_depth_m: f64,
+    /// libfreenect2's bilateral filter (removes some flying pixels).
+    pub bilateral_filter: bool,
+    /// libfreenect2's edge-aware filter (removes pixels on depth edges).
+    pub edge_aware_filter: bool,
+    /// The least severe libfreenect2 log line passed on to focusd's log.
+    pub log_level: DeviceLogLevel,
     /// Depth frames queued between the sensor thread and the sweep (oldest dropped, counted).
     pub queue_frames: usize,
+    /// Depth frames held for one stack's temporal median. A sweep longer than this many
+    /// frames (≈ 2 s at 30 Hz for 64) thins what it holds to every other frame, counted as
+    /// `depth_frames_thinned`, so the median still spans the whole sweep.
+    pub max_frames_per_stack: usize,
     /// `webcam_from_kinect`: where the depth sensor sits relative to the webcam (extrinsic
     /// calibration). Absent: the backend's own (the simulator knows it exactly; a real sensor
     /// does not, and stacks then say the pose is unknown).
@@ -43,11 +63,36 @@ impl Default for DepthSensorConfig {
         Self {
             backend: DepthBackend::Sim,
             serial: String::new(),
+            index: 0,
+            pipeline: PacketPipeline::Auto,
+            min_depth_m: 0.5,
+            max_depth_m: 4.5,
+            bilateral_filter: true,
+            edge_aware_filter: true,
+            log_level: DeviceLogLevel::Warning,
             queue_frames: 4,
+            max_frames_per_stack: 64,
             pose: None,
             intrinsics: None,
         }
     }
+}
+
+/// How much of a device library's own log reaches focusd's (`depth-sensor.log-level`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DeviceLogLevel {
+    /// Nothing.
+    None,
+    /// Errors only.
+    Error,
+    /// Warnings and errors.
+    #[default]
+    Warning,
+    /// Informational lines too.
+    Info,
+    /// Everything.
+    Debug,
 }
 
 /// `[depth-sensor.pose]`: a rigid transform `webcam_from_kinect` (`p_webcam = R · p_kinect +
@@ -95,6 +140,30 @@ impl DepthSensorConfig {
             return invalid(
                 "depth-sensor.queue-frames",
                 format!("is {}; use 1–64", self.queue_frames),
+            );
+        }
+        if !(2..=1024).contains(&self.max_frames_per_stack) {
+            return invalid(
+                "depth-sensor.max-frames-per-stack",
+                format!("is {}; use 2–1024", self.max_frames_per_stack),
+            );
+        }
+        if !(self.min_depth_m.is_finite() && self.min_depth_m >= 0.0) {
+            return invalid(
+                "depth-sensor.min-depth-m",
+                format!("is {}; give a distance ≥ 0 in metres", self.min_depth_m),
+            );
+        }
+        if !(self.max_depth_m.is_finite()
+            && self.max_depth_m > self.min_depth_m
+            && self.max_depth_m <= 20.0)
+        {
+            return invalid(
+                "depth-sensor.max-depth-m",
+                format!(
+                    "is {}; give a distance above depth-sensor.min-depth-m ({}) and at most 20 m",
+                    self.max_depth_m, self.min_depth_m
+                ),
             );
         }
         if let Some(p) = &self.pose {

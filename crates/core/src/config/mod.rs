@@ -27,7 +27,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 pub use camera::{CameraBackend, CameraConfig, LensConfig};
-pub use depth_sensor::{DepthBackend, DepthSensorConfig, PoseConfig};
+pub use depth_sensor::{DepthBackend, DepthSensorConfig, DeviceLogLevel, PoseConfig};
 pub use dff::{DffConfig, FocusMeasure, STEP_PX, WINDOW_PX};
 pub use publish::PublishConfig;
 pub use sim::{LensPreset, RgbdSceneConfig, SimConfig, SimScene};
@@ -310,6 +310,16 @@ mod tests {
         assert_eq!(c.camera.pixel_format, crate::format::CaptureFormat::Mjpg);
         assert_eq!(c.sim.preset, LensPreset::C920);
         assert_eq!(c.dff.measure, FocusMeasure::Tenengrad);
+        let k = parse(
+            "[depth-sensor]\nbackend = \"kinect2\"\npipeline = \"cl\"\nlog-level = \"debug\"\n\
+             index = 1\nmax-frames-per-stack = 100\n",
+        )
+        .unwrap()
+        .depth_sensor;
+        assert_eq!(k.backend, DepthBackend::Kinect2);
+        assert_eq!(k.pipeline, crate::depth_sensor::PacketPipeline::Cl);
+        assert_eq!(k.log_level, DeviceLogLevel::Debug);
+        assert_eq!((k.index, k.max_frames_per_stack), (1, 100));
     }
 
     #[test]
@@ -324,6 +334,22 @@ mod tests {
             ("[camera]\npixel-format = \"NV12\"\n", "`camera.pixel-format`"),
             ("[camera]\nbackend = \"usb\"\n", "`camera.backend`"),
             ("[camera]\nbuffers = 2\n", "camera.buffers"),
+            (
+                "[depth-sensor]\nmax-frames-per-stack = 1\n",
+                "depth-sensor.max-frames-per-stack",
+            ),
+            (
+                "[depth-sensor]\nmin-depth-m = 3.0\nmax-depth-m = 2.0\n",
+                "depth-sensor.max-depth-m",
+            ),
+            (
+                "[depth-sensor]\npipeline = \"vulkan\"\n",
+                "`depth-sensor.pipeline`",
+            ),
+            (
+                "[depth-sensor]\nlog-level = \"loud\"\n",
+                "`depth-sensor.log-level`",
+            ),
             ("[publish]\nprefix = \"a b\"\n", "publish.prefix"),
             ("[publish]\nprefix = \"\"\n", "publish.prefix"),
             (

@@ -86,8 +86,11 @@ pub struct SimConfig {
     pub focus_breathing: f64,
     /// Fault injection: the simulated webcam unplugs itself every this many frames (0 = never).
     pub unplug_every_frames: u64,
-    /// Failed reopen attempts after each simulated unplug before the camera is back.
+    /// Failed reopen attempts after each simulated unplug before the device is back.
     pub unplug_reopen_failures: u32,
+    /// Fault injection: the simulated Kinect unplugs itself every this many depth frames
+    /// (0 = never); it is back after `unplug-reopen-failures` failed reopens.
+    pub depth_unplug_every_frames: u64,
     /// `procedural` or `rgbd`.
     pub scene: SimScene,
     /// The RGB-D pair of `scene = "rgbd"`.
@@ -104,6 +107,7 @@ impl Default for SimConfig {
             focus_breathing: 0.0,
             unplug_every_frames: 0,
             unplug_reopen_failures: 2,
+            depth_unplug_every_frames: 0,
             scene: SimScene::Procedural,
             rgbd: None,
         }
