@@ -150,21 +150,7 @@ pub fn open_depth(cfg: &Config) -> Option<OpenSensor> {
 
 #[cfg(feature = "kinect2")]
 fn open_kinect2(cfg: &Config) -> OpenSensor {
-    let d = &cfg.depth_sensor;
-    #[expect(
-        clippy::cast_possible_truncation,
-        reason = "ranges validated to ≤ 20 m"
-    )]
-    let k = focusd_kinect2::Kinect2Config {
-        serial: (!d.serial.is_empty()).then(|| d.serial.clone()),
-        index: d.index,
-        pipeline: d.pipeline,
-        min_depth_m: d.min_depth_m as f32,
-        max_depth_m: d.max_depth_m as f32,
-        bilateral_filter: d.bilateral_filter,
-        edge_aware_filter: d.edge_aware_filter,
-        log_level: d.log_level,
-    };
+    let k = focusd_kinect2::Kinect2Config::from(&cfg.depth_sensor);
     Box::new(move || {
         let s = focusd_kinect2::Kinect2Sensor::open(k).context("cannot open the Kinect V2")?;
         Ok(Box::new(s) as Box<dyn DepthSensor>)

@@ -20,7 +20,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Mutex, Once, OnceLock};
 
 use focusd_core::clock::monotonic_nanos;
-use focusd_core::config::DeviceLogLevel;
+use focusd_core::config::{DepthSensorConfig, DeviceLogLevel};
 use focusd_core::depth_sensor::{
     choose_pipeline, LinkState, LinkWatch, PacketPipeline, PipelineError,
 };
@@ -52,6 +52,26 @@ pub struct Kinect2Config {
     pub edge_aware_filter: bool,
     /// Library log lines at this level or more severe reach `tracing`.
     pub log_level: DeviceLogLevel,
+}
+
+impl From<&DepthSensorConfig> for Kinect2Config {
+    fn from(d: &DepthSensorConfig) -> Self {
+        #[expect(
+            clippy::cast_possible_truncation,
+            reason = "the section validates both to 0–20 m"
+        )]
+        let (min_depth_m, max_depth_m) = (d.min_depth_m as f32, d.max_depth_m as f32);
+        Self {
+            serial: (!d.serial.is_empty()).then(|| d.serial.clone()),
+            index: d.index,
+            pipeline: d.pipeline,
+            min_depth_m,
+            max_depth_m,
+            bilateral_filter: d.bilateral_filter,
+            edge_aware_filter: d.edge_aware_filter,
+            log_level: d.log_level,
+        }
+    }
 }
 
 /// Why the Kinect could not be opened.

@@ -5,21 +5,13 @@
 
 use std::time::{Duration, Instant};
 
-use focusd_core::config::DeviceLogLevel;
+use focusd_core::config::DepthSensorConfig;
 use focusd_core::depth_sensor::PacketPipeline;
 use focusd_kinect2::{available_pipelines, Kinect2Config, Kinect2Error, Kinect2Sensor};
 
+/// The shipped defaults of `[depth-sensor]`.
 fn config() -> Kinect2Config {
-    Kinect2Config {
-        serial: None,
-        index: 0,
-        pipeline: PacketPipeline::Auto,
-        min_depth_m: 0.5,
-        max_depth_m: 4.5,
-        bilateral_filter: true,
-        edge_aware_filter: true,
-        log_level: DeviceLogLevel::Warning,
-    }
+    Kinect2Config::from(&DepthSensorConfig::default())
 }
 
 #[test]

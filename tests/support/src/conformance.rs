@@ -212,14 +212,25 @@ pub fn reopen_after_disconnect<C: Camera + ?Sized>(
     if !disconnected {
         return Err("no Disconnected error within 16 frames of the unplug".into());
     }
-    let mut back = false;
+    reopen_within_50_tries(
+        || cam.reopen(),
+        |e| matches!(e, CameraError::Disconnected(_)),
+        Duration::from_millis(100),
+    )?;
+    frames_arrive_in_order_and_fill_the_buffer(cam, 3).map_err(|e| format!("after the reopen: {e}"))
+}
+
+/// Calls `reopen` until it succeeds, pausing `pause` after each "still absent" error; any
+/// other error, or 50 failures, breaks the contract.
+fn reopen_within_50_tries<E: std::fmt::Display>(
+    mut reopen: impl FnMut() -> Result<(), E>,
+    still_absent: impl Fn(&E) -> bool,
+    pause: Duration,
+) -> Check {
     for _ in 0..50 {
-        match cam.reopen() {
-            Ok(()) => {
-                back = true;
-                break;
-            }
-            Err(CameraError::Disconnected(_)) => std::thread::sleep(Duration::from_millis(100)),
+        match reopen() {
+            Ok(()) => return Ok(()),
+            Err(e) if still_absent(&e) => std::thread::sleep(pause),
             Err(e) => {
                 return Err(format!(
                     "reopen failed with something else than Disconnected: {e}"
@@ -227,10 +238,7 @@ pub fn reopen_after_disconnect<C: Camera + ?Sized>(
             }
         }
     }
-    if !back {
-        return Err("reopen did not succeed within 50 tries".into());
-    }
-    frames_arrive_in_order_and_fill_the_buffer(cam, 3).map_err(|e| format!("after the reopen: {e}"))
+    Err("reopen did not succeed within 50 tries".into())
 }
 
 /// Every check of a camera that can be idle-queued and unplugged, in order; the first failure
@@ -380,26 +388,11 @@ pub fn depth_reopen_after_disconnect<S: DepthSensor + ?Sized>(
     if !disconnected {
         return Err("no Disconnected error within 16 frames of the unplug".into());
     }
-    let mut back = false;
-    for _ in 0..50 {
-        match sensor.reopen() {
-            Ok(()) => {
-                back = true;
-                break;
-            }
-            Err(DepthSensorError::Disconnected(_)) => {
-                std::thread::sleep(Duration::from_millis(20));
-            }
-            Err(e) => {
-                return Err(format!(
-                    "reopen failed with something else than Disconnected: {e}"
-                ))
-            }
-        }
-    }
-    if !back {
-        return Err("reopen did not succeed within 50 tries".into());
-    }
+    reopen_within_50_tries(
+        || sensor.reopen(),
+        |e| matches!(e, DepthSensorError::Disconnected(_)),
+        Duration::from_millis(20),
+    )?;
     depth_sequence_moves_forward_and_calls_return(sensor, 3, max_call)
         .map_err(|e| format!("after the reopen: {e}"))
 }
