@@ -12,12 +12,15 @@
 //!   enumerates again (streams cannot be restarted, so every reopen is a fresh open).
 //! * The library's log goes to `tracing` (target `libfreenect2`) at the level asked for.
 //!
-//! The handles are not `Send`: the thread that opens the sensor is the one that reads it.
+//! Two layers over the C API: `libfreenect2-sys` declares it raw; the private `ffi` module
+//! here (the crate's only `unsafe`) owns its handles behind safe methods; the rest is the
+//! sensor. The handles are not `Send`: the thread that opens the sensor is the one that
+//! reads it.
 
-use std::ffi::{c_char, c_int, c_void, CStr, CString};
-use std::ptr::NonNull;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Mutex, Once, OnceLock};
+#![deny(unsafe_code)]
+
+#[expect(unsafe_code, reason = "the one module that calls libfreenect2-sys")]
+mod ffi;
 
 use focusd_core::clock::monotonic_nanos;
 use focusd_core::config::{DepthSensorConfig, DeviceLogLevel};
@@ -26,10 +29,11 @@ use focusd_core::depth_sensor::{
 };
 use focusd_core::device::{DepthFrame, DepthSensor, DepthSensorError, DepthSensorInfo};
 use focusd_core::geometry::Intrinsics;
-use libfreenect2_sys as sys;
+
+use crate::ffi::{Context, Device, Wait};
 
 /// One wait for a depth frame, milliseconds (a frame is due every 33 ms).
-pub const WAIT_MS: c_int = 500;
+pub const WAIT_MS: i32 = 500;
 /// Silent waits in a row after which the device counts as unplugged (1.5 s).
 pub const TIMEOUTS_TO_GONE: u32 = 3;
 
@@ -113,13 +117,12 @@ pub enum Kinect2Error {
 /// The pipelines compiled into the linked libfreenect2.
 #[must_use]
 pub fn available_pipelines() -> Vec<PacketPipeline> {
-    // SAFETY: no arguments, no state: returns a constant of the compiled library.
-    let bits = unsafe { sys::fn2_pipelines() };
+    let bits = ffi::pipeline_bits();
     [
-        (sys::FN2_PIPELINE_CPU, PacketPipeline::Cpu),
-        (sys::FN2_PIPELINE_GL, PacketPipeline::Gl),
-        (sys::FN2_PIPELINE_CL, PacketPipeline::Cl),
-        (sys::FN2_PIPELINE_CUDA, PacketPipeline::Cuda),
+        (ffi::FN2_PIPELINE_CPU, PacketPipeline::Cpu),
+        (ffi::FN2_PIPELINE_GL, PacketPipeline::Gl),
+        (ffi::FN2_PIPELINE_CL, PacketPipeline::Cl),
+        (ffi::FN2_PIPELINE_CUDA, PacketPipeline::Cuda),
     ]
     .into_iter()
     .filter(|(bit, _)| bits & bit != 0)
@@ -130,159 +133,7 @@ pub fn available_pipelines() -> Vec<PacketPipeline> {
 /// The libfreenect2 version the shim was built against.
 #[must_use]
 pub fn library_version() -> String {
-    // SAFETY: returns a pointer to a static NUL-terminated string literal in the shim.
-    unsafe { CStr::from_ptr(sys::fn2_version()) }
-        .to_string_lossy()
-        .into_owned()
-}
-
-/// Set by the log callback when libusb reports the device gone.
-static NO_DEVICE_LOGGED: AtomicBool = AtomicBool::new(false);
-static LOGGER: Once = Once::new();
-static LOGGER_ERROR: OnceLock<Mutex<Option<String>>> = OnceLock::new();
-
-unsafe extern "C" fn on_log(_user: *mut c_void, level: c_int, message: *const c_char) {
-    if message.is_null() {
-        return;
-    }
-    // SAFETY: the shim passes the `c_str()` of a live std::string for the call's duration.
-    let line = unsafe { CStr::from_ptr(message) }.to_string_lossy();
-    if line.contains(focusd_core::depth_sensor::NO_DEVICE_LOG_MARK) {
-        NO_DEVICE_LOGGED.store(true, Ordering::Relaxed);
-    }
-    match level {
-        sys::FN2_LOG_ERROR => tracing::error!(target: "libfreenect2", "{line}"),
-        sys::FN2_LOG_WARNING => tracing::warn!(target: "libfreenect2", "{line}"),
-        sys::FN2_LOG_INFO => tracing::info!(target: "libfreenect2", "{line}"),
-        _ => tracing::debug!(target: "libfreenect2", "{line}"),
-    }
-}
-
-/// Routes libfreenect2's log to `tracing` at `level`; the first call wins (libfreenect2 has
-/// one global logger, set once at start-up).
-fn install_logger(level: DeviceLogLevel) -> Result<(), Kinect2Error> {
-    LOGGER.call_once(|| {
-        let level = match level {
-            DeviceLogLevel::None => sys::FN2_LOG_NONE,
-            DeviceLogLevel::Error => sys::FN2_LOG_ERROR,
-            DeviceLogLevel::Warning => sys::FN2_LOG_WARNING,
-            DeviceLogLevel::Info => sys::FN2_LOG_INFO,
-            DeviceLogLevel::Debug => sys::FN2_LOG_DEBUG,
-        };
-        let mut err = ErrBuf::new();
-        // SAFETY: `on_log` matches `fn2_log_fn` and is valid for the program's lifetime; the
-        // user pointer is unused (null); `err` is a writable buffer of the stated length.
-        let rc = unsafe {
-            sys::fn2_set_logger(level, on_log, std::ptr::null_mut(), err.ptr(), err.len())
-        };
-        let failed = (rc != sys::FN2_OK).then(|| err.message());
-        let _ = LOGGER_ERROR.set(Mutex::new(failed));
-    });
-    match LOGGER_ERROR
-        .get()
-        .and_then(|m| m.lock().ok().and_then(|g| g.clone()))
-    {
-        Some(e) => Err(Kinect2Error::Library(e)),
-        None => Ok(()),
-    }
-}
-
-/// A buffer the shim writes its error sentences into.
-struct ErrBuf([c_char; 512]);
-
-impl ErrBuf {
-    fn new() -> Self {
-        Self([0; 512])
-    }
-    fn ptr(&mut self) -> *mut c_char {
-        self.0.as_mut_ptr()
-    }
-    fn len(&self) -> usize {
-        self.0.len()
-    }
-    fn message(&self) -> String {
-        // SAFETY: the buffer starts zeroed and the shim always NUL-terminates within it, so
-        // there is a NUL inside the array.
-        unsafe { CStr::from_ptr(self.0.as_ptr()) }
-            .to_string_lossy()
-            .into_owned()
-    }
-}
-
-/// The libfreenect2 context (USB context, enumeration).
-struct Context(NonNull<sys::fn2_context>);
-
-impl Context {
-    fn new() -> Result<Self, Kinect2Error> {
-        let mut err = ErrBuf::new();
-        // SAFETY: `err` is a writable buffer of the stated length.
-        let p = unsafe { sys::fn2_context_new(err.ptr(), err.len()) };
-        NonNull::new(p)
-            .map(Self)
-            .ok_or_else(|| Kinect2Error::Library(err.message()))
-    }
-
-    /// Enumerates the bus; the serials found.
-    fn serials(&mut self) -> Result<Vec<String>, Kinect2Error> {
-        let mut err = ErrBuf::new();
-        // SAFETY: a live context; `err` as above.
-        let n = unsafe { sys::fn2_enumerate(self.0.as_ptr(), err.ptr(), err.len()) };
-        if n < 0 {
-            return Err(Kinect2Error::Library(err.message()));
-        }
-        let mut out = Vec::new();
-        for i in 0..n {
-            let mut serial = ErrBuf::new();
-            // SAFETY: a live, enumerated context; both buffers writable with their lengths.
-            let rc = unsafe {
-                sys::fn2_serial(
-                    self.0.as_ptr(),
-                    i,
-                    serial.ptr(),
-                    serial.len(),
-                    err.ptr(),
-                    err.len(),
-                )
-            };
-            if rc != sys::FN2_OK {
-                return Err(Kinect2Error::Library(err.message()));
-            }
-            out.push(serial.message());
-        }
-        Ok(out)
-    }
-}
-
-impl Drop for Context {
-    fn drop(&mut self) {
-        // SAFETY: created by fn2_context_new and freed once; `Kinect2Sensor` drops its device
-        // first (field order), so no device of this context is still open.
-        unsafe { sys::fn2_context_free(self.0.as_ptr()) }
-    }
-}
-
-/// An open, started device.
-struct Device(NonNull<sys::fn2_device>);
-
-impl Device {
-    fn call(
-        &mut self,
-        f: impl FnOnce(*mut sys::fn2_device, &mut ErrBuf) -> c_int,
-    ) -> Result<c_int, Kinect2Error> {
-        let mut err = ErrBuf::new();
-        let rc = f(self.0.as_ptr(), &mut err);
-        if rc == sys::FN2_ERROR {
-            return Err(Kinect2Error::Library(err.message()));
-        }
-        Ok(rc)
-    }
-}
-
-impl Drop for Device {
-    fn drop(&mut self) {
-        // SAFETY: opened by fn2_open and freed once, before its context (field order).
-        unsafe { sys::fn2_device_free(self.0.as_ptr()) }
-    }
+    ffi::version()
 }
 
 /// A Kinect V2 read through libfreenect2.
@@ -315,9 +166,16 @@ impl Kinect2Sensor {
     /// [`Kinect2Error`]: none found, the serial or index not found, the pipeline not compiled
     /// in, or a libfreenect2 failure.
     pub fn open(cfg: Kinect2Config) -> Result<Self, Kinect2Error> {
-        install_logger(cfg.log_level)?;
+        ffi::install_logger(match cfg.log_level {
+            DeviceLogLevel::None => ffi::FN2_LOG_NONE,
+            DeviceLogLevel::Error => ffi::FN2_LOG_ERROR,
+            DeviceLogLevel::Warning => ffi::FN2_LOG_WARNING,
+            DeviceLogLevel::Info => ffi::FN2_LOG_INFO,
+            DeviceLogLevel::Debug => ffi::FN2_LOG_DEBUG,
+        })
+        .map_err(Kinect2Error::Library)?;
         let pipeline = choose_pipeline(cfg.pipeline, &available_pipelines())?;
-        let mut context = Context::new()?;
+        let mut context = Context::new().map_err(Kinect2Error::Library)?;
         let (device, serial, info) = open_device(&mut context, &cfg, pipeline)?;
         tracing::info!(
             serial,
@@ -333,7 +191,7 @@ impl Kinect2Sensor {
             serial,
             info,
             link: LinkWatch::new(TIMEOUTS_TO_GONE),
-            depth_mm: vec![0.0; sys::FN2_DEPTH_WIDTH * sys::FN2_DEPTH_HEIGHT],
+            depth_mm: vec![0.0; ffi::FN2_DEPTH_WIDTH * ffi::FN2_DEPTH_HEIGHT],
         })
     }
 
@@ -356,7 +214,8 @@ fn open_device(
     cfg: &Kinect2Config,
     pipeline: PacketPipeline,
 ) -> Result<(Device, String, DepthSensorInfo), Kinect2Error> {
-    let serials = context.serials()?;
+    let lib = Kinect2Error::Library;
+    let serials = context.serials().map_err(lib)?;
     if serials.is_empty() {
         return Err(Kinect2Error::NotFound { count: 0 });
     }
@@ -377,50 +236,27 @@ fn open_device(
             })?,
     };
     let bit = match pipeline {
-        PacketPipeline::Gl => sys::FN2_PIPELINE_GL,
-        PacketPipeline::Cl => sys::FN2_PIPELINE_CL,
-        PacketPipeline::Cuda => sys::FN2_PIPELINE_CUDA,
-        PacketPipeline::Cpu | PacketPipeline::Auto => sys::FN2_PIPELINE_CPU,
+        PacketPipeline::Gl => ffi::FN2_PIPELINE_GL,
+        PacketPipeline::Cl => ffi::FN2_PIPELINE_CL,
+        PacketPipeline::Cuda => ffi::FN2_PIPELINE_CUDA,
+        PacketPipeline::Cpu | PacketPipeline::Auto => ffi::FN2_PIPELINE_CPU,
     };
-    let c_serial = CString::new(serial.clone())
-        .map_err(|_| Kinect2Error::Library(format!("serial {serial:?} holds a NUL byte")))?;
-    let mut err = ErrBuf::new();
-    // SAFETY: a live, enumerated context; `c_serial` outlives the call; `err` as above. The
-    // shim hands the pipeline it creates to libfreenect2, which owns it from then on.
-    let p = unsafe {
-        sys::fn2_open(
-            context.0.as_ptr(),
-            c_serial.as_ptr(),
-            0,
-            bit,
-            err.ptr(),
-            err.len(),
+    let mut device = context.open(&serial, bit).map_err(lib)?;
+    device
+        .configure(
+            cfg.min_depth_m,
+            cfg.max_depth_m,
+            cfg.bilateral_filter,
+            cfg.edge_aware_filter,
         )
-    };
-    let mut device = Device(NonNull::new(p).ok_or_else(|| Kinect2Error::Library(err.message()))?);
-    device.call(|d, e| {
-        // SAFETY: a live device; `e` is a writable buffer of its length.
-        unsafe {
-            sys::fn2_configure(
-                d,
-                cfg.min_depth_m,
-                cfg.max_depth_m,
-                c_int::from(cfg.bilateral_filter),
-                c_int::from(cfg.edge_aware_filter),
-                e.ptr(),
-                e.len(),
-            )
-        }
-    })?;
-    // SAFETY: as above; depth only (colour is not used).
-    device.call(|d, e| unsafe { sys::fn2_start(d, 0, e.ptr(), e.len()) })?;
-    let mut ir = sys::fn2_ir_params::default();
-    // SAFETY: a started device; `ir` is a writable fn2_ir_params.
-    device.call(|d, e| unsafe { sys::fn2_get_ir_params(d, &raw mut ir, e.ptr(), e.len()) })?;
+        .map_err(lib)?;
+    device.start_depth().map_err(lib)?;
+    // Only now are they the device's: libfreenect2 reads them inside start.
+    let ir = device.ir_params().map_err(lib)?;
     let info = DepthSensorInfo {
         intrinsics: Intrinsics {
-            width: u32::try_from(sys::FN2_DEPTH_WIDTH).unwrap_or(512),
-            height: u32::try_from(sys::FN2_DEPTH_HEIGHT).unwrap_or(424),
+            width: u32::try_from(ffi::FN2_DEPTH_WIDTH).unwrap_or(512),
+            height: u32::try_from(ffi::FN2_DEPTH_HEIGHT).unwrap_or(424),
             fx: f64::from(ir.fx),
             fy: f64::from(ir.fy),
             cx: f64::from(ir.cx),
@@ -446,7 +282,7 @@ impl DepthSensor for Kinect2Sensor {
     }
 
     fn next_frame(&mut self) -> Result<DepthFrame, DepthSensorError> {
-        if NO_DEVICE_LOGGED.swap(false, Ordering::Relaxed) {
+        if ffi::take_no_device_logged() {
             self.link
                 .log_line(focusd_core::depth_sensor::NO_DEVICE_LOG_MARK);
         }
@@ -455,36 +291,21 @@ impl DepthSensor for Kinect2Sensor {
                 "the Kinect V2 is closed after an unplug; reopen it".into(),
             ));
         };
-        let mut meta = sys::fn2_depth_info::default();
-        let buf = &mut self.depth_mm;
-        let rc = device.call(|d, e| {
-            // SAFETY: a started device; `buf` holds `buf.len()` floats; `meta` is writable.
-            unsafe {
-                sys::fn2_wait_depth(
-                    d,
-                    WAIT_MS,
-                    buf.as_mut_ptr(),
-                    buf.len(),
-                    &raw mut meta,
-                    e.ptr(),
-                    e.len(),
-                )
-            }
-        });
+        let waited = device.wait_depth(WAIT_MS, &mut self.depth_mm);
         let stamp = monotonic_nanos();
-        match rc {
-            Ok(sys::FN2_TIMEOUT) => match self.link.timeout() {
+        match waited {
+            Ok(Wait::Timeout) => match self.link.timeout() {
                 LinkState::Gone(why) => Err(self.gone(why)),
                 LinkState::Up => Err(DepthSensorError::Io(format!(
                     "no depth frame from the Kinect V2 within {WAIT_MS} ms"
                 ))),
             },
-            Ok(_) => {
+            Ok(Wait::Frame(meta)) => {
                 if let LinkState::Gone(why) = self.link.frame() {
                     return Err(self.gone(why));
                 }
-                let n = meta.width as usize * meta.height as usize;
-                let depth_m = self.depth_mm[..n.min(self.depth_mm.len())]
+                let n = (meta.width as usize * meta.height as usize).min(self.depth_mm.len());
+                let depth_m = self.depth_mm[..n]
                     .iter()
                     .map(|&mm| {
                         let m = mm / 1000.0;
@@ -504,14 +325,14 @@ impl DepthSensor for Kinect2Sensor {
                     depth_m,
                 })
             }
-            Err(e) => Err(DepthSensorError::Io(e.to_string())),
+            Err(e) => Err(DepthSensorError::Io(format!("libfreenect2: {e}"))),
         }
     }
 
     fn reopen(&mut self) -> Result<(), DepthSensorError> {
         self.device = None;
         self.link.reset();
-        NO_DEVICE_LOGGED.store(false, Ordering::Relaxed);
+        let _ = ffi::take_no_device_logged();
         match open_device(&mut self.context, &self.cfg, self.pipeline) {
             Ok((device, serial, info)) => {
                 self.device = Some(device);

@@ -1,17 +1,24 @@
-//! The Kinect V2 backend against the real libfreenect2: without a device it says so and
-//! returns at once; with one (`cargo test -p focusd-kinect2 -- --ignored`) its frames keep the
-//! depth-sensor contract (the unplug check of the suite needs hands: pull the cable while
-//! `focusd` runs and watch `depth_reconnects` in `focusctl status`).
+//! The Kinect V2 backend against the real libfreenect2. Without a device it must say so and
+//! return at once; with one its frames keep the depth-sensor contract every backend keeps.
+//! Without a Kinect the device check is skipped with a message, unless `FOCUSD_REQUIRE_KINECT`
+//! is set (then a missing Kinect fails). The suite's unplug check needs hands: pull the cable
+//! while `focusd` runs and watch `depth_reconnects` in `focusctl status`.
 
+use std::io::Write as _;
 use std::time::{Duration, Instant};
 
 use focusd_core::config::DepthSensorConfig;
 use focusd_core::depth_sensor::PacketPipeline;
 use focusd_kinect2::{available_pipelines, Kinect2Config, Kinect2Error, Kinect2Sensor};
+use focusd_test_support::conformance;
 
 /// The shipped defaults of `[depth-sensor]`.
 fn config() -> Kinect2Config {
     Kinect2Config::from(&DepthSensorConfig::default())
+}
+
+fn required() -> bool {
+    std::env::var_os("FOCUSD_REQUIRE_KINECT").is_some()
 }
 
 #[test]
@@ -19,11 +26,10 @@ fn opening_reports_what_the_bus_holds_and_never_hangs() {
     assert!(available_pipelines().contains(&PacketPipeline::Cpu));
     let t = Instant::now();
     match Kinect2Sensor::open(config()) {
-        // A machine with a Kinect attached.
         Ok(sensor) => assert!(!sensor.serial().is_empty()),
-        Err(Kinect2Error::NotFound { count }) => {
-            assert_eq!(count, 0);
-            let msg = Kinect2Error::NotFound { count }.to_string();
+        Err(e @ Kinect2Error::NotFound { .. }) => {
+            assert!(!required(), "FOCUSD_REQUIRE_KINECT is set: {e}");
+            let msg = e.to_string();
             assert!(msg.starts_with("no Kinect V2 found (0 devices)"), "{msg}");
         }
         Err(e) => panic!("unexpected: {e}"),
@@ -44,15 +50,27 @@ fn opening_reports_what_the_bus_holds_and_never_hangs() {
 }
 
 #[test]
-#[ignore = "needs a Kinect V2 attached"]
 fn an_attached_kinect_delivers_frames_as_the_depth_sensor_contract_says() {
-    use focusd_test_support::conformance;
-    let mut sensor = Kinect2Sensor::open(config()).unwrap();
-    conformance::depth_frames_match_their_info(&mut sensor, 30, 4.5).unwrap();
+    let mut sensor = match Kinect2Sensor::open(config()) {
+        Ok(s) => s,
+        Err(e @ Kinect2Error::NotFound { .. }) if !required() => {
+            // Written to the stderr handle directly: libtest captures `eprintln!`, and a skip
+            // must be visible in a plain `cargo test`.
+            let _ = writeln!(
+                std::io::stderr(),
+                "SKIPPED an_attached_kinect_delivers_frames_as_the_depth_sensor_contract_says: \
+                 {e}; set FOCUSD_REQUIRE_KINECT=1 to make this a failure"
+            );
+            return;
+        }
+        Err(e) => panic!("{e}"),
+    };
+    conformance::depth_frames_match_their_info(&mut sensor, 30, 4.5)
+        .unwrap_or_else(|why| panic!("{why}"));
     conformance::depth_sequence_moves_forward_and_calls_return(
         &mut sensor,
         30,
         Duration::from_secs(2),
     )
-    .unwrap();
+    .unwrap_or_else(|why| panic!("{why}"));
 }
