@@ -17,6 +17,10 @@ STACK_MAGIC = int.from_bytes(b"FDST", "little")
 STATS_MAGIC = int.from_bytes(b"FDSS", "little")
 DEPTH_MAGIC = int.from_bytes(b"FDDP", "little")
 OBSTACLE_MAGIC = int.from_bytes(b"FDOB", "little")
+SAMPLE_MAGIC = int.from_bytes(b"FDSA", "little")
+# SampleHeader.flags
+SAMPLE_FLAG_FULL_DEPTH = 1 << 0
+SAMPLE_FLAG_LENS = 1 << 1
 MAX_SLICES = 64
 MAX_STAT_ENTRIES = 32
 MAX_BANDS = 32
@@ -206,6 +210,105 @@ class ObstacleScan(_Named):
     ]
 
 
+class SampleHeader(_Named):
+    """A registered sample (`focus-register` on `{prefix}/sample`): slices at the model input,
+    cleaned depth at the model output with its mask and support, the crop, lens and focus."""
+
+    _type_name = "focusd::SampleHeader"
+    _fields_ = [
+        ("magic", ctypes.c_uint32),
+        ("layout_version", ctypes.c_uint32),
+        ("source_sequence", ctypes.c_uint64),
+        ("sweep_start_nanos", ctypes.c_uint64),
+        ("sweep_end_nanos", ctypes.c_uint64),
+        ("stack_sent_nanos", ctypes.c_uint64),
+        ("published_nanos", ctypes.c_uint64),
+        ("slice_count", ctypes.c_uint32),
+        ("flags", ctypes.c_uint32),
+        ("input_width", ctypes.c_uint32),
+        ("input_height", ctypes.c_uint32),
+        ("output_width", ctypes.c_uint32),
+        ("output_height", ctypes.c_uint32),
+        ("crop_x0", ctypes.c_uint32),
+        ("crop_y0", ctypes.c_uint32),
+        ("crop_width", ctypes.c_uint32),
+        ("crop_height", ctypes.c_uint32),
+        ("valid_outputs", ctypes.c_uint32),
+        ("reserved", ctypes.c_uint32),
+        ("slices", BlockRef),
+        ("depth", BlockRef),
+        ("mask", BlockRef),
+        ("support", BlockRef),
+        ("full_depth", BlockRef),
+        ("intrinsics", CameraIntrinsics),
+        ("lens", LensMeta),
+        ("focus_controls", ctypes.c_int32 * MAX_SLICES),
+        ("focus_distances_m", ctypes.c_float * MAX_SLICES),
+    ]
+
+
+class SampleError(ValueError):
+    """A malformed or truncated sample message."""
+
+
+def sample_arrays(h: SampleHeader, payload):
+    """Validates a sample like `SampleHeader::validate` and returns zero-copy numpy views:
+    (slices [N,H,W,3] uint8, depth [h,w] f32, mask [h,w] uint8, support [h,w] uint16,
+    full-resolution depth [crop_h,crop_w] f32 or None)."""
+    import numpy as np
+
+    buf = np.frombuffer(payload, dtype=np.uint8)
+    if h.magic != SAMPLE_MAGIC:
+        raise SampleError(f"sample header magic is {h.magic:#010x}, expected FDSA")
+    if h.layout_version != LAYOUT_VERSION:
+        raise SampleError(
+            f"sample layout version {h.layout_version} is not supported (this reader reads {LAYOUT_VERSION})"
+        )
+    if h.flags & ~(SAMPLE_FLAG_FULL_DEPTH | SAMPLE_FLAG_LENS):
+        raise SampleError(f"sample header flags {h.flags:#x} hold bits this reader does not know")
+    if not 1 <= h.slice_count <= MAX_SLICES:
+        raise SampleError(f"sample header field `slice_count` is {h.slice_count}, outside 1..=64")
+    for f in ("input_width", "input_height", "output_width", "output_height"):
+        if not 1 <= getattr(h, f) <= MAX_IMAGE_SIDE:
+            raise SampleError(f"sample header field `{f}` is {getattr(h, f)}, outside 1..=8192")
+    n_in = h.input_width * h.input_height
+    n_out = h.output_width * h.output_height
+    full = bool(h.flags & SAMPLE_FLAG_FULL_DEPTH)
+    blocks = [
+        ("slices", h.slices, h.slice_count * n_in * 3),
+        ("depth", h.depth, n_out * 4),
+        ("mask", h.mask, n_out),
+        ("support", h.support, n_out * 2),
+        ("full_depth", h.full_depth, h.crop_width * h.crop_height * 4 if full else 0),
+    ]
+    for name, b, length in blocks:
+        if length == 0 and b.offset == 0 and b.length == 0:
+            continue
+        if b.length != length or b.offset % PAYLOAD_ALIGNMENT or b.offset + b.length > buf.size:
+            raise SampleError(
+                f"sample block `{name}` (offset {b.offset}, length {b.length}) does not match a "
+                f"{length}-byte block at a 64-byte aligned offset inside a {buf.size}-byte payload"
+            )
+    for i, (na, a, _) in enumerate(blocks):
+        for nb, b, _ in blocks[i + 1:]:
+            if a.length and b.length and a.offset < b.offset + b.length and b.offset < a.offset + a.length:
+                raise SampleError(f"sample blocks `{na}` and `{nb}` overlap")
+    if buf.ctypes.data % 4:
+        raise SampleError("sample payload is not 4-byte aligned in memory, so its f32 blocks cannot be read in place")
+
+    def view(b, dtype, shape):
+        return buf[b.offset : b.offset + b.length].view(dtype).reshape(shape)
+
+    oh, ow = h.output_height, h.output_width
+    return (
+        view(h.slices, np.uint8, (h.slice_count, h.input_height, h.input_width, 3)),
+        view(h.depth, np.float32, (oh, ow)),
+        view(h.mask, np.uint8, (oh, ow)),
+        view(h.support, np.uint16, (oh, ow)),
+        view(h.full_depth, np.float32, (h.crop_height, h.crop_width)) if full else None,
+    )
+
+
 class StackError(ValueError):
     """A malformed or truncated stack message."""
 
@@ -376,7 +479,7 @@ def crc32(payload) -> int:
 def layout_table() -> str:
     out = []
     for t in (BlockRef, CameraIntrinsics, LensMeta, Transform, DepthMeta, SliceMeta, StackHeader,
-              StatEntry, StatsMessage, DepthHeader, ObstacleScan):
+              StatEntry, StatsMessage, DepthHeader, ObstacleScan, SampleHeader):
         out.append(f"{t.__name__} size {ctypes.sizeof(t)}")
         for name, _ in t._fields_:
             out.append(f"{t.__name__}.{name} {getattr(t, name).offset}")

@@ -462,6 +462,40 @@ pub(crate) fn layout_table() -> String {
             coverage
         ]
     );
+    rows!(
+        o,
+        SampleHeader,
+        [
+            magic,
+            layout_version,
+            source_sequence,
+            sweep_start_nanos,
+            sweep_end_nanos,
+            stack_sent_nanos,
+            published_nanos,
+            slice_count,
+            flags,
+            input_width,
+            input_height,
+            output_width,
+            output_height,
+            crop_x0,
+            crop_y0,
+            crop_width,
+            crop_height,
+            valid_outputs,
+            reserved,
+            slices,
+            depth,
+            mask,
+            support,
+            full_depth,
+            intrinsics,
+            lens,
+            focus_controls,
+            focus_distances_m
+        ]
+    );
     o
 }
 

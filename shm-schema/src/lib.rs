@@ -17,6 +17,8 @@
 //! | `{prefix}/depth/{method}`       | publish-subscribe  | [`DepthHeader`] + `[u8]`                  |
 //! | `{prefix}/depth/{method}/ready` | event              | notified after every depth map            |
 //! | `{prefix}/obstacles/{method}`   | publish-subscribe  | [`ObstacleScan`]                          |
+//! | `{prefix}/sample`               | publish-subscribe  | [`SampleHeader`] + `[u8]` (registered samples) |
+//! | `{prefix}/sample/ready`         | event              | notified after every sample               |
 //!
 //! # Stack payload
 //!
@@ -55,6 +57,7 @@ use iceoryx2::prelude::ZeroCopySend;
 mod convert;
 mod depth;
 mod names;
+mod sample;
 mod stack;
 mod stats;
 
@@ -66,6 +69,10 @@ pub use focusd_core::depthmap::MAX_BANDS;
 pub use focusd_core::format::{fourcc_name, FOURCC_RGB24, FOURCC_YUYV};
 pub use focusd_core::sweep::{MAX_IMAGE_SIDE, MAX_SLICES};
 pub use names::{ServiceNameError, ServiceNames};
+pub use sample::{
+    SampleBlocks, SampleError, SampleHeader, SampleLayout, SampleMut, SampleView,
+    SAMPLE_FLAG_FULL_DEPTH, SAMPLE_FLAG_LENS, SAMPLE_MAGIC,
+};
 pub use stack::{StackBlocks, StackError, StackLayout, StackMut, StackView};
 pub use stats::{StatEntry, StatsMessage, MAX_STAT_ENTRIES};
 
@@ -74,7 +81,8 @@ pub use stats::{StatEntry, StatsMessage, MAX_STAT_ENTRIES};
 /// 2: [`LensMeta::breathing_per_control`] and [`FLAG_DEPTH_POSE`] (camera facts travel with
 /// every stack).
 /// 3: the depth block is a temporal median with its `depth_valid_frames` block, the device
-/// clock of its first and last frame in [`DepthMeta`], and [`FLAG_DEPTH_MISSING`].
+/// clock of its first and last frame in [`DepthMeta`], and [`FLAG_DEPTH_MISSING`]; the
+/// registered sample ([`SampleHeader`]).
 pub const LAYOUT_VERSION: u32 = 3;
 /// Magic of a [`StackHeader`]: `b"FDST"` little-endian.
 pub const STACK_MAGIC: u32 = u32::from_le_bytes(*b"FDST");

@@ -59,6 +59,18 @@ impl ServiceNames {
         format!("{}/stack/ready", self.prefix)
     }
 
+    /// `{prefix}/sample`: registered samples (`focus-register`).
+    #[must_use]
+    pub fn sample(&self) -> String {
+        format!("{}/sample", self.prefix)
+    }
+
+    /// `{prefix}/sample/ready`: notified after every sample.
+    #[must_use]
+    pub fn sample_ready(&self) -> String {
+        format!("{}/sample/ready", self.prefix)
+    }
+
     /// `{prefix}/stats/{name}`: a process's statistics.
     ///
     /// # Errors

@@ -261,7 +261,13 @@ pub enum RegisterError {
 pub struct Registration {
     rays_for: Option<Intrinsics>,
     rays: Vec<(f32, f32)>,
+    corners_for: Option<Intrinsics>,
+    corners: Vec<(f32, f32)>,
 }
+
+/// Widest splat [`Registration::register_dense`] draws, webcam pixels per side: a depth pixel
+/// seen at a grazing angle would otherwise smear across the image.
+pub const MAX_SPLAT_PX: f64 = 6.0;
 
 fn check_intrinsics(k: &Intrinsics) -> Result<(), RegisterError> {
     if k.is_usable() {
@@ -294,6 +300,125 @@ impl Registration {
             self.rays_for = Some(*k);
         }
         &self.rays
+    }
+
+    /// The undistorted rays through the corners of every depth pixel, `(width + 1) ×
+    /// (height + 1)` row-major.
+    fn corners(&mut self, k: &Intrinsics) -> &[(f32, f32)] {
+        if self.corners_for.as_ref() != Some(k) {
+            self.corners.clear();
+            for v in 0..=k.height {
+                for u in 0..=k.width {
+                    let (x, y) = k.ray(f64::from(u) - 0.5, f64::from(v) - 0.5);
+                    #[expect(
+                        clippy::cast_possible_truncation,
+                        reason = "normalised coordinates are small"
+                    )]
+                    self.corners.push((x as f32, y as f32));
+                }
+            }
+            self.corners_for = Some(*k);
+        }
+        &self.corners
+    }
+
+    /// Like [`Registration::register`], but each depth pixel covers the webcam pixels its own
+    /// footprint projects onto (its four corners at its depth, at most [`MAX_SPLAT_PX`] a
+    /// side), so a webcam finer than the depth sensor gets a dense map. The nearest surface
+    /// wins every pixel (z-buffer); a footprint is the surface patch its depth pixel measured,
+    /// so nothing is drawn across an occlusion edge beyond that patch.
+    ///
+    /// # Errors
+    /// [`RegisterError`] when a size or the intrinsics do not add up.
+    pub fn register_dense(
+        &mut self,
+        depth_m: &[f32],
+        sensor: &Intrinsics,
+        webcam_from_sensor: &RigidTransform,
+        webcam: &Intrinsics,
+        out: &mut [f32],
+    ) -> Result<usize, RegisterError> {
+        check_intrinsics(sensor)?;
+        check_intrinsics(webcam)?;
+        let (sw, sh) = (sensor.width as usize, sensor.height as usize);
+        if depth_m.len() != sw * sh {
+            return Err(RegisterError::DepthSize {
+                got: depth_m.len(),
+                width: sensor.width,
+                height: sensor.height,
+            });
+        }
+        let (ww, wh) = (webcam.width as usize, webcam.height as usize);
+        if out.len() != ww * wh {
+            return Err(RegisterError::OutputSize {
+                got: out.len(),
+                width: webcam.width,
+                height: webcam.height,
+            });
+        }
+        out.fill(crate::depthmap::INVALID_DEPTH_M);
+        let centres: Vec<(f32, f32)> = self.rays(sensor).to_vec();
+        let corners = self.corners(sensor);
+        #[expect(clippy::cast_precision_loss, reason = "image sides ≤ 8192")]
+        let (wmax, hmax) = ((ww - 1) as f64, (wh - 1) as f64);
+        for v in 0..sh {
+            for u in 0..sw {
+                let z_m = depth_m[v * sw + u];
+                if !crate::depthmap::is_valid(z_m) {
+                    continue;
+                }
+                let z = f64::from(z_m);
+                let at = |(x, y): (f32, f32)| {
+                    webcam_from_sensor.apply([f64::from(x) * z, f64::from(y) * z, z])
+                };
+                let centre = at(centres[v * sw + u]);
+                let Some((cu, cv)) = webcam.project(centre) else {
+                    continue;
+                };
+                let (mut u0, mut u1, mut v0, mut v1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+                for (du, dv) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+                    let Some((pu, pv)) = webcam.project(at(corners[(v + dv) * (sw + 1) + u + du]))
+                    else {
+                        continue;
+                    };
+                    (u0, u1, v0, v1) = (u0.min(pu), u1.max(pu), v0.min(pv), v1.max(pv));
+                }
+                // Pixel centres inside the footprint; a footprint smaller than a pixel still
+                // covers the pixel its centre falls in.
+                let span = |lo: f64, hi: f64, c: f64, max: f64| {
+                    let (mut a, mut b) = (lo.ceil(), hi.floor());
+                    if a > b || hi - lo > MAX_SPLAT_PX {
+                        a = c.round();
+                        b = a;
+                    }
+                    (a.max(0.0), b.min(max), c.round() >= 0.0 && c.round() <= max)
+                };
+                let (xa, xb, x_in) = span(u0, u1, cu, wmax);
+                let (ya, yb, y_in) = span(v0, v1, cv, hmax);
+                if !(x_in && y_in) && (xa > xb || ya > yb) {
+                    continue;
+                }
+                #[expect(clippy::cast_possible_truncation, reason = "depths in metres")]
+                let zq = centre[2] as f32;
+                #[expect(
+                    clippy::cast_possible_truncation,
+                    clippy::cast_sign_loss,
+                    reason = "clamped to the image"
+                )]
+                for y in ya as usize..=yb as usize {
+                    for x in xa as usize..=xb as usize {
+                        let cell = &mut out[y * ww + x];
+                        if *cell == crate::depthmap::INVALID_DEPTH_M || zq < *cell {
+                            *cell = zq;
+                        }
+                    }
+                }
+            }
+        }
+        Ok(out
+            .iter()
+            .filter(|&&d| crate::depthmap::is_valid(d))
+            .count())
     }
 
     /// Writes into `out` (the webcam grid of `webcam`, row-major) the depth in metres of the
@@ -492,5 +617,50 @@ mod tests {
             &mut out,
         );
         assert!(matches!(bad, Err(RegisterError::DepthSize { .. })));
+    }
+
+    #[test]
+    fn dense_registration_fills_a_finer_grid_and_keeps_the_nearer_surface() {
+        // A 64×48 depth camera looking at a wall at 2 m with a 1 m box in its left half,
+        // registered into a 160×120 webcam 3 cm to its right: the sparse splat leaves holes,
+        // the dense one none, and the box stays in front.
+        let sensor = cam(64, 48, 60.0, [0.05, -0.02, 0.0, 0.0, 0.0]);
+        let webcam = cam(160, 120, 140.0, [0.0; 5]);
+        let pose = RigidTransform {
+            rotation: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+            translation_m: [-0.03, 0.0, 0.0],
+        };
+        let depth: Vec<f32> = (0..64 * 48)
+            .map(|i| if (i % 64) < 24 { 1.0 } else { 2.0 })
+            .collect();
+        let mut reg = Registration::new();
+        let (mut sparse, mut dense) = (vec![0.0f32; 160 * 120], vec![0.0f32; 160 * 120]);
+        let n_sparse = reg
+            .register(&depth, &sensor, &pose, &webcam, &mut sparse)
+            .unwrap();
+        let n_dense = reg
+            .register_dense(&depth, &sensor, &pose, &webcam, &mut dense)
+            .unwrap();
+        assert!(n_sparse < 160 * 120 / 2, "sparse: {n_sparse}");
+        // Away from the image border and the box's edge every pixel is filled, with exactly
+        // the depth of the surface there. Right of the box's edge (u ≈ 57–59) the webcam sees
+        // wall the sensor could not: that gap stays empty.
+        for y in 20..100 {
+            for x in (10..150).filter(|x| !(56..=60).contains(x)) {
+                let z = dense[y * 160 + x];
+                assert!(z == 1.0 || z == 2.0, "({x},{y}) = {z}");
+            }
+            assert_eq!(dense[y * 160 + 58], 0.0, "the disocclusion at row {y}");
+        }
+        // The sensor sees a little less than the webcam at the border.
+        assert!(n_dense > 160 * 120 * 8 / 10, "dense: {n_dense}");
+        assert_eq!(dense[60 * 160 + 20], 1.0, "the box");
+        assert_eq!(dense[60 * 160 + 140], 2.0, "the wall");
+        // Where the sparse one has a depth, the dense one agrees.
+        for (s, d) in sparse.iter().zip(&dense) {
+            if *s > 0.0 {
+                assert_eq!(s, d);
+            }
+        }
     }
 }

@@ -16,5 +16,6 @@ pub mod format;
 pub mod geometry;
 pub mod luma;
 pub mod optics;
+pub mod sample;
 pub mod settle;
 pub mod sweep;

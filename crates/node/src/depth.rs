@@ -30,14 +30,14 @@ pub struct DepthPublisher {
     zeros: Vec<u8>,
 }
 
-fn service_err(service: &str) -> impl FnOnce(&dyn core::fmt::Debug) -> OpenError + '_ {
+pub(crate) fn service_err(service: &str) -> impl FnOnce(&dyn core::fmt::Debug) -> OpenError + '_ {
     move |e| OpenError::Service {
         service: service.to_owned(),
         detail: format!("{e:?}"),
     }
 }
 
-fn port_err<'a>(
+pub(crate) fn port_err<'a>(
     role: &'static str,
     service: &'a str,
     hint: &'static str,
@@ -51,7 +51,7 @@ fn port_err<'a>(
 }
 
 /// An event service's listener (readers) on `name`.
-fn listener(node: &Node<Ipc>, name: &str) -> Result<Listener<Ipc>, OpenError> {
+pub(crate) fn listener(node: &Node<Ipc>, name: &str) -> Result<Listener<Ipc>, OpenError> {
     node.service_builder(&service_name(name)?)
         .event()
         .open_or_create()

@@ -1,7 +1,7 @@
 //! The errors of the runtime library, one enum per operation, each a sentence naming the
 //! service and what to do.
 
-use focusd_shm_schema::{DepthError, ServiceNameError};
+use focusd_shm_schema::{DepthError, SampleError, ServiceNameError};
 
 /// Why a service or one of its ports could not be opened or created.
 #[derive(Debug, thiserror::Error)]
@@ -50,6 +50,14 @@ pub enum SendError {
         /// The validator's finding.
         source: DepthError,
     },
+    /// The sample's layout does not fit its chunk (an internal error).
+    #[error("internal: the sample on {service} does not fit its chunk: {source}")]
+    SampleLayout {
+        /// The service.
+        service: String,
+        /// The validator's finding.
+        source: SampleError,
+    },
     /// Delivery failed.
     #[error("cannot send on {service}: {detail}")]
     Send {
@@ -78,6 +86,14 @@ pub enum ReceiveError {
         service: String,
         /// The validator's finding.
         source: DepthError,
+    },
+    /// A sample failed validation.
+    #[error("dropped a malformed sample on {service}: {source}")]
+    MalformedSample {
+        /// The service.
+        service: String,
+        /// The validator's finding.
+        source: SampleError,
     },
 }
 

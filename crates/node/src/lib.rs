@@ -17,12 +17,14 @@ mod error;
 pub mod ipc;
 pub mod logging;
 pub mod process;
+mod sample;
 mod stats;
 mod subscriber;
 pub mod systemd;
 
 pub use depth::{DepthPublisher, DepthSubscriber};
 pub use error::{OpenError, ReceiveError, SendError};
+pub use sample::{SamplePublisher, SampleSubscriber};
 pub use stats::{RateLimiter, StatsPublisher};
 pub use subscriber::{
     ConsumerError, Next, ReceivedStack, StackSubscriber, SubscriberCounters, MAX_GAP,

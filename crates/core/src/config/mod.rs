@@ -19,6 +19,7 @@ mod depth_sensor;
 mod dff;
 pub mod edit;
 mod publish;
+mod register;
 mod sim;
 mod sweep;
 
@@ -30,6 +31,7 @@ pub use camera::{CameraBackend, CameraConfig, LensConfig};
 pub use depth_sensor::{DepthBackend, DepthSensorConfig, DeviceLogLevel, PoseConfig};
 pub use dff::{DffConfig, FocusMeasure, STEP_PX, WINDOW_PX};
 pub use publish::PublishConfig;
+pub use register::RegisterConfig;
 pub use sim::{LensPreset, RgbdSceneConfig, SimConfig, SimScene};
 pub use sweep::{FrameSize, SweepConfig, SweepDirection, SweepMode, SweepPlanKind};
 
@@ -116,6 +118,8 @@ pub struct Config {
     pub publish: PublishConfig,
     /// Depth-from-focus consumer.
     pub dff: DffConfig,
+    /// Registration consumer.
+    pub register: RegisterConfig,
 }
 
 /// Where a loaded configuration came from.
@@ -244,6 +248,7 @@ impl Config {
         self.sim.validate()?;
         self.publish.validate()?;
         self.dff.validate()?;
+        self.register.validate()?;
         if let Some(l) = &self.camera.lens {
             if l.control_min == l.control_max {
                 return invalid(
@@ -334,6 +339,9 @@ mod tests {
             ("[camera]\npixel-format = \"NV12\"\n", "`camera.pixel-format`"),
             ("[camera]\nbackend = \"usb\"\n", "`camera.backend`"),
             ("[camera]\nbuffers = 2\n", "camera.buffers"),
+            ("[register]\noutput-width = 0\n", "register.output-width"),
+            ("[register]\nedge-rel = 1.5\n", "register.edge-rel"),
+            ("[register]\nmin-support = 0.0\n", "register.min-support"),
             (
                 "[depth-sensor]\nmax-frames-per-stack = 1\n",
                 "depth-sensor.max-frames-per-stack",

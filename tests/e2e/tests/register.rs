@@ -1,0 +1,174 @@
+//! `focus-register` end to end: the real daemon on the simulator and the real consumer as
+//! separate processes, samples read here over real iceoryx2 shared memory.
+#![expect(
+    clippy::unwrap_used,
+    reason = "test helpers fail the test on any error"
+)]
+
+use std::time::{Duration, Instant};
+
+use focusd_node::ipc::create_node;
+use focusd_node::SampleSubscriber;
+use focusd_shm_schema::{SampleView, ServiceNames, SAMPLE_FLAG_FULL_DEPTH, SAMPLE_FLAG_LENS};
+use focusd_test_support::TestEnv;
+
+/// The consumer's statistics through the real `focusctl status --json`.
+fn stats(env: &TestEnv, name: &str) -> serde_json::Value {
+    let out = std::process::Command::new(focusd_test_support::bin("focusctl"))
+        .args(["--prefix", &env.prefix, "status", "--json", "--wait", "3"])
+        .env("FOCUSD_IPC_ROOT", &env.ipc_root)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    v[format!("{}/stats/{name}", env.prefix)].clone()
+}
+
+#[test]
+fn samples_carry_resized_slices_and_registered_depth_and_keep_up_with_the_daemon() {
+    let env = TestEnv::new("register");
+    let cfg_path = env.dir.join("focusd.toml");
+    std::fs::write(
+        &cfg_path,
+        "[register]\ninput-width = 64\ninput-height = 48\noutput-width = 16\noutput-height = 12\n\
+         full-resolution = true\n[publish]\nstats-interval-ms = 200\n",
+    )
+    .unwrap();
+    let cfg = cfg_path.display().to_string();
+    let mut daemon = env.spawn_daemon(
+        "focusd",
+        &[
+            "--config",
+            &cfg,
+            "--slices",
+            "6",
+            "--size",
+            "320x240",
+            "--depth-sensor",
+            "sim",
+        ],
+    );
+    daemon.wait_for_log("services created", Duration::from_secs(60));
+    let mut reg = env.spawn(
+        "focus-register",
+        "focus-register",
+        &["--config", &cfg, "--prefix", &env.prefix],
+    );
+    reg.wait_for_log("sample service ready", Duration::from_secs(60));
+    let (node, _) = create_node("e2e-register", &env.config()).unwrap();
+    let sub = SampleSubscriber::open(&node, &ServiceNames::new(&env.prefix).unwrap()).unwrap();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let mut got = 0;
+    while got < 5 {
+        assert!(Instant::now() < deadline, "only {got} samples");
+        let Some(s) = sub.next(Duration::from_millis(500)).unwrap() else {
+            continue;
+        };
+        let v = SampleView::new(s.user_header(), s.payload()).unwrap();
+        let h = v.header();
+        assert_eq!(h.slice_count, 6);
+        assert_eq!(
+            (
+                h.input_width,
+                h.input_height,
+                h.output_width,
+                h.output_height
+            ),
+            (64, 48, 16, 12)
+        );
+        // 320×240 has the model's 4:3 aspect: the crop is the whole image.
+        assert_eq!(
+            (h.crop_x0, h.crop_y0, h.crop_width, h.crop_height),
+            (0, 0, 320, 240)
+        );
+        assert_ne!(h.flags & SAMPLE_FLAG_LENS, 0);
+        assert!(
+            h.focus_controls[..6].windows(2).all(|w| w[1] > w[0]),
+            "{:?}",
+            &h.focus_controls[..6]
+        );
+        assert!(h.focus_distances_m[..6].iter().all(|&d| d > 0.0));
+        assert!(h.sweep_start_nanos < h.sweep_end_nanos && h.sweep_end_nanos <= h.stack_sent_nanos);
+        assert!(h.stack_sent_nanos <= h.published_nanos);
+        // Slices hold the scene, not zeros.
+        assert!(v.slices().iter().filter(|&&b| b > 0).count() > v.slices().len() / 2);
+        let (depth, mask, support) = (v.depth_m(), v.mask(), v.support());
+        let valid: usize = mask.iter().map(|&m| usize::from(m)).sum();
+        assert_eq!(valid, h.valid_outputs as usize);
+        assert!(
+            valid > depth.len() / 2,
+            "{valid} of {} outputs valid",
+            depth.len()
+        );
+        // Each output covers 20×20 webcam pixels; a valid one averages at least half.
+        for ((&z, &m), &n) in depth.iter().zip(mask).zip(support) {
+            assert_eq!(z > 0.0, m == 1);
+            if m == 1 {
+                assert!(
+                    n >= 200 && (0.4..=5.0).contains(&z),
+                    "{z} m from {n} pixels"
+                );
+            }
+        }
+        assert_ne!(h.flags & SAMPLE_FLAG_FULL_DEPTH, 0);
+        let full = v.full_depth_m().unwrap();
+        assert_eq!(full.len(), 320 * 240);
+        assert!(full.iter().filter(|&&z| z > 0.0).count() > full.len() / 2);
+        got += 1;
+    }
+    let s = stats(&env, "focus-register");
+    assert!(s["samples_published"].as_f64().unwrap() >= 5.0, "{s}");
+    assert!(
+        s["stacks_missed"].as_f64().unwrap() < 0.5,
+        "kept up with the daemon: {s}"
+    );
+    // Against the simulator's exact depth (including what the Kinect cannot see).
+    assert!(s["gt_full_median_rel"].as_f64().unwrap() < 0.01, "{s}");
+    assert!(s["gt_out_median_rel"].as_f64().unwrap() < 0.01, "{s}");
+    reg.terminate_cleanly(Duration::from_secs(10));
+    daemon.terminate_cleanly(Duration::from_secs(10));
+}
+
+#[test]
+fn stacks_without_depth_give_no_sample_and_are_counted() {
+    let env = TestEnv::new("register-nodepth");
+    let cfg_path = env.dir.join("focusd.toml");
+    std::fs::write(&cfg_path, "[publish]\nstats-interval-ms = 200\n").unwrap();
+    let cfg = cfg_path.display().to_string();
+    let mut daemon = env.spawn_daemon(
+        "focusd",
+        &[
+            "--config",
+            &cfg,
+            "--slices",
+            "4",
+            "--size",
+            "64x48",
+            "--depth-sensor",
+            "none",
+        ],
+    );
+    daemon.wait_for_log("services created", Duration::from_secs(60));
+    let mut reg = env.spawn(
+        "focus-register",
+        "focus-register",
+        &["--config", &cfg, "--prefix", &env.prefix],
+    );
+    let log = reg.wait_for_log("no sample", Duration::from_secs(60));
+    assert!(log.contains("no FLAG_DEPTH"), "{log}");
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let s = stats(&env, "focus-register");
+        if s["stacks_without_depth"].as_f64().unwrap_or(0.0) >= 3.0 {
+            assert!(s["samples_published"].as_f64().unwrap() < 0.5, "{s}");
+            break;
+        }
+        assert!(Instant::now() < deadline, "{s}");
+    }
+    reg.terminate_cleanly(Duration::from_secs(10));
+    daemon.terminate_cleanly(Duration::from_secs(10));
+}
