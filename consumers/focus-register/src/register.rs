@@ -188,25 +188,48 @@ impl Consumer<'_> {
             );
             return Ok(());
         };
-        let (webcam, sensor, pose) = match (
-            view.intrinsics(),
-            view.depth_intrinsics(),
-            view.depth_pose(),
-        ) {
+        let rc = &self.cfg.register;
+        let webcam = match rc.webcam_intrinsics {
+            Some(k) if (k.width, k.height) != (h.width, h.height) => {
+                return Err(Failure::new(
+                    Exit::Config,
+                    anyhow::anyhow!(
+                        "register.camera-info describes a {}×{} image but the stacks are {}×{}: \
+                         calibrate the webcam at the resolution it streams (or set camera.width \
+                         and camera.height to {}×{})",
+                        k.width,
+                        k.height,
+                        h.width,
+                        h.height,
+                        k.width,
+                        k.height
+                    ),
+                ));
+            }
+            Some(k) => Some(k),
+            None => view.intrinsics(),
+        };
+        let pose = rc
+            .webcam_from_kinect
+            .map(|p| p.transform())
+            .or_else(|| view.depth_pose());
+        let (webcam, sensor, pose) = match (webcam, view.depth_intrinsics(), pose) {
             (Some(w), Some(s), Some(p)) => (w, s, p),
             (w, _, p) => {
                 self.totals.skipped += 1;
                 let missing = if w.is_none() {
-                    "the webcam's intrinsics (FLAG_INTRINSICS): set [camera.intrinsics] or camera.intrinsics-file"
+                    "the webcam's intrinsics (FLAG_INTRINSICS): set [camera.intrinsics] or \
+                     camera.intrinsics-file (then restart focusd), or register.camera-info"
                 } else if p.is_none() {
-                    "the depth sensor's pose (FLAG_DEPTH_POSE): set [depth-sensor.pose]"
+                    "the depth sensor's pose (FLAG_DEPTH_POSE): set [depth-sensor.pose] (then \
+                     restart focusd), or [register.webcam-from-kinect]"
                 } else {
                     "the depth sensor's intrinsics"
                 };
                 warn_limited(
                     &mut self.warn.no_calibration,
                     seq,
-                    &format!("stack carries no {missing}, then restart focusd; no sample"),
+                    &format!("stack carries no {missing}; no sample"),
                 );
                 return Ok(());
             }
@@ -239,7 +262,7 @@ impl Consumer<'_> {
         }
         let (w, ht) = (h.width, h.height);
         let stats = clean(&mut work.registered, w, ht, &self.params);
-        let r = &self.cfg.register;
+        let r = rc;
         let (crop, params) = (work.crop, self.params);
         let registered = &work.registered;
         let lens = view.lens();
@@ -455,6 +478,27 @@ pub fn run(cfg: &Config) -> Result<(), Failure> {
             publish: RateLimiter::new(Duration::from_secs(5)),
         },
     };
+    let (intrinsics_from, pose_from) = cfg.register.calibration_sources();
+    if let Some(k) = cfg.register.webcam_intrinsics {
+        if (k.width, k.height) != (cfg.camera.width, cfg.camera.height) {
+            return Err(Failure::new(
+                Exit::Config,
+                anyhow::anyhow!(
+                    "register.camera-info describes a {}×{} image but camera.width × \
+                     camera.height is {}×{}: calibrate the webcam at the resolution it streams",
+                    k.width,
+                    k.height,
+                    cfg.camera.width,
+                    cfg.camera.height
+                ),
+            ));
+        }
+    }
+    tracing::info!(
+        webcam_intrinsics = intrinsics_from,
+        webcam_from_kinect = pose_from,
+        "registration calibration in force"
+    );
     tracing::info!(
         prefix = %cfg.publish.prefix,
         input = format!("{}x{}", cfg.register.input_width, cfg.register.input_height),

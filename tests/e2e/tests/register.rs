@@ -172,3 +172,81 @@ fn stacks_without_depth_give_no_sample_and_are_counted() {
     reg.terminate_cleanly(Duration::from_secs(10));
     daemon.terminate_cleanly(Duration::from_secs(10));
 }
+
+#[test]
+fn calibration_from_a_camera_info_file_and_the_config_overrides_the_stacks_and_a_wrong_size_is_refused(
+) {
+    let env = TestEnv::new("register-calib");
+    // One file per robot: the stream's size is the [camera] section's.
+    let base = "[camera]\nwidth = 320\nheight = 240\n[publish]\nstats-interval-ms = 200\n";
+    let cfg_path = env.dir.join("focusd.toml");
+    std::fs::write(&cfg_path, base).unwrap();
+    let cfg = cfg_path.display().to_string();
+    let mut daemon = env.spawn_daemon(
+        "focusd",
+        &["--config", &cfg, "--slices", "4", "--depth-sensor", "sim"],
+    );
+    daemon.wait_for_log("services created", Duration::from_secs(60));
+    // The webcam's intrinsics as the stacks carry them, written by the real focusctl.
+    let yaml = env.dir.join("webcam.yaml");
+    let out = std::process::Command::new(focusd_test_support::bin("focusctl"))
+        .args(["--prefix", &env.prefix, "camera-info", "--out"])
+        .arg(&yaml)
+        .env("FOCUSD_IPC_ROOT", &env.ipc_root)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = std::fs::read_to_string(&yaml).unwrap();
+    assert!(
+        text.contains("image_width: 320") && text.contains("plumb_bob"),
+        "{text}"
+    );
+    // focus-register with both from the config (the simulator's pose: the webcam 5 cm above).
+    let reg_cfg = env.dir.join("register.toml");
+    std::fs::write(
+        &reg_cfg,
+        format!(
+            "{base}[register]\ncamera-info = \"webcam.yaml\"\n[register.webcam-from-kinect]\n\
+             translation-m = [0.0, 0.05, 0.0]\nrpy-rad = [0.0, 0.0, 0.0]\n"
+        ),
+    )
+    .unwrap();
+    let reg_arg = reg_cfg.display().to_string();
+    let mut reg = env.spawn(
+        "focus-register",
+        "focus-register",
+        &["--config", &reg_arg, "--prefix", &env.prefix],
+    );
+    let log = reg.wait_for_log("sample service ready", Duration::from_secs(60));
+    assert!(
+        log.contains("register.camera-info (webcam.yaml)")
+            && log.contains("[register.webcam-from-kinect]"),
+        "the log says which calibration is in force: {log}"
+    );
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let s = stats(&env, "focus-register");
+        if s["samples_published"].as_f64().unwrap_or(0.0) >= 2.0 {
+            assert!(s["gt_full_median_rel"].as_f64().unwrap() < 0.01, "{s}");
+            break;
+        }
+        assert!(Instant::now() < deadline, "{s}");
+    }
+    reg.terminate_cleanly(Duration::from_secs(10));
+    // A calibration of another resolution than the stream's: refused, naming both.
+    let wrong = text.replace("image_width: 320", "image_width: 640");
+    std::fs::write(&yaml, wrong).unwrap();
+    let out = std::process::Command::new(focusd_test_support::bin("focus-register"))
+        .args(["--config", &reg_arg, "--prefix", &env.prefix])
+        .env("FOCUSD_IPC_ROOT", &env.ipc_root)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("640×240") && err.contains("320×240"), "{err}");
+    daemon.terminate_cleanly(Duration::from_secs(10));
+}

@@ -10,6 +10,66 @@ use focusd_node::{Next, StackSubscriber};
 use focusd_record::Record;
 use focusd_shm_schema::ServiceNames;
 
+/// Receives one stack and writes the webcam intrinsics it carries as a ROS `camera_info`
+/// YAML file at `out` (standard output without one).
+///
+/// # Errors
+/// [`Exit::Device`] when no stack arrives within `timeout_s`, [`Exit::Runtime`] when the
+/// stacks carry no intrinsics or the file cannot be written.
+pub fn camera_info(
+    cfg: &Config,
+    out: Option<&Path>,
+    name: &str,
+    timeout_s: f64,
+) -> Result<(), Failure> {
+    let timeout = crate::seconds("--timeout", timeout_s)?;
+    let node = process::node(&format!("focusctl-{}", std::process::id()), cfg)?;
+    let names = ServiceNames::new(&cfg.publish.prefix).or_exit(Exit::Config)?;
+    let mut sub = StackSubscriber::new(names, 1);
+    let deadline = Instant::now() + timeout;
+    while Instant::now() < deadline {
+        if let Next::Stack(s) = sub
+            .next(&node, Duration::from_millis(200))
+            .or_exit(Exit::Runtime)?
+        {
+            let k = s
+                .view()
+                .intrinsics()
+                .ok_or_else(|| {
+                    anyhow::anyhow!(
+                        "the stacks carry no webcam intrinsics (FLAG_INTRINSICS): calibrate the \
+                         webcam and set [camera.intrinsics] or camera.intrinsics-file"
+                    )
+                })
+                .or_exit(Exit::Runtime)?;
+            let text = focusd_core::config::camera_info::to_yaml(&k, name);
+            match out {
+                Some(path) => {
+                    std::fs::write(path, text)
+                        .with_context(|| format!("cannot write {}", path.display()))
+                        .or_exit(Exit::Runtime)?;
+                    println!(
+                        "wrote the {}×{} intrinsics of stack {} to {}",
+                        k.width,
+                        k.height,
+                        s.header().sequence,
+                        path.display()
+                    );
+                }
+                None => print!("{text}"),
+            }
+            return Ok(());
+        }
+    }
+    Err(Failure::new(
+        Exit::Device,
+        anyhow::anyhow!(
+            "no stack on prefix {:?} within {timeout_s} s (is focusd running? `focusctl status`)",
+            cfg.publish.prefix
+        ),
+    ))
+}
+
 /// Receives one stack and writes it as a record in `out`.
 ///
 /// # Errors

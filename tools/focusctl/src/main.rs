@@ -54,6 +54,19 @@ enum Command {
         #[arg(long, default_value_t = 30.0)]
         timeout: f64,
     },
+    /// Write the webcam intrinsics the stacks carry as a ROS `camera_info` YAML file (what
+    /// `[camera] intrinsics-file` and `[register] camera-info` read).
+    CameraInfo {
+        /// Output file; without it, standard output.
+        #[arg(long, short)]
+        out: Option<PathBuf>,
+        /// `camera_name` in the file.
+        #[arg(long, default_value = "webcam")]
+        name: String,
+        /// Seconds to wait for a stack.
+        #[arg(long, default_value_t = 30.0)]
+        timeout: f64,
+    },
     /// Run the simulator demo (the README's quick start).
     Demo(demo::DemoArgs),
     /// Score depth results in stack records (`focus-dff offline`) against their ground truth:
@@ -82,6 +95,9 @@ fn main() -> ExitCode {
         match &cli.command {
             Command::Status { json, wait } => status::run(&cfg, *json, *wait),
             Command::Dump { out, timeout } => dump::run(&cfg, out, *timeout),
+            Command::CameraInfo { out, name, timeout } => {
+                dump::camera_info(&cfg, out.as_deref(), name, *timeout)
+            }
             Command::Demo(args) => demo::run(&cfg, cli.config.as_deref(), args),
             Command::Score(args) => score::run(args),
         }

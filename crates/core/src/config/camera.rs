@@ -260,22 +260,11 @@ impl CameraConfig {
                 "is set together with [camera.intrinsics]; keep one of them",
             );
         }
-        let path = if file.is_absolute() {
-            file.clone()
-        } else {
-            dir.join(file)
-        };
-        let text = std::fs::read_to_string(&path).map_err(|e| ConfigError::File {
-            key: "camera.intrinsics-file",
-            path: path.clone(),
-            reason: format!("cannot be read: {e}"),
-        })?;
-        let k = super::camera_info::parse(&text).map_err(|reason| ConfigError::File {
-            key: "camera.intrinsics-file",
-            path: path.clone(),
-            reason,
-        })?;
-        self.intrinsics = Some(k);
+        self.intrinsics = Some(super::camera_info::read(
+            "camera.intrinsics-file",
+            file,
+            dir,
+        )?);
         Ok(())
     }
 

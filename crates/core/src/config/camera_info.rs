@@ -2,9 +2,28 @@
 //! `[camera.intrinsics]`: `image_width`, `image_height`, `camera_matrix.data` (row-major 3×3),
 //! `distortion_model: plumb_bob` and `distortion_coefficients.data` (k1, k2, p1, p2, k3).
 
+use std::path::{Path, PathBuf};
+
 use serde::Deserialize;
 
+use super::ConfigError;
 use crate::geometry::Intrinsics;
+
+/// Reads the `camera_info` file `file` (relative to `dir`, the config file's directory) that
+/// config key `key` names.
+pub(crate) fn read(key: &'static str, file: &Path, dir: &Path) -> Result<Intrinsics, ConfigError> {
+    let path: PathBuf = if file.is_absolute() {
+        file.to_path_buf()
+    } else {
+        dir.join(file)
+    };
+    let text = std::fs::read_to_string(&path).map_err(|e| ConfigError::File {
+        key,
+        path: path.clone(),
+        reason: format!("cannot be read: {e}"),
+    })?;
+    parse(&text).map_err(|reason| ConfigError::File { key, path, reason })
+}
 
 #[derive(Deserialize)]
 struct Matrix {
@@ -20,6 +39,34 @@ struct CameraInfo {
     distortion_model: Option<String>,
     #[serde(default)]
     distortion_coefficients: Option<Matrix>,
+}
+
+/// `k` as a ROS `camera_info` YAML file named `camera_name` (what [`parse`] and ROS's own
+/// tools read back): no rectification, the projection matrix from the camera matrix.
+#[must_use]
+pub fn to_yaml(k: &Intrinsics, camera_name: &str) -> String {
+    let d = k.distortion;
+    format!(
+        "image_width: {w}\nimage_height: {h}\ncamera_name: {name}\ncamera_matrix:\n  rows: 3\n  \
+         cols: 3\n  data: [{fx:?}, 0.0, {cx:?}, 0.0, {fy:?}, {cy:?}, 0.0, 0.0, 1.0]\n\
+         distortion_model: plumb_bob\ndistortion_coefficients:\n  rows: 1\n  cols: 5\n  \
+         data: [{d0:?}, {d1:?}, {d2:?}, {d3:?}, {d4:?}]\nrectification_matrix:\n  rows: 3\n  \
+         cols: 3\n  data: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]\nprojection_matrix:\n  \
+         rows: 3\n  cols: 4\n  data: [{fx:?}, 0.0, {cx:?}, 0.0, 0.0, {fy:?}, {cy:?}, 0.0, 0.0, \
+         0.0, 1.0, 0.0]\n",
+        w = k.width,
+        h = k.height,
+        name = camera_name,
+        fx = k.fx,
+        fy = k.fy,
+        cx = k.cx,
+        cy = k.cy,
+        d0 = d[0],
+        d1 = d[1],
+        d2 = d[2],
+        d3 = d[3],
+        d4 = d[4],
+    )
 }
 
 /// Parses the YAML text; the error is a sentence fragment naming the field.
@@ -98,6 +145,14 @@ projection_matrix:
         assert_eq!((k.width, k.height), (640, 480));
         assert_eq!((k.fx, k.fy, k.cx, k.cy), (615.2, 616.9, 321.4, 238.7));
         assert_eq!(k.distortion, [0.11, -0.23, 0.001, -0.0005, 0.05]);
+    }
+
+    #[test]
+    fn what_to_yaml_writes_parse_reads_back_exactly() {
+        let k = parse(ROS_FILE).unwrap();
+        let text = to_yaml(&k, "webcam");
+        assert_eq!(parse(&text).unwrap(), k);
+        assert!(text.contains("camera_name: webcam") && text.contains("plumb_bob"));
     }
 
     #[test]

@@ -14,7 +14,7 @@
 //! another consumer's section. The calibration commands write them back here ([`edit`]).
 
 mod camera;
-mod camera_info;
+pub mod camera_info;
 mod depth_sensor;
 mod dff;
 pub mod edit;
@@ -31,7 +31,7 @@ pub use camera::{CameraBackend, CameraConfig, LensConfig};
 pub use depth_sensor::{DepthBackend, DepthSensorConfig, DeviceLogLevel, PoseConfig};
 pub use dff::{DffConfig, FocusMeasure, STEP_PX, WINDOW_PX};
 pub use publish::PublishConfig;
-pub use register::RegisterConfig;
+pub use register::{PoseKeys, RegisterConfig};
 pub use sim::{LensPreset, RgbdSceneConfig, SimConfig, SimScene};
 pub use sweep::{FrameSize, SweepConfig, SweepDirection, SweepMode, SweepPlanKind};
 
@@ -189,8 +189,9 @@ impl Config {
                 };
                 parse_err(at, e.into_inner().to_string())
             })?;
-        cfg.camera
-            .resolve_files(origin.parent().unwrap_or(Path::new(".")))?;
+        let dir = origin.parent().unwrap_or(Path::new("."));
+        cfg.camera.resolve_files(dir)?;
+        cfg.register.resolve_files(dir)?;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -342,6 +343,18 @@ mod tests {
             ("[register]\noutput-width = 0\n", "register.output-width"),
             ("[register]\nedge-rel = 1.5\n", "register.edge-rel"),
             ("[register]\nmin-support = 0.0\n", "register.min-support"),
+            (
+                "[register.webcam-from-kinect]\ntranslation-m = [0.0, 0.05, 0.0]\n",
+                "exactly one of quaternion",
+            ),
+            (
+                "[register.webcam-from-kinect]\ntranslation-m = [0.0, 0.05, 0.0]\nquaternion = [0.0, 0.0, 0.0, 2.0]\n",
+                "register.webcam-from-kinect.quaternion",
+            ),
+            (
+                "[register]\ncamera-info = \"/nonexistent/webcam.yaml\"\n",
+                "register.camera-info",
+            ),
             (
                 "[depth-sensor]\nmax-frames-per-stack = 1\n",
                 "depth-sensor.max-frames-per-stack",

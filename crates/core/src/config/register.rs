@@ -1,9 +1,17 @@
 //! `[register]`: the registration consumer (`focus-register`): depth-sensor depth in the
 //! webcam's pixel grid, cleaned, at the learned model's input and output sizes.
 
+#![expect(
+    clippy::many_single_char_names,
+    reason = "quaternion and rotation notation: x, y, z, w, n"
+)]
+
+use std::path::{Path, PathBuf};
+
 use serde::{Deserialize, Serialize};
 
 use super::{invalid, ConfigError};
+use crate::geometry::{Intrinsics, RigidTransform};
 use crate::sample::CleanParams;
 
 /// `[register]`.
@@ -31,6 +39,74 @@ pub struct RegisterConfig {
     /// An output pixel is valid when at least this fraction of its footprint holds valid depth
     /// on its dominant surface.
     pub min_support: f32,
+    /// The webcam's intrinsics from a ROS `camera_info` YAML file (relative to this config
+    /// file), overriding those the stacks carry; its image size must be the stream's.
+    pub camera_info: Option<PathBuf>,
+    /// `camera-info`, read when the file was loaded.
+    #[serde(skip)]
+    pub webcam_intrinsics: Option<Intrinsics>,
+    /// `webcam_from_kinect`, overriding the pose the stacks carry.
+    pub webcam_from_kinect: Option<PoseKeys>,
+}
+
+/// `[register.webcam-from-kinect]`: where the depth sensor sits relative to the webcam, as a
+/// translation and either a unit quaternion or roll-pitch-yaw (ROS conventions; `OpenCV`
+/// frames: x right, y down, z forward; `p_webcam = R · p_kinect + t`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+pub struct PoseKeys {
+    /// Translation, metres.
+    pub translation_m: [f64; 3],
+    /// Rotation as a unit quaternion `[x, y, z, w]` (ROS order).
+    pub quaternion: Option<[f64; 4]>,
+    /// Rotation as `[roll, pitch, yaw]` radians: `R = Rz(yaw) · Ry(pitch) · Rx(roll)` (ROS's
+    /// fixed-axis convention).
+    pub rpy_rad: Option<[f64; 3]>,
+}
+
+impl PoseKeys {
+    /// The transform (the quaternion normalised).
+    #[must_use]
+    pub fn transform(&self) -> RigidTransform {
+        let rotation = match (self.quaternion, self.rpy_rad) {
+            (Some([x, y, z, w]), _) => {
+                let n = (x * x + y * y + z * z + w * w).sqrt();
+                let (x, y, z, w) = (x / n, y / n, z / n, w / n);
+                [
+                    [
+                        1.0 - 2.0 * (y * y + z * z),
+                        2.0 * (x * y - z * w),
+                        2.0 * (x * z + y * w),
+                    ],
+                    [
+                        2.0 * (x * y + z * w),
+                        1.0 - 2.0 * (x * x + z * z),
+                        2.0 * (y * z - x * w),
+                    ],
+                    [
+                        2.0 * (x * z - y * w),
+                        2.0 * (y * z + x * w),
+                        1.0 - 2.0 * (x * x + y * y),
+                    ],
+                ]
+            }
+            (None, Some([roll, pitch, yaw])) => {
+                let (sr, cr) = roll.sin_cos();
+                let (sp, cp) = pitch.sin_cos();
+                let (sy, cy) = yaw.sin_cos();
+                [
+                    [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                    [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                    [-sp, cp * sr, cp * cr],
+                ]
+            }
+            (None, None) => [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+        };
+        RigidTransform {
+            rotation,
+            translation_m: self.translation_m,
+        }
+    }
 }
 
 impl Default for RegisterConfig {
@@ -46,6 +122,9 @@ impl Default for RegisterConfig {
             open_radius_px: c.open_radius_px,
             blur_sigma_px: c.blur_sigma_px,
             min_support: c.min_support,
+            camera_info: None,
+            webcam_intrinsics: None,
+            webcam_from_kinect: None,
         }
     }
 }
@@ -62,7 +141,72 @@ impl RegisterConfig {
         }
     }
 
+    /// Reads `camera-info` (relative to `dir`).
+    pub(crate) fn resolve_files(&mut self, dir: &Path) -> Result<(), ConfigError> {
+        if let Some(file) = &self.camera_info {
+            self.webcam_intrinsics =
+                Some(super::camera_info::read("register.camera-info", file, dir)?);
+        }
+        Ok(())
+    }
+
+    /// What is in force, for the log: the intrinsics' and the pose's source.
+    #[must_use]
+    pub fn calibration_sources(&self) -> (String, &'static str) {
+        (
+            self.camera_info.as_ref().map_or_else(
+                || "the stacks".to_owned(),
+                |p| format!("register.camera-info ({})", p.display()),
+            ),
+            if self.webcam_from_kinect.is_some() {
+                "[register.webcam-from-kinect]"
+            } else {
+                "the stacks"
+            },
+        )
+    }
+
     pub(crate) fn validate(&self) -> Result<(), ConfigError> {
+        if let Some(p) = &self.webcam_from_kinect {
+            match (p.quaternion, p.rpy_rad) {
+                (Some(_), Some(_)) | (None, None) => {
+                    return invalid(
+                        "register.webcam-from-kinect",
+                        "needs exactly one of quaternion = [x, y, z, w] and rpy-rad = [roll, \
+                         pitch, yaw]",
+                    )
+                }
+                (Some(q), None) => {
+                    let n = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+                    if !(n.is_finite() && (n - 1.0).abs() < 1e-3) {
+                        return invalid(
+                            "register.webcam-from-kinect.quaternion",
+                            format!("{q:?} has norm {n}; give a unit quaternion [x, y, z, w]"),
+                        );
+                    }
+                }
+                (None, Some(r)) => {
+                    if r.iter().any(|v| !v.is_finite()) {
+                        return invalid(
+                            "register.webcam-from-kinect.rpy-rad",
+                            format!("is {r:?}; give finite angles in radians"),
+                        );
+                    }
+                }
+            }
+            if p.translation_m
+                .iter()
+                .any(|v| !(v.is_finite() && v.abs() < 10.0))
+            {
+                return invalid(
+                    "register.webcam-from-kinect.translation-m",
+                    format!(
+                        "is {:?}; give the sensor's offset from the webcam in metres (|t| < 10)",
+                        p.translation_m
+                    ),
+                );
+            }
+        }
         for (key, v) in [
             ("register.input-width", self.input_width),
             ("register.input-height", self.input_height),
@@ -101,5 +245,43 @@ impl RegisterConfig {
             );
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_quaternion_and_the_same_roll_pitch_yaw_give_the_same_rotation() {
+        // 90° about z (yaw): x → y.
+        let h = std::f64::consts::FRAC_1_SQRT_2;
+        let q = PoseKeys {
+            translation_m: [0.1, 0.0, 0.0],
+            quaternion: Some([0.0, 0.0, h, h]),
+            rpy_rad: None,
+        };
+        let r = PoseKeys {
+            quaternion: None,
+            rpy_rad: Some([0.0, 0.0, std::f64::consts::FRAC_PI_2]),
+            ..q
+        };
+        let (a, b) = (q.transform(), r.transform());
+        for i in 0..3 {
+            for j in 0..3 {
+                assert!((a.rotation[i][j] - b.rotation[i][j]).abs() < 1e-12);
+            }
+        }
+        let p = a.apply([1.0, 0.0, 0.0]);
+        assert!(
+            (p[0] - 0.1).abs() < 1e-12 && (p[1] - 1.0).abs() < 1e-12,
+            "{p:?}"
+        );
+        // A general roll-pitch-yaw is a rotation.
+        let g = PoseKeys {
+            rpy_rad: Some([0.3, -0.2, 1.1]),
+            ..r
+        };
+        assert!(g.transform().orthonormality_error() < 1e-12);
     }
 }
