@@ -7,7 +7,10 @@ use focusd_core::config::Config;
 use focusd_core::depthmap::is_valid;
 use focusd_core::format::SliceFormat;
 use focusd_core::geometry::Registration;
-use focusd_core::sample::{clean, downsample_valid, resize_rgb, CleanParams, CleanStats, Crop};
+use focusd_core::sample::{
+    downsample_valid, fill_sample, registered_depth, CleanParams, CleanStats, Crop, SampleOut,
+    SampleShape,
+};
 use focusd_node::ipc::{check_shm_room, reserve_segments, IpcNode};
 use focusd_node::process::{self, Exit, Failure, OrExit};
 use focusd_node::{
@@ -248,20 +251,26 @@ impl Consumer<'_> {
             return Ok(());
         };
         let t0 = monotonic_nanos();
-        if let Err(e) =
-            self.registration
-                .register_dense(depth, &sensor, &pose, &webcam, &mut work.registered)
-        {
-            self.totals.skipped += 1;
-            warn_limited(
-                &mut self.warn.bad_stack,
-                seq,
-                &format!("cannot register: {e}; no sample"),
-            );
-            return Ok(());
-        }
         let (w, ht) = (h.width, h.height);
-        let stats = clean(&mut work.registered, w, ht, &self.params);
+        let stats = match registered_depth(
+            &mut self.registration,
+            (depth, &sensor),
+            &pose,
+            &webcam,
+            &self.params,
+            &mut work.registered,
+        ) {
+            Ok(s) => s,
+            Err(e) => {
+                self.totals.skipped += 1;
+                warn_limited(
+                    &mut self.warn.bad_stack,
+                    seq,
+                    &format!("cannot register: {e}; no sample"),
+                );
+                return Ok(());
+            }
+        };
         let r = rc;
         let (crop, params) = (work.crop, self.params);
         let registered = &work.registered;
@@ -269,34 +278,28 @@ impl Consumer<'_> {
         let controls = view.focus_controls();
         let mut valid_outputs = 0;
         let mut small: Vec<f32> = Vec::new();
-        let published = work.publisher.publish(|hdr, blocks| {
-            let per_slice = r.input_width as usize * r.input_height as usize * 3;
-            for (i, out) in blocks.slices.chunks_exact_mut(per_slice).enumerate() {
-                if let Some(slice) = view.slice(i) {
-                    resize_rgb(slice, w, crop, r.input_width, r.input_height, out);
-                }
-            }
-            valid_outputs = downsample_valid(
-                registered,
+        let published = work.publisher.publish(|hdr, mut blocks| {
+            let shape = SampleShape {
+                input_width: r.input_width,
+                input_height: r.input_height,
+                output_width: r.output_width,
+                output_height: r.output_height,
+            };
+            valid_outputs = fill_sample(
+                (0..view.len()).filter_map(|i| view.slice(i)),
                 w,
-                crop,
-                r.output_width,
-                r.output_height,
+                registered,
+                (crop, shape),
                 &params,
-                blocks.depth_m,
-                blocks.support,
+                SampleOut {
+                    slices: &mut *blocks.slices,
+                    depth_m: &mut *blocks.depth_m,
+                    mask: &mut *blocks.mask,
+                    support: &mut *blocks.support,
+                    full_depth_m: blocks.full_depth_m.as_deref_mut(),
+                },
             );
-            for (m, &z) in blocks.mask.iter_mut().zip(blocks.depth_m.iter()) {
-                *m = u8::from(is_valid(z));
-            }
             small = blocks.depth_m.to_vec();
-            if let Some(full) = blocks.full_depth_m {
-                let cw = crop.width as usize;
-                for (row, out) in full.chunks_exact_mut(cw).enumerate() {
-                    let at = (crop.y0 as usize + row) * w as usize + crop.x0 as usize;
-                    out.copy_from_slice(&registered[at..at + cw]);
-                }
-            }
             hdr.source_sequence = seq;
             hdr.sweep_start_nanos = h.sweep_start_nanos;
             hdr.sweep_end_nanos = h.sweep_end_nanos;
@@ -547,6 +550,7 @@ mod tests {
     use super::*;
     use focusd_core::config::{LensPreset, RegisterConfig};
     use focusd_core::device::DepthSensor;
+    use focusd_core::sample::clean;
     use focusd_sim::{SimCamera, SimKinect, SimRig};
 
     /// Registered, cleaned depth of the simulated Kinect (the median of 9 noisy frames, as the

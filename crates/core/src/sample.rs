@@ -356,6 +356,99 @@ pub fn downsample_valid(
     valid_out
 }
 
+/// A learned model's input and output sizes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SampleShape {
+    /// Input width, pixels.
+    pub input_width: u32,
+    /// Input height.
+    pub input_height: u32,
+    /// Output (depth) width.
+    pub output_width: u32,
+    /// Output height.
+    pub output_height: u32,
+}
+
+/// Where one sample is written (a loaned shared-memory sample's blocks, or buffers).
+#[derive(Debug)]
+pub struct SampleOut<'a> {
+    /// Slices at the input size, RGB24, slice after slice.
+    pub slices: &'a mut [u8],
+    /// Depth at the output size.
+    pub depth_m: &'a mut [f32],
+    /// 1 where `depth_m` is valid.
+    pub mask: &'a mut [u8],
+    /// Webcam pixels each output depth averages.
+    pub support: &'a mut [u16],
+    /// The cleaned depth over the crop at full resolution, when wanted.
+    pub full_depth_m: Option<&'a mut [f32]>,
+}
+
+/// Registers `depth_m` (the depth sensor's grid `sensor`) densely into the webcam grid
+/// `webcam` as `registered`, then cleans it: the depth half of a sample.
+///
+/// # Errors
+/// [`crate::geometry::RegisterError`] when sizes or intrinsics do not add up.
+pub fn registered_depth(
+    registration: &mut crate::geometry::Registration,
+    (depth_m, sensor): (&[f32], &crate::geometry::Intrinsics),
+    webcam_from_sensor: &crate::geometry::RigidTransform,
+    webcam: &crate::geometry::Intrinsics,
+    params: &CleanParams,
+    registered: &mut [f32],
+) -> Result<CleanStats, crate::geometry::RegisterError> {
+    registration.register_dense(depth_m, sensor, webcam_from_sensor, webcam, registered)?;
+    Ok(clean(registered, webcam.width, webcam.height, params))
+}
+
+/// Fills `out` from the stack's packed RGB24 `slices` (`width` pixels a row) and its cleaned,
+/// registered depth: the slices' `crop` resized to the input, depth brought to the output with
+/// mask and support, and the full-resolution crop when asked. Returns the valid outputs.
+///
+/// # Panics
+/// When a buffer of `out` does not have the size `shape` (and the crop) give it.
+pub fn fill_sample<'s>(
+    slices: impl Iterator<Item = &'s [u8]>,
+    width: u32,
+    registered: &[f32],
+    (crop, shape): (Crop, SampleShape),
+    params: &CleanParams,
+    out: SampleOut<'_>,
+) -> usize {
+    let per_slice = shape.input_width as usize * shape.input_height as usize * 3;
+    for (slice, dst) in slices.zip(out.slices.chunks_exact_mut(per_slice)) {
+        resize_rgb(
+            slice,
+            width,
+            crop,
+            shape.input_width,
+            shape.input_height,
+            dst,
+        );
+    }
+    let valid = downsample_valid(
+        registered,
+        width,
+        crop,
+        shape.output_width,
+        shape.output_height,
+        params,
+        out.depth_m,
+        out.support,
+    );
+    for (m, &z) in out.mask.iter_mut().zip(out.depth_m.iter()) {
+        *m = u8::from(is_valid(z));
+    }
+    if let Some(full) = out.full_depth_m {
+        let cw = crop.width as usize;
+        for (row, dst) in full.chunks_exact_mut(cw).enumerate() {
+            let at = (crop.y0 as usize + row) * width as usize + crop.x0 as usize;
+            dst.copy_from_slice(&registered[at..at + cw]);
+        }
+    }
+    valid
+}
+
 #[cfg(test)]
 #[expect(clippy::float_cmp, reason = "exact zeros mark invalid pixels")]
 mod tests {
