@@ -540,6 +540,7 @@ pub fn run(cfg: &Config) -> Result<(), Failure> {
         skipped = consumer.totals.skipped,
         without_depth = consumer.totals.without_depth,
         malformed = c.malformed,
+        checksum_mismatches = c.checksum_mismatches,
         "focus-register stopped"
     );
     result

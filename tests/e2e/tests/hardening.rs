@@ -609,6 +609,41 @@ fn focus_dff_skips_and_counts_every_stack_it_cannot_use() {
 }
 
 #[test]
+fn focus_register_skips_and_counts_every_stack_it_cannot_use() {
+    let env = TestEnv::new("odd-stacks-register");
+    let mut reg = env.spawn("focus-register", "register", &["--prefix", &env.prefix]);
+    reg.wait_for_log("waiting for stacks", Duration::from_secs(30));
+    for case in ["tiny", "malformed", "bad-crc", "seq-jump"] {
+        let (code, out) = run(
+            &env,
+            "focusd-test-peer",
+            &["stacks", &env.prefix, case, "4"],
+        );
+        assert_eq!(code, Some(0), "{case}: {out}");
+        assert!(
+            reg.child.try_wait().unwrap().is_none(),
+            "focus-register died on {case}:\n{}",
+            reg.log_text()
+        );
+    }
+    reg.terminate_cleanly(Duration::from_secs(10));
+    let log = reg.log_text();
+    let field = |k| log_field(&log, "focus-register stopped", k);
+    // Received: the stacks that passed validation (tiny and seq-jump); the others are counted
+    // apart.
+    assert_eq!(field("received"), 8, "{log}");
+    assert_eq!(field("malformed"), 4, "{log}");
+    assert_eq!(field("checksum_mismatches"), 4, "{log}");
+    // Every stack that passed validation became a sample or was counted as not one.
+    assert_eq!(
+        field("published") + field("skipped") + field("without_depth"),
+        8,
+        "{log}"
+    );
+    assert_eq!(field("missed"), 0, "{log}");
+}
+
+#[test]
 fn status_skips_a_wrongly_typed_service_and_escapes_what_others_wrote() {
     let env = TestEnv::new("status-odd");
     let mut daemon = small_daemon(&env, None);

@@ -122,6 +122,35 @@ fn samples_carry_resized_slices_and_registered_depth_and_keep_up_with_the_daemon
     }
     let s = stats(&env, "focus-register");
     assert!(s["samples_published"].as_f64().unwrap() >= 5.0, "{s}");
+    // A daemon restart: focus-register rides it out and goes on with the new daemon's stacks.
+    let daemon_args = [
+        "--config",
+        &cfg,
+        "--slices",
+        "6",
+        "--size",
+        "320x240",
+        "--depth-sensor",
+        "sim",
+    ];
+    daemon.terminate_cleanly(Duration::from_secs(10));
+    let mut daemon = env.spawn_daemon("focusd-again", &daemon_args);
+    daemon.wait_for_log("services created", Duration::from_secs(60));
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let mut after = 0;
+    while after < 3 {
+        assert!(
+            Instant::now() < deadline,
+            "only {after} samples after the restart"
+        );
+        if sub.next(Duration::from_millis(500)).unwrap().is_some() {
+            after += 1;
+        }
+    }
+    assert!(
+        reg.child.try_wait().unwrap().is_none(),
+        "focus-register kept running"
+    );
     assert!(
         s["stacks_missed"].as_f64().unwrap() < 0.5,
         "kept up with the daemon: {s}"
