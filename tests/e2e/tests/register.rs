@@ -28,6 +28,59 @@ fn stats(env: &TestEnv, name: &str) -> serde_json::Value {
     v[format!("{}/stats/{name}", env.prefix)].clone()
 }
 
+/// A sample of the 320×240 6-slice stream at 64×48 in, 16×12 out, with full resolution.
+fn check_sample(v: &SampleView<'_>) {
+    let h = v.header();
+    assert_eq!(h.slice_count, 6);
+    assert_eq!(
+        (
+            h.input_width,
+            h.input_height,
+            h.output_width,
+            h.output_height
+        ),
+        (64, 48, 16, 12)
+    );
+    // 320×240 has the model's 4:3 aspect: the crop is the whole image.
+    assert_eq!(
+        (h.crop_x0, h.crop_y0, h.crop_width, h.crop_height),
+        (0, 0, 320, 240)
+    );
+    assert_ne!(h.flags & SAMPLE_FLAG_LENS, 0);
+    assert!(
+        h.focus_controls[..6].windows(2).all(|w| w[1] > w[0]),
+        "{:?}",
+        &h.focus_controls[..6]
+    );
+    assert!(h.focus_distances_m[..6].iter().all(|&d| d > 0.0));
+    assert!(h.sweep_start_nanos < h.sweep_end_nanos && h.sweep_end_nanos <= h.stack_sent_nanos);
+    assert!(h.stack_sent_nanos <= h.published_nanos);
+    // Slices hold the scene, not zeros.
+    assert!(v.slices().iter().filter(|&&b| b > 0).count() > v.slices().len() / 2);
+    let (depth, mask, support) = (v.depth_m(), v.mask(), v.support());
+    let valid: usize = mask.iter().map(|&m| usize::from(m)).sum();
+    assert_eq!(valid, h.valid_outputs as usize);
+    assert!(
+        valid > depth.len() / 2,
+        "{valid} of {} outputs valid",
+        depth.len()
+    );
+    // Each output covers 20×20 webcam pixels; a valid one averages at least half.
+    for ((&z, &m), &n) in depth.iter().zip(mask).zip(support) {
+        assert_eq!(z > 0.0, m == 1);
+        if m == 1 {
+            assert!(
+                n >= 200 && (0.4..=5.0).contains(&z),
+                "{z} m from {n} pixels"
+            );
+        }
+    }
+    assert_ne!(h.flags & SAMPLE_FLAG_FULL_DEPTH, 0);
+    let full = v.full_depth_m().unwrap();
+    assert_eq!(full.len(), 320 * 240);
+    assert!(full.iter().filter(|&&z| z > 0.0).count() > full.len() / 2);
+}
+
 #[test]
 fn samples_carry_resized_slices_and_registered_depth_and_keep_up_with_the_daemon() {
     let env = TestEnv::new("register");
@@ -68,56 +121,7 @@ fn samples_carry_resized_slices_and_registered_depth_and_keep_up_with_the_daemon
         let Some(s) = sub.next(Duration::from_millis(500)).unwrap() else {
             continue;
         };
-        let v = SampleView::new(s.user_header(), s.payload()).unwrap();
-        let h = v.header();
-        assert_eq!(h.slice_count, 6);
-        assert_eq!(
-            (
-                h.input_width,
-                h.input_height,
-                h.output_width,
-                h.output_height
-            ),
-            (64, 48, 16, 12)
-        );
-        // 320×240 has the model's 4:3 aspect: the crop is the whole image.
-        assert_eq!(
-            (h.crop_x0, h.crop_y0, h.crop_width, h.crop_height),
-            (0, 0, 320, 240)
-        );
-        assert_ne!(h.flags & SAMPLE_FLAG_LENS, 0);
-        assert!(
-            h.focus_controls[..6].windows(2).all(|w| w[1] > w[0]),
-            "{:?}",
-            &h.focus_controls[..6]
-        );
-        assert!(h.focus_distances_m[..6].iter().all(|&d| d > 0.0));
-        assert!(h.sweep_start_nanos < h.sweep_end_nanos && h.sweep_end_nanos <= h.stack_sent_nanos);
-        assert!(h.stack_sent_nanos <= h.published_nanos);
-        // Slices hold the scene, not zeros.
-        assert!(v.slices().iter().filter(|&&b| b > 0).count() > v.slices().len() / 2);
-        let (depth, mask, support) = (v.depth_m(), v.mask(), v.support());
-        let valid: usize = mask.iter().map(|&m| usize::from(m)).sum();
-        assert_eq!(valid, h.valid_outputs as usize);
-        assert!(
-            valid > depth.len() / 2,
-            "{valid} of {} outputs valid",
-            depth.len()
-        );
-        // Each output covers 20×20 webcam pixels; a valid one averages at least half.
-        for ((&z, &m), &n) in depth.iter().zip(mask).zip(support) {
-            assert_eq!(z > 0.0, m == 1);
-            if m == 1 {
-                assert!(
-                    n >= 200 && (0.4..=5.0).contains(&z),
-                    "{z} m from {n} pixels"
-                );
-            }
-        }
-        assert_ne!(h.flags & SAMPLE_FLAG_FULL_DEPTH, 0);
-        let full = v.full_depth_m().unwrap();
-        assert_eq!(full.len(), 320 * 240);
-        assert!(full.iter().filter(|&&z| z > 0.0).count() > full.len() / 2);
+        check_sample(&SampleView::new(s.user_header(), s.payload()).unwrap());
         got += 1;
     }
     let s = stats(&env, "focus-register");
