@@ -1,6 +1,6 @@
 //! The consumer loop: stacks in, depth maps and obstacle scans out, statistics beside.
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use anyhow::anyhow;
 use focusd_core::clock::monotonic_nanos;
@@ -11,7 +11,7 @@ use focusd_dff::{DepthFromFocus, DffParams, DffStats};
 use focusd_node::ipc::{check_shm_room, reserve_segments, IpcNode};
 use focusd_node::process::{self, Exit, Failure, OrExit};
 use focusd_node::{
-    systemd, ConsumerError, DepthPublisher, Next, RateLimiter, ReceivedStack, StackSubscriber,
+    consume, DepthPublisher, RateLimiter, ReceivedStack, StackConsumer, StackSubscriber,
     StatsPublisher,
 };
 use focusd_shm_schema::{DepthLayout, ServiceNames, StackView, DEPTH_FLAG_FAR_BOUND};
@@ -344,25 +344,18 @@ impl Consumer<'_> {
     }
 
     fn stats(&self, sub: &StackSubscriber) -> Vec<(&'static str, f64)> {
-        let c = sub.counters();
         let t = &self.totals;
+        let mut v = sub.counters().stats_entries();
         #[expect(clippy::cast_precision_loss, reason = "counters")]
-        let mut v = vec![
-            ("stacks_received", c.received as f64),
+        v.extend([
             ("stacks_processed", t.processed as f64),
             ("stacks_skipped", t.skipped as f64),
-            ("stacks_missed", c.missed as f64),
-            ("publisher_restarts", c.publisher_restarts as f64),
-            ("malformed", c.malformed as f64),
-            ("checksum_mismatches", c.checksum_mismatches as f64),
-            ("sequence_regressions", c.sequence_regressions as f64),
-            ("sequence_jumps", c.sequence_jumps as f64),
             ("geometry_changes", t.geometry_changes as f64),
             ("compute_ms", t.compute_ms),
             ("latency_ms", t.latency_ms),
             ("coverage", t.coverage),
             ("farther_fraction", t.farther),
-        ];
+        ]);
         if t.noise_sigma_dn.is_finite() {
             v.push(("noise_sigma_dn", t.noise_sigma_dn));
         }
@@ -374,6 +367,17 @@ impl Consumer<'_> {
             v.push(("gt_coverage_mean", t.gt_coverage / n));
         }
         v
+    }
+}
+
+impl StackConsumer for Consumer<'_> {
+    fn process(&mut self, stack: &ReceivedStack) -> Result<(), Failure> {
+        // The inherent method of the same name.
+        Consumer::process(self, stack)
+    }
+
+    fn stats(&self, sub: &StackSubscriber) -> Vec<(&'static str, f64)> {
+        Consumer::stats(self, sub)
     }
 }
 
@@ -414,30 +418,8 @@ pub fn run(cfg: &Config, method: &str) -> Result<(), Failure> {
         window_px = cfg.dff.window_px,
         "services created; waiting for stacks"
     );
-    systemd::ready();
     let interval = Duration::from_millis(cfg.publish.stats_interval_ms);
-    let mut last_stats = Instant::now();
-    let result = loop {
-        match sub.next(&node, Duration::from_secs(1)) {
-            Ok(Next::Stack(s)) => {
-                if let Err(f) = consumer.process(&s) {
-                    break Err(f);
-                }
-            }
-            Ok(Next::Idle) => {}
-            Err(ConsumerError::Terminated) => break Ok(()),
-            Err(e) => break Err(Failure::new(Exit::Runtime, e)),
-        }
-        systemd::watchdog();
-        if last_stats.elapsed() >= interval {
-            last_stats = Instant::now();
-            if let Err(e) = stats.publish(&consumer.stats(&sub)) {
-                tracing::warn!("cannot publish statistics: {e}");
-            }
-        }
-    };
-    systemd::stopping();
-    let _ = stats.publish(&consumer.stats(&sub));
+    let result = consume(&node, &mut sub, &stats, interval, &mut consumer);
     let c = sub.counters();
     tracing::info!(
         received = c.received,

@@ -1,6 +1,6 @@
 //! The consumer loop: stacks with depth in, registered samples out, statistics beside.
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use focusd_core::clock::monotonic_nanos;
 use focusd_core::config::Config;
@@ -14,7 +14,7 @@ use focusd_core::sample::{
 use focusd_node::ipc::{check_shm_room, reserve_segments, IpcNode};
 use focusd_node::process::{self, Exit, Failure, OrExit};
 use focusd_node::{
-    systemd, ConsumerError, Next, RateLimiter, ReceivedStack, SamplePublisher, StackSubscriber,
+    consume, RateLimiter, ReceivedStack, SamplePublisher, StackConsumer, StackSubscriber,
     StatsPublisher,
 };
 use focusd_shm_schema::{SampleLayout, ServiceNames, StackView, SAMPLE_FLAG_LENS};
@@ -360,20 +360,13 @@ impl Consumer<'_> {
     }
 
     fn stats(&self, sub: &StackSubscriber) -> Vec<(&'static str, f64)> {
-        let c = sub.counters();
         let t = &self.totals;
+        let mut v = sub.counters().stats_entries();
         #[expect(clippy::cast_precision_loss, reason = "counters")]
-        let mut v = vec![
-            ("stacks_received", c.received as f64),
+        v.extend([
             ("samples_published", t.published as f64),
             ("stacks_skipped", t.skipped as f64),
             ("stacks_without_depth", t.without_depth as f64),
-            ("stacks_missed", c.missed as f64),
-            ("publisher_restarts", c.publisher_restarts as f64),
-            ("malformed", c.malformed as f64),
-            ("checksum_mismatches", c.checksum_mismatches as f64),
-            ("sequence_regressions", c.sequence_regressions as f64),
-            ("sequence_jumps", c.sequence_jumps as f64),
             ("geometry_changes", t.geometry_changes as f64),
             ("compute_ms", t.compute_ms),
             ("latency_ms", t.latency_ms),
@@ -381,7 +374,7 @@ impl Consumer<'_> {
             ("flying_removed_px", t.clean.flying as f64),
             ("opened_removed_px", t.clean.opened as f64),
             ("valid_outputs", f64::from(t.valid_outputs)),
-        ];
+        ]);
         if let Some(g) = &t.gt {
             v.push(("gt_full_median_rel", g.full_median_rel));
             v.push(("gt_full_coverage", g.full_coverage));
@@ -460,6 +453,17 @@ fn score_against_truth(
     }
 }
 
+impl StackConsumer for Consumer<'_> {
+    fn process(&mut self, stack: &ReceivedStack) -> Result<(), Failure> {
+        // The inherent method of the same name.
+        Consumer::process(self, stack)
+    }
+
+    fn stats(&self, sub: &StackSubscriber) -> Vec<(&'static str, f64)> {
+        Consumer::stats(self, sub)
+    }
+}
+
 /// `focus-register`.
 pub fn run(cfg: &Config) -> Result<(), Failure> {
     let names = ServiceNames::new(&cfg.publish.prefix).or_exit(Exit::Config)?;
@@ -508,30 +512,8 @@ pub fn run(cfg: &Config) -> Result<(), Failure> {
         output = format!("{}x{}", cfg.register.output_width, cfg.register.output_height),
         "waiting for stacks with depth"
     );
-    systemd::ready();
     let interval = Duration::from_millis(cfg.publish.stats_interval_ms);
-    let mut last_stats = Instant::now();
-    let result = loop {
-        match sub.next(&node, Duration::from_secs(1)) {
-            Ok(Next::Stack(s)) => {
-                if let Err(f) = consumer.process(&s) {
-                    break Err(f);
-                }
-            }
-            Ok(Next::Idle) => {}
-            Err(ConsumerError::Terminated) => break Ok(()),
-            Err(e) => break Err(Failure::new(Exit::Runtime, e)),
-        }
-        systemd::watchdog();
-        if last_stats.elapsed() >= interval {
-            last_stats = Instant::now();
-            if let Err(e) = stats.publish(&consumer.stats(&sub)) {
-                tracing::warn!("cannot publish statistics: {e}");
-            }
-        }
-    };
-    systemd::stopping();
-    let _ = stats.publish(&consumer.stats(&sub));
+    let result = consume(&node, &mut sub, &stats, interval, &mut consumer);
     let c = sub.counters();
     tracing::info!(
         received = c.received,

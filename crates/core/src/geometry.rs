@@ -277,6 +277,32 @@ fn check_intrinsics(k: &Intrinsics) -> Result<(), RegisterError> {
     }
 }
 
+/// Both cameras usable, the depth image the sensor's size and `out` the webcam's.
+fn check_sizes(
+    depth_m: &[f32],
+    sensor: &Intrinsics,
+    webcam: &Intrinsics,
+    out: &[f32],
+) -> Result<(), RegisterError> {
+    check_intrinsics(sensor)?;
+    check_intrinsics(webcam)?;
+    if depth_m.len() != sensor.width as usize * sensor.height as usize {
+        return Err(RegisterError::DepthSize {
+            got: depth_m.len(),
+            width: sensor.width,
+            height: sensor.height,
+        });
+    }
+    if out.len() != webcam.width as usize * webcam.height as usize {
+        return Err(RegisterError::OutputSize {
+            got: out.len(),
+            width: webcam.width,
+            height: webcam.height,
+        });
+    }
+    Ok(())
+}
+
 impl Registration {
     /// A registration with an empty ray cache.
     #[must_use]
@@ -338,24 +364,9 @@ impl Registration {
         webcam: &Intrinsics,
         out: &mut [f32],
     ) -> Result<usize, RegisterError> {
-        check_intrinsics(sensor)?;
-        check_intrinsics(webcam)?;
+        check_sizes(depth_m, sensor, webcam, out)?;
         let (sw, sh) = (sensor.width as usize, sensor.height as usize);
-        if depth_m.len() != sw * sh {
-            return Err(RegisterError::DepthSize {
-                got: depth_m.len(),
-                width: sensor.width,
-                height: sensor.height,
-            });
-        }
         let (ww, wh) = (webcam.width as usize, webcam.height as usize);
-        if out.len() != ww * wh {
-            return Err(RegisterError::OutputSize {
-                got: out.len(),
-                width: webcam.width,
-                height: webcam.height,
-            });
-        }
         out.fill(crate::depthmap::INVALID_DEPTH_M);
         let centres: Vec<(f32, f32)> = self.rays(sensor).to_vec();
         let corners = self.corners(sensor);
@@ -436,23 +447,8 @@ impl Registration {
         webcam: &Intrinsics,
         out: &mut [f32],
     ) -> Result<usize, RegisterError> {
-        check_intrinsics(sensor)?;
-        check_intrinsics(webcam)?;
-        if depth_m.len() != sensor.width as usize * sensor.height as usize {
-            return Err(RegisterError::DepthSize {
-                got: depth_m.len(),
-                width: sensor.width,
-                height: sensor.height,
-            });
-        }
+        check_sizes(depth_m, sensor, webcam, out)?;
         let (ww, wh) = (webcam.width as usize, webcam.height as usize);
-        if out.len() != ww * wh {
-            return Err(RegisterError::OutputSize {
-                got: out.len(),
-                width: webcam.width,
-                height: webcam.height,
-            });
-        }
         out.fill(crate::depthmap::INVALID_DEPTH_M);
         let rays = self.rays(sensor);
         let mut filled = 0;

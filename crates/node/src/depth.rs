@@ -61,6 +61,27 @@ pub(crate) fn listener(node: &Node<Ipc>, name: &str) -> Result<Listener<Ipc>, Op
         .map_err(|e| port_err("listen on", name, "")(&e))
 }
 
+/// The next message of `subscriber`, waiting up to `timeout` on `listener` when none is
+/// queued (unvalidated: the caller validates its own message type).
+pub(crate) fn receive<H: core::fmt::Debug + iceoryx2::prelude::ZeroCopySend>(
+    subscriber: &Subscriber<Ipc, [u8], H>,
+    listener: &Listener<Ipc>,
+    timeout: core::time::Duration,
+    service: &str,
+) -> Result<Option<Sample<Ipc, [u8], H>>, ReceiveError> {
+    let ipc = |e| ReceiveError::Ipc {
+        service: service.to_owned(),
+        detail: detail(e),
+    };
+    let mut s = subscriber.receive().map_err(ipc)?;
+    if s.is_none() && !timeout.is_zero() {
+        // iceoryx2 0.10 treats a zero timeout as "wait forever": only wait for real ones.
+        let _ = listener.timed_wait(|_| {}, timeout);
+        s = subscriber.receive().map_err(ipc)?;
+    }
+    Ok(s)
+}
+
 /// Subscribers a depth service admits.
 const DEPTH_SUBSCRIBERS: usize = 8;
 /// Depth maps queued per subscriber.
@@ -261,16 +282,7 @@ impl DepthSubscriber {
         &self,
         timeout: core::time::Duration,
     ) -> Result<Option<Sample<Ipc, [u8], DepthHeader>>, ReceiveError> {
-        let ipc = |e| ReceiveError::Ipc {
-            service: self.service.clone(),
-            detail: detail(e),
-        };
-        let mut s = self.subscriber.receive().map_err(ipc)?;
-        if s.is_none() && !timeout.is_zero() {
-            // iceoryx2 0.10 treats a zero timeout as "wait forever": only wait for real ones.
-            let _ = self.listener.timed_wait(|_| {}, timeout);
-            s = self.subscriber.receive().map_err(ipc)?;
-        }
+        let s = receive(&self.subscriber, &self.listener, timeout, &self.service)?;
         if let Some(sample) = &s {
             DepthView::new(sample.user_header(), sample.payload()).map_err(|source| {
                 ReceiveError::Malformed {

@@ -12,6 +12,7 @@
 //! * [`process`]: logging, configuration, exit codes and error reporting for every binary.
 #![forbid(unsafe_code)]
 
+mod consumer;
 mod depth;
 mod error;
 pub mod ipc;
@@ -22,6 +23,7 @@ mod stats;
 mod subscriber;
 pub mod systemd;
 
+pub use consumer::{consume, StackConsumer};
 pub use depth::{DepthPublisher, DepthSubscriber};
 pub use error::{OpenError, ReceiveError, SendError};
 pub use sample::{SamplePublisher, SampleSubscriber};

@@ -10,7 +10,7 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 
-use crate::depth::{listener, port_err, service_err};
+use crate::depth::{listener, port_err, receive, service_err};
 use crate::error::detail;
 use crate::ipc::{service_name, Ipc};
 use crate::{OpenError, ReceiveError, SendError};
@@ -188,16 +188,7 @@ impl SampleSubscriber {
         &self,
         timeout: core::time::Duration,
     ) -> Result<Option<Sample<Ipc, [u8], SampleHeader>>, ReceiveError> {
-        let ipc = |e| ReceiveError::Ipc {
-            service: self.service.clone(),
-            detail: detail(e),
-        };
-        let mut s = self.subscriber.receive().map_err(ipc)?;
-        if s.is_none() && !timeout.is_zero() {
-            // iceoryx2 0.10 treats a zero timeout as "wait forever": only wait for real ones.
-            let _ = self.listener.timed_wait(|_| {}, timeout);
-            s = self.subscriber.receive().map_err(ipc)?;
-        }
+        let s = receive(&self.subscriber, &self.listener, timeout, &self.service)?;
         if let Some(sample) = &s {
             SampleView::new(sample.user_header(), sample.payload()).map_err(|source| {
                 ReceiveError::MalformedSample {

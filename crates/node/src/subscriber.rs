@@ -58,6 +58,24 @@ pub struct SubscriberCounters {
     pub connects: u64,
 }
 
+impl SubscriberCounters {
+    /// The counters every stack consumer publishes, under the names `focusctl status` shows.
+    #[must_use]
+    pub fn stats_entries(&self) -> Vec<(&'static str, f64)> {
+        #[expect(clippy::cast_precision_loss, reason = "counters stay far below 2^52")]
+        let f = |v: u64| v as f64;
+        vec![
+            ("stacks_received", f(self.received)),
+            ("stacks_missed", f(self.missed)),
+            ("publisher_restarts", f(self.publisher_restarts)),
+            ("malformed", f(self.malformed)),
+            ("checksum_mismatches", f(self.checksum_mismatches)),
+            ("sequence_regressions", f(self.sequence_regressions)),
+            ("sequence_jumps", f(self.sequence_jumps)),
+        ]
+    }
+}
+
 /// The largest forward jump of the sequence counted as missed stacks (about nine hours of
 /// stacks at 30 Hz); larger ones are [`SubscriberCounters::sequence_jumps`].
 pub const MAX_GAP: u64 = 1 << 20;

@@ -12,22 +12,6 @@ use focusd_node::SampleSubscriber;
 use focusd_shm_schema::{SampleView, ServiceNames, SAMPLE_FLAG_FULL_DEPTH, SAMPLE_FLAG_LENS};
 use focusd_test_support::TestEnv;
 
-/// The consumer's statistics through the real `focusctl status --json`.
-fn stats(env: &TestEnv, name: &str) -> serde_json::Value {
-    let out = std::process::Command::new(focusd_test_support::bin("focusctl"))
-        .args(["--prefix", &env.prefix, "status", "--json", "--wait", "3"])
-        .env("FOCUSD_IPC_ROOT", &env.ipc_root)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    v[format!("{}/stats/{name}", env.prefix)].clone()
-}
-
 /// A sample of the 320×240 6-slice stream at 64×48 in, 16×12 out, with full resolution.
 fn check_sample(v: &SampleView<'_>) {
     let h = v.header();
@@ -124,7 +108,7 @@ fn samples_carry_resized_slices_and_registered_depth_and_keep_up_with_the_daemon
         check_sample(&SampleView::new(s.user_header(), s.payload()).unwrap());
         got += 1;
     }
-    let s = stats(&env, "focus-register");
+    let s = env.stats("focus-register");
     assert!(s["samples_published"].as_f64().unwrap() >= 5.0, "{s}");
     // A daemon restart: focus-register rides it out and goes on with the new daemon's stacks.
     let daemon_args = [
@@ -195,7 +179,7 @@ fn stacks_without_depth_give_no_sample_and_are_counted() {
     assert!(log.contains("no FLAG_DEPTH"), "{log}");
     let deadline = Instant::now() + Duration::from_secs(30);
     loop {
-        let s = stats(&env, "focus-register");
+        let s = env.stats("focus-register");
         if s["stacks_without_depth"].as_f64().unwrap_or(0.0) >= 3.0 {
             assert!(s["samples_published"].as_f64().unwrap() < 0.5, "{s}");
             break;
@@ -262,7 +246,7 @@ fn calibration_from_a_camera_info_file_and_the_config_overrides_the_stacks_and_a
     );
     let deadline = Instant::now() + Duration::from_secs(30);
     loop {
-        let s = stats(&env, "focus-register");
+        let s = env.stats("focus-register");
         if s["samples_published"].as_f64().unwrap_or(0.0) >= 2.0 {
             assert!(s["gt_full_median_rel"].as_f64().unwrap() < 0.01, "{s}");
             break;

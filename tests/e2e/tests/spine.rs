@@ -61,22 +61,6 @@ fn take<F: FnMut(&ReceivedStack)>(
     }
 }
 
-/// The daemon's statistics through the real `focusctl status --json`, as a user reads them.
-fn daemon_stats(env: &TestEnv) -> serde_json::Value {
-    let out = std::process::Command::new(focusd_test_support::bin("focusctl"))
-        .args(["--prefix", &env.prefix, "status", "--json", "--wait", "3"])
-        .env("FOCUSD_IPC_ROOT", &env.ipc_root)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    v[format!("{}/stats/focusd", env.prefix)].clone()
-}
-
 fn subscriber(env: &TestEnv, tag: &str) -> (IpcNode, StackSubscriber) {
     let cfg = env.config();
     let (node, _) = create_node(tag, &cfg).unwrap();
@@ -419,7 +403,7 @@ fn the_daemon_survives_camera_unplugs_and_counts_them() {
     let log = d.wait_for_log("camera is back", Duration::from_secs(10));
     assert!(log.contains("camera lost (simulated unplug)"), "{log}");
     // The figures through the real focusctl, as a user would read them.
-    let stats = &daemon_stats(&env);
+    let stats = &env.stats("focusd");
     let reconnects = stats["reconnects"].as_f64().unwrap();
     let aborted = stats["stacks_aborted"].as_f64().unwrap();
     assert!(reconnects >= 1.0, "{stats}");
@@ -511,7 +495,7 @@ fn a_depth_sensor_unplug_leaves_stacks_flowing_flagged_and_each_stack_holds_its_
         log.contains("depth sensor lost (simulated unplug)"),
         "{log}"
     );
-    let stats = &daemon_stats(&env);
+    let stats = &env.stats("focusd");
     assert!(
         stats["depth_reconnects"].as_f64().unwrap() >= 1.0,
         "{stats}"

@@ -75,6 +75,28 @@ impl TestEnv {
         Proc { child, log }
     }
 
+    /// The statistics of process `name` (`focusd`, `focus-register`, …) through the real
+    /// `focusctl status --json`, as a user reads them.
+    ///
+    /// # Panics
+    /// When focusctl fails or prints something else than JSON.
+    #[must_use]
+    pub fn stats(&self, name: &str) -> serde_json::Value {
+        let out = Command::new(bin("focusctl"))
+            .args(["--prefix", &self.prefix, "status", "--json", "--wait", "3"])
+            .env("FOCUSD_IPC_ROOT", &self.ipc_root)
+            .output()
+            .expect("run focusctl");
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let v: serde_json::Value =
+            serde_json::from_slice(&out.stdout).expect("focusctl status --json prints JSON");
+        v[format!("{}/stats/{name}", self.prefix)].clone()
+    }
+
     /// Starts `focusd run` on the simulator under this prefix with `extra` arguments.
     #[must_use]
     pub fn spawn_daemon(&self, log_name: &str, extra: &[&str]) -> Proc {

@@ -41,7 +41,7 @@ struct CameraInfo {
     distortion_coefficients: Option<Matrix>,
 }
 
-/// `k` as a ROS `camera_info` YAML file named `camera_name` (what [`parse`] and ROS's own
+/// `k` as a ROS `camera_info` YAML file named `camera_name` (what the parser here and ROS's own
 /// tools read back): no rectification, the projection matrix from the camera matrix.
 #[must_use]
 pub fn to_yaml(k: &Intrinsics, camera_name: &str) -> String {
