@@ -15,6 +15,7 @@
 
 mod camera;
 pub mod camera_info;
+mod dataset;
 mod depth_sensor;
 mod dff;
 pub mod edit;
@@ -28,6 +29,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 pub use camera::{CameraBackend, CameraConfig, LensConfig};
+pub use dataset::DatasetConfig;
 pub use depth_sensor::{DepthBackend, DepthSensorConfig, DeviceLogLevel, PoseConfig};
 pub use dff::{DffConfig, FocusMeasure, STEP_PX, WINDOW_PX};
 pub use publish::PublishConfig;
@@ -120,6 +122,8 @@ pub struct Config {
     pub dff: DffConfig,
     /// Registration consumer.
     pub register: RegisterConfig,
+    /// Dataset writer.
+    pub dataset: DatasetConfig,
 }
 
 /// Where a loaded configuration came from.
@@ -250,6 +254,7 @@ impl Config {
         self.publish.validate()?;
         self.dff.validate()?;
         self.register.validate()?;
+        self.dataset.validate()?;
         if let Some(l) = &self.camera.lens {
             if l.control_min == l.control_max {
                 return invalid(
@@ -343,6 +348,8 @@ mod tests {
             ("[register]\noutput-width = 0\n", "register.output-width"),
             ("[register]\nedge-rel = 1.5\n", "register.edge-rel"),
             ("[register]\nmin-support = 0.0\n", "register.min-support"),
+            ("[dataset]\ncapture = \"a b\"\n", "dataset.capture"),
+            ("[dataset]\nshard-max-samples = 0\n", "dataset.shard-max-samples"),
             (
                 "[register.webcam-from-kinect]\ntranslation-m = [0.0, 0.05, 0.0]\n",
                 "exactly one of quaternion",

@@ -1,0 +1,250 @@
+//! `focus-dataset` end to end: the real daemon, `focus-register` and `focus-dataset` as
+//! separate processes; the shards read back with nothing but Python's `tarfile`, `hashlib`
+//! and numpy.
+#![expect(
+    clippy::unwrap_used,
+    reason = "test helpers fail the test on any error"
+)]
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::os::unix::fs::PermissionsExt;
+use std::path::Path;
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use focusd_node::ipc::create_node;
+use focusd_node::SampleSubscriber;
+use focusd_shm_schema::{SampleView, ServiceNames};
+use focusd_test_support::{python_interpreter, Proc, TestEnv};
+
+/// Checks `manifest.json` in `dir` the way a user's script would, with the standard library
+/// and numpy: every listed shard exists, has its SHA-256, opens as a tar and holds five members
+/// per sample whose arrays load. Prints `{"shards": n, "samples": n, "depth": {key: hex}}`.
+const CHECK: &str = r#"
+import hashlib, io, json, sys, tarfile
+import numpy as np
+d = sys.argv[1]
+m = json.load(open(f"{d}/manifest.json"))
+assert m["schema_version"] == 1, m["schema_version"]
+depth = {}
+total = 0
+for s in m["shards"]:
+    data = open(f"{d}/{s['name']}", "rb").read()
+    assert hashlib.sha256(data).hexdigest() == s["sha256"], s["name"]
+    assert len(data) == s["bytes"], s["name"]
+    with tarfile.open(fileobj=io.BytesIO(data)) as t:
+        names = t.getnames()
+        assert len(names) == 5 * s["samples"], (s["name"], len(names), s["samples"])
+        for n in names:
+            if n.endswith(".depth.npy"):
+                a = np.load(io.BytesIO(t.extractfile(n).read()))
+                assert a.dtype == np.float32, a.dtype
+                depth[n[: -len(".depth.npy")]] = a.tobytes().hex()
+            elif n.endswith(".stack.npy"):
+                a = np.load(io.BytesIO(t.extractfile(n).read()))
+                assert a.dtype == np.uint8 and a.ndim == 4 and a.shape[3] == 3, a.shape
+    total += s["samples"]
+caps = m["split"]["train"] + m["split"]["test"]
+assert len(caps) == len(set(caps)), caps
+print(json.dumps({"shards": len(m["shards"]), "samples": total, "depth": depth}))
+"#;
+
+fn check(python: &Path, dir: &Path) -> serde_json::Value {
+    let out = Command::new(python)
+        .args(["-c", CHECK])
+        .arg(dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+fn pipeline(env: &TestEnv, cfg: &str) -> (Proc, Proc) {
+    let mut daemon = env.spawn_daemon(
+        "focusd",
+        &[
+            "--config",
+            cfg,
+            "--slices",
+            "4",
+            "--size",
+            "160x120",
+            "--depth-sensor",
+            "sim",
+        ],
+    );
+    daemon.wait_for_log("services created", Duration::from_secs(60));
+    let mut reg = env.spawn(
+        "focus-register",
+        "focus-register",
+        &["--config", cfg, "--prefix", &env.prefix],
+    );
+    reg.wait_for_log("sample service ready", Duration::from_secs(60));
+    (daemon, reg)
+}
+
+const CONFIG: &str = "[register]\ninput-width = 32\ninput-height = 24\noutput-width = 8\n\
+                      output-height = 6\n[dataset]\nshard-max-samples = 3\n\
+                      [publish]\nstats-interval-ms = 200\n";
+
+#[test]
+fn a_written_dataset_reads_back_with_the_standard_library_byte_for_byte() {
+    let Some(python) = python_interpreter(
+        "a_written_dataset_reads_back_with_the_standard_library_byte_for_byte",
+        "numpy",
+    ) else {
+        return;
+    };
+    let env = TestEnv::new("dataset");
+    let cfg_path = env.dir.join("focusd.toml");
+    std::fs::write(&cfg_path, CONFIG).unwrap();
+    let cfg = cfg_path.display().to_string();
+    let (mut daemon, mut reg) = pipeline(&env, &cfg);
+    let ds = env.dir.join("ds");
+    let ds_arg = ds.display().to_string();
+    // What focus-register publishes, as this process receives it.
+    let (node, _) = create_node("e2e-dataset", &env.config()).unwrap();
+    let sub = SampleSubscriber::open(&node, &ServiceNames::new(&env.prefix).unwrap()).unwrap();
+    let mut writer = env.spawn(
+        "focus-dataset",
+        "focus-dataset",
+        &[
+            "--config",
+            &cfg,
+            "--prefix",
+            &env.prefix,
+            "--dir",
+            &ds_arg,
+            "--capture",
+            "scene",
+        ],
+    );
+    writer.wait_for_log("writing samples", Duration::from_secs(60));
+    let mut published = BTreeMap::new();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while published.len() < 8 {
+        assert!(Instant::now() < deadline, "{} samples", published.len());
+        if let Some(s) = sub.next(Duration::from_millis(500)).unwrap() {
+            let v = SampleView::new(s.user_header(), s.payload()).unwrap();
+            let bytes =
+                v.depth_m()
+                    .iter()
+                    .flat_map(|d| d.to_le_bytes())
+                    .fold(String::new(), |mut s, b| {
+                        let _ = write!(s, "{b:02x}");
+                        s
+                    });
+            published.insert(
+                format!("scene-000-{:08}", v.header().source_sequence),
+                bytes,
+            );
+        }
+    }
+    writer.terminate_cleanly(Duration::from_secs(10));
+    let v = check(&python, &ds);
+    let written = v["depth"].as_object().unwrap();
+    assert!(written.len() >= 6, "{v}");
+    let mut compared = 0;
+    for (key, hex) in written {
+        if let Some(p) = published.get(key) {
+            assert_eq!(hex.as_str().unwrap(), p, "{key}");
+            compared += 1;
+        }
+    }
+    assert!(compared >= 5, "only {compared} samples compared");
+    // Shards of three, the last one shorter: SIGTERM finishes and lists the open one.
+    assert!(v["shards"].as_u64().unwrap() >= 2, "{v}");
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ds.join("manifest.json")).unwrap()).unwrap();
+    let caps = m["split"]["train"].as_array().unwrap().len()
+        + m["split"]["test"].as_array().unwrap().len();
+    assert_eq!(caps, 1, "{m}");
+    assert!(
+        m["calibration"]["webcam_intrinsics"]["fx"]
+            .as_f64()
+            .unwrap()
+            > 0.0,
+        "{m}"
+    );
+    // Camera data is private.
+    assert_eq!(
+        std::fs::metadata(&ds).unwrap().permissions().mode() & 0o777,
+        0o700
+    );
+    let shard = ds.join(m["shards"][0]["name"].as_str().unwrap());
+    assert_eq!(
+        std::fs::metadata(shard).unwrap().permissions().mode() & 0o777,
+        0o600
+    );
+    reg.terminate_cleanly(Duration::from_secs(10));
+    daemon.terminate_cleanly(Duration::from_secs(10));
+}
+
+#[test]
+fn kill_9_at_20_moments_leaves_every_listed_shard_complete_and_a_restart_goes_on() {
+    let Some(python) = python_interpreter(
+        "kill_9_at_20_moments_leaves_every_listed_shard_complete_and_a_restart_goes_on",
+        "numpy",
+    ) else {
+        return;
+    };
+    let env = TestEnv::new("dataset-kill");
+    let cfg_path = env.dir.join("focusd.toml");
+    std::fs::write(
+        &cfg_path,
+        CONFIG.replace("shard-max-samples = 3", "shard-max-samples = 2"),
+    )
+    .unwrap();
+    let cfg = cfg_path.display().to_string();
+    let (mut daemon, mut reg) = pipeline(&env, &cfg);
+    let ds = env.dir.join("ds");
+    let ds_arg = ds.display().to_string();
+    // Deterministic "random" moments between 0.3 and 2.3 s after the writer starts.
+    let mut state = 0x9e37_79b9_7f4a_7c15_u64;
+    let mut listed = 0;
+    for round in 0..20 {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        let after = Duration::from_millis(300 + state % 2000);
+        let mut writer = env.spawn(
+            "focus-dataset",
+            &format!("focus-dataset-{round}"),
+            &["--config", &cfg, "--prefix", &env.prefix, "--dir", &ds_arg],
+        );
+        std::thread::sleep(after);
+        writer.signal(rustix::process::Signal::KILL);
+        let _ = writer.child.wait();
+        if ds.join("manifest.json").exists() {
+            let v = check(&python, &ds);
+            let shards = v["shards"].as_u64().unwrap();
+            assert!(
+                shards >= listed,
+                "round {round}: {shards} shards after {listed}"
+            );
+            listed = shards;
+        }
+    }
+    assert!(
+        listed >= 3,
+        "only {listed} shards were listed over 20 rounds"
+    );
+    // A clean run after all that: it resumes with a new shard and a new capture.
+    let mut writer = env.spawn(
+        "focus-dataset",
+        "focus-dataset-last",
+        &["--config", &cfg, "--prefix", &env.prefix, "--dir", &ds_arg],
+    );
+    let log = writer.wait_for_log("shard written", Duration::from_secs(60));
+    assert!(log.contains("dataset ready"), "{log}");
+    writer.terminate_cleanly(Duration::from_secs(10));
+    let v = check(&python, &ds);
+    assert!(v["shards"].as_u64().unwrap() > listed, "{v}");
+    reg.terminate_cleanly(Duration::from_secs(10));
+    daemon.terminate_cleanly(Duration::from_secs(10));
+}
