@@ -196,18 +196,14 @@ impl SensorReader {
     fn next(&mut self) -> Option<TimedDepth> {
         while !self.stop.load(Ordering::Relaxed) {
             match self.sensor.next_frame() {
-                Ok(mut frame) => {
+                Ok(frame) => {
+                    // Invalid depth needs no rewriting here: the median counts only
+                    // `depthmap::is_valid` values and writes the invalid value elsewhere.
                     self.counters.frames.fetch_add(1, Ordering::Relaxed);
                     let lost = self.gaps.observe(frame.device_sequence);
                     self.counters
                         .device_dropped
                         .fetch_add(u64::from(lost), Ordering::Relaxed);
-                    for d in &mut frame.depth_m {
-                        // The schema's invalid value for whatever the device calls invalid.
-                        if !(d.is_finite() && *d > 0.0) {
-                            *d = focusd_core::depthmap::INVALID_DEPTH_M;
-                        }
-                    }
                     let device_ticks = self.clock.unwrap(frame.device_ticks);
                     return Some(TimedDepth {
                         frame,
@@ -395,7 +391,7 @@ impl DepthWindow {
                 frames
                     .iter()
                     .map(|f| f[px])
-                    .filter(|d| d.is_finite() && *d > 0.0),
+                    .filter(|&d| focusd_core::depthmap::is_valid(d)),
             );
             *count = u16::try_from(vals.len()).unwrap_or(u16::MAX);
             *out = if vals.is_empty() {

@@ -143,6 +143,8 @@ struct Writer {
     last_sequence: Option<u64>,
     written: u64,
     gaps_missing: u64,
+    /// Samples refused by validation or failing to be received (warned, rate-limited).
+    refused: u64,
 }
 
 impl Writer {
@@ -231,6 +233,7 @@ impl Writer {
             ("samples_written", self.written as f64),
             ("shards_written", self.manifest.shards.len() as f64),
             ("samples_missing", self.gaps_missing as f64),
+            ("samples_refused", self.refused as f64),
             ("capture_index", self.capture_index as f64),
         ];
         v
@@ -312,7 +315,9 @@ fn run(cfg: &Config, cli: &Cli) -> Result<(), Failure> {
         last_sequence: None,
         written: 0,
         gaps_missing: 0,
+        refused: 0,
     };
+    let mut refused_log = RateLimiter::new(Duration::from_secs(5));
     systemd::ready();
     let Some(sub) = open_samples(&node, &names)? else {
         return Ok(());
@@ -342,7 +347,10 @@ fn run(cfg: &Config, cli: &Cli) -> Result<(), Failure> {
             }
             Ok(None) => {}
             Err(e) => {
-                tracing::warn!("{e}");
+                w.refused += 1;
+                if let Some(suppressed) = refused_log.allow() {
+                    tracing::warn!(suppressed, refused = w.refused, "{e}");
+                }
             }
         }
         systemd::watchdog();
@@ -362,6 +370,7 @@ fn run(cfg: &Config, cli: &Cli) -> Result<(), Failure> {
         samples = w.written,
         shards = w.manifest.shards.len(),
         missing = w.gaps_missing,
+        refused = w.refused,
         "focus-dataset stopped"
     );
     result.and(closed)

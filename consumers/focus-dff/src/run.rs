@@ -239,7 +239,9 @@ impl Consumer<'_> {
             }
         }
     }
+}
 
+impl StackConsumer for Consumer<'_> {
     /// Processes one stack; `Err` only for failures that end the process.
     fn process(&mut self, stack: &ReceivedStack) -> Result<(), Failure> {
         let view = stack.view();
@@ -367,17 +369,6 @@ impl Consumer<'_> {
             v.push(("gt_coverage_mean", t.gt_coverage / n));
         }
         v
-    }
-}
-
-impl StackConsumer for Consumer<'_> {
-    fn process(&mut self, stack: &ReceivedStack) -> Result<(), Failure> {
-        // The inherent method of the same name.
-        Consumer::process(self, stack)
-    }
-
-    fn stats(&self, sub: &StackSubscriber) -> Vec<(&'static str, f64)> {
-        Consumer::stats(self, sub)
     }
 }
 

@@ -171,7 +171,76 @@ impl Consumer<'_> {
         });
         Ok(())
     }
+}
 
+/// Scores the registered depth (full resolution, and at the output size) against the exact
+/// depth of the simulator.
+#[expect(
+    clippy::too_many_arguments,
+    reason = "both resolutions and their geometry"
+)]
+fn score_against_truth(
+    truth: &[f32],
+    registered: &[f32],
+    small: &[f32],
+    w: u32,
+    h: u32,
+    crop: Crop,
+    r: &focusd_core::config::RegisterConfig,
+    params: &CleanParams,
+    range_m: (f32, f32),
+) -> GroundTruthScore {
+    let (wu, hu) = (w as usize, h as usize);
+    let keep = away_from_edges(truth, (wu, hu), 2, params.edge_rel, range_m);
+    let (mut rel, mut total) = (Vec::new(), 0usize);
+    for y in crop.y0 as usize..(crop.y0 + crop.height) as usize {
+        for x in crop.x0 as usize..(crop.x0 + crop.width) as usize {
+            let i = y * wu + x;
+            if !keep[i] {
+                continue;
+            }
+            total += 1;
+            if is_valid(registered[i]) {
+                rel.push(f64::from((registered[i] - truth[i]).abs() / truth[i]));
+            }
+        }
+    }
+    #[expect(clippy::cast_precision_loss, reason = "pixel counts")]
+    let full_coverage = rel.len() as f64 / total.max(1) as f64;
+    let full_median_rel = median(&mut rel);
+    let n = r.output_width as usize * r.output_height as usize;
+    let (mut truth_small, mut support) = (vec![0.0f32; n], vec![0u16; n]);
+    downsample_valid(
+        truth,
+        w,
+        crop,
+        r.output_width,
+        r.output_height,
+        params,
+        &mut truth_small,
+        &mut support,
+    );
+    let (mut rel_out, mut total_out) = (Vec::new(), 0usize);
+    for (&t, &s) in truth_small.iter().zip(small) {
+        if !is_valid(t) || t < range_m.0 || t > range_m.1 {
+            continue;
+        }
+        total_out += 1;
+        if is_valid(s) {
+            rel_out.push(f64::from((s - t).abs() / t));
+        }
+    }
+    #[expect(clippy::cast_precision_loss, reason = "pixel counts")]
+    let out_coverage = rel_out.len() as f64 / total_out.max(1) as f64;
+    GroundTruthScore {
+        full_median_rel,
+        full_coverage,
+        out_median_rel: median(&mut rel_out),
+        out_coverage,
+    }
+}
+
+impl StackConsumer for Consumer<'_> {
     /// Processes one stack; `Err` only for failures that end the process.
     #[expect(
         clippy::too_many_lines,
@@ -271,19 +340,20 @@ impl Consumer<'_> {
                 return Ok(());
             }
         };
-        let r = rc;
         let (crop, params) = (work.crop, self.params);
         let registered = &work.registered;
         let lens = view.lens();
         let controls = view.focus_controls();
         let mut valid_outputs = 0;
+        // The output depth is kept only to score it on the simulator.
+        let with_truth = view.ground_truth_m().is_some();
         let mut small: Vec<f32> = Vec::new();
         let published = work.publisher.publish(|hdr, mut blocks| {
             let shape = SampleShape {
-                input_width: r.input_width,
-                input_height: r.input_height,
-                output_width: r.output_width,
-                output_height: r.output_height,
+                input_width: rc.input_width,
+                input_height: rc.input_height,
+                output_width: rc.output_width,
+                output_height: rc.output_height,
             };
             valid_outputs = fill_sample(
                 (0..view.len()).filter_map(|i| view.slice(i)),
@@ -299,7 +369,9 @@ impl Consumer<'_> {
                     full_depth_m: blocks.full_depth_m.as_deref_mut(),
                 },
             );
-            small = blocks.depth_m.to_vec();
+            if with_truth {
+                small = blocks.depth_m.to_vec();
+            }
             hdr.source_sequence = seq;
             hdr.sweep_start_nanos = h.sweep_start_nanos;
             hdr.sweep_end_nanos = h.sweep_end_nanos;
@@ -347,7 +419,7 @@ impl Consumer<'_> {
                 self.cfg.depth_sensor.max_depth_m as f32,
             );
             t.gt = Some(score_against_truth(
-                truth, registered, &small, w, ht, crop, r, &params, range_m,
+                truth, registered, &small, w, ht, crop, rc, &params, range_m,
             ));
         }
         tracing::debug!(
@@ -382,85 +454,6 @@ impl Consumer<'_> {
             v.push(("gt_out_coverage", g.out_coverage));
         }
         v
-    }
-}
-
-/// Scores the registered depth (full resolution, and at the output size) against the exact
-/// depth of the simulator.
-#[expect(
-    clippy::too_many_arguments,
-    reason = "both resolutions and their geometry"
-)]
-fn score_against_truth(
-    truth: &[f32],
-    registered: &[f32],
-    small: &[f32],
-    w: u32,
-    h: u32,
-    crop: Crop,
-    r: &focusd_core::config::RegisterConfig,
-    params: &CleanParams,
-    range_m: (f32, f32),
-) -> GroundTruthScore {
-    let (wu, hu) = (w as usize, h as usize);
-    let keep = away_from_edges(truth, (wu, hu), 2, params.edge_rel, range_m);
-    let (mut rel, mut total) = (Vec::new(), 0usize);
-    for y in crop.y0 as usize..(crop.y0 + crop.height) as usize {
-        for x in crop.x0 as usize..(crop.x0 + crop.width) as usize {
-            let i = y * wu + x;
-            if !keep[i] {
-                continue;
-            }
-            total += 1;
-            if is_valid(registered[i]) {
-                rel.push(f64::from((registered[i] - truth[i]).abs() / truth[i]));
-            }
-        }
-    }
-    #[expect(clippy::cast_precision_loss, reason = "pixel counts")]
-    let full_coverage = rel.len() as f64 / total.max(1) as f64;
-    let full_median_rel = median(&mut rel);
-    let n = r.output_width as usize * r.output_height as usize;
-    let (mut truth_small, mut support) = (vec![0.0f32; n], vec![0u16; n]);
-    let _ = (h, hu);
-    downsample_valid(
-        truth,
-        w,
-        crop,
-        r.output_width,
-        r.output_height,
-        params,
-        &mut truth_small,
-        &mut support,
-    );
-    let (mut rel_out, mut total_out) = (Vec::new(), 0usize);
-    for (&t, &s) in truth_small.iter().zip(small) {
-        if !is_valid(t) || t < range_m.0 || t > range_m.1 {
-            continue;
-        }
-        total_out += 1;
-        if is_valid(s) {
-            rel_out.push(f64::from((s - t).abs() / t));
-        }
-    }
-    #[expect(clippy::cast_precision_loss, reason = "pixel counts")]
-    let out_coverage = rel_out.len() as f64 / total_out.max(1) as f64;
-    GroundTruthScore {
-        full_median_rel,
-        full_coverage,
-        out_median_rel: median(&mut rel_out),
-        out_coverage,
-    }
-}
-
-impl StackConsumer for Consumer<'_> {
-    fn process(&mut self, stack: &ReceivedStack) -> Result<(), Failure> {
-        // The inherent method of the same name.
-        Consumer::process(self, stack)
-    }
-
-    fn stats(&self, sub: &StackSubscriber) -> Vec<(&'static str, f64)> {
-        Consumer::stats(self, sub)
     }
 }
 

@@ -259,10 +259,39 @@ pub enum RegisterError {
 /// undistorted rays of the depth camera are cached between calls with the same intrinsics.
 #[derive(Debug, Default)]
 pub struct Registration {
-    rays_for: Option<Intrinsics>,
+    /// Rays through every depth pixel's centre.
+    centres: RayGrid,
+    /// Rays through every depth pixel's corners (`(width + 1) × (height + 1)`).
+    corners: RayGrid,
+}
+
+/// Undistorted rays of a depth camera on a grid, cached for the intrinsics they were made for.
+#[derive(Debug, Default)]
+struct RayGrid {
+    made_for: Option<Intrinsics>,
     rays: Vec<(f32, f32)>,
-    corners_for: Option<Intrinsics>,
-    corners: Vec<(f32, f32)>,
+}
+
+impl RayGrid {
+    /// The rays through `(u, v) + offset` for `u in 0..width + extra`, `v in 0..height +
+    /// extra`, row-major: pixel centres with `(0.0, 0)`, pixel corners with `(-0.5, 1)`.
+    fn get(&mut self, k: &Intrinsics, offset: f64, extra: u32) -> &[(f32, f32)] {
+        if self.made_for.as_ref() != Some(k) {
+            self.rays.clear();
+            for v in 0..k.height + extra {
+                for u in 0..k.width + extra {
+                    let (x, y) = k.ray(f64::from(u) + offset, f64::from(v) + offset);
+                    #[expect(
+                        clippy::cast_possible_truncation,
+                        reason = "normalised coordinates are small"
+                    )]
+                    self.rays.push((x as f32, y as f32));
+                }
+            }
+            self.made_for = Some(*k);
+        }
+        &self.rays
+    }
 }
 
 /// Widest splat [`Registration::register_dense`] draws, webcam pixels per side: a depth pixel
@@ -310,44 +339,6 @@ impl Registration {
         Self::default()
     }
 
-    fn rays(&mut self, k: &Intrinsics) -> &[(f32, f32)] {
-        if self.rays_for.as_ref() != Some(k) {
-            self.rays.clear();
-            for v in 0..k.height {
-                for u in 0..k.width {
-                    let (x, y) = k.ray(f64::from(u), f64::from(v));
-                    #[expect(
-                        clippy::cast_possible_truncation,
-                        reason = "normalised coordinates are small"
-                    )]
-                    self.rays.push((x as f32, y as f32));
-                }
-            }
-            self.rays_for = Some(*k);
-        }
-        &self.rays
-    }
-
-    /// The undistorted rays through the corners of every depth pixel, `(width + 1) ×
-    /// (height + 1)` row-major.
-    fn corners(&mut self, k: &Intrinsics) -> &[(f32, f32)] {
-        if self.corners_for.as_ref() != Some(k) {
-            self.corners.clear();
-            for v in 0..=k.height {
-                for u in 0..=k.width {
-                    let (x, y) = k.ray(f64::from(u) - 0.5, f64::from(v) - 0.5);
-                    #[expect(
-                        clippy::cast_possible_truncation,
-                        reason = "normalised coordinates are small"
-                    )]
-                    self.corners.push((x as f32, y as f32));
-                }
-            }
-            self.corners_for = Some(*k);
-        }
-        &self.corners
-    }
-
     /// Like [`Registration::register`], but each depth pixel covers the webcam pixels its own
     /// footprint projects onto (its four corners at its depth, at most [`MAX_SPLAT_PX`] a
     /// side), so a webcam finer than the depth sensor gets a dense map. The nearest surface
@@ -368,8 +359,8 @@ impl Registration {
         let (sw, sh) = (sensor.width as usize, sensor.height as usize);
         let (ww, wh) = (webcam.width as usize, webcam.height as usize);
         out.fill(crate::depthmap::INVALID_DEPTH_M);
-        let centres: Vec<(f32, f32)> = self.rays(sensor).to_vec();
-        let corners = self.corners(sensor);
+        let centres = self.centres.get(sensor, 0.0, 0);
+        let corners = self.corners.get(sensor, -0.5, 1);
         #[expect(clippy::cast_precision_loss, reason = "image sides ≤ 8192")]
         let (wmax, hmax) = ((ww - 1) as f64, (wh - 1) as f64);
         for v in 0..sh {
@@ -450,7 +441,7 @@ impl Registration {
         check_sizes(depth_m, sensor, webcam, out)?;
         let (ww, wh) = (webcam.width as usize, webcam.height as usize);
         out.fill(crate::depthmap::INVALID_DEPTH_M);
-        let rays = self.rays(sensor);
+        let rays = self.centres.get(sensor, 0.0, 0);
         let mut filled = 0;
         for (&z_m, &(ray_x, ray_y)) in depth_m.iter().zip(rays) {
             if !crate::depthmap::is_valid(z_m) {

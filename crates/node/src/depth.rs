@@ -61,6 +61,22 @@ pub(crate) fn listener(node: &Node<Ipc>, name: &str) -> Result<Listener<Ipc>, Op
         .map_err(|e| port_err("listen on", name, "")(&e))
 }
 
+/// A subscriber to the existing `[u8]` service `name` with user header `H` (a depth map's, a
+/// sample's).
+pub(crate) fn subscriber<H: core::fmt::Debug + iceoryx2::prelude::ZeroCopySend>(
+    node: &Node<Ipc>,
+    name: &str,
+) -> Result<Subscriber<Ipc, [u8], H>, OpenError> {
+    node.service_builder(&service_name(name)?)
+        .publish_subscribe::<[u8]>()
+        .user_header::<H>()
+        .open()
+        .map_err(|e| service_err(name)(&e))?
+        .subscriber_builder()
+        .create()
+        .map_err(|e| port_err("subscribe to", name, "")(&e))
+}
+
 /// The next message of `subscriber`, waiting up to `timeout` on `listener` when none is
 /// queued (unvalidated: the caller validates its own message type).
 pub(crate) fn receive<H: core::fmt::Debug + iceoryx2::prelude::ZeroCopySend>(
@@ -257,15 +273,7 @@ impl DepthSubscriber {
     /// [`OpenError`] naming the service.
     pub fn open(node: &Node<Ipc>, names: &ServiceNames, method: &str) -> Result<Self, OpenError> {
         let name = names.depth(method)?;
-        let subscriber = node
-            .service_builder(&service_name(&name)?)
-            .publish_subscribe::<[u8]>()
-            .user_header::<DepthHeader>()
-            .open()
-            .map_err(|e| service_err(&name)(&e))?
-            .subscriber_builder()
-            .create()
-            .map_err(|e| port_err("subscribe to", &name, "")(&e))?;
+        let subscriber = subscriber(node, &name)?;
         let listener = listener(node, &names.depth_ready(method)?)?;
         Ok(Self {
             service: name,

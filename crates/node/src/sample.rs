@@ -10,7 +10,7 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 
-use crate::depth::{listener, port_err, receive, service_err};
+use crate::depth::{listener, port_err, receive, service_err, subscriber};
 use crate::error::detail;
 use crate::ipc::{service_name, Ipc};
 use crate::{OpenError, ReceiveError, SendError};
@@ -163,15 +163,7 @@ impl SampleSubscriber {
     /// [`OpenError`] naming the service.
     pub fn open(node: &Node<Ipc>, names: &ServiceNames) -> Result<Self, OpenError> {
         let name = names.sample();
-        let subscriber = node
-            .service_builder(&service_name(&name)?)
-            .publish_subscribe::<[u8]>()
-            .user_header::<SampleHeader>()
-            .open()
-            .map_err(|e| service_err(&name)(&e))?
-            .subscriber_builder()
-            .create()
-            .map_err(|e| port_err("subscribe to", &name, "")(&e))?;
+        let subscriber = subscriber(node, &name)?;
         let listener = listener(node, &names.sample_ready())?;
         Ok(Self {
             service: name,

@@ -309,7 +309,7 @@ impl DepthSensor for Kinect2Sensor {
                     .iter()
                     .map(|&mm| {
                         let m = mm / 1000.0;
-                        if m.is_finite() && m > 0.0 {
+                        if focusd_core::depthmap::is_valid(m) {
                             m
                         } else {
                             focusd_core::depthmap::INVALID_DEPTH_M
