@@ -106,6 +106,9 @@ struct RunArgs {
     /// Override sim.preset.
     #[arg(long, value_enum)]
     preset: Option<LensPreset>,
+    /// Override sim.seed (which procedural scene the simulator renders).
+    #[arg(long)]
+    seed: Option<u64>,
     /// Override camera.width and camera.height, e.g. 320x240.
     #[arg(long)]
     size: Option<FrameSize>,
@@ -138,6 +141,9 @@ fn load_config(args: &RunArgs) -> Result<Config, Failure> {
     }
     if let Some(p) = args.preset {
         cfg.sim.preset = p;
+    }
+    if let Some(s) = args.seed {
+        cfg.sim.seed = s;
     }
     if let Some(s) = args.size {
         cfg.camera.width = s.width;

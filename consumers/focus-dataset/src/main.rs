@@ -10,10 +10,9 @@
 //! Crash safety: see `shards`. A restart removes the unfinished shard a crash left, resumes
 //! with a new shard and a new capture. **Disk full** (or any write error): the writer stops,
 //! logs what failed, leaves every listed shard valid and exits 1; the unfinished shard is not
-//! listed (and is removed at the next start). SIGTERM finishes and lists the open shard, exit 0.
+//! listed (and is removed at the next start). SIGTERM finishes and lists the open shard, exit 0,
+//! as does reaching `--max-samples`.
 #![forbid(unsafe_code)]
-
-mod shards;
 
 use std::os::unix::fs::PermissionsExt;
 use std::path::{Path, PathBuf};
@@ -29,7 +28,7 @@ use focusd_node::{systemd, RateLimiter, SampleSubscriber, StatsPublisher};
 use focusd_shm_schema::{SampleView, ServiceNames, SAMPLE_FLAG_LENS};
 use ndarray_npy::WriteNpyExt;
 
-use crate::shards::{shard_name, Gap, Manifest, ShardWriter};
+use focus_dataset::shards::{self, shard_name, Gap, Manifest, ShardWriter};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -50,6 +49,9 @@ struct Cli {
     /// Override dataset.capture.
     #[arg(long)]
     capture: Option<String>,
+    /// Stop after writing this many samples (the last shard finished and listed, exit 0).
+    #[arg(long)]
+    max_samples: Option<u64>,
 }
 
 /// The `.npy` bytes of an array.
@@ -200,9 +202,8 @@ impl Writer {
             self.shard = Some(ShardWriter::create(&self.dir, index)?);
         }
         let key = format!("{capture}-{seq:08}");
-        let refs: Vec<(&str, &[u8])> = parts.iter().map(|(s, d)| (*s, d.as_slice())).collect();
         if let Some(shard) = self.shard.as_mut() {
-            shard.append(&key, &capture, &refs)?;
+            shard.append(&key, &capture, parts)?;
             self.written += 1;
             let full = shard.samples() >= u64::from(self.cfg.shard_max_samples)
                 || shard.bytes() >= u64::from(self.cfg.shard_max_mib) << 20;
@@ -343,6 +344,10 @@ fn run(cfg: &Config, cli: &Cli) -> Result<(), Failure> {
                              complete, the unfinished one is not listed",
                         ),
                     ));
+                }
+                if cli.max_samples.is_some_and(|m| w.written >= m) {
+                    tracing::info!(samples = w.written, "--max-samples reached");
+                    break Ok(());
                 }
             }
             Ok(None) => {}

@@ -5,7 +5,7 @@
 
 use std::collections::BTreeMap;
 use std::fs::{File, OpenOptions};
-use std::io::{BufWriter, Write};
+use std::io::Write;
 use std::os::unix::fs::OpenOptionsExt;
 use std::path::{Path, PathBuf};
 
@@ -198,11 +198,97 @@ fn sync_dir(dir: &Path) -> Result<()> {
         .with_context(|| format!("cannot sync directory {}", dir.display()))
 }
 
-/// A shard being written.
+/// The SHA-256 of a shard, computed on a thread of its own from the very buffers written
+/// (moved, not copied): the shard is never read back, and the hash overlaps the writing and
+/// the fdatasync (`cargo bench -p focus-dataset`).
+struct HashThread {
+    chunks: Option<std::sync::mpsc::Sender<Vec<u8>>>,
+    /// Bytes handed over and not yet hashed, and the signal that some were.
+    pending: std::sync::Arc<(std::sync::Mutex<usize>, std::sync::Condvar)>,
+    handle: Option<std::thread::JoinHandle<(Sha256, u64)>>,
+}
+
+/// Bytes the writer may run ahead of the hash: enough that, on a disk faster than SHA-256,
+/// the whole hash overlaps the write and the fdatasync; bounded, so memory is too.
+const AHEAD_BYTES: usize = 64 << 20;
+
+impl HashThread {
+    fn start() -> Result<Self> {
+        let (tx, rx) = std::sync::mpsc::channel::<Vec<u8>>();
+        let pending =
+            std::sync::Arc::new((std::sync::Mutex::new(0usize), std::sync::Condvar::new()));
+        let done = std::sync::Arc::clone(&pending);
+        let handle = std::thread::Builder::new()
+            .name("shard-sha256".into())
+            .spawn(move || {
+                let mut sha = Sha256::new();
+                let mut bytes = 0u64;
+                for chunk in rx {
+                    sha.update(&chunk);
+                    bytes += chunk.len() as u64;
+                    let (lock, signal) = &*done;
+                    if let Ok(mut n) = lock.lock() {
+                        *n = n.saturating_sub(chunk.len());
+                        signal.notify_one();
+                    }
+                }
+                (sha, bytes)
+            })
+            .context("cannot start the shard hashing thread")?;
+        Ok(Self {
+            chunks: Some(tx),
+            pending,
+            handle: Some(handle),
+        })
+    }
+
+    fn push(&self, chunk: Vec<u8>) -> Result<()> {
+        let gone = || anyhow::anyhow!("the shard hashing thread is gone");
+        {
+            let (lock, signal) = &*self.pending;
+            let mut n = lock.lock().map_err(|_| gone())?;
+            while *n > 0 && *n + chunk.len() > AHEAD_BYTES {
+                n = signal.wait(n).map_err(|_| gone())?;
+            }
+            *n += chunk.len();
+        }
+        self.chunks
+            .as_ref()
+            .and_then(|c| c.send(chunk).ok())
+            .ok_or_else(gone)
+    }
+
+    /// SHA-256 (hex) and length of everything pushed.
+    fn finish(mut self) -> Result<(String, u64)> {
+        drop(self.chunks.take());
+        let (sha, bytes) = self
+            .handle
+            .take()
+            .context("the shard hashing thread is gone")?
+            .join()
+            .map_err(|_| anyhow::anyhow!("the shard hashing thread panicked"))?;
+        Ok((hex(&sha.finalize()), bytes))
+    }
+}
+
+/// A digest as lowercase hex (as `sha256sum` prints it and the manifest lists it).
+#[must_use]
+pub fn hex(digest: &[u8]) -> String {
+    digest.iter().fold(String::new(), |mut s, b| {
+        use std::fmt::Write as _;
+        let _ = write!(s, "{b:02x}");
+        s
+    })
+}
+
+/// A shard being written: a tar stream (GNU headers from the `tar` crate, each member's data
+/// written straight from its buffer in one piece, zero padding to 512-byte blocks, two zero
+/// blocks at the end).
 pub struct ShardWriter {
     name: String,
     partial: PathBuf,
-    builder: tar::Builder<BufWriter<File>>,
+    file: File,
+    hash: HashThread,
     samples: u64,
     bytes: u64,
     captures: Vec<String>,
@@ -223,6 +309,9 @@ pub fn shard_name(i: u64) -> String {
     format!("focusd-{i:06}.tar")
 }
 
+/// Tar block size.
+const BLOCK: usize = 512;
+
 impl ShardWriter {
     /// Starts shard `index` in `dir` (as `….tar.partial`).
     ///
@@ -232,12 +321,11 @@ impl ShardWriter {
         let name = shard_name(index);
         let partial = dir.join(format!("{name}.partial"));
         let file = create_private(&partial)?;
-        let mut builder = tar::Builder::new(BufWriter::with_capacity(1 << 20, file));
-        builder.mode(tar::HeaderMode::Deterministic);
         Ok(Self {
             name,
             partial,
-            builder,
+            file,
+            hash: HashThread::start()?,
             samples: 0,
             bytes: 0,
             captures: Vec::new(),
@@ -256,21 +344,41 @@ impl ShardWriter {
         self.bytes
     }
 
+    fn put(&mut self, chunk: Vec<u8>) -> Result<()> {
+        self.file
+            .write_all(&chunk)
+            .with_context(|| format!("cannot write {}", self.partial.display()))?;
+        self.hash.push(chunk)
+    }
+
     /// Appends one sample's members (`key.suffix`, contents).
     ///
     /// # Errors
-    /// When writing fails (a full disk among others).
-    pub fn append(&mut self, key: &str, capture: &str, members: &[(&str, &[u8])]) -> Result<()> {
+    /// When a member's name does not fit a tar header, or writing fails (a full disk among
+    /// others).
+    pub fn append(
+        &mut self,
+        key: &str,
+        capture: &str,
+        members: Vec<(&str, Vec<u8>)>,
+    ) -> Result<()> {
         for (suffix, data) in members {
             let mut h = tar::Header::new_gnu();
+            let path = format!("{key}.{suffix}");
+            h.set_path(&path)
+                .with_context(|| format!("{path} does not fit a tar header"))?;
             h.set_size(data.len() as u64);
             h.set_mode(0o600);
             h.set_mtime(0);
             h.set_entry_type(tar::EntryType::Regular);
-            self.builder
-                .append_data(&mut h, format!("{key}.{suffix}"), *data)
-                .with_context(|| format!("cannot write {} into {}", key, self.partial.display()))?;
+            h.set_cksum();
+            let pad = (BLOCK - data.len() % BLOCK) % BLOCK;
             self.bytes += data.len() as u64;
+            self.put(h.as_bytes().to_vec())?;
+            self.put(data)?;
+            if pad > 0 {
+                self.put(vec![0; pad])?;
+            }
         }
         if !self.captures.iter().any(|c| c == capture) {
             self.captures.push(capture.to_owned());
@@ -284,23 +392,21 @@ impl ShardWriter {
     ///
     /// # Errors
     /// When any of those steps fails (nothing is listed then).
-    pub fn finish(self, dir: &Path) -> Result<ShardEntry> {
-        let partial = self.partial.clone();
-        let writer = self
-            .builder
-            .into_inner()
-            .with_context(|| format!("cannot finish {}", partial.display()))?;
-        let file = writer
-            .into_inner()
-            .map_err(std::io::IntoInnerError::into_error)
-            .with_context(|| format!("cannot flush {}", partial.display()))?;
-        file.sync_all()
-            .with_context(|| format!("cannot sync {}", partial.display()))?;
-        drop(file);
-        let (sha256, bytes) = sha256_of(&partial)?;
+    pub fn finish(mut self, dir: &Path) -> Result<ShardEntry> {
+        self.put(vec![0; 2 * BLOCK])?;
+        // fdatasync (data and size; the name is the directory's, synced below) while the
+        // hashing thread finishes the last chunks.
+        self.file
+            .sync_data()
+            .with_context(|| format!("cannot sync {}", self.partial.display()))?;
+        let (sha256, bytes) = self
+            .hash
+            .finish()
+            .with_context(|| format!("cannot checksum {}", self.partial.display()))?;
+        drop(self.file);
         let done = dir.join(&self.name);
-        std::fs::rename(&partial, &done)
-            .with_context(|| format!("cannot rename {} into place", partial.display()))?;
+        std::fs::rename(&self.partial, &done)
+            .with_context(|| format!("cannot rename {} into place", self.partial.display()))?;
         sync_dir(dir)?;
         Ok(ShardEntry {
             name: self.name,
@@ -321,12 +427,7 @@ pub fn sha256_of(path: &Path) -> Result<(String, u64)> {
     let mut h = Sha256::new();
     let n =
         std::io::copy(&mut f, &mut h).with_context(|| format!("cannot read {}", path.display()))?;
-    let hex = h.finalize().iter().fold(String::new(), |mut s, b| {
-        use std::fmt::Write as _;
-        let _ = write!(s, "{b:02x}");
-        s
-    });
-    Ok((hex, n))
+    Ok((hex(&h.finalize()), n))
 }
 
 #[cfg(test)]
@@ -354,22 +455,42 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("focus-dataset-unit-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let mut w = ShardWriter::create(&dir, 3).unwrap();
-        w.append(
-            "a-000-00000001",
-            "a-000",
-            &[("json", b"{}"), ("depth.npy", b"xyz")],
-        )
-        .unwrap();
+        // Members that need padding, one that fills its blocks exactly, and a large one.
+        let big: Vec<u8> = (0..1_000_001u32).map(|i| (i % 251) as u8).collect();
+        let members = vec![
+            ("json", b"{}".to_vec()),
+            ("depth.npy", b"xyz".to_vec()),
+            ("mask.npy", vec![7; 512]),
+            ("stack.npy", big.clone()),
+        ];
+        w.append("a-000-00000001", "a-000", members.clone())
+            .unwrap();
+        w.append("a-000-00000002", "a-000", members.clone())
+            .unwrap();
         let e = w.finish(&dir).unwrap();
-        assert_eq!((e.name.as_str(), e.samples), ("focusd-000003.tar", 1));
+        assert_eq!((e.name.as_str(), e.samples), ("focusd-000003.tar", 2));
         assert!(!dir.join("focusd-000003.tar.partial").exists());
-        assert_eq!(sha256_of(&dir.join(&e.name)).unwrap().0, e.sha256);
-        let mut names = Vec::new();
+        assert_eq!(
+            sha256_of(&dir.join(&e.name)).unwrap(),
+            (e.sha256.clone(), e.bytes)
+        );
+        let mut read = Vec::new();
         let mut archive = tar::Archive::new(File::open(dir.join(&e.name)).unwrap());
         for entry in archive.entries().unwrap() {
-            names.push(entry.unwrap().path().unwrap().display().to_string());
+            let mut entry = entry.unwrap();
+            let mut data = Vec::new();
+            std::io::Read::read_to_end(&mut entry, &mut data).unwrap();
+            read.push((entry.path().unwrap().display().to_string(), data));
         }
-        assert_eq!(names, ["a-000-00000001.json", "a-000-00000001.depth.npy"]);
+        let want: Vec<(String, Vec<u8>)> = ["a-000-00000001", "a-000-00000002"]
+            .iter()
+            .flat_map(|k| {
+                members
+                    .iter()
+                    .map(move |(s, d)| (format!("{k}.{s}"), d.clone()))
+            })
+            .collect();
+        assert_eq!(read, want);
         let mut m = Manifest::new(0.15, 0);
         m.shards.push(e);
         m.store(&dir).unwrap();

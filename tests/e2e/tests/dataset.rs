@@ -1,6 +1,7 @@
 //! `focus-dataset` end to end: the real daemon, `focus-register` and `focus-dataset` as
 //! separate processes; the shards read back with nothing but Python's `tarfile`, `hashlib`
-//! and numpy.
+//! and numpy, and with the training package's reader (`training/focusd_training`), which
+//! also refuses corrupt, truncated and wrong-version copies of them.
 #![expect(
     clippy::unwrap_used,
     reason = "test helpers fail the test on any error"
@@ -16,7 +17,7 @@ use std::time::{Duration, Instant};
 use focusd_node::ipc::create_node;
 use focusd_node::SampleSubscriber;
 use focusd_shm_schema::{SampleView, ServiceNames};
-use focusd_test_support::{python_interpreter, Proc, TestEnv};
+use focusd_test_support::{python_interpreter, repo_root, Proc, TestEnv};
 
 /// Checks `manifest.json` in `dir` the way a user's script would, with the standard library
 /// and numpy: every listed shard exists, has its SHA-256, opens as a tar and holds five members
@@ -49,6 +50,63 @@ caps = m["split"]["train"] + m["split"]["test"]
 assert len(caps) == len(set(caps)), caps
 print(json.dumps({"shards": len(m["shards"]), "samples": total, "depth": depth}))
 "#;
+
+/// Reads `argv[1]` with `focusd_training.Dataset` (checksums verified) and prints
+/// `{"samples": {key: [depth hex, stack hex]}, "errors": {damage: message}}`, the errors from
+/// three damaged copies: a flipped byte, a truncated shard, a manifest of another version.
+const READER: &str = r#"
+import json, os, shutil, sys, tempfile
+from focusd_training import Dataset, DatasetError
+d = sys.argv[1]
+out = {"samples": {}, "errors": {}}
+for s in Dataset(d):
+    out["samples"][s.key] = [s.depth.tobytes().hex(), s.stack.tobytes().hex()]
+def damaged(name, hurt):
+    with tempfile.TemporaryDirectory() as t:
+        c = os.path.join(t, "ds")
+        shutil.copytree(d, c)
+        hurt(c, json.load(open(os.path.join(c, "manifest.json"))))
+        try:
+            list(Dataset(c))
+            out["errors"][name] = None
+        except DatasetError as e:
+            out["errors"][name] = str(e).replace(c, "DIR")
+def flip(c, m):
+    with open(os.path.join(c, m["shards"][0]["name"]), "r+b") as f:
+        f.seek(600); b = f.read(1); f.seek(600); f.write(bytes([b[0] ^ 1]))
+def truncate(c, m):
+    p = os.path.join(c, m["shards"][-1]["name"])
+    os.truncate(p, os.path.getsize(p) - 100)
+def version(c, m):
+    m["schema_version"] = 2
+    json.dump(m, open(os.path.join(c, "manifest.json"), "w"))
+damaged("flip", flip)
+damaged("truncate", truncate)
+damaged("version", version)
+print(json.dumps(out))
+"#;
+
+fn read_with_training_package(python: &Path, dir: &Path) -> serde_json::Value {
+    let out = Command::new(python)
+        .args(["-c", READER])
+        .arg(dir)
+        .env("PYTHONPATH", repo_root().join("training"))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+fn hex(bytes: impl IntoIterator<Item = u8>) -> String {
+    bytes.into_iter().fold(String::new(), |mut s, b| {
+        let _ = write!(s, "{b:02x}");
+        s
+    })
+}
 
 fn check(python: &Path, dir: &Path) -> serde_json::Value {
     let out = Command::new(python)
@@ -92,6 +150,41 @@ const CONFIG: &str = "[register]\ninput-width = 32\ninput-height = 24\noutput-wi
                       output-height = 6\n[dataset]\nshard-max-samples = 3\n\
                       [publish]\nstats-interval-ms = 200\n";
 
+/// The training package's reader on `ds`: the same samples as the standard library found
+/// (`count`), depth and slices byte for byte as published, and clear errors for damaged copies.
+fn check_training_reader(
+    python: &Path,
+    ds: &Path,
+    published: &BTreeMap<String, (String, String)>,
+    count: usize,
+) {
+    let r = read_with_training_package(python, ds);
+    let read = r["samples"].as_object().unwrap();
+    assert_eq!(read.len(), count, "{}", r["errors"]);
+    let mut compared = 0;
+    for (key, pair) in read {
+        if let Some((depth, stack)) = published.get(key) {
+            assert_eq!(pair[0].as_str().unwrap(), depth, "{key} depth");
+            assert_eq!(pair[1].as_str().unwrap(), stack, "{key} slices");
+            compared += 1;
+        }
+    }
+    assert!(compared >= 5, "only {compared} samples compared");
+    let e = &r["errors"];
+    let flip = e["flip"].as_str().unwrap();
+    assert!(
+        flip.contains("focusd-000000.tar is corrupt: its SHA-256 is") && flip.contains("re-copy"),
+        "{flip}"
+    );
+    let trunc = e["truncate"].as_str().unwrap();
+    assert!(trunc.contains("is truncated:"), "{trunc}");
+    let version = e["version"].as_str().unwrap();
+    assert!(
+        version.contains("schema version 2; this reader reads version 1"),
+        "{version}"
+    );
+}
+
 #[test]
 fn a_written_dataset_reads_back_with_the_standard_library_byte_for_byte() {
     let Some(python) = python_interpreter(
@@ -131,17 +224,12 @@ fn a_written_dataset_reads_back_with_the_standard_library_byte_for_byte() {
         assert!(Instant::now() < deadline, "{} samples", published.len());
         if let Some(s) = sub.next(Duration::from_millis(500)).unwrap() {
             let v = SampleView::new(s.user_header(), s.payload()).unwrap();
-            let bytes =
-                v.depth_m()
-                    .iter()
-                    .flat_map(|d| d.to_le_bytes())
-                    .fold(String::new(), |mut s, b| {
-                        let _ = write!(s, "{b:02x}");
-                        s
-                    });
             published.insert(
                 format!("scene-000-{:08}", v.header().source_sequence),
-                bytes,
+                (
+                    hex(v.depth_m().iter().flat_map(|d| d.to_le_bytes())),
+                    hex(v.slices().iter().copied()),
+                ),
             );
         }
     }
@@ -150,13 +238,14 @@ fn a_written_dataset_reads_back_with_the_standard_library_byte_for_byte() {
     let written = v["depth"].as_object().unwrap();
     assert!(written.len() >= 6, "{v}");
     let mut compared = 0;
-    for (key, hex) in written {
-        if let Some(p) = published.get(key) {
-            assert_eq!(hex.as_str().unwrap(), p, "{key}");
+    for (key, depth_hex) in written {
+        if let Some((depth, _)) = published.get(key) {
+            assert_eq!(depth_hex.as_str().unwrap(), depth, "{key}");
             compared += 1;
         }
     }
     assert!(compared >= 5, "only {compared} samples compared");
+    check_training_reader(&python, &ds, &published, written.len());
     // Shards of three, the last one shorter: SIGTERM finishes and lists the open one.
     assert!(v["shards"].as_u64().unwrap() >= 2, "{v}");
     let m: serde_json::Value =
@@ -247,4 +336,77 @@ fn kill_9_at_20_moments_leaves_every_listed_shard_complete_and_a_restart_goes_on
     assert!(v["shards"].as_u64().unwrap() > listed, "{v}");
     reg.terminate_cleanly(Duration::from_secs(10));
     daemon.terminate_cleanly(Duration::from_secs(10));
+}
+
+#[test]
+fn focusctl_collect_records_one_capture_per_seed_and_refuses_a_seed_twice() {
+    let env = TestEnv::new("dataset-collect");
+    let cfg_path = env.dir.join("focusd.toml");
+    std::fs::write(&cfg_path, CONFIG).unwrap();
+    let ds = env.dir.join("ds");
+    let collect = |seed: &str| {
+        Command::new(focusd_test_support::bin("focusctl"))
+            .args(["--config", &cfg_path.display().to_string(), "collect"])
+            .args(["--dir", &ds.display().to_string(), "--captures", "2"])
+            .args(["--samples", "3", "--slices", "4", "--size", "160x120"])
+            .args(["--seed", seed, "--capture-timeout", "120"])
+            .env("FOCUSD_IPC_ROOT", &env.ipc_root)
+            .output()
+            .unwrap()
+    };
+    let out = collect("5");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains("capture 2/2 seed 6: "), "{stdout}");
+    assert!(
+        stdout.contains("collected 2 captures, 6 samples in"),
+        "{stdout}"
+    );
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ds.join("manifest.json")).unwrap()).unwrap();
+    let mut caps: Vec<String> = m["split"]["train"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .chain(m["split"]["test"].as_array().unwrap())
+        .map(|c| c.as_str().unwrap().to_owned())
+        .collect();
+    caps.sort();
+    assert_eq!(caps, ["seed-5-000", "seed-6-000"], "{m}");
+    let mut per_capture = BTreeMap::new();
+    for s in m["shards"].as_array().unwrap() {
+        let c = s["captures"].as_array().unwrap();
+        assert_eq!(c.len(), 1, "one capture per shard: {s}");
+        *per_capture
+            .entry(c[0].as_str().unwrap().to_owned())
+            .or_insert(0) += s["samples"].as_u64().unwrap();
+    }
+    assert_eq!(per_capture["seed-5-000"], 3, "{m}");
+    assert_eq!(per_capture["seed-6-000"], 3, "{m}");
+    // Stacks that focus-register skipped while busy (tiny stacks come faster than it
+    // registers them) are gaps of their capture, counted in the summary.
+    let mut missing = 0;
+    for g in m["gaps"].as_array().unwrap() {
+        assert!(
+            per_capture.contains_key(g["capture"].as_str().unwrap()),
+            "{g}"
+        );
+        missing += g["missing"].as_u64().unwrap();
+    }
+    assert!(
+        stdout.contains(&format!("; {missing} stacks between them got no sample")),
+        "{stdout}"
+    );
+    // Seed 6 again would put one scene in two captures: refused, exit 2, nothing written.
+    let again = collect("6");
+    assert_eq!(again.status.code(), Some(2));
+    let stderr = String::from_utf8_lossy(&again.stderr);
+    assert!(stderr.contains("already holds scene seed 6"), "{stderr}");
+    let after: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ds.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(after, m);
 }

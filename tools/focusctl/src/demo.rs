@@ -5,10 +5,11 @@
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use anyhow::{Context, Result};
+use anyhow::Context;
+
+use crate::children::{sibling, spawn};
 use focusd_core::config::{Config, LensPreset};
 use focusd_core::depthmap::score;
 use focusd_node::process::{self, Exit, Failure, OrExit};
@@ -32,56 +33,6 @@ pub struct DemoArgs {
     /// Lens preset: dslr (shallow depth of field) or c920 (the paper's webcam).
     #[arg(long, value_enum, default_value = "dslr")]
     preset: LensPreset,
-}
-
-/// A child process that is sent SIGTERM (then waited for) when dropped.
-struct ChildGuard(String, Child);
-
-impl Drop for ChildGuard {
-    fn drop(&mut self) {
-        if let Some(pid) = rustix::process::Pid::from_raw(i32::try_from(self.1.id()).unwrap_or(0)) {
-            let _ = rustix::process::kill_process(pid, rustix::process::Signal::TERM);
-        }
-        match self.1.wait() {
-            Ok(s) => println!("{} exited: {s}", self.0),
-            Err(e) => eprintln!("{} could not be waited for: {e}", self.0),
-        }
-    }
-}
-
-fn sibling(name: &str) -> Option<PathBuf> {
-    let exe = std::env::current_exe().ok()?;
-    let p = exe.parent()?.join(name);
-    p.exists().then_some(p)
-}
-
-fn spawn(name: &str, args: &[String], log: &Path) -> Result<ChildGuard> {
-    let bin = sibling(name).with_context(|| {
-        format!("{name} is not installed beside focusctl; build it first (cargo build --release)")
-    })?;
-    let log_file = {
-        use std::os::unix::fs::OpenOptionsExt;
-        std::fs::OpenOptions::new()
-            .write(true)
-            .create(true)
-            .truncate(true)
-            .mode(0o600)
-            .open(log)
-    }
-    .with_context(|| format!("cannot create log {}", log.display()))?;
-    let child = Command::new(&bin)
-        .args(args)
-        .stdin(Stdio::null())
-        .stdout(log_file.try_clone()?)
-        .stderr(log_file)
-        .spawn()
-        .with_context(|| format!("cannot start {}", bin.display()))?;
-    println!(
-        "started {name} (pid {}), log: {}",
-        child.id(),
-        log.display()
-    );
-    Ok(ChildGuard(name.to_owned(), child))
 }
 
 #[expect(

@@ -5,9 +5,13 @@
 //!   depth and ground truth as `.npy` with previews, the header's facts as `stack.json`;
 //! * `score`: score the depth results of stack records against their ground truth;
 //! * `demo`: the README's quick start — start the daemon on the simulator (and the depth
-//!   consumers that are installed beside it), print live rates and drops, write pictures.
+//!   consumers that are installed beside it), print live rates and drops, write pictures;
+//! * `collect`: the dataset recipe — N captures of distinct seeded scenes on the simulator,
+//!   through `focus-register` into `focus-dataset`'s shards, with a progress line.
 #![forbid(unsafe_code)]
 
+mod children;
+mod collect;
 mod demo;
 mod dump;
 mod score;
@@ -69,6 +73,9 @@ enum Command {
     },
     /// Run the simulator demo (the README's quick start).
     Demo(demo::DemoArgs),
+    /// Collect a dataset on the simulator: N captures of distinct seeded scenes through
+    /// focus-register into focus-dataset's shards, with a progress line.
+    Collect(collect::CollectArgs),
     /// Score depth results in stack records (`focus-dff offline`) against their ground truth:
     /// `AbsRel`, RMSE, MAE, MSE, δ<1.25, coverage, bias by true depth; Markdown, JSON, pictures.
     Score(score::ScoreArgs),
@@ -99,6 +106,7 @@ fn main() -> ExitCode {
                 dump::camera_info(&cfg, out.as_deref(), name, *timeout)
             }
             Command::Demo(args) => demo::run(&cfg, cli.config.as_deref(), args),
+            Command::Collect(args) => collect::run(&cfg, cli.config.as_deref(), args),
             Command::Score(args) => score::run(args),
         }
     })

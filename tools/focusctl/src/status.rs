@@ -55,7 +55,7 @@ pub fn collect(cfg: &Config, wait: Duration) -> Result<BTreeMap<String, Report>,
     collect_from(&node, &services, wait).or_exit(Exit::Runtime)
 }
 
-fn collect_from(
+pub fn collect_from(
     node: &focusd_node::ipc::IpcNode,
     services: &[String],
     wait: Duration,
