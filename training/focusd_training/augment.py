@@ -166,6 +166,7 @@ def apply(sample: Sample, rotation: np.ndarray, copy: int = 0, edge_ratio: float
     meta = dict(sample.meta)
     meta["augmentation"] = {"copy": copy, "rotation": rotation.tolist()}
     meta["valid_outputs"] = int(mask.sum())
+    # The raw source stack is the camera's own view: it is not turned with the copy.
     return Sample(sample.key, sample.capture, stack, depth, mask, support, meta, copy)
 
 

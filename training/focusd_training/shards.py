@@ -10,6 +10,11 @@ sample is five tar members sharing a key (`<capture>-<source sequence>`):
 * `<key>.json`        sequence, capture, focus controls and distances, lens, intrinsics, crop,
   timestamps.
 
+With `[dataset] raw-stacks`, also the source stack as the daemon published it (in
+`Sample.raw`): `raw.npy` (uint8 [N, H, W, bytes per pixel], the slices at full resolution in
+their wire format, `meta["raw"]["format"]`), `raw_depth.npy` (the depth sensor's depth, its
+own frame) and `raw_ground_truth.npy` (the simulator's exact depth, webcam frame).
+
 `Dataset` checks the manifest's schema version, each shard's size and SHA-256 against the
 manifest, and that each shard holds the samples it lists, and raises `DatasetError` naming the
 file and the fix otherwise. The train/test split is the manifest's, by capture.
@@ -32,6 +37,10 @@ SCHEMA_VERSION = 1
 
 #: The members of every sample, by suffix.
 MEMBERS = ("stack.npy", "depth.npy", "mask.npy", "support.npy", "json")
+
+#: The members a sample may have besides (`[dataset] raw-stacks`), by suffix, and their names
+#: in `Sample.raw`.
+RAW_MEMBERS = {"raw.npy": "slices", "raw_depth.npy": "depth", "raw_ground_truth.npy": "ground_truth"}
 
 
 class DatasetError(Exception):
@@ -56,6 +65,8 @@ class Sample:
     meta: dict
     #: which augmented copy this is (0 = the sample as written)
     copy: int = 0
+    #: the source stack with `[dataset] raw-stacks`: "slices", "depth", "ground_truth"
+    raw: dict = dataclasses.field(default_factory=dict)
 
     @property
     def focus_distances_m(self) -> np.ndarray:
@@ -223,7 +234,7 @@ class Dataset:
         path = self._check(self._shard_entry(e.shard))
         parts = {}
         with open(path, "rb") as f:
-            for suffix in MEMBERS:
+            for suffix in MEMBERS + tuple(m for m in RAW_MEMBERS if m in e.members):
                 offset, size = e.members[suffix]
                 f.seek(offset)
                 data = f.read(size)
@@ -243,7 +254,8 @@ class Dataset:
                 f"shard {path}, sample {e.key}: shapes stack {stack.shape}, depth {depth.shape}, "
                 f"mask {mask.shape} do not fit together; the shard is damaged"
             )
-        return Sample(e.key, meta["capture"], stack, depth, mask, parts["support.npy"], meta)
+        raw = {name: parts[m] for m, name in RAW_MEMBERS.items() if m in parts}
+        return Sample(e.key, meta["capture"], stack, depth, mask, parts["support.npy"], meta, raw=raw)
 
     def _shard_entry(self, name: str) -> dict:
         for s in self.manifest["shards"]:

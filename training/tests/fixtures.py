@@ -55,9 +55,11 @@ def write(directory, shards, split_test=()):
         with tarfile.open(fileobj=buf, mode="w", format=tarfile.USTAR_FORMAT) as t:
             for s in samples:
                 key = f"{s['meta']['capture']}-{s['meta']['sequence']:08d}"
-                for suffix, data in (("stack.npy", npy(s["stack"])), ("depth.npy", npy(s["depth"])),
-                                     ("mask.npy", npy(s["mask"])), ("support.npy", npy(s["support"])),
-                                     ("json", json.dumps(s["meta"]).encode())):
+                members = [("stack.npy", npy(s["stack"])), ("depth.npy", npy(s["depth"])),
+                           ("mask.npy", npy(s["mask"])), ("support.npy", npy(s["support"])),
+                           ("json", json.dumps(s["meta"]).encode())]
+                members += [(f"{suffix}", npy(a)) for suffix, a in s.get("raw", {}).items()]
+                for suffix, data in members:
                     info = tarfile.TarInfo(f"{key}.{suffix}")
                     info.size = len(data)
                     t.addfile(info, io.BytesIO(data))
@@ -78,6 +80,7 @@ def write(directory, shards, split_test=()):
                   "train": [c for c in captures if c not in split_test],
                   "test": [c for c in captures if c in split_test]},
         "gaps": [],
+        "raw_stacks_missing": 0,
     }
     with open(os.path.join(directory, "manifest.json"), "w") as f:
         json.dump(manifest, f)

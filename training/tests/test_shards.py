@@ -35,6 +35,19 @@ class Reader(unittest.TestCase):
         # The test split reads the shards holding its captures, and skips a-000's samples there.
         self.assertEqual([s["name"] for s in Dataset(self.dir, split="test").shards], ["focusd-000000.tar", "focusd-000001.tar"])
 
+    def test_raw_members_land_in_sample_raw(self):
+        rng = np.random.default_rng(3)
+        s = fixtures.random_sample(rng, "r-000", 0)
+        s["raw"] = {"raw.npy": rng.integers(0, 256, (3, 24, 32, 2), dtype=np.uint8),
+                    "raw_depth.npy": rng.uniform(0.5, 4, (4, 5)).astype(np.float32)}
+        with tempfile.TemporaryDirectory() as d:
+            fixtures.write(d, [[s, fixtures.random_sample(rng, "r-000", 1)]])
+            got = list(Dataset(d))
+        np.testing.assert_array_equal(got[0].raw["slices"], s["raw"]["raw.npy"])
+        np.testing.assert_array_equal(got[0].raw["depth"], s["raw"]["raw_depth.npy"])
+        self.assertNotIn("ground_truth", got[0].raw)
+        self.assertEqual(got[1].raw, {})
+
     def test_random_access_matches_the_stream(self):
         d = Dataset(self.dir)
         idx = d.index()

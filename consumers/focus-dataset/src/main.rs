@@ -25,7 +25,8 @@ use focusd_core::config::Config;
 use focusd_node::ipc::{termination_requested, IpcNode};
 use focusd_node::process::{self, Exit, Failure, OrExit};
 use focusd_node::{systemd, RateLimiter, SampleSubscriber, StatsPublisher};
-use focusd_shm_schema::{SampleView, ServiceNames, SAMPLE_FLAG_LENS};
+use focusd_node::{Next, StackSubscriber};
+use focusd_shm_schema::{fourcc_name, SampleView, ServiceNames, StackView, SAMPLE_FLAG_LENS};
 use ndarray_npy::WriteNpyExt;
 
 use focus_dataset::shards::{self, shard_name, Gap, Manifest, ShardWriter};
@@ -67,8 +68,96 @@ where
     Ok(out)
 }
 
+/// A source stack kept for its sample (`[dataset] raw-stacks`): its members, encoded, and
+/// what they hold for the sample's JSON.
+#[derive(Debug)]
+struct RawStack {
+    sequence: u64,
+    members: Vec<(&'static str, Vec<u8>)>,
+    meta: serde_json::Value,
+}
+
+impl RawStack {
+    /// The stack's slices (dense, in their wire format), the depth sensor's depth and the
+    /// ground truth, as `.npy`.
+    fn new(v: &StackView<'_>) -> Result<Self> {
+        let h = v.header();
+        let (n, width, height) = (v.len(), h.width as usize, h.height as usize);
+        let format = v.slice_format();
+        let bpp = format.bytes_per_pixel();
+        let mut dense = Vec::with_capacity(n * width * height * bpp);
+        for i in 0..n {
+            let slice = v.slice(i).context("a slice the header promises")?;
+            for row in slice.chunks(h.row_stride_bytes as usize).take(height) {
+                dense.extend_from_slice(row.get(..width * bpp).context("a short row")?);
+            }
+        }
+        let slices = ndarray::Array4::from_shape_vec((n, height, width, bpp), dense)
+            .context("raw slices against their header")?;
+        let mut members = vec![("raw.npy", npy(&slices)?)];
+        let (dw, dh) = (h.depth_meta.width as usize, h.depth_meta.height as usize);
+        if let Some(d) = v.depth_m() {
+            let d = ndarray::ArrayView2::from_shape((dh, dw), d).context("raw depth")?;
+            members.push(("raw_depth.npy", npy(&d)?));
+        }
+        if let Some(t) = v.ground_truth_m() {
+            let t = ndarray::ArrayView2::from_shape((height, width), t).context("ground truth")?;
+            members.push(("raw_ground_truth.npy", npy(&t)?));
+        }
+        let meta = serde_json::json!({
+            "format": fourcc_name(format.fourcc()),
+            "shape": [n, height, width, bpp],
+            "depth_sensor": v.depth_m().map(|_| [dh, dw]),
+            "ground_truth": v.ground_truth_m().is_some(),
+        });
+        Ok(Self {
+            sequence: h.sequence,
+            members,
+            meta,
+        })
+    }
+}
+
+/// The last few source stacks, waiting for their samples (which come after them, once
+/// `focus-register` is done): oldest first, at most [`RawCache::CAPACITY`].
+#[derive(Debug, Default)]
+struct RawCache {
+    stacks: std::collections::VecDeque<RawStack>,
+}
+
+impl RawCache {
+    /// Stacks kept: `focus-register` is at most this many stacks behind the daemon.
+    const CAPACITY: usize = 4;
+
+    fn push(&mut self, r: RawStack) {
+        if self.stacks.back().is_some_and(|b| r.sequence <= b.sequence) {
+            // The daemon restarted: what is kept belongs to its previous run.
+            self.stacks.clear();
+        }
+        if self.stacks.len() == Self::CAPACITY {
+            self.stacks.pop_front();
+        }
+        self.stacks.push_back(r);
+    }
+
+    /// The stack of sample `sequence`; older ones are dropped (their samples will not come).
+    fn take(&mut self, sequence: u64) -> Option<RawStack> {
+        while self.stacks.front().is_some_and(|f| f.sequence < sequence) {
+            self.stacks.pop_front();
+        }
+        if self.stacks.front().is_some_and(|f| f.sequence == sequence) {
+            return self.stacks.pop_front();
+        }
+        None
+    }
+}
+
 /// The members of one sample.
-fn members(v: &SampleView<'_>, capture: &str) -> Result<Vec<(&'static str, Vec<u8>)>> {
+fn members(
+    v: &SampleView<'_>,
+    capture: &str,
+    raw: Option<RawStack>,
+) -> Result<Vec<(&'static str, Vec<u8>)>> {
     let h = v.header();
     let n = h.slice_count as usize;
     let (ih, iw) = (h.input_height as usize, h.input_width as usize);
@@ -106,14 +195,17 @@ fn members(v: &SampleView<'_>, capture: &str) -> Result<Vec<(&'static str, Vec<u
         "sweep_end_nanos": h.sweep_end_nanos,
         "stack_sent_nanos": h.stack_sent_nanos,
         "sample_sent_nanos": h.published_nanos,
+        "raw": raw.as_ref().map(|r| &r.meta),
     });
-    Ok(vec![
+    let mut out = vec![
         ("stack.npy", npy(&stack)?),
         ("depth.npy", npy(&depth)?),
         ("mask.npy", npy(&mask)?),
         ("support.npy", npy(&support)?),
         ("json", serde_json::to_vec(&meta).context("sample JSON")?),
-    ])
+    ];
+    out.extend(raw.into_iter().flat_map(|r| r.members));
+    Ok(out)
 }
 
 /// The directory, created owner-only; unfinished shards of a crash removed.
@@ -147,6 +239,10 @@ struct Writer {
     gaps_missing: u64,
     /// Samples refused by validation or failing to be received (warned, rate-limited).
     refused: u64,
+    /// Source stacks kept for their samples, with `[dataset] raw-stacks`.
+    raw: Option<RawCache>,
+    /// Samples written without their source stack although `raw-stacks` asked for it.
+    raw_missing: u64,
 }
 
 impl Writer {
@@ -157,6 +253,11 @@ impl Writer {
     /// Writes one sample; `Err` ends the process (nothing listed is harmed).
     fn write(&mut self, v: &SampleView<'_>) -> Result<()> {
         let seq = v.header().source_sequence;
+        let raw = self.raw.as_mut().and_then(|c| c.take(seq));
+        if self.raw.is_some() && raw.is_none() {
+            self.raw_missing += 1;
+            self.manifest.raw_stacks_missing += 1;
+        }
         match (self.capture.as_ref(), self.last_sequence) {
             (Some(_), Some(last)) if seq <= last => {
                 // The daemon restarted: a new scene, a new capture.
@@ -196,7 +297,7 @@ impl Writer {
                 "lens_f_number": h.lens.f_number,
             });
         }
-        let parts = members(v, &capture)?;
+        let parts = members(v, &capture, raw)?;
         if self.shard.is_none() {
             let index = self.manifest.shards.len() as u64;
             self.shard = Some(ShardWriter::create(&self.dir, index)?);
@@ -228,6 +329,22 @@ impl Writer {
         self.manifest.store(&self.dir)
     }
 
+    /// Keeps the source stacks that have arrived until their samples come (focus-register
+    /// takes a while); a stack that cannot be read is warned about and its sample will be
+    /// counted in `raw_stacks_missing`.
+    fn keep_raw_stacks(&mut self, stacks: &mut StackSubscriber, node: &IpcNode) {
+        while let Ok(Next::Stack(s)) = stacks.next(node, Duration::from_millis(1)) {
+            match RawStack::new(&s.view()) {
+                Ok(r) => {
+                    if let Some(c) = self.raw.as_mut() {
+                        c.push(r);
+                    }
+                }
+                Err(e) => tracing::warn!("cannot keep stack {}: {e:#}", s.header().sequence),
+            }
+        }
+    }
+
     fn stats(&self) -> Vec<(&'static str, f64)> {
         #[expect(clippy::cast_precision_loss, reason = "counters")]
         let v = vec![
@@ -235,6 +352,7 @@ impl Writer {
             ("shards_written", self.manifest.shards.len() as f64),
             ("samples_missing", self.gaps_missing as f64),
             ("samples_refused", self.refused as f64),
+            ("raw_stacks_missing", self.raw_missing as f64),
             ("capture_index", self.capture_index as f64),
         ];
         v
@@ -290,19 +408,24 @@ fn resume(dcfg: &focusd_core::config::DatasetConfig) -> Result<(Manifest, u64), 
     Ok((manifest, capture_index))
 }
 
-fn run(cfg: &Config, cli: &Cli) -> Result<(), Failure> {
-    let mut dcfg = cfg.dataset.clone();
+/// `[dataset]` with the command line's overrides, validated with the rest.
+fn dataset_config(cfg: &Config, cli: &Cli) -> Result<focusd_core::config::DatasetConfig, Failure> {
+    let mut checked = cfg.clone();
     if let Some(d) = &cli.dir {
-        dcfg.dir.clone_from(d);
+        checked.dataset.dir.clone_from(d);
     }
     if let Some(c) = &cli.capture {
-        dcfg.capture.clone_from(c);
+        checked.dataset.capture.clone_from(c);
     }
-    let mut checked = cfg.clone();
-    checked.dataset = dcfg.clone();
     checked.validate().or_exit(Exit::Config)?;
+    Ok(checked.dataset)
+}
+
+fn run(cfg: &Config, cli: &Cli) -> Result<(), Failure> {
+    let dcfg = dataset_config(cfg, cli)?;
     let (manifest, capture_index) = resume(&dcfg)?;
     let dir = dcfg.dir.clone();
+    let dcfg_raw = dcfg.raw_stacks;
     let names = ServiceNames::new(&cfg.publish.prefix).or_exit(Exit::Config)?;
     let node = process::node("focus-dataset", cfg)?;
     let stats = StatsPublisher::new(&node, &names, "focus-dataset").or_exit(Exit::Ipc)?;
@@ -317,20 +440,31 @@ fn run(cfg: &Config, cli: &Cli) -> Result<(), Failure> {
         written: 0,
         gaps_missing: 0,
         refused: 0,
+        raw: dcfg_raw.then(RawCache::default),
+        raw_missing: 0,
     };
     let mut refused_log = RateLimiter::new(Duration::from_secs(5));
     systemd::ready();
     let Some(sub) = open_samples(&node, &names)? else {
         return Ok(());
     };
-    tracing::info!(service = %names.sample(), "writing samples");
+    let mut raw_stacks = dcfg_raw.then(|| StackSubscriber::new(names.clone(), 2));
+    tracing::info!(
+        service = %names.sample(),
+        raw_stacks = dcfg_raw,
+        "writing samples"
+    );
     let interval = Duration::from_millis(cfg.publish.stats_interval_ms);
     let mut last_stats = Instant::now();
     let result = loop {
         if termination_requested(&node) {
             break Ok(());
         }
-        match sub.next(Duration::from_millis(500)) {
+        if let Some(stacks) = raw_stacks.as_mut() {
+            w.keep_raw_stacks(stacks, &node);
+        }
+        let wait = if raw_stacks.is_some() { 20 } else { 500 };
+        match sub.next(Duration::from_millis(wait)) {
             Ok(Some(s)) => {
                 let v = match SampleView::new(s.user_header(), s.payload()) {
                     Ok(v) => v,
@@ -376,6 +510,7 @@ fn run(cfg: &Config, cli: &Cli) -> Result<(), Failure> {
         shards = w.manifest.shards.len(),
         missing = w.gaps_missing,
         refused = w.refused,
+        raw_stacks_missing = w.raw_missing,
         "focus-dataset stopped"
     );
     result.and(closed)

@@ -58,6 +58,10 @@ pub struct Manifest {
     pub split: Split,
     /// Samples lost between the registration consumer and the writer.
     pub gaps: Vec<Gap>,
+    /// Samples written without their source stack although `[dataset] raw-stacks` asked for
+    /// it (the stack was gone before its sample came).
+    #[serde(default)]
+    pub raw_stacks_missing: u64,
 }
 
 /// Which captures are for training and which for testing.
@@ -108,7 +112,23 @@ impl Manifest {
             ),
             (
                 "json",
-                "sequence, capture, focus controls and distances, lens, crop, timestamps",
+                "sequence, capture, focus controls and distances, lens, crop, timestamps; \
+                 raw: what the raw members hold (null without them)",
+            ),
+            (
+                "raw.npy",
+                "with [dataset] raw-stacks: uint8 [N, H, W, bytes per pixel], the source \
+                 stack's slices at full resolution in their wire format (json raw.format)",
+            ),
+            (
+                "raw_depth.npy",
+                "with raw-stacks and a depth sensor: float32 [h, w], its depth per stack, \
+                 metres, in its own frame, 0 = invalid",
+            ),
+            (
+                "raw_ground_truth.npy",
+                "with raw-stacks on the simulator: float32 [H, W], exact depth in the \
+                 webcam's frame, metres",
             ),
         ]
         .into_iter()
@@ -125,6 +145,7 @@ impl Manifest {
                 ..Split::default()
             },
             gaps: Vec::new(),
+            raw_stacks_missing: 0,
         }
     }
 

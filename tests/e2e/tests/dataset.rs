@@ -410,3 +410,149 @@ fn focusctl_collect_records_one_capture_per_seed_and_refuses_a_seed_twice() {
         serde_json::from_str(&std::fs::read_to_string(ds.join("manifest.json")).unwrap()).unwrap();
     assert_eq!(after, m);
 }
+
+/// Prints, per sample read by `focusd_training`, the SHA-256 of its raw members (or null) and
+/// their shapes, plus the manifest's count of samples that went without.
+const RAW_READER: &str = r#"
+import hashlib, json, sys
+from focusd_training import Dataset
+d = Dataset(sys.argv[1])
+out = {"samples": {}, "raw_stacks_missing": d.manifest["raw_stacks_missing"]}
+for s in d:
+    r = s.raw
+    out["samples"][str(s.meta["sequence"])] = None if not r else {
+        k: [hashlib.sha256(v.tobytes()).hexdigest(), list(v.shape)] for k, v in r.items()
+    } | {"meta": s.meta["raw"]}
+print(json.dumps(out))
+"#;
+
+fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::Digest as _;
+    hex(sha2::Sha256::digest(bytes))
+}
+
+/// SHA-256 of `n` stacks as this process receives them, by sequence: slices (dense rows),
+/// the depth sensor's depth, the ground truth.
+fn receive_stacks(
+    node: &focusd_node::ipc::IpcNode,
+    stacks: &mut focusd_node::StackSubscriber,
+    n: usize,
+) -> BTreeMap<u64, [String; 3]> {
+    let mut published: BTreeMap<u64, [String; 3]> = BTreeMap::new();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while published.len() < n {
+        assert!(Instant::now() < deadline, "{} stacks", published.len());
+        if let Ok(focusd_node::Next::Stack(s)) = stacks.next(node, Duration::from_millis(200)) {
+            let v = s.view();
+            let h = v.header();
+            let row = h.width as usize * v.slice_format().bytes_per_pixel();
+            let mut dense = Vec::new();
+            for i in 0..v.len() {
+                for r in v.slice(i).unwrap().chunks(h.row_stride_bytes as usize) {
+                    dense.extend_from_slice(&r[..row]);
+                }
+            }
+            let f32s = |d: &[f32]| d.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+            published.insert(
+                h.sequence,
+                [
+                    sha256_hex(&dense),
+                    sha256_hex(&f32s(v.depth_m().unwrap())),
+                    sha256_hex(&f32s(v.ground_truth_m().unwrap())),
+                ],
+            );
+        }
+    }
+    published
+}
+
+#[test]
+fn raw_stacks_travel_with_their_samples_byte_for_byte() {
+    let Some(python) = python_interpreter(
+        "raw_stacks_travel_with_their_samples_byte_for_byte",
+        "numpy",
+    ) else {
+        return;
+    };
+    let env = TestEnv::new("dataset-raw");
+    let cfg_path = env.dir.join("focusd.toml");
+    std::fs::write(
+        &cfg_path,
+        CONFIG.replace(
+            "shard-max-samples = 3\n",
+            "shard-max-samples = 3\nraw-stacks = true\n",
+        ),
+    )
+    .unwrap();
+    let cfg = cfg_path.display().to_string();
+    let (mut daemon, mut reg) = pipeline(&env, &cfg);
+    let ds = env.dir.join("ds");
+    let (node, _) = create_node("e2e-dataset-raw", &env.config()).unwrap();
+    let mut stacks = focusd_node::StackSubscriber::new(ServiceNames::new(&env.prefix).unwrap(), 4);
+    let mut writer = env.spawn(
+        "focus-dataset",
+        "focus-dataset",
+        &[
+            "--config",
+            &cfg,
+            "--prefix",
+            &env.prefix,
+            "--dir",
+            &ds.display().to_string(),
+        ],
+    );
+    writer.wait_for_log("writing samples", Duration::from_secs(60));
+    let published = receive_stacks(&node, &mut stacks, 12);
+    writer.terminate_cleanly(Duration::from_secs(10));
+    let out = Command::new(&python)
+        .args(["-c", RAW_READER])
+        .arg(&ds)
+        .env("PYTHONPATH", repo_root().join("training"))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let samples = r["samples"].as_object().unwrap();
+    let without = samples.values().filter(|v| v.is_null()).count();
+    assert_eq!(
+        r["raw_stacks_missing"].as_u64().unwrap(),
+        without as u64,
+        "{r}"
+    );
+    let mut compared = 0;
+    for (seq, raw) in samples {
+        let Some(want) = published.get(&seq.parse::<u64>().unwrap()) else {
+            continue;
+        };
+        if raw.is_null() {
+            continue;
+        }
+        assert_eq!(raw["slices"][0].as_str().unwrap(), want[0], "{seq} slices");
+        assert_eq!(raw["depth"][0].as_str().unwrap(), want[1], "{seq} depth");
+        assert_eq!(
+            raw["ground_truth"][0].as_str().unwrap(),
+            want[2],
+            "{seq} truth"
+        );
+        assert_eq!(
+            raw["slices"][1],
+            serde_json::json!([4, 120, 160, 3]),
+            "{raw}"
+        );
+        assert_eq!(
+            raw["ground_truth"][1],
+            serde_json::json!([120, 160]),
+            "{raw}"
+        );
+        assert_eq!(raw["depth"][1], raw["meta"]["depth_sensor"], "{raw}");
+        assert_eq!(raw["meta"]["format"], "RGB3", "{raw}");
+        compared += 1;
+    }
+    assert!(compared >= 4, "only {compared} raw stacks compared: {r}");
+    reg.terminate_cleanly(Duration::from_secs(10));
+    daemon.terminate_cleanly(Duration::from_secs(10));
+}

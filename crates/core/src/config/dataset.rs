@@ -24,6 +24,10 @@ pub struct DatasetConfig {
     pub test_fraction: f64,
     /// Seed of that split.
     pub split_seed: u64,
+    /// Also keep each sample's source stack as the daemon published it: the slices at full
+    /// resolution in their wire format, the depth sensor's depth and the simulator's ground
+    /// truth (`raw*.npy` members).
+    pub raw_stacks: bool,
 }
 
 impl Default for DatasetConfig {
@@ -35,6 +39,7 @@ impl Default for DatasetConfig {
             capture: "capture".to_owned(),
             test_fraction: 0.15,
             split_seed: 0,
+            raw_stacks: false,
         }
     }
 }
