@@ -71,7 +71,9 @@ class Sample:
     @property
     def focus_distances_m(self) -> np.ndarray:
         """The in-focus distance of each slice, metres (float32 [N]; inf = focused at infinity)."""
-        return np.asarray(self.meta["focus_distances_m"], dtype=np.float32)
+        # JSON has no infinity: the writer's null is a slice focused at infinity.
+        d = self.meta["focus_distances_m"]
+        return np.asarray([np.inf if x is None else x for x in d], dtype=np.float32)
 
 
 @dataclasses.dataclass(frozen=True)

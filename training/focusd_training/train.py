@@ -1,0 +1,323 @@
+"""`python -m focusd_training train | evaluate | export`.
+
+* `train --data DIR --model paper|paper-single|focus-volume --out RUN`: trains on the training
+  captures of a `focus-dataset` directory, scoring the test captures after every epoch;
+  checkpoints `RUN/checkpoint.pt` after every epoch (`--resume` goes on from it) and writes
+  `RUN/history.json`. Every command runs on a GPU when one is there (`--device auto`).
+* `evaluate --data DIR RUN...`: the report's Table I (MSE, MAE) plus AbsRel, RMSE, δ<1.25 and
+  coverage for each run on the test captures; `--out` writes it as JSON and Markdown.
+* `export RUN --out model.onnx`: ONNX (opset 17) with the metadata a consumer needs, and a
+  parity check of onnxruntime against torch on real test samples.
+
+Optimisers: `paper` and `paper-single` as the report trained them (masked MSE, SGD with
+momentum 0.9, mini-batch 32); `focus-volume` with masked smooth L1 and Adam.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from . import models
+from .augment import Augment
+from .metrics import Accumulator
+from .torch_data import FocusDataset
+
+#: The ONNX opset the export writes (onnxruntime 1.31 runs it).
+OPSET = 17
+
+
+def device_of(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def progress(prefix: str, done: int, total: int, started: float, extra: str = "") -> None:
+    """One self-overwriting progress line on stderr."""
+    elapsed = time.monotonic() - started
+    rate = done / elapsed if elapsed > 0 else 0.0
+    eta = (total - done) / rate if rate > 0 else 0.0
+    width = 24
+    filled = int(width * done / max(total, 1))
+    bar = "#" * filled + "." * (width - filled)
+    end = "\n" if done >= total else ""
+    sys.stderr.write(f"\r{prefix} [{bar}] {done}/{total} {extra} {rate:.1f}/s eta {eta:.0f}s   {end}")
+    sys.stderr.flush()
+
+
+def batch_inputs(batch: dict, dev: torch.device):
+    stack = batch["stack"].to(dev, non_blocking=True).float().div_(255.0)
+    return stack, batch["focus_distances_m"].to(dev), batch["depth"].to(dev), batch["mask"].to(dev)
+
+
+def masked_loss(kind: str, pred: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    m = mask & torch.isfinite(depth) & (depth > 0)
+    if not bool(m.any()):
+        return pred.sum() * 0.0
+    if kind == "mse":
+        return ((pred - depth)[m] ** 2).mean()
+    return torch.nn.functional.smooth_l1_loss(pred[m], depth[m], beta=0.1)
+
+
+def manifest_sha256(directory: str) -> str:
+    with open(os.path.join(directory, "manifest.json"), "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()
+
+
+def evaluate_net(net, model: str, loader, dev, limit: int | None = None) -> dict:
+    net.eval()
+    acc = Accumulator()
+    seen = 0
+    with torch.no_grad():
+        for batch in loader:
+            stack, dist, depth, mask = batch_inputs(batch, dev)
+            pred, _ = models.predict(net, model, stack, dist)
+            acc.add(pred.cpu().numpy(), depth.cpu().numpy(), mask.cpu().numpy())
+            seen += stack.shape[0]
+            if limit is not None and seen >= limit:
+                break
+    net.train()
+    return acc.result()
+
+
+def save_atomic(obj, path: str) -> None:
+    tmp = path + ".tmp"
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def train(args) -> int:
+    dev = device_of(args.device)
+    torch.manual_seed(args.seed)
+    np.random.seed(args.seed)
+    os.makedirs(args.out, mode=0o700, exist_ok=True)
+    ckpt_path = os.path.join(args.out, "checkpoint.pt")
+    augment = Augment(k=args.augment, seed=args.seed) if args.augment > 0 else None
+    train_set = FocusDataset(args.data, split="train", augment=augment)
+    test_set = FocusDataset(args.data, split="test")
+    if len(train_set) == 0:
+        raise SystemExit(f"{args.data} has no training samples (manifest.json split.train is empty)")
+    first = train_set.shards.load(train_set.index[0])
+    n, h, w, _ = first.stack.shape
+    out = first.depth.shape
+    state = None
+    if os.path.exists(ckpt_path):
+        if not args.resume:
+            raise SystemExit(f"{ckpt_path} exists: add --resume to go on from it, or choose a new --out")
+        state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        if state["model"] != args.model:
+            raise SystemExit(f"{ckpt_path} is a {state['model']} run; this is --model {args.model}")
+        cfg = state["config"]
+    else:
+        d = np.concatenate([train_set.shards.load(e).depth[train_set.shards.load(e).mask > 0] for e in train_set.index[:16]])
+        cfg = {
+            "model": args.model, "slices": int(n), "size": [int(h), int(w)], "out": [int(out[0]), int(out[1])],
+            "mean_depth_m": float(d.mean()) if d.size else 2.0, "lr": args.lr, "batch": args.batch,
+            "epochs": args.epochs, "augment": args.augment, "seed": args.seed,
+            "data": os.path.abspath(args.data), "manifest_sha256": manifest_sha256(args.data),
+            "focus_distances_m": [None if not math.isfinite(x) else float(x) for x in first.focus_distances_m],
+            "calibration": train_set.shards.manifest.get("calibration"),
+            "train_samples": len(train_set), "test_samples": len(test_set),
+        }
+    net = models.build(args.model, cfg["slices"], tuple(cfg["size"]), tuple(cfg["out"]), cfg["mean_depth_m"]).to(dev)
+    if args.model == "focus-volume":
+        opt = torch.optim.Adam(net.parameters(), lr=cfg["lr"])
+        loss_kind = "smooth-l1"
+    else:
+        opt = torch.optim.SGD(net.parameters(), lr=cfg["lr"], momentum=0.9)
+        loss_kind = "mse"
+    history, start_epoch = [], 0
+    if state is not None:
+        net.load_state_dict(state["state"])
+        opt.load_state_dict(state["optim"])
+        history, start_epoch = state["history"], state["epoch"] + 1
+        torch.set_rng_state(state["rng"])
+        print(f"resuming {ckpt_path} after epoch {start_epoch}", file=sys.stderr)
+    gen = torch.Generator().manual_seed(args.seed + start_epoch)
+    loader = DataLoader(train_set, batch_size=cfg["batch"], shuffle=True, generator=gen, num_workers=args.workers)
+    test_loader = DataLoader(test_set, batch_size=cfg["batch"], num_workers=args.workers)
+    steps_left = args.max_steps
+    for epoch in range(start_epoch, args.epochs):
+        started = time.monotonic()
+        total, losses = len(loader), []
+        for i, batch in enumerate(loader):
+            stack, dist, depth, mask = batch_inputs(batch, dev)
+            pred, _ = models.predict(net, args.model, stack, dist)
+            loss = masked_loss(loss_kind, pred, depth, mask)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(loss.item())
+            progress(f"{args.model} epoch {epoch + 1}/{args.epochs}", i + 1, total, started, f"loss {np.mean(losses[-20:]):.4f}")
+            if steps_left is not None:
+                steps_left -= 1
+                if steps_left <= 0:
+                    break
+        test = evaluate_net(net, args.model, test_loader, dev) if len(test_set) else {}
+        history.append({"epoch": epoch, "train_loss": float(np.mean(losses)), "step_losses": losses, "test": test, "seconds": time.monotonic() - started})
+        print(f"epoch {epoch + 1}: train {loss_kind} {np.mean(losses):.4f}, test MAE {test.get('mae_m', float('nan')):.3f} m, AbsRel {test.get('abs_rel', float('nan')):.3f}", file=sys.stderr)
+        save_atomic({"model": args.model, "config": cfg, "state": net.state_dict(), "optim": opt.state_dict(), "epoch": epoch, "history": history, "rng": torch.get_rng_state()}, ckpt_path)
+        with open(os.path.join(args.out, "history.json"), "w") as f:
+            json.dump({"config": cfg, "history": history}, f, indent=1)
+        if steps_left is not None and steps_left <= 0:
+            break
+    return 0
+
+
+def load_run(run: str, dev):
+    state = torch.load(os.path.join(run, "checkpoint.pt"), map_location="cpu", weights_only=False)
+    cfg = state["config"]
+    net = models.build(state["model"], cfg["slices"], tuple(cfg["size"]), tuple(cfg["out"]), cfg["mean_depth_m"])
+    net.load_state_dict(state["state"])
+    return net.to(dev).eval(), state
+
+
+def evaluate(args) -> int:
+    dev = device_of(args.device)
+    test_set = FocusDataset(args.data, split=args.split)
+    loader = DataLoader(test_set, batch_size=16, num_workers=args.workers)
+    rows = []
+    for run in args.runs:
+        net, state = load_run(run, dev)
+        r = evaluate_net(net, state["model"], loader, dev)
+        rows.append({"run": run, "model": state["model"], "epochs": state["epoch"] + 1, **r})
+    md = [f"Test captures of {args.data} ({len(test_set)} samples, split {args.split}); depth at the models' output grid.", "",
+          "| model | run | MSE (m²) | MAE (m) | AbsRel | RMSE (m) | δ<1.25 | coverage |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        md.append(f"| {r['model']} | {r['run']} | {r['mse_m2']:.4f} | {r['mae_m']:.3f} | {r['abs_rel']:.3f} | {r['rmse_m']:.3f} | {r['delta_1_25']:.3f} | {r['coverage'] * 100:.0f}% |")
+    text = "\n".join(md)
+    print(text)
+    if args.out:
+        os.makedirs(args.out, mode=0o700, exist_ok=True)
+        with open(os.path.join(args.out, "evaluation.json"), "w") as f:
+            json.dump({"data": args.data, "split": args.split, "samples": len(test_set), "rows": rows}, f, indent=1)
+        with open(os.path.join(args.out, "evaluation.md"), "w") as f:
+            f.write(text + "\n")
+    return 0
+
+
+def export(args) -> int:
+    import onnx
+
+    net, state = load_run(args.run, torch.device("cpu"))
+    cfg, model = state["config"], state["model"]
+    n = 1 if model == "paper-single" else cfg["slices"]
+    h, w = cfg["size"]
+    stack = torch.rand(1, n, 3, h, w)
+    dist = torch.tensor([[d if d is not None else float("inf") for d in cfg["focus_distances_m"]]], dtype=torch.float32)
+    if model == "paper-single":
+        dist = dist[:, -1:]
+    outputs = ["depth_m", "confidence"] if model == "focus-volume" else ["depth_m"]
+    dynamic = {"stack": {0: "batch"}, "focus_distances_m": {0: "batch"}}
+    if model == "focus-volume":
+        dynamic = {"stack": {0: "batch", 1: "slices"}, "focus_distances_m": {0: "batch", 1: "slices"}}
+    for o in outputs:
+        dynamic[o] = {0: "batch"}
+    import warnings
+
+    with warnings.catch_warnings():
+        # The TorchScript exporter (the new one needs onnxscript, which is not pinned here).
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.onnx.export(net, (stack, dist), args.out, dynamo=False, opset_version=OPSET,
+                          input_names=["stack", "focus_distances_m"], output_names=outputs, dynamic_axes=dynamic)
+    finite = [d for d in cfg["focus_distances_m"] if d is not None]
+    meta = {
+        "focusd.model_id": f"{model}-{cfg['manifest_sha256'][:12]}",
+        "focusd.model": model,
+        "focusd.slices": "any" if model == "focus-volume" else str(n),
+        "focusd.slice_selection": "last" if model == "paper-single" else "all",
+        "focusd.focus_input": "focus_distances_m: float32 [batch, slices], in-focus distance of each slice in metres (inf at infinity)"
+        + ("" if model == "focus-volume" else "; ignored by this model, which expects the trained sweep"),
+        "focusd.trained_focus_distances_m": json.dumps(cfg["focus_distances_m"]),
+        "focusd.trained_focus_range_m": json.dumps([min(finite), max(finite)] if finite else None),
+        "focusd.input_layout": "stack: float32 [batch, slices, 3, height, width], RGB, slices in sweep order",
+        "focusd.input_normalisation": "uint8 / 255 (no mean or scale beyond that)",
+        "focusd.input_size": f"{w}x{h}",
+        "focusd.outputs": ",".join(outputs),
+        "focusd.output_units": "m" + ("; confidence in [0, 1]" if model == "focus-volume" else ""),
+        "focusd.output_size": f"{cfg['out'][1]}x{cfg['out'][0]}",
+        "focusd.calibration": json.dumps(cfg.get("calibration")),
+        "focusd.trained_on": json.dumps({"manifest_sha256": cfg["manifest_sha256"], "train_samples": cfg["train_samples"], "epochs": state["epoch"] + 1}),
+    }
+    m = onnx.load(args.out)
+    # The paper networks do not read the distances, and the exporter drops unread inputs.
+    meta["focusd.inputs"] = ",".join(i.name for i in m.graph.input)
+    for k, v in meta.items():
+        p = m.metadata_props.add()
+        p.key, p.value = k, v
+    onnx.checker.check_model(m)
+    onnx.save(m, args.out)
+    diff = parity(net, model, args.out, args.data, cfg)
+    print(f"exported {args.out} ({os.path.getsize(args.out) / 1e6:.1f} MB, opset {OPSET}); onnxruntime vs torch max |diff| {diff:.2e}")
+    if diff > 1e-4:
+        print(f"parity check failed: {diff:.2e} > 1e-4", file=sys.stderr)
+        return 1
+    return 0
+
+
+def parity(net, model: str, path: str, data: str | None, cfg) -> float:
+    """Largest absolute difference between onnxruntime and torch on real samples (test
+    split of `data` when given) or on random ones."""
+    import onnxruntime as ort
+
+    sess = ort.InferenceSession(path, providers=["CPUExecutionProvider"])
+    if data:
+        ds = FocusDataset(data, split=None)
+        batch = next(iter(DataLoader(ds, batch_size=min(4, len(ds)))))
+        stack, dist = batch["stack"].float() / 255.0, batch["focus_distances_m"]
+    else:
+        stack = torch.rand(2, cfg["slices"], 3, *cfg["size"])
+        dist = torch.tensor([[d if d is not None else float("inf") for d in cfg["focus_distances_m"]]] * 2)
+    stack, dist = models.select(model, stack, dist)
+    with torch.no_grad():
+        want = net(stack, dist)
+    want = want if isinstance(want, tuple) else (want,)
+    feeds = {"stack": stack.numpy(), "focus_distances_m": dist.numpy()}
+    got = sess.run(None, {i.name: feeds[i.name] for i in sess.get_inputs()})
+    return max(float(np.abs(g - t.numpy()).max()) for g, t in zip(got, want))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m focusd_training", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True)
+    t = sub.add_parser("train", help="train a model on a focus-dataset directory")
+    t.add_argument("--data", required=True)
+    t.add_argument("--model", choices=models.MODELS, required=True)
+    t.add_argument("--out", required=True, help="run directory (checkpoint.pt, history.json)")
+    t.add_argument("--epochs", type=int, default=10)
+    t.add_argument("--batch", type=int, default=32)
+    t.add_argument("--lr", type=float, default=None, help="default: 1e-3 (Adam, focus-volume), 1e-2 (SGD, paper)")
+    t.add_argument("--augment", type=int, default=0, help="K perspective perturbations per capture (the report: 10)")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--max-steps", type=int, default=None, help="stop after this many steps (smoke tests)")
+    t.add_argument("--resume", action="store_true")
+    e = sub.add_parser("evaluate", help="Table I-style metrics of runs on the test captures")
+    e.add_argument("--data", required=True)
+    e.add_argument("runs", nargs="+")
+    e.add_argument("--split", default="test", choices=["test", "train"])
+    e.add_argument("--out", default=None, help="directory for evaluation.json and evaluation.md")
+    x = sub.add_parser("export", help="export a run to ONNX with metadata, and check parity")
+    x.add_argument("run")
+    x.add_argument("--out", required=True)
+    x.add_argument("--data", default=None, help="dataset whose samples the parity check uses")
+    for q in (t, e):
+        q.add_argument("--device", default="auto", help="auto (a GPU when there is one), cpu, cuda, …")
+        q.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
+    args = p.parse_args(argv)
+    if args.command == "train":
+        if args.lr is None:
+            args.lr = 1e-3 if args.model == "focus-volume" else 1e-2
+        return train(args)
+    if args.command == "evaluate":
+        return evaluate(args)
+    return export(args)

@@ -1,0 +1,75 @@
+"""The networks' shapes, and focus-volume's independence of the number of slices."""
+
+import os
+import unittest
+
+try:
+    import torch
+
+    from focusd_training import models
+    from focusd_training.metrics import Accumulator
+except ImportError:
+    if os.environ.get("FOCUSD_REQUIRE_TORCH"):
+        raise
+    torch = None
+
+import numpy as np
+
+
+@unittest.skipIf(torch is None, "torch is not installed (FOCUSD_REQUIRE_TORCH=1 makes this a failure)")
+class Models(unittest.TestCase):
+    def test_paper_is_the_reports_network(self):
+        net = models.build("paper", 10)
+        convs = [m for m in net.modules() if isinstance(m, torch.nn.Conv2d)]
+        pools = [m for m in net.modules() if isinstance(m, torch.nn.MaxPool2d)]
+        fcs = [m for m in net.modules() if isinstance(m, torch.nn.Linear)]
+        self.assertEqual((len(convs), len(pools), len(fcs)), (6, 4, 2))
+        self.assertTrue(all(c.kernel_size == (3, 3) for c in convs))
+        self.assertEqual(convs[0].in_channels, 30)
+        self.assertEqual(fcs[-1].out_features, 576)
+        size_mb = sum(p.numel() for p in net.parameters()) * 4 / 1e6
+        self.assertLess(size_mb, 20)
+        out = net(torch.rand(2, 10, 3, 224, 224), torch.ones(2, 10))
+        self.assertEqual(out.shape, (2, 24, 24))
+        single = models.build("paper-single", 10)
+        x, d = models.select("paper-single", torch.rand(2, 10, 3, 224, 224), torch.ones(2, 10))
+        self.assertEqual(x.shape, (2, 1, 3, 224, 224))
+        self.assertEqual(single(x, d).shape, (2, 24, 24))
+
+    def test_focus_volume_takes_any_stack_and_stays_inside_its_focus_range(self):
+        torch.manual_seed(0)
+        net = models.build("focus-volume", 0).eval()
+        for n in (3, 10, 16):
+            dist = torch.linspace(0.4, 4.0, n).repeat(2, 1)
+            depth, conf = net(torch.rand(2, n, 3, 224, 224), dist)
+            self.assertEqual(depth.shape, (2, 24, 24))
+            self.assertEqual(conf.shape, (2, 24, 24))
+            # A softmax-weighted mean of the slices' inverse distances: inside the sweep.
+            self.assertGreaterEqual(float(depth.min()), 0.4 - 1e-4)
+            self.assertLessEqual(float(depth.max()), 4.0 + 1e-3)
+            self.assertTrue(bool(((conf >= 1 / n - 1e-6) & (conf <= 1)).all()))
+        # The slices' order does not matter when their distances move with them.
+        x, dist = torch.rand(1, 5, 3, 224, 224), torch.tensor([[0.5, 1.0, 1.5, 2.0, 3.0]])
+        perm = torch.tensor([3, 0, 4, 1, 2])
+        a, _ = net(x, dist)
+        b, _ = net(x[:, perm], dist[:, perm])
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+
+    def test_metrics_match_their_definitions(self):
+        acc = Accumulator()
+        truth = np.array([[1.0, 2.0], [4.0, 0.0]])
+        pred = np.array([[1.5, 2.0], [2.0, 9.0]])
+        acc.add(pred, truth, truth > 0)
+        r = acc.result()
+        self.assertAlmostEqual(r["mae_m"], (0.5 + 0 + 2) / 3)
+        self.assertAlmostEqual(r["mse_m2"], (0.25 + 4) / 3)
+        self.assertAlmostEqual(r["abs_rel"], (0.5 + 0 + 0.5) / 3)
+        self.assertAlmostEqual(r["delta_1_25"], 1 / 3)
+        self.assertEqual(r["coverage"], 1.0)
+        holes = Accumulator()
+        holes.add(pred, truth, truth > 0, pred_valid=np.array([[1, 0], [1, 1]]))
+        self.assertAlmostEqual(holes.result()["coverage"], 2 / 3)
+
+
+if __name__ == "__main__":
+    unittest.main()
