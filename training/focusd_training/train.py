@@ -184,11 +184,18 @@ def load_run(run: str, dev):
 
 def evaluate(args) -> int:
     dev = device_of(args.device)
-    test_set = FocusDataset(args.data, split=args.split)
+    test_set = FocusDataset(args.data, split=None if args.split == "all" else args.split)
     loader = DataLoader(test_set, batch_size=16, num_workers=args.workers)
     rows = []
+    n = test_set.shards.load(test_set.index[0]).stack.shape[0] if len(test_set) else 0
     for run in args.runs:
         net, state = load_run(run, dev)
+        trained = state["config"]["slices"]
+        if state["model"] == "paper" and n != trained:
+            raise SystemExit(
+                f"{run} is a paper model trained on {trained} slices; {args.data} has {n}: "
+                "paper models take the sweep they were trained on (focus-volume takes any)"
+            )
         r = evaluate_net(net, state["model"], loader, dev)
         rows.append({"run": run, "model": state["model"], "epochs": state["epoch"] + 1, **r})
     md = [f"Test captures of {args.data} ({len(test_set)} samples, split {args.split}); depth at the models' output grid.", "",
@@ -304,7 +311,7 @@ def main(argv=None) -> int:
     e = sub.add_parser("evaluate", help="Table I-style metrics of runs on the test captures")
     e.add_argument("--data", required=True)
     e.add_argument("runs", nargs="+")
-    e.add_argument("--split", default="test", choices=["test", "train"])
+    e.add_argument("--split", default="test", choices=["test", "train", "all"], help="which captures (all: a dataset kept for evaluation)")
     e.add_argument("--out", default=None, help="directory for evaluation.json and evaluation.md")
     x = sub.add_parser("export", help="export a run to ONNX with metadata, and check parity")
     x.add_argument("run")

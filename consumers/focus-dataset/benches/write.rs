@@ -17,6 +17,8 @@ use std::time::Instant;
 use focus_dataset::shards::{hex, ShardWriter};
 use ndarray_npy::WriteNpyExt;
 
+/// Samples per shard (`FOCUSD_BENCH_SAMPLES` overrides; 210 is the default shard limit of
+/// 512 MiB at these sizes).
 const SAMPLES: usize = 40;
 const ROUNDS: usize = 5;
 
@@ -34,6 +36,10 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 fn main() {
+    let samples_per_shard = std::env::var("FOCUSD_BENCH_SAMPLES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(SAMPLES);
     let dir = std::env::var_os("FOCUSD_BENCH_DIR")
         .map_or_else(|| PathBuf::from(env!("CARGO_TARGET_TMPDIR")), PathBuf::from)
         .join(format!("dataset-bench-{}", std::process::id()));
@@ -62,7 +68,7 @@ fn main() {
     for round in 0..ROUNDS {
         // The consumer hands over freshly encoded members; they are made before the clock
         // starts.
-        let samples: Vec<_> = (0..SAMPLES).map(|_| members.clone()).collect();
+        let samples: Vec<_> = (0..samples_per_shard).map(|_| members.clone()).collect();
         let t = Instant::now();
         let mut w = ShardWriter::create(&dir, round as u64).unwrap();
         for (i, m) in samples.into_iter().enumerate() {
@@ -96,7 +102,7 @@ fn main() {
     let mb = bytes as f64 / 1e6;
     let (o, d, h) = (median(ours), median(dd), median(hash));
     println!(
-        "shard of {SAMPLES} samples, {mb:.1} MB, median of {ROUNDS} rounds, in {}",
+        "shard of {samples_per_shard} samples, {mb:.1} MB, median of {ROUNDS} rounds, in {}",
         dir.display()
     );
     println!("| writer | seconds | MB/s |");
