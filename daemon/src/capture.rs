@@ -196,7 +196,7 @@ impl<'a> Capture<'a> {
         loop {
             systemd::watchdog();
             systemd::status(&format!("camera lost, reconnecting: {why}"));
-            if self.node.wait(backoff.next_pause()).is_err() {
+            if focusd_node::ipc::wait(self.node, backoff.next_pause()).is_err() {
                 return false;
             }
             match self.camera.reopen() {
@@ -327,7 +327,7 @@ impl<'a> Capture<'a> {
                 Ok(s) => s,
                 Err(e) => {
                     self.warn_dropped(&e);
-                    if self.node.wait(Duration::from_millis(20)).is_err() {
+                    if focusd_node::ipc::wait(self.node, Duration::from_millis(20)).is_err() {
                         break;
                     }
                     continue;

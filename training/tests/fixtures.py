@@ -9,6 +9,19 @@ import tarfile
 
 import numpy as np
 
+SKIP_WITHOUT_TORCH = "torch is not installed (FOCUSD_REQUIRE_TORCH=1 makes this a failure)"
+
+
+def optional_torch():
+    """torch, or None where it is not installed (FOCUSD_REQUIRE_TORCH=1 makes that an error)."""
+    try:
+        import torch
+    except ImportError:
+        if os.environ.get("FOCUSD_REQUIRE_TORCH"):
+            raise
+        return None
+    return torch
+
 
 def meta(capture, seq, n, width=320, height=240, crop=(40, 0, 240, 240), fx=300.0, distortion=(0.0,) * 5):
     return {

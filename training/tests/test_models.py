@@ -1,22 +1,18 @@
 """The networks' shapes, and focus-volume's independence of the number of slices."""
 
-import os
 import unittest
-
-try:
-    import torch
-
-    from focusd_training import models
-    from focusd_training.metrics import Accumulator
-except ImportError:
-    if os.environ.get("FOCUSD_REQUIRE_TORCH"):
-        raise
-    torch = None
 
 import numpy as np
 
+import fixtures
 
-@unittest.skipIf(torch is None, "torch is not installed (FOCUSD_REQUIRE_TORCH=1 makes this a failure)")
+torch = fixtures.optional_torch()
+if torch is not None:
+    from focusd_training import models
+    from focusd_training.metrics import Accumulator
+
+
+@unittest.skipIf(torch is None, fixtures.SKIP_WITHOUT_TORCH)
 class Models(unittest.TestCase):
     def test_paper_is_the_reports_network(self):
         net = models.build("paper", 10)

@@ -1,6 +1,5 @@
 """The PyTorch datasets yield every sample of the split once per copy, as tensors."""
 
-import os
 import tempfile
 import unittest
 
@@ -8,20 +7,16 @@ import numpy as np
 
 import fixtures
 
-try:
-    import torch
+torch = fixtures.optional_torch()
+if torch is not None:
     from torch.utils.data import DataLoader
 
     from focusd_training.torch_data import FocusDataset, FocusIterableDataset
-except ImportError:
-    if os.environ.get("FOCUSD_REQUIRE_TORCH"):
-        raise
-    torch = None
 
 from focusd_training import Augment
 
 
-@unittest.skipIf(torch is None, "torch is not installed (FOCUSD_REQUIRE_TORCH=1 makes this a failure)")
+@unittest.skipIf(torch is None, fixtures.SKIP_WITHOUT_TORCH)
 class TorchDatasets(unittest.TestCase):
     def setUp(self):
         self.tmp = tempfile.TemporaryDirectory()

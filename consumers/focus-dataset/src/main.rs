@@ -371,7 +371,9 @@ fn open_samples(node: &IpcNode, names: &ServiceNames) -> Result<Option<SampleSub
             }
         }
         systemd::watchdog();
-        if termination_requested(node) || node.wait(Duration::from_millis(500)).is_err() {
+        if termination_requested(node)
+            || focusd_node::ipc::wait(node, Duration::from_millis(500)).is_err()
+        {
             return Ok(None);
         }
     }

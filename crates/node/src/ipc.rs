@@ -433,10 +433,45 @@ pub fn cleanup_dead_nodes(node: &Node<Ipc>) -> u64 {
     state.cleanups
 }
 
-/// Whether SIGTERM or SIGINT arrived (checks without sleeping).
+/// Set once SIGTERM or SIGINT has been seen: iceoryx2 hands a signal to the first check only
+/// (it swaps its flag out on read), so a process checking in two places would lose it.
+static TERMINATION: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// SIGTERM or SIGINT arrived (from [`wait`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TerminationRequested;
+
+impl std::fmt::Display for TerminationRequested {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("termination requested (SIGTERM or SIGINT)")
+    }
+}
+
+impl std::error::Error for TerminationRequested {}
+
+/// Sleeps up to `timeout` while the node's events allow; `Err` once termination was requested,
+/// now or at any earlier check in this process. Every wait goes through here (or
+/// [`termination_requested`]), never through `Node::wait` itself, so no check loses the
+/// signal for the others.
+///
+/// # Errors
+/// [`TerminationRequested`].
+pub fn wait(node: &Node<Ipc>, timeout: Duration) -> Result<(), TerminationRequested> {
+    use std::sync::atomic::Ordering;
+    if TERMINATION.load(Ordering::Relaxed) {
+        return Err(TerminationRequested);
+    }
+    if node.wait(timeout).is_err() {
+        TERMINATION.store(true, Ordering::Relaxed);
+        return Err(TerminationRequested);
+    }
+    Ok(())
+}
+
+/// Whether SIGTERM or SIGINT arrived, now or before (checks without sleeping).
 #[must_use]
 pub fn termination_requested(node: &Node<Ipc>) -> bool {
-    node.wait(Duration::ZERO).is_err()
+    wait(node, Duration::ZERO).is_err()
 }
 
 /// Builds an iceoryx2 service name.

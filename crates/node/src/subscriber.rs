@@ -303,7 +303,7 @@ impl StackSubscriber {
                     );
                 }
                 self.not_connected = Some(e.to_string());
-                node.wait(timeout.min(Duration::from_millis(100)))
+                crate::ipc::wait(node, timeout.min(Duration::from_millis(100)))
                     .map_err(|_| ConsumerError::Terminated)?;
                 return Ok(Next::Idle);
             }

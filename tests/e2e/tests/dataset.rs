@@ -10,7 +10,7 @@
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::os::unix::fs::PermissionsExt;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
@@ -86,9 +86,11 @@ damaged("version", version)
 print(json.dumps(out))
 "#;
 
-fn read_with_training_package(python: &Path, dir: &Path) -> serde_json::Value {
+/// Runs `script` on `dir` with `python` (the training package importable) and parses the
+/// JSON it prints.
+fn python_json(python: &Path, script: &str, dir: &Path) -> serde_json::Value {
     let out = Command::new(python)
-        .args(["-c", READER])
+        .args(["-c", script])
         .arg(dir)
         .env("PYTHONPATH", repo_root().join("training"))
         .output()
@@ -109,17 +111,7 @@ fn hex(bytes: impl IntoIterator<Item = u8>) -> String {
 }
 
 fn check(python: &Path, dir: &Path) -> serde_json::Value {
-    let out = Command::new(python)
-        .args(["-c", CHECK])
-        .arg(dir)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).unwrap()
+    python_json(python, CHECK, dir)
 }
 
 fn pipeline(env: &TestEnv, cfg: &str) -> (Proc, Proc) {
@@ -158,7 +150,7 @@ fn check_training_reader(
     published: &BTreeMap<String, (String, String)>,
     count: usize,
 ) {
-    let r = read_with_training_package(python, ds);
+    let r = python_json(python, READER, ds);
     let read = r["samples"].as_object().unwrap();
     assert_eq!(read.len(), count, "{}", r["errors"]);
     let mut compared = 0;
@@ -185,37 +177,45 @@ fn check_training_reader(
     );
 }
 
+/// `focus-dataset` on `env`'s prefix writing into `dir`, logging to `log`.
+fn spawn_writer(env: &TestEnv, log: &str, cfg: &str, dir: &str, extra: &[&str]) -> Proc {
+    let mut args = vec!["--config", cfg, "--prefix", &env.prefix, "--dir", dir];
+    args.extend(extra);
+    env.spawn("focus-dataset", log, &args)
+}
+
+/// The interpreter (or `None`: skipped), a fresh environment and its config file holding
+/// `config`.
+fn setup(test: &str, tag: &str, config: &str) -> Option<(PathBuf, TestEnv, String)> {
+    let python = python_interpreter(test, "numpy")?;
+    let env = TestEnv::new(tag);
+    let cfg_path = env.dir.join("focusd.toml");
+    std::fs::write(&cfg_path, config).unwrap();
+    let cfg = cfg_path.display().to_string();
+    Some((python, env, cfg))
+}
+
 #[test]
 fn a_written_dataset_reads_back_with_the_standard_library_byte_for_byte() {
-    let Some(python) = python_interpreter(
+    let Some((python, env, cfg)) = setup(
         "a_written_dataset_reads_back_with_the_standard_library_byte_for_byte",
-        "numpy",
+        "dataset",
+        CONFIG,
     ) else {
         return;
     };
-    let env = TestEnv::new("dataset");
-    let cfg_path = env.dir.join("focusd.toml");
-    std::fs::write(&cfg_path, CONFIG).unwrap();
-    let cfg = cfg_path.display().to_string();
     let (mut daemon, mut reg) = pipeline(&env, &cfg);
     let ds = env.dir.join("ds");
     let ds_arg = ds.display().to_string();
     // What focus-register publishes, as this process receives it.
     let (node, _) = create_node("e2e-dataset", &env.config()).unwrap();
     let sub = SampleSubscriber::open(&node, &ServiceNames::new(&env.prefix).unwrap()).unwrap();
-    let mut writer = env.spawn(
+    let mut writer = spawn_writer(
+        &env,
         "focus-dataset",
-        "focus-dataset",
-        &[
-            "--config",
-            &cfg,
-            "--prefix",
-            &env.prefix,
-            "--dir",
-            &ds_arg,
-            "--capture",
-            "scene",
-        ],
+        &cfg,
+        &ds_arg,
+        &["--capture", "scene"],
     );
     writer.wait_for_log("writing samples", Duration::from_secs(60));
     let mut published = BTreeMap::new();
@@ -276,20 +276,13 @@ fn a_written_dataset_reads_back_with_the_standard_library_byte_for_byte() {
 
 #[test]
 fn kill_9_at_20_moments_leaves_every_listed_shard_complete_and_a_restart_goes_on() {
-    let Some(python) = python_interpreter(
+    let Some((python, env, cfg)) = setup(
         "kill_9_at_20_moments_leaves_every_listed_shard_complete_and_a_restart_goes_on",
-        "numpy",
+        "dataset-kill",
+        &CONFIG.replace("shard-max-samples = 3", "shard-max-samples = 2"),
     ) else {
         return;
     };
-    let env = TestEnv::new("dataset-kill");
-    let cfg_path = env.dir.join("focusd.toml");
-    std::fs::write(
-        &cfg_path,
-        CONFIG.replace("shard-max-samples = 3", "shard-max-samples = 2"),
-    )
-    .unwrap();
-    let cfg = cfg_path.display().to_string();
     let (mut daemon, mut reg) = pipeline(&env, &cfg);
     let ds = env.dir.join("ds");
     let ds_arg = ds.display().to_string();
@@ -301,11 +294,7 @@ fn kill_9_at_20_moments_leaves_every_listed_shard_complete_and_a_restart_goes_on
         state ^= state >> 7;
         state ^= state << 17;
         let after = Duration::from_millis(300 + state % 2000);
-        let mut writer = env.spawn(
-            "focus-dataset",
-            &format!("focus-dataset-{round}"),
-            &["--config", &cfg, "--prefix", &env.prefix, "--dir", &ds_arg],
-        );
+        let mut writer = spawn_writer(&env, &format!("focus-dataset-{round}"), &cfg, &ds_arg, &[]);
         std::thread::sleep(after);
         writer.signal(rustix::process::Signal::KILL);
         let _ = writer.child.wait();
@@ -324,11 +313,7 @@ fn kill_9_at_20_moments_leaves_every_listed_shard_complete_and_a_restart_goes_on
         "only {listed} shards were listed over 20 rounds"
     );
     // A clean run after all that: it resumes with a new shard and a new capture.
-    let mut writer = env.spawn(
-        "focus-dataset",
-        "focus-dataset-last",
-        &["--config", &cfg, "--prefix", &env.prefix, "--dir", &ds_arg],
-    );
+    let mut writer = spawn_writer(&env, "focus-dataset-last", &cfg, &ds_arg, &[]);
     let log = writer.wait_for_log("shard written", Duration::from_secs(60));
     assert!(log.contains("dataset ready"), "{log}");
     writer.terminate_cleanly(Duration::from_secs(10));
@@ -468,54 +453,25 @@ fn receive_stacks(
 
 #[test]
 fn raw_stacks_travel_with_their_samples_byte_for_byte() {
-    let Some(python) = python_interpreter(
+    let Some((python, env, cfg)) = setup(
         "raw_stacks_travel_with_their_samples_byte_for_byte",
-        "numpy",
-    ) else {
-        return;
-    };
-    let env = TestEnv::new("dataset-raw");
-    let cfg_path = env.dir.join("focusd.toml");
-    std::fs::write(
-        &cfg_path,
-        CONFIG.replace(
+        "dataset-raw",
+        &CONFIG.replace(
             "shard-max-samples = 3\n",
             "shard-max-samples = 3\nraw-stacks = true\n",
         ),
-    )
-    .unwrap();
-    let cfg = cfg_path.display().to_string();
+    ) else {
+        return;
+    };
     let (mut daemon, mut reg) = pipeline(&env, &cfg);
     let ds = env.dir.join("ds");
     let (node, _) = create_node("e2e-dataset-raw", &env.config()).unwrap();
     let mut stacks = focusd_node::StackSubscriber::new(ServiceNames::new(&env.prefix).unwrap(), 4);
-    let mut writer = env.spawn(
-        "focus-dataset",
-        "focus-dataset",
-        &[
-            "--config",
-            &cfg,
-            "--prefix",
-            &env.prefix,
-            "--dir",
-            &ds.display().to_string(),
-        ],
-    );
+    let mut writer = spawn_writer(&env, "focus-dataset", &cfg, &ds.display().to_string(), &[]);
     writer.wait_for_log("writing samples", Duration::from_secs(60));
     let published = receive_stacks(&node, &mut stacks, 12);
     writer.terminate_cleanly(Duration::from_secs(10));
-    let out = Command::new(&python)
-        .args(["-c", RAW_READER])
-        .arg(&ds)
-        .env("PYTHONPATH", repo_root().join("training"))
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let r = python_json(&python, RAW_READER, &ds);
     let samples = r["samples"].as_object().unwrap();
     let without = samples.values().filter(|v| v.is_null()).count();
     assert_eq!(

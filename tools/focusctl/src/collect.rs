@@ -141,7 +141,7 @@ fn wait_for_fresh_sample(
                     }
                 }
             }
-        } else if node.wait(Duration::from_millis(200)).is_err() {
+        } else if focusd_node::ipc::wait(node, Duration::from_millis(200)).is_err() {
             break;
         }
     }

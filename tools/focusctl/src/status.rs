@@ -102,7 +102,7 @@ pub fn collect_from(
                 }
             }
         }
-        if node.wait(Duration::from_millis(50)).is_err() {
+        if focusd_node::ipc::wait(node, Duration::from_millis(50)).is_err() {
             break;
         }
     }
