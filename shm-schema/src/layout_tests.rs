@@ -705,3 +705,39 @@ fn python_validate_agrees_with_rust_on_every_header() {
         corpus.len()
     );
 }
+
+#[test]
+fn packed_slices_leave_the_row_padding_out_and_borrow_unpadded_rows() {
+    let mut l = layout();
+    l.row_stride_bytes = 32; // 8 px × 3 B = 24 B of pixels, 8 B of padding per row
+    let mut h = StackHeader::default();
+    l.write_into(&mut h).unwrap();
+    let len = usize::try_from(l.payload_len().unwrap()).unwrap();
+    let mut words = vec![0u32; len.div_ceil(4)];
+    let bytes: &mut [u8] = bytemuck::cast_slice_mut(&mut words);
+    for (i, b) in bytes[..3 * 32 * 4].iter_mut().enumerate() {
+        // Pixel bytes carry their offset; padding is 0xff.
+        *b = if i % 32 < 24 {
+            u8::try_from(i % 251).unwrap()
+        } else {
+            0xff
+        };
+    }
+    let v = StackView::new(&h, &bytes[..len]).unwrap();
+    let p = v.packed_slice(1).unwrap();
+    assert!(matches!(p, std::borrow::Cow::Owned(_)));
+    assert_eq!(p.len(), 24 * 4);
+    assert!(p.iter().all(|&b| b != 0xff));
+    assert_eq!(
+        p[24], 160,
+        "row 1 (byte 128 + 32 of the block) follows row 0"
+    );
+    assert!(v.packed_slice(3).is_none());
+    let (h, len) = good();
+    let words = vec![0u32; len / 4];
+    let v = StackView::new(&h, bytemuck::cast_slice(&words)).unwrap();
+    assert!(matches!(
+        v.packed_slice(0).unwrap(),
+        std::borrow::Cow::Borrowed(_)
+    ));
+}

@@ -455,6 +455,26 @@ impl<'a> StackView<'a> {
         self.slices_bytes().get(i * n..(i + 1) * n)
     }
 
+    /// Slice `i` with its rows packed (`width × bytes per pixel` each, the stride's padding
+    /// left out): borrowed when the rows have no padding, copied otherwise; `None` past the
+    /// end.
+    #[must_use]
+    pub fn packed_slice(&self, i: usize) -> Option<std::borrow::Cow<'a, [u8]>> {
+        let s = self.slice(i)?;
+        let h = self.header;
+        let row = h.width as usize * self.slice_format().bytes_per_pixel();
+        let stride = h.row_stride_bytes as usize;
+        if stride == row {
+            return Some(std::borrow::Cow::Borrowed(s));
+        }
+        Some(std::borrow::Cow::Owned(
+            s.chunks(stride.max(1))
+                .take(h.height as usize)
+                .flat_map(|r| r.get(..row).unwrap_or(r).iter().copied())
+                .collect(),
+        ))
+    }
+
     /// Metadata of the valid slices.
     #[must_use]
     pub fn slice_meta(&self) -> &'a [SliceMeta] {

@@ -119,7 +119,8 @@ def train(args) -> int:
             raise SystemExit(f"{ckpt_path} is a {state['model']} run; this is --model {args.model}")
         cfg = state["config"]
     else:
-        d = np.concatenate([train_set.shards.load(e).depth[train_set.shards.load(e).mask > 0] for e in train_set.index[:16]])
+        firsts = [train_set.shards.load(e) for e in train_set.index[:16]]
+        d = np.concatenate([s.depth[s.mask > 0] for s in firsts])
         cfg = {
             "model": args.model, "slices": int(n), "size": [int(h), int(w)], "out": [int(out[0]), int(out[1])],
             "mean_depth_m": float(d.mean()) if d.size else 2.0, "lr": args.lr, "batch": args.batch,

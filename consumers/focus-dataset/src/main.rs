@@ -85,16 +85,19 @@ impl RawStack {
         let (n, width, height) = (v.len(), h.width as usize, h.height as usize);
         let format = v.slice_format();
         let bpp = format.bytes_per_pixel();
-        let mut dense = Vec::with_capacity(n * width * height * bpp);
-        for i in 0..n {
-            let slice = v.slice(i).context("a slice the header promises")?;
-            for row in slice.chunks(h.row_stride_bytes as usize).take(height) {
-                dense.extend_from_slice(row.get(..width * bpp).context("a short row")?);
+        let shape = (n, height, width, bpp);
+        // Rows without padding are encoded straight from shared memory; padded ones packed once.
+        let raw = if h.row_stride_bytes as usize == width * bpp {
+            npy(&ndarray::ArrayView4::from_shape(shape, v.slices_bytes()).context("raw slices")?)?
+        } else {
+            let mut packed = Vec::with_capacity(n * width * height * bpp);
+            for i in 0..n {
+                packed
+                    .extend_from_slice(&v.packed_slice(i).context("a slice the header promises")?);
             }
-        }
-        let slices = ndarray::Array4::from_shape_vec((n, height, width, bpp), dense)
-            .context("raw slices against their header")?;
-        let mut members = vec![("raw.npy", npy(&slices)?)];
+            npy(&ndarray::Array4::from_shape_vec(shape, packed).context("raw slices")?)?
+        };
+        let mut members = vec![("raw.npy", raw)];
         let (dw, dh) = (h.depth_meta.width as usize, h.depth_meta.height as usize);
         if let Some(d) = v.depth_m() {
             let d = ndarray::ArrayView2::from_shape((dh, dw), d).context("raw depth")?;

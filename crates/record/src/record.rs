@@ -297,20 +297,8 @@ impl<'a> Record<'a> {
                 focusd_shm_schema::fourcc_name(h.pixel_format)
             )));
         }
-        let row = h.width as usize * 3;
         let slices = (0..view.len())
-            .map(|i| {
-                let s = view.slice(i).unwrap_or_default();
-                if h.row_stride_bytes as usize == row {
-                    Cow::Borrowed(s)
-                } else {
-                    Cow::Owned(
-                        s.chunks(h.row_stride_bytes as usize)
-                            .flat_map(|r| r[..row].iter().copied())
-                            .collect(),
-                    )
-                }
-            })
+            .map(|i| view.packed_slice(i).unwrap_or_default())
             .collect();
         let lens = view.lens();
         let meta = RecordMeta {

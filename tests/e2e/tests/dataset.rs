@@ -430,13 +430,9 @@ fn receive_stacks(
         if let Ok(focusd_node::Next::Stack(s)) = stacks.next(node, Duration::from_millis(200)) {
             let v = s.view();
             let h = v.header();
-            let row = h.width as usize * v.slice_format().bytes_per_pixel();
-            let mut dense = Vec::new();
-            for i in 0..v.len() {
-                for r in v.slice(i).unwrap().chunks(h.row_stride_bytes as usize) {
-                    dense.extend_from_slice(&r[..row]);
-                }
-            }
+            let dense: Vec<u8> = (0..v.len())
+                .flat_map(|i| v.packed_slice(i).unwrap().into_owned())
+                .collect();
             let f32s = |d: &[f32]| d.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
             published.insert(
                 h.sequence,
