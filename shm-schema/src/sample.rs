@@ -90,7 +90,8 @@ pub struct SampleHeader {
     pub lens: LensMeta,
     /// Focus control of each slice (as read back); the rest zero.
     pub focus_controls: [i32; MAX_SLICES],
-    /// In-focus distance of each slice by the lens model, metres (0 without one).
+    /// In-focus distance of each slice by the lens model, metres: +inf for a slice focused at
+    /// or beyond infinity, 0 without a lens model.
     pub focus_distances_m: [f32; MAX_SLICES],
 }
 

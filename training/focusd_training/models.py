@@ -51,12 +51,21 @@ class PaperNet(nn.Module):
             nn.ReLU(inplace=True),
             nn.Linear(PAPER_FC, out[0] * out[1]),
         )
+        # He initialisation (ReLU everywhere; PyTorch's default is scaled for other
+        # activations and left this plain network at the mean depth for many epochs), and the
+        # last layer starting at the training set's mean depth.
+        for m in self.modules():
+            if isinstance(m, (nn.Conv2d, nn.Linear)):
+                nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
+                nn.init.zeros_(m.bias)
         with torch.no_grad():
+            self.head[-1].weight.mul_(0.1)
             self.head[-1].bias.fill_(mean_depth_m)
 
     def forward(self, stack: torch.Tensor, focus_distances_m: torch.Tensor) -> torch.Tensor:
         b, n, c, h, w = stack.shape
-        x = self.features(stack.reshape(b, n * c, h, w))
+        # Centred input (the graph takes uint8 / 255 like every model here).
+        x = self.features((stack.reshape(b, n * c, h, w) - 0.5) * 4.0)
         return self.head(x).reshape(b, *self.out)
 
 

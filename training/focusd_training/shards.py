@@ -71,9 +71,10 @@ class Sample:
     @property
     def focus_distances_m(self) -> np.ndarray:
         """The in-focus distance of each slice, metres (float32 [N]; inf = focused at infinity)."""
-        # JSON has no infinity: the writer's null is a slice focused at infinity.
+        # JSON has no infinity: the writer's null is a slice focused at infinity. Writers before
+        # that was fixed wrote 0 for it (no slice is ever in focus at 0 m).
         d = self.meta["focus_distances_m"]
-        return np.asarray([np.inf if x is None else x for x in d], dtype=np.float32)
+        return np.asarray([np.inf if x is None or x <= 0 else x for x in d], dtype=np.float32)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,12 +105,15 @@ class Dataset:
     """A dataset directory written by `focus-dataset`.
 
     `split` is "train", "test" or None (every capture). `verify` checks each shard's size and
-    SHA-256 against the manifest before it is read (once per shard and `Dataset`).
+    SHA-256 against the manifest before it is read (once per shard and `Dataset`). `raw=False`
+    leaves the source stacks (`[dataset] raw-stacks`, ~10 MB a sample) unread: training does
+    not need them.
     """
 
-    def __init__(self, directory: str | os.PathLike, split: Optional[str] = None, verify: bool = True):
+    def __init__(self, directory: str | os.PathLike, split: Optional[str] = None, verify: bool = True, raw: bool = True):
         self.dir = os.fspath(directory)
         self.verify = verify
+        self.raw = raw
         path = os.path.join(self.dir, "manifest.json")
         try:
             with open(path, "rb") as f:
@@ -236,7 +240,7 @@ class Dataset:
         path = self._check(self._shard_entry(e.shard))
         parts = {}
         with open(path, "rb") as f:
-            for suffix in MEMBERS + tuple(m for m in RAW_MEMBERS if m in e.members):
+            for suffix in MEMBERS + tuple(m for m in RAW_MEMBERS if self.raw and m in e.members):
                 offset, size = e.members[suffix]
                 f.seek(offset)
                 data = f.read(size)

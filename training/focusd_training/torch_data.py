@@ -39,7 +39,8 @@ class FocusDataset(Dataset):
     """Random access to one split; with `augment`, `len` counts every augmented copy."""
 
     def __init__(self, directory, split: Optional[str] = "train", augment: Optional[Augment] = None, verify: bool = True):
-        self.shards = Shards(directory, split=split, verify=verify)
+        # The source stacks stay on disk: no model reads them.
+        self.shards = Shards(directory, split=split, verify=verify, raw=False)
         self.augment = augment
         self.index = self.shards.index()
 
@@ -70,7 +71,7 @@ class FocusIterableDataset(IterableDataset):
         self.epoch = epoch
 
     def __iter__(self):
-        shards = Shards(self.directory, split=self.split, verify=self.verify)
+        shards = Shards(self.directory, split=self.split, verify=self.verify, raw=False)
         entries = shards.shards
         if self.shuffle_seed is not None:
             order = np.random.default_rng([self.shuffle_seed, self.epoch]).permutation(len(entries))

@@ -5,12 +5,16 @@
   checkpoints `RUN/checkpoint.pt` after every epoch (`--resume` goes on from it) and writes
   `RUN/history.json`. Every command runs on a GPU when one is there (`--device auto`).
 * `evaluate --data DIR RUN...`: the report's Table I (MSE, MAE) plus AbsRel, RMSE, δ<1.25 and
-  coverage for each run on the test captures; `--out` writes it as JSON and Markdown.
+  coverage for each run on the test captures, and for the classical depth from focus on the
+  same stacks (`focus-dff offline`, when the dataset kept its source stacks), at the output grid
+  and at full resolution; `--out` writes it as JSON and Markdown with learning curves and
+  sample predictions as PNG.
 * `export RUN --out model.onnx`: ONNX (opset 17) with the metadata a consumer needs, and a
   parity check of onnxruntime against torch on real test samples.
 
 Optimisers: `paper` and `paper-single` as the report trained them (masked MSE, SGD with
-momentum 0.9, mini-batch 32); `focus-volume` with masked smooth L1 and Adam.
+momentum 0.9, mini-batch 32); `focus-volume` with masked smooth L1 and Adam; every step's
+gradient norm clipped at 5.
 """
 
 from __future__ import annotations
@@ -30,10 +34,14 @@ from torch.utils.data import DataLoader
 from . import models
 from .augment import Augment
 from .metrics import Accumulator
+from .shards import Dataset as Shards
 from .torch_data import FocusDataset
 
 #: The ONNX opset the export writes (onnxruntime 1.31 runs it).
 OPSET = 17
+
+#: Gradient norm clip of every optimiser step.
+CLIP_NORM = 5.0
 
 
 def device_of(name: str) -> torch.device:
@@ -157,6 +165,8 @@ def train(args) -> int:
             loss = masked_loss(loss_kind, pred, depth, mask)
             opt.zero_grad()
             loss.backward()
+            # Clipped: MSE on depths up to several metres gives the first steps large gradients.
+            torch.nn.utils.clip_grad_norm_(net.parameters(), CLIP_NORM)
             opt.step()
             losses.append(loss.item())
             progress(f"{args.model} epoch {epoch + 1}/{args.epochs}", i + 1, total, started, f"loss {np.mean(losses[-20:]):.4f}")
@@ -183,12 +193,59 @@ def load_run(run: str, dev):
     return net.to(dev).eval(), state
 
 
+def predict_all(net, model: str, loader, dev) -> dict:
+    """Per sample key: (depth_m, confidence or None) at the output grid."""
+    out = {}
+    with torch.no_grad():
+        for batch in loader:
+            stack, dist, _, _ = batch_inputs(batch, dev)
+            pred, conf = models.predict(net, model, stack, dist)
+            pred = pred.cpu().numpy()
+            conf = conf.cpu().numpy() if conf is not None else None
+            for i, key in enumerate(batch["key"]):
+                out[key] = (pred[i], None if conf is None else conf[i])
+    return out
+
+
+def table_row(name: str, run: str, r: dict, extra: str = "") -> str:
+    return (f"| {name} | {run} | {r['mse_m2']:.4f} | {r['mae_m']:.3f} | {r['abs_rel']:.3f} | {r['rmse_m']:.3f} "
+            f"| {r['delta_1_25']:.3f} | {r['coverage'] * 100:.0f}% | {extra} |")
+
+
 def evaluate(args) -> int:
+    from . import classical
+
     dev = device_of(args.device)
-    test_set = FocusDataset(args.data, split=None if args.split == "all" else args.split)
+    split = None if args.split == "all" else args.split
+    test_set = FocusDataset(args.data, split=split)
+    if len(test_set) == 0:
+        raise SystemExit(f"{args.data} has no {args.split} samples")
     loader = DataLoader(test_set, batch_size=16, num_workers=args.workers)
-    rows = []
-    n = test_set.shards.load(test_set.index[0]).stack.shape[0] if len(test_set) else 0
+    samples = {e.key: e for e in test_set.index}
+    truth = {}
+    for key, e in samples.items():
+        s = test_set.shards.load(e)
+        truth[key] = (s.depth, s.mask)
+    n = test_set.shards.load(test_set.index[0]).stack.shape[0]
+
+    # The classical baseline: focus-dff's own code on the same stacks.
+    dff, dff_note = None, None
+    raw_reader = Shards(args.data, split=split)
+    if args.classical == "off":
+        dff_note = "classical depth from focus: left out (--classical off)"
+    elif not classical.has_raw_stacks(raw_reader):
+        dff_note = (f"classical depth from focus: {args.data} was written without [dataset] raw-stacks, "
+                    "so its source stacks are not there to run it on")
+        if args.classical == "on":
+            raise SystemExit(dff_note)
+    else:
+        try:
+            dff = classical.run(args.data, args.split, classical.find_focus_dff(args.focus_dff), args.dff_config)
+        except classical.ClassicalError as e:
+            raise SystemExit(f"classical depth from focus: {e} (or pass --classical off)")
+    dff_valid = {k: (v > 0) & np.isfinite(v) for k, v in dff.out.items()} if dff else {}
+
+    rows, preds = [], {}
     for run in args.runs:
         net, state = load_run(run, dev)
         trained = state["config"]["slices"]
@@ -197,20 +254,89 @@ def evaluate(args) -> int:
                 f"{run} is a paper model trained on {trained} slices; {args.data} has {n}: "
                 "paper models take the sweep they were trained on (focus-volume takes any)"
             )
-        r = evaluate_net(net, state["model"], loader, dev)
-        rows.append({"run": run, "model": state["model"], "epochs": state["epoch"] + 1, **r})
-    md = [f"Test captures of {args.data} ({len(test_set)} samples, split {args.split}); depth at the models' output grid.", "",
-          "| model | run | MSE (m²) | MAE (m) | AbsRel | RMSE (m) | δ<1.25 | coverage |", "|---|---|---|---|---|---|---|---|"]
+        started = time.monotonic()
+        p = predict_all(net, state["model"], loader, dev)
+        seconds = time.monotonic() - started
+        preds[run] = (state["model"], p)
+        acc, on_dff = Accumulator(), Accumulator()
+        for key, (d, _) in p.items():
+            t, m = truth[key]
+            acc.add(d, t, m)
+            if key in dff_valid:
+                on_dff.add(d, t, m, pred_valid=dff_valid[key])
+        r = {"run": run, "model": state["model"], "epochs": state["epoch"] + 1, "grid": "output",
+             "seconds_per_sample": seconds / max(len(p), 1), **acc.result()}
+        if dff:
+            r["on_classical_cells"] = on_dff.result()
+        rows.append(r)
+    if dff:
+        acc = Accumulator()
+        full = Accumulator()
+        for key, d in dff.out.items():
+            t, m = truth[key]
+            acc.add(d, t, m)
+        for key in dff.out:
+            s = raw_reader.load(samples[key])
+            gt = s.raw.get("ground_truth")
+            if gt is None:
+                continue
+            x0, y0, w, h = s.meta["crop"]
+            depth_full, _ = dff.full(key)
+            full.add(depth_full[y0:y0 + h, x0:x0 + w], gt[y0:y0 + h, x0:x0 + w], np.ones((h, w), bool))
+        ms = dff.mean_compute_millis()
+        rows.append({"run": "focus-dff offline", "model": "classical", "grid": "output", "seconds_per_sample": ms / 1e3,
+                     "on_classical_cells": acc.result(), **acc.result()})
+        if full.n:
+            rows.append({"run": "focus-dff offline", "model": "classical", "grid": "full", "seconds_per_sample": ms / 1e3,
+                         **full.result()})
+    out_h, out_w = next(iter(truth.values()))[0].shape
+    md = [f"{args.split} captures of {args.data} ({len(test_set)} samples, {n} slices); depth at the "
+          f"models' output grid ({out_w}×{out_h}) against the registered depth, except the row marked "
+          "full: classical at full resolution against the simulator's exact depth over the same crop.", "",
+          "| model | run | MSE (m²) | MAE (m) | AbsRel | RMSE (m) | δ<1.25 | coverage | AbsRel on classical's cells |",
+          "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        md.append(f"| {r['model']} | {r['run']} | {r['mse_m2']:.4f} | {r['mae_m']:.3f} | {r['abs_rel']:.3f} | {r['rmse_m']:.3f} | {r['delta_1_25']:.3f} | {r['coverage'] * 100:.0f}% |")
+        name = r["model"] + (" (full)" if r["grid"] == "full" else "")
+        extra = f"{r['on_classical_cells']['abs_rel']:.3f}" if "on_classical_cells" in r else "–"
+        md.append(table_row(name, r["run"], r, extra))
+    if dff_note:
+        md += ["", dff_note]
     text = "\n".join(md)
     print(text)
     if args.out:
+        from . import pictures
+
         os.makedirs(args.out, mode=0o700, exist_ok=True)
         with open(os.path.join(args.out, "evaluation.json"), "w") as f:
-            json.dump({"data": args.data, "split": args.split, "samples": len(test_set), "rows": rows}, f, indent=1)
+            json.dump({"data": args.data, "split": args.split, "samples": len(test_set), "slices": n,
+                       "classical_note": dff_note, "rows": rows}, f, indent=1)
         with open(os.path.join(args.out, "evaluation.md"), "w") as f:
             f.write(text + "\n")
+        histories = []
+        for run in args.runs:
+            with open(os.path.join(run, "history.json")) as f:
+                histories.append({"label": f"{preds[run][0]} ({os.path.basename(os.path.normpath(run))})",
+                                  "history": json.load(f)["history"]})
+        pictures.learning_curves(histories, os.path.join(args.out, "curves.png"))
+        keys = list(samples)[:: max(1, len(samples) // args.pictures)][: args.pictures]
+        pic_rows = []
+        for key in keys:
+            s = test_set.shards.load(samples[key])
+            panels = []
+            if dff:
+                got = dff.out.get(key)
+                panels.append(("classical" if got is not None else "classical: stack not kept",
+                               got if got is not None else np.zeros_like(s.depth), "depth"))
+            for run in args.runs:
+                model, p = preds[run]
+                panels.append((model, p[key][0], "depth"))
+            for run in args.runs:
+                model, p = preds[run]
+                if p[key][1] is not None:
+                    panels.append((f"{model} confidence", p[key][1], "confidence"))
+            pic_rows.append({"title": key, "slices": s.stack, "depth": s.depth * (s.mask > 0), "panels": panels})
+        pictures.predictions(pic_rows, os.path.join(args.out, "predictions.png"))
+        print(f"wrote {args.out}/evaluation.json, evaluation.md, curves.png, predictions.png", file=sys.stderr)
     return 0
 
 
@@ -313,7 +439,12 @@ def main(argv=None) -> int:
     e.add_argument("--data", required=True)
     e.add_argument("runs", nargs="+")
     e.add_argument("--split", default="test", choices=["test", "train", "all"], help="which captures (all: a dataset kept for evaluation)")
-    e.add_argument("--out", default=None, help="directory for evaluation.json and evaluation.md")
+    e.add_argument("--out", default=None, help="directory for evaluation.json, evaluation.md, curves.png, predictions.png")
+    e.add_argument("--classical", default="auto", choices=["auto", "on", "off"],
+                   help="the classical baseline (focus-dff offline on the source stacks): auto = when the dataset kept them")
+    e.add_argument("--focus-dff", default=None, help="the focus-dff binary (default: $FOCUSD_DFF, PATH, target/release)")
+    e.add_argument("--dff-config", default=None, help="focusd config whose [dff] the classical baseline uses")
+    e.add_argument("--pictures", type=int, default=4, help="test samples in predictions.png")
     x = sub.add_parser("export", help="export a run to ONNX with metadata, and check parity")
     x.add_argument("run")
     x.add_argument("--out", required=True)

@@ -47,6 +47,21 @@ class Reader(unittest.TestCase):
         np.testing.assert_array_equal(got[0].raw["depth"], s["raw"]["raw_depth.npy"])
         self.assertNotIn("ground_truth", got[0].raw)
         self.assertEqual(got[1].raw, {})
+        with tempfile.TemporaryDirectory() as d:
+            fixtures.write(d, [[s]])
+            lean = list(Dataset(d, raw=False))
+        self.assertEqual(lean[0].raw, {})
+        np.testing.assert_array_equal(lean[0].stack, s["stack"])
+
+    def test_a_slice_focused_at_infinity_reads_as_inf(self):
+        rng = np.random.default_rng(4)
+        s = fixtures.random_sample(rng, "i-000", 0)
+        # null is what the writer writes for infinity; 0 is what writers before wrote for it.
+        s["meta"]["focus_distances_m"] = [None, 0.0, 1.5]
+        with tempfile.TemporaryDirectory() as d:
+            fixtures.write(d, [[s]])
+            got = list(Dataset(d))[0]
+        np.testing.assert_array_equal(got.focus_distances_m, np.array([np.inf, np.inf, 1.5], np.float32))
 
     def test_random_access_matches_the_stream(self):
         d = Dataset(self.dir)

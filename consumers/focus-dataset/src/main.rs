@@ -121,35 +121,55 @@ impl RawStack {
     }
 }
 
-/// The last few source stacks, waiting for their samples (which come after them, once
-/// `focus-register` is done): oldest first, at most [`RawCache::CAPACITY`].
+/// The last source stacks, waiting for their samples (which come after them, once
+/// `focus-register` is done): oldest first, at most [`RawCache::MAX_STACKS`] and
+/// [`RawCache::MAX_BYTES`]. A daemon that publishes faster than `focus-register` registers
+/// (the simulator unpaced) is many stacks ahead by the time a sample comes; what falls out
+/// is counted as `raw_stacks_missing`.
 #[derive(Debug, Default)]
 struct RawCache {
     stacks: std::collections::VecDeque<RawStack>,
+    bytes: usize,
 }
 
 impl RawCache {
-    /// Stacks kept: `focus-register` is at most this many stacks behind the daemon.
-    const CAPACITY: usize = 4;
+    /// Stacks kept at most.
+    const MAX_STACKS: usize = 64;
+    /// Encoded bytes kept at most (the newest stack is kept whatever its size).
+    const MAX_BYTES: usize = 256 << 20;
+
+    fn size(r: &RawStack) -> usize {
+        r.members.iter().map(|(_, m)| m.len()).sum()
+    }
 
     fn push(&mut self, r: RawStack) {
         if self.stacks.back().is_some_and(|b| r.sequence <= b.sequence) {
             // The daemon restarted: what is kept belongs to its previous run.
             self.stacks.clear();
+            self.bytes = 0;
         }
-        if self.stacks.len() == Self::CAPACITY {
-            self.stacks.pop_front();
-        }
+        self.bytes += Self::size(&r);
         self.stacks.push_back(r);
+        while self.stacks.len() > 1
+            && (self.stacks.len() > Self::MAX_STACKS || self.bytes > Self::MAX_BYTES)
+        {
+            self.pop_front();
+        }
+    }
+
+    fn pop_front(&mut self) -> Option<RawStack> {
+        let r = self.stacks.pop_front()?;
+        self.bytes -= Self::size(&r);
+        Some(r)
     }
 
     /// The stack of sample `sequence`; older ones are dropped (their samples will not come).
     fn take(&mut self, sequence: u64) -> Option<RawStack> {
         while self.stacks.front().is_some_and(|f| f.sequence < sequence) {
-            self.stacks.pop_front();
+            self.pop_front();
         }
         if self.stacks.front().is_some_and(|f| f.sequence == sequence) {
-            return self.stacks.pop_front();
+            return self.pop_front();
         }
         None
     }
@@ -527,4 +547,42 @@ fn main() -> ExitCode {
         let cfg = process::load_config(cli.config.as_deref(), cli.prefix.as_deref())?;
         run(&cfg, &cli)
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn stack(sequence: u64, bytes: usize) -> RawStack {
+        RawStack {
+            sequence,
+            members: vec![("raw.npy", vec![0; bytes])],
+            meta: serde_json::Value::Null,
+        }
+    }
+
+    #[test]
+    fn the_raw_cache_keeps_the_newest_stacks_within_its_bounds() {
+        let mut c = RawCache::default();
+        for s in 0..100 {
+            c.push(stack(s, 1000));
+        }
+        assert_eq!(c.stacks.len(), RawCache::MAX_STACKS);
+        assert!(c.take(20).is_none(), "fell out");
+        assert_eq!(c.take(90).map(|r| r.sequence), Some(90));
+        // Older ones went with it; newer ones stay.
+        assert_eq!(c.stacks.front().map(|r| r.sequence), Some(91));
+        assert_eq!(c.bytes, 9 * 1000);
+        // Large stacks: bounded by bytes, the newest always kept.
+        let big = RawCache::MAX_BYTES / 3;
+        for s in 100..110 {
+            c.push(stack(s, big));
+        }
+        assert_eq!(c.stacks.len(), 3);
+        c.push(stack(110, RawCache::MAX_BYTES * 2));
+        assert_eq!(c.stacks.len(), 1);
+        // A restarted daemon starts the cache over.
+        c.push(stack(5, 10));
+        assert_eq!((c.stacks.len(), c.bytes), (1, 10));
+    }
 }

@@ -7,7 +7,8 @@
 //! daemon stamps them from `[camera]`. `focus-dff calibrate` fits the lens focus model from
 //! stacks that carry depth-sensor depth and can write it into the config file as
 //! `[camera.lens]`; `calibrate-breathing` does the same for `camera.breathing-per-control`.
-//! `focus-dff offline RECORD… --out DIR` runs the same computation on stack records.
+//! `focus-dff offline INPUT… --out DIR` runs the same computation on stack records or on a
+//! dataset's source stacks.
 //! Lifecycle: logging → config → node → services → `READY=1` → a watchdog ping per stack (or
 //! per idle second) → clean exit 0 on SIGTERM. Exit codes are `focusd_node::process`'s.
 #![forbid(unsafe_code)]
@@ -23,6 +24,7 @@ use std::process::ExitCode;
 use std::time::Duration;
 
 use clap::{Parser, Subcommand};
+use focus_dataset::read::SplitChoice;
 use focusd_node::process::{self, Exit, Failure};
 
 #[derive(Debug, Parser)]
@@ -70,12 +72,18 @@ enum Command {
         timeout_s: u64,
     },
     /// Run the consumer's depth from focus on stack records (from `focusctl dump` or
-    /// `focus-sim render`) with this configuration's `[dff]`; write each record with its depth
-    /// and confidence under --out. `focusctl score` scores the results.
+    /// `focus-sim render`) or on the source stacks of a dataset (from focus-dataset with
+    /// `[dataset] raw-stacks`) with this configuration's `[dff]`; write each result (depth and
+    /// confidence as .npy and PNG; for a dataset also at its output grid, with offline.json)
+    /// under --out. `focusctl score` scores record results, `python -m focusd_training
+    /// evaluate` dataset results.
     Offline {
-        /// Stack record directories.
+        /// Stack record or dataset directories.
         #[arg(required = true)]
         records: Vec<PathBuf>,
+        /// Which captures of a dataset.
+        #[arg(long, value_enum, default_value_t = Split::Test)]
+        split: Split,
         /// Output directory: one record per input, named like it.
         #[arg(long, short)]
         out: PathBuf,
@@ -95,6 +103,17 @@ enum Command {
         #[arg(long, default_value_t = 120)]
         timeout_s: u64,
     },
+}
+
+/// Which captures of a dataset `offline` runs on.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum Split {
+    /// The manifest's test captures.
+    Test,
+    /// Its training captures.
+    Train,
+    /// Every capture.
+    All,
 }
 
 /// Longest wait a calibration accepts, seconds.
@@ -155,12 +174,21 @@ fn main_inner(cli: &Cli) -> Result<(), Failure> {
                 },
             )
         }
-        Some(Command::Offline { records, out }) => offline::offline(
+        Some(Command::Offline {
+            records,
+            out,
+            split,
+        }) => offline::offline(
             &cfg,
             &offline::OfflineOptions {
                 records: records.clone(),
                 out: out.clone(),
                 method: cli.method.clone(),
+                split: match split {
+                    Split::Test => SplitChoice::Test,
+                    Split::Train => SplitChoice::Train,
+                    Split::All => SplitChoice::All,
+                },
             },
         ),
         Some(Command::CalibrateBreathing {

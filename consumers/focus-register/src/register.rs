@@ -11,6 +11,7 @@ use focusd_core::sample::{
     downsample_valid, fill_sample, registered_depth, CleanParams, CleanStats, Crop, SampleOut,
     SampleShape,
 };
+use focusd_core::sweep::in_focus_distances_m;
 use focusd_node::ipc::{check_shm_room, reserve_segments, IpcNode};
 use focusd_node::process::{self, Exit, Failure, OrExit};
 use focusd_node::{
@@ -388,11 +389,11 @@ impl StackConsumer for Consumer<'_> {
             if let Some((l, breathing)) = &lens {
                 hdr.flags |= SAMPLE_FLAG_LENS;
                 hdr.lens = focusd_shm_schema::LensMeta::new(*l, *breathing);
-                for (i, &c) in controls.iter().enumerate() {
-                    let d = l.in_focus_distance_m(f64::from(c));
+                // Infinite for a slice focused at (or beyond) infinity: 0 means "no lens model".
+                for (i, d) in in_focus_distances_m(l, &controls).into_iter().enumerate() {
                     #[expect(clippy::cast_possible_truncation, reason = "distances in metres")]
                     {
-                        hdr.focus_distances_m[i] = if d.is_finite() { d as f32 } else { 0.0 };
+                        hdr.focus_distances_m[i] = d as f32;
                     }
                 }
             }

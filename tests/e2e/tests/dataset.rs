@@ -17,7 +17,7 @@ use std::time::{Duration, Instant};
 use focusd_node::ipc::create_node;
 use focusd_node::SampleSubscriber;
 use focusd_shm_schema::{SampleView, ServiceNames};
-use focusd_test_support::{python_interpreter, repo_root, Proc, TestEnv};
+use focusd_test_support::{bin, python_interpreter, repo_root, Proc, TestEnv};
 
 /// Checks `manifest.json` in `dir` the way a user's script would, with the standard library
 /// and numpy: every listed shard exists, has its SHA-256, opens as a tar and holds five members
@@ -270,6 +270,15 @@ fn a_written_dataset_reads_back_with_the_standard_library_byte_for_byte() {
         std::fs::metadata(shard).unwrap().permissions().mode() & 0o777,
         0o600
     );
+    // Without its source stacks a dataset has nothing for depth from focus to run on.
+    let out = Command::new(bin("focus-dff"))
+        .args(["offline", &ds_arg, "--split", "all", "--out"])
+        .arg(env.dir.join("offline"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("raw-stacks = true"), "{err}");
     reg.terminate_cleanly(Duration::from_secs(10));
     daemon.terminate_cleanly(Duration::from_secs(10));
 }
@@ -505,6 +514,70 @@ fn raw_stacks_travel_with_their_samples_byte_for_byte() {
         compared += 1;
     }
     assert!(compared >= 4, "only {compared} raw stacks compared: {r}");
+    offline_depth_runs_on_the_raw_stacks(&python, &env, &ds, samples.len() - without);
     reg.terminate_cleanly(Duration::from_secs(10));
     daemon.terminate_cleanly(Duration::from_secs(10));
+}
+
+/// `focus-dff offline` on a dataset with raw stacks: one result per sample that has its
+/// stack, full-resolution depth and confidence, depth at the sample's output grid, private
+/// files, and depth that matches the simulator's exact depth.
+fn offline_depth_runs_on_the_raw_stacks(python: &Path, env: &TestEnv, ds: &Path, with_raw: usize) {
+    let out_dir = env.dir.join("offline");
+    let out = Command::new(bin("focus-dff"))
+        .args(["offline", "--split", "all", "--out"])
+        .arg(&out_dir)
+        .arg(ds)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let dest = out_dir.join("ds");
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dest.join("offline.json")).unwrap()).unwrap();
+    let results = summary["samples"].as_array().unwrap();
+    assert_eq!(results.len(), with_raw, "{summary}");
+    assert_eq!(summary["output"], serde_json::json!([8, 6]), "{summary}");
+    assert_eq!(
+        std::fs::metadata(&dest).unwrap().permissions().mode() & 0o777,
+        0o700
+    );
+    let script = r#"
+import json, sys, numpy as np
+d = sys.argv[1]
+s = json.load(open(d + "/offline.json"))
+out = {}
+for r in s["samples"]:
+    k = r["key"]
+    full, conf, grid = (np.load(f"{d}/{k}.{m}.npy") for m in ("depth", "confidence", "depth_out"))
+    out[k] = [list(full.shape), list(conf.shape), list(grid.shape), str(full.dtype)]
+print(json.dumps(out))
+"#;
+    let shapes = python_json(python, script, &dest);
+    for r in results {
+        let key = r["key"].as_str().unwrap();
+        assert_eq!(
+            shapes[key],
+            serde_json::json!([[120, 160], [120, 160], [6, 8], "float32"]),
+            "{key}"
+        );
+        let png = dest.join(format!("{key}.depth.png"));
+        assert_eq!(
+            std::fs::metadata(&png).unwrap().permissions().mode() & 0o777,
+            0o600
+        );
+        assert!(r["coverage"].as_f64().unwrap() > 0.2, "{r}");
+    }
+    // Four slices of a small frame: coarse, but depth, not noise.
+    let mut rel: Vec<f64> = results
+        .iter()
+        .filter_map(|r| r["abs_rel_full"].as_f64())
+        .collect();
+    assert_eq!(rel.len(), with_raw, "{summary}");
+    rel.sort_by(f64::total_cmp);
+    assert!(rel[rel.len() / 2] < 0.3, "median AbsRel {rel:?}");
 }

@@ -1,7 +1,8 @@
 //! The training smoke test: a tiny dataset made by the real pipeline (`focusctl collect`:
 //! daemon on the simulator → `focus-register` → `focus-dataset`), a few training steps of
 //! each model with the training package (the loss goes down), ONNX export with its parity
-//! check against torch, and `evaluate` on the test captures.
+//! check against torch, and `evaluate` on the test captures beside the classical depth from
+//! focus (this build's `focus-dff offline` on the same stacks), with its pictures.
 //!
 //! Needs the training venv (`bash .ci/setup training`): `FOCUSD_TRAINING_PYTHON` names its
 //! interpreter; without it the test is skipped, unless `FOCUSD_REQUIRE_TRAINING=1` (CI).
@@ -54,7 +55,7 @@ fn a_pipeline_dataset_trains_exports_with_parity_and_evaluates() {
     std::fs::write(
         &cfg,
         "[register]\ninput-width = 64\ninput-height = 64\noutput-width = 8\noutput-height = 8\n\
-         [dataset]\nshard-max-samples = 4\ntest-fraction = 0.34\n\
+         [dataset]\nshard-max-samples = 4\ntest-fraction = 0.34\nraw-stacks = true\n\
          [publish]\nstats-interval-ms = 200\n",
     )
     .unwrap();
@@ -118,17 +119,48 @@ fn a_pipeline_dataset_trains_exports_with_parity_and_evaluates() {
         );
         runs.push(run_dir);
     }
+    // The classical baseline is this build's focus-dff on the same test stacks.
+    let dff = bin("focus-dff").display().to_string();
     let mut args = vec!["evaluate", "--data", &d, "--device", "cpu"];
+    args.extend(["--classical", "on", "--focus-dff", &dff]);
     let table = env.dir.join("eval").display().to_string();
     args.extend(["--out", &table]);
     args.extend(runs.iter().map(String::as_str));
     let text = run(&python, &args);
-    for model in ["| paper |", "| paper-single |", "| focus-volume |"] {
+    for model in [
+        "| paper |",
+        "| paper-single |",
+        "| focus-volume |",
+        "| classical |",
+        "| classical (full) |",
+    ] {
         assert!(text.contains(model), "{text}");
     }
     let e: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(Path::new(&table).join("evaluation.json")).unwrap(),
     )
     .unwrap();
-    assert_eq!(e["rows"].as_array().unwrap().len(), 3, "{e}");
+    let rows = e["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 5, "{e}");
+    for r in rows {
+        let rel = r["abs_rel"].as_f64().unwrap();
+        assert!(rel.is_finite() && rel > 0.0, "{r}");
+        let coverage = r["coverage"].as_f64().unwrap();
+        assert!(coverage > 0.0 && coverage <= 1.0, "{r}");
+        if r["model"] != "classical" {
+            // Every model is scored on the classical method's cells as well.
+            assert!(
+                r["on_classical_cells"]["pixels"].as_u64().unwrap() > 0,
+                "{r}"
+            );
+        }
+    }
+    for picture in ["curves.png", "predictions.png"] {
+        let bytes = std::fs::read(Path::new(&table).join(picture)).unwrap();
+        assert!(
+            bytes.starts_with(b"\x89PNG") && bytes.len() > 10_000,
+            "{picture}: {} bytes",
+            bytes.len()
+        );
+    }
 }
