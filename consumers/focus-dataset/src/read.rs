@@ -244,6 +244,31 @@ impl ShardSample {
         Ok(Some((h, w, a.into_raw_vec_and_offset().0)))
     }
 
+    /// The slices at the model input (`stack.npy`, uint8 `[N, H, W, 3]`) as
+    /// `(N, H, W, values)`.
+    ///
+    /// # Errors
+    /// When the member is missing or not a 4-D uint8 `.npy` of RGB slices.
+    pub fn model_stack(&self) -> Result<(usize, usize, usize, Vec<u8>)> {
+        let bytes = self
+            .member("stack.npy")
+            .ok_or_else(|| anyhow!("{}: sample {} has no stack.npy", self.shard, self.key))?;
+        let stack = ndarray::Array4::<u8>::read_npy(bytes).with_context(|| {
+            format!(
+                "{}: {}.stack.npy is not a 4-D uint8 .npy",
+                self.shard, self.key
+            )
+        })?;
+        let (slices, height, width, channels) = stack.dim();
+        ensure!(
+            channels == 3,
+            "{}: {}.stack.npy has {channels} channels, not RGB",
+            self.shard,
+            self.key
+        );
+        Ok((slices, height, width, stack.into_raw_vec_and_offset().0))
+    }
+
     /// The source stack (`raw.npy`), `None` when the dataset was written without
     /// `[dataset] raw-stacks`.
     ///

@@ -392,10 +392,10 @@ pub fn run(cfg: &Config, method: &str) -> Result<(), Failure> {
         totals: Totals::default(),
         warn: Warnings {
             no_lens: RateLimiter::new(Duration::from_secs(10)),
-            extrapolated: RateLimiter::new(Duration::from_secs(60)),
+            extrapolated: RateLimiter::new(Duration::from_mins(1)),
             bad_stack: RateLimiter::new(Duration::from_secs(5)),
             publish: RateLimiter::new(Duration::from_secs(5)),
-            bands: RateLimiter::new(Duration::from_secs(60)),
+            bands: RateLimiter::new(Duration::from_mins(1)),
         },
         last_breathing: None,
     };

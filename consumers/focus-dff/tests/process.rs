@@ -52,7 +52,7 @@ fn run_calibration(env: &TestEnv, subcommand: &str, cfg: &str) -> String {
         ],
     );
     let status = calib
-        .wait_timeout(Duration::from_secs(120))
+        .wait_timeout(Duration::from_mins(2))
         .unwrap_or_else(|| panic!("{subcommand} finishes"));
     let log = calib.log_text();
     assert!(status.success(), "{subcommand} exit {status}:\n{log}");
@@ -63,7 +63,7 @@ fn run_calibration(env: &TestEnv, subcommand: &str, cfg: &str) -> String {
 /// The lens model and breathing of the next stack on the prefix.
 fn next_stack_lens(node: &IpcNode, names: &ServiceNames) -> (LensModel, f64) {
     let mut sub = StackSubscriber::new(names.clone(), 2);
-    let deadline = Instant::now() + Duration::from_secs(60);
+    let deadline = Instant::now() + Duration::from_mins(1);
     while Instant::now() < deadline {
         if let Next::Stack(s) = sub.next(node, Duration::from_millis(200)).unwrap() {
             return s.view().lens().expect("the stacks carry a lens model");
@@ -93,7 +93,7 @@ fn depth_maps_from_the_process_match_ground_truth_and_calibration_recovers_the_l
     let env = TestEnv::new("dff");
     let cfg_path = write_config(&env, "focusd.toml");
     let mut daemon = env.spawn_daemon("focusd", &["--config", &cfg_path]);
-    daemon.wait_for_log("services created", Duration::from_secs(60));
+    daemon.wait_for_log("services created", Duration::from_mins(1));
     let mut dff = env.spawn(
         "focus-dff",
         "focus-dff",
@@ -122,7 +122,7 @@ fn depth_maps_from_the_process_match_ground_truth_and_calibration_recovers_the_l
     let mut sim_lens = None;
     let mut maps = 0;
     let mut last_seq = None;
-    let deadline = Instant::now() + Duration::from_secs(120);
+    let deadline = Instant::now() + Duration::from_mins(2);
     while maps < 3 {
         assert!(
             Instant::now() < deadline,
@@ -220,7 +220,7 @@ fn depth_maps_from_the_process_match_ground_truth_and_calibration_recovers_the_l
     // The calibration has a home: a daemon started from the written file stamps the fitted lens
     // (not the simulator's own) into every stack.
     let mut daemon = env.spawn_daemon("focusd-calibrated", &["--config", &calib_cfg]);
-    daemon.wait_for_log("services created", Duration::from_secs(60));
+    daemon.wait_for_log("services created", Duration::from_mins(1));
     let (stamped, _) = next_stack_lens(&node, &names);
     assert_eq!(
         stamped,
@@ -249,7 +249,7 @@ fn breathing_calibration_measures_the_simulated_lens_and_the_consumer_uses_it() 
     .unwrap();
     let cfg_path = path.display().to_string();
     let mut daemon = env.spawn_daemon("focusd", &["--config", &cfg_path]);
-    daemon.wait_for_log("services created", Duration::from_secs(60));
+    daemon.wait_for_log("services created", Duration::from_mins(1));
     let log = run_calibration(&env, "calibrate-breathing", &cfg_path);
     assert!(
         log.contains("against the stacks' own breathing-per-control"),
@@ -269,7 +269,7 @@ fn breathing_calibration_measures_the_simulated_lens_and_the_consumer_uses_it() 
     daemon.terminate_cleanly(Duration::from_secs(10));
 
     let mut daemon = env.spawn_daemon("focusd-calibrated", &["--config", &cfg_path]);
-    daemon.wait_for_log("services created", Duration::from_secs(60));
+    daemon.wait_for_log("services created", Duration::from_mins(1));
     let cfg = env.config();
     let names = ServiceNames::new(&env.prefix).unwrap();
     let (node, _) = create_node("dffbr-test", &cfg).unwrap();
@@ -285,7 +285,7 @@ fn breathing_calibration_measures_the_simulated_lens_and_the_consumer_uses_it() 
     );
     dff.wait_for_log("services created", Duration::from_secs(30));
     let depth_sub = DepthSubscriber::open(&node, &names, "dff").unwrap();
-    let deadline = Instant::now() + Duration::from_secs(60);
+    let deadline = Instant::now() + Duration::from_mins(1);
     let mut got = None;
     while got.is_none() && Instant::now() < deadline {
         let Some(sample) = depth_sub.next(Duration::from_millis(500)).unwrap() else {

@@ -120,15 +120,11 @@ mod tests {
 
     #[test]
     fn rate_limiter_counts_what_it_suppresses() {
-        let mut r = RateLimiter::new(Duration::from_secs(3600));
+        let mut r = RateLimiter::new(Duration::from_hours(1));
         assert_eq!(r.allow(), Some(0));
         assert_eq!(r.allow(), None);
         assert_eq!(r.allow(), None);
-        r.last = Some(
-            Instant::now()
-                .checked_sub(Duration::from_secs(7200))
-                .unwrap(),
-        );
+        r.last = Some(Instant::now().checked_sub(Duration::from_hours(2)).unwrap());
         assert_eq!(r.allow(), Some(2));
     }
 }

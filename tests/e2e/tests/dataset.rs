@@ -128,13 +128,13 @@ fn pipeline(env: &TestEnv, cfg: &str) -> (Proc, Proc) {
             "sim",
         ],
     );
-    daemon.wait_for_log("services created", Duration::from_secs(60));
+    daemon.wait_for_log("services created", Duration::from_mins(1));
     let mut reg = env.spawn(
         "focus-register",
         "focus-register",
         &["--config", cfg, "--prefix", &env.prefix],
     );
-    reg.wait_for_log("sample service ready", Duration::from_secs(60));
+    reg.wait_for_log("sample service ready", Duration::from_mins(1));
     (daemon, reg)
 }
 
@@ -217,9 +217,9 @@ fn a_written_dataset_reads_back_with_the_standard_library_byte_for_byte() {
         &ds_arg,
         &["--capture", "scene"],
     );
-    writer.wait_for_log("writing samples", Duration::from_secs(60));
+    writer.wait_for_log("writing samples", Duration::from_mins(1));
     let mut published = BTreeMap::new();
-    let deadline = Instant::now() + Duration::from_secs(60);
+    let deadline = Instant::now() + Duration::from_mins(1);
     while published.len() < 8 {
         assert!(Instant::now() < deadline, "{} samples", published.len());
         if let Some(s) = sub.next(Duration::from_millis(500)).unwrap() {
@@ -323,7 +323,7 @@ fn kill_9_at_20_moments_leaves_every_listed_shard_complete_and_a_restart_goes_on
     );
     // A clean run after all that: it resumes with a new shard and a new capture.
     let mut writer = spawn_writer(&env, "focus-dataset-last", &cfg, &ds_arg, &[]);
-    let log = writer.wait_for_log("shard written", Duration::from_secs(60));
+    let log = writer.wait_for_log("shard written", Duration::from_mins(1));
     assert!(log.contains("dataset ready"), "{log}");
     writer.terminate_cleanly(Duration::from_secs(10));
     let v = check(&python, &ds);
@@ -433,7 +433,7 @@ fn receive_stacks(
     n: usize,
 ) -> BTreeMap<u64, [String; 3]> {
     let mut published: BTreeMap<u64, [String; 3]> = BTreeMap::new();
-    let deadline = Instant::now() + Duration::from_secs(60);
+    let deadline = Instant::now() + Duration::from_mins(1);
     while published.len() < n {
         assert!(Instant::now() < deadline, "{} stacks", published.len());
         if let Ok(focusd_node::Next::Stack(s)) = stacks.next(node, Duration::from_millis(200)) {
@@ -473,7 +473,7 @@ fn raw_stacks_travel_with_their_samples_byte_for_byte() {
     let (node, _) = create_node("e2e-dataset-raw", &env.config()).unwrap();
     let mut stacks = focusd_node::StackSubscriber::new(ServiceNames::new(&env.prefix).unwrap(), 4);
     let mut writer = spawn_writer(&env, "focus-dataset", &cfg, &ds.display().to_string(), &[]);
-    writer.wait_for_log("writing samples", Duration::from_secs(60));
+    writer.wait_for_log("writing samples", Duration::from_mins(1));
     let published = receive_stacks(&node, &mut stacks, 12);
     writer.terminate_cleanly(Duration::from_secs(10));
     let r = python_json(&python, RAW_READER, &ds);

@@ -324,7 +324,7 @@ fn the_node_counter_is_private_and_a_foreign_or_broken_one_is_named_or_recovered
         .open(&counter)
         .unwrap();
     f.set_len(8).unwrap();
-    f.set_modified(std::time::SystemTime::now() - Duration::from_secs(60))
+    f.set_modified(std::time::SystemTime::now() - Duration::from_mins(1))
         .unwrap();
     drop(f);
     std::fs::set_permissions(&counter, std::fs::Permissions::from_mode(0o200)).unwrap();
@@ -534,7 +534,7 @@ fn a_huge_geometry_is_refused_before_any_device_opens() {
         "{err}"
     );
     assert!(!err.contains("camera open"), "{err}");
-    assert!(started.elapsed() < Duration::from_secs(60));
+    assert!(started.elapsed() < Duration::from_mins(1));
 }
 
 #[test]
@@ -553,7 +553,7 @@ fn focus_dff_keeps_running_on_a_stack_narrower_than_its_bands() {
         "dff",
         &["--config", &cfg_arg, "--prefix", &env.prefix],
     );
-    dff.wait_for_log("publishing 24 bands", Duration::from_secs(60));
+    dff.wait_for_log("publishing 24 bands", Duration::from_mins(1));
     std::thread::sleep(Duration::from_secs(1));
     dff.terminate_cleanly(Duration::from_secs(10));
     let log = dff.log_text();

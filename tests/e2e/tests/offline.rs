@@ -297,7 +297,7 @@ fn the_daemons_simulator_renders_an_rgbd_pair_live() {
     assert!(ok, "{text}");
     let mut daemon = env.spawn_daemon("focusd", &["--config", s(&cfg), "--max-stacks", "3"]);
     let status = daemon
-        .wait_timeout(Duration::from_secs(60))
+        .wait_timeout(Duration::from_mins(1))
         .expect("the daemon ends after --max-stacks");
     let log = daemon.log_text();
     assert!(status.success(), "{log}");

@@ -89,16 +89,16 @@ fn samples_carry_resized_slices_and_registered_depth_and_keep_up_with_the_daemon
             "sim",
         ],
     );
-    daemon.wait_for_log("services created", Duration::from_secs(60));
+    daemon.wait_for_log("services created", Duration::from_mins(1));
     let mut reg = env.spawn(
         "focus-register",
         "focus-register",
         &["--config", &cfg, "--prefix", &env.prefix],
     );
-    reg.wait_for_log("sample service ready", Duration::from_secs(60));
+    reg.wait_for_log("sample service ready", Duration::from_mins(1));
     let (node, _) = create_node("e2e-register", &env.config()).unwrap();
     let sub = SampleSubscriber::open(&node, &ServiceNames::new(&env.prefix).unwrap()).unwrap();
-    let deadline = Instant::now() + Duration::from_secs(60);
+    let deadline = Instant::now() + Duration::from_mins(1);
     let mut got = 0;
     while got < 5 {
         assert!(Instant::now() < deadline, "only {got} samples");
@@ -123,8 +123,8 @@ fn samples_carry_resized_slices_and_registered_depth_and_keep_up_with_the_daemon
     ];
     daemon.terminate_cleanly(Duration::from_secs(10));
     let mut daemon = env.spawn_daemon("focusd-again", &daemon_args);
-    daemon.wait_for_log("services created", Duration::from_secs(60));
-    let deadline = Instant::now() + Duration::from_secs(60);
+    daemon.wait_for_log("services created", Duration::from_mins(1));
+    let deadline = Instant::now() + Duration::from_mins(1);
     let mut after = 0;
     while after < 3 {
         assert!(
@@ -169,13 +169,13 @@ fn stacks_without_depth_give_no_sample_and_are_counted() {
             "none",
         ],
     );
-    daemon.wait_for_log("services created", Duration::from_secs(60));
+    daemon.wait_for_log("services created", Duration::from_mins(1));
     let mut reg = env.spawn(
         "focus-register",
         "focus-register",
         &["--config", &cfg, "--prefix", &env.prefix],
     );
-    let log = reg.wait_for_log("no sample", Duration::from_secs(60));
+    let log = reg.wait_for_log("no sample", Duration::from_mins(1));
     assert!(log.contains("no FLAG_DEPTH"), "{log}");
     let deadline = Instant::now() + Duration::from_secs(30);
     loop {
@@ -203,7 +203,7 @@ fn calibration_from_a_camera_info_file_and_the_config_overrides_the_stacks_and_a
         "focusd",
         &["--config", &cfg, "--slices", "4", "--depth-sensor", "sim"],
     );
-    daemon.wait_for_log("services created", Duration::from_secs(60));
+    daemon.wait_for_log("services created", Duration::from_mins(1));
     // The webcam's intrinsics as the stacks carry them, written by the real focusctl.
     let yaml = env.dir.join("webcam.yaml");
     let out = std::process::Command::new(focusd_test_support::bin("focusctl"))
@@ -238,7 +238,7 @@ fn calibration_from_a_camera_info_file_and_the_config_overrides_the_stacks_and_a
         "focus-register",
         &["--config", &reg_arg, "--prefix", &env.prefix],
     );
-    let log = reg.wait_for_log("sample service ready", Duration::from_secs(60));
+    let log = reg.wait_for_log("sample service ready", Duration::from_mins(1));
     assert!(
         log.contains("register.camera-info (webcam.yaml)")
             && log.contains("[register.webcam-from-kinect]"),

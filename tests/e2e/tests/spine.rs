@@ -120,7 +120,7 @@ fn stacks_reach_a_subscriber_process_with_physics_intact() {
     let expected = plan_positions(C920_RANGE, 10, &[]).unwrap();
     let mut sequences = Vec::new();
     let mut physics_checked = false;
-    take(&node, &mut sub, 3, Duration::from_secs(120), |s| {
+    take(&node, &mut sub, 3, Duration::from_mins(2), |s| {
         let v = s.view();
         let h = v.header();
         sequences.push(h.sequence);
@@ -246,9 +246,9 @@ fn a_consumer_survives_kill_9_of_the_daemon_and_stale_files_are_removed() {
     let env = TestEnv::new("restart");
     let args = SMALL;
     let mut first = env.spawn_daemon("focusd-1", &args);
-    first.wait_for_log("services created", Duration::from_secs(60));
+    first.wait_for_log("services created", Duration::from_mins(1));
     let (node, mut sub) = subscriber(&env, "e2e-restart");
-    take(&node, &mut sub, 2, Duration::from_secs(60), |_| {});
+    take(&node, &mut sub, 2, Duration::from_mins(1), |_| {});
     let dead_ports = daemon_ports(&env);
     assert!(!dead_ports.is_empty(), "the daemon's ports are visible");
     first.signal(Signal::KILL);
@@ -258,8 +258,8 @@ fn a_consumer_survives_kill_9_of_the_daemon_and_stale_files_are_removed() {
         "kill -9 leaves its segments behind"
     );
     let mut second = env.spawn_daemon("focusd-2", &args);
-    second.wait_for_log("services created", Duration::from_secs(60));
-    take(&node, &mut sub, 3, Duration::from_secs(60), |_| {});
+    second.wait_for_log("services created", Duration::from_mins(1));
+    take(&node, &mut sub, 3, Duration::from_mins(1), |_| {});
     let c = sub.counters();
     assert_eq!(
         c.publisher_restarts, 1,
@@ -319,10 +319,10 @@ fn a_second_daemon_on_the_same_prefix_is_refused() {
     let env = TestEnv::new("second");
     let args = SMALL;
     let mut first = env.spawn_daemon("focusd-1", &args);
-    first.wait_for_log("services created", Duration::from_secs(60));
+    first.wait_for_log("services created", Duration::from_mins(1));
     let mut second = env.spawn_daemon("focusd-2", &args);
     let status = second
-        .wait_timeout(Duration::from_secs(60))
+        .wait_timeout(Duration::from_mins(1))
         .expect("second exits");
     assert_eq!(status.code(), Some(4), "{}", second.log_text());
     assert!(second
@@ -338,7 +338,7 @@ fn a_second_daemon_on_the_same_prefix_is_refused() {
 fn sigterm_exits_cleanly_and_removes_the_shared_memory() {
     let env = TestEnv::new("sigterm");
     let mut d = env.spawn_daemon("focusd", &SMALL);
-    d.wait_for_log("services created", Duration::from_secs(60));
+    d.wait_for_log("services created", Duration::from_mins(1));
     std::thread::sleep(Duration::from_millis(300));
     let ports = daemon_ports(&env);
     assert!(
@@ -355,11 +355,11 @@ fn sigterm_exits_cleanly_and_removes_the_shared_memory() {
 fn rolling_mode_publishes_after_every_new_slice() {
     let env = TestEnv::new("rolling");
     let mut d = env.spawn_daemon("focusd", &small_with(&["--mode", "rolling"]));
-    d.wait_for_log("services created", Duration::from_secs(60));
+    d.wait_for_log("services created", Duration::from_mins(1));
     let (node, mut sub) = subscriber(&env, "e2e-rolling");
     let mut previous: Option<Vec<u64>> = None;
     let mut compared = 0;
-    take(&node, &mut sub, 10, Duration::from_secs(60), |s| {
+    take(&node, &mut sub, 10, Duration::from_mins(1), |s| {
         let v = s.view();
         assert_ne!(v.header().flags & focusd_shm_schema::FLAG_ROLLING, 0);
         let ts: Vec<u64> = v.slice_meta().iter().map(|m| m.timestamp_nanos).collect();
@@ -392,11 +392,11 @@ fn the_daemon_survives_camera_unplugs_and_counts_them() {
     .unwrap();
     let cfg_arg = cfg_path.display().to_string();
     let mut d = env.spawn_daemon("focusd", &small_with(&["--config", &cfg_arg]));
-    d.wait_for_log("services created", Duration::from_secs(60));
+    d.wait_for_log("services created", Duration::from_mins(1));
     let (node, mut sub) = subscriber(&env, "e2e-unplug");
     let mut sequences = Vec::new();
     // 30 frames between unplugs, 8 frames a stack: several unplugs happen while these arrive.
-    take(&node, &mut sub, 12, Duration::from_secs(60), |s| {
+    take(&node, &mut sub, 12, Duration::from_mins(1), |s| {
         sequences.push(s.header().sequence);
     });
     assert!(sequences.windows(2).all(|w| w[1] > w[0]), "{sequences:?}");
@@ -445,7 +445,7 @@ fn a_depth_sensor_unplug_leaves_stacks_flowing_flagged_and_each_stack_holds_its_
             "sim",
         ],
     );
-    d.wait_for_log("services created", Duration::from_secs(60));
+    d.wait_for_log("services created", Duration::from_mins(1));
     let (node, mut sub) = subscriber(&env, "e2e-depth-unplug");
     let (mut with, mut without, mut after_wrap) = (0, 0, 0);
     take(&node, &mut sub, 30, Duration::from_secs(90), |s| {

@@ -117,16 +117,24 @@ fn a_pipeline_dataset_trains_exports_with_parity_and_evaluates() {
             exported.contains("onnxruntime vs torch max |diff|"),
             "{exported}"
         );
+        infer_matches_onnxruntime(&python, &env, &onnx, &d, model);
         runs.push(run_dir);
     }
+    infer_refuses_what_it_cannot_run(&python, &env, &env.dir.join("focus-volume.onnx"));
+    evaluate_beside_classical(&python, &env, &d, &runs);
+}
+
+/// `evaluate` on the test captures: the three models and the classical baseline (this
+/// build's focus-dff on the same test stacks), the table, its JSON and its pictures.
+fn evaluate_beside_classical(python: &Path, env: &TestEnv, d: &str, runs: &[String]) {
     // The classical baseline is this build's focus-dff on the same test stacks.
     let dff = bin("focus-dff").display().to_string();
-    let mut args = vec!["evaluate", "--data", &d, "--device", "cpu"];
+    let mut args = vec!["evaluate", "--data", d, "--device", "cpu"];
     args.extend(["--classical", "on", "--focus-dff", &dff]);
     let table = env.dir.join("eval").display().to_string();
     args.extend(["--out", &table]);
     args.extend(runs.iter().map(String::as_str));
-    let text = run(&python, &args);
+    let text = run(python, &args);
     for model in [
         "| paper |",
         "| paper-single |",
@@ -162,5 +170,129 @@ fn a_pipeline_dataset_trains_exports_with_parity_and_evaluates() {
             "{picture}: {} bytes",
             bytes.len()
         );
+    }
+}
+
+/// The ONNX Runtime library of the training venv's onnxruntime wheel.
+fn onnxruntime_library(python: &Path) -> PathBuf {
+    let out = run_python(
+        python,
+        "import glob, os, onnxruntime\n\
+         d = os.path.join(os.path.dirname(onnxruntime.__file__), 'capi')\n\
+         print(sorted(glob.glob(os.path.join(d, 'libonnxruntime.so*')))[0])",
+        &[],
+    );
+    PathBuf::from(out.trim())
+}
+
+fn run_python(python: &Path, script: &str, args: &[&str]) -> String {
+    let out = Command::new(python)
+        .args(["-c", script])
+        .args(args)
+        .env("PYTHONPATH", repo_root().join("training"))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// Python onnxruntime on the inputs focus-infer builds from each sample (the selected slices
+/// as RGB / 255, the in-focus distances with inf at infinity): the largest difference from
+/// what focus-infer wrote, and how many samples were compared.
+const PARITY: &str = r#"
+import json, sys, numpy as np, onnxruntime as ort
+from focusd_training import Dataset
+model, data, out = sys.argv[1:4]
+sess = ort.InferenceSession(model, providers=["CPUExecutionProvider"])
+meta = sess.get_modelmeta().custom_metadata_map
+names = [i.name for i in sess.get_inputs()]
+worst, n = 0.0, 0
+for s in Dataset(data):
+    stack = s.stack.transpose(0, 3, 1, 2).astype(np.float32) / 255.0
+    dist = s.focus_distances_m
+    if meta["focusd.slice_selection"] == "last":
+        stack, dist = stack[-1:], dist[-1:]
+    feeds = {"stack": stack[None], "focus_distances_m": dist[None].astype(np.float32)}
+    got = sess.run(None, {k: feeds[k] for k in names})
+    mine = np.load(f"{out}/{s.key}.depth.npy")
+    worst = max(worst, float(np.abs(got[0][0] - mine).max()))
+    if len(got) > 1:
+        worst = max(worst, float(np.abs(got[1][0] - np.load(f"{out}/{s.key}.confidence.npy")).max()))
+    n += 1
+print(json.dumps({"worst": worst, "samples": n}))
+"#;
+
+/// `focus-infer offline` (real ONNX Runtime, loaded from the wheel's library) on every sample
+/// of the dataset equals Python onnxruntime within 1e-5.
+fn infer_matches_onnxruntime(python: &Path, env: &TestEnv, onnx: &str, data: &str, model: &str) {
+    let out_dir = env.dir.join(format!("infer-{model}"));
+    let out = Command::new(bin("focus-infer"))
+        .args(["--model", onnx, "offline", data, "--split", "all", "--out"])
+        .arg(&out_dir)
+        .env("ORT_DYLIB_PATH", onnxruntime_library(python))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{model}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let dest = out_dir.join("data");
+    let r: serde_json::Value = serde_json::from_str(&run_python(
+        python,
+        PARITY,
+        &[onnx, data, &dest.display().to_string()],
+    ))
+    .unwrap();
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dest.join("offline.json")).unwrap()).unwrap();
+    assert_eq!(
+        summary["samples"].as_array().unwrap().len() as u64,
+        r["samples"].as_u64().unwrap(),
+        "{summary}"
+    );
+    assert!(r["samples"].as_u64().unwrap() >= 10, "{r}");
+    assert!(r["worst"].as_f64().unwrap() <= 1e-5, "{model}: {r}");
+}
+
+/// A model without its metadata, a missing model, a missing library: each its sentence and
+/// exit code 2, no panic.
+fn infer_refuses_what_it_cannot_run(python: &Path, env: &TestEnv, onnx: &Path) {
+    let library = onnxruntime_library(python);
+    let bare = env.dir.join("bare.onnx");
+    run_python(
+        python,
+        "import onnx, sys\nm = onnx.load(sys.argv[1])\ndel m.metadata_props[:]\nonnx.save(m, sys.argv[2])",
+        &[&onnx.display().to_string(), &bare.display().to_string()],
+    );
+    let cases: [(&Path, &Path, &str); 3] = [
+        (&bare, &library, "has no metadata \"focusd.model_id\""),
+        (
+            Path::new("/nonexistent/model.onnx"),
+            &library,
+            "no such file",
+        ),
+        (
+            onnx,
+            Path::new("/nonexistent/libonnxruntime.so"),
+            "cannot load ONNX Runtime from /nonexistent/libonnxruntime.so",
+        ),
+    ];
+    for (model, lib, want) in cases {
+        let out = Command::new(bin("focus-infer"))
+            .arg("--model")
+            .arg(model)
+            .arg("check")
+            .env("ORT_DYLIB_PATH", lib)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{want}: {err}");
+        assert!(err.contains(want), "{want}: {err}");
+        assert!(!err.contains("panicked"), "{err}");
     }
 }

@@ -19,6 +19,7 @@ mod dataset;
 mod depth_sensor;
 mod dff;
 pub mod edit;
+mod infer;
 mod publish;
 mod register;
 mod sim;
@@ -32,6 +33,7 @@ pub use camera::{CameraBackend, CameraConfig, LensConfig};
 pub use dataset::DatasetConfig;
 pub use depth_sensor::{DepthBackend, DepthSensorConfig, DeviceLogLevel, PoseConfig};
 pub use dff::{DffConfig, FocusMeasure, STEP_PX, WINDOW_PX};
+pub use infer::{ExecutionProvider, InferConfig};
 pub use publish::PublishConfig;
 pub use register::{PoseKeys, RegisterConfig};
 pub use sim::{LensPreset, RgbdSceneConfig, SimConfig, SimScene};
@@ -124,6 +126,8 @@ pub struct Config {
     pub register: RegisterConfig,
     /// Dataset writer.
     pub dataset: DatasetConfig,
+    /// ONNX Runtime inference consumer.
+    pub infer: InferConfig,
 }
 
 /// Where a loaded configuration came from.
@@ -255,6 +259,7 @@ impl Config {
         self.dff.validate()?;
         self.register.validate()?;
         self.dataset.validate()?;
+        self.infer.validate()?;
         if let Some(l) = &self.camera.lens {
             if l.control_min == l.control_max {
                 return invalid(
@@ -350,6 +355,9 @@ mod tests {
             ("[register]\nmin-support = 0.0\n", "register.min-support"),
             ("[dataset]\ncapture = \"a b\"\n", "dataset.capture"),
             ("[dataset]\nshard-max-samples = 0\n", "dataset.shard-max-samples"),
+            ("[infer]\nintra-threads = 0\n", "infer.intra-threads"),
+            ("[infer]\nexecution-providers = []\n", "infer.execution-providers"),
+            ("[infer]\nexecution-providers = [\"gpu\"]\n", "`infer.execution-providers`"),
             (
                 "[register.webcam-from-kinect]\ntranslation-m = [0.0, 0.05, 0.0]\n",
                 "exactly one of quaternion",

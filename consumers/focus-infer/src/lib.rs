@@ -1,0 +1,7 @@
+//! The inference consumer's library (the binary is `src/main.rs`): finding and loading ONNX
+//! Runtime and an exported model ([`runtime`]), the model's facts and the stream check
+//! ([`model`], free of ONNX Runtime).
+#![forbid(unsafe_code)]
+
+pub mod model;
+pub mod runtime;

@@ -1,0 +1,324 @@
+//! `focus-infer`: an exported depth network (`python -m focusd_training export`) run by ONNX
+//! Runtime.
+//!
+//! * `focus-infer check`: loads the library and the model of `[infer]` and prints what the
+//!   model says about itself (id, slices, selection, sizes, distances, outputs);
+//! * `focus-infer offline DATASET… --out DIR`: runs the model on every sample of a dataset's
+//!   split (the samples' own model-input slices and in-focus distances) and writes, per sample,
+//!   `KEY.depth.npy` (and `KEY.confidence.npy`) at the output grid, plus `offline.json` with
+//!   each sample's error against its registered depth and the inference time.
+//!
+//! The library comes from `[infer] onnxruntime`, else `$ORT_DYLIB_PATH`, else next to the
+//! binary. Exit codes are `focusd_node::process`'s: 2 for a missing or unloadable library, a
+//! model that cannot be opened or lacks its metadata, or a stream it does not fit.
+#![forbid(unsafe_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::{anyhow, Context};
+use clap::{Parser, Subcommand};
+use focus_dataset::read::{DatasetReader, ShardSample, SplitChoice};
+use focus_infer::runtime::{Model, Runtime};
+use focusd_core::config::Config;
+use focusd_core::depthmap::score;
+use focusd_node::process::{self, Exit, Failure, OrExit};
+use focusd_record::files::{check_output_dir, create_private_dir, write_private};
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "focus-infer",
+    version,
+    about = "Depth from an exported network run by ONNX Runtime on focusd's stacks"
+)]
+struct Cli {
+    /// Configuration file; without it, /etc/focusd/focusd.toml if present, else defaults.
+    #[arg(long, short, global = true)]
+    config: Option<PathBuf>,
+    /// Override infer.model.
+    #[arg(long, global = true)]
+    model: Option<PathBuf>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+/// Which captures of a dataset.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum Split {
+    /// The manifest's test captures.
+    Test,
+    /// Its training captures.
+    Train,
+    /// Every capture.
+    All,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Load ONNX Runtime and the model, check the model's metadata and shapes, print them.
+    Check,
+    /// Run the model on a dataset's samples; write depth (and confidence) per sample and
+    /// offline.json under --out.
+    Offline {
+        /// Dataset directories (from focus-dataset or focusctl collect).
+        #[arg(required = true)]
+        datasets: Vec<PathBuf>,
+        /// Which captures.
+        #[arg(long, value_enum, default_value_t = Split::Test)]
+        split: Split,
+        /// Output directory: one directory per dataset, named like it.
+        #[arg(long, short)]
+        out: PathBuf,
+    },
+}
+
+fn open(cfg: &Config, model: Option<&Path>) -> Result<Model, Failure> {
+    let rt = Runtime::load(cfg.infer.onnxruntime.as_deref()).or_exit(Exit::Config)?;
+    tracing::info!(library = %rt.library.display(), origin = %rt.origin, "ONNX Runtime loaded");
+    let path = model.unwrap_or(&cfg.infer.model);
+    let threads = cfg.infer.intra_threads as usize;
+    let m = rt.open(path, threads).or_exit(Exit::Config)?;
+    if cfg
+        .infer
+        .execution_providers
+        .iter()
+        .any(|p| *p != focusd_core::config::ExecutionProvider::Cpu)
+    {
+        tracing::warn!(
+            "infer.execution-providers asks for {:?}; this focus-infer registers the CPU only, \
+             so it runs there",
+            cfg.infer.execution_providers
+        );
+    }
+    Ok(m)
+}
+
+fn check(cfg: &Config, model: Option<&Path>) -> Result<(), Failure> {
+    let m = open(cfg, model)?;
+    let f = &m.facts;
+    println!("model {} ({})", f.model_id, f.model);
+    println!("slices: {:?}, selection {:?}", f.slices, f.selection);
+    println!(
+        "input {}x{}, output {}x{}, distances {}, confidence {}",
+        f.input.0,
+        f.input.1,
+        f.output.0,
+        f.output.1,
+        if f.takes_distances { "in" } else { "ignored" },
+        if f.gives_confidence { "out" } else { "none" }
+    );
+    Ok(())
+}
+
+/// What `offline.json` says of one sample.
+#[derive(Debug, serde::Serialize)]
+struct SampleResult {
+    key: String,
+    capture: String,
+    /// Against the sample's registered depth: mean relative error over its valid cells.
+    abs_rel_out: Option<f64>,
+    /// The model alone, milliseconds.
+    infer_millis: f64,
+}
+
+#[derive(Debug, serde::Serialize)]
+struct DatasetResult {
+    dataset: PathBuf,
+    split: &'static str,
+    model_id: String,
+    output: [usize; 2],
+    samples: Vec<SampleResult>,
+}
+
+/// The model's input of one sample: the selected slices as float32 `[n, 3, h, w]` / 255 and
+/// their in-focus distances.
+fn inputs(model: &Model, sample: &ShardSample) -> anyhow::Result<(Vec<f32>, Vec<f32>)> {
+    let (n, h, w, bytes) = sample.model_stack()?;
+    let (mw, mh) = model.facts.input;
+    anyhow::ensure!(
+        (w, h) == (mw, mh),
+        "its slices are {w}×{h}, the model {} takes {mw}×{mh}: make the dataset with \
+         [register] input-width/input-height of the model",
+        model.facts.model_id
+    );
+    let distances: Vec<Option<f64>> =
+        serde_json::from_value(sample.meta["focus_distances_m"].clone())
+            .context("json field \"focus_distances_m\"")?;
+    // null is infinity; writers before it was fixed wrote 0 for it.
+    let distances: Vec<Option<f64>> = distances
+        .into_iter()
+        .map(|d| d.filter(|&v| v > 0.0))
+        .collect();
+    anyhow::ensure!(
+        distances.len() == n,
+        "{n} slices but {} focus distances",
+        distances.len()
+    );
+    model.facts.check_stream(n, &distances)?;
+    let sel = model.facts.selected(n);
+    let mut out = Vec::with_capacity(sel.len() * 3 * h * w);
+    for i in sel.clone() {
+        let slice = &bytes[i * h * w * 3..(i + 1) * h * w * 3];
+        for c in 0..3 {
+            out.extend(
+                slice
+                    .iter()
+                    .skip(c)
+                    .step_by(3)
+                    .map(|&v| f32::from(v) / 255.0),
+            );
+        }
+    }
+    #[expect(clippy::cast_possible_truncation, reason = "distances in metres")]
+    let dist = distances[sel]
+        .iter()
+        .map(|d| d.map_or(f32::INFINITY, |v| v as f32))
+        .collect();
+    Ok((out, dist))
+}
+
+fn offline(
+    cfg: &Config,
+    model: Option<&Path>,
+    datasets: &[PathBuf],
+    split: SplitChoice,
+    out: &Path,
+) -> Result<(), Failure> {
+    let mut m = open(cfg, model)?;
+    for ds in datasets {
+        let reader = DatasetReader::open(ds, split).or_exit(Exit::Config)?;
+        let name = ds
+            .canonicalize()
+            .ok()
+            .and_then(|p| p.file_name().map(std::borrow::ToOwned::to_owned))
+            .ok_or_else(|| anyhow!("{} names no directory", ds.display()))
+            .or_exit(Exit::Config)?;
+        let dest = out.join(name);
+        check_output_dir(&dest)
+            .map_err(|e| anyhow!("{} {}", dest.display(), e.0))
+            .or_exit(Exit::Config)?;
+        create_private_dir(&dest)
+            .with_context(|| format!("cannot create {}", dest.display()))
+            .or_exit(Exit::Runtime)?;
+        let (ow, oh) = m.facts.output;
+        let mut result = DatasetResult {
+            dataset: ds.clone(),
+            split: match split {
+                SplitChoice::Test => "test",
+                SplitChoice::Train => "train",
+                SplitChoice::All => "all",
+            },
+            model_id: m.facts.model_id.clone(),
+            output: [ow, oh],
+            samples: Vec::new(),
+        };
+        let mut failure = None;
+        let walk = reader.for_each(|s| {
+            match one(&mut m, &s, &dest) {
+                Ok(r) => result.samples.push(r),
+                Err(f) => {
+                    failure = Some(f);
+                    anyhow::bail!("stopped");
+                }
+            }
+            Ok(())
+        });
+        if let Some(f) = failure {
+            return Err(f);
+        }
+        walk.with_context(|| format!("cannot read the dataset {}", ds.display()))
+            .or_exit(Exit::Config)?;
+        let json = serde_json::to_vec_pretty(&result)
+            .context("offline.json")
+            .or_exit(Exit::Runtime)?;
+        let summary = dest.join("offline.json");
+        write_private(&summary, &json)
+            .with_context(|| format!("cannot write {}", summary.display()))
+            .or_exit(Exit::Runtime)?;
+        println!(
+            "{}: {} samples ({} split) → {}",
+            ds.display(),
+            result.samples.len(),
+            result.split,
+            summary.display()
+        );
+    }
+    Ok(())
+}
+
+fn one(model: &mut Model, sample: &ShardSample, dest: &Path) -> Result<SampleResult, Failure> {
+    let bad = |e: anyhow::Error| {
+        Failure::new(
+            Exit::Config,
+            e.context(format!("{}: sample {}", sample.shard, sample.key)),
+        )
+    };
+    let (stack, distances) = inputs(model, sample).map_err(bad)?;
+    let started = std::time::Instant::now();
+    let inferred = model
+        .run(&stack, &distances)
+        .map_err(|e| Failure::new(Exit::Runtime, e))?;
+    let infer_millis = started.elapsed().as_secs_f64() * 1e3;
+    let (ow, oh) = model.facts.output;
+    let truth = sample.f32_2d("depth.npy").map_err(bad)?;
+    let mask = sample.u8_2d("mask.npy").map_err(bad)?;
+    let abs_rel_out = match (truth, mask) {
+        (Some((th, tw, truth)), Some((_, _, mask)))
+            if (tw, th) == (ow, oh) && mask.len() == truth.len() =>
+        {
+            let t: Vec<f32> = truth
+                .iter()
+                .zip(&mask)
+                .map(|(&d, &v)| if v > 0 { d } else { 0.0 })
+                .collect();
+            Some(score(&inferred.depth_m, None, 0.0, &t).abs_rel).filter(|a| a.is_finite())
+        }
+        _ => None,
+    };
+    let mut files = vec![(
+        "depth.npy",
+        focusd_record::npy::to_bytes(ow, oh, &inferred.depth_m),
+    )];
+    if let Some(c) = &inferred.confidence {
+        files.push(("confidence.npy", focusd_record::npy::to_bytes(ow, oh, c)));
+    }
+    for (suffix, bytes) in files {
+        let p = dest.join(format!("{}.{suffix}", sample.key));
+        write_private(&p, &bytes)
+            .with_context(|| format!("cannot write {}", p.display()))
+            .or_exit(Exit::Runtime)?;
+    }
+    Ok(SampleResult {
+        key: sample.key.clone(),
+        capture: sample.capture.clone(),
+        abs_rel_out,
+        infer_millis,
+    })
+}
+
+fn main_inner(cli: &Cli) -> Result<(), Failure> {
+    let cfg = process::load_config(cli.config.as_deref(), None)?;
+    match &cli.command {
+        Command::Check => check(&cfg, cli.model.as_deref()),
+        Command::Offline {
+            datasets,
+            split,
+            out,
+        } => offline(
+            &cfg,
+            cli.model.as_deref(),
+            datasets,
+            match split {
+                Split::Test => SplitChoice::Test,
+                Split::Train => SplitChoice::Train,
+                Split::All => SplitChoice::All,
+            },
+            out,
+        ),
+    }
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    process::main("info", || main_inner(&cli))
+}
