@@ -13,8 +13,8 @@ use sha2::{Digest, Sha256};
 
 use crate::shards::{hex, Manifest, ShardEntry};
 
-/// Which captures of a dataset to read.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+/// Which captures of a dataset to read (also a command-line value: `test`, `train`, `all`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
 pub enum SplitChoice {
     /// The manifest's test captures.
     #[default]
@@ -60,6 +60,27 @@ pub struct RawSlices {
     pub height: u32,
     /// The slices, dense and one after another.
     pub bytes: Vec<u8>,
+}
+
+impl SplitChoice {
+    /// Its name, as the command line spells it.
+    #[must_use]
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Test => "test",
+            Self::Train => "train",
+            Self::All => "all",
+        }
+    }
+}
+
+/// Why [`DatasetReader::visit`] stopped.
+#[derive(Debug)]
+pub enum Visit<E> {
+    /// The dataset could not be read (a shard missing, corrupt or malformed).
+    Read(anyhow::Error),
+    /// The visitor failed.
+    Visitor(E),
 }
 
 impl DatasetReader {
@@ -120,6 +141,29 @@ impl DatasetReader {
             }
         }
         Ok(())
+    }
+
+    /// [`DatasetReader::for_each`] with a visitor of its own error type, kept apart from the
+    /// reader's.
+    ///
+    /// # Errors
+    /// [`Visit::Read`] or [`Visit::Visitor`].
+    pub fn visit<E>(
+        &self,
+        mut f: impl FnMut(ShardSample) -> Result<(), E>,
+    ) -> Result<(), Visit<E>> {
+        let mut failed = None;
+        let walk = self.for_each(|s| {
+            f(s).map_err(|e| {
+                failed = Some(e);
+                anyhow!("the visitor failed")
+            })
+        });
+        match (failed, walk) {
+            (Some(e), _) => Err(Visit::Visitor(e)),
+            (None, Err(e)) => Err(Visit::Read(e)),
+            (None, Ok(())) => Ok(()),
+        }
     }
 
     fn read_checked(&self, entry: &ShardEntry) -> Result<Vec<u8>> {

@@ -82,8 +82,8 @@ enum Command {
         #[arg(required = true)]
         records: Vec<PathBuf>,
         /// Which captures of a dataset.
-        #[arg(long, value_enum, default_value_t = Split::Test)]
-        split: Split,
+        #[arg(long, value_enum, default_value_t = SplitChoice::Test)]
+        split: SplitChoice,
         /// Output directory: one record per input, named like it.
         #[arg(long, short)]
         out: PathBuf,
@@ -103,17 +103,6 @@ enum Command {
         #[arg(long, default_value_t = 120)]
         timeout_s: u64,
     },
-}
-
-/// Which captures of a dataset `offline` runs on.
-#[derive(Debug, Clone, Copy, clap::ValueEnum)]
-enum Split {
-    /// The manifest's test captures.
-    Test,
-    /// Its training captures.
-    Train,
-    /// Every capture.
-    All,
 }
 
 /// Longest wait a calibration accepts, seconds.
@@ -184,11 +173,7 @@ fn main_inner(cli: &Cli) -> Result<(), Failure> {
                 records: records.clone(),
                 out: out.clone(),
                 method: cli.method.clone(),
-                split: match split {
-                    Split::Test => SplitChoice::Test,
-                    Split::Train => SplitChoice::Train,
-                    Split::All => SplitChoice::All,
-                },
+                split: *split,
             },
         ),
         Some(Command::CalibrateBreathing {

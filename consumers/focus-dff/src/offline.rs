@@ -19,14 +19,16 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::{anyhow, Context};
-use focus_dataset::read::{DatasetReader, RawSlices, ShardSample, SplitChoice};
+use focus_dataset::read::{DatasetReader, RawSlices, ShardSample, SplitChoice, Visit};
 use focusd_core::config::Config;
 use focusd_core::depthmap::{score, score_where};
 use focusd_core::geometry::Intrinsics;
 use focusd_core::sample::{downsample_valid, Crop};
 use focusd_dff::{DepthFromFocus, DffParams, FocalStack};
 use focusd_node::process::{Exit, Failure, OrExit};
-use focusd_record::files::{check_output_dir, create_private_dir, save_png_private, write_private};
+use focusd_record::files::{
+    check_output_dir, create_private_dir, save_png_private, write_json_private, write_private,
+};
 use focusd_record::{pictures, DepthMap, LensRecord, Record};
 
 use crate::common;
@@ -266,14 +268,6 @@ struct DatasetResult {
     without_raw_stack: u64,
 }
 
-fn split_name(s: SplitChoice) -> &'static str {
-    match s {
-        SplitChoice::Test => "test",
-        SplitChoice::Train => "train",
-        SplitChoice::All => "all",
-    }
-}
-
 /// Runs every sample of a dataset's split; see the module documentation for what lands in
 /// `dest`.
 fn dataset(
@@ -292,34 +286,31 @@ fn dataset(
         .or_exit(Exit::Runtime)?;
     let mut result = DatasetResult {
         dataset: path.to_owned(),
-        split: split_name(opts.split),
+        split: opts.split.name(),
         method: opts.method.clone(),
         output: None,
         samples: Vec::new(),
         without_raw_stack: 0,
     };
     let clean = cfg.register.clean_params();
-    // Errors inside the walk: a bad sample is the input's fault, a failed write the machine's.
-    let mut failure: Option<Failure> = None;
-    let walk = reader.for_each(|s| {
-        match one_sample(&s, dest, &clean, (params, &mut *slot)) {
-            Ok(Some((r, out))) => {
-                result.output = Some(out);
-                result.samples.push(r);
+    reader
+        .visit(|s| {
+            match one_sample(&s, dest, &clean, (params, &mut *slot))? {
+                Some((r, out)) => {
+                    result.output = Some(out);
+                    result.samples.push(r);
+                }
+                None => result.without_raw_stack += 1,
             }
-            Ok(None) => result.without_raw_stack += 1,
-            Err(f) => {
-                failure = Some(f);
-                anyhow::bail!("stopped");
-            }
-        }
-        Ok(())
-    });
-    if let Some(f) = failure {
-        return Err(f);
-    }
-    walk.with_context(|| format!("cannot read the dataset {}", path.display()))
-        .or_exit(Exit::Config)?;
+            Ok(())
+        })
+        .map_err(|v| match v {
+            Visit::Read(e) => Failure::new(
+                Exit::Config,
+                e.context(format!("cannot read the dataset {}", path.display())),
+            ),
+            Visit::Visitor(f) => f,
+        })?;
     if result.samples.is_empty() {
         return Err(Failure::new(
             Exit::Config,
@@ -340,11 +331,8 @@ fn dataset(
             path.display()
         );
     }
-    let json = serde_json::to_vec_pretty(&result)
-        .context("offline.json")
-        .or_exit(Exit::Runtime)?;
     let summary = dest.join("offline.json");
-    write_private(&summary, &json)
+    write_json_private(&summary, &result)
         .with_context(|| format!("cannot write {}", summary.display()))
         .or_exit(Exit::Runtime)?;
     println!(

@@ -18,12 +18,14 @@ use std::process::ExitCode;
 
 use anyhow::{anyhow, Context};
 use clap::{Parser, Subcommand};
-use focus_dataset::read::{DatasetReader, ShardSample, SplitChoice};
+use focus_dataset::read::{DatasetReader, ShardSample, SplitChoice, Visit};
 use focus_infer::runtime::{Model, Runtime};
 use focusd_core::config::Config;
 use focusd_core::depthmap::score;
 use focusd_node::process::{self, Exit, Failure, OrExit};
-use focusd_record::files::{check_output_dir, create_private_dir, write_private};
+use focusd_record::files::{
+    check_output_dir, create_private_dir, write_json_private, write_private,
+};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -42,17 +44,6 @@ struct Cli {
     command: Command,
 }
 
-/// Which captures of a dataset.
-#[derive(Debug, Clone, Copy, clap::ValueEnum)]
-enum Split {
-    /// The manifest's test captures.
-    Test,
-    /// Its training captures.
-    Train,
-    /// Every capture.
-    All,
-}
-
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Load ONNX Runtime and the model, check the model's metadata and shapes, print them.
@@ -64,8 +55,8 @@ enum Command {
         #[arg(required = true)]
         datasets: Vec<PathBuf>,
         /// Which captures.
-        #[arg(long, value_enum, default_value_t = Split::Test)]
-        split: Split,
+        #[arg(long, value_enum, default_value_t = SplitChoice::Test)]
+        split: SplitChoice,
         /// Output directory: one directory per dataset, named like it.
         #[arg(long, short)]
         out: PathBuf,
@@ -203,36 +194,25 @@ fn offline(
         let (ow, oh) = m.facts.output;
         let mut result = DatasetResult {
             dataset: ds.clone(),
-            split: match split {
-                SplitChoice::Test => "test",
-                SplitChoice::Train => "train",
-                SplitChoice::All => "all",
-            },
+            split: split.name(),
             model_id: m.facts.model_id.clone(),
             output: [ow, oh],
             samples: Vec::new(),
         };
-        let mut failure = None;
-        let walk = reader.for_each(|s| {
-            match one(&mut m, &s, &dest) {
-                Ok(r) => result.samples.push(r),
-                Err(f) => {
-                    failure = Some(f);
-                    anyhow::bail!("stopped");
-                }
-            }
-            Ok(())
-        });
-        if let Some(f) = failure {
-            return Err(f);
-        }
-        walk.with_context(|| format!("cannot read the dataset {}", ds.display()))
-            .or_exit(Exit::Config)?;
-        let json = serde_json::to_vec_pretty(&result)
-            .context("offline.json")
-            .or_exit(Exit::Runtime)?;
+        reader
+            .visit(|s| {
+                result.samples.push(one(&mut m, &s, &dest)?);
+                Ok(())
+            })
+            .map_err(|v| match v {
+                Visit::Read(e) => Failure::new(
+                    Exit::Config,
+                    e.context(format!("cannot read the dataset {}", ds.display())),
+                ),
+                Visit::Visitor(f) => f,
+            })?;
         let summary = dest.join("offline.json");
-        write_private(&summary, &json)
+        write_json_private(&summary, &result)
             .with_context(|| format!("cannot write {}", summary.display()))
             .or_exit(Exit::Runtime)?;
         println!(
@@ -304,17 +284,7 @@ fn main_inner(cli: &Cli) -> Result<(), Failure> {
             datasets,
             split,
             out,
-        } => offline(
-            &cfg,
-            cli.model.as_deref(),
-            datasets,
-            match split {
-                Split::Test => SplitChoice::Test,
-                Split::Train => SplitChoice::Train,
-                Split::All => SplitChoice::All,
-            },
-            out,
-        ),
+        } => offline(&cfg, cli.model.as_deref(), datasets, *split, out),
     }
 }
 

@@ -134,3 +134,12 @@ pub fn png_bytes(img: &RgbImage) -> Result<Vec<u8>, image::ImageError> {
 pub fn save_png_private(img: &RgbImage, path: &Path) -> Result<(), image::ImageError> {
     write_private(path, &png_bytes(img)?).map_err(image::ImageError::IoError)
 }
+
+/// Writes `value` as pretty JSON with mode 0600 (replacing the file atomically).
+///
+/// # Errors
+/// When it cannot be encoded or written.
+pub fn write_json_private(path: &Path, value: &impl serde::Serialize) -> std::io::Result<()> {
+    let json = serde_json::to_vec_pretty(value).map_err(std::io::Error::other)?;
+    write_private(path, &json)
+}

@@ -17,7 +17,7 @@ use std::time::{Duration, Instant};
 use focusd_node::ipc::create_node;
 use focusd_node::SampleSubscriber;
 use focusd_shm_schema::{SampleView, ServiceNames};
-use focusd_test_support::{bin, python_interpreter, repo_root, Proc, TestEnv};
+use focusd_test_support::{bin, python_interpreter, training_script, Proc, TestEnv};
 
 /// Checks `manifest.json` in `dir` the way a user's script would, with the standard library
 /// and numpy: every listed shard exists, has its SHA-256, opens as a tar and holds five members
@@ -89,18 +89,7 @@ print(json.dumps(out))
 /// Runs `script` on `dir` with `python` (the training package importable) and parses the
 /// JSON it prints.
 fn python_json(python: &Path, script: &str, dir: &Path) -> serde_json::Value {
-    let out = Command::new(python)
-        .args(["-c", script])
-        .arg(dir)
-        .env("PYTHONPATH", repo_root().join("training"))
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).unwrap()
+    serde_json::from_str(&training_script(python, script, &[dir.as_os_str()])).unwrap()
 }
 
 fn hex(bytes: impl IntoIterator<Item = u8>) -> String {

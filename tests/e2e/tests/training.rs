@@ -14,7 +14,7 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use focusd_test_support::{bin, repo_root, TestEnv};
+use focusd_test_support::{bin, repo_root, training_script, TestEnv};
 
 fn training_python() -> Option<PathBuf> {
     let p = std::env::var_os("FOCUSD_TRAINING_PYTHON").map(PathBuf::from);
@@ -186,18 +186,8 @@ fn onnxruntime_library(python: &Path) -> PathBuf {
 }
 
 fn run_python(python: &Path, script: &str, args: &[&str]) -> String {
-    let out = Command::new(python)
-        .args(["-c", script])
-        .args(args)
-        .env("PYTHONPATH", repo_root().join("training"))
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
+    let args: Vec<&std::ffi::OsStr> = args.iter().map(std::ffi::OsStr::new).collect();
+    training_script(python, script, &args)
 }
 
 /// Python onnxruntime on the inputs focus-infer builds from each sample (the selected slices

@@ -352,3 +352,24 @@ pub fn python_interpreter(test: &str, imports: &str) -> Option<PathBuf> {
     println!("SKIP {test}: {msg}");
     None
 }
+
+/// Runs `python -c script args…` with the training package importable (`PYTHONPATH=training`);
+/// its standard output.
+///
+/// # Panics
+/// When it cannot start or exits non-zero (with its standard error).
+#[must_use]
+pub fn training_script(python: &Path, script: &str, args: &[&std::ffi::OsStr]) -> String {
+    let out = Command::new(python)
+        .args(["-c", script])
+        .args(args)
+        .env("PYTHONPATH", repo_root().join("training"))
+        .output()
+        .unwrap_or_else(|e| panic!("cannot start {}: {e}", python.display()));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
