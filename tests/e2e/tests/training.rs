@@ -45,25 +45,15 @@ fn run(python: &Path, args: &[&str]) -> String {
     text
 }
 
-#[test]
-fn a_pipeline_dataset_trains_exports_with_parity_and_evaluates() {
-    let Some(python) = training_python() else {
-        return;
-    };
-    let env = TestEnv::new("training");
-    let cfg = env.dir.join("focusd.toml");
-    std::fs::write(
-        &cfg,
-        "[register]\ninput-width = 64\ninput-height = 64\noutput-width = 8\noutput-height = 8\n\
-         [dataset]\nshard-max-samples = 4\ntest-fraction = 0.34\nraw-stacks = true\n\
-         [publish]\nstats-interval-ms = 200\n",
-    )
-    .unwrap();
-    let data = env.dir.join("data");
+/// `focusctl collect` of `captures` × `samples` 5-slice stacks at 160×120 into `data`, with
+/// `config` as the configuration.
+fn collect(env: &TestEnv, config: &str, data: &Path, captures: &str, samples: &str) {
+    let cfg = data.with_extension("toml");
+    std::fs::write(&cfg, config).unwrap();
     let out = Command::new(bin("focusctl"))
         .args(["--config", &cfg.display().to_string(), "collect"])
-        .args(["--dir", &data.display().to_string(), "--captures", "3"])
-        .args(["--samples", "6", "--slices", "5", "--size", "160x120"])
+        .args(["--dir", &data.display().to_string(), "--captures", captures])
+        .args(["--samples", samples, "--slices", "5", "--size", "160x120"])
         .env("FOCUSD_IPC_ROOT", &env.ipc_root)
         .output()
         .unwrap();
@@ -72,6 +62,51 @@ fn a_pipeline_dataset_trains_exports_with_parity_and_evaluates() {
         "{}{}",
         String::from_utf8_lossy(&out.stdout),
         String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// The committed default model (`training/models/focus-volume.onnx`, trained on 16-slice
+/// stacks) runs in focus-infer on a pipeline dataset of another sweep (5 slices), equal to
+/// Python onnxruntime within 1e-5.
+#[test]
+fn the_default_model_runs_in_focus_infer_like_onnxruntime() {
+    let Some(python) = training_python() else {
+        return;
+    };
+    let env = TestEnv::new("default-model");
+    let data = env.dir.join("data");
+    collect(
+        &env,
+        "[dataset]\ntest-fraction = 0.0\n[publish]\nstats-interval-ms = 200\n",
+        &data,
+        "1",
+        "3",
+    );
+    let model = repo_root().join("training/models/focus-volume.onnx");
+    infer_matches_onnxruntime(
+        &python,
+        &env,
+        &model.display().to_string(),
+        &data.display().to_string(),
+        "default",
+    );
+}
+
+#[test]
+fn a_pipeline_dataset_trains_exports_with_parity_and_evaluates() {
+    let Some(python) = training_python() else {
+        return;
+    };
+    let env = TestEnv::new("training");
+    let data = env.dir.join("data");
+    collect(
+        &env,
+        "[register]\ninput-width = 64\ninput-height = 64\noutput-width = 8\noutput-height = 8\n\
+         [dataset]\nshard-max-samples = 4\ntest-fraction = 0.34\nraw-stacks = true\n\
+         [publish]\nstats-interval-ms = 200\n",
+        &data,
+        "3",
+        "6",
     );
     let m: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(data.join("manifest.json")).unwrap())
@@ -245,7 +280,7 @@ fn infer_matches_onnxruntime(python: &Path, env: &TestEnv, onnx: &str, data: &st
         r["samples"].as_u64().unwrap(),
         "{summary}"
     );
-    assert!(r["samples"].as_u64().unwrap() >= 10, "{r}");
+    assert!(r["samples"].as_u64().unwrap() >= 3, "{r}");
     assert!(r["worst"].as_f64().unwrap() <= 1e-5, "{model}: {r}");
 }
 
