@@ -54,6 +54,14 @@ class Classical:
     out: dict = field(default_factory=dict)
     #: wall-clock seconds of the whole `focus-dff offline` run
     seconds: float = 0.0
+    #: the temporary directory `run` made (removed by `cleanup`), None when given one
+    made: Optional[str] = None
+
+    def cleanup(self) -> None:
+        """Removes the temporary directory `run` made (full-resolution results are large)."""
+        if self.made:
+            shutil.rmtree(self.made, ignore_errors=True)
+            self.made = None
 
     def full(self, key: str) -> tuple[np.ndarray, np.ndarray]:
         """(depth_m, confidence) of one sample at full resolution."""
@@ -77,7 +85,8 @@ def run(data: str, split: str, binary: str, config: Optional[str] = None, work: 
     when not given) and loads its output-grid depth."""
     import time
 
-    work = work or tempfile.mkdtemp(prefix="focusd-classical-")
+    made = None if work else tempfile.mkdtemp(prefix="focusd-classical-")
+    work = work or made
     cmd = [binary]
     if config:
         cmd += ["--config", config]
@@ -86,10 +95,12 @@ def run(data: str, split: str, binary: str, config: Optional[str] = None, work: 
     p = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     seconds = time.monotonic() - started
     if p.returncode != 0:
+        if made:
+            shutil.rmtree(made, ignore_errors=True)
         tail = (p.stderr or p.stdout).strip().splitlines()[-3:]
         raise ClassicalError(f"{' '.join(cmd)} exited {p.returncode}: " + " | ".join(tail))
     directory = os.path.join(work, os.path.basename(os.path.normpath(data)))
     with open(os.path.join(directory, "offline.json")) as f:
         summary = json.load(f)
     out = {s["key"]: np.load(os.path.join(directory, f"{s['key']}.depth_out.npy")) for s in summary["samples"]}
-    return Classical(directory, summary, out, seconds)
+    return Classical(directory, summary, out, seconds, made)

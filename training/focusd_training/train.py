@@ -213,6 +213,15 @@ def table_row(name: str, run: str, r: dict, extra: str = "") -> str:
 
 
 def evaluate(args) -> int:
+    dff_holder: list = []
+    try:
+        return _evaluate(args, dff_holder)
+    finally:
+        for d in dff_holder:
+            d.cleanup()
+
+
+def _evaluate(args, dff_holder: list) -> int:
     from . import classical
 
     dev = device_of(args.device)
@@ -241,6 +250,7 @@ def evaluate(args) -> int:
     else:
         try:
             dff = classical.run(args.data, args.split, classical.find_focus_dff(args.focus_dff), args.dff_config)
+            dff_holder.append(dff)
         except classical.ClassicalError as e:
             raise SystemExit(f"classical depth from focus: {e} (or pass --classical off)")
     dff_valid = {k: (v > 0) & np.isfinite(v) for k, v in dff.out.items()} if dff else {}
