@@ -252,17 +252,19 @@ impl ShardSample {
         self.members.get(suffix).map(Vec::as_slice)
     }
 
-    /// A 2-D float32 member as `(height, width, values)`, `None` when the sample has none.
-    ///
-    /// # Errors
-    /// When it is not a 2-D float32 `.npy`.
-    pub fn f32_2d(&self, suffix: &str) -> Result<Option<(usize, usize, Vec<f32>)>> {
-        let Some(b) = self.member(suffix) else {
+    /// A 2-D member of element type `T` as `(height, width, values)`, `None` when the sample
+    /// has none.
+    fn array_2d<T: ndarray_npy::ReadableElement>(
+        &self,
+        suffix: &str,
+        what: &str,
+    ) -> Result<Option<(usize, usize, Vec<T>)>> {
+        let Some(bytes) = self.member(suffix) else {
             return Ok(None);
         };
-        let a = ndarray::Array2::<f32>::read_npy(b).with_context(|| {
+        let a = ndarray::Array2::<T>::read_npy(bytes).with_context(|| {
             format!(
-                "{}: {}.{suffix} is not a 2-D float32 .npy",
+                "{}: {}.{suffix} is not a 2-D {what} .npy",
                 self.shard, self.key
             )
         })?;
@@ -270,22 +272,61 @@ impl ShardSample {
         Ok(Some((h, w, a.into_raw_vec_and_offset().0)))
     }
 
+    /// A 2-D float32 member as `(height, width, values)`, `None` when the sample has none.
+    ///
+    /// # Errors
+    /// When it is not a 2-D float32 `.npy`.
+    pub fn f32_2d(&self, suffix: &str) -> Result<Option<(usize, usize, Vec<f32>)>> {
+        self.array_2d(suffix, "float32")
+    }
+
     /// A 2-D uint8 member as `(height, width, values)`, `None` when the sample has none.
     ///
     /// # Errors
     /// When it is not a 2-D uint8 `.npy`.
     pub fn u8_2d(&self, suffix: &str) -> Result<Option<(usize, usize, Vec<u8>)>> {
-        let Some(b) = self.member(suffix) else {
-            return Ok(None);
-        };
-        let a = ndarray::Array2::<u8>::read_npy(b).with_context(|| {
-            format!(
-                "{}: {}.{suffix} is not a 2-D uint8 .npy",
-                self.shard, self.key
-            )
-        })?;
-        let (h, w) = a.dim();
-        Ok(Some((h, w, a.into_raw_vec_and_offset().0)))
+        self.array_2d(suffix, "uint8")
+    }
+
+    /// The registered depth at the output grid (`depth.npy`) with the cells `mask.npy` marks
+    /// invalid set to 0, as `(height, width, values)`: what a method's output is scored against.
+    ///
+    /// # Errors
+    /// When either member is missing or malformed, or their sizes differ.
+    pub fn registered_depth(&self) -> Result<(usize, usize, Vec<f32>)> {
+        let missing = |m: &str| anyhow!("{}: sample {} has no {m}", self.shard, self.key);
+        let (h, w, mut depth) = self
+            .f32_2d("depth.npy")?
+            .ok_or_else(|| missing("depth.npy"))?;
+        let (mh, mw, mask) = self.u8_2d("mask.npy")?.ok_or_else(|| missing("mask.npy"))?;
+        ensure!(
+            (mh, mw) == (h, w),
+            "{}: sample {}'s mask is {mw}×{mh}, its depth {w}×{h}",
+            self.shard,
+            self.key
+        );
+        for (d, &m) in depth.iter_mut().zip(&mask) {
+            if m == 0 {
+                *d = 0.0;
+            }
+        }
+        Ok((h, w, depth))
+    }
+
+    /// Each slice's in-focus distance, metres (`None`: at infinity; JSON null, or 0 from
+    /// writers before infinity was written as null — no slice is in focus at 0 m).
+    ///
+    /// # Errors
+    /// When the JSON field is missing or not a list of numbers and nulls.
+    pub fn focus_distances_m(&self) -> Result<Vec<Option<f64>>> {
+        let d: Vec<Option<f64>> = serde_json::from_value(self.meta["focus_distances_m"].clone())
+            .with_context(|| {
+                format!(
+                    "{}: sample {}'s json field \"focus_distances_m\"",
+                    self.shard, self.key
+                )
+            })?;
+        Ok(d.into_iter().map(|x| x.filter(|&v| v > 0.0)).collect())
     }
 
     /// The slices at the model input (`stack.npy`, uint8 `[N, H, W, 3]`) as
@@ -381,9 +422,11 @@ mod tests {
         let mut m = Manifest::new(0.5, 0);
         let mut w = ShardWriter::create(dir, 0).expect("shard");
         for (i, cap) in ["a", "b", "a"].iter().enumerate() {
-            let meta = serde_json::json!({"capture": cap, "raw": {"format": "RGB3"}});
+            let meta = serde_json::json!({"capture": cap, "raw": {"format": "RGB3"},
+                                          "focus_distances_m": [null, 0.0, 1.5]});
             let raw = ndarray::Array4::<u8>::from_elem((3, 2, 4, 3), u8::try_from(i).unwrap());
             let depth = ndarray::Array2::<f32>::from_elem((2, 2), 1.5);
+            let mask = ndarray::Array2::<u8>::from_shape_vec((2, 2), vec![1, 0, 1, 1]).unwrap();
             w.append(
                 &format!("k{i}"),
                 cap,
@@ -391,6 +434,7 @@ mod tests {
                     ("json", serde_json::to_vec(&meta).unwrap()),
                     ("raw.npy", npy(&raw)),
                     ("depth.npy", npy(&depth)),
+                    ("mask.npy", npy(&mask)),
                 ],
             )
             .expect("append");
@@ -424,6 +468,8 @@ mod tests {
             let (h, w, d) = s.f32_2d("depth.npy")?.expect("depth");
             assert_eq!((h, w), (2, 2));
             assert!(d.iter().all(|&z| (z - 1.5).abs() < 1e-6));
+            assert_eq!(s.registered_depth()?.2, vec![1.5, 0.0, 1.5, 1.5]);
+            assert_eq!(s.focus_distances_m()?, vec![None, None, Some(1.5)]);
             keys.push((s.key.clone(), raw.bytes[0]));
             Ok(())
         })

@@ -21,7 +21,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{anyhow, Context};
 use focus_dataset::read::{DatasetReader, RawSlices, ShardSample, SplitChoice, Visit};
 use focusd_core::config::Config;
-use focusd_core::depthmap::{score, score_where};
+use focusd_core::depthmap::score;
 use focusd_core::geometry::Intrinsics;
 use focusd_core::sample::{downsample_valid, Crop};
 use focusd_dff::{DepthFromFocus, DffParams, FocalStack};
@@ -370,11 +370,7 @@ fn one_sample(
     };
     let (controls, lens, principal, crop) = stack_facts(sample, &raw).map_err(bad)?;
     let (width, height) = (raw.width, raw.height);
-    let (oh, ow, registered) = sample
-        .f32_2d("depth.npy")
-        .and_then(|d| d.ok_or_else(|| anyhow!("no depth.npy")))
-        .map_err(bad)?;
-    let mask = sample.u8_2d("mask.npy").map_err(bad)?;
+    let (oh, ow, registered) = sample.registered_depth().map_err(bad)?;
     let truth = sample.f32_2d("raw_ground_truth.npy").map_err(bad)?;
     let stack = FocalStack::with_format(
         &raw.bytes,
@@ -414,15 +410,7 @@ fn one_sample(
         &mut out,
         &mut support,
     );
-    let masked: Vec<f32> = match &mask {
-        Some((_, _, m)) if m.len() == registered.len() => registered
-            .iter()
-            .zip(m)
-            .map(|(&d, &k)| if k > 0 { d } else { 0.0 })
-            .collect(),
-        _ => registered.clone(),
-    };
-    let abs_rel_out = score_where(&out, None, 0.0, &masked, |_| true).abs_rel;
+    let abs_rel_out = score(&out, None, 0.0, &registered).abs_rel;
     write_results(
         dest,
         &sample.key,

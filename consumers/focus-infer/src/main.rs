@@ -132,14 +132,7 @@ fn inputs(model: &Model, sample: &ShardSample) -> anyhow::Result<(Vec<f32>, Vec<
          [register] input-width/input-height of the model",
         model.facts.model_id
     );
-    let distances: Vec<Option<f64>> =
-        serde_json::from_value(sample.meta["focus_distances_m"].clone())
-            .context("json field \"focus_distances_m\"")?;
-    // null is infinity; writers before it was fixed wrote 0 for it.
-    let distances: Vec<Option<f64>> = distances
-        .into_iter()
-        .map(|d| d.filter(|&v| v > 0.0))
-        .collect();
+    let distances = sample.focus_distances_m()?;
     anyhow::ensure!(
         distances.len() == n,
         "{n} slices but {} focus distances",
@@ -240,21 +233,10 @@ fn one(model: &mut Model, sample: &ShardSample, dest: &Path) -> Result<SampleRes
         .map_err(|e| Failure::new(Exit::Runtime, e))?;
     let infer_millis = started.elapsed().as_secs_f64() * 1e3;
     let (ow, oh) = model.facts.output;
-    let truth = sample.f32_2d("depth.npy").map_err(bad)?;
-    let mask = sample.u8_2d("mask.npy").map_err(bad)?;
-    let abs_rel_out = match (truth, mask) {
-        (Some((th, tw, truth)), Some((_, _, mask)))
-            if (tw, th) == (ow, oh) && mask.len() == truth.len() =>
-        {
-            let t: Vec<f32> = truth
-                .iter()
-                .zip(&mask)
-                .map(|(&d, &v)| if v > 0 { d } else { 0.0 })
-                .collect();
-            Some(score(&inferred.depth_m, None, 0.0, &t).abs_rel).filter(|a| a.is_finite())
-        }
-        _ => None,
-    };
+    let (th, tw, truth) = sample.registered_depth().map_err(bad)?;
+    let abs_rel_out = ((tw, th) == (ow, oh))
+        .then(|| score(&inferred.depth_m, None, 0.0, &truth).abs_rel)
+        .filter(|a| a.is_finite());
     let mut files = vec![(
         "depth.npy",
         focusd_record::npy::to_bytes(ow, oh, &inferred.depth_m),
