@@ -12,7 +12,7 @@ import ctypes
 import sys
 import zlib
 
-LAYOUT_VERSION = 3
+LAYOUT_VERSION = 4
 STACK_MAGIC = int.from_bytes(b"FDST", "little")
 STATS_MAGIC = int.from_bytes(b"FDSS", "little")
 DEPTH_MAGIC = int.from_bytes(b"FDDP", "little")
@@ -179,6 +179,7 @@ class DepthHeader(_Named):
         ("layout_version", ctypes.c_uint32),
         ("source_sequence", ctypes.c_uint64),
         ("method", ctypes.c_uint8 * 16),
+        ("model_id", ctypes.c_uint8 * 32),
         ("width", ctypes.c_uint32),
         ("height", ctypes.c_uint32),
         ("flags", ctypes.c_uint32),
@@ -187,6 +188,7 @@ class DepthHeader(_Named):
         ("confidence", BlockRef),
         ("stack_sent_nanos", ctypes.c_uint64),
         ("stack_received_nanos", ctypes.c_uint64),
+        ("preprocessed_nanos", ctypes.c_uint64),
         ("computed_nanos", ctypes.c_uint64),
         ("published_nanos", ctypes.c_uint64),
         ("intrinsics", CameraIntrinsics),

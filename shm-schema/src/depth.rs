@@ -38,6 +38,9 @@ pub struct DepthHeader {
     pub source_sequence: u64,
     /// NUL-padded method name, e.g. `dff-sml` or `onnx`.
     pub method: [u8; 16],
+    /// NUL-padded id of the model that made the map (`focusd.model_id` of an exported
+    /// network: its name and a hash of its weights); empty for a classical method.
+    pub model_id: [u8; 32],
     /// Width, pixels.
     pub width: u32,
     /// Height, pixels.
@@ -55,7 +58,10 @@ pub struct DepthHeader {
     pub stack_sent_nanos: u64,
     /// When the producer received the stack.
     pub stack_received_nanos: u64,
-    /// When the depth map was computed.
+    /// When the stack was in the method's input form (a network's input tensor filled; for
+    /// depth from focus, when the computation started).
+    pub preprocessed_nanos: u64,
+    /// When the depth map was computed (a network: when inference returned).
     pub computed_nanos: u64,
     /// When this message was sent.
     pub published_nanos: u64,
@@ -157,6 +163,17 @@ impl DepthHeader {
     #[must_use]
     pub fn method(&self) -> String {
         read_fixed_str(&self.method)
+    }
+
+    /// The model id (empty for a classical method).
+    #[must_use]
+    pub fn model_id(&self) -> String {
+        read_fixed_str(&self.model_id)
+    }
+
+    /// Sets the model id; longer than 32 bytes is truncated at a character boundary.
+    pub fn set_model_id(&mut self, id: &str) {
+        self.model_id = fixed_str(id);
     }
 
     /// Checks magic, version, size and blocks against `payload_len`.

@@ -432,6 +432,7 @@ pub(crate) fn layout_table() -> String {
             layout_version,
             source_sequence,
             method,
+            model_id,
             width,
             height,
             flags,
@@ -440,6 +441,7 @@ pub(crate) fn layout_table() -> String {
             confidence,
             stack_sent_nanos,
             stack_received_nanos,
+            preprocessed_nanos,
             computed_nanos,
             published_nanos,
             intrinsics

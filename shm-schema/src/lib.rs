@@ -83,7 +83,9 @@ pub use stats::{StatEntry, StatsMessage, MAX_STAT_ENTRIES};
 /// 3: the depth block is a temporal median with its `depth_valid_frames` block, the device
 /// clock of its first and last frame in [`DepthMeta`], and [`FLAG_DEPTH_MISSING`]; the
 /// registered sample ([`SampleHeader`]).
-pub const LAYOUT_VERSION: u32 = 3;
+/// 4: [`DepthHeader::model_id`] and [`DepthHeader::preprocessed_nanos`] (a network's depth
+/// says which model made it, and when its input was ready).
+pub const LAYOUT_VERSION: u32 = 4;
 /// Magic of a [`StackHeader`]: `b"FDST"` little-endian.
 pub const STACK_MAGIC: u32 = u32::from_le_bytes(*b"FDST");
 /// Magic of a [`StatsMessage`]: `b"FDSS"`.

@@ -111,7 +111,7 @@ fn send_obstacles(
             &mut warn.bands,
             seq,
             &format!(
-                "dff.bands = {bands_wanted} is more than a {width}-pixel-wide stack has \
+                "obstacles.bands = {bands_wanted} is more than a {width}-pixel-wide stack has \
                  columns; publishing {} bands",
                 b.nearest_m.len()
             ),
@@ -284,6 +284,7 @@ impl StackConsumer for Consumer<'_> {
             hdr.source_sequence = seq;
             hdr.stack_sent_nanos = h.publish_nanos;
             hdr.stack_received_nanos = received;
+            hdr.preprocessed_nanos = t0;
             hdr.computed_nanos = t1;
             if let Some(k) = &cam {
                 hdr.intrinsics = (*k).into();
@@ -325,7 +326,7 @@ impl StackConsumer for Consumer<'_> {
                 &p.publisher,
                 &mut self.warn,
                 seq,
-                self.cfg.dff.bands,
+                self.cfg.obstacles.bands,
                 width,
                 b,
             );
@@ -388,7 +389,7 @@ pub fn run(cfg: &Config, method: &str) -> Result<(), Failure> {
         node: &node,
         names,
         pipeline: None,
-        scanner: ObstacleScanner::new(cfg.dff.band_config()),
+        scanner: ObstacleScanner::new(cfg.obstacles.band_config()),
         totals: Totals::default(),
         warn: Warnings {
             no_lens: RateLimiter::new(Duration::from_secs(10)),

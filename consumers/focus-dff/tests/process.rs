@@ -147,7 +147,8 @@ fn depth_maps_from_the_process_match_ground_truth_and_calibration_recovers_the_l
         assert!(h.stack_sent_nanos > 0);
         assert!(
             h.stack_sent_nanos <= h.stack_received_nanos
-                && h.stack_received_nanos <= h.computed_nanos
+                && h.stack_received_nanos <= h.preprocessed_nanos
+                && h.preprocessed_nanos <= h.computed_nanos
                 && h.computed_nanos <= h.published_nanos,
             "stage timestamps in order: {h:?}"
         );

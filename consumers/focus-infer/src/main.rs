@@ -1,6 +1,12 @@
 //! `focus-infer`: an exported depth network (`python -m focusd_training export`) run by ONNX
 //! Runtime.
 //!
+//! * `focus-infer` (no subcommand): the live consumer. Every stack it gets to (the newest one
+//!   waiting: latest wins, the ones passed over counted) is cropped and resized into the
+//!   model's input, run, and published on `{prefix}/depth/onnx` (`DepthHeader` with the model
+//!   id and the stage timestamps) with its obstacle scan on `{prefix}/obstacles/onnx`; the
+//!   first stack is checked against the model (slices, focus distances), and a stream that
+//!   does not fit ends it with the sentence naming both sides;
 //! * `focus-infer check`: loads the library and the model of `[infer]` and prints what the
 //!   model says about itself (id, slices, selection, sizes, distances, outputs);
 //! * `focus-infer offline DATASET… --out DIR`: runs the model on every sample of a dataset's
@@ -13,12 +19,15 @@
 //! model that cannot be opened or lacks its metadata, or a stream it does not fit.
 #![forbid(unsafe_code)]
 
+mod live;
+
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::{anyhow, Context};
 use clap::{Parser, Subcommand};
 use focus_dataset::read::{DatasetReader, ShardSample, SplitChoice, Visit};
+use focus_infer::preprocess::push_planar;
 use focus_infer::runtime::{Model, Runtime};
 use focusd_core::config::Config;
 use focusd_core::depthmap::score;
@@ -40,8 +49,11 @@ struct Cli {
     /// Override infer.model.
     #[arg(long, global = true)]
     model: Option<PathBuf>,
+    /// Override publish.prefix.
+    #[arg(long, global = true)]
+    prefix: Option<String>,
     #[command(subcommand)]
-    command: Command,
+    command: Option<Command>,
 }
 
 #[derive(Debug, Subcommand)]
@@ -142,16 +154,7 @@ fn inputs(model: &Model, sample: &ShardSample) -> anyhow::Result<(Vec<f32>, Vec<
     let sel = model.facts.selected(n);
     let mut out = Vec::with_capacity(sel.len() * 3 * h * w);
     for i in sel.clone() {
-        let slice = &bytes[i * h * w * 3..(i + 1) * h * w * 3];
-        for c in 0..3 {
-            out.extend(
-                slice
-                    .iter()
-                    .skip(c)
-                    .step_by(3)
-                    .map(|&v| f32::from(v) / 255.0),
-            );
-        }
+        push_planar(&bytes[i * h * w * 3..(i + 1) * h * w * 3], &mut out);
     }
     #[expect(clippy::cast_possible_truncation, reason = "distances in metres")]
     let dist = distances[sel]
@@ -259,14 +262,15 @@ fn one(model: &mut Model, sample: &ShardSample, dest: &Path) -> Result<SampleRes
 }
 
 fn main_inner(cli: &Cli) -> Result<(), Failure> {
-    let cfg = process::load_config(cli.config.as_deref(), None)?;
+    let cfg = process::load_config(cli.config.as_deref(), cli.prefix.as_deref())?;
     match &cli.command {
-        Command::Check => check(&cfg, cli.model.as_deref()),
-        Command::Offline {
+        None => live::run(&cfg, open(&cfg, cli.model.as_deref())?),
+        Some(Command::Check) => check(&cfg, cli.model.as_deref()),
+        Some(Command::Offline {
             datasets,
             split,
             out,
-        } => offline(&cfg, cli.model.as_deref(), datasets, *split, out),
+        }) => offline(&cfg, cli.model.as_deref(), datasets, *split, out),
     }
 }
 

@@ -251,6 +251,29 @@ impl ModelFacts {
         }
     }
 
+    /// Whether `focus_distances_m` (`None` = infinity) is the sweep the model was trained on:
+    /// as many slices, each within 2 % of its distance. A model that takes the distances runs
+    /// on any sweep, but is most accurate on this one.
+    #[must_use]
+    pub fn trained_on(&self, focus_distances_m: &[Option<f64>]) -> bool {
+        self.trained_focus_distances_m.len() == focus_distances_m.len()
+            && self
+                .trained_focus_distances_m
+                .iter()
+                .zip(focus_distances_m)
+                .all(|(a, b)| match (a, b) {
+                    (None, None) => true,
+                    (Some(a), Some(b)) => (a - b).abs() <= 0.02 * a.abs().max(b.abs()),
+                    _ => false,
+                })
+    }
+
+    /// The in-focus distances as text (`inf` at infinity), for messages.
+    #[must_use]
+    pub fn distances_text(d: &[Option<f64>]) -> String {
+        distances_text(d)
+    }
+
     /// Checks a stream of `n`-slice stacks at `focus_distances_m` (`None` = infinity) against
     /// the model: a fixed-N model needs that N and, not reading the distances, the sweep it
     /// was trained on (within 2 %).
@@ -274,29 +297,20 @@ impl ModelFacts {
                 });
             }
         }
-        if !self.takes_distances && self.selection == SliceSelection::All {
-            let same = self.trained_focus_distances_m.len() == focus_distances_m.len()
-                && self
-                    .trained_focus_distances_m
-                    .iter()
-                    .zip(focus_distances_m)
-                    .all(|(a, b)| match (a, b) {
-                        (None, None) => true,
-                        (Some(a), Some(b)) => (a - b).abs() <= 0.02 * a.abs().max(b.abs()),
-                        _ => false,
-                    });
-            if !same {
-                return Err(ModelError::Mismatch {
-                    model_id: self.model_id.clone(),
-                    model_side: format!(
-                        "the sweep it was trained on (in-focus distances {} m)",
-                        distances_text(&self.trained_focus_distances_m)
-                    ),
-                    stream_side: format!("{} m", distances_text(focus_distances_m)),
-                    fix: "sweep the focus as in training, or use a focus-volume model (it \
-                          takes the distances as input)",
-                });
-            }
+        if !self.takes_distances
+            && self.selection == SliceSelection::All
+            && !self.trained_on(focus_distances_m)
+        {
+            return Err(ModelError::Mismatch {
+                model_id: self.model_id.clone(),
+                model_side: format!(
+                    "the sweep it was trained on (in-focus distances {} m)",
+                    distances_text(&self.trained_focus_distances_m)
+                ),
+                stream_side: format!("{} m", distances_text(focus_distances_m)),
+                fix: "sweep the focus as in training, or use a focus-volume model (it \
+                      takes the distances as input)",
+            });
         }
         Ok(())
     }
@@ -367,6 +381,11 @@ mod tests {
         assert_eq!((m.input, m.output), ((224, 224), (24, 24)));
         m.check_stream(8, &[None; 8]).expect("any N");
         assert_eq!(m.selected(8), 0..8);
+        // It runs on any sweep, but knows its own (within 2 %).
+        assert!(m.trained_on(&[None, Some(2.03), Some(0.99)]));
+        assert!(!m.trained_on(&[None, Some(2.1), Some(1.0)]));
+        assert!(!m.trained_on(&[Some(9.0), Some(2.0), Some(1.0)]));
+        assert!(!m.trained_on(&[None; 8]));
     }
 
     #[test]

@@ -33,8 +33,10 @@ pub struct BandConfig {
     pub count: u32,
     /// Which quantile of a band's valid depths is reported, in `[0, 1]` (0 is the minimum).
     pub quantile: f32,
-    /// A band needs at least this many valid pixels, else it reports [`INVALID_DEPTH_M`].
-    pub min_pixels: u32,
+    /// A band reports a depth only when at least this fraction of its pixels (in `rows`) is
+    /// valid, and at least one is; else [`INVALID_DEPTH_M`]. A fraction, so maps of any size
+    /// mean the same by it.
+    pub min_valid_fraction: f32,
     /// Rows `[first, last)` to look at (e.g. leave out the floor); `None` is every row.
     pub rows: Option<(u32, u32)>,
 }
@@ -44,7 +46,7 @@ impl Default for BandConfig {
         Self {
             count: 16,
             quantile: 0.05,
-            min_pixels: 50,
+            min_valid_fraction: 0.0025,
             rows: None,
         }
     }
@@ -136,7 +138,17 @@ impl ObstacleScanner {
             {
                 out.coverage[band] = valid_all_rows as f32 / ((x1 - x0) * rows).max(1) as f32;
             }
-            if valid.is_empty() || valid.len() < self.cfg.min_pixels as usize {
+            #[expect(
+                clippy::cast_precision_loss,
+                clippy::cast_possible_truncation,
+                clippy::cast_sign_loss,
+                reason = "pixel counts"
+            )]
+            let needed = ((x1 - x0) as f32
+                * end_row.saturating_sub(first_row) as f32
+                * self.cfg.min_valid_fraction.clamp(0.0, 1.0))
+            .ceil() as usize;
+            if valid.is_empty() || valid.len() < needed {
                 continue;
             }
             #[expect(
@@ -298,13 +310,13 @@ mod tests {
     fn scanner(
         count: u32,
         quantile: f32,
-        min_pixels: u32,
+        min_valid_fraction: f32,
         rows: Option<(u32, u32)>,
     ) -> ObstacleScanner {
         ObstacleScanner::new(BandConfig {
             count,
             quantile,
-            min_pixels,
+            min_valid_fraction,
             rows,
         })
     }
@@ -327,12 +339,30 @@ mod tests {
                 depth[y * w + x] = INVALID_DEPTH_M;
             }
         }
-        let bands = scanner(4, 0.05, 10, None).scan(&depth, 40, 10, None);
+        let bands = scanner(4, 0.05, 0.1, None).scan(&depth, 40, 10, None);
         assert_eq!(bands.nearest_m, vec![3.0, 1.0, 3.0, INVALID_DEPTH_M]);
         assert_eq!(bands.coverage, vec![1.0, 1.0, 1.0, 0.0]);
         assert!(!bands.clamped);
-        let min = scanner(4, 0.0, 10, None).scan(&depth, 40, 10, None);
+        let min = scanner(4, 0.0, 0.1, None).scan(&depth, 40, 10, None);
         assert!((min.nearest_m[1] - 0.1).abs() < 1e-6);
+    }
+
+    #[test]
+    fn the_valid_fraction_means_the_same_at_any_size() {
+        // Half of the left band valid, none of the right: a 0.4 fraction keeps the left
+        // band's depth at 8×8 and at 64×64 alike, and 0.6 drops it at both.
+        for side in [8usize, 64] {
+            let mut depth = vec![INVALID_DEPTH_M; side * side];
+            for y in 0..side / 2 {
+                depth[y * side..y * side + side / 2].fill(1.5);
+            }
+            #[expect(clippy::cast_possible_truncation, reason = "small sides")]
+            let s = side as u32;
+            let kept = scanner(2, 0.0, 0.4, None).scan(&depth, s, s, None);
+            assert_eq!(kept.nearest_m, vec![1.5, INVALID_DEPTH_M], "{side}");
+            let dropped = scanner(2, 0.0, 0.6, None).scan(&depth, s, s, None);
+            assert_eq!(dropped.nearest_m, vec![INVALID_DEPTH_M; 2], "{side}");
+        }
     }
 
     #[test]
@@ -341,7 +371,7 @@ mod tests {
         let mut depth = vec![2.0_f32; w * h];
         depth[9 * w..].fill(0.5); // the floor row
         depth[..4].fill(INVALID_DEPTH_M);
-        let bands = scanner(2, 0.0, 1, Some((0, 9))).scan(&depth, 8, 10, None);
+        let bands = scanner(2, 0.0, 0.0, Some((0, 9))).scan(&depth, 8, 10, None);
         assert_eq!(bands.nearest_m, vec![2.0, 2.0]);
         assert!(
             (bands.coverage[0] - 0.9).abs() < 1e-6,
@@ -352,7 +382,7 @@ mod tests {
 
     #[test]
     fn more_bands_than_columns_are_clamped_not_refused() {
-        let bands = scanner(32, 0.05, 1, None).scan(&[1.5], 1, 1, None);
+        let bands = scanner(32, 0.05, 0.0, None).scan(&[1.5], 1, 1, None);
         assert_eq!(bands.nearest_m, vec![1.5]);
         assert!(bands.clamped);
     }
@@ -360,7 +390,7 @@ mod tests {
     #[test]
     fn angles_come_from_the_intrinsics_at_the_map_size() {
         let k = Intrinsics::pinhole(640, 480, 320.0);
-        let bands = scanner(4, 0.0, 1, None).scan(&[1.0; 32 * 24], 32, 24, Some(&k));
+        let bands = scanner(4, 0.0, 0.0, None).scan(&[1.0; 32 * 24], 32, 24, Some(&k));
         let quarter = std::f32::consts::FRAC_PI_4;
         assert!((bands.angle_min_rad + quarter).abs() < 1e-6);
         assert!((bands.angle_max_rad - quarter).abs() < 1e-6);

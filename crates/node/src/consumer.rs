@@ -18,6 +18,13 @@ pub trait StackConsumer {
 
     /// The figures to publish, the subscriber's counters among them.
     fn stats(&self, sub: &StackSubscriber) -> Vec<(&'static str, f64)>;
+
+    /// Whether only the newest waiting stack matters
+    /// ([`StackSubscriber::next_latest`]: older ones are skipped and counted); otherwise
+    /// every buffered stack is processed in order.
+    fn latest_wins(&self) -> bool {
+        false
+    }
 }
 
 /// Runs `consumer` on the stacks of `sub` until SIGTERM/SIGINT (`Ok`) or a failure, publishing
@@ -35,7 +42,12 @@ pub fn consume(
     systemd::ready();
     let mut last_stats = Instant::now();
     let result = loop {
-        match sub.next(node, Duration::from_secs(1)) {
+        let next = if consumer.latest_wins() {
+            sub.next_latest(node, Duration::from_secs(1))
+        } else {
+            sub.next(node, Duration::from_secs(1))
+        };
+        match next {
             Ok(Next::Stack(s)) => {
                 if let Err(f) = consumer.process(&s) {
                     break Err(f);

@@ -56,6 +56,9 @@ pub struct SubscriberCounters {
     pub sequence_jumps: u64,
     /// Times the subscriber (re)connected to the stack service.
     pub connects: u64,
+    /// Valid stacks (counted in `received` too) passed over because a newer one had arrived
+    /// by the time the consumer was ready for the next ([`StackSubscriber::next_latest`]).
+    pub superseded: u64,
 }
 
 impl SubscriberCounters {
@@ -67,6 +70,7 @@ impl SubscriberCounters {
         vec![
             ("stacks_received", f(self.received)),
             ("stacks_missed", f(self.missed)),
+            ("stacks_superseded", f(self.superseded)),
             ("publisher_restarts", f(self.publisher_restarts)),
             ("malformed", f(self.malformed)),
             ("checksum_mismatches", f(self.checksum_mismatches)),
@@ -172,6 +176,8 @@ pub struct StackSubscriber {
     counters: SubscriberCounters,
     malformed_log: RateLimiter,
     connect_log: RateLimiter,
+    /// Stacks the service lets this subscriber hold at once.
+    max_borrowed: usize,
 }
 
 /// What [`StackSubscriber::next`] produced.
@@ -197,6 +203,7 @@ impl StackSubscriber {
             counters: SubscriberCounters::default(),
             malformed_log: RateLimiter::new(Duration::from_secs(5)),
             connect_log: RateLimiter::new(Duration::from_secs(10)),
+            max_borrowed: 1,
         }
     }
 
@@ -254,6 +261,7 @@ impl StackSubscriber {
             })?;
         // Ask for no more than the daemon configured (publish.subscriber-buffer).
         let max = svc.static_config().subscriber_max_buffer_size();
+        self.max_borrowed = svc.static_config().subscriber_max_borrowed_samples();
         let subscriber = svc
             .subscriber_builder()
             .buffer_size(self.buffer.min(max))
@@ -325,6 +333,33 @@ impl StackSubscriber {
             return Err(ConsumerError::Terminated);
         }
         Ok(self.try_receive()?.map_or(Next::Idle, Next::Stack))
+    }
+
+    /// [`StackSubscriber::next`], then the newest of the stacks already waiting behind it:
+    /// latest wins. Each one passed over is counted in
+    /// [`SubscriberCounters::superseded`]. A consumer slower than the daemon thus always
+    /// works on the freshest stack instead of the oldest in its queue. Needs the service to
+    /// let a subscriber hold two stacks (`publish.subscriber-borrowed` ≥ 2, the default);
+    /// with one it is [`StackSubscriber::next`].
+    ///
+    /// # Errors
+    /// [`ConsumerError::Terminated`] on SIGTERM/SIGINT.
+    pub fn next_latest(
+        &mut self,
+        node: &Node<Ipc>,
+        timeout: Duration,
+    ) -> Result<Next, ConsumerError> {
+        let mut next = self.next(node, timeout)?;
+        if let Next::Stack(current) = &mut next {
+            while self.max_borrowed >= 2 {
+                let Some(newer) = self.try_receive()? else {
+                    break;
+                };
+                self.counters.superseded = self.counters.superseded.saturating_add(1);
+                *current = newer;
+            }
+        }
+        Ok(next)
     }
 
     fn try_receive(&mut self) -> Result<Option<ReceivedStack>, ConsumerError> {

@@ -103,8 +103,8 @@ fn bad_configs_are_refused_with_the_key_and_the_fix() {
             &["publish.stats-interval-ms", "3600000"],
         ),
         (
-            "[dff]\nband-min-pixels = 4294967295\n",
-            &["dff.band-min-pixels", "at most"],
+            "[obstacles]\nmin-valid-fraction = 1.5\n",
+            &["obstacles.min-valid-fraction", "use 0–1"],
         ),
         (
             "[camera.lens]\nfocal-length-mm = 4.0\ncontrol-min = 0\ncontrol-max = 250\n\

@@ -541,7 +541,7 @@ fn a_huge_geometry_is_refused_before_any_device_opens() {
 fn focus_dff_keeps_running_on_a_stack_narrower_than_its_bands() {
     let env = TestEnv::new("narrow");
     let cfg = env.dir.join("dff.toml");
-    std::fs::write(&cfg, "[dff]\nbands = 32\n").unwrap();
+    std::fs::write(&cfg, "[obstacles]\nbands = 32\n").unwrap();
     let cfg_arg = cfg.display().to_string();
     let mut daemon = env.spawn_daemon(
         "daemon",

@@ -156,6 +156,7 @@ fn a_pipeline_dataset_trains_exports_with_parity_and_evaluates() {
         runs.push(run_dir);
     }
     infer_refuses_what_it_cannot_run(&python, &env, &env.dir.join("focus-volume.onnx"));
+    live_refuses_a_stream_the_model_does_not_fit(&python, &env, &env.dir.join("paper.onnx"));
     evaluate_beside_classical(&python, &env, &d, &runs);
 }
 
@@ -320,4 +321,353 @@ fn infer_refuses_what_it_cannot_run(python: &Path, env: &TestEnv, onnx: &Path) {
         assert!(err.contains(want), "{want}: {err}");
         assert!(!err.contains("panicked"), "{err}");
     }
+}
+
+/// Python onnxruntime on a registered sample's slices (the dataset's bytes for a stack): the
+/// largest difference from the depth and confidence focus-infer published live for the same
+/// stack. Arguments: model, then per pair a file stem (`.slices` u8 `[n][h][w][3]`, `.dist`
+/// f32, `.depth` / `.conf` f32 of the live map) and n, h, w.
+const LIVE_PARITY: &str = r#"
+import json, sys, numpy as np, onnxruntime as ort
+sess = ort.InferenceSession(sys.argv[1], providers=["CPUExecutionProvider"])
+names = [i.name for i in sess.get_inputs()]
+worst, args = 0.0, sys.argv[2:]
+for i in range(0, len(args), 4):
+    stem, n, h, w = args[i], int(args[i + 1]), int(args[i + 2]), int(args[i + 3])
+    s = np.fromfile(stem + ".slices", np.uint8).reshape(n, h, w, 3)
+    feeds = {"stack": (s.transpose(0, 3, 1, 2).astype(np.float32) / 255.0)[None],
+             "focus_distances_m": np.fromfile(stem + ".dist", np.float32)[None]}
+    got = sess.run(None, {k: feeds[k] for k in names})
+    worst = max(worst, float(np.abs(got[0][0].ravel() - np.fromfile(stem + ".depth", np.float32)).max()))
+    worst = max(worst, float(np.abs(got[1][0].ravel() - np.fromfile(stem + ".conf", np.float32)).max()))
+print(json.dumps({"worst": worst, "pairs": len(args) // 4}))
+"#;
+
+/// A depth map from focus-infer, kept until the sample of the same stack arrives.
+struct LiveMap {
+    depth: Vec<f32>,
+    confidence: Vec<f32>,
+    latency_nanos: u64,
+}
+
+/// The live consumer on the simulator, beside focus-register on the same stacks: each depth
+/// map the committed default model publishes on `{prefix}/depth/onnx` carries the model id,
+/// ordered stage timestamps and the output grid's intrinsics, with its obstacle scan beside;
+/// it equals Python onnxruntime on the registered sample of the same stack (so the live
+/// preprocessing is the dataset's, byte for byte); and its error against that sample's
+/// registered depth — `evaluate`'s metric — is of the size the model's report gives.
+#[test]
+#[expect(
+    clippy::too_many_lines,
+    reason = "one pipeline, its checks and figures"
+)]
+fn live_focus_infer_equals_onnxruntime_on_the_registered_samples() {
+    use std::collections::HashMap;
+    use std::time::{Duration, Instant};
+
+    use focusd_node::ipc::{create_node, service_name};
+    use focusd_node::{DepthSubscriber, SampleSubscriber};
+    use focusd_shm_schema::{DepthView, ObstacleScan, SampleView, ServiceNames};
+
+    let Some(python) = training_python() else {
+        return;
+    };
+    let library = onnxruntime_library(&python);
+    let model = repo_root().join("training/models/focus-volume.onnx");
+    let env = TestEnv::new("live-infer");
+    let cfg_path = env.dir.join("infer.toml");
+    std::fs::write(
+        &cfg_path,
+        format!(
+            "[infer]\nmodel = {:?}\nonnxruntime = {:?}\n[publish]\nstats-interval-ms = 200\n\
+             subscriber-buffer = 4\n",
+            model.display().to_string(),
+            library.display().to_string()
+        ),
+    )
+    .unwrap();
+    let cfg_arg = cfg_path.display().to_string();
+    let check = Command::new(bin("focus-infer"))
+        .args(["--config", &cfg_arg, "check"])
+        .output()
+        .unwrap();
+    let check_text = String::from_utf8_lossy(&check.stdout).to_string();
+    assert!(check.status.success(), "{check_text}");
+    let model_id = check_text
+        .split_whitespace()
+        .nth(1)
+        .expect("check prints the model id")
+        .to_owned();
+
+    // The training recipe's stream (dslr, 640×480, 16 slices) on seed 8, a scene of its kind
+    // it never saw (it was trained on seeds 1000–1159).
+    let mut daemon = env.spawn_daemon(
+        "daemon",
+        &[
+            "--config", &cfg_arg, "--seed", "8", "--preset", "dslr", "--slices", "16",
+        ],
+    );
+    daemon.wait_for_log("services created", Duration::from_secs(30));
+    let args = [
+        "--config",
+        cfg_arg.as_str(),
+        "--prefix",
+        env.prefix.as_str(),
+    ];
+    let mut infer = env.spawn("focus-infer", "infer", &args);
+    let mut register = env.spawn("focus-register", "register", &args);
+    infer.wait_for_log("services created", Duration::from_secs(30));
+    register.wait_for_log("sample service ready", Duration::from_mins(1));
+
+    let cfg = env.config();
+    let names = ServiceNames::new(&env.prefix).unwrap();
+    let (node, _) = create_node("infer-test", &cfg).unwrap();
+    let depth_sub = DepthSubscriber::open(&node, &names, "onnx").unwrap();
+    let sample_sub = SampleSubscriber::open(&node, &names).unwrap();
+    let obstacles = node
+        .service_builder(&service_name(&names.obstacles("onnx").unwrap()).unwrap())
+        .publish_subscribe::<ObstacleScan>()
+        .open()
+        .unwrap()
+        .subscriber_builder()
+        .create()
+        .unwrap();
+
+    let mut live: HashMap<u64, LiveMap> = HashMap::new();
+    let mut pairs: Vec<String> = Vec::new();
+    let mut abs_rel = Vec::new();
+    let deadline = Instant::now() + Duration::from_mins(4);
+    while pairs.len() < 4 * 3 {
+        assert!(
+            Instant::now() < deadline,
+            "{} matched maps within 240 s:\n{}\n{}",
+            pairs.len() / 4,
+            infer.log_text(),
+            register.log_text()
+        );
+        while let Some(m) = depth_sub.next(Duration::from_millis(50)).unwrap() {
+            let v = DepthView::new(m.user_header(), m.payload()).unwrap();
+            let h = v.header();
+            assert_eq!(h.method(), "onnx");
+            assert_eq!(h.model_id(), model_id);
+            assert_eq!((h.width, h.height), (24, 24));
+            assert!(
+                0 < h.stack_sent_nanos
+                    && h.stack_sent_nanos <= h.stack_received_nanos
+                    && h.stack_received_nanos <= h.preprocessed_nanos
+                    && h.preprocessed_nanos <= h.computed_nanos
+                    && h.computed_nanos <= h.published_nanos,
+                "stage timestamps in order: {h:?}"
+            );
+            // The 480×480 centre crop of 640×480 at 24×24: focal length × 24 / 480.
+            assert!(
+                h.intrinsics.width == 24 && (h.intrinsics.cx - 12.0).abs() < 0.5,
+                "{:?}",
+                h.intrinsics
+            );
+            live.insert(
+                h.source_sequence,
+                LiveMap {
+                    depth: v.depth_m().to_vec(),
+                    confidence: v.confidence().to_vec(),
+                    latency_nanos: h.published_nanos - h.stack_sent_nanos,
+                },
+            );
+        }
+        let Some(s) = sample_sub.next(Duration::from_millis(50)).unwrap() else {
+            continue;
+        };
+        let v = SampleView::new(s.user_header(), s.payload()).unwrap();
+        let h = v.header();
+        let Some(map) = live.get(&h.source_sequence) else {
+            continue;
+        };
+        let n = h.slice_count as usize;
+        let stem = env.dir.join(format!("pair-{}", h.source_sequence));
+        let write = |ext: &str, bytes: &[u8]| std::fs::write(stem.with_extension(ext), bytes);
+        write("slices", v.slices()).unwrap();
+        let f32s = |v: &[f32]| -> Vec<u8> { v.iter().flat_map(|x| x.to_le_bytes()).collect() };
+        let dist: Vec<f32> = h.focus_distances_m[..n].to_vec();
+        write("dist", &f32s(&dist)).unwrap();
+        write("depth", &f32s(&map.depth)).unwrap();
+        write("conf", &f32s(&map.confidence)).unwrap();
+        pairs.extend([
+            stem.display().to_string(),
+            n.to_string(),
+            h.input_height.to_string(),
+            h.input_width.to_string(),
+        ]);
+        let truth: Vec<f32> = v
+            .depth_m()
+            .iter()
+            .zip(v.mask())
+            .map(|(&d, &m)| if m == 1 { d } else { 0.0 })
+            .collect();
+        let s = focusd_core::depthmap::score(&map.depth, None, 0.0, &truth);
+        eprintln!(
+            "stack {}: AbsRel {:.3} against its registered depth ({} cells), latency {:.1} ms",
+            h.source_sequence,
+            s.abs_rel,
+            s.scored,
+            Duration::from_nanos(map.latency_nanos).as_secs_f64() * 1e3
+        );
+        abs_rel.push(s.abs_rel);
+    }
+    let scan = obstacles.receive().unwrap().expect("an obstacle scan");
+    let scan = *scan.payload();
+    assert!(scan.is_valid());
+    assert_eq!(scan.band_count, 16, "[obstacles] bands on the 24-wide map");
+    assert!(
+        scan.nearest_m[..16].iter().any(|&d| d > 0.0),
+        "the bands see the scene: {scan:?}"
+    );
+    let stats = env.stats("focus-infer");
+    assert!(
+        stats["stacks_processed"].as_f64().unwrap() >= 3.0,
+        "{stats}"
+    );
+    assert!(stats["infer_ms"].as_f64().unwrap() > 0.0, "{stats}");
+    assert!(stats["gt_abs_rel_mean"].as_f64().is_some(), "{stats}");
+    infer.terminate_cleanly(Duration::from_secs(20));
+    register.terminate_cleanly(Duration::from_secs(20));
+    daemon.terminate_cleanly(Duration::from_secs(20));
+
+    let args: Vec<&str> = std::iter::once(model.to_str().unwrap())
+        .chain(pairs.iter().map(String::as_str))
+        .collect();
+    let out = run_python(&python, LIVE_PARITY, &args);
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!(v["pairs"], 3, "{out}");
+    assert!(
+        v["worst"].as_f64().unwrap() <= 1e-5,
+        "live vs onnxruntime: {out}"
+    );
+    #[expect(clippy::cast_precision_loss, reason = "three maps")]
+    let mean = abs_rel.iter().sum::<f64>() / abs_rel.len() as f64;
+    let report = 0.197;
+    eprintln!(
+        "live AbsRel {mean:.3} against the registered depth (the report's test split: {report})"
+    );
+    assert!(
+        (0.5 * report..1.5 * report).contains(&mean),
+        "live AbsRel {mean:.3} is far from the report's {report}: {abs_rel:?}"
+    );
+}
+
+/// The live consumer with a paper model (trained on 5 slices) on a 6-slice stream: exit 2 at
+/// the first stack, with the sentence naming both sides.
+fn live_refuses_a_stream_the_model_does_not_fit(python: &Path, env: &TestEnv, onnx: &Path) {
+    use std::time::Duration;
+    let cfg = env.dir.join("live-paper.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "[infer]\nmodel = {:?}\nonnxruntime = {:?}\n",
+            onnx.display().to_string(),
+            onnxruntime_library(python).display().to_string()
+        ),
+    )
+    .unwrap();
+    let cfg_arg = cfg.display().to_string();
+    let mut daemon = env.spawn_daemon(
+        "daemon-6",
+        &["--config", &cfg_arg, "--slices", "6", "--size", "160x120"],
+    );
+    daemon.wait_for_log("services created", Duration::from_secs(30));
+    let mut infer = env.spawn(
+        "focus-infer",
+        "infer-paper",
+        &["--config", &cfg_arg, "--prefix", &env.prefix],
+    );
+    let status = infer
+        .wait_timeout(Duration::from_mins(1))
+        .expect("focus-infer ends on a stream its model does not fit");
+    let log = infer.log_text();
+    assert_eq!(status.code(), Some(2), "{log}");
+    assert!(
+        log.contains("takes 5 slices, the stream has 6 slices"),
+        "{log}"
+    );
+    assert!(!log.contains("panicked"), "{log}");
+    daemon.terminate_cleanly(Duration::from_secs(20));
+}
+
+/// Latest wins: behind a daemon faster than it, focus-infer works on the newest stack each
+/// time and counts every stack it passed over; nothing is unaccounted for.
+#[test]
+fn live_focus_infer_skips_and_counts_the_stacks_it_had_no_time_for() {
+    use std::time::Duration;
+    let Some(python) = training_python() else {
+        return;
+    };
+    let env = TestEnv::new("latest-wins");
+    let cfg = env.dir.join("infer.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "[infer]\nmodel = {:?}\nonnxruntime = {:?}\n[publish]\nstats-interval-ms = 200\n\
+             subscriber-buffer = 4\n",
+            repo_root()
+                .join("training/models/focus-volume.onnx")
+                .display()
+                .to_string(),
+            onnxruntime_library(&python).display().to_string()
+        ),
+    )
+    .unwrap();
+    let cfg_arg = cfg.display().to_string();
+    // Small stacks, as fast as the simulator renders them: far more than one inference each.
+    let mut daemon = env.spawn_daemon(
+        "daemon",
+        &[
+            "--config",
+            &cfg_arg,
+            "--size",
+            "96x72",
+            "--slices",
+            "4",
+            "--realtime",
+            "false",
+        ],
+    );
+    daemon.wait_for_log("services created", Duration::from_secs(30));
+    let mut infer = env.spawn(
+        "focus-infer",
+        "infer",
+        &["--config", &cfg_arg, "--prefix", &env.prefix],
+    );
+    infer.wait_for_log("stacks cropped for the model", Duration::from_mins(1));
+    std::thread::sleep(Duration::from_secs(4));
+    infer.terminate_cleanly(Duration::from_secs(20));
+    let stats = env.stats("focusd");
+    daemon.terminate_cleanly(Duration::from_secs(20));
+    // The consumer's last report is in its log.
+    let log = infer.log_text();
+    let field = |name: &str| -> u64 {
+        let at = log
+            .rfind(&format!("{name}="))
+            .unwrap_or_else(|| panic!("{name} in the last report: {log}"));
+        log[at + name.len() + 1..]
+            .split(|c: char| !c.is_ascii_digit())
+            .next()
+            .unwrap()
+            .parse()
+            .unwrap()
+    };
+    let (received, processed, superseded, skipped) = (
+        field("received"),
+        field("processed"),
+        field("superseded"),
+        field("skipped"),
+    );
+    eprintln!(
+        "received {received}, processed {processed}, superseded {superseded}, skipped \
+         {skipped}; the daemon: {stats}"
+    );
+    assert!(processed >= 2, "{log}");
+    assert!(
+        superseded > 0,
+        "a faster daemon leaves stacks to pass over: {log}"
+    );
+    assert_eq!(received, processed + superseded + skipped, "{log}");
 }

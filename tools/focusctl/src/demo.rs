@@ -1,7 +1,8 @@
 //! `focusctl demo`: the quick start. Starts `focusd` on the simulator (and every depth
-//! consumer installed beside it) under a private prefix, prints live rates and drops, and
-//! writes a contact sheet, the ground truth and — when a depth consumer runs — its depth
-//! picture with the error against ground truth.
+//! consumer installed beside it: `focus-dff`, and `focus-infer` when ONNX Runtime and the model
+//! are found) under a private prefix, prints live rates and drops and, side by side, each
+//! consumer's depth error against ground truth and latency, and writes a contact sheet, the
+//! ground truth and each consumer's depth picture.
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -17,7 +18,7 @@ use focusd_node::{DepthSubscriber, Next, StackSubscriber};
 use focusd_record::files::{create_private_dir, save_png_private};
 use focusd_record::pictures::depth_picture;
 use focusd_record::Record;
-use focusd_shm_schema::{DepthView, ServiceNames};
+use focusd_shm_schema::{DepthView, ServiceNames, StatsMessage};
 
 #[derive(Debug, clap::Args)]
 pub struct DemoArgs {
@@ -69,6 +70,7 @@ pub fn run(base: &Config, config_path: Option<&Path>, args: &DemoArgs) -> Result
         println!("focus-dff is not built: running without live depth");
         None
     };
+    let mut infer = Infer::start(&cfg, &common, &args.out)?;
 
     let node = process::node(&format!("focusctl-demo-{}", std::process::id()), &cfg)?;
     let names = ServiceNames::new(&prefix).or_exit(Exit::Config)?;
@@ -155,14 +157,16 @@ pub fn run(base: &Config, config_path: Option<&Path>, args: &DemoArgs) -> Result
             if let Some((absrel, cov, lat)) = last_depth {
                 let _ = write!(
                     line,
-                    " | depth maps={depth_count} AbsRel={absrel:.3} coverage={:.0}% latency={lat}ms",
+                    " | dff maps={depth_count} AbsRel={absrel:.3} coverage={:.0}% latency={lat}ms",
                     cov * 100.0
                 );
             }
+            infer.poll(&node, &names, &cfg, &mut line, &args.out)?;
             println!("{line}");
             last_print = Instant::now();
         }
     }
+    drop(infer);
     drop(dff);
     drop(daemon);
     let c = stacks.counters();
@@ -183,4 +187,121 @@ pub fn run(base: &Config, config_path: Option<&Path>, args: &DemoArgs) -> Result
         ));
     }
     Ok(())
+}
+
+/// `focus-infer` beside `focus-dff`: started when it is built and its model is found; its
+/// error and latency come from its own statistics (it scores each map against the stacks'
+/// ground truth where the depth sensor it learnt from sees), its picture from its depth
+/// service.
+struct Infer {
+    child: Option<crate::children::ChildGuard>,
+    log: PathBuf,
+    depth: Option<DepthSubscriber>,
+    stats: Option<iceoryx2::port::subscriber::Subscriber<focusd_node::ipc::Ipc, StatsMessage, ()>>,
+    latest: Option<StatsMessage>,
+    said_why: bool,
+}
+
+impl Infer {
+    fn start(cfg: &Config, common: &[String], out: &Path) -> Result<Self, Failure> {
+        let log = out.join("focus-infer.log");
+        let mut me = Self {
+            child: None,
+            log: log.clone(),
+            depth: None,
+            stats: None,
+            latest: None,
+            said_why: false,
+        };
+        if sibling("focus-infer").is_none() {
+            println!("focus-infer is not built: running without the network's depth");
+            return Ok(me);
+        }
+        // A source checkout runs the committed default model when none is installed.
+        let mut args = common.to_vec();
+        let checkout = Path::new("training/models/focus-volume.onnx");
+        if !cfg.infer.model.exists() && checkout.exists() {
+            args.extend(["--model".to_owned(), checkout.display().to_string()]);
+        }
+        me.child = Some(spawn("focus-infer", &args, &log).or_exit(Exit::Runtime)?);
+        Ok(me)
+    }
+
+    /// Appends the network's figures to `line` (or, once, why it is not running).
+    fn poll(
+        &mut self,
+        node: &focusd_node::ipc::IpcNode,
+        names: &ServiceNames,
+        cfg: &Config,
+        line: &mut String,
+        out: &Path,
+    ) -> Result<(), Failure> {
+        let Some(child) = self.child.as_mut() else {
+            return Ok(());
+        };
+        if child.try_wait().or_exit(Exit::Runtime)?.is_some() {
+            if !self.said_why {
+                let text = std::fs::read_to_string(&self.log).unwrap_or_default();
+                let why = text
+                    .lines()
+                    .rev()
+                    .find(|l| l.contains("ERROR"))
+                    .unwrap_or("see its log");
+                println!("focus-infer stopped ({}): {why}", self.log.display());
+                self.said_why = true;
+            }
+            return Ok(());
+        }
+        if self.depth.is_none() {
+            self.depth = DepthSubscriber::open(node, names, "onnx").ok();
+        }
+        if self.stats.is_none() {
+            let service = format!("{}/stats/focus-infer", cfg.publish.prefix);
+            self.stats = focusd_node::ipc::service_name(&service)
+                .ok()
+                .and_then(|n| {
+                    node.service_builder(&n)
+                        .publish_subscribe::<StatsMessage>()
+                        .open()
+                        .ok()
+                })
+                .and_then(|svc| svc.subscriber_builder().create().ok());
+        }
+        if let Some(ds) = &self.depth {
+            let mut last = None;
+            while let Ok(Some(sample)) = ds.next(Duration::ZERO) {
+                last = Some(sample);
+            }
+            if let Some(sample) = last {
+                if let Ok(view) = DepthView::new(sample.user_header(), sample.payload()) {
+                    let h = view.header();
+                    save_png_private(
+                        &depth_picture(view.depth_m(), h.width, h.height, Some((0.4, 4.5))),
+                        &out.join("depth-onnx.png"),
+                    )
+                    .context("cannot write depth-onnx.png")
+                    .or_exit(Exit::Runtime)?;
+                }
+            }
+        }
+        if let Some(sub) = &self.stats {
+            while let Ok(Some(m)) = sub.receive() {
+                if m.is_valid() {
+                    self.latest = Some(*m);
+                }
+            }
+        }
+        if let Some(m) = &self.latest {
+            let get = |k: &str| m.get(k).unwrap_or(f64::NAN);
+            let _ = write!(
+                line,
+                " | onnx maps={} AbsRel={:.3} latency={:.0}ms (inference {:.0}ms)",
+                get("stacks_processed"),
+                get("gt_abs_rel"),
+                get("latency_ms"),
+                get("infer_ms")
+            );
+        }
+        Ok(())
+    }
 }

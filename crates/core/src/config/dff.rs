@@ -3,7 +3,6 @@
 use serde::{Deserialize, Serialize};
 
 use super::{invalid, ConfigError};
-use crate::depthmap::{BandConfig, MAX_BANDS};
 
 /// A focus measure operator (Pertuz et al. 2013), by its configuration name.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
@@ -110,8 +109,6 @@ pub struct DffConfig {
     pub window_px: u32,
     /// Pixels below this confidence are published as invalid.
     pub min_confidence: f32,
-    /// Vertical bands of the obstacle summary (at most 32; fewer on a narrower image).
-    pub bands: u32,
     /// Tap distance of the modified Laplacian in pixels (1–4); larger steps see coarser texture.
     pub step_px: u32,
     /// Choose the tap distance from the sweep instead: the blur change between neighbouring
@@ -123,10 +120,6 @@ pub struct DffConfig {
     /// Estimate the sensor noise from every stack and make the noise floor and the confidence
     /// follow it (a webcam's noise changes with gain and light).
     pub estimate_noise: bool,
-    /// Which quantile of a band's valid depths the obstacle summary reports (0 = minimum).
-    pub band_quantile: f32,
-    /// Valid pixels a band needs before it reports a depth.
-    pub band_min_pixels: u32,
     /// Worker threads of the depth computation (0 = one per core).
     pub threads: usize,
 }
@@ -137,30 +130,16 @@ impl Default for DffConfig {
             measure: FocusMeasure::ModifiedLaplacian,
             window_px: 9,
             min_confidence: 0.4,
-            bands: 16,
             step_px: 2,
             step_from_sweep: true,
             min_energy: None,
             estimate_noise: false,
-            band_quantile: 0.05,
-            band_min_pixels: 50,
             threads: 2,
         }
     }
 }
 
 impl DffConfig {
-    /// The obstacle bands this section asks for.
-    #[must_use]
-    pub fn band_config(&self) -> BandConfig {
-        BandConfig {
-            count: self.bands,
-            quantile: self.band_quantile,
-            min_pixels: self.band_min_pixels,
-            rows: None,
-        }
-    }
-
     /// The noise floor in use: `min-energy`, else the measure's default.
     #[must_use]
     pub fn min_energy(&self) -> f32 {
@@ -186,9 +165,6 @@ impl DffConfig {
                 format!("is {}; use 0–1", self.min_confidence),
             );
         }
-        if !(1..=MAX_BANDS).contains(&(self.bands as usize)) {
-            return invalid("dff.bands", format!("is {}; use 1–{MAX_BANDS}", self.bands));
-        }
         if !STEP_PX.contains(&self.step_px) {
             return invalid(
                 "dff.step-px",
@@ -210,18 +186,6 @@ impl DffConfig {
                     "is {:?}; use a finite value ≥ 0 or leave it out",
                     self.min_energy
                 ),
-            );
-        }
-        if !(0.0..=1.0).contains(&self.band_quantile) {
-            return invalid(
-                "dff.band-quantile",
-                format!("is {}; use 0–1 (0.05 is a good start)", self.band_quantile),
-            );
-        }
-        if self.band_min_pixels > 1 << 24 {
-            return invalid(
-                "dff.band-min-pixels",
-                format!("is {}; use at most 16777216", self.band_min_pixels),
             );
         }
         if self.threads > 256 {

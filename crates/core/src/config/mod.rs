@@ -20,6 +20,7 @@ mod depth_sensor;
 mod dff;
 pub mod edit;
 mod infer;
+mod obstacles;
 mod publish;
 mod register;
 mod sim;
@@ -34,6 +35,7 @@ pub use dataset::DatasetConfig;
 pub use depth_sensor::{DepthBackend, DepthSensorConfig, DeviceLogLevel, PoseConfig};
 pub use dff::{DffConfig, FocusMeasure, STEP_PX, WINDOW_PX};
 pub use infer::{ExecutionProvider, InferConfig};
+pub use obstacles::ObstaclesConfig;
 pub use publish::PublishConfig;
 pub use register::{PoseKeys, RegisterConfig};
 pub use sim::{LensPreset, RgbdSceneConfig, SimConfig, SimScene};
@@ -122,6 +124,8 @@ pub struct Config {
     pub publish: PublishConfig,
     /// Depth-from-focus consumer.
     pub dff: DffConfig,
+    /// The obstacle scan of every depth producer.
+    pub obstacles: ObstaclesConfig,
     /// Registration consumer.
     pub register: RegisterConfig,
     /// Dataset writer.
@@ -257,6 +261,7 @@ impl Config {
         self.sim.validate()?;
         self.publish.validate()?;
         self.dff.validate()?;
+        self.obstacles.validate()?;
         self.register.validate()?;
         self.dataset.validate()?;
         self.infer.validate()?;
@@ -356,6 +361,9 @@ mod tests {
             ("[dataset]\ncapture = \"a b\"\n", "dataset.capture"),
             ("[dataset]\nshard-max-samples = 0\n", "dataset.shard-max-samples"),
             ("[infer]\nintra-threads = 0\n", "infer.intra-threads"),
+            ("[obstacles]\nbands = 33\n", "obstacles.bands"),
+            ("[obstacles]\nmin-valid-fraction = 2.0\n", "obstacles.min-valid-fraction"),
+            ("[dff]\nbands = 16\n", "bands"),
             ("[infer]\nexecution-providers = []\n", "infer.execution-providers"),
             ("[infer]\nexecution-providers = [\"gpu\"]\n", "`infer.execution-providers`"),
             (

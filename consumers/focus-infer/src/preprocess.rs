@@ -1,0 +1,178 @@
+//! A stack as the network sees it, free of ONNX Runtime: the centred crop of the model input's
+//! aspect, each selected slice area-resized to the input (`focusd_core::sample`, the function
+//! the dataset's slices were made with, so live and training inputs are the same bytes) and
+//! written as planar float32 RGB / 255 into the input tensor; the intrinsics of the output
+//! grid; the ground truth brought to that grid.
+
+use std::ops::Range;
+
+use focusd_core::geometry::Intrinsics;
+use focusd_core::sample::{downsample_valid, resize_rgb, CleanParams, Crop};
+
+/// Appends one packed RGB24 image as planar float32 `[3][h][w]`, each value / 255: the
+/// network's input layout.
+pub fn push_planar(rgb: &[u8], out: &mut Vec<f32>) {
+    for c in 0..3 {
+        out.extend(rgb.iter().skip(c).step_by(3).map(|&v| f32::from(v) / 255.0));
+    }
+}
+
+/// The preprocessing of one stack geometry (`width × height` slices, a model input
+/// `input_w × input_h`, an output `output_w × output_h`), with its scratch.
+#[derive(Debug, Clone)]
+pub struct Preprocess {
+    width: u32,
+    height: u32,
+    input: (u32, u32),
+    output: (u32, u32),
+    crop: Crop,
+    resized: Vec<u8>,
+}
+
+impl Preprocess {
+    /// For stacks of `width × height` and a model of `input` and `output` sizes (width,
+    /// height).
+    #[must_use]
+    pub fn new(width: u32, height: u32, input: (u32, u32), output: (u32, u32)) -> Self {
+        Self {
+            width,
+            height,
+            input,
+            output,
+            crop: Crop::centred(width, height, input.0, input.1),
+            resized: vec![0; input.0 as usize * input.1 as usize * 3],
+        }
+    }
+
+    /// The stack size it was made for.
+    #[must_use]
+    pub fn stack_size(&self) -> (u32, u32) {
+        (self.width, self.height)
+    }
+
+    /// The crop of the stack the model sees.
+    #[must_use]
+    pub fn crop(&self) -> Crop {
+        self.crop
+    }
+
+    /// Fills `tensor` (cleared first) with the `selected` slices of `slices` (packed RGB24,
+    /// slice after slice, `width × height` each): `[n][3][h][w]` float32.
+    ///
+    /// # Panics
+    /// When `slices` holds fewer slices than `selected` names.
+    pub fn fill(&mut self, slices: &[u8], selected: Range<usize>, tensor: &mut Vec<f32>) {
+        let per = self.width as usize * self.height as usize * 3;
+        tensor.clear();
+        for i in selected {
+            resize_rgb(
+                &slices[i * per..(i + 1) * per],
+                self.width,
+                self.crop,
+                self.input.0,
+                self.input.1,
+                &mut self.resized,
+            );
+            push_planar(&self.resized, tensor);
+        }
+    }
+
+    /// The intrinsics of the output grid: the camera's, moved to the crop and scaled to the
+    /// output size.
+    #[must_use]
+    pub fn output_intrinsics(&self, camera: &Intrinsics) -> Intrinsics {
+        let k = camera.scaled_to(self.width, self.height);
+        Intrinsics {
+            width: self.crop.width,
+            height: self.crop.height,
+            cx: k.cx - f64::from(self.crop.x0),
+            cy: k.cy - f64::from(self.crop.y0),
+            ..k
+        }
+        .scaled_to(self.output.0, self.output.1)
+    }
+
+    /// The stack's ground truth (`width × height`, metres) at the output grid, by the
+    /// registration's valid-only downsampling (what a sample's depth is made with).
+    #[must_use]
+    pub fn truth_at_output(&self, truth_m: &[f32], params: &CleanParams) -> Vec<f32> {
+        let n = self.output.0 as usize * self.output.1 as usize;
+        let (mut out, mut support) = (vec![0.0; n], vec![0u16; n]);
+        downsample_valid(
+            truth_m,
+            self.width,
+            self.crop,
+            self.output.0,
+            self.output.1,
+            params,
+            &mut out,
+            &mut support,
+        );
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn planar_layout_is_channel_major() {
+        let mut out = Vec::new();
+        push_planar(&[255, 0, 51, 0, 255, 102], &mut out);
+        assert_eq!(out, vec![1.0, 0.0, 0.0, 1.0, 0.2, 0.4]);
+    }
+
+    #[test]
+    fn the_tensor_holds_the_selected_slices_of_the_centred_crop() {
+        // Two 8×4 slices; the square crop is columns 2..6. Slice 1 is bright there.
+        let (w, h) = (8u32, 4u32);
+        let mut slices = vec![0u8; 2 * (w * h * 3) as usize];
+        for y in 0..h as usize {
+            for x in 2..6 {
+                let o = (w * h * 3) as usize + (y * w as usize + x) * 3;
+                slices[o..o + 3].copy_from_slice(&[255, 255, 255]);
+            }
+        }
+        let mut p = Preprocess::new(w, h, (2, 2), (1, 1));
+        assert_eq!(
+            p.crop(),
+            Crop {
+                x0: 2,
+                y0: 0,
+                width: 4,
+                height: 4
+            }
+        );
+        let mut t = vec![9.0];
+        p.fill(&slices, 1..2, &mut t);
+        assert_eq!(t, vec![1.0; 12]);
+        p.fill(&slices, 0..2, &mut t);
+        assert_eq!(t.len(), 24);
+        assert!(t[..12].iter().all(|&v| v == 0.0));
+    }
+
+    #[test]
+    fn output_intrinsics_follow_the_crop_and_the_scale() {
+        let cam = Intrinsics::pinhole(640, 480, 500.0);
+        let p = Preprocess::new(640, 480, (224, 224), (24, 24));
+        let k = p.output_intrinsics(&cam);
+        // The crop is 480×480 at x0 = 80: the principal point stays centred, the focal length
+        // scales by 24 / 480.
+        assert_eq!((k.width, k.height), (24, 24));
+        assert!((k.fx - 25.0).abs() < 1e-9 && (k.fy - 25.0).abs() < 1e-9);
+        assert!((k.cx - 12.0).abs() < 1e-9 && (k.cy - 12.0).abs() < 1e-9);
+        // Intrinsics of another resolution are brought to the stack's first.
+        let half = Intrinsics::pinhole(320, 240, 250.0);
+        assert_eq!(p.output_intrinsics(&half), k);
+    }
+
+    #[test]
+    fn truth_is_averaged_over_each_output_footprint() {
+        let p = Preprocess::new(4, 2, (2, 2), (1, 1));
+        let params = CleanParams::default();
+        // The crop is columns 1..3; its four pixels are 2 m, their mean is 2 m.
+        let t = p.truth_at_output(&[9.0, 2.0, 2.0, 9.0, 9.0, 2.0, 2.0, 9.0], &params);
+        assert_eq!(t, vec![2.0]);
+    }
+}
