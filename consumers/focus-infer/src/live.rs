@@ -168,7 +168,7 @@ impl Consumer<'_> {
             tracing::info!(crop = ?p.crop(), input = format!("{iw}x{ih}"), "stacks cropped for the model");
             self.pre = Some(p);
         }
-        let Some(pre) = self.pre.as_mut() else {
+        let Some(pre) = self.pre.as_ref() else {
             return Ok(None);
         };
         pre.fill(view.slices_bytes(), sel.clone(), &mut self.tensor);

@@ -80,19 +80,13 @@ fn open(cfg: &Config, model: Option<&Path>) -> Result<Model, Failure> {
     tracing::info!(library = %rt.library.display(), origin = %rt.origin, "ONNX Runtime loaded");
     let path = model.unwrap_or(&cfg.infer.model);
     let threads = cfg.infer.intra_threads as usize;
-    let m = rt.open(path, threads).or_exit(Exit::Config)?;
-    if cfg
-        .infer
-        .execution_providers
-        .iter()
-        .any(|p| *p != focusd_core::config::ExecutionProvider::Cpu)
-    {
-        tracing::warn!(
-            "infer.execution-providers asks for {:?}; this focus-infer registers the CPU only, \
-             so it runs there",
-            cfg.infer.execution_providers
-        );
+    let m = rt
+        .open_on(path, threads, &cfg.infer.execution_providers)
+        .or_exit(Exit::Config)?;
+    for (p, why) in &m.declined {
+        tracing::warn!("infer.execution-providers asks for {p:?}: {why}; trying the next one");
     }
+    tracing::info!(provider = ?m.provider, "the model runs on {:?}", m.provider);
     Ok(m)
 }
 
@@ -100,6 +94,7 @@ fn check(cfg: &Config, model: Option<&Path>) -> Result<(), Failure> {
     let m = open(cfg, model)?;
     let f = &m.facts;
     println!("model {} ({})", f.model_id, f.model);
+    println!("execution provider: {:?}", m.provider);
     println!("slices: {:?}, selection {:?}", f.slices, f.selection);
     println!(
         "input {}x{}, output {}x{}, distances {}, confidence {}",

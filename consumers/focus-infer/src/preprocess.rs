@@ -7,7 +7,7 @@
 use std::ops::Range;
 
 use focusd_core::geometry::Intrinsics;
-use focusd_core::sample::{downsample_valid, resize_rgb, CleanParams, Crop};
+use focusd_core::sample::{downsample_valid, resize_rgb_each, CleanParams, Crop};
 
 /// Appends one packed RGB24 image as planar float32 `[3][h][w]`, each value / 255: the
 /// network's input layout.
@@ -26,7 +26,6 @@ pub struct Preprocess {
     input: (u32, u32),
     output: (u32, u32),
     crop: Crop,
-    resized: Vec<u8>,
 }
 
 impl Preprocess {
@@ -40,7 +39,6 @@ impl Preprocess {
             input,
             output,
             crop: Crop::centred(width, height, input.0, input.1),
-            resized: vec![0; input.0 as usize * input.1 as usize * 3],
         }
     }
 
@@ -56,24 +54,28 @@ impl Preprocess {
         self.crop
     }
 
-    /// Fills `tensor` (cleared first) with the `selected` slices of `slices` (packed RGB24,
-    /// slice after slice, `width × height` each): `[n][3][h][w]` float32.
+    /// Fills `tensor` (resized, every value written) with the `selected` slices of `slices`
+    /// (packed RGB24, slice after slice, `width × height` each): `[n][3][h][w]` float32, each
+    /// value the dataset's resized byte / 255, written in one pass.
     ///
     /// # Panics
     /// When `slices` holds fewer slices than `selected` names.
-    pub fn fill(&mut self, slices: &[u8], selected: Range<usize>, tensor: &mut Vec<f32>) {
+    pub fn fill(&self, slices: &[u8], selected: Range<usize>, tensor: &mut Vec<f32>) {
         let per = self.width as usize * self.height as usize * 3;
-        tensor.clear();
-        for i in selected {
-            resize_rgb(
+        let plane = self.input.0 as usize * self.input.1 as usize;
+        tensor.resize(selected.len() * 3 * plane, 0.0);
+        for (i, dst) in selected.zip(tensor.chunks_exact_mut(3 * plane)) {
+            resize_rgb_each(
                 &slices[i * per..(i + 1) * per],
                 self.width,
                 self.crop,
-                self.input.0,
-                self.input.1,
-                &mut self.resized,
+                self.input,
+                |at, px| {
+                    for (c, &v) in px.iter().enumerate() {
+                        dst[c * plane + at] = f32::from(v) / 255.0;
+                    }
+                },
             );
-            push_planar(&self.resized, tensor);
         }
     }
 
@@ -134,7 +136,7 @@ mod tests {
                 slices[o..o + 3].copy_from_slice(&[255, 255, 255]);
             }
         }
-        let mut p = Preprocess::new(w, h, (2, 2), (1, 1));
+        let p = Preprocess::new(w, h, (2, 2), (1, 1));
         assert_eq!(
             p.crop(),
             Crop {

@@ -7,7 +7,9 @@ use std::collections::BTreeMap;
 use std::ffi::OsString;
 use std::path::{Path, PathBuf};
 
+use focusd_core::config::ExecutionProvider;
 use ort::environment::Environment;
+use ort::session::builder::SessionBuilder;
 use ort::session::Session;
 
 use crate::model::{ModelError, ModelFacts, Port};
@@ -177,11 +179,26 @@ impl Runtime {
         })
     }
 
-    /// Opens a model with `threads` intra-op threads and reads its facts.
+    /// Opens a model with `threads` intra-op threads on the CPU and reads its facts.
     ///
     /// # Errors
     /// [`RuntimeError::Model`] or [`RuntimeError::Facts`].
     pub fn open(&self, path: &Path, threads: usize) -> Result<Model, RuntimeError> {
+        self.open_on(path, threads, &[ExecutionProvider::Cpu])
+    }
+
+    /// [`Runtime::open`] on the first of `providers` that registers (the CPU, always
+    /// possible, ends the list); every one that does not is in [`Model::declined`] with the
+    /// reason, so the caller says so once (ONNX Runtime would fall back to the CPU silently).
+    ///
+    /// # Errors
+    /// [`RuntimeError::Model`] or [`RuntimeError::Facts`].
+    pub fn open_on(
+        &self,
+        path: &Path,
+        threads: usize,
+        providers: &[ExecutionProvider],
+    ) -> Result<Model, RuntimeError> {
         let model_err = |e: &dyn std::fmt::Display| RuntimeError::Model {
             path: path.to_owned(),
             reason: e.to_string(),
@@ -191,12 +208,29 @@ impl Runtime {
                 &"no such file (infer.model names the exported .onnx)",
             ));
         }
-        let session = Session::builder(&self.env)
+        let mut builder = Session::builder(&self.env)
             .map_err(|e| model_err(&e))?
             .with_intra_threads(threads)
-            .map_err(|e| model_err(&e))?
-            .commit_from_file(path)
             .map_err(|e| model_err(&e))?;
+        let mut declined = Vec::new();
+        let mut provider = ExecutionProvider::Cpu;
+        for &p in providers {
+            let tried = match p {
+                ExecutionProvider::Cpu => break,
+                ExecutionProvider::Cuda => register(&ort::ep::CUDA::default(), &mut builder),
+                ExecutionProvider::Tensorrt => {
+                    register(&ort::ep::TensorRT::default(), &mut builder)
+                }
+            };
+            match tried {
+                Ok(()) => {
+                    provider = p;
+                    break;
+                }
+                Err(reason) => declined.push((p, reason)),
+            }
+        }
+        let session = builder.commit_from_file(path).map_err(|e| model_err(&e))?;
         let ports = |outlets: &[ort::value::Outlet]| -> Vec<Port> {
             outlets
                 .iter()
@@ -224,8 +258,30 @@ impl Runtime {
                 path: path.to_owned(),
                 source,
             })?;
-        Ok(Model { session, facts })
+        Ok(Model {
+            session,
+            facts,
+            provider,
+            declined,
+        })
     }
+}
+
+/// Registers one execution provider, or says why it cannot be: the library was built without
+/// it (the CPU wheel has only the CPU), or it failed to start (no GPU, no CUDA libraries).
+fn register<E: ort::ep::ExecutionProvider>(
+    ep: &E,
+    builder: &mut SessionBuilder,
+) -> Result<(), String> {
+    if !E::is_available().unwrap_or(false) {
+        return Err(format!(
+            "this ONNX Runtime library has no {} (the CPU build; onnxruntime-gpu's library has \
+             CUDA and TensorRT)",
+            E::NAME
+        ));
+    }
+    ep.register(builder)
+        .map_err(|e| format!("{} failed to register: {e}", E::NAME))
 }
 
 /// An opened model.
@@ -233,12 +289,18 @@ pub struct Model {
     session: Session,
     /// What it says about itself.
     pub facts: ModelFacts,
+    /// The execution provider it runs on.
+    pub provider: ExecutionProvider,
+    /// The providers asked for before it that did not register, with the reason.
+    pub declined: Vec<(ExecutionProvider, String)>,
 }
 
 impl std::fmt::Debug for Model {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Model")
             .field("facts", &self.facts)
+            .field("provider", &self.provider)
+            .field("declined", &self.declined)
             .finish_non_exhaustive()
     }
 }

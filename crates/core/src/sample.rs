@@ -73,24 +73,53 @@ impl Crop {
 /// When `out` has another size, or the crop lies outside `src`.
 pub fn resize_rgb(src: &[u8], src_width: u32, crop: Crop, out_w: u32, out_h: u32, out: &mut [u8]) {
     assert_eq!(out.len(), out_w as usize * out_h as usize * 3, "out size");
+    resize_rgb_each(src, src_width, crop, (out_w, out_h), |i, px| {
+        out[i * 3..i * 3 + 3].copy_from_slice(&px);
+    });
+}
+
+/// [`resize_rgb`] handing each output pixel (row-major index, RGB) to `put` instead of
+/// writing bytes: the same values, for a caller that stores them in another layout (a
+/// network's planar float input) without a second pass.
+///
+/// # Panics
+/// When the crop lies outside `src`.
+pub fn resize_rgb_each(
+    src: &[u8],
+    src_width: u32,
+    crop: Crop,
+    (out_w, out_h): (u32, u32),
+    mut put: impl FnMut(usize, [u8; 3]),
+) {
     let sw = src_width as usize;
+    let ow = out_w as usize;
+    let cols: Vec<(usize, usize)> = (0..out_w)
+        .map(|ox| Crop::footprint(crop.x0, crop.width, out_w, ox))
+        .collect();
+    let (cx0, cw) = (crop.x0 as usize, crop.width as usize);
+    // Rows first: the footprint's rows of the crop added into one row of sums (a plain loop
+    // the compiler vectorises), then each output pixel sums its columns of that row. The same
+    // integers as summing footprint by footprint.
+    let mut rows = vec![0u32; cw * 3];
     for oy in 0..out_h {
         let (y0, y1) = Crop::footprint(crop.y0, crop.height, out_h, oy);
-        for ox in 0..out_w {
-            let (x0, x1) = Crop::footprint(crop.x0, crop.width, out_w, ox);
+        rows.fill(0);
+        for y in y0..y1 {
+            let start = (y * sw + cx0) * 3;
+            for (acc, &v) in rows.iter_mut().zip(&src[start..start + cw * 3]) {
+                *acc += u32::from(v);
+            }
+        }
+        for (ox, &(x0, x1)) in cols.iter().enumerate() {
             let mut sum = [0u32; 3];
-            for y in y0..y1 {
-                for px in src[(y * sw + x0) * 3..(y * sw + x1) * 3].chunks_exact(3) {
-                    for c in 0..3 {
-                        sum[c] += u32::from(px[c]);
-                    }
-                }
+            for px in rows[(x0 - cx0) * 3..(x1 - cx0) * 3].chunks_exact(3) {
+                sum[0] += px[0];
+                sum[1] += px[1];
+                sum[2] += px[2];
             }
             let n = u32::try_from((y1 - y0) * (x1 - x0)).unwrap_or(u32::MAX);
-            let o = (oy as usize * out_w as usize + ox as usize) * 3;
-            for c in 0..3 {
-                out[o + c] = u8::try_from((sum[c] + n / 2) / n).unwrap_or(u8::MAX);
-            }
+            let avg = |c: usize| u8::try_from((sum[c] + n / 2) / n).unwrap_or(u8::MAX);
+            put(oy as usize * ow + ox, [avg(0), avg(1), avg(2)]);
         }
     }
 }
@@ -502,6 +531,39 @@ mod tests {
         let mut one = [0u8; 3];
         resize_rgb(&src, 4, crop, 1, 1, &mut one);
         assert_eq!(one, [105, 105, 105]);
+    }
+
+    #[test]
+    fn the_row_pass_gives_the_footprint_means_exactly() {
+        // Each output pixel is the rounded mean of its footprint, computed here footprint by
+        // footprint, for shrinking by non-integer ratios, by nothing, and for enlarging.
+        let (w, h) = (37u32, 23u32);
+        let src: Vec<u8> = (0..w * h * 3)
+            .map(|i| u8::try_from((i * 7919 + i / 5) % 251).unwrap_or(0))
+            .collect();
+        for (aw, ah, ow, oh) in [(1, 1, 7, 7), (4, 3, 9, 5), (1, 1, 23, 23), (3, 2, 45, 30)] {
+            let crop = Crop::centred(w, h, aw, ah);
+            let mut got = vec![0u8; (ow * oh * 3) as usize];
+            resize_rgb(&src, w, crop, ow, oh, &mut got);
+            for oy in 0..oh {
+                let (y0, y1) = Crop::footprint(crop.y0, crop.height, oh, oy);
+                for ox in 0..ow {
+                    let (x0, x1) = Crop::footprint(crop.x0, crop.width, ow, ox);
+                    for c in 0..3 {
+                        let (mut sum, mut n) = (0u32, 0u32);
+                        for y in y0..y1 {
+                            for x in x0..x1 {
+                                sum += u32::from(src[(y * w as usize + x) * 3 + c]);
+                                n += 1;
+                            }
+                        }
+                        let want = u8::try_from((sum + n / 2) / n).unwrap_or(0);
+                        let at = ((oy * ow + ox) * 3) as usize + c;
+                        assert_eq!(got[at], want, "{ow}×{oh} at ({ox}, {oy}) channel {c}");
+                    }
+                }
+            }
+        }
     }
 
     /// A 12×8 depth image: a foreground at 1 m on the left, a wall at 3 m on the right, and a

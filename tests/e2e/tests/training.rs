@@ -308,6 +308,30 @@ fn infer_refuses_what_it_cannot_run(python: &Path, env: &TestEnv, onnx: &Path) {
             "cannot load ONNX Runtime from /nonexistent/libonnxruntime.so",
         ),
     ];
+    // A provider the library lacks (the CPU wheel has no CUDA) is named once, with the
+    // reason, and the CPU runs the model.
+    let cfg = env.dir.join("cuda.toml");
+    std::fs::write(&cfg, "[infer]\nexecution-providers = [\"cuda\", \"cpu\"]\n").unwrap();
+    let out = Command::new(bin("focus-infer"))
+        .arg("--config")
+        .arg(&cfg)
+        .arg("--model")
+        .arg(onnx)
+        .arg("check")
+        .env("ORT_DYLIB_PATH", &library)
+        .output()
+        .unwrap();
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert!(out.status.success(), "{stderr}");
+    assert!(stdout.contains("execution provider: Cpu"), "{stdout}");
+    assert_eq!(
+        stderr.matches("has no CUDAExecutionProvider").count(),
+        1,
+        "{stderr}"
+    );
     for (model, lib, want) in cases {
         let out = Command::new(bin("focus-infer"))
             .arg("--model")
