@@ -1,7 +1,7 @@
 //! What focus-infer costs, against Python onnxruntime measured in the same run.
 //!
 //! 1. **Preprocessing**: a 16-slice 640×480 stack into the committed default model's input
-//!    (crop, area resize, planar float), median of 30.
+//!    (crop, area resize, planar float), median of 30, on 1 and on 2 threads.
 //! 2. **Inference**: the same input through the model in this crate (`ort`, the library of
 //!    `$ORT_DYLIB_PATH`) and in Python onnxruntime (`$FOCUSD_TRAINING_PYTHON`, the training
 //!    venv), same intra-op threads (`$FOCUSD_BENCH_THREADS`, default 1, `[infer]
@@ -79,20 +79,25 @@ fn stack() -> Vec<u8> {
     s
 }
 
-fn preprocessing(model: &Model) -> (Vec<f32>, f64) {
+/// The median time of 30 preprocessings of one stack with 1 and with 2 threads.
+fn preprocessing(model: &Model) -> (Vec<f32>, [f64; 2]) {
     let (iw, ih) = model.facts.input;
     let (ow, oh) = model.facts.output;
     #[expect(clippy::cast_possible_truncation, reason = "model sizes")]
     let pre = Preprocess::new(640, 480, (iw as u32, ih as u32), (ow as u32, oh as u32));
     let s = stack();
     let mut tensor = Vec::new();
-    let mut times = Vec::new();
-    for _ in 0..30 {
-        let t = Instant::now();
-        pre.fill(&s, 0..SLICES, &mut tensor);
-        times.push(t.elapsed().as_secs_f64() * 1e3);
+    let mut medians = [0.0; 2];
+    for (threads, median) in [1, 2].into_iter().zip(&mut medians) {
+        let mut times = Vec::new();
+        for _ in 0..30 {
+            let t = Instant::now();
+            pre.fill(&s, 0..SLICES, threads, &mut tensor);
+            times.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        *median = quantile(&mut times, 0.5);
     }
-    (tensor, quantile(&mut times, 0.5))
+    (tensor, medians)
 }
 
 fn inference(model: &mut Model, python: &Path, threads: usize, tensor: &[f32]) -> Result<()> {
@@ -329,8 +334,11 @@ fn main() -> ExitCode {
     let run = || -> Result<()> {
         let rt = Runtime::load(None)?;
         let mut model = rt.open(&repo().join("training/models/focus-volume.onnx"), threads)?;
-        let (tensor, pre_ms) = preprocessing(&model);
-        println!("preprocessing, 16 slices 640×480 → 224×224 planar float: median {pre_ms:.2} ms");
+        let (tensor, [one, two]) = preprocessing(&model);
+        println!(
+            "preprocessing, 16 slices 640×480 → 224×224 planar float: median {one:.2} ms on 1 \
+             thread, {two:.2} ms on 2"
+        );
         println!();
         inference(&mut model, Path::new(&python), threads, &tensor)?;
         drop(model);

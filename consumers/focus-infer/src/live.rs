@@ -81,6 +81,27 @@ impl Consumer<'_> {
         warn_limited(&mut self.warn.bad_stack, seq, why);
     }
 
+    /// Warns when the sweep stops or starts being the one the model was trained on.
+    fn note_sweep(&mut self, needs_distances: bool, distances: &[Option<f64>]) {
+        let facts = &self.model.facts;
+        let n = distances.len();
+        let trained = !needs_distances || facts.trained_on(distances);
+        if self.off_sweep != Some(!trained) {
+            if !trained {
+                tracing::warn!(
+                    "the stacks sweep {n} slices at {} m; the model {} was trained on {} at \
+                     {} m: it runs, but less accurately (its report measures the cost); sweep as \
+                     in training, or retrain on this sweep",
+                    ModelFacts::distances_text(distances),
+                    facts.model_id,
+                    facts.trained_focus_distances_m.len(),
+                    ModelFacts::distances_text(&facts.trained_focus_distances_m)
+                );
+            }
+            self.off_sweep = Some(!trained);
+        }
+    }
+
     /// The stack checked against the model and turned into its input (`self.tensor`,
     /// `self.distances`). `Ok(None)`: skipped (counted, warned); `Err`: the stream does not
     /// fit the model, which ends the process with the sentence naming both sides.
@@ -127,21 +148,8 @@ impl Consumer<'_> {
             .check_stream(n, &distances)
             .map_err(|e| anyhow!(e).context("the stacks do not fit the model"))
             .or_exit(Exit::Config)?;
-        let trained = !needs_distances || facts.trained_on(&distances);
-        if self.off_sweep != Some(!trained) {
-            if !trained {
-                tracing::warn!(
-                    "the stacks sweep {n} slices at {} m; the model {} was trained on {} at \
-                     {} m: it runs, but less accurately (its report measures the cost); sweep as \
-                     in training, or retrain on this sweep",
-                    ModelFacts::distances_text(&distances),
-                    facts.model_id,
-                    facts.trained_focus_distances_m.len(),
-                    ModelFacts::distances_text(&facts.trained_focus_distances_m)
-                );
-            }
-            self.off_sweep = Some(!trained);
-        }
+        self.note_sweep(needs_distances, &distances);
+        let facts = &self.model.facts;
         let sel = facts.selected(n);
         let (iw, ih) = facts.input;
         let (ow, oh) = facts.output;
@@ -171,7 +179,12 @@ impl Consumer<'_> {
         let Some(pre) = self.pre.as_ref() else {
             return Ok(None);
         };
-        pre.fill(view.slices_bytes(), sel.clone(), &mut self.tensor);
+        pre.fill(
+            view.slices_bytes(),
+            sel.clone(),
+            self.cfg.infer.preprocess_threads as usize,
+            &mut self.tensor,
+        );
         self.distances.clear();
         #[expect(clippy::cast_possible_truncation, reason = "distances in metres")]
         self.distances.extend(

@@ -56,15 +56,22 @@ impl Preprocess {
 
     /// Fills `tensor` (resized, every value written) with the `selected` slices of `slices`
     /// (packed RGB24, slice after slice, `width × height` each): `[n][3][h][w]` float32, each
-    /// value the dataset's resized byte / 255, written in one pass.
+    /// value the dataset's resized byte / 255, written in one pass, the slices shared out over
+    /// `threads` threads (1: this one).
     ///
     /// # Panics
     /// When `slices` holds fewer slices than `selected` names.
-    pub fn fill(&self, slices: &[u8], selected: Range<usize>, tensor: &mut Vec<f32>) {
+    pub fn fill(
+        &self,
+        slices: &[u8],
+        selected: Range<usize>,
+        threads: usize,
+        tensor: &mut Vec<f32>,
+    ) {
         let per = self.width as usize * self.height as usize * 3;
         let plane = self.input.0 as usize * self.input.1 as usize;
         tensor.resize(selected.len() * 3 * plane, 0.0);
-        for (i, dst) in selected.zip(tensor.chunks_exact_mut(3 * plane)) {
+        let one = |i: usize, dst: &mut [f32]| {
             resize_rgb_each(
                 &slices[i * per..(i + 1) * per],
                 self.width,
@@ -76,7 +83,26 @@ impl Preprocess {
                     }
                 },
             );
+        };
+        let n = selected.len();
+        let threads = threads.clamp(1, n.max(1));
+        if threads == 1 {
+            for (i, dst) in selected.zip(tensor.chunks_exact_mut(3 * plane)) {
+                one(i, dst);
+            }
+            return;
         }
+        let per_thread = n.div_ceil(threads);
+        std::thread::scope(|scope| {
+            for (k, chunk) in tensor.chunks_mut(per_thread * 3 * plane).enumerate() {
+                let first = selected.start + k * per_thread;
+                scope.spawn(move || {
+                    for (j, dst) in chunk.chunks_exact_mut(3 * plane).enumerate() {
+                        one(first + j, dst);
+                    }
+                });
+            }
+        });
     }
 
     /// The intrinsics of the output grid: the camera's, moved to the crop and scaled to the
@@ -147,11 +173,17 @@ mod tests {
             }
         );
         let mut t = vec![9.0];
-        p.fill(&slices, 1..2, &mut t);
+        p.fill(&slices, 1..2, 1, &mut t);
         assert_eq!(t, vec![1.0; 12]);
-        p.fill(&slices, 0..2, &mut t);
+        p.fill(&slices, 0..2, 1, &mut t);
         assert_eq!(t.len(), 24);
         assert!(t[..12].iter().all(|&v| v == 0.0));
+        // Shared out over threads: the same values.
+        let mut shared = Vec::new();
+        for threads in [2, 3, 8] {
+            p.fill(&slices, 0..2, threads, &mut shared);
+            assert_eq!(shared, t, "{threads} threads");
+        }
     }
 
     #[test]

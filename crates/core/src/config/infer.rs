@@ -28,6 +28,9 @@ pub struct InferConfig {
     pub onnxruntime: Option<PathBuf>,
     /// Threads ONNX Runtime uses inside one operator.
     pub intra_threads: u32,
+    /// Threads that crop and resize a stack's slices into the input (each takes a share of
+    /// the slices).
+    pub preprocess_threads: u32,
     /// Execution providers, most preferred first (a provider the library lacks is reported
     /// once, then the next is tried; the CPU is always last).
     pub execution_providers: Vec<ExecutionProvider>,
@@ -39,6 +42,7 @@ impl Default for InferConfig {
             model: PathBuf::from("/usr/share/focusd/models/focus-volume.onnx"),
             onnxruntime: None,
             intra_threads: 1,
+            preprocess_threads: 2,
             execution_providers: vec![ExecutionProvider::Cpu],
         }
     }
@@ -64,6 +68,12 @@ impl InferConfig {
             return invalid(
                 "infer.intra-threads",
                 format!("is {}; use 1–256", self.intra_threads),
+            );
+        }
+        if !(1..=64).contains(&self.preprocess_threads) {
+            return invalid(
+                "infer.preprocess-threads",
+                format!("is {}; use 1–64", self.preprocess_threads),
             );
         }
         if self.execution_providers.is_empty() {

@@ -361,6 +361,7 @@ mod tests {
             ("[dataset]\ncapture = \"a b\"\n", "dataset.capture"),
             ("[dataset]\nshard-max-samples = 0\n", "dataset.shard-max-samples"),
             ("[infer]\nintra-threads = 0\n", "infer.intra-threads"),
+            ("[infer]\npreprocess-threads = 0\n", "infer.preprocess-threads"),
             ("[obstacles]\nbands = 33\n", "obstacles.bands"),
             ("[obstacles]\nmin-valid-fraction = 2.0\n", "obstacles.min-valid-fraction"),
             ("[dff]\nbands = 16\n", "bands"),
