@@ -12,7 +12,7 @@ use focusd_node::ipc::{check_shm_room, reserve_segments, IpcNode};
 use focusd_node::process::{self, Exit, Failure, OrExit};
 use focusd_node::{
     consume, DepthPublisher, RateLimiter, ReceivedStack, StackConsumer, StackSubscriber,
-    StatsPublisher,
+    StatsPublisher, TruthScores,
 };
 use focusd_shm_schema::{DepthLayout, ServiceNames, StackView, DEPTH_FLAG_FAR_BOUND};
 
@@ -39,10 +39,7 @@ struct Totals {
     farther: f64,
     /// The last stack's noise estimate, luma grey levels (NaN when not estimated).
     noise_sigma_dn: f64,
-    abs_rel: f64,
-    gt_stacks: u64,
-    gt_abs_rel: f64,
-    gt_coverage: f64,
+    truth: TruthScores,
 }
 
 impl Totals {
@@ -67,10 +64,7 @@ impl Totals {
         }
         self.coverage = coverage;
         if let Some(g) = gt {
-            self.abs_rel = g.abs_rel;
-            self.gt_stacks += 1;
-            self.gt_abs_rel += g.abs_rel;
-            self.gt_coverage += g.coverage;
+            self.truth.record(&g);
         }
     }
 }
@@ -362,13 +356,7 @@ impl StackConsumer for Consumer<'_> {
         if t.noise_sigma_dn.is_finite() {
             v.push(("noise_sigma_dn", t.noise_sigma_dn));
         }
-        if t.gt_stacks > 0 {
-            #[expect(clippy::cast_precision_loss, reason = "counters")]
-            let n = t.gt_stacks as f64;
-            v.push(("gt_abs_rel", t.abs_rel));
-            v.push(("gt_abs_rel_mean", t.gt_abs_rel / n));
-            v.push(("gt_coverage_mean", t.gt_coverage / n));
-        }
+        v.extend(t.truth.entries());
         v
     }
 }

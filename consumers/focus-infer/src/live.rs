@@ -16,7 +16,7 @@ use focusd_node::ipc::{check_shm_room, reserve_segments};
 use focusd_node::process::{self, Exit, Failure, OrExit};
 use focusd_node::{
     consume, DepthPublisher, RateLimiter, ReceivedStack, StackConsumer, StackSubscriber,
-    StatsPublisher,
+    StatsPublisher, TruthScores,
 };
 use focusd_shm_schema::{DepthLayout, ServiceNames, StackView};
 
@@ -34,10 +34,7 @@ struct Totals {
     infer_ms: f64,
     /// Stack sent → depth published, the last stack.
     latency_ms: f64,
-    gt_stacks: u64,
-    gt_abs_rel: f64,
-    gt_abs_rel_sum: f64,
-    gt_coverage_sum: f64,
+    truth: TruthScores,
 }
 
 struct Warnings {
@@ -280,13 +277,7 @@ impl StackConsumer for Consumer<'_> {
                     *z = INVALID_DEPTH_M;
                 }
             }
-            let g = score(&inferred.depth_m, None, 0.0, &small);
-            if g.abs_rel.is_finite() {
-                t.gt_stacks += 1;
-                t.gt_abs_rel = g.abs_rel;
-                t.gt_abs_rel_sum += g.abs_rel;
-                t.gt_coverage_sum += g.coverage;
-            }
+            t.truth.record(&score(&inferred.depth_m, None, 0.0, &small));
         }
         tracing::debug!(
             sequence = seq,
@@ -309,13 +300,7 @@ impl StackConsumer for Consumer<'_> {
             ("infer_ms", t.infer_ms),
             ("latency_ms", t.latency_ms),
         ]);
-        if t.gt_stacks > 0 {
-            #[expect(clippy::cast_precision_loss, reason = "counters")]
-            let n = t.gt_stacks as f64;
-            v.push(("gt_abs_rel", t.gt_abs_rel));
-            v.push(("gt_abs_rel_mean", t.gt_abs_rel_sum / n));
-            v.push(("gt_coverage_mean", t.gt_coverage_sum / n));
-        }
+        v.extend(t.truth.entries());
         v
     }
 

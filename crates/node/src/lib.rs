@@ -27,7 +27,7 @@ pub use consumer::{consume, StackConsumer};
 pub use depth::{DepthPublisher, DepthSubscriber};
 pub use error::{OpenError, ReceiveError, SendError};
 pub use sample::{SamplePublisher, SampleSubscriber};
-pub use stats::{RateLimiter, StatsPublisher};
+pub use stats::{RateLimiter, StatsPublisher, TruthScores};
 pub use subscriber::{
     ConsumerError, Next, ReceivedStack, StackSubscriber, SubscriberCounters, MAX_GAP,
 };

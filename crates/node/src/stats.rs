@@ -77,6 +77,45 @@ impl StatsPublisher {
     }
 }
 
+/// A depth producer's running score against the stacks' ground truth (the simulator's), as
+/// every producer publishes it: `gt_abs_rel` (the last map), `gt_abs_rel_mean` and
+/// `gt_coverage_mean` (over the maps scored so far). A map with nothing to score (no valid
+/// truth under it) is left out rather than turning the means into NaN.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct TruthScores {
+    maps: u64,
+    last_abs_rel: f64,
+    abs_rel_sum: f64,
+    coverage_sum: f64,
+}
+
+impl TruthScores {
+    /// Adds one map's score.
+    pub fn record(&mut self, s: &focusd_core::depthmap::Score) {
+        if s.abs_rel.is_finite() {
+            self.maps += 1;
+            self.last_abs_rel = s.abs_rel;
+            self.abs_rel_sum += s.abs_rel;
+            self.coverage_sum += s.coverage;
+        }
+    }
+
+    /// The statistics entries; none before the first scored map.
+    #[must_use]
+    pub fn entries(&self) -> Vec<(&'static str, f64)> {
+        if self.maps == 0 {
+            return Vec::new();
+        }
+        #[expect(clippy::cast_precision_loss, reason = "a map count")]
+        let n = self.maps as f64;
+        vec![
+            ("gt_abs_rel", self.last_abs_rel),
+            ("gt_abs_rel_mean", self.abs_rel_sum / n),
+            ("gt_coverage_mean", self.coverage_sum / n),
+        ]
+    }
+}
+
 /// Lets an event through at most once per interval and counts what it held back, so a
 /// per-frame warning cannot flood the journal.
 #[derive(Debug, Clone)]
@@ -117,6 +156,27 @@ impl RateLimiter {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn truth_scores_leave_out_maps_with_nothing_to_score() {
+        use focusd_core::depthmap::Score;
+        let mut t = TruthScores::default();
+        assert!(t.entries().is_empty());
+        let score = |abs_rel, coverage| Score {
+            abs_rel,
+            coverage,
+            ..Score::default()
+        };
+        t.record(&score(0.2, 0.5));
+        t.record(&score(f64::NAN, 0.0));
+        t.record(&score(0.4, 1.0));
+        let e = t.entries();
+        assert_eq!(e[0], ("gt_abs_rel", 0.4));
+        assert!(
+            (e[1].1 - 0.3).abs() < 1e-12 && (e[2].1 - 0.75).abs() < 1e-12,
+            "{e:?}"
+        );
+    }
 
     #[test]
     fn rate_limiter_counts_what_it_suppresses() {
