@@ -9,7 +9,7 @@ use focus_infer::preprocess::Preprocess;
 use focus_infer::runtime::Model;
 use focusd_core::clock::monotonic_nanos;
 use focusd_core::config::Config;
-use focusd_core::depthmap::{is_valid, score, ObstacleScanner, INVALID_DEPTH_M};
+use focusd_core::depthmap::{is_valid, ObstacleScanner, INVALID_DEPTH_M};
 use focusd_core::format::SliceFormat;
 use focusd_core::sweep::in_focus_distances_m;
 use focusd_node::ipc::{check_shm_room, reserve_segments};
@@ -268,16 +268,13 @@ impl StackConsumer for Consumer<'_> {
         t.infer_ms = millis(inferred_nanos.saturating_sub(input.preprocessed_nanos));
         t.latency_ms = millis(done.saturating_sub(h.publish_nanos));
         if let Some(truth) = view.ground_truth_m() {
-            // Scored where the depth sensor the model learnt from sees (what `evaluate`
-            // scores against): the truth at the output grid, inside the sensor's range.
-            let mut small = pre.truth_at_output(truth, &self.cfg.register.clean_params());
             let ds = &self.cfg.depth_sensor;
-            for z in &mut small {
-                if f64::from(*z) < ds.min_depth_m || f64::from(*z) > ds.max_depth_m {
-                    *z = INVALID_DEPTH_M;
-                }
-            }
-            t.truth.record(&score(&inferred.depth_m, None, 0.0, &small));
+            t.truth.record(&pre.score_against_truth(
+                &inferred.depth_m,
+                truth,
+                &self.cfg.register.clean_params(),
+                (ds.min_depth_m, ds.max_depth_m),
+            ));
         }
         tracing::debug!(
             sequence = seq,

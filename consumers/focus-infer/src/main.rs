@@ -9,10 +9,13 @@
 //!   does not fit ends it with the sentence naming both sides;
 //! * `focus-infer check`: loads the library and the model of `[infer]` and prints what the
 //!   model says about itself (id, slices, selection, sizes, distances, outputs);
-//! * `focus-infer offline DATASET… --out DIR`: runs the model on every sample of a dataset's
+//! * `focus-infer offline INPUT… --out DIR`: runs the model on every sample of a dataset's
 //!   split (the samples' own model-input slices and in-focus distances) and writes, per sample,
 //!   `KEY.depth.npy` (and `KEY.confidence.npy`) at the output grid, plus `offline.json` with
-//!   each sample's error against its registered depth and the inference time.
+//!   each sample's error against its registered depth and the inference time; or on a stack
+//!   record (`focusctl dump`, `focus-sim render`), cropped and resized as the live consumer
+//!   does: `depth.npy`, `confidence.npy`, `depth.png` and `offline.json` with the error against
+//!   the record's ground truth where the depth sensor sees.
 //!
 //! The library comes from `[infer] onnxruntime`, else `$ORT_DYLIB_PATH`, else next to the
 //! binary. Exit codes are `focusd_node::process`'s: 2 for a missing or unloadable library, a
@@ -27,14 +30,17 @@ use std::process::ExitCode;
 use anyhow::{anyhow, Context};
 use clap::{Parser, Subcommand};
 use focus_dataset::read::{DatasetReader, ShardSample, SplitChoice, Visit};
-use focus_infer::preprocess::push_planar;
-use focus_infer::runtime::{Model, Runtime};
+use focus_infer::model::SliceSelection;
+use focus_infer::preprocess::{push_planar, Preprocess};
+use focus_infer::runtime::{Inferred, Model, Runtime};
 use focusd_core::config::Config;
 use focusd_core::depthmap::score;
 use focusd_node::process::{self, Exit, Failure, OrExit};
 use focusd_record::files::{
-    check_output_dir, create_private_dir, write_json_private, write_private,
+    check_output_dir, create_private_dir, save_png_private, write_json_private, write_private,
 };
+use focusd_record::pictures::depth_picture;
+use focusd_record::Record;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -60,10 +66,12 @@ struct Cli {
 enum Command {
     /// Load ONNX Runtime and the model, check the model's metadata and shapes, print them.
     Check,
-    /// Run the model on a dataset's samples; write depth (and confidence) per sample and
-    /// offline.json under --out.
+    /// Run the model on a dataset's samples, or on stack records (cropped and resized as the
+    /// live consumer does); write depth (and confidence) and offline.json under --out, with the
+    /// error against ground truth where there is one.
     Offline {
-        /// Dataset directories (from focus-dataset or focusctl collect).
+        /// Dataset directories (from focus-dataset or focusctl collect) or stack records (from
+        /// focusctl dump or focus-sim render).
         #[arg(required = true)]
         datasets: Vec<PathBuf>,
         /// Which captures.
@@ -168,7 +176,6 @@ fn offline(
 ) -> Result<(), Failure> {
     let mut m = open(cfg, model)?;
     for ds in datasets {
-        let reader = DatasetReader::open(ds, split).or_exit(Exit::Config)?;
         let name = ds
             .canonicalize()
             .ok()
@@ -179,6 +186,11 @@ fn offline(
         check_output_dir(&dest)
             .map_err(|e| anyhow!("{} {}", dest.display(), e.0))
             .or_exit(Exit::Config)?;
+        if !DatasetReader::is_dataset(ds) {
+            record(cfg, &mut m, ds, &dest)?;
+            continue;
+        }
+        let reader = DatasetReader::open(ds, split).or_exit(Exit::Config)?;
         create_private_dir(&dest)
             .with_context(|| format!("cannot create {}", dest.display()))
             .or_exit(Exit::Runtime)?;
@@ -217,6 +229,26 @@ fn offline(
     Ok(())
 }
 
+/// `{prefix}depth.npy` and (when the model gives it) `{prefix}confidence.npy` in `dest`.
+fn write_maps(
+    dest: &Path,
+    prefix: &str,
+    (ow, oh): (usize, usize),
+    inferred: &Inferred,
+) -> Result<(), Failure> {
+    let mut files = vec![("depth.npy", &inferred.depth_m)];
+    if let Some(c) = &inferred.confidence {
+        files.push(("confidence.npy", c));
+    }
+    for (file, values) in files {
+        let p = dest.join(format!("{prefix}{file}"));
+        write_private(&p, &focusd_record::npy::to_bytes(ow, oh, values))
+            .with_context(|| format!("cannot write {}", p.display()))
+            .or_exit(Exit::Runtime)?;
+    }
+    Ok(())
+}
+
 fn one(model: &mut Model, sample: &ShardSample, dest: &Path) -> Result<SampleResult, Failure> {
     let bad = |e: anyhow::Error| {
         Failure::new(
@@ -235,25 +267,136 @@ fn one(model: &mut Model, sample: &ShardSample, dest: &Path) -> Result<SampleRes
     let abs_rel_out = ((tw, th) == (ow, oh))
         .then(|| score(&inferred.depth_m, None, 0.0, &truth).abs_rel)
         .filter(|a| a.is_finite());
-    let mut files = vec![(
-        "depth.npy",
-        focusd_record::npy::to_bytes(ow, oh, &inferred.depth_m),
-    )];
-    if let Some(c) = &inferred.confidence {
-        files.push(("confidence.npy", focusd_record::npy::to_bytes(ow, oh, c)));
-    }
-    for (suffix, bytes) in files {
-        let p = dest.join(format!("{}.{suffix}", sample.key));
-        write_private(&p, &bytes)
-            .with_context(|| format!("cannot write {}", p.display()))
-            .or_exit(Exit::Runtime)?;
-    }
+    write_maps(dest, &format!("{}.", sample.key), (ow, oh), &inferred)?;
     Ok(SampleResult {
         key: sample.key.clone(),
         capture: sample.capture.clone(),
         abs_rel_out,
         infer_millis,
     })
+}
+
+/// What `offline.json` says of one stack record.
+#[derive(Debug, serde::Serialize)]
+struct RecordResult {
+    record: PathBuf,
+    model_id: String,
+    output: [usize; 2],
+    /// The crop of the slices the model saw: x0, y0, width, height.
+    crop: [u32; 4],
+    /// Against the record's ground truth at the output grid, where the depth sensor the model
+    /// learnt from sees: mean relative error.
+    abs_rel: Option<f64>,
+    /// The output cells scored.
+    scored: u64,
+    /// Cropping and resizing, then the model alone, milliseconds.
+    preprocess_millis: f64,
+    infer_millis: f64,
+}
+
+/// One stack record through the live consumer's preprocessing and the model: `depth.npy`,
+/// `confidence.npy`, `depth.png` and `offline.json` in `dest`.
+fn record(cfg: &Config, model: &mut Model, path: &Path, dest: &Path) -> Result<(), Failure> {
+    let bad = |e: anyhow::Error| {
+        Failure::new(
+            Exit::Config,
+            e.context(format!(
+                "{}: not a dataset, and no stack record",
+                path.display()
+            )),
+        )
+    };
+    let rec = Record::read(path).map_err(|e| bad(e.into()))?;
+    let m = &rec.meta;
+    let n = m.slices.len();
+    // A record with a lens model leaves infinite distances out; without one, it has none.
+    let distances: Vec<Option<f64>> = m.slices.iter().map(|s| s.in_focus_distance_m).collect();
+    let facts = model.facts.clone();
+    if m.lens.is_none() && (facts.takes_distances || facts.selection == SliceSelection::All) {
+        return Err(Failure::new(
+            Exit::Config,
+            anyhow!(
+                "{}: the record carries no lens model, and the model {} needs each slice's \
+                 in-focus distance: dump a stack that carries one (calibrate the lens first)",
+                path.display(),
+                facts.model_id
+            ),
+        ));
+    }
+    facts
+        .check_stream(n, &distances)
+        .map_err(|e| bad(anyhow!(e)))?;
+    let (iw, ih) = facts.input;
+    let (ow, oh) = facts.output;
+    #[expect(clippy::cast_possible_truncation, reason = "model sizes are small")]
+    let pre = Preprocess::new(
+        m.width,
+        m.height,
+        (iw as u32, ih as u32),
+        (ow as u32, oh as u32),
+    );
+    let packed: Vec<u8> = rec.slices.iter().flat_map(|s| s.iter().copied()).collect();
+    let sel = facts.selected(n);
+    let started = std::time::Instant::now();
+    let mut tensor = Vec::new();
+    pre.fill(
+        &packed,
+        sel.clone(),
+        cfg.infer.preprocess_threads as usize,
+        &mut tensor,
+    );
+    let preprocess_millis = started.elapsed().as_secs_f64() * 1e3;
+    #[expect(clippy::cast_possible_truncation, reason = "distances in metres")]
+    let focus_m: Vec<f32> = distances[sel]
+        .iter()
+        .map(|d| d.map_or(f32::INFINITY, |v| v as f32))
+        .collect();
+    let started = std::time::Instant::now();
+    let inferred = model
+        .run(&tensor, &focus_m)
+        .map_err(|e| Failure::new(Exit::Runtime, e))?;
+    let infer_millis = started.elapsed().as_secs_f64() * 1e3;
+    let ds = &cfg.depth_sensor;
+    let scored = rec.ground_truth_m.as_deref().map(|t| {
+        pre.score_against_truth(
+            &inferred.depth_m,
+            t,
+            &cfg.register.clean_params(),
+            (ds.min_depth_m, ds.max_depth_m),
+        )
+    });
+    create_private_dir(dest)
+        .with_context(|| format!("cannot create {}", dest.display()))
+        .or_exit(Exit::Runtime)?;
+    write_maps(dest, "", (ow, oh), &inferred)?;
+    #[expect(clippy::cast_possible_truncation, reason = "model sizes are small")]
+    let picture = depth_picture(&inferred.depth_m, ow as u32, oh as u32, Some((0.4, 4.5)));
+    save_png_private(&picture, &dest.join("depth.png"))
+        .context("cannot write depth.png")
+        .or_exit(Exit::Runtime)?;
+    let crop = pre.crop();
+    let result = RecordResult {
+        record: path.to_owned(),
+        model_id: facts.model_id.clone(),
+        output: [ow, oh],
+        crop: [crop.x0, crop.y0, crop.width, crop.height],
+        abs_rel: scored.map(|s| s.abs_rel).filter(|a| a.is_finite()),
+        scored: scored.map_or(0, |s| s.scored),
+        preprocess_millis,
+        infer_millis,
+    };
+    write_json_private(&dest.join("offline.json"), &result)
+        .context("cannot write offline.json")
+        .or_exit(Exit::Runtime)?;
+    println!(
+        "{}: {n} slices → {ow}×{oh}{} → {}",
+        path.display(),
+        result.abs_rel.map_or(String::new(), |a| format!(
+            ", AbsRel {a:.4} against ground truth"
+        )),
+        dest.display()
+    );
+    Ok(())
 }
 
 fn main_inner(cli: &Cli) -> Result<(), Failure> {

@@ -6,6 +6,7 @@
 
 use std::ops::Range;
 
+use focusd_core::depthmap::{score, Score, INVALID_DEPTH_M};
 use focusd_core::geometry::Intrinsics;
 use focusd_core::sample::{downsample_valid, resize_rgb_each, CleanParams, Crop};
 
@@ -120,6 +121,26 @@ impl Preprocess {
         .scaled_to(self.output.0, self.output.1)
     }
 
+    /// A depth map at the output grid scored against the stack's ground truth where the depth
+    /// sensor the model learnt from sees (what `evaluate` scores against): the truth brought to
+    /// the grid ([`Preprocess::truth_at_output`]), cells outside `range_m` left out.
+    #[must_use]
+    pub fn score_against_truth(
+        &self,
+        depth_m: &[f32],
+        truth_m: &[f32],
+        params: &CleanParams,
+        range_m: (f64, f64),
+    ) -> Score {
+        let mut small = self.truth_at_output(truth_m, params);
+        for z in &mut small {
+            if f64::from(*z) < range_m.0 || f64::from(*z) > range_m.1 {
+                *z = INVALID_DEPTH_M;
+            }
+        }
+        score(depth_m, None, 0.0, &small)
+    }
+
     /// The stack's ground truth (`width × height`, metres) at the output grid, by the
     /// registration's valid-only downsampling (what a sample's depth is made with).
     #[must_use]
@@ -208,5 +229,10 @@ mod tests {
         // The crop is columns 1..3; its four pixels are 2 m, their mean is 2 m.
         let t = p.truth_at_output(&[9.0, 2.0, 2.0, 9.0, 9.0, 2.0, 2.0, 9.0], &params);
         assert_eq!(t, vec![2.0]);
+        // Scored only where the truth lies inside the sensor's range.
+        let s = p.score_against_truth(&[2.2], &[2.0; 8], &params, (0.5, 4.5));
+        assert!((s.abs_rel - 0.1).abs() < 1e-6, "{s:?}");
+        let s = p.score_against_truth(&[2.2], &[2.0; 8], &params, (3.0, 4.5));
+        assert_eq!(s.scored, 0);
     }
 }

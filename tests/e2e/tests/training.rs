@@ -551,10 +551,51 @@ fn live_focus_infer_equals_onnxruntime_on_the_registered_samples() {
         "{stats}"
     );
     assert!(stats["infer_ms"].as_f64().unwrap() > 0.0, "{stats}");
-    assert!(stats["gt_abs_rel_mean"].as_f64().is_some(), "{stats}");
+    let live_truth = stats["gt_abs_rel_mean"].as_f64().unwrap();
     infer.terminate_cleanly(Duration::from_secs(20));
     register.terminate_cleanly(Duration::from_secs(20));
     daemon.terminate_cleanly(Duration::from_secs(20));
+
+    // The same scene rendered as a stack record and run offline: the same code, the same
+    // score against its ground truth as the live consumer's, within the noise of the renders.
+    let rec = env.dir.join("seed-8");
+    let rendered = Command::new(bin("focus-sim"))
+        .args([
+            "render", "--slices", "16", "--seed", "8", "--preset", "dslr", "--out",
+        ])
+        .arg(&rec)
+        .output()
+        .unwrap();
+    assert!(
+        rendered.status.success(),
+        "{}",
+        String::from_utf8_lossy(&rendered.stderr)
+    );
+    let off = env.dir.join("offline");
+    let ran = Command::new(bin("focus-infer"))
+        .args(["--config", &cfg_arg, "offline"])
+        .arg(&rec)
+        .arg("--out")
+        .arg(&off)
+        .output()
+        .unwrap();
+    assert!(
+        ran.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ran.stderr)
+    );
+    let result: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(off.join("seed-8/offline.json")).unwrap())
+            .unwrap();
+    for f in ["depth.npy", "confidence.npy", "depth.png"] {
+        assert!(off.join("seed-8").join(f).is_file(), "{f}");
+    }
+    let offline_truth = result["abs_rel"].as_f64().unwrap();
+    eprintln!("against ground truth: live {live_truth:.3}, offline on a record {offline_truth:.3}");
+    assert!(
+        (offline_truth - live_truth).abs() < 0.25 * live_truth,
+        "offline {offline_truth} vs live {live_truth}: {result}"
+    );
 
     let args: Vec<&str> = std::iter::once(model.to_str().unwrap())
         .chain(pairs.iter().map(String::as_str))
