@@ -81,10 +81,7 @@ fn stack() -> Vec<u8> {
 
 /// The median time of 30 preprocessings of one stack with 1 and with 2 threads.
 fn preprocessing(model: &Model) -> (Vec<f32>, [f64; 2]) {
-    let (iw, ih) = model.facts.input;
-    let (ow, oh) = model.facts.output;
-    #[expect(clippy::cast_possible_truncation, reason = "model sizes")]
-    let pre = Preprocess::new(640, 480, (iw as u32, ih as u32), (ow as u32, oh as u32));
+    let pre = Preprocess::for_model(640, 480, &model.facts);
     let s = stack();
     let mut tensor = Vec::new();
     let mut medians = [0.0; 2];

@@ -149,7 +149,6 @@ impl Consumer<'_> {
         let facts = &self.model.facts;
         let sel = facts.selected(n);
         let (iw, ih) = facts.input;
-        let (ow, oh) = facts.output;
         let stale = self
             .pre
             .as_ref()
@@ -163,13 +162,7 @@ impl Consumer<'_> {
             );
         }
         if stale || self.pre.is_none() {
-            #[expect(clippy::cast_possible_truncation, reason = "model sizes are small")]
-            let p = Preprocess::new(
-                h.width,
-                h.height,
-                (iw as u32, ih as u32),
-                (ow as u32, oh as u32),
-            );
+            let p = Preprocess::for_model(h.width, h.height, facts);
             tracing::info!(crop = ?p.crop(), input = format!("{iw}x{ih}"), "stacks cropped for the model");
             self.pre = Some(p);
         }

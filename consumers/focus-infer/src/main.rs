@@ -326,15 +326,8 @@ fn record(cfg: &Config, model: &mut Model, path: &Path, dest: &Path) -> Result<(
     facts
         .check_stream(n, &distances)
         .map_err(|e| bad(anyhow!(e)))?;
-    let (iw, ih) = facts.input;
     let (ow, oh) = facts.output;
-    #[expect(clippy::cast_possible_truncation, reason = "model sizes are small")]
-    let pre = Preprocess::new(
-        m.width,
-        m.height,
-        (iw as u32, ih as u32),
-        (ow as u32, oh as u32),
-    );
+    let pre = Preprocess::for_model(m.width, m.height, &facts);
     let packed: Vec<u8> = rec.slices.iter().flat_map(|s| s.iter().copied()).collect();
     let sel = facts.selected(n);
     let started = std::time::Instant::now();

@@ -43,6 +43,14 @@ impl Preprocess {
         }
     }
 
+    /// For stacks of `width × height` and the model `facts` describe.
+    #[must_use]
+    pub fn for_model(width: u32, height: u32, facts: &crate::model::ModelFacts) -> Self {
+        let side = |v: usize| u32::try_from(v).unwrap_or(u32::MAX);
+        let ((iw, ih), (ow, oh)) = (facts.input, facts.output);
+        Self::new(width, height, (side(iw), side(ih)), (side(ow), side(oh)))
+    }
+
     /// The stack size it was made for.
     #[must_use]
     pub fn stack_size(&self) -> (u32, u32) {
