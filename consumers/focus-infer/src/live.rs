@@ -4,7 +4,7 @@
 use std::time::Duration;
 
 use anyhow::anyhow;
-use focus_infer::model::{ModelFacts, SliceSelection};
+use focus_infer::model::distances_text;
 use focus_infer::preprocess::Preprocess;
 use focus_infer::runtime::Model;
 use focusd_core::clock::monotonic_nanos;
@@ -48,11 +48,6 @@ fn warn_limited(limiter: &mut RateLimiter, seq: u64, e: &dyn std::fmt::Display) 
     }
 }
 
-/// When one stack became the network's input (in `Consumer::tensor` and `distances`).
-struct Input {
-    preprocessed_nanos: u64,
-}
-
 struct Consumer<'a> {
     cfg: &'a Config,
     model: Model,
@@ -79,20 +74,20 @@ impl Consumer<'_> {
     }
 
     /// Warns when the sweep stops or starts being the one the model was trained on.
-    fn note_sweep(&mut self, needs_distances: bool, distances: &[Option<f64>]) {
+    fn note_sweep(&mut self, distances: &[Option<f64>]) {
         let facts = &self.model.facts;
         let n = distances.len();
-        let trained = !needs_distances || facts.trained_on(distances);
+        let trained = !facts.needs_distances() || facts.trained_on(distances);
         if self.off_sweep != Some(!trained) {
             if !trained {
                 tracing::warn!(
                     "the stacks sweep {n} slices at {} m; the model {} was trained on {} at \
                      {} m: it runs, but less accurately (its report measures the cost); sweep as \
                      in training, or retrain on this sweep",
-                    ModelFacts::distances_text(distances),
+                    distances_text(distances),
                     facts.model_id,
                     facts.trained_focus_distances_m.len(),
-                    ModelFacts::distances_text(&facts.trained_focus_distances_m)
+                    distances_text(&facts.trained_focus_distances_m)
                 );
             }
             self.off_sweep = Some(!trained);
@@ -100,9 +95,10 @@ impl Consumer<'_> {
     }
 
     /// The stack checked against the model and turned into its input (`self.tensor`,
-    /// `self.distances`). `Ok(None)`: skipped (counted, warned); `Err`: the stream does not
-    /// fit the model, which ends the process with the sentence naming both sides.
-    fn prepare(&mut self, view: &StackView<'_>) -> Result<Option<Input>, Failure> {
+    /// `self.distances`); `Ok(Some(when))`: ready at `when` (monotonic ns). `Ok(None)`:
+    /// skipped (counted, warned); `Err`: the stream does not fit the model, which ends the
+    /// process with the sentence naming both sides.
+    fn prepare(&mut self, view: &StackView<'_>) -> Result<Option<u64>, Failure> {
         let h = view.header();
         let seq = h.sequence;
         if view.slice_format() != SliceFormat::Rgb24 || h.row_stride_bytes != h.width * 3 {
@@ -120,13 +116,12 @@ impl Consumer<'_> {
         let controls = view.focus_controls();
         let n = controls.len();
         let facts = &self.model.facts;
-        let needs_distances = facts.takes_distances || facts.selection == SliceSelection::All;
         let distances: Vec<Option<f64>> = match view.lens() {
             Some((lens, _)) => in_focus_distances_m(&lens, &controls)
                 .into_iter()
                 .map(|d| d.is_finite().then_some(d))
                 .collect(),
-            None if needs_distances => {
+            None if facts.needs_distances() => {
                 self.skip(
                     seq,
                     &format!(
@@ -145,7 +140,7 @@ impl Consumer<'_> {
             .check_stream(n, &distances)
             .map_err(|e| anyhow!(e).context("the stacks do not fit the model"))
             .or_exit(Exit::Config)?;
-        self.note_sweep(needs_distances, &distances);
+        self.note_sweep(&distances);
         let facts = &self.model.facts;
         let sel = facts.selected(n);
         let (iw, ih) = facts.input;
@@ -182,9 +177,7 @@ impl Consumer<'_> {
                 .iter()
                 .map(|d| d.map_or(f32::INFINITY, |v| v as f32)),
         );
-        Ok(Some(Input {
-            preprocessed_nanos: monotonic_nanos(),
-        }))
+        Ok(Some(monotonic_nanos()))
     }
 }
 
@@ -193,7 +186,7 @@ impl StackConsumer for Consumer<'_> {
         let view = stack.view();
         let h = *view.header();
         let seq = h.sequence;
-        let Some(input) = self.prepare(&view)? else {
+        let Some(preprocessed_nanos) = self.prepare(&view)? else {
             return Ok(());
         };
         let inferred = match self.model.run(&self.tensor, &self.distances) {
@@ -234,7 +227,7 @@ impl StackConsumer for Consumer<'_> {
             hdr.set_model_id(model_id);
             hdr.stack_sent_nanos = h.publish_nanos;
             hdr.stack_received_nanos = stack.received_nanos;
-            hdr.preprocessed_nanos = input.preprocessed_nanos;
+            hdr.preprocessed_nanos = preprocessed_nanos;
             hdr.computed_nanos = inferred_nanos;
             if let Some(k) = &intrinsics {
                 hdr.intrinsics = (*k).into();
@@ -253,12 +246,8 @@ impl StackConsumer for Consumer<'_> {
         }
         let t = &mut self.totals;
         t.processed += 1;
-        t.preprocess_ms = millis(
-            input
-                .preprocessed_nanos
-                .saturating_sub(stack.received_nanos),
-        );
-        t.infer_ms = millis(inferred_nanos.saturating_sub(input.preprocessed_nanos));
+        t.preprocess_ms = millis(preprocessed_nanos.saturating_sub(stack.received_nanos));
+        t.infer_ms = millis(inferred_nanos.saturating_sub(preprocessed_nanos));
         t.latency_ms = millis(done.saturating_sub(h.publish_nanos));
         if let Some(truth) = view.ground_truth_m() {
             let ds = &self.cfg.depth_sensor;

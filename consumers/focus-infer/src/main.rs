@@ -30,7 +30,6 @@ use std::process::ExitCode;
 use anyhow::{anyhow, Context};
 use clap::{Parser, Subcommand};
 use focus_dataset::read::{DatasetReader, ShardSample, SplitChoice, Visit};
-use focus_infer::model::SliceSelection;
 use focus_infer::preprocess::{push_planar, Preprocess};
 use focus_infer::runtime::{Inferred, Model, Runtime};
 use focusd_core::config::Config;
@@ -312,7 +311,7 @@ fn record(cfg: &Config, model: &mut Model, path: &Path, dest: &Path) -> Result<(
     // A record with a lens model leaves infinite distances out; without one, it has none.
     let distances: Vec<Option<f64>> = m.slices.iter().map(|s| s.in_focus_distance_m).collect();
     let facts = model.facts.clone();
-    if m.lens.is_none() && (facts.takes_distances || facts.selection == SliceSelection::All) {
+    if m.lens.is_none() && facts.needs_distances() {
         return Err(Failure::new(
             Exit::Config,
             anyhow!(

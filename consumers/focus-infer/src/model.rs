@@ -268,10 +268,12 @@ impl ModelFacts {
                 })
     }
 
-    /// The in-focus distances as text (`inf` at infinity), for messages.
+    /// Whether running it needs each slice's in-focus distance: it reads them, or it takes
+    /// every slice and so must be checked against the sweep it was trained on (only the
+    /// last-slice model needs neither).
     #[must_use]
-    pub fn distances_text(d: &[Option<f64>]) -> String {
-        distances_text(d)
+    pub fn needs_distances(&self) -> bool {
+        self.takes_distances || self.selection == SliceSelection::All
     }
 
     /// Checks a stream of `n`-slice stacks at `focus_distances_m` (`None` = infinity) against
@@ -321,7 +323,9 @@ fn names(ports: &[Port]) -> String {
     format!("{n:?}")
 }
 
-fn distances_text(d: &[Option<f64>]) -> String {
+/// In-focus distances as text (`inf` at infinity), for messages.
+#[must_use]
+pub fn distances_text(d: &[Option<f64>]) -> String {
     let t: Vec<String> = d
         .iter()
         .map(|x| x.map_or("inf".to_owned(), |v| format!("{v:.3}")))
@@ -386,6 +390,7 @@ mod tests {
         assert!(!m.trained_on(&[None, Some(2.1), Some(1.0)]));
         assert!(!m.trained_on(&[Some(9.0), Some(2.0), Some(1.0)]));
         assert!(!m.trained_on(&[None; 8]));
+        assert!(m.needs_distances());
     }
 
     #[test]
