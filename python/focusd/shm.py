@@ -12,7 +12,7 @@ import ctypes
 import sys
 import zlib
 
-LAYOUT_VERSION = 4
+LAYOUT_VERSION = 5
 STACK_MAGIC = int.from_bytes(b"FDST", "little")
 STATS_MAGIC = int.from_bytes(b"FDSS", "little")
 DEPTH_MAGIC = int.from_bytes(b"FDDP", "little")
@@ -184,8 +184,12 @@ class DepthHeader(_Named):
         ("height", ctypes.c_uint32),
         ("flags", ctypes.c_uint32),
         ("far_bound_m", ctypes.c_float),
+        ("focus_near_m", ctypes.c_float),
+        ("focus_far_m", ctypes.c_float),
         ("depth", BlockRef),
         ("confidence", BlockRef),
+        ("sweep_start_nanos", ctypes.c_uint64),
+        ("sweep_end_nanos", ctypes.c_uint64),
         ("stack_sent_nanos", ctypes.c_uint64),
         ("stack_received_nanos", ctypes.c_uint64),
         ("preprocessed_nanos", ctypes.c_uint64),

@@ -50,10 +50,19 @@ pub struct DepthHeader {
     /// With [`DEPTH_FLAG_FAR_BOUND`]: every pixel whose confidence is
     /// [`DEPTH_FARTHER_THAN_BOUND`] is at least this far, metres (finite, > 0); else zero.
     pub far_bound_m: f32,
+    /// Nearest in-focus distance of the source sweep's slices, metres (the depth range the
+    /// sweep can measure); zero when the stack carried no lens model.
+    pub focus_near_m: f32,
+    /// Farthest in-focus distance of the source sweep's slices, metres; zero without a lens.
+    pub focus_far_m: f32,
     /// Depth block (`f32` metres).
     pub depth: BlockRef,
     /// Confidence block (`f32`, 0..1).
     pub confidence: BlockRef,
+    /// When the source sweep started (its stack's `sweep_start_nanos`), `CLOCK_MONOTONIC` ns.
+    pub sweep_start_nanos: u64,
+    /// When the source sweep's last slice was captured, `CLOCK_MONOTONIC` ns.
+    pub sweep_end_nanos: u64,
     /// When the source stack was sent (its `publish_nanos`), `CLOCK_MONOTONIC` ns.
     pub stack_sent_nanos: u64,
     /// When the producer received the stack.
@@ -116,6 +125,22 @@ pub enum DepthError {
     /// A far bound that is not a distance, or one without its flag.
     #[error("depth header far_bound_m is {0}: it must be a finite distance > 0 with DEPTH_FLAG_FAR_BOUND set and 0 without")]
     FarBound(f32),
+    /// An in-focus range that is not one.
+    #[error("depth header focus range is {near_m}..{far_m} m: it must be 0 < near ≤ far (finite), or both 0 when the sweep had no lens model")]
+    FocusRange {
+        /// `focus_near_m`.
+        near_m: f32,
+        /// `focus_far_m`.
+        far_m: f32,
+    },
+    /// A sweep that ends before it starts.
+    #[error("depth header sweep ends at {end_nanos} ns, before it starts at {start_nanos} ns")]
+    Sweep {
+        /// `sweep_start_nanos`.
+        start_nanos: u64,
+        /// `sweep_end_nanos`.
+        end_nanos: u64,
+    },
 }
 
 /// Geometry of a depth map message.
@@ -169,6 +194,53 @@ impl DepthHeader {
     #[must_use]
     pub fn model_id(&self) -> String {
         read_fixed_str(&self.model_id)
+    }
+
+    /// Copies what a depth map carries of its source stack: its sequence, sweep times, send
+    /// time and in-focus range ([`crate::StackView::in_focus_range_m`]).
+    pub fn set_source(&mut self, stack: &crate::StackView<'_>) {
+        let h = stack.header();
+        self.source_sequence = h.sequence;
+        self.sweep_start_nanos = h.sweep_start_nanos;
+        self.sweep_end_nanos = h.sweep_end_nanos;
+        self.stack_sent_nanos = h.publish_nanos;
+        let (near, far) = stack.in_focus_range_m().unwrap_or((0.0, 0.0));
+        self.focus_near_m = near;
+        self.focus_far_m = far;
+    }
+
+    /// The in-focus range of the source sweep, metres, when it had a lens model.
+    #[must_use]
+    pub fn focus_range_m(&self) -> Option<(f32, f32)> {
+        (self.focus_far_m > 0.0).then_some((self.focus_near_m, self.focus_far_m))
+    }
+
+    /// The time the source stack stands for: the middle of its sweep, `CLOCK_MONOTONIC` ns
+    /// (half-way between the first slice's start and the last slice's capture).
+    #[must_use]
+    pub fn captured_nanos(&self) -> u64 {
+        self.sweep_start_nanos + (self.sweep_end_nanos.saturating_sub(self.sweep_start_nanos)) / 2
+    }
+
+    /// The source facts' rules: a real in-focus range or none, a sweep that ends after it
+    /// starts.
+    fn validate_source(&self) -> Result<(), DepthError> {
+        let (near, far) = (self.focus_near_m, self.focus_far_m);
+        let none = near == 0.0 && far == 0.0;
+        let range = near.is_finite() && far.is_finite() && near > 0.0 && near <= far;
+        if !(none || range) {
+            return Err(DepthError::FocusRange {
+                near_m: near,
+                far_m: far,
+            });
+        }
+        if self.sweep_end_nanos < self.sweep_start_nanos {
+            return Err(DepthError::Sweep {
+                start_nanos: self.sweep_start_nanos,
+                end_nanos: self.sweep_end_nanos,
+            });
+        }
+        Ok(())
     }
 
     /// Sets the model id; longer than 32 bytes is truncated at a character boundary.
@@ -225,6 +297,7 @@ impl DepthHeader {
         if !bound_ok {
             return Err(DepthError::FarBound(self.far_bound_m));
         }
+        self.validate_source()?;
         let (d, c) = (self.depth, self.confidence);
         if d.offset < c.offset + c.length && c.offset < d.offset + d.length {
             return Err(DepthError::Block {

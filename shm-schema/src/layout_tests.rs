@@ -165,6 +165,58 @@ fn a_far_bound_needs_its_flag_and_a_distance() {
     assert!(matches!(h.validate(len), Err(DepthError::Flags(2))));
 }
 
+#[test]
+fn a_depth_map_carries_its_sweeps_times_and_in_focus_range() {
+    let (mut sh, len) = good();
+    let lens = focusd_core::optics::LensModel::c920();
+    sh.flags |= FLAG_LENS;
+    sh.lens = LensMeta::new(lens, 0.0);
+    sh.sequence = 41;
+    (sh.sweep_start_nanos, sh.sweep_end_nanos, sh.publish_nanos) = (1_000, 3_000, 3_500);
+    // Control 0 focuses at infinity: it says nothing about the measurable range.
+    for (m, c) in sh.slice_meta.iter_mut().zip([0, 100, 250]) {
+        m.focus_readback = c;
+    }
+    let words = vec![0u32; len / 4];
+    let view = StackView::new(&sh, bytemuck::cast_slice(&words)).unwrap();
+    let (near, far) = view.in_focus_range_m().unwrap();
+    let at = |c: f64| lens.in_focus_distance_m(c);
+    assert!((f64::from(near) - at(250.0)).abs() < 1e-6, "{near}");
+    assert!((f64::from(far) - at(100.0)).abs() < 1e-6, "{far}");
+
+    let l = DepthLayout {
+        width: 3,
+        height: 2,
+    };
+    let dlen = usize::try_from(l.blocks().2).unwrap();
+    let mut h = DepthHeader::default();
+    l.write_into(&mut h, "test");
+    h.set_source(&view);
+    assert_eq!((h.source_sequence, h.stack_sent_nanos), (41, 3_500));
+    assert_eq!(h.captured_nanos(), 2_000);
+    assert_eq!(h.focus_range_m(), Some((near, far)));
+    h.validate(dlen).unwrap();
+    for (bad_near, bad_far) in [(far, near), (0.0, far), (near, f32::INFINITY), (-1.0, 0.0)] {
+        let mut b = h;
+        (b.focus_near_m, b.focus_far_m) = (bad_near, bad_far);
+        assert!(
+            matches!(b.validate(dlen), Err(DepthError::FocusRange { .. })),
+            "{bad_near}..{bad_far}"
+        );
+    }
+    let mut b = h;
+    b.sweep_end_nanos = 999;
+    assert!(matches!(b.validate(dlen), Err(DepthError::Sweep { .. })));
+
+    // Without a lens model the range is absent, and so is the header's.
+    sh.flags &= !FLAG_LENS;
+    let view = StackView::new(&sh, bytemuck::cast_slice(&words)).unwrap();
+    assert_eq!(view.in_focus_range_m(), None);
+    h.set_source(&view);
+    assert_eq!(h.focus_range_m(), None);
+    h.validate(dlen).unwrap();
+}
+
 type Mutation = Box<dyn Fn(&mut StackHeader)>;
 
 #[test]
@@ -437,8 +489,12 @@ pub(crate) fn layout_table() -> String {
             height,
             flags,
             far_bound_m,
+            focus_near_m,
+            focus_far_m,
             depth,
             confidence,
+            sweep_start_nanos,
+            sweep_end_nanos,
             stack_sent_nanos,
             stack_received_nanos,
             preprocessed_nanos,

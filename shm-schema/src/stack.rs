@@ -554,6 +554,26 @@ impl<'a> StackView<'a> {
     pub fn focus_controls(&self) -> Vec<i32> {
         self.slice_meta().iter().map(|m| m.focus_readback).collect()
     }
+
+    /// The nearest and farthest in-focus distance of the slices, metres, by the stack's lens
+    /// model: the depth range the sweep can measure. `None` without a lens model or when no
+    /// slice is focused at a finite distance (slices focused beyond infinity are left out).
+    #[must_use]
+    #[expect(
+        clippy::cast_possible_truncation,
+        reason = "distances of metres fit f32"
+    )]
+    pub fn in_focus_range_m(&self) -> Option<(f32, f32)> {
+        let (lens, _) = self.lens()?;
+        let finite = self.slice_meta().iter().filter_map(|m| {
+            let d = lens.in_focus_distance_m(f64::from(m.focus_readback));
+            (d.is_finite() && d > 0.0).then_some(d as f32)
+        });
+        finite.fold(None, |r, d| match r {
+            None => Some((d, d)),
+            Some((near, far)) => Some((near.min(d), far.max(d))),
+        })
+    }
 }
 
 /// A stack being written: its header (normally a local copy, stored into the sample when done)

@@ -275,8 +275,7 @@ impl StackConsumer for Consumer<'_> {
             let t0 = monotonic_nanos();
             let r = p.dff.compute(&sv, &lens, depth, conf);
             let t1 = monotonic_nanos();
-            hdr.source_sequence = seq;
-            hdr.stack_sent_nanos = h.publish_nanos;
+            hdr.set_source(&view);
             hdr.stack_received_nanos = received;
             hdr.preprocessed_nanos = t0;
             hdr.computed_nanos = t1;

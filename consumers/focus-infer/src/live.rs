@@ -223,9 +223,8 @@ impl StackConsumer for Consumer<'_> {
                 }
                 None => conf.fill(1.0),
             }
-            hdr.source_sequence = seq;
+            hdr.set_source(&view);
             hdr.set_model_id(model_id);
-            hdr.stack_sent_nanos = h.publish_nanos;
             hdr.stack_received_nanos = stack.received_nanos;
             hdr.preprocessed_nanos = preprocessed_nanos;
             hdr.computed_nanos = inferred_nanos;

@@ -250,11 +250,13 @@ impl DepthPublisher {
         scan.published_nanos = monotonic_nanos();
         self.obstacles
             .send_copy(scan)
-            .map(|_| ())
             .map_err(|e| SendError::Send {
                 service: format!("the obstacle service of {}", self.method),
                 detail: detail(e),
-            })
+            })?;
+        // Readers of the scan wait on the same event as readers of the map.
+        let _ = self.notifier.notify();
+        Ok(())
     }
 }
 
@@ -300,5 +302,63 @@ impl DepthSubscriber {
             })?;
         }
         Ok(s)
+    }
+}
+
+/// Receives the obstacle scans of one method (`{prefix}/obstacles/{method}`), validated.
+/// Each scan also wakes the method's depth listener, so a reader of both waits on
+/// [`DepthSubscriber::next`] and then drains this one.
+#[derive(Debug)]
+pub struct ObstacleSubscriber {
+    service: String,
+    subscriber: Subscriber<Ipc, ObstacleScan, ()>,
+}
+
+impl ObstacleSubscriber {
+    /// Opens `{prefix}/obstacles/{method}`; fails while no producer has created it.
+    ///
+    /// # Errors
+    /// [`OpenError`] naming the service.
+    pub fn open(node: &Node<Ipc>, names: &ServiceNames, method: &str) -> Result<Self, OpenError> {
+        let name = names.obstacles(method)?;
+        let subscriber = node
+            .service_builder(&service_name(&name)?)
+            .publish_subscribe::<ObstacleScan>()
+            .open()
+            .map_err(|e| service_err(&name)(&e))?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| port_err("subscribe to", &name, "")(&e))?;
+        Ok(Self {
+            service: name,
+            subscriber,
+        })
+    }
+
+    /// The next queued scan, without waiting.
+    ///
+    /// # Errors
+    /// [`ReceiveError::MalformedScan`] for a scan of another version or too many bands (it is
+    /// dropped), [`ReceiveError::Ipc`] when iceoryx2 fails.
+    pub fn try_next(&self) -> Result<Option<ObstacleScan>, ReceiveError> {
+        let Some(s) = self.subscriber.receive().map_err(|e| ReceiveError::Ipc {
+            service: self.service.clone(),
+            detail: detail(e),
+        })?
+        else {
+            return Ok(None);
+        };
+        let scan = *s.payload();
+        if !scan.is_valid() {
+            return Err(ReceiveError::MalformedScan {
+                service: self.service.clone(),
+                magic: scan.magic,
+                layout_version: scan.layout_version,
+                band_count: scan.band_count,
+                supported: focusd_shm_schema::LAYOUT_VERSION,
+                max_bands: focusd_shm_schema::MAX_BANDS,
+            });
+        }
+        Ok(Some(scan))
     }
 }

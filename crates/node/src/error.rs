@@ -87,6 +87,22 @@ pub enum ReceiveError {
         /// The validator's finding.
         source: DepthError,
     },
+    /// An obstacle scan failed validation.
+    #[error("dropped a malformed obstacle scan on {service}: magic {magic:#010x}, layout version {layout_version}, {band_count} bands (this reader reads version {supported}, at most {max_bands} bands)")]
+    MalformedScan {
+        /// The service.
+        service: String,
+        /// Its magic.
+        magic: u32,
+        /// Its layout version.
+        layout_version: u32,
+        /// Its band count.
+        band_count: u32,
+        /// The version this reader reads.
+        supported: u32,
+        /// The most bands a scan holds.
+        max_bands: usize,
+    },
     /// A sample failed validation.
     #[error("dropped a malformed sample on {service}: {source}")]
     MalformedSample {

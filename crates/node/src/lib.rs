@@ -24,7 +24,7 @@ mod subscriber;
 pub mod systemd;
 
 pub use consumer::{consume, StackConsumer};
-pub use depth::{DepthPublisher, DepthSubscriber};
+pub use depth::{DepthPublisher, DepthSubscriber, ObstacleSubscriber};
 pub use error::{OpenError, ReceiveError, SendError};
 pub use sample::{SamplePublisher, SampleSubscriber};
 pub use stats::{RateLimiter, StatsPublisher, TruthScores};

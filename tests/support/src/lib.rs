@@ -75,6 +75,39 @@ impl TestEnv {
         Proc { child, log }
     }
 
+    /// Starts `program` with `args` behind `wrapper` (e.g. `nsenter --net=… --`, which
+    /// execs it, so the process is `program` itself) in this environment, with `envs` set;
+    /// its output goes to `dir/{log_name}.log`.
+    ///
+    /// # Panics
+    /// When it cannot start.
+    #[must_use]
+    pub fn spawn_wrapped(
+        &self,
+        wrapper: &[String],
+        program: &Path,
+        log_name: &str,
+        args: &[&str],
+        envs: &[(&str, &str)],
+    ) -> Proc {
+        let log = self.dir.join(format!("{log_name}.log"));
+        let f = std::fs::File::create(&log).expect("create log");
+        let (first, rest) = wrapper.split_first().expect("a wrapper command");
+        let child = Command::new(first)
+            .args(rest)
+            .arg(program)
+            .args(args)
+            .envs(envs.iter().copied())
+            .env("FOCUSD_IPC_ROOT", &self.ipc_root)
+            .env("RUST_LOG", "info")
+            .stdin(Stdio::null())
+            .stdout(f.try_clone().expect("dup log"))
+            .stderr(f)
+            .spawn()
+            .unwrap_or_else(|e| panic!("cannot start {}: {e}", program.display()));
+        Proc { child, log }
+    }
+
     /// The statistics of process `name` (`focusd`, `focus-register`, …) through the real
     /// `focusctl status --json`, as a user reads them.
     ///
@@ -112,6 +145,81 @@ impl Drop for TestEnv {
         if std::env::var_os("FOCUSD_KEEP_TEST_DIRS").is_none() {
             let _ = std::fs::remove_dir_all(&self.dir);
         }
+    }
+}
+
+/// A network namespace of its own with only loopback, up and taking multicast (DDS discovers
+/// peers by multicast): traffic inside it never leaves the machine. Held by a sleeping
+/// process, gone when that is killed (on drop). Needs root, `unshare`, `nsenter` and `ip`.
+#[derive(Debug)]
+pub struct NetNamespace {
+    holder: Child,
+    path: String,
+}
+
+impl NetNamespace {
+    /// Creates it, or says why it cannot.
+    ///
+    /// # Errors
+    /// The command that failed and its output.
+    pub fn new() -> Result<Self, String> {
+        let holder = Command::new("unshare")
+            .args(["--net", "--", "sleep", "3600"])
+            .stdin(Stdio::null())
+            .spawn()
+            .map_err(|e| format!("cannot run unshare: {e}"))?;
+        let path = format!("/proc/{}/ns/net", holder.id());
+        let mine = std::fs::read_link("/proc/self/ns/net").map_err(|e| e.to_string())?;
+        let mut ns = Self { holder, path };
+        let deadline = Instant::now() + Duration::from_secs(5);
+        // unshare enters the namespace before it execs sleep: wait for that.
+        while std::fs::read_link(&ns.path).ok().as_ref() == Some(&mine) {
+            if Instant::now() > deadline || matches!(ns.holder.try_wait(), Ok(Some(_))) {
+                return Err(
+                    "unshare --net did not enter a new network namespace (needs root)".into(),
+                );
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        for args in [
+            &["link", "set", "lo", "up"][..],
+            &["link", "set", "lo", "multicast", "on"],
+            &["route", "add", "224.0.0.0/4", "dev", "lo"],
+        ] {
+            let out = Command::new("nsenter")
+                .arg(format!("--net={}", ns.path))
+                .arg("--")
+                .arg("ip")
+                .args(args)
+                .output()
+                .map_err(|e| format!("cannot run nsenter … ip: {e}"))?;
+            if !out.status.success() {
+                let _ = ns.holder.kill();
+                return Err(format!(
+                    "ip {} failed: {}",
+                    args.join(" "),
+                    String::from_utf8_lossy(&out.stderr)
+                ));
+            }
+        }
+        Ok(ns)
+    }
+
+    /// The command prefix that runs a program inside it.
+    #[must_use]
+    pub fn wrapper(&self) -> Vec<String> {
+        vec![
+            "nsenter".into(),
+            format!("--net={}", self.path),
+            "--".into(),
+        ]
+    }
+}
+
+impl Drop for NetNamespace {
+    fn drop(&mut self) {
+        let _ = self.holder.kill();
+        let _ = self.holder.wait();
     }
 }
 

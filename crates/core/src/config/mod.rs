@@ -23,6 +23,7 @@ mod infer;
 mod obstacles;
 mod publish;
 mod register;
+mod ros2;
 mod sim;
 mod sweep;
 
@@ -38,6 +39,7 @@ pub use infer::{ExecutionProvider, InferConfig};
 pub use obstacles::ObstaclesConfig;
 pub use publish::PublishConfig;
 pub use register::{PoseKeys, RegisterConfig};
+pub use ros2::{InvalidDepth, Reliability, Ros2Config, Ros2Source, StaticTransform, MAX_DOMAIN_ID};
 pub use sim::{LensPreset, RgbdSceneConfig, SimConfig, SimScene};
 pub use sweep::{FrameSize, SweepConfig, SweepDirection, SweepMode, SweepPlanKind};
 
@@ -84,7 +86,7 @@ pub enum ConfigError {
     #[error("config key `{key}` {reason}")]
     Invalid {
         /// Dotted key, e.g. `sweep.slices`.
-        key: &'static str,
+        key: String,
         /// Why, as a sentence fragment.
         reason: String,
     },
@@ -101,9 +103,12 @@ pub enum ConfigError {
 }
 
 /// Shorthand for a [`ConfigError::Invalid`].
-pub(crate) fn invalid<T>(key: &'static str, reason: impl Into<String>) -> Result<T, ConfigError> {
+pub(crate) fn invalid<T>(
+    key: impl Into<String>,
+    reason: impl Into<String>,
+) -> Result<T, ConfigError> {
     Err(ConfigError::Invalid {
-        key,
+        key: key.into(),
         reason: reason.into(),
     })
 }
@@ -132,6 +137,8 @@ pub struct Config {
     pub dataset: DatasetConfig,
     /// ONNX Runtime inference consumer.
     pub infer: InferConfig,
+    /// The ROS 2 bridge.
+    pub ros2: Ros2Config,
 }
 
 /// Where a loaded configuration came from.
@@ -265,6 +272,7 @@ impl Config {
         self.register.validate()?;
         self.dataset.validate()?;
         self.infer.validate()?;
+        self.ros2.validate()?;
         if let Some(l) = &self.camera.lens {
             if l.control_min == l.control_max {
                 return invalid(
@@ -366,6 +374,21 @@ mod tests {
             ("[obstacles]\nmin-valid-fraction = 2.0\n", "obstacles.min-valid-fraction"),
             ("[dff]\nbands = 16\n", "bands"),
             ("[infer]\nexecution-providers = []\n", "infer.execution-providers"),
+            ("[ros2]\ndomain-id = 233\n", "ros2.domain-id"),
+            ("[ros2]\nreliability = \"sometimes\"\n", "`ros2.reliability`"),
+            ("[ros2]\nnamespace = \"robot\"\n", "ros2.namespace"),
+            (
+                "[[ros2.sources]]\nmethod = \"dff\"\ndepth-topic = \"depth image\"\n",
+                "ros2.sources[0].depth-topic",
+            ),
+            (
+                "[[ros2.sources]]\nmethod = \"dff\"\nscan-topic = \"focusd/depth/image\"\n",
+                "used twice",
+            ),
+            (
+                "[ros2.static-transform]\nparent-frame = \"base_link\"\ntranslation-m = [0.1, 0.0, 0.2]\n",
+                "exactly one of quaternion",
+            ),
             ("[infer]\nexecution-providers = [\"gpu\"]\n", "`infer.execution-providers`"),
             (
                 "[register.webcam-from-kinect]\ntranslation-m = [0.0, 0.05, 0.0]\n",

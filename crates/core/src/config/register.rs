@@ -109,6 +109,77 @@ impl PoseKeys {
     }
 }
 
+impl PoseKeys {
+    /// The rotation as a unit quaternion `[x, y, z, w]` (ROS order): the one given,
+    /// normalised, or the one of the roll-pitch-yaw.
+    #[must_use]
+    pub fn quaternion_xyzw(&self) -> [f64; 4] {
+        match (self.quaternion, self.rpy_rad) {
+            (Some([x, y, z, w]), _) => {
+                let n = (x * x + y * y + z * z + w * w).sqrt();
+                [x / n, y / n, z / n, w / n]
+            }
+            (None, Some([roll, pitch, yaw])) => {
+                let (sr, cr) = (roll / 2.0).sin_cos();
+                let (sp, cp) = (pitch / 2.0).sin_cos();
+                let (sy, cy) = (yaw / 2.0).sin_cos();
+                [
+                    sr * cp * cy - cr * sp * sy,
+                    cr * sp * cy + sr * cp * sy,
+                    cr * cp * sy - sr * sp * cy,
+                    cr * cp * cy + sr * sp * sy,
+                ]
+            }
+            (None, None) => [0.0, 0.0, 0.0, 1.0],
+        }
+    }
+
+    /// Checks the pose under `key` (a TOML table): exactly one rotation, a unit quaternion or
+    /// finite angles, a translation under 10 m (`what` says what it is the offset of).
+    pub(crate) fn validate(&self, key: &str, what: &str) -> Result<(), ConfigError> {
+        match (self.quaternion, self.rpy_rad) {
+            (Some(_), Some(_)) | (None, None) => {
+                return invalid(
+                    key,
+                    "needs exactly one of quaternion = [x, y, z, w] and rpy-rad = [roll, \
+                     pitch, yaw]",
+                )
+            }
+            (Some(q), None) => {
+                let n = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+                if !(n.is_finite() && (n - 1.0).abs() < 1e-3) {
+                    return invalid(
+                        format!("{key}.quaternion"),
+                        format!("{q:?} has norm {n}; give a unit quaternion [x, y, z, w]"),
+                    );
+                }
+            }
+            (None, Some(r)) => {
+                if r.iter().any(|v| !v.is_finite()) {
+                    return invalid(
+                        format!("{key}.rpy-rad"),
+                        format!("is {r:?}; give finite angles in radians"),
+                    );
+                }
+            }
+        }
+        if self
+            .translation_m
+            .iter()
+            .any(|v| !(v.is_finite() && v.abs() < 10.0))
+        {
+            return invalid(
+                format!("{key}.translation-m"),
+                format!(
+                    "is {:?}; give {what} in metres (|t| < 10)",
+                    self.translation_m
+                ),
+            );
+        }
+        Ok(())
+    }
+}
+
 impl Default for RegisterConfig {
     fn default() -> Self {
         let c = CleanParams::default();
@@ -168,44 +239,10 @@ impl RegisterConfig {
 
     pub(crate) fn validate(&self) -> Result<(), ConfigError> {
         if let Some(p) = &self.webcam_from_kinect {
-            match (p.quaternion, p.rpy_rad) {
-                (Some(_), Some(_)) | (None, None) => {
-                    return invalid(
-                        "register.webcam-from-kinect",
-                        "needs exactly one of quaternion = [x, y, z, w] and rpy-rad = [roll, \
-                         pitch, yaw]",
-                    )
-                }
-                (Some(q), None) => {
-                    let n = q.iter().map(|v| v * v).sum::<f64>().sqrt();
-                    if !(n.is_finite() && (n - 1.0).abs() < 1e-3) {
-                        return invalid(
-                            "register.webcam-from-kinect.quaternion",
-                            format!("{q:?} has norm {n}; give a unit quaternion [x, y, z, w]"),
-                        );
-                    }
-                }
-                (None, Some(r)) => {
-                    if r.iter().any(|v| !v.is_finite()) {
-                        return invalid(
-                            "register.webcam-from-kinect.rpy-rad",
-                            format!("is {r:?}; give finite angles in radians"),
-                        );
-                    }
-                }
-            }
-            if p.translation_m
-                .iter()
-                .any(|v| !(v.is_finite() && v.abs() < 10.0))
-            {
-                return invalid(
-                    "register.webcam-from-kinect.translation-m",
-                    format!(
-                        "is {:?}; give the sensor's offset from the webcam in metres (|t| < 10)",
-                        p.translation_m
-                    ),
-                );
-            }
+            p.validate(
+                "register.webcam-from-kinect",
+                "the sensor's offset from the webcam",
+            )?;
         }
         for (key, v) in [
             ("register.input-width", self.input_width),
@@ -283,5 +320,27 @@ mod tests {
             ..r
         };
         assert!(g.transform().orthonormality_error() < 1e-12);
+        // Its quaternion is the same rotation.
+        let from_q = PoseKeys {
+            quaternion: Some(g.quaternion_xyzw()),
+            rpy_rad: None,
+            ..g
+        };
+        let (a, b) = (g.transform(), from_q.transform());
+        for i in 0..3 {
+            for j in 0..3 {
+                assert!(
+                    (a.rotation[i][j] - b.rotation[i][j]).abs() < 1e-12,
+                    "{a:?} {b:?}"
+                );
+            }
+        }
+        let qq = q.quaternion_xyzw();
+        assert!(
+            qq.iter()
+                .zip([0.0, 0.0, h, h])
+                .all(|(a, b)| (a - b).abs() < 1e-15),
+            "{qq:?}"
+        );
     }
 }
