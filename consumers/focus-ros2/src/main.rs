@@ -172,12 +172,17 @@ struct Source {
     confidence: Option<Publisher<Image>>,
     /// Headers of the last depth maps sent, newest last: what a scan is matched with.
     recent: VecDeque<DepthHeader>,
+    /// The source sequence of the last scan handled.
+    last_scan_sequence: Option<u64>,
     counts: Counts,
     warn: RateLimiter,
 }
 
 /// Depth headers kept to match scans with.
 const RECENT: usize = 8;
+
+/// How long a depth map waits for its scan before the image goes out.
+const SCAN_WAIT: Duration = Duration::from_millis(3);
 
 fn age_ms(stamp: focus_ros2::msg::Time) -> f64 {
     #[expect(clippy::cast_precision_loss, reason = "milliseconds of age")]
@@ -213,6 +218,7 @@ impl Source {
             scan,
             confidence,
             recent: VecDeque::with_capacity(RECENT),
+            last_scan_sequence: None,
             counts: Counts::default(),
             warn: RateLimiter::new(Duration::from_secs(5)),
         })
@@ -278,8 +284,19 @@ impl Source {
             self.recent.pop_front();
         }
         self.recent.push_back(h);
-        // A scan that came before this map's turn goes out first: it is the smaller message.
-        self.drain_scans(clock);
+        // The producer sends the map's scan right after the map: wait for it briefly, and send
+        // it first, as the avoidance loop's smaller, more urgent message.
+        if self.scan.is_some() && self.obstacles.is_some() {
+            let deadline = Instant::now() + SCAN_WAIT;
+            loop {
+                self.drain_scans(clock);
+                if self.last_scan_sequence == Some(h.source_sequence) || Instant::now() >= deadline
+                {
+                    break;
+                }
+                std::thread::sleep(Duration::from_micros(100));
+            }
+        }
         let stamp = convert::stamp(&h, clock);
         let header = Header {
             stamp,
@@ -343,6 +360,7 @@ impl Source {
             self.counts.scans_unmatched += 1;
             return;
         };
+        self.last_scan_sequence = Some(s.source_sequence);
         let Some(publisher) = &self.scan else {
             return;
         };

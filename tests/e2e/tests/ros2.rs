@@ -1,6 +1,6 @@
 //! The ROS 2 bridge against a DDS implementation that is not its own: the daemon on the
 //! simulator → focus-dff → focus-ros2 (`RustDDS`) → a Python subscriber on Eclipse Cyclone DDS
-//! (`tests/e2e/scripts/ros2_listen.py`) with the ROS 2 message types declared as IDL. The DDS
+//! (`consumers/focus-ros2/scripts/ros2_listen.py`) with the ROS 2 message types declared as IDL. The DDS
 //! traffic stays on loopback inside a network namespace the test creates.
 //!
 //! What the subscriber decoded is checked against the depth maps and scans this test reads
@@ -19,7 +19,7 @@
 )]
 
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::{Duration, Instant};
 
 use focusd_core::clock::{monotonic_nanos, RealtimeOffset};
@@ -27,7 +27,9 @@ use focusd_core::depthmap::is_valid;
 use focusd_node::ipc::create_node;
 use focusd_node::{DepthSubscriber, ObstacleSubscriber};
 use focusd_shm_schema::{DepthHeader, DepthView, ObstacleScan, ServiceNames};
-use focusd_test_support::{python_interpreter, repo_root, NetNamespace, Proc, TestEnv};
+use focusd_test_support::{
+    python_interpreter, ros2_events, NetNamespace, Proc, Ros2Topics, TestEnv,
+};
 use serde_json::Value;
 
 const DOMAIN: u16 = 42;
@@ -90,14 +92,6 @@ impl Truth {
     }
 }
 
-fn events(dir: &Path) -> Vec<Value> {
-    std::fs::read_to_string(dir.join("events.jsonl"))
-        .unwrap_or_default()
-        .lines()
-        .filter_map(|l| serde_json::from_str(l).ok())
-        .collect()
-}
-
 fn count(events: &[Value], topic: &str, after_ns: u64) -> usize {
     events
         .iter()
@@ -139,7 +133,7 @@ fn collect_truth(
 fn wait_for(out: &Path, n: usize, since_ns: u64, what: &str, procs: &[&Proc]) {
     let deadline = Instant::now() + Duration::from_secs(90);
     loop {
-        let ev = events(out);
+        let ev = ros2_events(out);
         if count(&ev, "image", since_ns) >= n && count(&ev, "scan", since_ns) >= n {
             return;
         }
@@ -326,33 +320,14 @@ fn a_cyclone_dds_subscriber_reads_the_bridge_across_restarts() {
         env.prefix.as_str(),
     ];
     let out = env.dir.join("listener");
-    let script = repo_root().join("tests/e2e/scripts/ros2_listen.py");
-    let cyclone = "<CycloneDDS><Domain Id=\"any\"><General><Interfaces><NetworkInterface \
-                   name=\"lo\" multicast=\"true\"/></Interfaces><AllowMulticast>true\
-                   </AllowMulticast></General></Domain></CycloneDDS>";
-    let out_arg = out.display().to_string();
-    let domain = DOMAIN.to_string();
-    let mut listener = env.spawn_wrapped(
-        &ns.wrapper(),
-        &python,
-        "listener",
-        &[
-            &script.display().to_string(),
-            "--domain",
-            &domain,
-            "--out",
-            &out_arg,
-            "--depth-topic",
-            DEPTH_TOPIC,
-            "--info-topic",
-            INFO_TOPIC,
-            "--scan-topic",
-            SCAN_TOPIC,
-            "--confidence-topic",
-            CONFIDENCE_TOPIC,
-        ],
-        &[("CYCLONEDDS_URI", cyclone)],
-    );
+    let topics = Ros2Topics {
+        domain: DOMAIN,
+        depth: DEPTH_TOPIC,
+        info: INFO_TOPIC,
+        scan: SCAN_TOPIC,
+        confidence: CONFIDENCE_TOPIC,
+    };
+    let mut listener = env.spawn_ros2_listener(&ns, &python, &out, topics, false);
     let mut daemon = env.spawn_daemon("focusd", &["--config", &cfg_arg]);
     let mut dff = env.spawn("focus-dff", "dff", &common);
     dff.wait_for_log("services created", Duration::from_mins(1));
@@ -401,7 +376,7 @@ fn a_cyclone_dds_subscriber_reads_the_bridge_across_restarts() {
     let truth = collector.join().expect("the collector thread");
 
     let clock = RealtimeOffset::measure();
-    let ev = events(&out);
+    let ev = ros2_events(&out);
     let images = check_images(&ev, &truth, &clock);
     assert!(images >= 3, "{images} saved images checked");
     let scans = check_scans(&ev, &truth, &clock);

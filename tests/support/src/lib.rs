@@ -223,6 +223,84 @@ impl Drop for NetNamespace {
     }
 }
 
+/// The topics a ROS 2 listener subscribes to.
+#[derive(Debug, Clone, Copy)]
+pub struct Ros2Topics<'a> {
+    /// DDS domain.
+    pub domain: u16,
+    /// `sensor_msgs/Image` depth.
+    pub depth: &'a str,
+    /// `sensor_msgs/CameraInfo`.
+    pub info: &'a str,
+    /// `sensor_msgs/LaserScan`.
+    pub scan: &'a str,
+    /// `sensor_msgs/Image` confidence.
+    pub confidence: &'a str,
+}
+
+/// Cyclone DDS on loopback only, with multicast (a [`NetNamespace`] has nothing else).
+pub const CYCLONE_LOOPBACK: &str = "<CycloneDDS><Domain Id=\"any\"><General><Interfaces>\
+    <NetworkInterface name=\"lo\" multicast=\"true\"/></Interfaces><AllowMulticast>true\
+    </AllowMulticast></General></Domain></CycloneDDS>";
+
+impl TestEnv {
+    /// Starts the Cyclone DDS listener (`consumers/focus-ros2/scripts/ros2_listen.py`) on
+    /// `python` inside `ns`, writing what it hears under `out` (see [`ros2_events`]); with
+    /// `only_scan` it subscribes to the scan alone.
+    #[must_use]
+    pub fn spawn_ros2_listener(
+        &self,
+        ns: &NetNamespace,
+        python: &Path,
+        out: &Path,
+        topics: Ros2Topics<'_>,
+        only_scan: bool,
+    ) -> Proc {
+        let script = repo_root().join("consumers/focus-ros2/scripts/ros2_listen.py");
+        let (script, out, domain) = (
+            script.display().to_string(),
+            out.display().to_string(),
+            topics.domain.to_string(),
+        );
+        let mut args = vec![
+            script.as_str(),
+            "--domain",
+            &domain,
+            "--out",
+            &out,
+            "--depth-topic",
+            topics.depth,
+            "--info-topic",
+            topics.info,
+            "--scan-topic",
+            topics.scan,
+            "--confidence-topic",
+            topics.confidence,
+        ];
+        if only_scan {
+            args.push("--only-scan");
+        }
+        self.spawn_wrapped(
+            &ns.wrapper(),
+            python,
+            "listener",
+            &args,
+            &[("CYCLONEDDS_URI", CYCLONE_LOOPBACK)],
+        )
+    }
+}
+
+/// What a ROS 2 listener wrote so far: one JSON object per message (`topic`, `recv_ns`
+/// on `CLOCK_MONOTONIC`, `stamp_ns`, `frame_id` and the message's fields).
+#[must_use]
+pub fn ros2_events(out: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(out.join("events.jsonl"))
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect()
+}
+
 /// Removes what the processes of a test left in `/dev/shm` under `cfg`'s IPC root, for a root
 /// about to be deleted (nothing could find those files afterwards). The test's processes are
 /// gone by then (a `Proc` is killed when dropped, before its environment).

@@ -1,12 +1,14 @@
 """A ROS 2 subscriber on Eclipse Cyclone DDS (PyPI `cyclonedds`), for the ROS 2 bridge's
-end-to-end test: an implementation of DDS independent of the bridge's RustDDS.
+end-to-end test (tests/e2e/tests/ros2.rs) and latency benchmark (benches/latency.rs): an
+implementation of DDS independent of the bridge's RustDDS.
 
 The ROS 2 message types are declared here as IDL structs with the names ROS 2 gives them on
 DDS (`sensor_msgs::msg::dds_::Image_` on topic `rt/<name>`). Every message received is written
 as one JSON line to OUT/events.jsonl, stamped with `CLOCK_MONOTONIC` at arrival (the data-
 available callback, before the sample is decoded); the first --save-images depth images are
 also written raw (float32, little-endian) to OUT/image-<n>.f32. Runs until SIGTERM or
---seconds. Run it with CYCLONEDDS_URI naming the interface to use.
+--seconds. With --only-scan it subscribes to the scan alone. Run it with CYCLONEDDS_URI naming
+the interface to use.
 """
 
 import argparse
@@ -137,6 +139,7 @@ def main() -> int:
     ap.add_argument("--confidence-topic", required=True)
     ap.add_argument("--save-images", type=int, default=3)
     ap.add_argument("--seconds", type=float, default=600.0)
+    ap.add_argument("--only-scan", action="store_true")
     a = ap.parse_args()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -198,13 +201,16 @@ def main() -> int:
     tf_qos = Qos(Policy.Reliability.Reliable(0), Policy.Durability.TransientLocal,
                  Policy.History.KeepLast(1))
     readers = []
-    for name, kind, cb, q in [
+    wanted = [
         (a.depth_topic, Image, on_image, qos),
         (a.confidence_topic, Image, on_confidence, qos),
         (a.info_topic, CameraInfo, on_info, qos),
         (a.scan_topic, LaserScan, on_scan, qos),
         ("tf_static", TFMessage, on_tf, tf_qos),
-    ]:
+    ]
+    if a.only_scan:
+        wanted = [w for w in wanted if w[1] is LaserScan]
+    for name, kind, cb, q in wanted:
         topic = Topic(dp, "rt/" + name.lstrip("/"), kind)
         readers.append(DataReader(dp, topic, qos=q, listener=Listener(on_data_available=cb)))
     stop = threading.Event()
