@@ -49,7 +49,10 @@ fn quantile(v: &mut [f64], q: f64) -> f64 {
 /// Per depth map seen here: its sweep middle on the wall clock → (published, received here).
 type Seen = HashMap<i128, (u64, u64)>;
 
-fn watch(cfg: focusd_core::config::Config, stop: Arc<AtomicBool>) -> std::thread::JoinHandle<Result<Seen>> {
+fn watch(
+    cfg: focusd_core::config::Config,
+    stop: Arc<AtomicBool>,
+) -> std::thread::JoinHandle<Result<Seen>> {
     std::thread::spawn(move || {
         let names = ServiceNames::new(&cfg.publish.prefix)?;
         let (node, _) = create_node("ros2-bench", &cfg)?;
@@ -92,7 +95,11 @@ fn ms(from: u64, to: u64) -> f64 {
 /// One run of the pipeline with a listener (`only_scan` or everything), until `MAPS` scans.
 fn run(python: &Path, only_scan: bool) -> Result<Latencies> {
     let ns = NetNamespace::new().map_err(anyhow::Error::msg)?;
-    let env = TestEnv::new(if only_scan { "ros2-bench-scan" } else { "ros2-bench" });
+    let env = TestEnv::new(if only_scan {
+        "ros2-bench-scan"
+    } else {
+        "ros2-bench"
+    });
     let cfg = env.dir.join("focusd.toml");
     std::fs::write(
         &cfg,
@@ -103,7 +110,12 @@ fn run(python: &Path, only_scan: bool) -> Result<Latencies> {
         ),
     )?;
     let cfg_arg = cfg.display().to_string();
-    let common = ["--config", cfg_arg.as_str(), "--prefix", env.prefix.as_str()];
+    let common = [
+        "--config",
+        cfg_arg.as_str(),
+        "--prefix",
+        env.prefix.as_str(),
+    ];
     let out = env.dir.join("listener");
     let topics = Ros2Topics {
         domain: DOMAIN,
@@ -115,7 +127,21 @@ fn run(python: &Path, only_scan: bool) -> Result<Latencies> {
     let release = |name: &str| repo().join("target/release").join(name);
     let mut listener = env.spawn_ros2_listener(&ns, python, &out, topics, only_scan);
     let mut procs: Vec<Proc> = Vec::new();
-    procs.push(env.spawn_wrapped(&["env".into()], &release("focusd"), "focusd", &["run", "--config", &cfg_arg, "--prefix", &env.prefix, "--camera", "sim"], &[]));
+    procs.push(env.spawn_wrapped(
+        &["env".into()],
+        &release("focusd"),
+        "focusd",
+        &[
+            "run",
+            "--config",
+            &cfg_arg,
+            "--prefix",
+            &env.prefix,
+            "--camera",
+            "sim",
+        ],
+        &[],
+    ));
     procs.push(env.spawn_wrapped(&["env".into()], &release("focus-dff"), "dff", &common, &[]));
     let stop = Arc::new(AtomicBool::new(false));
     let watcher = watch(env.config(), stop.clone());
@@ -129,29 +155,40 @@ fn run(python: &Path, only_scan: bool) -> Result<Latencies> {
             bail!(
                 "{} scans within 3 min:\n{}",
                 scans(&ros2_events(&out)),
-                procs.iter().map(Proc::log_text).collect::<Vec<_>>().join("\n---\n")
+                procs
+                    .iter()
+                    .map(Proc::log_text)
+                    .collect::<Vec<_>>()
+                    .join("\n---\n")
             );
         }
         std::thread::sleep(Duration::from_millis(200));
     }
     stop.store(true, Ordering::Relaxed);
-    let seen = watcher.join().map_err(|_| anyhow::anyhow!("the watcher panicked"))??;
+    let seen = watcher
+        .join()
+        .map_err(|_| anyhow::anyhow!("the watcher panicked"))??;
     listener.terminate_cleanly(Duration::from_secs(10));
     for p in procs.iter_mut().rev() {
         p.terminate_cleanly(Duration::from_secs(20));
     }
+    Ok(latencies(&ros2_events(&out), &seen, only_scan))
+}
+
+/// Each message's latency, matched to its map by the stamp (the first maps left out).
+fn latencies(ev: &[serde_json::Value], seen: &Seen, only_scan: bool) -> Latencies {
     let mut l = Latencies {
         shm: Vec::new(),
         image: Vec::new(),
         scan: Vec::new(),
     };
-    let ev = ros2_events(&out);
     for e in ev.iter().skip(5 * if only_scan { 1 } else { 3 }) {
         let (Some(stamp), Some(recv)) = (e["stamp_ns"].as_i64(), e["recv_ns"].as_u64()) else {
             continue;
         };
         let key = i128::from(stamp) / 1_000_000;
-        let Some(&(published, here)) = [key, key - 1, key + 1].iter().find_map(|k| seen.get(k)) else {
+        let Some(&(published, here)) = [key, key - 1, key + 1].iter().find_map(|k| seen.get(k))
+        else {
             continue;
         };
         match e["topic"].as_str() {
@@ -163,7 +200,7 @@ fn run(python: &Path, only_scan: bool) -> Result<Latencies> {
             _ => {}
         }
     }
-    Ok(l)
+    l
 }
 
 fn repo() -> PathBuf {
@@ -195,8 +232,16 @@ fn bench() -> Result<()> {
     println!("| path (640×480 depth, loopback) | n | median ms | p99 ms | goal p99 |");
     println!("|---|---|---|---|---|");
     for (name, v, goal) in [
-        ("baseline: shared memory → iceoryx2 subscriber", &mut full.shm, "—"),
-        ("depth image → Cyclone (with camera info, scan)", &mut full.image, "≤ 15 ms"),
+        (
+            "baseline: shared memory → iceoryx2 subscriber",
+            &mut full.shm,
+            "—",
+        ),
+        (
+            "depth image → Cyclone (with camera info, scan)",
+            &mut full.image,
+            "≤ 15 ms",
+        ),
         ("scan → Cyclone (with the image)", &mut full.scan, "≤ 5 ms"),
         ("scan alone → Cyclone", &mut alone.scan, "≤ 5 ms"),
     ] {

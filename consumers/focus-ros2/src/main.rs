@@ -18,6 +18,8 @@
 //! DDS cannot be set up (no network interface that takes multicast, say).
 #![forbid(unsafe_code)]
 
+mod bus;
+
 use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -26,18 +28,16 @@ use std::time::{Duration, Instant};
 use anyhow::anyhow;
 use clap::Parser;
 use focus_ros2::convert::{self, ScanSkip};
-use focus_ros2::msg::{CameraInfo, Header, Image, LaserScan, RosType, TfMessage};
+use focus_ros2::msg::{CameraInfo, Header, Image, LaserScan, TfMessage};
 use focusd_core::clock::{monotonic_nanos, realtime_nanos, RealtimeOffset};
-use focusd_core::config::{Config, Reliability, Ros2Config, Ros2Source};
+use focusd_core::config::{Config, Ros2Config, Ros2Source};
 use focusd_node::ipc::{termination_requested, IpcNode};
 use focusd_node::process::{self, Exit, Failure, OrExit};
 use focusd_node::{systemd, DepthSubscriber, ObstacleSubscriber, RateLimiter, StatsPublisher};
 use focusd_shm_schema::{DepthHeader, DepthView, ObstacleScan, ServiceNames};
 use ros2_client::qos::{Durability, History, QosProfile, WhenFull};
-use ros2_client::{
-    Context, ContextOptions, MessageTypeName, Name, Node, NodeName, NodeOptions, Publisher,
-};
-use serde::Serialize;
+
+use crate::bus::{Bus, Outlet};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -70,73 +70,6 @@ fn main() -> ExitCode {
     })
 }
 
-/// The DDS side: one node and its publishers.
-struct Dds {
-    node: Node,
-    qos: QosProfile,
-    namespace: String,
-}
-
-impl Dds {
-    fn new(cfg: &Ros2Config) -> Result<Self, Failure> {
-        let context = Context::with_options(ContextOptions::new().domain_id(cfg.domain_id))
-            .map_err(|e| {
-                Failure::new(
-                    Exit::Runtime,
-                    anyhow!(
-                        "cannot join DDS domain {}: {e:?}; the host needs a network interface \
-                         with multicast (loopback with `ip link set lo multicast on` will do \
-                         for one machine)",
-                        cfg.domain_id
-                    ),
-                )
-            })?;
-        let name = NodeName::new(&cfg.namespace, &cfg.node_name)
-            .map_err(|e| anyhow!("ros2.node-name / ros2.namespace: {e:?}"))
-            .or_exit(Exit::Config)?;
-        let node = context
-            .new_node(name, NodeOptions::new().enable_rosout(false))
-            .map_err(|e| anyhow!("cannot create the ROS 2 node: {e:?}"))
-            .or_exit(Exit::Runtime)?;
-        // History 1: a late message is worth less than the next one. A full reliable queue
-        // fails the write at once (counted) instead of stalling the bridge.
-        let reliability = match cfg.reliability {
-            Reliability::Reliable => ros2_client::qos::Reliability::Reliable {
-                when_full: WhenFull::Fail,
-            },
-            Reliability::BestEffort => ros2_client::qos::Reliability::BestEffort,
-        };
-        let qos = QosProfile::publisher_default()
-            .reliability(reliability)
-            .durability(Durability::Volatile)
-            .history(History::KeepLast { depth: 1 });
-        Ok(Self {
-            node,
-            qos,
-            namespace: cfg.namespace.clone(),
-        })
-    }
-
-    fn publisher<M: Serialize + RosType>(
-        &mut self,
-        topic: &str,
-        qos: &QosProfile,
-    ) -> Result<Publisher<M>, Failure> {
-        let name = Name::parse(&convert::resolve_topic(&self.namespace, topic))
-            .map_err(|e| anyhow!("topic `{topic}`: {e:?}"))
-            .or_exit(Exit::Config)?;
-        let t = self
-            .node
-            .create_topic(&name, MessageTypeName::new(M::PACKAGE, M::NAME), qos)
-            .map_err(|e| anyhow!("cannot create topic `{topic}`: {e:?}"))
-            .or_exit(Exit::Runtime)?;
-        self.node
-            .create_publisher::<M>(&t, None)
-            .map_err(|e| anyhow!("cannot publish on `{topic}`: {e:?}"))
-            .or_exit(Exit::Runtime)
-    }
-}
-
 /// Counters of one source, reported in the statistics.
 #[derive(Debug, Default)]
 struct Counts {
@@ -166,10 +99,10 @@ struct Source {
     body_frame: String,
     depth: Option<DepthSubscriber>,
     obstacles: Option<ObstacleSubscriber>,
-    image: Publisher<Image>,
-    info: Publisher<CameraInfo>,
-    scan: Option<Publisher<LaserScan>>,
-    confidence: Option<Publisher<Image>>,
+    image: Outlet<Image>,
+    info: Outlet<CameraInfo>,
+    scan: Option<Outlet<LaserScan>>,
+    confidence: Option<Outlet<Image>>,
     /// Headers of the last depth maps sent, newest last: what a scan is matched with.
     recent: VecDeque<DepthHeader>,
     /// The source sequence of the last scan handled.
@@ -197,8 +130,8 @@ fn ms_since(t_nanos: u64) -> f64 {
 }
 
 impl Source {
-    fn new(cfg: &Ros2Source, body_frame: &str, dds: &mut Dds) -> Result<Self, Failure> {
-        let qos = dds.qos.clone();
+    fn new(cfg: &Ros2Source, body_frame: &str, dds: &mut Bus) -> Result<Self, Failure> {
+        let qos = dds.qos().clone();
         let optional = |t: &str| (!t.is_empty()).then(|| t.to_owned());
         let scan = match optional(&cfg.scan_topic) {
             Some(t) => Some(dds.publisher(&t, &qos)?),
@@ -416,10 +349,10 @@ impl Source {
 
 /// Publishes `/tf_static` (reliable, kept for subscribers that join later).
 fn publish_static_transforms(
-    dds: &mut Dds,
+    dds: &mut Bus,
     cfg: &Ros2Config,
     clock: &RealtimeOffset,
-) -> Result<Publisher<TfMessage>, Failure> {
+) -> Result<Outlet<TfMessage>, Failure> {
     let qos = QosProfile::publisher_default()
         .reliability(ros2_client::qos::Reliability::Reliable {
             when_full: WhenFull::DEFAULT,
@@ -435,7 +368,7 @@ fn publish_static_transforms(
         cfg.static_transform.as_ref(),
     );
     p.publish(tf)
-        .map_err(|e| anyhow!("cannot publish /tf_static: {e:?}"))
+        .map_err(|e| anyhow!("cannot publish /tf_static: {e}"))
         .or_exit(Exit::Runtime)?;
     Ok(p)
 }
@@ -445,7 +378,7 @@ fn run(cfg: &Config) -> Result<(), Failure> {
     let names = ServiceNames::new(&cfg.publish.prefix).or_exit(Exit::Config)?;
     let node = process::node("focus-ros2", cfg)?;
     let stats = StatsPublisher::new(&node, &names, "focus-ros2").or_exit(Exit::Ipc)?;
-    let mut dds = Dds::new(r)?;
+    let mut dds = Bus::open(r)?;
     let mut sources = r
         .sources
         .iter()

@@ -429,3 +429,41 @@ fn a_cyclone_dds_subscriber_reads_the_bridge_across_restarts() {
         scan.len()
     );
 }
+
+/// A bad `[ros2]` section stops the bridge before it touches DDS: exit 2, the key and the fix.
+#[test]
+fn a_bad_ros2_section_is_refused_naming_the_key() {
+    let env = TestEnv::new("ros2-config");
+    for (i, (toml, extra, expect)) in [
+        ("[ros2]\nreliability = \"sometimes\"\n", None, "reliability"),
+        ("[ros2]\ndomain-id = 300\n", None, "ros2.domain-id"),
+        ("", Some("233"), "ros2.domain-id"),
+        (
+            "[[ros2.sources]]\nmethod = \"dff\"\ndepth-topic = \"depth image\"\n",
+            None,
+            "ros2.sources[0].depth-topic",
+        ),
+        ("[ros2]\nnamespace = \"robot\"\n", None, "start it with `/`"),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let path = env.dir.join(format!("bad-{i}.toml"));
+        std::fs::write(&path, toml).unwrap();
+        let mut cmd = std::process::Command::new(focusd_test_support::bin("focus-ros2"));
+        cmd.args([
+            "--config",
+            &path.display().to_string(),
+            "--prefix",
+            &env.prefix,
+        ])
+        .env("FOCUSD_IPC_ROOT", &env.ipc_root);
+        if let Some(d) = extra {
+            cmd.args(["--domain-id", d]);
+        }
+        let out = cmd.output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{toml}: {err}");
+        assert!(err.contains(expect), "{toml}: {err}");
+    }
+}

@@ -39,7 +39,9 @@ pub use infer::{ExecutionProvider, InferConfig};
 pub use obstacles::ObstaclesConfig;
 pub use publish::PublishConfig;
 pub use register::{PoseKeys, RegisterConfig};
-pub use ros2::{InvalidDepth, Reliability, Ros2Config, Ros2Source, StaticTransform, MAX_DOMAIN_ID};
+pub use ros2::{
+    InvalidDepth, Middleware, Reliability, Ros2Config, Ros2Source, StaticTransform, MAX_DOMAIN_ID,
+};
 pub use sim::{LensPreset, RgbdSceneConfig, SimConfig, SimScene};
 pub use sweep::{FrameSize, SweepConfig, SweepDirection, SweepMode, SweepPlanKind};
 

@@ -20,6 +20,16 @@ pub enum Reliability {
     BestEffort,
 }
 
+/// The ROS 2 middleware the bridge speaks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Middleware {
+    /// DDS (RTPS over UDP): the default of ROS 2 Humble and Jazzy.
+    Dds,
+    /// Zenoh, as `rmw_zenoh` uses it (a build with feature `zenoh`).
+    Zenoh,
+}
+
 /// What an invalid depth pixel becomes in the `32FC1` image.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -91,7 +101,9 @@ impl StaticTransform {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields, rename_all = "kebab-case")]
 pub struct Ros2Config {
-    /// DDS domain (the robot's `ROS_DOMAIN_ID`), 0–232.
+    /// The middleware: `dds`, or `zenoh` for a robot on `rmw_zenoh`.
+    pub middleware: Middleware,
+    /// ROS 2 domain (the robot's `ROS_DOMAIN_ID`), 0–232.
     pub domain_id: u16,
     /// The ROS 2 node's name.
     pub node_name: String,
@@ -118,6 +130,7 @@ pub struct Ros2Config {
 impl Default for Ros2Config {
     fn default() -> Self {
         Self {
+            middleware: Middleware::Dds,
             domain_id: 0,
             node_name: "focusd".to_owned(),
             namespace: "/".to_owned(),
