@@ -266,8 +266,7 @@ pub fn static_transforms(
 #[expect(
     clippy::float_cmp,
     clippy::cast_precision_loss,
-    clippy::many_single_char_names,
-    reason = "values written exactly are read back exactly; a quaternion's x, y, z, w"
+    reason = "values written exactly are read back exactly"
 )]
 mod tests {
     use super::*;
@@ -388,27 +387,12 @@ mod tests {
         // Rotating optical z (forward) by the quaternion gives body x; optical x (right)
         // gives body −y; optical y (down) gives body −z.
         let q = OPTICAL_IN_BODY;
-        let rotate = |v: [f64; 3]| {
-            let (x, y, z, w) = (q.x, q.y, q.z, q.w);
-            let m = [
-                [
-                    1.0 - 2.0 * (y * y + z * z),
-                    2.0 * (x * y - z * w),
-                    2.0 * (x * z + y * w),
-                ],
-                [
-                    2.0 * (x * y + z * w),
-                    1.0 - 2.0 * (x * x + z * z),
-                    2.0 * (y * z - x * w),
-                ],
-                [
-                    2.0 * (x * z - y * w),
-                    2.0 * (y * z + x * w),
-                    1.0 - 2.0 * (x * x + y * y),
-                ],
-            ];
-            m.map(|row| row[0] * v[0] + row[1] * v[1] + row[2] * v[2])
+        let pose = focusd_core::config::PoseKeys {
+            translation_m: [0.0; 3],
+            quaternion: Some([q.x, q.y, q.z, q.w]),
+            rpy_rad: None,
         };
+        let rotate = |v: [f64; 3]| pose.transform().apply(v);
         let close = |a: [f64; 3], b: [f64; 3]| a.iter().zip(b).all(|(p, q)| (p - q).abs() < 1e-12);
         assert!(close(rotate([0.0, 0.0, 1.0]), [1.0, 0.0, 0.0]));
         assert!(close(rotate([1.0, 0.0, 0.0]), [0.0, -1.0, 0.0]));

@@ -446,7 +446,11 @@ fn a_bad_ros2_section_is_refused_naming_the_key() {
         ("[ros2]\nnamespace = \"robot\"\n", None, "start it with `/`"),
         ("[ros2]\nmiddleware = \"mqtt\"\n", None, "middleware"),
         // The default build speaks DDS only.
-        ("[ros2]\nmiddleware = \"zenoh\"\n", None, "built without feature `zenoh`"),
+        (
+            "[ros2]\nmiddleware = \"zenoh\"\n",
+            None,
+            "built without feature `zenoh`",
+        ),
     ]
     .into_iter()
     .enumerate()

@@ -61,17 +61,24 @@ impl TestEnv {
     /// When the binary is missing or cannot start.
     #[must_use]
     pub fn spawn(&self, name: &str, log_name: &str, args: &[&str]) -> Proc {
+        let mut cmd = Command::new(bin(name));
+        cmd.args(args);
+        self.start(cmd, name, log_name)
+    }
+
+    /// Starts `cmd` in this environment (its iceoryx2 root, `RUST_LOG=info`), its output in
+    /// `dir/{log_name}.log`.
+    fn start(&self, mut cmd: Command, what: &str, log_name: &str) -> Proc {
         let log = self.dir.join(format!("{log_name}.log"));
         let f = std::fs::File::create(&log).expect("create log");
-        let child = Command::new(bin(name))
-            .args(args)
+        let child = cmd
             .env("FOCUSD_IPC_ROOT", &self.ipc_root)
             .env("RUST_LOG", "info")
             .stdin(Stdio::null())
             .stdout(f.try_clone().expect("dup log"))
             .stderr(f)
             .spawn()
-            .unwrap_or_else(|e| panic!("cannot start {name}: {e}"));
+            .unwrap_or_else(|e| panic!("cannot start {what}: {e}"));
         Proc { child, log }
     }
 
@@ -90,22 +97,13 @@ impl TestEnv {
         args: &[&str],
         envs: &[(&str, &str)],
     ) -> Proc {
-        let log = self.dir.join(format!("{log_name}.log"));
-        let f = std::fs::File::create(&log).expect("create log");
         let (first, rest) = wrapper.split_first().expect("a wrapper command");
-        let child = Command::new(first)
-            .args(rest)
+        let mut cmd = Command::new(first);
+        cmd.args(rest)
             .arg(program)
             .args(args)
-            .envs(envs.iter().copied())
-            .env("FOCUSD_IPC_ROOT", &self.ipc_root)
-            .env("RUST_LOG", "info")
-            .stdin(Stdio::null())
-            .stdout(f.try_clone().expect("dup log"))
-            .stderr(f)
-            .spawn()
-            .unwrap_or_else(|e| panic!("cannot start {}: {e}", program.display()));
-        Proc { child, log }
+            .envs(envs.iter().copied());
+        self.start(cmd, &program.display().to_string(), log_name)
     }
 
     /// The statistics of process `name` (`focusd`, `focus-register`, …) through the real
