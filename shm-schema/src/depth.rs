@@ -216,10 +216,10 @@ impl DepthHeader {
     }
 
     /// The time the source stack stands for: the middle of its sweep, `CLOCK_MONOTONIC` ns
-    /// (half-way between the first slice's start and the last slice's capture).
+    /// ([`focusd_core::clock::sweep_middle_nanos`]).
     #[must_use]
     pub fn captured_nanos(&self) -> u64 {
-        self.sweep_start_nanos + (self.sweep_end_nanos.saturating_sub(self.sweep_start_nanos)) / 2
+        focusd_core::clock::sweep_middle_nanos(self.sweep_start_nanos, self.sweep_end_nanos)
     }
 
     /// The source facts' rules: a real in-focus range or none, a sweep that ends after it

@@ -123,6 +123,8 @@ fn run(python: &Path, only_scan: bool) -> Result<Latencies> {
         info: "bench/camera_info",
         scan: "bench/scan",
         confidence: "bench/confidence",
+        slice: "",
+        slice_info: "",
     };
     let release = |name: &str| repo().join("target/release").join(name);
     let mut listener = env.spawn_ros2_listener(&ns, python, &out, topics, only_scan);

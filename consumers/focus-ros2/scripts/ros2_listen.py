@@ -137,6 +137,8 @@ def main() -> int:
     ap.add_argument("--info-topic", required=True)
     ap.add_argument("--scan-topic", required=True)
     ap.add_argument("--confidence-topic", required=True)
+    ap.add_argument("--slice-topic", default="")
+    ap.add_argument("--slice-info-topic", default="")
     ap.add_argument("--save-images", type=int, default=3)
     ap.add_argument("--seconds", type=float, default=600.0)
     ap.add_argument("--only-scan", action="store_true")
@@ -165,6 +167,17 @@ def main() -> int:
                 f["file"] = str(path)
                 saved[0] += 1
             emit("image", t, s.header, **f)
+
+    def on_slice(reader):
+        t = time.monotonic_ns()
+        for s in reader.take(4):
+            emit("slice", t, s.header, width=s.width, height=s.height, encoding=s.encoding,
+                 step=s.step, bytes=len(s.data), mean=sum(s.data[::97]) / len(s.data[::97]))
+
+    def on_slice_info(reader):
+        t = time.monotonic_ns()
+        for s in reader.take(4):
+            emit("slice_info", t, s.header, width=s.width, height=s.height, k=list(s.k))
 
     def on_confidence(reader):
         t = time.monotonic_ns()
@@ -208,6 +221,10 @@ def main() -> int:
         (a.scan_topic, LaserScan, on_scan, qos),
         ("tf_static", TFMessage, on_tf, tf_qos),
     ]
+    if a.slice_topic:
+        wanted.append((a.slice_topic, Image, on_slice, qos))
+    if a.slice_info_topic:
+        wanted.append((a.slice_info_topic, CameraInfo, on_slice_info, qos))
     if a.only_scan:
         wanted = [w for w in wanted if w[1] is LaserScan]
     for name, kind, cb, q in wanted:

@@ -15,7 +15,9 @@
 use focusd_core::clock::RealtimeOffset;
 use focusd_core::config::{InvalidDepth, StaticTransform};
 use focusd_core::depthmap::{is_valid, FARTHER_THAN_BOUND};
-use focusd_shm_schema::{CameraIntrinsics, DepthHeader, ObstacleScan};
+use focusd_core::format::SliceFormat;
+use focusd_core::luma::luma_row;
+use focusd_shm_schema::{CameraIntrinsics, DepthHeader, ObstacleScan, StackView};
 
 use crate::msg::{
     CameraInfo, Header, Image, LaserScan, Quaternion, RegionOfInterest, TfMessage, Time, Transform,
@@ -100,6 +102,12 @@ pub fn confidence_image(header: Header, depth: &DepthHeader, confidence: &[f32])
 /// the depth map carries no intrinsics (`fx = 0`), which ROS reads as "uncalibrated".
 #[must_use]
 pub fn camera_info(header: Header, depth: &DepthHeader) -> CameraInfo {
+    camera_info_of(header, depth.width, depth.height, &depth.intrinsics)
+}
+
+/// The camera info of a `width × height` image with intrinsics `k` (all zero when `fx = 0`).
+#[must_use]
+pub fn camera_info_of(header: Header, width: u32, height: u32, k: &CameraIntrinsics) -> CameraInfo {
     let CameraIntrinsics {
         fx,
         fy,
@@ -107,12 +115,12 @@ pub fn camera_info(header: Header, depth: &DepthHeader) -> CameraInfo {
         cy,
         distortion,
         ..
-    } = depth.intrinsics;
+    } = *k;
     let known = fx > 0.0 && fy > 0.0;
     CameraInfo {
         header,
-        height: depth.height,
-        width: depth.width,
+        height,
+        width,
         distortion_model: "plumb_bob".to_owned(),
         d: if known {
             distortion.to_vec()
@@ -134,6 +142,74 @@ pub fn camera_info(header: Header, depth: &DepthHeader) -> CameraInfo {
         binning_y: 0,
         roi: RegionOfInterest::default(),
     }
+}
+
+/// The stamp of a stack's messages: the middle of its sweep on the wall clock.
+#[must_use]
+pub fn stack_stamp(stack: &StackView<'_>, clock: &RealtimeOffset) -> Time {
+    let h = stack.header();
+    let mid = focusd_core::clock::sweep_middle_nanos(h.sweep_start_nanos, h.sweep_end_nanos);
+    Time::from_unix_nanos(clock.to_realtime_nanos(mid))
+}
+
+/// Rows apart that [`sharpest_slice`] samples.
+const SHARPNESS_ROW_STEP: usize = 4;
+
+/// The slice in best focus overall: the one whose luma has the most gradient energy (squared
+/// differences to the right and downward neighbours, on every fourth row pair).
+#[must_use]
+pub fn sharpest_slice(stack: &StackView<'_>) -> Option<usize> {
+    let h = stack.header();
+    let (w, rows) = (h.width as usize, h.height as usize);
+    let format = stack.slice_format();
+    let bpp = format.bytes_per_pixel();
+    let stride = h.row_stride_bytes as usize;
+    let (mut upper, mut lower) = (vec![0f32; w], vec![0f32; w]);
+    let mut best: Option<(usize, f64)> = None;
+    for i in 0..stack.len() {
+        let s = stack.slice(i)?;
+        let mut energy = 0f64;
+        for y in (0..rows.saturating_sub(1)).step_by(SHARPNESS_ROW_STEP) {
+            let row = |y: usize| s.get(y * stride..y * stride + w * bpp);
+            let (Some(r0), Some(r1)) = (row(y), row(y + 1)) else {
+                break;
+            };
+            luma_row(format, r0, &mut upper);
+            luma_row(format, r1, &mut lower);
+            for x in 0..w.saturating_sub(1) {
+                let dx = upper[x + 1] - upper[x];
+                let dy = lower[x] - upper[x];
+                energy += f64::from(dx * dx + dy * dy);
+            }
+        }
+        if best.is_none_or(|(_, e)| energy > e) {
+            best = Some((i, energy));
+        }
+    }
+    best.map(|(i, _)| i)
+}
+
+/// Slice `i` as an image: `rgb8` for RGB24 stacks, `yuv422_yuy2` for YUYV ones (ROS's name
+/// for the same bytes), rows packed.
+#[must_use]
+pub fn slice_image(header: Header, stack: &StackView<'_>, i: usize) -> Option<Image> {
+    let h = stack.header();
+    let format = stack.slice_format();
+    let encoding = match format {
+        SliceFormat::Rgb24 => "rgb8",
+        SliceFormat::Yuyv => "yuv422_yuy2",
+    };
+    let data = stack.packed_slice(i)?.into_owned();
+    let step = u32::try_from(h.width as usize * format.bytes_per_pixel()).ok()?;
+    Some(Image {
+        header,
+        height: h.height,
+        width: h.width,
+        encoding: encoding.to_owned(),
+        is_bigendian: 0,
+        step,
+        data,
+    })
 }
 
 /// Why a scan cannot be a `LaserScan`.
@@ -401,6 +477,52 @@ mod tests {
         assert_eq!(tf.transforms.len(), 1);
         assert_eq!(tf.transforms[0].header.frame_id, "cam");
         assert_eq!(tf.transforms[0].child_frame_id, "cam_optical");
+    }
+
+    #[test]
+    fn the_sharpest_slice_is_the_one_with_the_most_detail() {
+        use focusd_shm_schema::{StackHeader, StackLayout, FOURCC_RGB24};
+        let layout = StackLayout {
+            slice_count: 3,
+            width: 16,
+            height: 12,
+            row_stride_bytes: 16 * 3,
+            pixel_format: FOURCC_RGB24,
+            depth_size: None,
+            ground_truth: false,
+        };
+        let mut h = StackHeader::default();
+        layout.write_into(&mut h).unwrap();
+        (h.sweep_start_nanos, h.sweep_end_nanos) = (1_000, 3_000);
+        let len = usize::try_from(layout.payload_len().unwrap()).unwrap();
+        let mut words = vec![0u32; len.div_ceil(4)];
+        let bytes: &mut [u8] = bytemuck::cast_slice_mut(&mut words);
+        let n = 16 * 12 * 3;
+        // Slice 0 flat, slice 1 a checkerboard (sharp), slice 2 a gentle ramp (blurred).
+        for px in 0..16 * 12 {
+            let (x, y) = (px % 16, px / 16);
+            let sharp = if (x + y) % 2 == 0 { 220 } else { 30 };
+            let ramp = u8::try_from(100 + x * 4).unwrap();
+            for c in 0..3 {
+                bytes[px * 3 + c] = 128;
+                bytes[n + px * 3 + c] = sharp;
+                bytes[2 * n + px * 3 + c] = ramp;
+            }
+        }
+        let view = StackView::new(&h, &bytes[..len]).unwrap();
+        assert_eq!(sharpest_slice(&view), Some(1));
+        let img = slice_image(Header::default(), &view, 1).unwrap();
+        assert_eq!(
+            (img.encoding.as_str(), img.step, img.data.len()),
+            ("rgb8", 48, n)
+        );
+        assert_eq!(&img.data[..3], &[220, 220, 220]);
+        let clock = RealtimeOffset {
+            offset_nanos: 10,
+            uncertainty_nanos: 0,
+            measured_at_nanos: 0,
+        };
+        assert_eq!(stack_stamp(&view, &clock).unix_nanos(), 2_010);
     }
 
     #[test]

@@ -33,7 +33,10 @@ use focusd_core::clock::{monotonic_nanos, realtime_nanos, RealtimeOffset};
 use focusd_core::config::{Config, Ros2Config, Ros2Source};
 use focusd_node::ipc::{termination_requested, IpcNode};
 use focusd_node::process::{self, Exit, Failure, OrExit};
-use focusd_node::{systemd, DepthSubscriber, ObstacleSubscriber, RateLimiter, StatsPublisher};
+use focusd_node::{
+    systemd, ConsumerError, DepthSubscriber, Next, ObstacleSubscriber, RateLimiter,
+    StackSubscriber, StatsPublisher,
+};
 use focusd_shm_schema::{DepthHeader, DepthView, ObstacleScan, ServiceNames};
 use ros2_client::qos::{Durability, History, QosProfile, WhenFull};
 
@@ -347,6 +350,100 @@ impl Source {
     }
 }
 
+/// Each stack's sharpest slice as an image, with its camera info (`[ros2] image-topic`).
+struct SliceImages {
+    sub: StackSubscriber,
+    image: Outlet<Image>,
+    info: Option<Outlet<CameraInfo>>,
+    frame_id: String,
+    sent: u64,
+    failed: u64,
+    stamp_age_ms: f64,
+    warn: RateLimiter,
+}
+
+impl SliceImages {
+    fn new(cfg: &Config, names: &ServiceNames, dds: &mut Bus) -> Result<Option<Self>, Failure> {
+        let r = &cfg.ros2;
+        if r.image_topic.is_empty() {
+            return Ok(None);
+        }
+        let qos = dds.qos().clone();
+        let info = if r.image_camera_info_topic.is_empty() {
+            None
+        } else {
+            Some(dds.publisher(&r.image_camera_info_topic, &qos)?)
+        };
+        Ok(Some(Self {
+            sub: StackSubscriber::new(names.clone(), cfg.publish.subscriber_buffer),
+            image: dds.publisher(&r.image_topic, &qos)?,
+            info,
+            frame_id: r.optical_frame_id.clone(),
+            sent: 0,
+            failed: 0,
+            stamp_age_ms: 0.0,
+            warn: RateLimiter::new(Duration::from_secs(5)),
+        }))
+    }
+
+    /// Sends the newest waiting stack's sharpest slice, if a stack is waiting.
+    fn poll(&mut self, node: &IpcNode, clock: &RealtimeOffset) {
+        let stack = match self.sub.next_latest(node, Duration::ZERO) {
+            Ok(Next::Stack(s)) => s,
+            Ok(Next::Idle) | Err(ConsumerError::Terminated) => return,
+            Err(e) => {
+                if let Some(suppressed) = self.warn.allow() {
+                    tracing::warn!(suppressed, "stack subscription: {e}");
+                }
+                return;
+            }
+        };
+        let view = stack.view();
+        let stamp = convert::stack_stamp(&view, clock);
+        let header = Header {
+            stamp,
+            frame_id: self.frame_id.clone(),
+        };
+        let Some(image) = convert::sharpest_slice(&view)
+            .and_then(|i| convert::slice_image(header.clone(), &view, i))
+        else {
+            return;
+        };
+        let h = view.header();
+        let info = self.info.as_ref().map(|p| {
+            let k = view.intrinsics().map(Into::into).unwrap_or_default();
+            (p, convert::camera_info_of(header, h.width, h.height, &k))
+        });
+        let age = age_ms(stamp);
+        let mut ok = self.image.publish(image).is_ok();
+        if let Some((p, m)) = info {
+            ok = p.publish(m).is_ok() && ok;
+        }
+        if ok {
+            self.sent += 1;
+            self.stamp_age_ms = age;
+        } else {
+            self.failed += 1;
+        }
+    }
+
+    fn stats(&self, out: &mut Vec<(String, f64)>) {
+        let c = self.sub.counters();
+        #[expect(clippy::cast_precision_loss, reason = "counters as statistics")]
+        let rows = [
+            ("stacks_received", c.received as f64),
+            ("stacks_superseded", c.superseded as f64),
+            ("stacks_missed", c.missed as f64),
+            ("images_sent", self.sent as f64),
+            ("send_failed", self.failed as f64),
+            ("image_stamp_age_ms", self.stamp_age_ms),
+        ];
+        for (k, v) in rows {
+            out.push((format!("slices.{k}"), v));
+        }
+    }
+}
+
 /// Publishes `/tf_static` (reliable, kept for subscribers that join later).
 fn publish_static_transforms(
     dds: &mut Bus,
@@ -384,6 +481,7 @@ fn run(cfg: &Config) -> Result<(), Failure> {
         .iter()
         .map(|s| Source::new(s, &r.frame_id, &mut dds))
         .collect::<Result<Vec<_>, _>>()?;
+    let mut slices = SliceImages::new(cfg, &names, &mut dds)?;
     let mut clock = RealtimeOffset::measure();
     let _tf = publish_static_transforms(&mut dds, r, &clock)?;
     tracing::info!(
@@ -411,14 +509,17 @@ fn run(cfg: &Config) -> Result<(), Failure> {
         for s in &mut sources {
             s.poll(r, &clock, slice);
         }
+        if let Some(s) = &mut slices {
+            s.poll(&node, &clock);
+        }
         systemd::watchdog();
         if last_stats.elapsed() >= interval {
             last_stats = Instant::now();
-            publish_stats(&stats, &sources, &clock);
+            publish_stats(&stats, &sources, slices.as_ref(), &clock);
         }
     }
     systemd::stopping();
-    publish_stats(&stats, &sources, &clock);
+    publish_stats(&stats, &sources, slices.as_ref(), &clock);
     for s in &sources {
         let c = &s.counts;
         tracing::info!(
@@ -435,9 +536,17 @@ fn run(cfg: &Config) -> Result<(), Failure> {
     Ok(())
 }
 
-fn publish_stats(stats: &StatsPublisher, sources: &[Source], clock: &RealtimeOffset) {
+fn publish_stats(
+    stats: &StatsPublisher,
+    sources: &[Source],
+    slices: Option<&SliceImages>,
+    clock: &RealtimeOffset,
+) {
     let mut rows = Vec::new();
     for s in sources {
+        s.stats(&mut rows);
+    }
+    if let Some(s) = slices {
         s.stats(&mut rows);
     }
     #[expect(clippy::cast_precision_loss, reason = "microseconds")]

@@ -14,6 +14,13 @@ pub fn monotonic_nanos() -> u64 {
     secs * 1_000_000_000 + nanos
 }
 
+/// The time a sweep from `start_nanos` to `end_nanos` stands for: its middle (half-way between
+/// the first slice's start and the last slice's capture).
+#[must_use]
+pub fn sweep_middle_nanos(start_nanos: u64, end_nanos: u64) -> u64 {
+    start_nanos + end_nanos.saturating_sub(start_nanos) / 2
+}
+
 /// `CLOCK_REALTIME` now (the wall clock ROS 2 stamps messages with), nanoseconds since the
 /// Unix epoch.
 #[must_use]

@@ -37,6 +37,8 @@ const DEPTH_TOPIC: &str = "focusd/depth/image";
 const INFO_TOPIC: &str = "focusd/depth/camera_info";
 const SCAN_TOPIC: &str = "focusd/scan";
 const CONFIDENCE_TOPIC: &str = "focusd/depth/confidence";
+const SLICE_TOPIC: &str = "focusd/image";
+const SLICE_INFO_TOPIC: &str = "focusd/camera_info";
 
 fn netns(test: &str) -> Option<NetNamespace> {
     let root = rustix::process::geteuid().is_root();
@@ -304,7 +306,8 @@ fn a_cyclone_dds_subscriber_reads_the_bridge_across_restarts() {
     std::fs::write(
         &cfg_path,
         format!(
-            "[sim]\nrealtime = false\n\n[ros2]\ndomain-id = {DOMAIN}\n\n[[ros2.sources]]\n\
+            "[sim]\nrealtime = false\n\n[ros2]\ndomain-id = {DOMAIN}\nimage-topic = \"{SLICE_TOPIC}\"\n\
+             image-camera-info-topic = \"{SLICE_INFO_TOPIC}\"\n\n[[ros2.sources]]\n\
              method = \"dff\"\ndepth-topic = \"{DEPTH_TOPIC}\"\ncamera-info-topic = \
              \"{INFO_TOPIC}\"\nscan-topic = \"{SCAN_TOPIC}\"\nconfidence-topic = \
              \"{CONFIDENCE_TOPIC}\"\n\n[ros2.static-transform]\nparent-frame = \"base_link\"\n\
@@ -326,6 +329,8 @@ fn a_cyclone_dds_subscriber_reads_the_bridge_across_restarts() {
         info: INFO_TOPIC,
         scan: SCAN_TOPIC,
         confidence: CONFIDENCE_TOPIC,
+        slice: SLICE_TOPIC,
+        slice_info: SLICE_INFO_TOPIC,
     };
     let mut listener = env.spawn_ros2_listener(&ns, &python, &out, topics, false);
     let mut daemon = env.spawn_daemon("focusd", &["--config", &cfg_arg]);
@@ -398,6 +403,39 @@ fn a_cyclone_dds_subscriber_reads_the_bridge_across_restarts() {
         .collect();
     assert_eq!(got, vec![k.fx, 0.0, k.cx, 0.0, k.fy, k.cy, 0.0, 0.0, 1.0]);
     assert!(count(&ev, "confidence", 0) >= 4);
+    // The stacks' sharpest slices: full-resolution rgb8 of the sweeps the maps came from.
+    let slices: Vec<&Value> = ev.iter().filter(|e| e["topic"] == "slice").collect();
+    assert!(slices.len() >= 4, "{} slice images", slices.len());
+    let (w, h) = (
+        u64::from(truth.maps[0].0.width),
+        u64::from(truth.maps[0].0.height),
+    );
+    let mut matched = 0;
+    for s in &slices {
+        assert_eq!(s["encoding"], "rgb8");
+        assert_eq!(
+            (s["width"].as_u64(), s["height"].as_u64()),
+            (Some(w), Some(h))
+        );
+        assert_eq!(
+            (s["step"].as_u64(), s["bytes"].as_u64()),
+            (Some(w * 3), Some(w * h * 3))
+        );
+        assert!(s["mean"].as_f64().unwrap() > 5.0, "a black slice: {s}");
+        let stamp = i128::from(s["stamp_ns"].as_i64().unwrap());
+        matched += usize::from(truth.by_stamp(stamp, &clock).is_some());
+    }
+    // focus-dff takes every stack here; a stack arriving during a restart may have no map.
+    assert!(
+        matched * 10 >= slices.len() * 8,
+        "{matched} of {} slices match a map's sweep",
+        slices.len()
+    );
+    let si = ev
+        .iter()
+        .find(|e| e["topic"] == "slice_info")
+        .expect("the slices' camera info");
+    assert_eq!(si["width"].as_u64(), Some(w));
     // /tf_static: the mount and the optical frame (kept for a subscriber that joined late).
     let tf: Vec<&Value> = ev.iter().filter(|e| e["topic"] == "tf").collect();
     assert!(

@@ -234,6 +234,10 @@ pub struct Ros2Topics<'a> {
     pub scan: &'a str,
     /// `sensor_msgs/Image` confidence.
     pub confidence: &'a str,
+    /// `sensor_msgs/Image` of the sharpest slice; empty: not subscribed.
+    pub slice: &'a str,
+    /// Its `sensor_msgs/CameraInfo`; empty: not subscribed.
+    pub slice_info: &'a str,
 }
 
 /// Cyclone DDS on loopback only, with multicast (a [`NetNamespace`] has nothing else).
@@ -274,6 +278,10 @@ impl TestEnv {
             topics.scan,
             "--confidence-topic",
             topics.confidence,
+            "--slice-topic",
+            topics.slice,
+            "--slice-info-topic",
+            topics.slice_info,
         ];
         if only_scan {
             args.push("--only-scan");

@@ -377,6 +377,9 @@ mod tests {
             ("[dff]\nbands = 16\n", "bands"),
             ("[infer]\nexecution-providers = []\n", "infer.execution-providers"),
             ("[ros2]\ndomain-id = 233\n", "ros2.domain-id"),
+            ("[ros2]\nimage-camera-info-topic = \"info\"\n", "ros2.image-camera-info-topic"),
+            ("[ros2]\nimage-topic = \"focusd/scan\"\n", "used twice"),
+            ("[ros2]\nmiddleware = \"mqtt\"\n", "`ros2.middleware`"),
             ("[ros2]\nreliability = \"sometimes\"\n", "`ros2.reliability`"),
             ("[ros2]\nnamespace = \"robot\"\n", "ros2.namespace"),
             (

@@ -123,6 +123,12 @@ pub struct Ros2Config {
     pub invalid_depth: InvalidDepth,
     /// The depth producers to republish.
     pub sources: Vec<Ros2Source>,
+    /// `sensor_msgs/msg/Image` of each stack's sharpest slice (`rgb8`, or `yuv422_yuy2` for a
+    /// YUYV stream) at full resolution; empty: not published (the bridge then does not read
+    /// the stacks at all).
+    pub image_topic: String,
+    /// Its `sensor_msgs/msg/CameraInfo` (the webcam's intrinsics); empty: not published.
+    pub image_camera_info_topic: String,
     /// `parent-frame → frame-id` on `/tf_static`; absent: none is published.
     pub static_transform: Option<StaticTransform>,
 }
@@ -139,6 +145,8 @@ impl Default for Ros2Config {
             optical_frame_id: "focusd_camera_optical_frame".to_owned(),
             invalid_depth: InvalidDepth::Nan,
             sources: vec![Ros2Source::default()],
+            image_topic: String::new(),
+            image_camera_info_topic: String::new(),
             static_transform: None,
         }
     }
@@ -179,6 +187,69 @@ fn check_name(key: &str, name: &str) -> Result<(), ConfigError> {
 }
 
 impl Ros2Config {
+    /// Every topic a ROS 2 name, and none used twice.
+    fn validate_topics(&self) -> Result<(), ConfigError> {
+        let mut topics: Vec<&str> = Vec::new();
+        for (i, s) in self.sources.iter().enumerate() {
+            let key = |k: &str| format!("ros2.sources[{i}].{k}");
+            if s.method.is_empty() || s.method.len() > 15 {
+                return invalid(key("method"), "must be 1–15 bytes, e.g. dff or onnx");
+            }
+            check_name(&key("depth-topic"), &s.depth_topic)?;
+            check_name(&key("camera-info-topic"), &s.camera_info_topic)?;
+            for (k, t) in [
+                ("scan-topic", &s.scan_topic),
+                ("confidence-topic", &s.confidence_topic),
+            ] {
+                if !t.is_empty() {
+                    check_name(&key(k), t)?;
+                }
+            }
+            for t in [
+                &s.depth_topic,
+                &s.camera_info_topic,
+                &s.scan_topic,
+                &s.confidence_topic,
+            ] {
+                if t.is_empty() {
+                    continue;
+                }
+                if topics.contains(&t.as_str()) {
+                    return invalid(
+                        key("topics"),
+                        format!("topic `{t}` is used twice; give each message its own topic"),
+                    );
+                }
+                topics.push(t);
+            }
+        }
+        for (key, t) in [
+            ("ros2.image-topic", &self.image_topic),
+            (
+                "ros2.image-camera-info-topic",
+                &self.image_camera_info_topic,
+            ),
+        ] {
+            if !t.is_empty() {
+                check_name(key, t)?;
+                if topics.contains(&t.as_str()) {
+                    return invalid(
+                        key,
+                        format!("topic `{t}` is used twice; give each message its own topic"),
+                    );
+                }
+                topics.push(t);
+            }
+        }
+        if self.image_topic.is_empty() && !self.image_camera_info_topic.is_empty() {
+            return invalid(
+                "ros2.image-camera-info-topic",
+                "is set without ros2.image-topic; set both, or neither",
+            );
+        }
+        Ok(())
+    }
+
     pub(crate) fn validate(&self) -> Result<(), ConfigError> {
         if self.domain_id > MAX_DOMAIN_ID {
             return invalid(
@@ -226,40 +297,7 @@ impl Ros2Config {
                 "is empty; add one [[ros2.sources]] with method = \"dff\" (or \"onnx\")",
             );
         }
-        let mut topics: Vec<&str> = Vec::new();
-        for (i, s) in self.sources.iter().enumerate() {
-            let key = |k: &str| format!("ros2.sources[{i}].{k}");
-            if s.method.is_empty() || s.method.len() > 15 {
-                return invalid(key("method"), "must be 1–15 bytes, e.g. dff or onnx");
-            }
-            check_name(&key("depth-topic"), &s.depth_topic)?;
-            check_name(&key("camera-info-topic"), &s.camera_info_topic)?;
-            for (k, t) in [
-                ("scan-topic", &s.scan_topic),
-                ("confidence-topic", &s.confidence_topic),
-            ] {
-                if !t.is_empty() {
-                    check_name(&key(k), t)?;
-                }
-            }
-            for t in [
-                &s.depth_topic,
-                &s.camera_info_topic,
-                &s.scan_topic,
-                &s.confidence_topic,
-            ] {
-                if t.is_empty() {
-                    continue;
-                }
-                if topics.contains(&t.as_str()) {
-                    return invalid(
-                        key("topics"),
-                        format!("topic `{t}` is used twice; give each message its own topic"),
-                    );
-                }
-                topics.push(t);
-            }
-        }
+        self.validate_topics()?;
         if let Some(t) = &self.static_transform {
             if t.parent_frame.is_empty() || t.parent_frame == self.frame_id {
                 return invalid(
