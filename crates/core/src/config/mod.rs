@@ -376,24 +376,6 @@ mod tests {
             ("[obstacles]\nmin-valid-fraction = 2.0\n", "obstacles.min-valid-fraction"),
             ("[dff]\nbands = 16\n", "bands"),
             ("[infer]\nexecution-providers = []\n", "infer.execution-providers"),
-            ("[ros2]\ndomain-id = 233\n", "ros2.domain-id"),
-            ("[ros2]\nimage-camera-info-topic = \"info\"\n", "ros2.image-camera-info-topic"),
-            ("[ros2]\nimage-topic = \"focusd/scan\"\n", "used twice"),
-            ("[ros2]\nmiddleware = \"mqtt\"\n", "`ros2.middleware`"),
-            ("[ros2]\nreliability = \"sometimes\"\n", "`ros2.reliability`"),
-            ("[ros2]\nnamespace = \"robot\"\n", "ros2.namespace"),
-            (
-                "[[ros2.sources]]\nmethod = \"dff\"\ndepth-topic = \"depth image\"\n",
-                "ros2.sources[0].depth-topic",
-            ),
-            (
-                "[[ros2.sources]]\nmethod = \"dff\"\nscan-topic = \"focusd/depth/image\"\n",
-                "used twice",
-            ),
-            (
-                "[ros2.static-transform]\nparent-frame = \"base_link\"\ntranslation-m = [0.1, 0.0, 0.2]\n",
-                "exactly one of quaternion",
-            ),
             ("[infer]\nexecution-providers = [\"gpu\"]\n", "`infer.execution-providers`"),
             (
                 "[register.webcam-from-kinect]\ntranslation-m = [0.0, 0.05, 0.0]\n",
@@ -452,6 +434,34 @@ mod tests {
             ("[bogus]\n", "bogus"),
             ("[sweep]\nslices = \"ten\"\n", "`sweep.slices`"),
             ("[sweep\n", "test.toml"),
+        ];
+        for (text, key) in cases {
+            let msg = parse(text).expect_err(text).to_string();
+            assert!(msg.contains(key), "{text:?} → {msg}");
+        }
+    }
+
+    #[test]
+    fn bad_ros2_sections_name_the_key_and_the_fix() {
+        let cases = [
+            ("[ros2]\ndomain-id = 233\n", "ros2.domain-id"),
+            ("[ros2]\nimage-camera-info-topic = \"info\"\n", "ros2.image-camera-info-topic"),
+            ("[ros2]\nimage-topic = \"focusd/scan\"\n", "used twice"),
+            ("[ros2]\nmiddleware = \"mqtt\"\n", "`ros2.middleware`"),
+            ("[ros2]\nreliability = \"sometimes\"\n", "`ros2.reliability`"),
+            ("[ros2]\nnamespace = \"robot\"\n", "ros2.namespace"),
+            (
+                "[[ros2.sources]]\nmethod = \"dff\"\ndepth-topic = \"depth image\"\n",
+                "ros2.sources[0].depth-topic",
+            ),
+            (
+                "[[ros2.sources]]\nmethod = \"dff\"\nscan-topic = \"focusd/depth/image\"\n",
+                "used twice",
+            ),
+            (
+                "[ros2.static-transform]\nparent-frame = \"base_link\"\ntranslation-m = [0.1, 0.0, 0.2]\n",
+                "exactly one of quaternion",
+            ),
         ];
         for (text, key) in cases {
             let msg = parse(text).expect_err(text).to_string();
