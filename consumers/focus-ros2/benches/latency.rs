@@ -129,22 +129,17 @@ fn run(python: &Path, only_scan: bool) -> Result<Latencies> {
     let release = |name: &str| repo().join("target/release").join(name);
     let mut listener = env.spawn_ros2_listener(&ns, python, &out, topics, only_scan);
     let mut procs: Vec<Proc> = Vec::new();
-    procs.push(env.spawn_wrapped(
-        &["env".into()],
-        &release("focusd"),
-        "focusd",
-        &[
-            "run",
-            "--config",
-            &cfg_arg,
-            "--prefix",
-            &env.prefix,
-            "--camera",
-            "sim",
-        ],
-        &[],
-    ));
-    procs.push(env.spawn_wrapped(&["env".into()], &release("focus-dff"), "dff", &common, &[]));
+    let daemon = [
+        "run",
+        "--config",
+        &cfg_arg,
+        "--prefix",
+        &env.prefix,
+        "--camera",
+        "sim",
+    ];
+    procs.push(env.spawn_program(&release("focusd"), "focusd", &daemon));
+    procs.push(env.spawn_program(&release("focus-dff"), "dff", &common));
     let stop = Arc::new(AtomicBool::new(false));
     let watcher = watch(env.config(), stop.clone());
     std::thread::sleep(Duration::from_secs(2));

@@ -35,7 +35,7 @@ use focusd_node::ipc::{termination_requested, IpcNode};
 use focusd_node::process::{self, Exit, Failure, OrExit};
 use focusd_node::{
     systemd, ConsumerError, DepthSubscriber, Next, ObstacleSubscriber, RateLimiter,
-    StackSubscriber, StatsPublisher,
+    StackSubscriber, StatsPublisher, SubscriberCounters,
 };
 use focusd_shm_schema::{DepthHeader, DepthView, ObstacleScan, ServiceNames};
 use ros2_client::qos::{Durability, History, QosProfile, WhenFull};
@@ -78,12 +78,12 @@ fn main() -> ExitCode {
 struct Counts {
     depth_received: u64,
     depth_superseded: u64,
-    depth_malformed: u64,
+    /// Depth maps and scans dropped as malformed.
+    malformed: u64,
     images_sent: u64,
     scans_sent: u64,
     scans_unmatched: u64,
     scans_no_angles: u64,
-    scans_malformed: u64,
     send_failed: u64,
     /// Wall-clock age of the last image's stamp when it was sent, ms.
     image_stamp_age_ms: f64,
@@ -199,7 +199,7 @@ impl Source {
                 }
                 Ok(None) => break,
                 Err(e) => {
-                    self.counts.depth_malformed += 1;
+                    self.counts.malformed += 1;
                     self.warn(&format!("{e}"));
                     break;
                 }
@@ -274,7 +274,7 @@ impl Source {
                 Ok(Some(s)) => scans.push(s),
                 Ok(None) => break,
                 Err(e) => {
-                    self.counts.scans_malformed += 1;
+                    self.counts.malformed += 1;
                     self.warn(&format!("{e}"));
                     break;
                 }
@@ -303,11 +303,10 @@ impl Source {
         let stamp = convert::stamp(&h, clock);
         let header = Header {
             stamp,
-            frame_id: String::new(),
+            frame_id: self.body_frame.clone(),
         };
         match convert::laser_scan(header, &h, s) {
-            Ok(mut scan) => {
-                scan.header.frame_id.clone_from(&self.body_frame);
+            Ok(scan) => {
                 let age = age_ms(stamp);
                 if publisher.publish(scan).is_ok() {
                     self.counts.scans_sent += 1;
@@ -327,26 +326,26 @@ impl Source {
     }
 
     fn stats(&self, out: &mut Vec<(String, f64)>) {
-        let c = &self.counts;
+        prefixed(out, &self.cfg.method, &Self::stats_rows(&self.counts));
+    }
+
+    fn stats_rows(c: &Counts) -> [(&'static str, f64); 12] {
         #[expect(clippy::cast_precision_loss, reason = "counters as statistics")]
         let rows = [
-            ("depth_received", c.depth_received as f64),
-            ("depth_superseded", c.depth_superseded as f64),
-            ("depth_malformed", c.depth_malformed as f64),
+            ("received", c.depth_received as f64),
+            ("superseded", c.depth_superseded as f64),
+            ("malformed", c.malformed as f64),
             ("images_sent", c.images_sent as f64),
             ("scans_sent", c.scans_sent as f64),
             ("scans_unmatched", c.scans_unmatched as f64),
             ("scans_no_angles", c.scans_no_angles as f64),
-            ("scans_malformed", c.scans_malformed as f64),
             ("send_failed", c.send_failed as f64),
-            ("image_stamp_age_ms", c.image_stamp_age_ms),
-            ("image_stamp_age_max_ms", c.image_stamp_age_max_ms),
-            ("scan_stamp_age_ms", c.scan_stamp_age_ms),
+            ("image_age_ms", c.image_stamp_age_ms),
+            ("image_age_max_ms", c.image_stamp_age_max_ms),
+            ("scan_age_ms", c.scan_stamp_age_ms),
             ("bridge_ms", c.bridge_ms),
         ];
-        for (k, v) in rows {
-            out.push((format!("{}.{k}", self.cfg.method), v));
-        }
+        rows
     }
 }
 
@@ -428,20 +427,43 @@ impl SliceImages {
     }
 
     fn stats(&self, out: &mut Vec<(String, f64)>) {
-        let c = self.sub.counters();
+        let rows = Self::stats_rows(
+            &self.sub.counters(),
+            self.sent,
+            self.failed,
+            self.stamp_age_ms,
+        );
+        prefixed(out, "slices", &rows);
+    }
+
+    fn stats_rows(
+        c: &SubscriberCounters,
+        sent: u64,
+        failed: u64,
+        age_ms: f64,
+    ) -> [(&'static str, f64); 6] {
         #[expect(clippy::cast_precision_loss, reason = "counters as statistics")]
         let rows = [
             ("stacks_received", c.received as f64),
             ("stacks_superseded", c.superseded as f64),
             ("stacks_missed", c.missed as f64),
-            ("images_sent", self.sent as f64),
-            ("send_failed", self.failed as f64),
-            ("image_stamp_age_ms", self.stamp_age_ms),
+            ("images_sent", sent as f64),
+            ("send_failed", failed as f64),
+            ("image_age_ms", age_ms),
         ];
-        for (k, v) in rows {
-            out.push((format!("slices.{k}"), v));
-        }
+        rows
     }
+}
+
+/// The statistic of the wall-clock offset's uncertainty, µs.
+const CLOCK_KEY: &str = "clock_uncertainty_us";
+
+/// Appends `rows` as `{prefix}.{key}` statistics. The prefixes are the sources' methods (at
+/// most `[ros2]`'s `MAX_SOURCE_METHOD_BYTES`) and `slices`, every key short enough that the
+/// whole name fits a statistics key, and `MAX_SOURCES` sources' figures fit one message (the
+/// test below checks both).
+fn prefixed(out: &mut Vec<(String, f64)>, prefix: &str, rows: &[(&str, f64)]) {
+    out.extend(rows.iter().map(|(k, v)| (format!("{prefix}.{k}"), *v)));
 }
 
 /// Publishes `/tf_static` (reliable, kept for subscribers that join later).
@@ -550,12 +572,41 @@ fn publish_stats(
         s.stats(&mut rows);
     }
     #[expect(clippy::cast_precision_loss, reason = "microseconds")]
-    rows.push((
-        "clock_uncertainty_us".to_owned(),
-        clock.uncertainty_nanos as f64 / 1e3,
-    ));
+    rows.push((CLOCK_KEY.to_owned(), clock.uncertainty_nanos as f64 / 1e3));
     let entries: Vec<(&str, f64)> = rows.iter().map(|(k, v)| (k.as_str(), *v)).collect();
     if let Err(e) = stats.publish(&entries) {
         tracing::warn!("cannot publish statistics: {e}");
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use focusd_core::config::{MAX_SOURCES, MAX_SOURCE_METHOD_BYTES};
+    use focusd_shm_schema::{StatEntry, MAX_STAT_ENTRIES};
+
+    /// Every figure of the largest configuration fits one statistics message, each name whole.
+    #[test]
+    fn the_statistics_of_every_source_fit_one_message() {
+        let mut rows = Vec::new();
+        for i in 0..MAX_SOURCES {
+            let method = format!("{i}").repeat(MAX_SOURCE_METHOD_BYTES);
+            prefixed(&mut rows, &method, &Source::stats_rows(&Counts::default()));
+        }
+        let stacks = SubscriberCounters::default();
+        prefixed(
+            &mut rows,
+            "slices",
+            &SliceImages::stats_rows(&stacks, 0, 0, 0.0),
+        );
+        rows.push((CLOCK_KEY.to_owned(), 0.0));
+        assert!(rows.len() <= MAX_STAT_ENTRIES, "{} figures", rows.len());
+        let key_bytes = StatEntry::default().key.len();
+        for (k, _) in &rows {
+            assert!(
+                k.len() <= key_bytes,
+                "`{k}` is longer than {key_bytes} bytes"
+            );
+        }
     }
 }

@@ -66,6 +66,18 @@ impl TestEnv {
         self.start(cmd, name, log_name)
     }
 
+    /// Starts the binary at `program` (a release build, say) with `args` in this environment;
+    /// its output goes to `dir/{log_name}.log`.
+    ///
+    /// # Panics
+    /// When it cannot start.
+    #[must_use]
+    pub fn spawn_program(&self, program: &Path, log_name: &str, args: &[&str]) -> Proc {
+        let mut cmd = Command::new(program);
+        cmd.args(args);
+        self.start(cmd, &program.display().to_string(), log_name)
+    }
+
     /// Starts `cmd` in this environment (its iceoryx2 root, `RUST_LOG=info`), its output in
     /// `dir/{log_name}.log`.
     fn start(&self, mut cmd: Command, what: &str, log_name: &str) -> Proc {

@@ -41,6 +41,7 @@ pub use publish::PublishConfig;
 pub use register::{PoseKeys, RegisterConfig};
 pub use ros2::{
     InvalidDepth, Middleware, Reliability, Ros2Config, Ros2Source, StaticTransform, MAX_DOMAIN_ID,
+    MAX_SOURCES, MAX_SOURCE_METHOD_BYTES,
 };
 pub use sim::{LensPreset, RgbdSceneConfig, SimConfig, SimScene};
 pub use sweep::{FrameSize, SweepConfig, SweepDirection, SweepMode, SweepPlanKind};
@@ -448,6 +449,10 @@ mod tests {
             ("[ros2]\nimage-camera-info-topic = \"info\"\n", "ros2.image-camera-info-topic"),
             ("[ros2]\nimage-topic = \"focusd/scan\"\n", "used twice"),
             ("[ros2]\nmiddleware = \"mqtt\"\n", "`ros2.middleware`"),
+            (
+                "[[ros2.sources]]\nmethod = \"dff-tenengrad\"\n",
+                "ros2.sources[0].method",
+            ),
             ("[ros2]\nreliability = \"sometimes\"\n", "`ros2.reliability`"),
             ("[ros2]\nnamespace = \"robot\"\n", "ros2.namespace"),
             (

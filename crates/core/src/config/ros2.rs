@@ -9,6 +9,14 @@ use super::{invalid, ConfigError, PoseKeys};
 /// of ports above it.
 pub const MAX_DOMAIN_ID: u16 = 232;
 
+/// The most `[[ros2.sources]]`: with the stack images, their figures fill the bridge's one
+/// statistics message (32 figures).
+pub const MAX_SOURCES: usize = 2;
+
+/// The longest method a source may name: `{method}.{figure}` must fit a statistics key
+/// (24 bytes).
+pub const MAX_SOURCE_METHOD_BYTES: usize = 6;
+
 /// How the bridge's publishers deliver.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -192,8 +200,15 @@ impl Ros2Config {
         let mut topics: Vec<&str> = Vec::new();
         for (i, s) in self.sources.iter().enumerate() {
             let key = |k: &str| format!("ros2.sources[{i}].{k}");
-            if s.method.is_empty() || s.method.len() > 15 {
-                return invalid(key("method"), "must be 1–15 bytes, e.g. dff or onnx");
+            if s.method.is_empty() || s.method.len() > MAX_SOURCE_METHOD_BYTES {
+                return invalid(
+                    key("method"),
+                    format!(
+                        "`{}` must be 1–{MAX_SOURCE_METHOD_BYTES} bytes (it names the source's \
+                         statistics), e.g. dff or onnx",
+                        s.method
+                    ),
+                );
             }
             check_name(&key("depth-topic"), &s.depth_topic)?;
             check_name(&key("camera-info-topic"), &s.camera_info_topic)?;
@@ -295,6 +310,16 @@ impl Ros2Config {
             return invalid(
                 "ros2.sources",
                 "is empty; add one [[ros2.sources]] with method = \"dff\" (or \"onnx\")",
+            );
+        }
+        if self.sources.len() > MAX_SOURCES {
+            return invalid(
+                "ros2.sources",
+                format!(
+                    "has {} entries; one bridge republishes at most {MAX_SOURCES} (focus-dff's \
+                     and focus-infer's): run a second focus-ros2 with its own config for more",
+                    self.sources.len()
+                ),
             );
         }
         self.validate_topics()?;
