@@ -4,14 +4,16 @@
 use anyhow::{Context, Result};
 use focusd_core::config::{CameraBackend, Config, DepthBackend, SimScene};
 use focusd_core::device::{Camera, DepthSensor};
-use focusd_sim::{SceneKind, SimCamera, SimKinect, SimRig};
+use focusd_sim::{Scenario, SceneKind, SimCamera, SimKinect, SimRig};
 
 use crate::depth::OpenSensor;
 
 /// The simulated rig the `[sim]` and `[camera]` sections describe.
-#[must_use]
-pub fn sim_rig(cfg: &Config) -> SimRig {
-    SimRig {
+///
+/// # Errors
+/// When `sim.scenario`'s file cannot be read or is not a valid scenario.
+pub fn sim_rig(cfg: &Config) -> Result<SimRig> {
+    Ok(SimRig {
         seed: cfg.sim.seed,
         width: cfg.camera.width,
         height: cfg.camera.height,
@@ -23,14 +25,18 @@ pub fn sim_rig(cfg: &Config) -> SimRig {
         unplug_every_frames: cfg.sim.unplug_every_frames,
         unplug_reopen_failures: cfg.sim.unplug_reopen_failures,
         kinect_unplug_every_frames: cfg.sim.depth_unplug_every_frames,
-        scene: sim_scene(cfg),
+        scene: sim_scene(cfg)?,
         ..SimRig::default()
-    }
+    })
 }
 
-/// `[sim] scene` (and `[sim.rgbd]`) as the simulator's scene.
-fn sim_scene(cfg: &Config) -> SceneKind {
-    match (&cfg.sim.scene, &cfg.sim.rgbd) {
+/// `[sim] scene` (and `[sim.rgbd]`, `sim.scenario`) as the simulator's scene.
+fn sim_scene(cfg: &Config) -> Result<SceneKind> {
+    if let (SimScene::Scenario, Some(path)) = (&cfg.sim.scene, &cfg.sim.scenario) {
+        let s = Scenario::load(path, cfg.sim.seed).context("sim.scenario")?;
+        return Ok(SceneKind::Scenario(s));
+    }
+    Ok(match (&cfg.sim.scene, &cfg.sim.rgbd) {
         (SimScene::Rgbd, Some(r)) => {
             let (w, h) = (cfg.camera.width, cfg.camera.height);
             let f = r
@@ -45,7 +51,7 @@ fn sim_scene(cfg: &Config) -> SceneKind {
             )
         }
         _ => SceneKind::Planes,
-    }
+    })
 }
 
 /// The backends this binary was built with.
@@ -68,7 +74,7 @@ pub fn built() -> Vec<&'static str> {
 pub fn open_camera(cfg: &Config) -> Result<Box<dyn Camera>> {
     match cfg.camera.backend {
         CameraBackend::Sim => Ok(Box::new(
-            SimCamera::new(&sim_rig(cfg)).context("cannot start the simulated webcam")?,
+            SimCamera::new(&sim_rig(cfg)?).context("cannot start the simulated webcam")?,
         )),
         CameraBackend::V4l2 => open_v4l2(cfg),
     }
@@ -137,9 +143,10 @@ pub fn open_depth(cfg: &Config) -> Option<OpenSensor> {
         DepthBackend::Sim => {
             // The simulated Kinect always paces at its 30 Hz, even when the webcam runs as fast
             // as possible, so it never steals a core from the sweep.
-            let mut rig = sim_rig(cfg);
-            rig.realtime = true;
+            let rig = sim_rig(cfg);
             Some(Box::new(move || {
+                let mut rig = rig?;
+                rig.realtime = true;
                 let k = SimKinect::new(&rig).context("cannot start the simulated Kinect")?;
                 Ok(Box::new(k) as Box<dyn DepthSensor>)
             }))

@@ -283,7 +283,9 @@ struct Preflight {
 fn preflight(cfg: &Config) -> Result<Preflight, Failure> {
     let (slices, plan) = match cfg.camera.backend {
         CameraBackend::Sim => {
-            let rig = backends::sim_rig(cfg);
+            let rig = backends::sim_rig(cfg)
+                .context("the simulated scene ([sim])")
+                .or_exit(Exit::Config)?;
             rig.validate()
                 .context("the simulated webcam ([camera] and [sim])")
                 .or_exit(Exit::Config)?;

@@ -1,4 +1,5 @@
-//! Render benchmark of the simulated webcam: uncached slice, cached frame, 52-slice stack.
+//! Render benchmark of the simulated webcam: uncached slice, cached frame, 52-slice stack,
+//! and the per-frame compositing of a scenario's moving box.
 //!
 //! Single-threaded (the simulator must run the daemon in real time on one core). Prints a
 //! table; the memcpy row is the same-run baseline of this machine's memory speed.
@@ -8,7 +9,7 @@ use std::time::Instant;
 
 use focusd_core::config::LensPreset;
 use focusd_core::device::Camera;
-use focusd_sim::{SimCamera, SimRig};
+use focusd_sim::{Scenario, SceneKind, SimCamera, SimRig};
 
 fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
@@ -109,10 +110,67 @@ fn main() {
             1e3 / frame_ms
         );
     }
+    scenario_frames(width, height);
     println!("baseline: memcpy of one {width}x{height} RGB24 frame: {memcpy_ms:.3} ms");
     println!(
         "slice ms = uncached noise-free render of one focus value (mean over the stack), \
          stack52 s = 52 such slices, frame ms = cached frame (shot+read noise, 8-bit \
          quantisation), blend ms = unsettled-lens frame (blend of two cached slices + noise)"
+    );
+}
+
+/// Frames of the approaching-box scenario (`scenarios/approach.toml`, `dslr`): the box
+/// composited over the cached wall every frame, the focus stepping through 16 positions with
+/// one settle frame each (a blend, as the daemon's sweep sees them); ms per frame while the
+/// box is far (3 m, about 90 px wide) and near (0.5 m, filling the frame).
+fn scenario_frames(width: u32, height: u32) {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/approach.toml");
+    let scenario = Scenario::load(&path, 7).expect("the shipped scenario loads");
+    let cfg = SimRig {
+        width,
+        height,
+        preset: LensPreset::Dslr,
+        realtime: false,
+        settle_frames: 1,
+        scene: SceneKind::Scenario(scenario.clone()),
+        ..SimRig::default()
+    };
+    let mut cam = SimCamera::new(&cfg).expect("bench config is valid");
+    let range = cam.info().sweep_control;
+    let controls: Vec<i32> = (0..16)
+        .map(|i| {
+            cam.set_sweep_control(range.min + (range.max - range.min) * i / 15)
+                .expect("sim accepts controls")
+        })
+        .collect();
+    cam.prewarm_values(&controls);
+    let mut buf = vec![0u8; (width * height * 3) as usize];
+    let o = &scenario.objects[0];
+    let moving_from = o.motion_start_s(7, 0, 0);
+    let (mut far, mut near) = ((0.0, 0u32), (0.0, 0u32));
+    let mut i = 0usize;
+    // One repetition of the scenario: 7.3 s of frames.
+    for n in 0..(7.3 * cfg.fps) as u32 {
+        if n % 2 == 0 {
+            cam.set_sweep_control(controls[i % 16])
+                .expect("sim accepts controls");
+            i += 1;
+        }
+        let t = Instant::now();
+        black_box(cam.next_frame(&mut buf).expect("frame"));
+        let spent = ms(t);
+        let z = o.centre_at_m(7, 0, cam.scene_time_s())[2];
+        if cam.scene_time_s() < moving_from {
+            far = (far.0 + spent, far.1 + 1);
+        } else if z <= 0.5 + 1e-9 {
+            near = (near.0 + spent, near.1 + 1);
+        }
+    }
+    println!(
+        "scenario {:?} (dslr, 16 positions, 1 settle frame): {:.2} ms/frame with the box at \
+         3 m, {:.2} ms/frame at 0.5 m",
+        scenario.description,
+        far.0 / f64::from(far.1.max(1)),
+        near.0 / f64::from(near.1.max(1))
     );
 }

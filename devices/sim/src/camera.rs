@@ -10,6 +10,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::clock::Pacer;
+use crate::moving::Movers;
 use crate::noise::{to_mean_u16, SensorNoise};
 use crate::render::{blur_margin_px, magnify, magnify_nearest, LayeredRenderer, View};
 use crate::rgbd::RgbdImage;
@@ -35,9 +36,15 @@ pub(crate) fn build_world(cfg: &SimRig) -> Result<World, SimError> {
     let intrinsics = cfg.webcam_intrinsics();
     let lens = cfg.lens_model();
     match &cfg.scene {
-        SceneKind::Planes => {
-            let scene = Scene::generate(cfg.seed, &intrinsics);
-            let margin = blur_margin_px(&lens, OBJECT_MIN_DEPTH_M, FAR_WALL_DEPTH_M);
+        SceneKind::Planes | SceneKind::Scenario(_) => {
+            let (scene, near_m) = match &cfg.scene {
+                SceneKind::Scenario(s) => {
+                    let near = s.nearest_object_depth_m().unwrap_or(f64::INFINITY);
+                    (s.static_scene(&intrinsics), near.min(OBJECT_MIN_DEPTH_M))
+                }
+                _ => (Scene::generate(cfg.seed, &intrinsics), OBJECT_MIN_DEPTH_M),
+            };
+            let margin = blur_margin_px(&lens, near_m, FAR_WALL_DEPTH_M);
             // The same rays as the frame's pixels, `margin` more on every side.
             let mut padded = intrinsics;
             padded.width += 2 * margin as u32;
@@ -115,6 +122,15 @@ pub struct SimCamera {
     reopen_failures_left: u32,
     /// Frames left before the next scheduled unplug ([`SimRig::unplug_every_frames`]).
     frames_until_unplug: u64,
+    /// A scenario's moving objects, composited per frame.
+    moving: Option<Movers>,
+    /// Scene time of the last frame, seconds: its index on the frame grid over the frame
+    /// rate, counted across reopens.
+    scene_time_s: f64,
+    /// Frame-grid slots of the streams before the last reopen.
+    frames_before_reopen: u64,
+    /// The last slot index of the current stream.
+    last_slot: Option<u64>,
 }
 
 impl std::fmt::Debug for SimCamera {
@@ -166,6 +182,15 @@ impl SimCamera {
             unplugged: false,
             reopen_failures_left: 0,
             frames_until_unplug: cfg.unplug_every_frames,
+            moving: match &cfg.scene {
+                SceneKind::Scenario(sc) if !sc.objects.is_empty() => {
+                    Some(Movers::new(sc.clone(), world.intrinsics, world.margin))
+                }
+                _ => None,
+            },
+            scene_time_s: 0.0,
+            frames_before_reopen: 0,
+            last_slot: None,
         };
         cam.update_ground_truth();
         Ok(cam)
@@ -279,7 +304,31 @@ impl SimCamera {
     /// (for dataset generation and benchmarks).
     pub fn expose_at(&mut self, control: i32, out: &mut [u8]) {
         let mean = self.cached(control);
-        self.noise.expose(&mean, out, &mut self.rng);
+        if self.moving.is_some() {
+            self.composite_moving(&mean, control);
+            if let Some(mv) = &self.moving {
+                self.noise.expose(&mv.target, out, &mut self.rng);
+            }
+        } else {
+            self.noise.expose(&mean, out, &mut self.rng);
+        }
+    }
+
+    /// Scene time, seconds, of the last frame (0 before the first): a scenario's objects
+    /// are where they were at this time.
+    #[must_use]
+    pub fn scene_time_s(&self) -> f64 {
+        self.scene_time_s
+    }
+
+    /// Composites the scenario's objects at the current scene time over `background` (the
+    /// static scene at `control`) into the movers' target buffer.
+    fn composite_moving(&mut self, background: &[u16], control: i32) {
+        let mag = self.magnification(f64::from(control));
+        let t = self.scene_time_s;
+        if let Some(mv) = self.moving.as_mut() {
+            mv.composite(&self.renderer, background, f64::from(control), t, mag);
+        }
     }
 
     /// Every value of the sweep control's range, min to max in its steps.
@@ -331,6 +380,41 @@ impl SimCamera {
         s
     }
 
+    /// One exposure of a scenario frame: the objects composited over the static scene at
+    /// the commanded focus (and at the previous one, blended, while the lens settles), and
+    /// the frame's exact depth.
+    ///
+    /// While the lens settles the static background is the blend of the two cached states,
+    /// as for a static scene, and the objects are defocused for the lens position in between
+    /// (one composite per frame instead of two).
+    fn expose_moving(&mut self, target: &Arc<Vec<u16>>, settling: bool, out: &mut [u8]) {
+        let control = if settling {
+            let w = (self.frames_since_change + 1) as f32 / (self.cfg.settle_frames + 1) as f32;
+            let from = self.cached(self.from_control);
+            self.blend_scratch.clear();
+            self.blend_scratch.extend(
+                from.iter().zip(target.iter()).map(|(&x, &y)| {
+                    (f32::from(x) + w * (f32::from(y) - f32::from(x)) + 0.5) as u16
+                }),
+            );
+            let (a, b) = (f64::from(self.from_control), f64::from(self.control));
+            a + f64::from(w) * (b - a)
+        } else {
+            self.blend_scratch.clear();
+            self.blend_scratch.extend_from_slice(target);
+            f64::from(self.control)
+        };
+        let mag = self.magnification(control);
+        let truth_mag = self.magnification(f64::from(self.control));
+        let t = self.scene_time_s;
+        let Some(mv) = self.moving.as_mut() else {
+            return;
+        };
+        mv.composite(&self.renderer, &self.blend_scratch, control, t, mag);
+        self.noise.expose(&mv.target, out, &mut self.rng);
+        mv.update_truth(&self.gt_depth_m, t, truth_mag);
+    }
+
     fn update_ground_truth(&mut self) {
         let m = self.magnification(f64::from(self.control));
         let k = &self.intrinsics;
@@ -361,6 +445,7 @@ impl Camera for SimCamera {
                 match self.cfg.scene {
                     SceneKind::Planes => "planes scene",
                     SceneKind::Rgbd { .. } => "RGB-D scene",
+                    SceneKind::Scenario(_) => "scenario",
                 }
             ),
             width: self.cfg.width,
@@ -425,10 +510,15 @@ impl Camera for SimCamera {
                 stale: true,
             });
         }
+        let grid = self.frames_before_reopen + slot.index;
+        self.last_slot = Some(slot.index);
+        self.scene_time_s = grid as f64 / self.cfg.fps;
         let target = self.cached(self.control);
         let settling =
             self.frames_since_change < self.cfg.settle_frames && self.from_control != self.control;
-        if settling {
+        if self.moving.is_some() {
+            self.expose_moving(&target, settling, out);
+        } else if settling {
             let from = self.cached(self.from_control);
             let w = (self.frames_since_change + 1) as f32 / (self.cfg.settle_frames + 1) as f32;
             self.noise.expose_blend(
@@ -461,7 +551,11 @@ impl Camera for SimCamera {
             ));
         }
         self.unplugged = false;
-        // Streaming starts afresh, as after a real reopen: nothing queued from before.
+        // Streaming starts afresh, as after a real reopen: nothing queued from before. The
+        // scene's clock goes on from the old stream's last frame.
+        if let Some(last) = self.last_slot.take() {
+            self.frames_before_reopen += last + 1;
+        }
         self.pacer = Pacer::new(self.cfg.fps, self.cfg.realtime);
         Ok(())
     }
@@ -471,7 +565,10 @@ impl Camera for SimCamera {
     }
 
     fn ground_truth_depth_m(&self) -> Option<&[f32]> {
-        Some(&self.gt_depth_m)
+        match &self.moving {
+            Some(mv) if !mv.truth_m.is_empty() => Some(&mv.truth_m),
+            _ => Some(&self.gt_depth_m),
+        }
     }
 }
 

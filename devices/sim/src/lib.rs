@@ -42,9 +42,11 @@ mod camera;
 mod clock;
 mod io;
 mod kinect;
+mod moving;
 mod noise;
 pub mod render;
 mod rgbd;
+pub mod scenario;
 pub mod scene;
 mod texture;
 
@@ -61,6 +63,8 @@ pub use kinect::{
     distance_to_scene, kinect_pixel_to_webcam, kinect_v2_intrinsics, KinectConfig, SimKinect,
 };
 pub use rgbd::RgbdImage;
+pub use scenario::{Background, MovingObject, Scenario, ScenarioError};
+pub use texture::TextureKind;
 
 /// What the cameras look at.
 #[derive(Debug, Clone, PartialEq)]
@@ -81,6 +85,9 @@ pub enum SceneKind {
         /// point.
         intrinsics: Option<Intrinsics>,
     },
+    /// A [`Scenario`]: a static background with objects moving through it, rendered per
+    /// frame at the frame's time.
+    Scenario(Scenario),
 }
 
 impl SceneKind {

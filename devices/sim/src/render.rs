@@ -34,6 +34,10 @@ use focusd_core::optics::LensModel;
 
 /// Largest blur radius (px) convolved at full resolution.
 pub const DIRECT_RADIUS_PX: f64 = 6.0;
+/// Largest blur radius (px) of a moving object convolved at full resolution: it is blurred
+/// afresh every frame, so larger radii take the reduced grid (whose kernel variance still
+/// matches the disc's exactly) to keep a frame within a 30 fps budget.
+pub const MOVING_DIRECT_RADIUS_PX: f64 = 2.0;
 /// Radii below this (px) are rendered as perfectly sharp (bit-exact copy of the layer).
 pub const SHARP_RADIUS_PX: f64 = 1e-3;
 
@@ -128,7 +132,8 @@ struct Layer {
     /// Content bounding box `[x0, y0, x1, y1)`.
     bbox: [usize; 4],
     pixels: Vec<u32>,
-    colours: Vec<[f32; 3]>,
+    /// Premultiplied colour and coverage (1 for the view's own pixels).
+    colours: Vec<[f32; 4]>,
 }
 
 /// A pixel-integrated disc kernel: rows of taps `(dy, dx_first, weights)`, total weight 1.
@@ -231,10 +236,63 @@ impl DiscKernel {
     }
 }
 
+impl DiscKernel {
+    /// The kernel's marginal along one axis (it is symmetric): taps for `-half..=half`.
+    fn marginal(&self) -> Vec<f32> {
+        let mut g = vec![0.0f32; 2 * self.half + 1];
+        for (_, first, taps) in &self.rows {
+            for (k, &w) in taps.iter().enumerate() {
+                g[(first + self.half as isize) as usize + k] += w;
+            }
+        }
+        g
+    }
+
+    /// [`Self::convolve`] with the marginal along x and then along y instead of the disc.
+    fn convolve_separable(
+        &self,
+        src: &[[f32; 4]],
+        ow: usize,
+        oh: usize,
+        tmp: &mut Vec<[f32; 4]>,
+        out: &mut Vec<[f32; 4]>,
+    ) {
+        let g = self.marginal();
+        let (sw, sh) = (ow + 2 * self.half, oh + 2 * self.half);
+        tmp.clear();
+        tmp.resize(ow * sh, [0.0; 4]);
+        for y in 0..sh {
+            let srow = &src[y * sw..(y + 1) * sw];
+            let trow = &mut tmp[y * ow..(y + 1) * ow];
+            for (k, &wk) in g.iter().enumerate() {
+                for (t, s) in trow.iter_mut().zip(&srow[k..k + ow]) {
+                    for c in 0..4 {
+                        t[c] += wk * s[c];
+                    }
+                }
+            }
+        }
+        out.clear();
+        out.resize(ow * oh, [0.0; 4]);
+        for y in 0..oh {
+            let orow = &mut out[y * ow..(y + 1) * ow];
+            for (k, &wk) in g.iter().enumerate() {
+                let trow = &tmp[(y + k) * ow..(y + k + 1) * ow];
+                for (o, t) in orow.iter_mut().zip(trow) {
+                    for c in 0..4 {
+                        o[c] += wk * t[c];
+                    }
+                }
+            }
+        }
+    }
+}
+
 /// Reusable buffers of one render.
 #[derive(Debug, Default)]
 struct Scratch {
     src: Vec<[f32; 4]>,
+    tmp: Vec<[f32; 4]>,
     out: Vec<[f32; 4]>,
 }
 
@@ -348,7 +406,8 @@ impl LayeredRenderer {
                 l.bbox[3].max(y + 1),
             ];
             l.pixels.push(p);
-            l.colours.push(view.rgb[p as usize]);
+            let [r, g, b] = view.rgb[p as usize];
+            l.colours.push([r, g, b, 1.0]);
         }
         layers.retain(|l| !l.pixels.is_empty());
         Self {
@@ -404,20 +463,7 @@ impl LayeredRenderer {
             }
             let mut region = [usize::MAX, usize::MAX, 0, 0];
             for (layer, &r) in self.layers[i..j].iter().zip(&radii[i..j]) {
-                let got = if r < SHARP_RADIUS_PX {
-                    for (&p, c) in layer.pixels.iter().zip(&layer.colours) {
-                        let d = &mut slab[p as usize];
-                        d[0] += c[0];
-                        d[1] += c[1];
-                        d[2] += c[2];
-                        d[3] += 1.0;
-                    }
-                    layer.bbox
-                } else if r <= DIRECT_RADIUS_PX {
-                    self.blur_direct(layer, r, &mut scratch, &mut slab)
-                } else {
-                    self.blur_reduced(layer, r, &mut scratch, &mut slab)
-                };
+                let got = self.blur_layer(layer, r, false, &mut scratch, &mut slab);
                 region = [
                     region[0].min(got[0]),
                     region[1].min(got[1]),
@@ -455,6 +501,92 @@ impl LayeredRenderer {
         out
     }
 
+    /// Adds `layer` blurred with a disc of radius `r` into `slab`; returns the part inside
+    /// the image as `[x0, y0, x1, y1)`.
+    fn blur_layer(
+        &self,
+        layer: &Layer,
+        r: f64,
+        moving: bool,
+        s: &mut Scratch,
+        slab: &mut [[f32; 4]],
+    ) -> [usize; 4] {
+        let direct_up_to_px = if moving {
+            MOVING_DIRECT_RADIUS_PX
+        } else {
+            DIRECT_RADIUS_PX
+        };
+        if r < SHARP_RADIUS_PX {
+            for (&p, c) in layer.pixels.iter().zip(&layer.colours) {
+                let d = &mut slab[p as usize];
+                for k in 0..4 {
+                    d[k] += c[k];
+                }
+            }
+            layer.bbox
+        } else if r <= direct_up_to_px {
+            self.blur_direct(layer, r, moving, s, slab)
+        } else {
+            self.blur_reduced(layer, r, direct_up_to_px, s, slab)
+        }
+    }
+
+    /// Composites `moving` (far to near), each defocused for focus `control`, over `mean`:
+    /// the frame's noise-free image (no margin) in the camera's 1/256-DN RGB format, as this
+    /// renderer made it for the static scene. The layers hold their pixels in the renderer's
+    /// padded grid ([`MovingLayer::new`]); `work` is reusable scratch.
+    pub(crate) fn composite_over(
+        &self,
+        moving: &[MovingLayer],
+        control: f64,
+        mean: &mut [u16],
+        work: &mut CompositeScratch,
+    ) {
+        let (w, h, m) = (self.width, self.height, self.margin);
+        if work.slab.len() != w * h {
+            work.slab = vec![[0.0; 4]; w * h];
+        }
+        let fw = w - 2 * m;
+        for layer in moving {
+            let layer = &layer.0;
+            if layer.pixels.is_empty() {
+                continue;
+            }
+            let r = self
+                .lens
+                .blur_diameter_px_at_inverse_depth(layer.inverse_depth_per_m, control)
+                / 2.0;
+            let region = self.blur_layer(layer, r, true, &mut work.scratch, &mut work.slab);
+            for y in region[1]..region[3] {
+                for x in region[0]..region[2] {
+                    let sl = &mut work.slab[y * w + x];
+                    let inside = (m..w - m).contains(&x) && (m..h - m).contains(&y);
+                    if inside {
+                        let mut o = *sl;
+                        if o[3] > 1.0 {
+                            let inv = 1.0 / o[3];
+                            o = o.map(|v| v * inv);
+                        }
+                        let keep = 1.0 - o[3].clamp(0.0, 1.0);
+                        let at = ((y - m) * fw + (x - m)) * 3;
+                        for c in 0..3 {
+                            let bg = f32::from(mean[at + c]);
+                            let v = o[c] * (255.0 * 256.0) + keep * bg;
+                            mean[at + c] = (v + 0.5).clamp(0.0, 65535.0) as u16;
+                        }
+                    }
+                    *sl = [0.0; 4];
+                }
+            }
+        }
+    }
+
+    /// Frame margin, pixels, of this renderer's padded grid.
+    #[must_use]
+    pub fn margin(&self) -> usize {
+        self.margin
+    }
+
     /// Adds a blurred region `out` (origin `(ox, oy)`, `ow` wide) into `slab`; returns the
     /// part inside the image as `[x0, y0, x1, y1)`.
     fn deposit(
@@ -488,10 +620,13 @@ impl LayeredRenderer {
         [x_lo, y_lo, x_hi.max(x_lo), y_hi.max(y_lo)].map(|v| v as usize)
     }
 
+    /// `separable`: the disc's marginal along x, then along y (a moving layer's cheap path:
+    /// the same variance per axis, a square instead of a round support).
     fn blur_direct(
         &self,
         layer: &Layer,
         r: f64,
+        separable: bool,
         s: &mut Scratch,
         slab: &mut [[f32; 4]],
     ) -> [usize; 4] {
@@ -510,9 +645,13 @@ impl LayeredRenderer {
                 (p as usize % self.width) as isize,
                 (p as usize / self.width) as isize,
             );
-            s.src[((y - sy) as usize) * sw + (x - sx) as usize] = [c[0], c[1], c[2], 1.0];
+            s.src[((y - sy) as usize) * sw + (x - sx) as usize] = *c;
         }
-        k.convolve(&s.src, ow, oh, &mut s.out);
+        if separable {
+            k.convolve_separable(&s.src, ow, oh, &mut s.tmp, &mut s.out);
+        } else {
+            k.convolve(&s.src, ow, oh, &mut s.out);
+        }
         self.deposit(&s.out, ox, oy, ow, slab)
     }
 
@@ -520,10 +659,11 @@ impl LayeredRenderer {
         &self,
         layer: &Layer,
         r: f64,
+        direct_up_to_px: f64,
         s: &mut Scratch,
         slab: &mut [[f32; 4]],
     ) -> [usize; 4] {
-        let k = (r / DIRECT_RADIUS_PX).ceil().max(2.0);
+        let k = (r / direct_up_to_px).ceil().max(2.0);
         let ki = k as isize;
         // Variance match: full-res kernel r²/4 + 1/6 per axis; reduced path adds the box
         // (k²/12), its own tent (k²/6) and the bilinear expansion (k²/6).
@@ -550,10 +690,9 @@ impl LayeredRenderer {
             let i = ((x - sox) / ki) as usize;
             let j = ((y - soy) / ki) as usize;
             let d = &mut s.src[j * sw + i];
-            d[0] += c[0] * norm;
-            d[1] += c[1] * norm;
-            d[2] += c[2] * norm;
-            d[3] += norm;
+            for k in 0..4 {
+                d[k] += c[k] * norm;
+            }
         }
         kern.convolve(&s.src, lw, lh, &mut s.out);
         // Bilinear expansion straight into the slab.
@@ -586,6 +725,43 @@ impl LayeredRenderer {
         }
         [fx_lo, fy_lo, fx_hi.max(fx_lo), fy_hi.max(fy_lo)].map(|v| v as usize)
     }
+}
+
+/// A moving object as one depth layer of premultiplied colour and coverage, in a
+/// [`LayeredRenderer`]'s padded grid, ready for [`LayeredRenderer::composite_over`].
+#[derive(Debug, Clone)]
+pub(crate) struct MovingLayer(Layer);
+
+impl MovingLayer {
+    /// A layer at `depth_m` from `(padded pixel index, premultiplied RGBA)` pairs.
+    pub(crate) fn new(depth_m: f64, padded_width: usize, texels: Vec<(u32, [f32; 4])>) -> Self {
+        let mut bbox = [usize::MAX, usize::MAX, 0, 0];
+        let (mut pixels, mut colours) = (Vec::with_capacity(texels.len()), Vec::new());
+        for (p, c) in texels {
+            let (x, y) = (p as usize % padded_width, p as usize / padded_width);
+            bbox = [
+                bbox[0].min(x),
+                bbox[1].min(y),
+                bbox[2].max(x + 1),
+                bbox[3].max(y + 1),
+            ];
+            pixels.push(p);
+            colours.push(c);
+        }
+        Self(Layer {
+            inverse_depth_per_m: 1.0 / depth_m,
+            bbox,
+            pixels,
+            colours,
+        })
+    }
+}
+
+/// Reusable buffers of [`LayeredRenderer::composite_over`].
+#[derive(Debug, Default)]
+pub(crate) struct CompositeScratch {
+    slab: Vec<[f32; 4]>,
+    scratch: Scratch,
 }
 
 /// Blur radii (px) within which consecutive depth layers are summed instead of occluding

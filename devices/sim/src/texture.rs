@@ -69,6 +69,48 @@ impl Texture {
         out
     }
 
+    /// The bilinear taps of normalised coordinate `u` along one axis (`along_x`: the
+    /// width): both texel indices and the second one's weight, as [`Self::sample`] uses them.
+    pub(crate) fn axis_taps(&self, u: f64, along_x: bool) -> (usize, usize, f32) {
+        let n = if along_x { self.width } else { self.height };
+        let x = u * n as f64 - 0.5;
+        let x0 = x.floor();
+        let f = (x - x0) as f32;
+        let at = |i: f64| {
+            let i = i as i64;
+            let n = n as i64;
+            (if self.wrap {
+                i.rem_euclid(n)
+            } else {
+                i.clamp(0, n - 1)
+            }) as usize
+        };
+        (at(x0), at(x0 + 1.0), f)
+    }
+
+    /// The bilinear sample at precomputed taps ([`Self::axis_taps`]): equal to
+    /// [`Self::sample`] at the coordinates they came from.
+    pub(crate) fn sample_taps(
+        &self,
+        (x0, x1, fx): (usize, usize, f32),
+        (y0, y1, fy): (usize, usize, f32),
+    ) -> [f32; 3] {
+        let (r0, r1) = (y0 * self.width, y1 * self.width);
+        let (t00, t10, t01, t11) = (
+            self.texels[r0 + x0],
+            self.texels[r0 + x1],
+            self.texels[r1 + x0],
+            self.texels[r1 + x1],
+        );
+        let mut out = [0.0f32; 3];
+        for c in 0..3 {
+            let top = f32::from(t00[c]) + fx * (f32::from(t10[c]) - f32::from(t00[c]));
+            let bot = f32::from(t01[c]) + fx * (f32::from(t11[c]) - f32::from(t01[c]));
+            out[c] = (top + fy * (bot - top)) * (1.0 / 255.0);
+        }
+        out
+    }
+
     /// Size in texels.
     #[must_use]
     pub fn size(&self) -> (usize, usize) {

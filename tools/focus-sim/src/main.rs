@@ -254,6 +254,7 @@ fn render(a: &RenderArgs) -> Result<(), Failure> {
     let scene = match &cfg.scene {
         SceneKind::Planes => "planes scene".to_owned(),
         SceneKind::Rgbd { rgb, .. } => format!("RGB-D scene {}", rgb.display()),
+        SceneKind::Scenario(sc) => format!("the static part of scenario \"{}\"", sc.description),
     };
     let record = Record {
         meta: RecordMeta {

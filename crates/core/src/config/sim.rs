@@ -51,6 +51,9 @@ pub enum SimScene {
     Procedural,
     /// An RGB-D pair (`[sim.rgbd]`): an all-in-focus image and its depth.
     Rgbd,
+    /// A scenario file (`sim.scenario`): a static background with objects moving through
+    /// it at configured speeds, rendered per frame.
+    Scenario,
 }
 
 /// `[sim.rgbd]`: the RGB-D pair the simulator renders when `sim.scene = "rgbd"`.
@@ -95,6 +98,9 @@ pub struct SimConfig {
     pub scene: SimScene,
     /// The RGB-D pair of `scene = "rgbd"`.
     pub rgbd: Option<RgbdSceneConfig>,
+    /// The scenario file of `scene = "scenario"` (TOML, absolute path; its format is the
+    /// simulator's `scenario` module's).
+    pub scenario: Option<PathBuf>,
 }
 
 impl Default for SimConfig {
@@ -110,6 +116,7 @@ impl Default for SimConfig {
             depth_unplug_every_frames: 0,
             scene: SimScene::Procedural,
             rgbd: None,
+            scenario: None,
         }
     }
 }
@@ -158,6 +165,32 @@ impl SimConfig {
                 ),
             );
         }
+        match (self.scene, &self.scenario) {
+            (SimScene::Scenario, None) => {
+                return invalid(
+                    "sim.scene",
+                    "is \"scenario\" but sim.scenario names no file; set scenario = \
+                     \"/absolute/path/to/scenario.toml\"",
+                )
+            }
+            (SimScene::Scenario, Some(p)) if !p.is_absolute() => {
+                return invalid(
+                    "sim.scenario",
+                    format!(
+                        "is {}; give an absolute path (the daemon runs as a service, from /)",
+                        p.display()
+                    ),
+                )
+            }
+            (SimScene::Procedural | SimScene::Rgbd, Some(_)) => {
+                return invalid(
+                    "sim.scenario",
+                    "is set but sim.scene is not \"scenario\"; set scene = \"scenario\" to \
+                     use it",
+                )
+            }
+            _ => {}
+        }
         match (self.scene, &self.rgbd) {
             (SimScene::Rgbd, None) => {
                 return invalid(
@@ -165,14 +198,14 @@ impl SimConfig {
                     "is \"rgbd\" but there is no [sim.rgbd] with rgb = and depth = paths",
                 )
             }
-            (SimScene::Procedural, Some(_)) => {
+            (SimScene::Procedural | SimScene::Scenario, Some(_)) => {
                 return invalid(
                     "sim.rgbd",
-                    "is set but sim.scene is \"procedural\"; set scene = \"rgbd\" to use it",
+                    "is set but sim.scene is not \"rgbd\"; set scene = \"rgbd\" to use it",
                 )
             }
             (SimScene::Rgbd, Some(r)) => r.validate()?,
-            (SimScene::Procedural, None) => {}
+            (SimScene::Procedural | SimScene::Scenario, None) => {}
         }
         if self.unplug_reopen_failures > 1000 {
             return invalid(
@@ -181,5 +214,37 @@ impl SimConfig {
             );
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::config::Config;
+    use std::path::Path;
+
+    #[test]
+    fn a_scenario_scene_needs_its_file_by_absolute_path_and_only_then() {
+        let parse = |text: &str| Config::from_toml(text, Path::new("t.toml")).map(|_| ());
+        parse("[sim]\nscene = \"scenario\"\nscenario = \"/srv/approach.toml\"\n").unwrap();
+        for (text, key, why) in [
+            (
+                "[sim]\nscene = \"scenario\"\n",
+                "sim.scene",
+                "names no file",
+            ),
+            (
+                "[sim]\nscene = \"scenario\"\nscenario = \"approach.toml\"\n",
+                "sim.scenario",
+                "absolute",
+            ),
+            (
+                "[sim]\nscenario = \"/srv/approach.toml\"\n",
+                "sim.scenario",
+                "not \"scenario\"",
+            ),
+        ] {
+            let e = parse(text).unwrap_err().to_string();
+            assert!(e.contains(key) && e.contains(why), "{text}: {e}");
+        }
     }
 }

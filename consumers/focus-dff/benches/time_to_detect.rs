@@ -1,0 +1,376 @@
+//! How soon the obstacle scan reports an approaching box, per sweep mode.
+//!
+//! The release `focusd` (simulator at its real pace, 640×480 at 30 fps, the `dslr` lens, no
+//! depth sensor) renders `devices/sim/scenarios/approach.toml`: a 0.5 × 0.5 m textured box
+//! approaching from 3 m at 0.5 m/s in front of a wall at 4 m, restarting every 7.3 s with a
+//! seeded random delay so each approach starts at another phase of the sweep. `focus-dff`
+//! computes depth and the obstacle scan; this process subscribes to the scans, the depth
+//! maps and the stacks (for their ground truth and the frame grid the scene's time runs on).
+//!
+//! Time-to-detect, per approach: from the moment the box's centre crosses 1.0 m (the
+//! scenario's motion on the camera's frame grid, placed on `CLOCK_MONOTONIC` by the stacks'
+//! slice stamps) to the receipt here of the first scan with a band at ≤ 1.2 m. Median and
+//! worst over the approaches, for `sweep.mode = "sweep"` (the baseline) and `"rolling"`, in
+//! the same run; beside them the depth error (`AbsRel`) on the box's pixels and on the
+//! wall's, the depth update rate, focus-dff's compute time per map and the stacks it dropped.
+//! Goals: the fast path's median ≤ 0.4× sweep mode's and ≤ 300 ms.
+//!
+//! Run: `cargo build --release --bins && cargo bench -p focus-dff --bench time_to_detect`
+//! (`FOCUSD_TTD_APPROACHES`, default 20, sets the approaches per mode; 7.3 s each).
+#![forbid(unsafe_code)]
+
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use focusd_core::clock::monotonic_nanos;
+use focusd_node::ipc::create_node;
+use focusd_node::{DepthSubscriber, Next, ObstacleSubscriber, StackSubscriber};
+use focusd_shm_schema::{DepthView, ServiceNames};
+use focusd_sim::Scenario;
+use focusd_test_support::{Proc, TestEnv};
+
+const SEED: u64 = 11;
+const FPS: f64 = 30.0;
+const CROSS_M: f64 = 1.0;
+const DETECT_M: f32 = 1.2;
+/// Ground truth at or beyond this is the wall.
+const WALL_M: f32 = 3.99;
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn scenario_path() -> PathBuf {
+    repo().join("devices/sim/scenarios/approach.toml")
+}
+
+fn quantile(v: &[f64], q: f64) -> f64 {
+    let mut v = v.to_vec();
+    v.sort_by(f64::total_cmp);
+    #[expect(
+        clippy::cast_possible_truncation,
+        clippy::cast_sign_loss,
+        clippy::cast_precision_loss,
+        reason = "an index into a short list"
+    )]
+    let i = ((v.len() as f64 - 1.0) * q).round() as usize;
+    v.get(i).copied().unwrap_or(f64::NAN)
+}
+
+/// What the watcher saw.
+#[derive(Debug, Default)]
+struct Seen {
+    /// `CLOCK_MONOTONIC` ns of frame 0 of the camera's frame grid.
+    epoch_nanos: Option<u64>,
+    /// (received ns, nearest depth of any band).
+    scans: Vec<(u64, f32)>,
+    /// Per depth map: (Σ|d−g|/g, n) on the box, on the wall.
+    box_err: (f64, u64),
+    wall_err: (f64, u64),
+    maps: u64,
+    first_map_nanos: u64,
+    last_map_nanos: u64,
+}
+
+/// Ground truth of the last stacks, by sequence.
+type Truths = VecDeque<(u64, Vec<f32>)>;
+
+fn add_errors(seen: &mut Seen, depth: &[f32], truth: &[f32]) {
+    for (&d, &g) in depth.iter().zip(truth) {
+        if d <= 0.0 || !d.is_finite() || g <= 0.0 {
+            continue;
+        }
+        let e = f64::from((d - g).abs() / g);
+        let acc = if g >= WALL_M {
+            &mut seen.wall_err
+        } else {
+            &mut seen.box_err
+        };
+        acc.0 += e;
+        acc.1 += 1;
+    }
+}
+
+fn watch(
+    cfg: focusd_core::config::Config,
+    stop: Arc<AtomicBool>,
+) -> std::thread::JoinHandle<Result<Seen>> {
+    std::thread::spawn(move || {
+        let names = ServiceNames::new(&cfg.publish.prefix)?;
+        let (node, _) = create_node("ttd-bench", &cfg)?;
+        let deadline = Instant::now() + Duration::from_mins(1);
+        let (depth, scans) = loop {
+            if let (Ok(d), Ok(s)) = (
+                DepthSubscriber::open(&node, &names, "dff"),
+                ObstacleSubscriber::open(&node, &names, "dff"),
+            ) {
+                break (d, s);
+            }
+            if Instant::now() > deadline {
+                bail!("focus-dff created no depth service within a minute");
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        let mut stacks = StackSubscriber::new(names.clone(), 4);
+        let mut truths = Truths::new();
+        let mut seen = Seen::default();
+        let period = 1e9 / FPS;
+        while !stop.load(Ordering::Relaxed) {
+            while let Next::Stack(s) = stacks.next(&node, Duration::ZERO)? {
+                let v = s.view();
+                let m = v.slice_meta()[0];
+                #[expect(
+                    clippy::cast_possible_truncation,
+                    clippy::cast_sign_loss,
+                    clippy::cast_precision_loss,
+                    reason = "nanoseconds on the frame grid"
+                )]
+                let epoch = m.timestamp_nanos - (m.camera_sequence as f64 * period) as u64;
+                seen.epoch_nanos.get_or_insert(epoch);
+                if let Some(gt) = v.ground_truth_m() {
+                    truths.push_back((v.header().sequence, gt.to_vec()));
+                    while truths.len() > 8 {
+                        truths.pop_front();
+                    }
+                }
+            }
+            let Some(map) = depth.next(Duration::from_millis(5))? else {
+                continue;
+            };
+            let received = monotonic_nanos();
+            while let Some(scan) = scans.try_next()? {
+                let n = scan.band_count as usize;
+                let nearest = scan.nearest_m[..n]
+                    .iter()
+                    .copied()
+                    .filter(|&d| d > 0.0)
+                    .fold(f32::INFINITY, f32::min);
+                seen.scans.push((received, nearest));
+            }
+            let view = DepthView::new(map.user_header(), map.payload())?;
+            let seq = view.header().source_sequence;
+            if let Some((_, gt)) = truths.iter().find(|(s, _)| *s == seq) {
+                let gt = gt.clone();
+                add_errors(&mut seen, view.depth_m(), &gt);
+            }
+            if seen.maps == 0 {
+                seen.first_map_nanos = received;
+            }
+            seen.maps += 1;
+            seen.last_map_nanos = received;
+        }
+        Ok(seen)
+    })
+}
+
+/// One mode's results.
+struct ModeResult {
+    ttd_ms: Vec<f64>,
+    missed: usize,
+    early: usize,
+    box_abs_rel: f64,
+    wall_abs_rel: f64,
+    rate_hz: f64,
+    compute_ms: String,
+    dropped: String,
+}
+
+fn stat(stats: &serde_json::Value, key: &str) -> String {
+    stats
+        .get(key)
+        .map_or_else(|| format!("? (no {key} in {stats})"), ToString::to_string)
+}
+
+/// Seconds as nanoseconds.
+fn nanos(s: f64) -> u64 {
+    #[expect(
+        clippy::cast_possible_truncation,
+        clippy::cast_sign_loss,
+        reason = "positive spans of a few minutes"
+    )]
+    let n = (s * 1e9) as u64;
+    n
+}
+
+/// Runs the pipeline in `mode` for `until_s` of scene time; what the watcher saw and
+/// focus-dff's statistics at the end.
+fn run_pipeline(mode: &str, until_s: f64) -> Result<(Seen, serde_json::Value)> {
+    let env = TestEnv::new(&format!("ttd-{mode}"));
+    let cfg = env.dir.join("focusd.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "[camera]\nfps = {FPS}\n\n[sweep]\nslices = 16\nsettle-frames = 1\nmode = \"{mode}\"\n\n\
+             [depth-sensor]\nbackend = \"none\"\n\n[sim]\nseed = {SEED}\nscene = \"scenario\"\n\
+             scenario = \"{}\"\n",
+            scenario_path().display()
+        ),
+    )?;
+    let cfg_arg = cfg.display().to_string();
+    let release = |name: &str| repo().join("target/release").join(name);
+    let daemon = [
+        "run",
+        "--config",
+        &cfg_arg,
+        "--prefix",
+        &env.prefix,
+        "--camera",
+        "sim",
+    ];
+    let common = [
+        "--config",
+        cfg_arg.as_str(),
+        "--prefix",
+        env.prefix.as_str(),
+    ];
+    let mut procs: Vec<Proc> = vec![
+        env.spawn_program(&release("focusd"), "focusd", &daemon),
+        env.spawn_program(&release("focus-dff"), "dff", &common),
+    ];
+    let stop = Arc::new(AtomicBool::new(false));
+    let watcher = watch(env.config(), stop.clone());
+    let started = Instant::now();
+    // The frame grid starts when the daemon opens the camera, within seconds of now.
+    let wall = Duration::from_secs_f64(until_s + 8.0);
+    while started.elapsed() < wall {
+        if procs
+            .iter_mut()
+            .any(|p| p.wait_timeout(Duration::from_millis(1)).is_some())
+        {
+            bail!(
+                "a process exited early:\n{}",
+                procs
+                    .iter()
+                    .map(Proc::log_text)
+                    .collect::<Vec<_>>()
+                    .join("\n---\n")
+            );
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let dff_stats = env.stats("focus-dff");
+    stop.store(true, Ordering::Relaxed);
+    let seen = watcher
+        .join()
+        .map_err(|_| anyhow::anyhow!("the watcher panicked"))??;
+    for p in procs.iter_mut().rev() {
+        p.terminate_cleanly(Duration::from_secs(20));
+    }
+    Ok((seen, dff_stats))
+}
+
+fn run(mode: &str, approaches: usize) -> Result<ModeResult> {
+    let scenario = Scenario::load(&scenario_path(), SEED)?;
+    let object = &scenario.objects[0];
+    let repeat = object.repeat_every_s.context("the scenario repeats")?;
+    let until_s = repeat * f64::from(u32::try_from(approaches)?);
+    let (seen, dff_stats) = run_pipeline(mode, until_s)?;
+    let epoch = seen.epoch_nanos.context("no stack arrived")?;
+    let (first_scan, last_scan) = (
+        seen.scans.first().map_or(u64::MAX, |s| s.0),
+        seen.scans.last().map_or(0, |s| s.0),
+    );
+    let mut ttd_ms = Vec::new();
+    let (mut missed, mut early) = (0, 0);
+    for (k, t) in (0u32..).zip(object.crossings_s(SEED, 0, CROSS_M, until_s)) {
+        let cross = epoch + nanos(t);
+        // Only the part of the run the scans cover (focus-dff settles in for 2 s).
+        if cross > last_scan || cross < first_scan.saturating_add(nanos(2.0)) {
+            continue;
+        }
+        // The approach ends when the next repetition puts the box back at 3 m.
+        let reset = epoch + nanos(repeat * f64::from(k + 1));
+        match seen
+            .scans
+            .iter()
+            .find(|(at, d)| *at >= cross && *at < reset && *d <= DETECT_M)
+        {
+            #[expect(clippy::cast_precision_loss, reason = "milliseconds")]
+            Some((at, _)) => ttd_ms.push((at - cross) as f64 / 1e6),
+            None => missed += 1,
+        }
+        // A report of ≤ 1.2 m while the box was still beyond 2.0 m (two seconds before the
+        // crossing at 0.5 m/s) is a false alarm.
+        let (from, far_until) = (epoch + nanos(repeat * f64::from(k)), cross - nanos(2.0));
+        early += seen
+            .scans
+            .iter()
+            .filter(|(at, d)| *at >= from && *at < far_until && *d <= DETECT_M)
+            .count();
+    }
+    #[expect(clippy::cast_precision_loss, reason = "counts")]
+    let mean = |(s, n): (f64, u64)| if n == 0 { f64::NAN } else { s / n as f64 };
+    #[expect(clippy::cast_precision_loss, reason = "counts and nanoseconds")]
+    let rate_hz = (seen.maps.saturating_sub(1)) as f64
+        / ((seen.last_map_nanos - seen.first_map_nanos).max(1) as f64 / 1e9);
+    Ok(ModeResult {
+        ttd_ms,
+        missed,
+        early,
+        box_abs_rel: mean(seen.box_err),
+        wall_abs_rel: mean(seen.wall_err),
+        rate_hz,
+        compute_ms: stat(&dff_stats, "compute_ms"),
+        dropped: stat(&dff_stats, "stacks_missed"),
+    })
+}
+
+fn main() -> ExitCode {
+    match bench() {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("time_to_detect bench: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn bench() -> Result<()> {
+    for b in ["focusd", "focus-dff"] {
+        if !repo().join("target/release").join(b).exists() {
+            bail!("target/release/{b} is missing: run `cargo build --release --bins` first");
+        }
+    }
+    let approaches = std::env::var("FOCUSD_TTD_APPROACHES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(20);
+    let modes = ["sweep", "rolling"];
+    let mut results = Vec::new();
+    for mode in modes {
+        results.push(run(mode, approaches)?);
+    }
+    println!(
+        "| sweep.mode (16 slices, 1 settle frame, 30 fps) | approaches | time-to-detect median ms | worst ms | missed | false alarms | AbsRel box | AbsRel wall | depth maps/s | focus-dff compute ms | stacks missed |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|---|---|");
+    for (mode, r) in modes.iter().zip(&results) {
+        println!(
+            "| {mode} | {} | {:.0} | {:.0} | {} | {} | {:.3} | {:.3} | {:.1} | {} | {} |",
+            r.ttd_ms.len(),
+            quantile(&r.ttd_ms, 0.5),
+            quantile(&r.ttd_ms, 1.0),
+            r.missed,
+            r.early,
+            r.box_abs_rel,
+            r.wall_abs_rel,
+            r.rate_hz,
+            r.compute_ms,
+            r.dropped
+        );
+    }
+    let (base, fast) = (
+        quantile(&results[0].ttd_ms, 0.5),
+        quantile(&results[1].ttd_ms, 0.5),
+    );
+    println!(
+        "\nrolling / sweep median time-to-detect: {:.2} (goal ≤ 0.4; and ≤ 300 ms)",
+        fast / base
+    );
+    Ok(())
+}
