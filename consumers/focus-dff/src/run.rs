@@ -7,7 +7,7 @@ use focusd_core::clock::monotonic_nanos;
 use focusd_core::config::Config;
 use focusd_core::depthmap::{score, ObstacleBands, ObstacleScanner, Score};
 use focusd_core::optics::LensModel;
-use focusd_dff::{DepthFromFocus, DffParams, DffStats};
+use focusd_dff::{ChangedStats, DepthFromFocus, DffParams, DffStats};
 use focusd_node::ipc::{check_shm_room, reserve_segments, IpcNode};
 use focusd_node::process::{self, Exit, Failure, OrExit};
 use focusd_node::{
@@ -18,12 +18,35 @@ use focusd_shm_schema::{DepthLayout, ServiceNames, StackView, DEPTH_FLAG_FAR_BOU
 
 use crate::common;
 
+/// What depth from focus made of one stack.
+type Computed = Result<(DffStats, ChangedStats), focusd_dff::DffError>;
+
 /// Depth workspace and publisher for one stack geometry.
 struct Pipeline {
     width: u32,
     height: u32,
     dff: DepthFromFocus,
     publisher: DepthPublisher,
+    /// Per slice of the last computed stack: its frame's camera sequence and timestamp. A
+    /// rolling stack repeats all but one, whose focus measures `dff` keeps.
+    last_frames: Vec<(u64, u64)>,
+}
+
+impl Pipeline {
+    /// Which slices of `view` hold other frames than the last computed stack's.
+    fn changed(&self, view: &StackView<'_>) -> (Vec<bool>, Vec<(u64, u64)>) {
+        let frames: Vec<(u64, u64)> = view
+            .slice_meta()
+            .iter()
+            .map(|m| (m.camera_sequence, m.timestamp_nanos))
+            .collect();
+        let changed = frames
+            .iter()
+            .enumerate()
+            .map(|(i, f)| self.last_frames.get(i) != Some(f))
+            .collect();
+        (changed, frames)
+    }
 }
 
 /// Running totals published as statistics.
@@ -39,6 +62,9 @@ struct Totals {
     farther: f64,
     /// The last stack's noise estimate, luma grey levels (NaN when not estimated).
     noise_sigma_dn: f64,
+    /// Slices whose focus measure the last stack needed (the others were kept from the
+    /// stack before: a rolling stack brings one new slice).
+    slices_measured: usize,
     truth: TruthScores,
 }
 
@@ -182,6 +208,7 @@ impl Consumer<'_> {
                 height,
                 dff,
                 publisher,
+                last_frames: Vec::new(),
             });
         }
         Ok(true)
@@ -237,6 +264,10 @@ impl Consumer<'_> {
 
 impl StackConsumer for Consumer<'_> {
     /// Processes one stack; `Err` only for failures that end the process.
+    #[expect(
+        clippy::too_many_lines,
+        reason = "one linear recipe: admit, compute into the loaned map, publish, count"
+    )]
     fn process(&mut self, stack: &ReceivedStack) -> Result<(), Failure> {
         let view = stack.view();
         let h = view.header();
@@ -267,13 +298,14 @@ impl StackConsumer for Consumer<'_> {
             return Ok(());
         };
         p.dff.set_alignment(alignment);
-        let mut outcome: Option<(Result<DffStats, focusd_dff::DffError>, u64)> = None;
+        let (changed, frames) = p.changed(&view);
+        let mut outcome: Option<(Computed, u64)> = None;
         let mut gt = None;
         let mut bands = None;
         let scanner = &mut self.scanner;
         let published = p.publisher.publish(|hdr, depth, conf| {
             let t0 = monotonic_nanos();
-            let r = p.dff.compute(&sv, &lens, depth, conf);
+            let r = p.dff.compute_changed(&sv, &lens, &changed, depth, conf);
             let t1 = monotonic_nanos();
             hdr.set_source(&view);
             hdr.stack_received_nanos = received;
@@ -283,7 +315,7 @@ impl StackConsumer for Consumer<'_> {
                 hdr.intrinsics = (*k).into();
             }
             // The bound describes the pixels marked farther; without any it says nothing.
-            let marked = r.as_ref().is_ok_and(|s| s.farther > 0);
+            let marked = r.as_ref().is_ok_and(|(s, _)| s.farther > 0);
             if let Some(bound) = p.dff.far_bound_m().filter(|_| marked) {
                 hdr.flags |= DEPTH_FLAG_FAR_BOUND;
                 hdr.far_bound_m = bound;
@@ -303,8 +335,13 @@ impl StackConsumer for Consumer<'_> {
             return Ok(());
         };
         let stats = match result {
-            Ok(s) => s,
+            Ok((s, c)) => {
+                p.last_frames = frames;
+                self.totals.slices_measured = c.measured;
+                s
+            }
             Err(e) => {
+                p.last_frames.clear();
                 skip(
                     &mut self.totals,
                     &mut self.warn.bad_stack,
@@ -351,6 +388,7 @@ impl StackConsumer for Consumer<'_> {
             ("latency_ms", t.latency_ms),
             ("coverage", t.coverage),
             ("farther_fraction", t.farther),
+            ("slices_measured", t.slices_measured as f64),
         ]);
         if t.noise_sigma_dn.is_finite() {
             v.push(("noise_sigma_dn", t.noise_sigma_dn));

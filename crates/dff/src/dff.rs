@@ -56,10 +56,14 @@ use focusd_core::optics::LensModel;
 use rayon::prelude::*;
 
 use crate::measure::{measure_strip, ImageGeom, RowSink, StripScratch};
+
+mod incremental;
 use crate::noise::{
     estimate_sigma, median, noise_floor_ratio, noise_fluctuation, noise_response, pair_sigma,
     NoiseScratch,
 };
+pub use incremental::ChangedStats;
+use incremental::{PlanesKey, StripPlanes};
 
 /// How many standard deviations of the noise's wander a peak must stand above the farthest
 /// slice's value to be told apart from "as far as that slice, or farther".
@@ -442,6 +446,14 @@ pub enum DffError {
         /// Pixels.
         expected: usize,
     },
+    /// A change list of the wrong length.
+    #[error("the list of changed slices has {got} entries but the stack has {slices} slices; pass one flag per slice")]
+    ChangedLength {
+        /// Flags given.
+        got: usize,
+        /// Slices in the stack.
+        slices: usize,
+    },
     /// Alignment table of the wrong length.
     #[error("the focus-breathing alignment has {got} scales but the stack has {slices} slices; calibrate it for this sweep")]
     AlignmentLength {
@@ -521,7 +533,11 @@ impl Strip {
     /// The sink that folds slice `s`'s measure rows into this strip's state, and the scratch
     /// the measure needs (borrowed apart).
     #[inline(always)]
-    fn state_sink(&mut self, width: usize, s: usize) -> (StateSink<'_>, &mut StripScratch) {
+    fn state_sink(
+        &mut self,
+        width: usize,
+        s: usize,
+    ) -> (StateSink<'_>, &mut StripScratch, &mut Vec<f32>) {
         let Self {
             r0,
             scratch,
@@ -532,6 +548,7 @@ impl Strip {
             prev,
             sum,
             first,
+            warp,
             ..
         } = self;
         (
@@ -548,6 +565,7 @@ impl Strip {
                 first,
             },
             scratch,
+            warp,
         )
     }
 }
@@ -578,6 +596,10 @@ pub struct DepthFromFocus {
     pair_samples: Vec<f32>,
     noise_sigma: Option<f32>,
     far_bound_m: Option<f32>,
+    /// Per strip: every slice's measure, kept by [`DepthFromFocus::compute_changed`].
+    planes: Vec<StripPlanes>,
+    /// What those planes were measured with (`None`: nothing kept).
+    planes_key: Option<PlanesKey>,
 }
 
 impl DepthFromFocus {
@@ -663,6 +685,8 @@ impl DepthFromFocus {
             pair_samples: Vec::new(),
             noise_sigma: None,
             far_bound_m: None,
+            planes: Vec::new(),
+            planes_key: None,
         })
     }
 
@@ -727,54 +751,17 @@ impl DepthFromFocus {
         out_depth_m: &mut [f32],
         out_confidence: &mut [f32],
     ) -> Result<DffStats, DffError> {
-        let (w, h) = (self.width, self.height);
-        if stack.width as usize != w || stack.height as usize != h {
-            return Err(DffError::Geometry {
-                got_width: stack.width,
-                got_height: stack.height,
-                width: self.width(),
-                height: self.height(),
-            });
-        }
-        let n = stack.slices();
-        if n < 3 {
-            return Err(DffError::TooFewSlices(n));
-        }
-        check_monotonic(stack.controls)?;
-        for (name, got) in [
-            ("depth", out_depth_m.len()),
-            ("confidence", out_confidence.len()),
-        ] {
-            if got != w * h {
-                return Err(DffError::Output {
-                    name,
-                    got,
-                    expected: w * h,
-                });
-            }
-        }
-        let aligned = self.prepare_alignment(n)?;
-        let geom = ImageGeom {
-            width: w,
-            height: h,
-            row_stride_bytes: stack.row_stride_bytes,
-            format: stack.format,
-        };
-        let noise_sum = self.estimate_noise(stack, geom);
-        let far = self.far_end(stack.controls, lens);
+        let pre = self.prologue(stack, lens, out_depth_m.len(), out_confidence.len())?;
+        let w = self.width;
+        let (geom, noise_sum, far, step, half) =
+            (pre.geom, pre.noise_sum, pre.far, pre.step, pre.half);
         let alignment = self
             .cfg
             .alignment
             .as_ref()
-            .filter(|_| aligned)
+            .filter(|_| pre.aligned)
             .map(|a| (a.cy_px, a.scale.as_slice()));
         let cfg = &self.cfg;
-        let step = if cfg.step_from_sweep {
-            sweep_step_px(lens, stack.controls)
-        } else {
-            cfg.step_px
-        } as usize;
-        let half = (cfg.window_px / 2) as usize;
         let (x0_all, fx_all) = (&self.align_x0, &self.align_fx);
         let chunk = STRIP_ROWS * w;
         let strips = &mut self.strips;
@@ -798,7 +785,17 @@ impl DepthFromFocus {
                         x0_all,
                         fx_all,
                     });
-                    finish_strip(strip, w, cfg, stack.controls, &finish, depth, conf, peak)
+                    let pixels = (strip.r1 - strip.r0) * w;
+                    finish_strip(
+                        &mut Streamed(strip),
+                        pixels,
+                        cfg,
+                        stack.controls,
+                        &finish,
+                        depth,
+                        conf,
+                        peak,
+                    )
                 })
                 .reduce(DffStats::default, |mut a, b| {
                     a.add(&b);
@@ -806,6 +803,63 @@ impl DepthFromFocus {
                 })
         });
         Ok(stats)
+    }
+
+    /// The checks and per-stack inputs every computation starts with: the stack and the
+    /// output sizes against the workspace, the alignment tables, the noise estimate, the
+    /// far end, the measure's tap distance and half window.
+    fn prologue(
+        &mut self,
+        stack: &FocalStack<'_>,
+        lens: &LensModel,
+        depth_len: usize,
+        confidence_len: usize,
+    ) -> Result<Prologue, DffError> {
+        let (w, h) = (self.width, self.height);
+        if stack.width as usize != w || stack.height as usize != h {
+            return Err(DffError::Geometry {
+                got_width: stack.width,
+                got_height: stack.height,
+                width: self.width(),
+                height: self.height(),
+            });
+        }
+        let n = stack.slices();
+        if n < 3 {
+            return Err(DffError::TooFewSlices(n));
+        }
+        check_monotonic(stack.controls)?;
+        for (name, got) in [("depth", depth_len), ("confidence", confidence_len)] {
+            if got != w * h {
+                return Err(DffError::Output {
+                    name,
+                    got,
+                    expected: w * h,
+                });
+            }
+        }
+        let aligned = self.prepare_alignment(n)?;
+        let geom = ImageGeom {
+            width: w,
+            height: h,
+            row_stride_bytes: stack.row_stride_bytes,
+            format: stack.format,
+        };
+        let noise_sum = self.estimate_noise(stack, geom);
+        let far = self.far_end(stack.controls, lens);
+        let step = if self.cfg.step_from_sweep {
+            sweep_step_px(lens, stack.controls)
+        } else {
+            self.cfg.step_px
+        } as usize;
+        Ok(Prologue {
+            aligned,
+            geom,
+            noise_sum,
+            far,
+            step,
+            half: (self.cfg.window_px / 2) as usize,
+        })
     }
 
     /// The stack's far end from its slices' in-focus inverse distances (kept for the bound).
@@ -981,20 +1035,24 @@ impl pulp::WithSimd for StripPass<'_> {
         for s in 0..self.stack.slices() {
             match self.alignment {
                 Some((cy, scales)) if (scales[s] - 1.0).abs() > f32::EPSILON => {
+                    let rows = (self.strip.r0, self.strip.r1);
+                    let (mut state, scratch, warp) = self.strip.state_sink(w, s);
                     warp_slice(
-                        self.strip,
+                        rows,
+                        scratch,
+                        warp,
                         self.stack.slice_bytes(s),
                         self.geom,
                         self.measure,
                         self.half,
                         self.step,
-                        s,
                         (
                             scales[s],
                             cy,
                             &self.x0_all[s * w..(s + 1) * w],
                             &self.fx_all[s * w..(s + 1) * w],
                         ),
+                        &mut state,
                     );
                 }
                 _ => run_slice(
@@ -1034,27 +1092,27 @@ impl RowSink for BufferSink<'_> {
 #[inline(always)]
 #[expect(clippy::too_many_arguments, reason = "internal kernel entry")]
 fn warp_slice(
-    strip: &mut Strip,
+    (r0, r1): (usize, usize),
+    scratch: &mut StripScratch,
+    warp: &mut Vec<f32>,
     slice: &[u8],
     geom: ImageGeom,
     measure: FocusMeasure,
     half: usize,
     step: usize,
-    s: usize,
     (scale, cy, x0, fx): (f32, f32, &[u32], &[f32]),
+    sink: &mut impl RowSink,
 ) {
     let (w, h) = (geom.width, geom.height);
-    let (r0, r1) = (strip.r0, strip.r1);
     #[expect(clippy::cast_precision_loss, reason = "row indices are far below 2^24")]
     let src_y = |y: usize| crate::measure::bilinear_tap(cy + scale * (y as f32 - cy), h);
     let (first, _, _) = src_y(r0);
     let (_, last, _) = src_y(r1 - 1);
     let (sr0, sr1) = (first.min(last), first.max(last) + 1);
     let rows = sr1 - sr0;
-    let mut warp = std::mem::take(&mut strip.warp);
     warp.resize(rows * w, 0.0);
-    let mut sink = BufferSink {
-        out: &mut warp,
+    let mut into_warp = BufferSink {
+        out: warp,
         width: w,
         r0: sr0,
     };
@@ -1066,10 +1124,9 @@ fn warp_slice(
         step,
         sr0,
         sr1,
-        &mut strip.scratch,
-        &mut sink,
+        scratch,
+        &mut into_warp,
     );
-    let (mut state, scratch) = strip.state_sink(w, s);
     let row = scratch.row_buffer(w);
     for y in r0..r1 {
         let (ya, yb, ty) = src_y(y);
@@ -1082,9 +1139,8 @@ fn warp_slice(
             let bot = rb[xa] + tx * (rb[xb] - rb[xa]);
             *o = top + ty * (bot - top);
         }
-        state.row(y, row);
+        sink.row(y, row);
     }
-    strip.warp = warp;
 }
 
 /// Folds slice `s` of the stack into the strip's running state.
@@ -1099,8 +1155,24 @@ fn run_slice(
     s: usize,
 ) {
     let (r0, r1) = (strip.r0, strip.r1);
-    let (mut sink, scratch) = strip.state_sink(geom.width, s);
+    let (mut sink, scratch, _) = strip.state_sink(geom.width, s);
     measure_strip(slice, geom, measure, half, step, r0, r1, scratch, &mut sink);
+}
+
+/// Measures rows `[r0, r1)` of one slice into `sink` (no alignment).
+#[inline(always)]
+#[expect(clippy::too_many_arguments, reason = "internal kernel entry")]
+fn run_slice_into(
+    (r0, r1): (usize, usize),
+    scratch: &mut StripScratch,
+    slice: &[u8],
+    geom: ImageGeom,
+    measure: FocusMeasure,
+    half: usize,
+    step: usize,
+    sink: &mut impl RowSink,
+) {
+    measure_strip(slice, geom, measure, half, step, r0, r1, scratch, sink);
 }
 
 /// Folds measure rows into the running per-pixel state.
@@ -1267,6 +1339,17 @@ impl FarEnd {
     }
 }
 
+/// What [`DepthFromFocus::prologue`] found for one stack.
+#[derive(Debug, Clone, Copy)]
+struct Prologue {
+    aligned: bool,
+    geom: ImageGeom,
+    noise_sum: f32,
+    far: FarEnd,
+    step: usize,
+    half: usize,
+}
+
 /// Per-stack inputs of [`finish_strip`].
 struct Finish<'a> {
     lens: &'a LensModel,
@@ -1304,11 +1387,81 @@ impl<'a> Finish<'a> {
     }
 }
 
-/// Turns a strip's running state into depth, confidence and peak control.
+/// A pixel's peak as [`finish_strip`] last mapped it: the best slice and the control and
+/// in-focus inverse distance it gave (the costly part of the finish), reused by
+/// [`DepthFromFocus::compute_changed`] while neither the best slice nor its neighbours
+/// changed. `idx = u32::MAX`: nothing kept.
+#[derive(Debug, Clone, Copy)]
+struct PeakCache {
+    idx: u32,
+    control: f32,
+    inverse_m: f32,
+}
+
+impl Default for PeakCache {
+    fn default() -> Self {
+        Self {
+            idx: u32::MAX,
+            control: f32::NAN,
+            inverse_m: f32::NAN,
+        }
+    }
+}
+
+/// Where [`finish_strip`] reads a pixel's focus-curve summary.
+trait CurveState {
+    /// The curve's maximum and its slice.
+    fn best(&self, i: usize) -> (f32, u32);
+    /// The sum over the slices.
+    fn sum(&self, i: usize) -> f32;
+    /// The value at slice `k` (the first or the last).
+    fn end(&self, i: usize, k: u32) -> f32;
+    /// The values beside the best (the best itself at either end).
+    fn beside(&self, i: usize) -> (f32, f32);
+    /// The mapping of the peak kept from the last call, when still valid.
+    fn kept(&self, i: usize, idx: u32) -> Option<(f32, f32)>;
+    /// Keeps (`Some`) or forgets the pixel's mapping (not called when [`Self::kept`] gave it).
+    fn keep(&mut self, i: usize, mapping: Option<(u32, f32, f32)>);
+}
+
+/// The streaming pass's running state: nothing is kept between stacks.
+struct Streamed<'a>(&'a Strip);
+
+impl CurveState for Streamed<'_> {
+    #[inline(always)]
+    fn best(&self, i: usize) -> (f32, u32) {
+        (self.0.best[i], self.0.best_idx[i])
+    }
+    #[inline(always)]
+    fn sum(&self, i: usize) -> f32 {
+        self.0.sum[i]
+    }
+    #[inline(always)]
+    fn end(&self, i: usize, k: u32) -> f32 {
+        if k == 0 {
+            self.0.first[i]
+        } else {
+            self.0.prev[i]
+        }
+    }
+    #[inline(always)]
+    fn beside(&self, i: usize) -> (f32, f32) {
+        (self.0.left[i], self.0.right[i])
+    }
+    #[inline(always)]
+    fn kept(&self, _: usize, _: u32) -> Option<(f32, f32)> {
+        None
+    }
+    #[inline(always)]
+    fn keep(&mut self, _: usize, _: Option<(u32, f32, f32)>) {}
+}
+
+/// Turns a strip's focus-curve summaries into depth, confidence and peak control.
 #[expect(clippy::too_many_arguments, reason = "one output per buffer")]
+#[inline(always)]
 fn finish_strip(
-    strip: &Strip,
-    w: usize,
+    curve: &mut impl CurveState,
+    pixels: usize,
     cfg: &DffParams,
     controls: &[i32],
     finish: &Finish<'_>,
@@ -1323,7 +1476,6 @@ fn finish_strip(
     let (floor, noise) = (finish.floor_sum, finish.noise_sum);
     let prominence = PEAK_PROMINENCE;
     let far = finish.far;
-    let pixels = (strip.r1 - strip.r0) * w;
     let mut stats = DffStats {
         pixels: pixels as u64,
         ..DffStats::default()
@@ -1332,32 +1484,30 @@ fn finish_strip(
         depth[i] = INVALID_DEPTH_M;
         conf[i] = 0.0;
         peak_control[i] = f32::NAN;
-        let f0 = strip.best[i];
+        let (f0, idx) = curve.best(i);
         if f0.is_nan() || f0 <= floor || f0 <= 0.0 {
             stats.below_noise_floor += 1;
+            curve.keep(i, None);
             continue;
         }
-        let idx = strip.best_idx[i];
         // The noise lifts every slice of the curve by its own response: take it off, so a
         // noisy sensor's flat tails do not read as a flatter curve.
-        let raw_mean = strip.sum[i] * inv_n;
+        let raw_mean = curve.sum(i) * inv_n;
         let mean = (raw_mean - noise).max(0.0);
         let c = (1.0 - mean / (f0 - noise)).clamp(0.0, 1.0);
         // A peak that stands above the curve's mean by less than the noise makes the curve
         // wander by is no peak (a deep depth of field seen through a noisy sensor).
         if c < cfg.min_confidence || f0 - raw_mean < prominence * noise {
             stats.low_confidence += 1;
+            curve.keep(i, None);
             continue;
         }
         // A peak no clearly higher than the farthest slice could as well be anywhere out to
         // it (a deep depth of field, or a noisy curve): no number for it.
-        let far_value = if far.index == 0 {
-            strip.first[i]
-        } else {
-            strip.prev[i]
-        };
+        let far_value = curve.end(i, far.index);
         if idx != far.index && f0 - far_value < DISTINCT_FROM_FAR * finish.wander_sum {
             stats.indistinct_from_far += 1;
+            curve.keep(i, None);
             continue;
         }
         let edge = idx == 0 || idx == last;
@@ -1368,26 +1518,34 @@ fn finish_strip(
             } else {
                 stats.edge_peaks += 1;
             }
+            curve.keep(i, None);
             continue;
         }
-        let k = idx as usize;
-        let delta = if edge {
-            0.0
-        } else {
-            peak_offset(strip.left[i], f0, strip.right[i], cfg.interpolation)
-        };
-        #[expect(clippy::cast_precision_loss, reason = "slice counts are tiny")]
-        #[expect(
-            clippy::cast_possible_truncation,
-            reason = "controls are far inside f32 range"
-        )]
-        let control = control_at(controls, k as f32 + delta) as f32;
+        let kept = curve.kept(i, idx);
+        let (control, u_peak) = kept.unwrap_or_else(|| {
+            let delta = if edge {
+                0.0
+            } else {
+                let (left, right) = curve.beside(i);
+                peak_offset(left, f0, right, cfg.interpolation)
+            };
+            #[expect(clippy::cast_precision_loss, reason = "slice counts are tiny")]
+            #[expect(
+                clippy::cast_possible_truncation,
+                reason = "controls are far inside f32 range"
+            )]
+            let control = control_at(controls, idx as f32 + delta) as f32;
+            #[expect(
+                clippy::cast_possible_truncation,
+                reason = "inverse distances are small"
+            )]
+            let u = finish.lens.in_focus_inverse_m(f64::from(control)) as f32;
+            (control, u)
+        });
+        if kept.is_none() {
+            curve.keep(i, Some((idx, control, u_peak)));
+        }
         peak_control[i] = control;
-        #[expect(
-            clippy::cast_possible_truncation,
-            reason = "inverse distances are small"
-        )]
-        let u_peak = finish.lens.in_focus_inverse_m(f64::from(control)) as f32;
         if far.infinite && u_peak < far.last_finite_inverse_m && far.bound_m.is_some() {
             conf[i] = FARTHER_THAN_BOUND;
             stats.farther += 1;

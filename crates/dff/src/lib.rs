@@ -31,8 +31,8 @@ pub mod noise;
 pub mod synthetic;
 
 pub use dff::{
-    peak_offset, sweep_step_px, DepthFromFocus, DffError, DffParams, DffParamsError, DffStats,
-    FocalStack, FocalStackError, PeakInterpolation, SliceAlignment, DISTINCT_FROM_FAR,
+    peak_offset, sweep_step_px, ChangedStats, DepthFromFocus, DffError, DffParams, DffParamsError,
+    DffStats, FocalStack, FocalStackError, PeakInterpolation, SliceAlignment, DISTINCT_FROM_FAR,
     PEAK_PROMINENCE,
 };
 pub use focusd_core::config::FocusMeasure;
