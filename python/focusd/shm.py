@@ -12,7 +12,7 @@ import ctypes
 import sys
 import zlib
 
-LAYOUT_VERSION = 5
+LAYOUT_VERSION = 6
 STACK_MAGIC = int.from_bytes(b"FDST", "little")
 STATS_MAGIC = int.from_bytes(b"FDSS", "little")
 DEPTH_MAGIC = int.from_bytes(b"FDDP", "little")
@@ -213,6 +213,9 @@ class ObstacleScan(_Named):
         ("published_nanos", ctypes.c_uint64),
         ("nearest_m", ctypes.c_float * MAX_BANDS),
         ("coverage", ctypes.c_float * MAX_BANDS),
+        ("closer_than_m", ctypes.c_float),
+        ("closer_mask", ctypes.c_uint32),
+        ("evidence_nanos", ctypes.c_uint64 * MAX_BANDS),
     ]
 
 

@@ -107,6 +107,10 @@ impl ObstacleScan {
         scan.band_count = u32::try_from(n).unwrap_or(0);
         scan.nearest_m[..n].copy_from_slice(&bands.nearest_m[..n]);
         scan.coverage[..n].copy_from_slice(&bands.coverage[..n]);
+        let m = bands.evidence_nanos.len().min(n);
+        scan.evidence_nanos[..m].copy_from_slice(&bands.evidence_nanos[..m]);
+        scan.closer_than_m = bands.closer_than_m;
+        scan.closer_mask = bands.closer_mask;
         scan
     }
 }
@@ -146,11 +150,17 @@ mod tests {
             angle_min_rad: -0.5,
             angle_max_rad: 0.5,
             clamped: false,
+            nearest_pixel: vec![Some(3), None, Some(9)],
+            evidence_nanos: vec![1_000, 0, 2_000],
+            closer_mask: 0b001,
+            closer_than_m: 1.2,
         };
         let scan = ObstacleScan::from_bands(7, &bands);
         assert!(scan.is_valid());
         assert_eq!((scan.source_sequence, scan.band_count), (7, 3));
         assert_eq!(&scan.nearest_m[..3], &[1.0, 0.0, 2.5]);
         assert_eq!(&scan.coverage[..3], &[0.5, 0.0, 1.0]);
+        assert_eq!(&scan.evidence_nanos[..4], &[1_000, 0, 2_000, 0]);
+        assert_eq!((scan.closer_mask, scan.closer_than_m), (0b001, 1.2));
     }
 }

@@ -433,6 +433,13 @@ pub struct ObstacleScan {
     pub nearest_m: [f32; MAX_BANDS],
     /// Fraction of the band's pixels that were confident.
     pub coverage: [f32; MAX_BANDS],
+    /// The threshold of `closer_mask`, metres (`[obstacles] closer-than-m`; 0: off).
+    pub closer_than_m: f32,
+    /// Bit `b` set: band `b`'s depth is at most `closer_than_m`.
+    pub closer_mask: u32,
+    /// Per band: `CLOCK_MONOTONIC` ns of the oldest frame its depth rests on (how fresh it
+    /// is: `now − evidence_nanos`); 0 where unknown or without a depth.
+    pub evidence_nanos: [u64; MAX_BANDS],
 }
 
 impl Default for ObstacleScan {
@@ -449,6 +456,9 @@ impl Default for ObstacleScan {
             published_nanos: 0,
             nearest_m: [0.0; MAX_BANDS],
             coverage: [0.0; MAX_BANDS],
+            closer_than_m: 0.0,
+            closer_mask: 0,
+            evidence_nanos: [0; MAX_BANDS],
         }
     }
 }

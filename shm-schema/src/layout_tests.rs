@@ -517,7 +517,10 @@ pub(crate) fn layout_table() -> String {
             angle_max_rad,
             published_nanos,
             nearest_m,
-            coverage
+            coverage,
+            closer_than_m,
+            closer_mask,
+            evidence_nanos
         ]
     );
     rows!(

@@ -85,7 +85,7 @@ pub use stats::{StatEntry, StatsMessage, MAX_STAT_ENTRIES};
 /// registered sample ([`SampleHeader`]).
 /// 4: [`DepthHeader::model_id`] and [`DepthHeader::preprocessed_nanos`] (a network's depth
 /// says which model made it, and when its input was ready).
-pub const LAYOUT_VERSION: u32 = 5;
+pub const LAYOUT_VERSION: u32 = 6;
 /// Magic of a [`StackHeader`]: `b"FDST"` little-endian.
 pub const STACK_MAGIC: u32 = u32::from_le_bytes(*b"FDST");
 /// Magic of a [`StatsMessage`]: `b"FDSS"`.

@@ -67,8 +67,10 @@ fn quantile(v: &[f64], q: f64) -> f64 {
 struct Seen {
     /// `CLOCK_MONOTONIC` ns of frame 0 of the camera's frame grid.
     epoch_nanos: Option<u64>,
-    /// (received ns, nearest depth of any band).
-    scans: Vec<(u64, f32)>,
+    /// (received ns, nearest depth of any band, the oldest frame of its stack in ns).
+    scans: Vec<(u64, f32, u64)>,
+    /// Per scan: `evidence_nanos` of the band with the nearest depth.
+    evidence: Vec<u64>,
     /// Per depth map: (Σ|d−g|/g, n) on the box, on the wall.
     box_err: (f64, u64),
     wall_err: (f64, u64),
@@ -103,7 +105,7 @@ fn watch(
     std::thread::spawn(move || {
         let names = ServiceNames::new(&cfg.publish.prefix)?;
         let (node, _) = create_node("ttd-bench", &cfg)?;
-        let deadline = Instant::now() + Duration::from_mins(1);
+        let deadline = Instant::now() + Duration::from_mins(3);
         let (depth, scans) = loop {
             if let (Ok(d), Ok(s)) = (
                 DepthSubscriber::open(&node, &names, "dff"),
@@ -112,7 +114,7 @@ fn watch(
                 break (d, s);
             }
             if Instant::now() > deadline {
-                bail!("focus-dff created no depth service within a minute");
+                bail!("focus-dff created no depth service within 3 minutes");
             }
             std::thread::sleep(Duration::from_millis(20));
         };
@@ -143,17 +145,33 @@ fn watch(
                 continue;
             };
             let received = monotonic_nanos();
-            while let Some(scan) = scans.try_next()? {
-                let n = scan.band_count as usize;
-                let nearest = scan.nearest_m[..n]
-                    .iter()
-                    .copied()
-                    .filter(|&d| d > 0.0)
-                    .fold(f32::INFINITY, f32::min);
-                seen.scans.push((received, nearest));
-            }
             let view = DepthView::new(map.user_header(), map.payload())?;
             let seq = view.header().source_sequence;
+            while let Some(scan) = scans.try_next()? {
+                let n = scan.band_count as usize;
+                let (nearest, evidence) = scan.nearest_m[..n]
+                    .iter()
+                    .zip(&scan.evidence_nanos)
+                    .filter(|(d, _)| **d > 0.0)
+                    .fold(
+                        (f32::INFINITY, 0),
+                        |(m, e), (&d, &de)| {
+                            if d < m {
+                                (d, de)
+                            } else {
+                                (m, e)
+                            }
+                        },
+                    );
+                seen.evidence.push(evidence);
+                // A scan belongs to the map of its stack (sent just before it).
+                let oldest = if scan.source_sequence == seq {
+                    view.header().sweep_start_nanos
+                } else {
+                    0
+                };
+                seen.scans.push((received, nearest, oldest));
+            }
             if let Some((_, gt)) = truths.iter().find(|(s, _)| *s == seq) {
                 let gt = gt.clone();
                 add_errors(&mut seen, view.depth_m(), &gt);
@@ -171,8 +189,12 @@ fn watch(
 /// One mode's results.
 struct ModeResult {
     ttd_ms: Vec<f64>,
+    /// At each detection: how old the detecting band's evidence was.
+    age_ms: Vec<f64>,
     missed: usize,
+    /// Scans reporting ≤ 1.2 m while the box was beyond 2 m, and all such scans.
     early: usize,
+    judged: usize,
     box_abs_rel: f64,
     wall_abs_rel: f64,
     rate_hz: f64,
@@ -275,8 +297,8 @@ fn run(mode: &str, approaches: usize) -> Result<ModeResult> {
         seen.scans.first().map_or(u64::MAX, |s| s.0),
         seen.scans.last().map_or(0, |s| s.0),
     );
-    let mut ttd_ms = Vec::new();
-    let (mut missed, mut early) = (0, 0);
+    let (mut ttd_ms, mut age_ms) = (Vec::new(), Vec::new());
+    let (mut missed, mut early, mut judged) = (0, 0, 0);
     for (k, t) in (0u32..).zip(object.crossings_s(SEED, 0, CROSS_M, until_s)) {
         let cross = epoch + nanos(t);
         // Only the part of the run the scans cover (focus-dff settles in for 2 s).
@@ -288,19 +310,30 @@ fn run(mode: &str, approaches: usize) -> Result<ModeResult> {
         match seen
             .scans
             .iter()
-            .find(|(at, d)| *at >= cross && *at < reset && *d <= DETECT_M)
+            .zip(&seen.evidence)
+            .find(|((at, d, _), _)| *at >= cross && *at < reset && *d <= DETECT_M)
         {
             #[expect(clippy::cast_precision_loss, reason = "milliseconds")]
-            Some((at, _)) => ttd_ms.push((at - cross) as f64 / 1e6),
+            Some(((at, _, _), &evidence)) => {
+                ttd_ms.push((at - cross) as f64 / 1e6);
+                age_ms.push(at.saturating_sub(evidence) as f64 / 1e6);
+            }
             None => missed += 1,
         }
-        // A report of ≤ 1.2 m while the box was still beyond 2.0 m (two seconds before the
-        // crossing at 0.5 m/s) is a false alarm.
+        // A report of ≤ 1.2 m from a stack whose every frame came after the box went back to
+        // 3 m, while it was still beyond 2.0 m (two seconds before the crossing at 0.5 m/s),
+        // is a false alarm. (Stacks straddling the reset rightly still see the last
+        // approach's box at 0.5 m.)
         let (from, far_until) = (epoch + nanos(repeat * f64::from(k)), cross - nanos(2.0));
         early += seen
             .scans
             .iter()
-            .filter(|(at, d)| *at >= from && *at < far_until && *d <= DETECT_M)
+            .filter(|(at, d, oldest)| *oldest >= from && *at < far_until && *d <= DETECT_M)
+            .count();
+        judged += seen
+            .scans
+            .iter()
+            .filter(|(at, _, oldest)| *oldest >= from && *at < far_until)
             .count();
     }
     #[expect(clippy::cast_precision_loss, reason = "counts")]
@@ -310,8 +343,10 @@ fn run(mode: &str, approaches: usize) -> Result<ModeResult> {
         / ((seen.last_map_nanos - seen.first_map_nanos).max(1) as f64 / 1e9);
     Ok(ModeResult {
         ttd_ms,
+        age_ms,
         missed,
         early,
+        judged,
         box_abs_rel: mean(seen.box_err),
         wall_abs_rel: mean(seen.wall_err),
         rate_hz,
@@ -341,28 +376,29 @@ fn bench() -> Result<()> {
         .and_then(|v| v.parse().ok())
         .unwrap_or(20);
     let modes = ["sweep", "rolling"];
+    println!(
+        "| sweep.mode (16 slices, 1 settle frame, 30 fps) | approaches | time-to-detect median ms | worst ms | missed | false alarms / scans (box beyond 2 m) | evidence age at detection, median ms | AbsRel box | AbsRel wall | depth maps/s | focus-dff compute ms | stacks missed |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
     let mut results = Vec::new();
     for mode in modes {
-        results.push(run(mode, approaches)?);
-    }
-    println!(
-        "| sweep.mode (16 slices, 1 settle frame, 30 fps) | approaches | time-to-detect median ms | worst ms | missed | false alarms | AbsRel box | AbsRel wall | depth maps/s | focus-dff compute ms | stacks missed |"
-    );
-    println!("|---|---|---|---|---|---|---|---|---|---|---|");
-    for (mode, r) in modes.iter().zip(&results) {
+        let r = run(mode, approaches)?;
         println!(
-            "| {mode} | {} | {:.0} | {:.0} | {} | {} | {:.3} | {:.3} | {:.1} | {} | {} |",
+            "| {mode} | {} | {:.0} | {:.0} | {} | {} / {} | {:.0} | {:.3} | {:.3} | {:.1} | {} | {} |",
             r.ttd_ms.len(),
             quantile(&r.ttd_ms, 0.5),
             quantile(&r.ttd_ms, 1.0),
             r.missed,
             r.early,
+            r.judged,
+            quantile(&r.age_ms, 0.5),
             r.box_abs_rel,
             r.wall_abs_rel,
             r.rate_hz,
             r.compute_ms,
             r.dropped
         );
+        results.push(r);
     }
     let (base, fast) = (
         quantile(&results[0].ttd_ms, 0.5),

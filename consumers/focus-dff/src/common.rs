@@ -14,6 +14,33 @@ pub fn controls(view: &StackView<'_>) -> Result<Vec<i32>> {
     checked_controls(view.focus_controls())
 }
 
+/// `CLOCK_MONOTONIC` ns of the oldest frame a depth rests on whose focus peak lies at
+/// `peak_control`: the slice nearest that control and its two neighbours (the three the peak
+/// fit reads). `controls` and `slice_nanos` are the stack's, slice by slice; 0 when the control
+/// is not a number.
+#[must_use]
+pub fn evidence_nanos(controls: &[i32], slice_nanos: &[u64], peak_control: f32) -> u64 {
+    if !peak_control.is_finite() || controls.is_empty() {
+        return 0;
+    }
+    let nearest = controls
+        .iter()
+        .enumerate()
+        .min_by(|(_, a), (_, b)| {
+            let d = |c: i32| (f64::from(c) - f64::from(peak_control)).abs();
+            d(**a).total_cmp(&d(**b))
+        })
+        .map_or(0, |(i, _)| i);
+    let (lo, hi) = (
+        nearest.saturating_sub(1),
+        (nearest + 1).min(controls.len() - 1),
+    );
+    slice_nanos
+        .get(lo..=hi)
+        .and_then(|s| s.iter().copied().min())
+        .unwrap_or(0)
+}
+
 /// [`controls`]' check on any list of focus controls (a stack's or a record's).
 pub fn checked_controls(c: Vec<i32>) -> Result<Vec<i32>> {
     if c.len() < 3 {
@@ -156,5 +183,33 @@ pub fn next_calibration_stack(
         Ok(Next::Idle) => Ok(None),
         Err(ConsumerError::Terminated) => bail!("interrupted before the fit"),
         Err(e) => Err(e.into()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_depth_rests_on_the_peak_slice_and_its_neighbours() {
+        let controls = [0, 50, 100, 150, 200];
+        // A rolling stack: slice 2 is the newest, slice 3 the oldest.
+        let nanos = [400, 500, 900, 100, 300];
+        assert_eq!(evidence_nanos(&controls, &nanos, 60.0), 400, "slices 0–2");
+        assert_eq!(evidence_nanos(&controls, &nanos, 105.0), 100, "slices 1–3");
+        assert_eq!(
+            evidence_nanos(&controls, &nanos, 0.0),
+            400,
+            "slices 0–1 at the end"
+        );
+        assert_eq!(
+            evidence_nanos(&controls, &nanos, 199.0),
+            100,
+            "slices 3–4 at the end"
+        );
+        assert_eq!(evidence_nanos(&controls, &nanos, f32::NAN), 0);
+        // A descending sweep reads the same way.
+        let down = [200, 150, 100, 50, 0];
+        assert_eq!(evidence_nanos(&down, &nanos, 140.0), 400, "slices 0–2");
     }
 }

@@ -299,6 +299,7 @@ impl StackConsumer for Consumer<'_> {
         };
         p.dff.set_alignment(alignment);
         let (changed, frames) = p.changed(&view);
+        let slice_nanos: Vec<u64> = frames.iter().map(|f| f.1).collect();
         let mut outcome: Option<(Computed, u64)> = None;
         let mut gt = None;
         let mut bands = None;
@@ -321,7 +322,14 @@ impl StackConsumer for Consumer<'_> {
                 hdr.far_bound_m = bound;
             }
             if r.is_ok() {
-                bands = Some(scanner.scan(depth, width, height, cam.as_ref()));
+                let mut b = scanner.scan(depth, width, height, cam.as_ref());
+                let peak = p.dff.peak_control();
+                for (e, px) in b.evidence_nanos.iter_mut().zip(&b.nearest_pixel) {
+                    if let Some(&c) = px.and_then(|i| peak.get(i as usize)) {
+                        *e = common::evidence_nanos(&controls, &slice_nanos, c);
+                    }
+                }
+                bands = Some(b);
                 gt = truth.map(|t| score(depth, None, 0.0, t));
             }
             outcome = Some((r, t1 - t0));

@@ -231,7 +231,13 @@ impl StackConsumer for Consumer<'_> {
             if let Some(k) = &intrinsics {
                 hdr.intrinsics = (*k).into();
             }
-            bands = Some(scanner.scan(depth, map_w, map_h, intrinsics.as_ref()));
+            let mut b = scanner.scan(depth, map_w, map_h, intrinsics.as_ref());
+            // The network sees the whole stack: every band's depth rests on its oldest slice.
+            let oldest = view.header().sweep_start_nanos;
+            for (e, p) in b.evidence_nanos.iter_mut().zip(&b.nearest_pixel) {
+                *e = if p.is_some() { oldest } else { 0 };
+            }
+            bands = Some(b);
         });
         let done = monotonic_nanos();
         if let Err(e) = published {

@@ -39,6 +39,9 @@ pub struct BandConfig {
     pub min_valid_fraction: f32,
     /// Rows `[first, last)` to look at (e.g. leave out the floor); `None` is every row.
     pub rows: Option<(u32, u32)>,
+    /// A band reporting a depth of at most this many metres is flagged in
+    /// [`ObstacleBands::closer_mask`] (the simplest avoidance loop's test); 0 turns it off.
+    pub closer_than_m: f32,
 }
 
 impl Default for BandConfig {
@@ -48,6 +51,7 @@ impl Default for BandConfig {
             quantile: 0.05,
             min_valid_fraction: 0.0025,
             rows: None,
+            closer_than_m: 0.0,
         }
     }
 }
@@ -67,6 +71,16 @@ pub struct ObstacleBands {
     /// The configured band count was larger than the image is wide (or than [`MAX_BANDS`])
     /// and was lowered to fit.
     pub clamped: bool,
+    /// Per band: the pixel (row-major index into the depth map) whose depth the band reports,
+    /// for its producer to say how old that depth's evidence is; `None` without a depth.
+    pub nearest_pixel: Vec<Option<u32>>,
+    /// Per band: `CLOCK_MONOTONIC` ns of the oldest frame the reported depth rests on, filled
+    /// in by the producer (0: unknown, or no depth).
+    pub evidence_nanos: Vec<u64>,
+    /// Bit `b` set: band `b` reports a depth of at most [`BandConfig::closer_than_m`].
+    pub closer_mask: u32,
+    /// The threshold of `closer_mask`, metres (0: off).
+    pub closer_than_m: f32,
 }
 
 /// Computes [`ObstacleBands`] from depth maps; keeps its scratch between calls so the steady
@@ -74,7 +88,8 @@ pub struct ObstacleBands {
 #[derive(Debug, Clone, Default)]
 pub struct ObstacleScanner {
     cfg: BandConfig,
-    scratch: Vec<f32>,
+    /// A band's valid depths and their pixels.
+    scratch: Vec<(f32, u32)>,
 }
 
 impl ObstacleScanner {
@@ -120,6 +135,9 @@ impl ObstacleScanner {
             nearest_m: vec![INVALID_DEPTH_M; bands],
             coverage: vec![0.0; bands],
             clamped: bands != self.cfg.count as usize,
+            nearest_pixel: vec![None; bands],
+            evidence_nanos: vec![0; bands],
+            closer_than_m: self.cfg.closer_than_m,
             ..ObstacleBands::default()
         };
         for band in 0..bands {
@@ -130,7 +148,13 @@ impl ObstacleScanner {
             for y in 0..rows {
                 let row = &depth_m[y * cols + x0..y * cols + x1];
                 if (first_row..end_row).contains(&y) {
-                    valid.extend(row.iter().copied().filter(|&d| is_valid(d)));
+                    let at = y * cols + x0;
+                    valid.extend(
+                        row.iter()
+                            .zip(at..)
+                            .filter(|(d, _)| is_valid(**d))
+                            .map(|(&d, p)| (d, u32::try_from(p).unwrap_or(u32::MAX))),
+                    );
                 }
                 valid_all_rows += row.iter().filter(|&&d| is_valid(d)).count();
             }
@@ -159,8 +183,13 @@ impl ObstacleScanner {
             )]
             let rank =
                 ((valid.len() - 1) as f32 * self.cfg.quantile.clamp(0.0, 1.0)).round() as usize;
-            let (_, v, _) = valid.select_nth_unstable_by(rank, f32::total_cmp);
-            out.nearest_m[band] = *v;
+            let (_, &mut (v, pixel), _) =
+                valid.select_nth_unstable_by(rank, |a, b| a.0.total_cmp(&b.0));
+            out.nearest_m[band] = v;
+            out.nearest_pixel[band] = Some(pixel);
+            if self.cfg.closer_than_m > 0.0 && v <= self.cfg.closer_than_m {
+                out.closer_mask |= 1 << band;
+            }
         }
         if let Some(cam) = intrinsics.filter(|c| c.is_usable()) {
             let (lo, hi) = cam.scaled_to(width, height).horizontal_extent_rad();
@@ -318,6 +347,7 @@ mod tests {
             quantile,
             min_valid_fraction,
             rows,
+            closer_than_m: 0.0,
         })
     }
 
@@ -345,6 +375,26 @@ mod tests {
         assert!(!bands.clamped);
         let min = scanner(4, 0.0, 0.1, None).scan(&depth, 40, 10, None);
         assert!((min.nearest_m[1] - 0.1).abs() < 1e-6);
+        // Each band names the pixel it reports (for its evidence's age), and none without
+        // a depth; the evidence itself is the producer's to fill in.
+        for (b, p) in bands.nearest_pixel.iter().enumerate() {
+            match p {
+                Some(p) => assert_eq!(
+                    depth[*p as usize].to_bits(),
+                    bands.nearest_m[b].to_bits(),
+                    "band {b}"
+                ),
+                None => assert_eq!(b, 3),
+            }
+        }
+        assert!([12, w + 13].contains(&(min.nearest_pixel[1].unwrap() as usize)));
+        assert_eq!(bands.evidence_nanos, vec![0; 4]);
+        assert_eq!(bands.closer_mask, 0, "off by default");
+        let mut cfg = *scanner(4, 0.05, 0.1, None).config();
+        cfg.closer_than_m = 1.2;
+        let flagged = ObstacleScanner::new(cfg).scan(&depth, 40, 10, None);
+        assert_eq!(flagged.closer_mask, 0b0010, "only band 1 is within 1.2 m");
+        assert!((flagged.closer_than_m - 1.2).abs() < f32::EPSILON);
     }
 
     #[test]

@@ -149,8 +149,8 @@ fn scenario_frames(width: u32, height: u32) {
     let moving_from = o.motion_start_s(7, 0, 0);
     let (mut far, mut near) = ((0.0, 0u32), (0.0, 0u32));
     let mut i = 0usize;
-    // One repetition of the scenario: 7.3 s of frames.
-    for n in 0..(7.3 * cfg.fps) as u32 {
+    // One repetition of the scenario: 7.3 s of frames at 30 fps.
+    for n in 0..219_u32 {
         if n % 2 == 0 {
             cam.set_sweep_control(controls[i % 16])
                 .expect("sim accepts controls");

@@ -463,6 +463,10 @@ impl MovingObject {
 }
 
 #[cfg(test)]
+#[expect(
+    clippy::float_cmp,
+    reason = "positions before the motion starts are the start exactly"
+)]
 mod tests {
     use super::*;
 

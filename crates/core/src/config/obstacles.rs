@@ -18,6 +18,9 @@ pub struct ObstaclesConfig {
     /// The fraction of a band's pixels that must hold a depth before it reports one: a
     /// fraction, so a 640×480 depth map and a network's 24×24 one mean the same by it.
     pub min_valid_fraction: f32,
+    /// Flag every band whose depth is at most this many metres (the scan's `closer_mask`:
+    /// the simplest avoidance loop stops on any set bit); 0 = no flags.
+    pub closer_than_m: f32,
 }
 
 impl Default for ObstaclesConfig {
@@ -26,6 +29,7 @@ impl Default for ObstaclesConfig {
             bands: 16,
             quantile: 0.05,
             min_valid_fraction: 0.0025,
+            closer_than_m: 0.0,
         }
     }
 }
@@ -39,6 +43,7 @@ impl ObstaclesConfig {
             quantile: self.quantile,
             min_valid_fraction: self.min_valid_fraction,
             rows: None,
+            closer_than_m: self.closer_than_m,
         }
     }
 
@@ -61,6 +66,15 @@ impl ObstaclesConfig {
                 format!(
                     "is {}; use 0–1 (0.0025: 48 of a 640×480 map's 16 bands' 19 200 pixels)",
                     self.min_valid_fraction
+                ),
+            );
+        }
+        if !(self.closer_than_m.is_finite() && (0.0..=100.0).contains(&self.closer_than_m)) {
+            return invalid(
+                "obstacles.closer-than-m",
+                format!(
+                    "is {}; use 0–100 metres (0 turns the flags off)",
+                    self.closer_than_m
                 ),
             );
         }
