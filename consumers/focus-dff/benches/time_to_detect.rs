@@ -16,7 +16,9 @@
 //! Goals: the fast path's median ≤ 0.4× sweep mode's and ≤ 300 ms.
 //!
 //! Run: `cargo build --release --bins && cargo bench -p focus-dff --bench time_to_detect`
-//! (`FOCUSD_TTD_APPROACHES`, default 20, sets the approaches per mode; 7.3 s each).
+//! (`FOCUSD_TTD_APPROACHES`, default 20, sets the approaches per configuration, 7.3 s each;
+//! `FOCUSD_TTD_TRADEOFFS=1` adds rolling sweeps of fewer slices, no settle frame and the
+//! depth-of-field plan over 0.3–2 m, the range an avoidance loop cares about).
 #![forbid(unsafe_code)]
 
 use std::collections::VecDeque;
@@ -186,11 +188,13 @@ fn watch(
     })
 }
 
-/// One mode's results.
+/// One configuration's results.
 struct ModeResult {
     ttd_ms: Vec<f64>,
     /// At each detection: how old the detecting band's evidence was.
     age_ms: Vec<f64>,
+    /// Per approach: the first report of ≤ 1.2 m relative to the crossing.
+    lead_ms: Vec<f64>,
     missed: usize,
     /// Scans reporting ≤ 1.2 m while the box was beyond 2 m, and all such scans.
     early: usize,
@@ -219,20 +223,53 @@ fn nanos(s: f64) -> u64 {
     n
 }
 
-/// Runs the pipeline in `mode` for `until_s` of scene time; what the watcher saw and
-/// focus-dff's statistics at the end.
-fn run_pipeline(mode: &str, until_s: f64) -> Result<(Seen, serde_json::Value)> {
-    let env = TestEnv::new(&format!("ttd-{mode}"));
-    let cfg = env.dir.join("focusd.toml");
-    std::fs::write(
-        &cfg,
+/// One configuration of the sweep.
+struct Setup {
+    /// `sweep.mode`.
+    mode: &'static str,
+    /// `sweep.slices`.
+    slices: u32,
+    /// `sweep.settle-frames`, and the simulated lens's own settle frames.
+    settle_frames: u32,
+    /// `sweep.plan = "depth-of-field"` over this range (m); `None`: even in control.
+    depth_of_field_m: Option<(f64, f64)>,
+}
+
+impl Setup {
+    fn name(&self) -> String {
+        let plan = self.depth_of_field_m.map_or_else(
+            || "even control 0.3–5 m".to_owned(),
+            |(n, f)| format!("depth of field {n}–{f} m"),
+        );
         format!(
-            "[camera]\nfps = {FPS}\n\n[sweep]\nslices = 16\nsettle-frames = 1\nmode = \"{mode}\"\n\n\
+            "{} · {} slices · {} settle · {plan}",
+            self.mode, self.slices, self.settle_frames
+        )
+    }
+
+    fn toml(&self) -> String {
+        let plan = self.depth_of_field_m.map_or_else(String::new, |(n, f)| {
+            format!("plan = \"depth-of-field\"\nnear-m = {n}\nfar-m = {f}\n")
+        });
+        format!(
+            "[camera]\nfps = {FPS}\n\n[sweep]\nslices = {}\nsettle-frames = {}\nmode = \"{}\"\n{plan}\n\
              [depth-sensor]\nbackend = \"none\"\n\n[sim]\nseed = {SEED}\nscene = \"scenario\"\n\
-             scenario = \"{}\"\n",
+             lens-settle-frames = {}\nscenario = \"{}\"\n",
+            self.slices,
+            self.settle_frames,
+            self.mode,
+            self.settle_frames,
             scenario_path().display()
-        ),
-    )?;
+        )
+    }
+}
+
+/// Runs the pipeline as `setup` says for `until_s` of scene time; what the watcher saw and
+/// focus-dff's statistics at the end.
+fn run_pipeline(setup: &Setup, until_s: f64) -> Result<(Seen, serde_json::Value)> {
+    let env = TestEnv::new(&format!("ttd-{}", setup.mode));
+    let cfg = env.dir.join("focusd.toml");
+    std::fs::write(&cfg, setup.toml())?;
     let cfg_arg = cfg.display().to_string();
     let release = |name: &str| repo().join("target/release").join(name);
     let daemon = [
@@ -286,18 +323,18 @@ fn run_pipeline(mode: &str, until_s: f64) -> Result<(Seen, serde_json::Value)> {
     Ok((seen, dff_stats))
 }
 
-fn run(mode: &str, approaches: usize) -> Result<ModeResult> {
+fn run(setup: &Setup, approaches: usize) -> Result<ModeResult> {
     let scenario = Scenario::load(&scenario_path(), SEED)?;
     let object = &scenario.objects[0];
     let repeat = object.repeat_every_s.context("the scenario repeats")?;
     let until_s = repeat * f64::from(u32::try_from(approaches)?);
-    let (seen, dff_stats) = run_pipeline(mode, until_s)?;
+    let (seen, dff_stats) = run_pipeline(setup, until_s)?;
     let epoch = seen.epoch_nanos.context("no stack arrived")?;
     let (first_scan, last_scan) = (
         seen.scans.first().map_or(u64::MAX, |s| s.0),
         seen.scans.last().map_or(0, |s| s.0),
     );
-    let (mut ttd_ms, mut age_ms) = (Vec::new(), Vec::new());
+    let (mut ttd_ms, mut age_ms, mut lead_ms) = (Vec::new(), Vec::new(), Vec::new());
     let (mut missed, mut early, mut judged) = (0, 0, 0);
     for (k, t) in (0u32..).zip(object.crossings_s(SEED, 0, CROSS_M, until_s)) {
         let cross = epoch + nanos(t);
@@ -319,6 +356,14 @@ fn run(mode: &str, approaches: usize) -> Result<ModeResult> {
                 age_ms.push(at.saturating_sub(evidence) as f64 / 1e6);
             }
             None => missed += 1,
+        }
+        // The first report of ≤ 1.2 m of this approach, relative to the crossing (negative:
+        // before it), from stacks entirely after the reset.
+        if let Some((at, _, _)) = seen.scans.iter().find(|(at, d, oldest)| {
+            *oldest >= epoch + nanos(repeat * f64::from(k)) && *at < reset && *d <= DETECT_M
+        }) {
+            #[expect(clippy::cast_precision_loss, reason = "milliseconds")]
+            lead_ms.push((*at as f64 - cross as f64) / 1e6);
         }
         // A report of ≤ 1.2 m from a stack whose every frame came after the box went back to
         // 3 m, while it was still beyond 2.0 m (two seconds before the crossing at 0.5 m/s),
@@ -344,6 +389,7 @@ fn run(mode: &str, approaches: usize) -> Result<ModeResult> {
     Ok(ModeResult {
         ttd_ms,
         age_ms,
+        lead_ms,
         missed,
         early,
         judged,
@@ -375,16 +421,46 @@ fn bench() -> Result<()> {
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(20);
-    let modes = ["sweep", "rolling"];
+    // The baseline and the fast path, then the trade-offs (FOCUSD_TTD_TRADEOFFS=1).
+    let mut setups = vec![
+        Setup {
+            mode: "sweep",
+            slices: 16,
+            settle_frames: 1,
+            depth_of_field_m: None,
+        },
+        Setup {
+            mode: "rolling",
+            slices: 16,
+            settle_frames: 1,
+            depth_of_field_m: None,
+        },
+    ];
+    if std::env::var_os("FOCUSD_TTD_TRADEOFFS").is_some() {
+        for (slices, settle_frames, dof) in [
+            (16, 0, None),
+            (8, 0, None),
+            (8, 0, Some((0.3, 2.0))),
+            (12, 0, Some((0.3, 2.0))),
+        ] {
+            setups.push(Setup {
+                mode: "rolling",
+                slices,
+                settle_frames,
+                depth_of_field_m: dof,
+            });
+        }
+    }
     println!(
-        "| sweep.mode (16 slices, 1 settle frame, 30 fps) | approaches | time-to-detect median ms | worst ms | missed | false alarms / scans (box beyond 2 m) | evidence age at detection, median ms | AbsRel box | AbsRel wall | depth maps/s | focus-dff compute ms | stacks missed |"
+        "| sweep (30 fps; lens settle = sweep settle) | approaches | time-to-detect median ms | worst ms | missed | false alarms / scans (box beyond 2 m) | evidence age at detection, median ms | first ≤ 1.2 m report − crossing, median ms | AbsRel box | AbsRel wall | depth maps/s | focus-dff compute ms | stacks missed |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     let mut results = Vec::new();
-    for mode in modes {
-        let r = run(mode, approaches)?;
+    for setup in &setups {
+        let r = run(setup, approaches)?;
         println!(
-            "| {mode} | {} | {:.0} | {:.0} | {} | {} / {} | {:.0} | {:.3} | {:.3} | {:.1} | {} | {} |",
+            "| {} | {} | {:.0} | {:.0} | {} | {} / {} | {:.0} | {:.0} | {:.3} | {:.3} | {:.1} | {} | {} |",
+            setup.name(),
             r.ttd_ms.len(),
             quantile(&r.ttd_ms, 0.5),
             quantile(&r.ttd_ms, 1.0),
@@ -392,6 +468,7 @@ fn bench() -> Result<()> {
             r.early,
             r.judged,
             quantile(&r.age_ms, 0.5),
+            quantile(&r.lead_ms, 0.5),
             r.box_abs_rel,
             r.wall_abs_rel,
             r.rate_hz,
