@@ -755,12 +755,7 @@ impl DepthFromFocus {
         let w = self.width;
         let (geom, noise_sum, far, step, half) =
             (pre.geom, pre.noise_sum, pre.far, pre.step, pre.half);
-        let alignment = self
-            .cfg
-            .alignment
-            .as_ref()
-            .filter(|_| pre.aligned)
-            .map(|a| (a.cy_px, a.scale.as_slice()));
+        let alignment = pre.alignment(&self.cfg);
         let cfg = &self.cfg;
         let (x0_all, fx_all) = (&self.align_x0, &self.align_fx);
         let chunk = STRIP_ROWS * w;
@@ -776,14 +771,16 @@ impl DepthFromFocus {
                 .map(|(((strip, depth), conf), peak)| {
                     arch.dispatch(StripPass {
                         strip: &mut *strip,
-                        stack,
-                        geom,
-                        measure: cfg.measure,
-                        half,
-                        step,
-                        alignment,
-                        x0_all,
-                        fx_all,
+                        inputs: SliceInputs {
+                            stack,
+                            geom,
+                            measure: cfg.measure,
+                            half,
+                            step,
+                            alignment,
+                            x0_all,
+                            fx_all,
+                        },
                     });
                     let pixels = (strip.r1 - strip.r0) * w;
                     finish_strip(
@@ -1016,6 +1013,13 @@ fn check_monotonic(controls: &[i32]) -> Result<(), DffError> {
 /// SIMD level (AVX2 + FMA where the CPU has it; the crate's baseline target is plain SSE2).
 struct StripPass<'a> {
     strip: &'a mut Strip,
+    inputs: SliceInputs<'a>,
+}
+
+/// What measuring one slice of a strip needs besides the strip: the stack, its geometry, the
+/// measure and the breathing alignment's tables.
+#[derive(Clone, Copy)]
+struct SliceInputs<'a> {
     stack: &'a FocalStack<'a>,
     geom: ImageGeom,
     measure: FocusMeasure,
@@ -1026,45 +1030,63 @@ struct StripPass<'a> {
     fx_all: &'a [f32],
 }
 
+impl SliceInputs<'_> {
+    /// Measures slice `s` for rows `[r0, r1)` into `sink`: in the slice's own geometry and
+    /// resampled into the reference grid where the alignment scales it, as it is elsewhere.
+    #[inline(always)]
+    fn measure(
+        &self,
+        s: usize,
+        rows: (usize, usize),
+        scratch: &mut StripScratch,
+        warp: &mut Vec<f32>,
+        sink: &mut impl RowSink,
+    ) {
+        let w = self.geom.width;
+        let slice = self.stack.slice_bytes(s);
+        match self.alignment {
+            Some((cy, scales)) if (scales[s] - 1.0).abs() > f32::EPSILON => warp_slice(
+                rows,
+                scratch,
+                warp,
+                slice,
+                self.geom,
+                self.measure,
+                self.half,
+                self.step,
+                (
+                    scales[s],
+                    cy,
+                    &self.x0_all[s * w..(s + 1) * w],
+                    &self.fx_all[s * w..(s + 1) * w],
+                ),
+                sink,
+            ),
+            _ => measure_strip(
+                slice,
+                self.geom,
+                self.measure,
+                self.half,
+                self.step,
+                rows.0,
+                rows.1,
+                scratch,
+                sink,
+            ),
+        }
+    }
+}
+
 impl pulp::WithSimd for StripPass<'_> {
     type Output = ();
 
     #[inline(always)]
     fn with_simd<S: pulp::Simd>(self, _simd: S) {
-        let w = self.geom.width;
-        for s in 0..self.stack.slices() {
-            match self.alignment {
-                Some((cy, scales)) if (scales[s] - 1.0).abs() > f32::EPSILON => {
-                    let rows = (self.strip.r0, self.strip.r1);
-                    let (mut state, scratch, warp) = self.strip.state_sink(w, s);
-                    warp_slice(
-                        rows,
-                        scratch,
-                        warp,
-                        self.stack.slice_bytes(s),
-                        self.geom,
-                        self.measure,
-                        self.half,
-                        self.step,
-                        (
-                            scales[s],
-                            cy,
-                            &self.x0_all[s * w..(s + 1) * w],
-                            &self.fx_all[s * w..(s + 1) * w],
-                        ),
-                        &mut state,
-                    );
-                }
-                _ => run_slice(
-                    self.strip,
-                    self.stack.slice_bytes(s),
-                    self.geom,
-                    self.measure,
-                    self.half,
-                    self.step,
-                    s,
-                ),
-            }
+        let w = self.inputs.geom.width;
+        for s in 0..self.inputs.stack.slices() {
+            let rows = (self.strip.r0, self.strip.r1);
+            let (mut state, scratch, warp) = self.strip.state_sink(w, s);
+            self.inputs.measure(s, rows, scratch, warp, &mut state);
         }
     }
 }
@@ -1141,38 +1163,6 @@ fn warp_slice(
         }
         sink.row(y, row);
     }
-}
-
-/// Folds slice `s` of the stack into the strip's running state.
-#[inline(always)]
-fn run_slice(
-    strip: &mut Strip,
-    slice: &[u8],
-    geom: ImageGeom,
-    measure: FocusMeasure,
-    half: usize,
-    step: usize,
-    s: usize,
-) {
-    let (r0, r1) = (strip.r0, strip.r1);
-    let (mut sink, scratch, _) = strip.state_sink(geom.width, s);
-    measure_strip(slice, geom, measure, half, step, r0, r1, scratch, &mut sink);
-}
-
-/// Measures rows `[r0, r1)` of one slice into `sink` (no alignment).
-#[inline(always)]
-#[expect(clippy::too_many_arguments, reason = "internal kernel entry")]
-fn run_slice_into(
-    (r0, r1): (usize, usize),
-    scratch: &mut StripScratch,
-    slice: &[u8],
-    geom: ImageGeom,
-    measure: FocusMeasure,
-    half: usize,
-    step: usize,
-    sink: &mut impl RowSink,
-) {
-    measure_strip(slice, geom, measure, half, step, r0, r1, scratch, sink);
 }
 
 /// Folds measure rows into the running per-pixel state.
@@ -1348,6 +1338,16 @@ struct Prologue {
     far: FarEnd,
     step: usize,
     half: usize,
+}
+
+impl Prologue {
+    /// The alignment to measure with: its principal row and per-slice scales, when aligning.
+    fn alignment(self, cfg: &DffParams) -> Option<(f32, &[f32])> {
+        cfg.alignment
+            .as_ref()
+            .filter(|_| self.aligned)
+            .map(|a| (a.cy_px, a.scale.as_slice()))
+    }
 }
 
 /// Per-stack inputs of [`finish_strip`].

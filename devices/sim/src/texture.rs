@@ -39,34 +39,7 @@ impl Texture {
     /// Samples at normalised coordinates `(u, v)` (`[0, 1]` spans the texture).
     #[must_use]
     pub fn sample(&self, u: f64, v: f64) -> [f32; 3] {
-        let x = u * self.width as f64 - 0.5;
-        let y = v * self.height as f64 - 0.5;
-        let (x0, fx) = (x.floor(), (x - x.floor()) as f32);
-        let (y0, fy) = (y.floor(), (y - y.floor()) as f32);
-        let idx = |xi: f64, yi: f64| -> usize {
-            let (w, h) = (
-                self.width.cast_signed() as i64,
-                self.height.cast_signed() as i64,
-            );
-            let (xi, yi) = (xi as i64, yi as i64);
-            let (xi, yi) = if self.wrap {
-                (xi.rem_euclid(w), yi.rem_euclid(h))
-            } else {
-                (xi.clamp(0, w - 1), yi.clamp(0, h - 1))
-            };
-            (yi * w + xi) as usize
-        };
-        let t00 = self.texels[idx(x0, y0)];
-        let t10 = self.texels[idx(x0 + 1.0, y0)];
-        let t01 = self.texels[idx(x0, y0 + 1.0)];
-        let t11 = self.texels[idx(x0 + 1.0, y0 + 1.0)];
-        let mut out = [0.0f32; 3];
-        for c in 0..3 {
-            let top = f32::from(t00[c]) + fx * (f32::from(t10[c]) - f32::from(t00[c]));
-            let bot = f32::from(t01[c]) + fx * (f32::from(t11[c]) - f32::from(t01[c]));
-            out[c] = (top + fy * (bot - top)) * (1.0 / 255.0);
-        }
-        out
+        self.sample_taps(self.axis_taps(u, true), self.axis_taps(v, false))
     }
 
     /// The bilinear taps of normalised coordinate `u` along one axis (`along_x`: the
@@ -88,8 +61,8 @@ impl Texture {
         (at(x0), at(x0 + 1.0), f)
     }
 
-    /// The bilinear sample at precomputed taps ([`Self::axis_taps`]): equal to
-    /// [`Self::sample`] at the coordinates they came from.
+    /// The bilinear sample at precomputed taps ([`Self::axis_taps`]): what [`Self::sample`]
+    /// returns at the coordinates they came from.
     pub(crate) fn sample_taps(
         &self,
         (x0, x1, fx): (usize, usize, f32),

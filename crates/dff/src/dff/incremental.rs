@@ -15,10 +15,9 @@ use pulp::WithSimd;
 use rayon::prelude::*;
 
 use super::{
-    finish_strip, run_slice_into, warp_slice, BufferSink, CurveState, DepthFromFocus, DffError,
-    DffStats, Finish, FocalStack, ImageGeom, PeakCache, Strip, STRIP_ROWS,
+    finish_strip, BufferSink, CurveState, DepthFromFocus, DffError, DffStats, Finish, FocalStack,
+    PeakCache, SliceInputs, Strip, STRIP_ROWS,
 };
-use crate::FocusMeasure;
 use focusd_core::format::SliceFormat;
 use focusd_core::optics::LensModel;
 
@@ -137,12 +136,7 @@ impl DepthFromFocus {
             return self.compute_all(stack, lens, out_depth_m, out_confidence);
         }
         let pre = self.prologue(stack, lens, out_depth_m.len(), out_confidence.len())?;
-        let alignment = self
-            .cfg
-            .alignment
-            .as_ref()
-            .filter(|_| pre.aligned)
-            .map(|a| (a.cy_px, a.scale.as_slice()));
+        let alignment = pre.alignment(&self.cfg);
         let key = PlanesKey {
             controls: stack.controls.to_vec(),
             lens: *lens,
@@ -176,14 +170,16 @@ impl DepthFromFocus {
                     let rescanned = arch.dispatch(ChangedPass {
                         strip: &mut *strip,
                         planes,
-                        stack,
-                        geom: pre.geom,
-                        measure: cfg.measure,
-                        half: pre.half,
-                        step: pre.step,
-                        alignment,
-                        x0_all,
-                        fx_all,
+                        inputs: SliceInputs {
+                            stack,
+                            geom: pre.geom,
+                            measure: cfg.measure,
+                            half: pre.half,
+                            step: pre.step,
+                            alignment,
+                            x0_all,
+                            fx_all,
+                        },
                         changed,
                         fresh,
                     });
@@ -266,14 +262,7 @@ fn touched(changed: &[bool], fresh: bool) -> (usize, Vec<bool>) {
 struct ChangedPass<'a> {
     strip: &'a mut Strip,
     planes: &'a mut StripPlanes,
-    stack: &'a FocalStack<'a>,
-    geom: ImageGeom,
-    measure: FocusMeasure,
-    half: usize,
-    step: usize,
-    alignment: Option<(f32, &'a [f32])>,
-    x0_all: &'a [u32],
-    fx_all: &'a [f32],
+    inputs: SliceInputs<'a>,
     changed: &'a [bool],
     fresh: bool,
 }
@@ -282,7 +271,7 @@ impl ChangedPass<'_> {
     /// Measures slice `s` of this strip into `out` (`rows × width`).
     #[inline(always)]
     fn measure_into(&mut self, s: usize, out: &mut Vec<f32>) {
-        let w = self.geom.width;
+        let w = self.inputs.geom.width;
         let (r0, r1) = (self.strip.r0, self.strip.r1);
         out.resize((r1 - r0) * w, 0.0);
         let mut sink = BufferSink {
@@ -290,35 +279,13 @@ impl ChangedPass<'_> {
             width: w,
             r0,
         };
-        match self.alignment {
-            Some((cy, scales)) if (scales[s] - 1.0).abs() > f32::EPSILON => warp_slice(
-                (r0, r1),
-                &mut self.strip.scratch,
-                &mut self.strip.warp,
-                self.stack.slice_bytes(s),
-                self.geom,
-                self.measure,
-                self.half,
-                self.step,
-                (
-                    scales[s],
-                    cy,
-                    &self.x0_all[s * w..(s + 1) * w],
-                    &self.fx_all[s * w..(s + 1) * w],
-                ),
-                &mut sink,
-            ),
-            _ => run_slice_into(
-                (r0, r1),
-                &mut self.strip.scratch,
-                self.stack.slice_bytes(s),
-                self.geom,
-                self.measure,
-                self.half,
-                self.step,
-                &mut sink,
-            ),
-        }
+        self.inputs.measure(
+            s,
+            (r0, r1),
+            &mut self.strip.scratch,
+            &mut self.strip.warp,
+            &mut sink,
+        );
     }
 }
 
@@ -328,8 +295,8 @@ impl WithSimd for ChangedPass<'_> {
 
     #[inline(always)]
     fn with_simd<S: pulp::Simd>(mut self, _simd: S) -> u64 {
-        let n = self.stack.slices();
-        let len = (self.strip.r1 - self.strip.r0) * self.geom.width;
+        let n = self.inputs.stack.slices();
+        let len = (self.strip.r1 - self.strip.r0) * self.inputs.geom.width;
         let mut planes = std::mem::take(&mut self.planes.planes);
         let mut incoming = std::mem::take(&mut self.planes.incoming);
         let mut rescanned = 0;
