@@ -56,12 +56,12 @@ use focusd_core::optics::LensModel;
 use rayon::prelude::*;
 
 use crate::measure::{measure_strip, ImageGeom, RowSink, StripScratch};
-
-mod incremental;
 use crate::noise::{
     estimate_sigma, median, noise_floor_ratio, noise_fluctuation, noise_response, pair_sigma,
     NoiseScratch,
 };
+
+mod incremental;
 pub use incremental::ChangedStats;
 use incremental::{PlanesKey, StripPlanes};
 
@@ -753,15 +753,12 @@ impl DepthFromFocus {
     ) -> Result<DffStats, DffError> {
         let pre = self.prologue(stack, lens, out_depth_m.len(), out_confidence.len())?;
         let w = self.width;
-        let (geom, noise_sum, far, step, half) =
-            (pre.geom, pre.noise_sum, pre.far, pre.step, pre.half);
-        let alignment = pre.alignment(&self.cfg);
         let cfg = &self.cfg;
-        let (x0_all, fx_all) = (&self.align_x0, &self.align_fx);
+        let inputs = SliceInputs::new(stack, &pre, cfg, &self.align_x0, &self.align_fx);
         let chunk = STRIP_ROWS * w;
         let strips = &mut self.strips;
         let arch = self.arch;
-        let finish = Finish::new(cfg, noise_sum, lens, far);
+        let finish = Finish::new(cfg, pre.noise_sum, lens, pre.far);
         let stats = self.pool.install(|| {
             strips
                 .par_iter_mut()
@@ -771,16 +768,7 @@ impl DepthFromFocus {
                 .map(|(((strip, depth), conf), peak)| {
                     arch.dispatch(StripPass {
                         strip: &mut *strip,
-                        inputs: SliceInputs {
-                            stack,
-                            geom,
-                            measure: cfg.measure,
-                            half,
-                            step,
-                            alignment,
-                            x0_all,
-                            fx_all,
-                        },
+                        inputs,
                     });
                     let pixels = (strip.r1 - strip.r0) * w;
                     finish_strip(
@@ -1030,7 +1018,28 @@ struct SliceInputs<'a> {
     fx_all: &'a [f32],
 }
 
-impl SliceInputs<'_> {
+impl<'a> SliceInputs<'a> {
+    /// The inputs of `stack` as [`DepthFromFocus::prologue`] prepared them (`align_x0`,
+    /// `align_fx`: the workspace's alignment tables).
+    fn new(
+        stack: &'a FocalStack<'a>,
+        pre: &Prologue,
+        cfg: &'a DffParams,
+        align_x0: &'a [u32],
+        align_fx: &'a [f32],
+    ) -> Self {
+        Self {
+            stack,
+            geom: pre.geom,
+            measure: cfg.measure,
+            half: pre.half,
+            step: pre.step,
+            alignment: pre.alignment(cfg),
+            x0_all: align_x0,
+            fx_all: align_fx,
+        }
+    }
+
     /// Measures slice `s` for rows `[r0, r1)` into `sink`: in the slice's own geometry and
     /// resampled into the reference grid where the alignment scales it, as it is elsewhere.
     #[inline(always)]

@@ -11,7 +11,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::clock::Pacer;
 use crate::moving::Movers;
-use crate::noise::{to_mean_u16, SensorNoise};
+use crate::noise::{blend_into, to_mean_u16, SensorNoise};
 use crate::render::{blur_margin_px, magnify, magnify_nearest, LayeredRenderer, View};
 use crate::rgbd::RgbdImage;
 use crate::scene::{Scene, FAR_WALL_DEPTH_M, OBJECT_MIN_DEPTH_M};
@@ -388,31 +388,30 @@ impl SimCamera {
     /// as for a static scene, and the objects are defocused for the lens position in between
     /// (one composite per frame instead of two).
     fn expose_moving(&mut self, target: &Arc<Vec<u16>>, settling: bool, out: &mut [u8]) {
-        let control = if settling {
-            let w = (self.frames_since_change + 1) as f32 / (self.cfg.settle_frames + 1) as f32;
+        let (control, blended) = if settling {
+            let w = self.settle_weight();
             let from = self.cached(self.from_control);
-            self.blend_scratch.clear();
-            self.blend_scratch.extend(
-                from.iter().zip(target.iter()).map(|(&x, &y)| {
-                    (f32::from(x) + w * (f32::from(y) - f32::from(x)) + 0.5) as u16
-                }),
-            );
+            blend_into(&from, target, w, &mut self.blend_scratch);
             let (a, b) = (f64::from(self.from_control), f64::from(self.control));
-            a + f64::from(w) * (b - a)
+            (a + f64::from(w) * (b - a), true)
         } else {
-            self.blend_scratch.clear();
-            self.blend_scratch.extend_from_slice(target);
-            f64::from(self.control)
+            (f64::from(self.control), false)
         };
         let mag = self.magnification(control);
         let truth_mag = self.magnification(f64::from(self.control));
         let t = self.scene_time_s;
+        let background: &[u16] = if blended { &self.blend_scratch } else { target };
         let Some(mv) = self.moving.as_mut() else {
             return;
         };
-        mv.composite(&self.renderer, &self.blend_scratch, control, t, mag);
+        mv.composite(&self.renderer, background, control, t, mag);
         self.noise.expose(&mv.target, out, &mut self.rng);
         mv.update_truth(&self.gt_depth_m, t, truth_mag);
+    }
+
+    /// The new focus state's weight in the frame while the lens settles.
+    fn settle_weight(&self) -> f32 {
+        (self.frames_since_change + 1) as f32 / (self.cfg.settle_frames + 1) as f32
     }
 
     fn update_ground_truth(&mut self) {
@@ -520,7 +519,7 @@ impl Camera for SimCamera {
             self.expose_moving(&target, settling, out);
         } else if settling {
             let from = self.cached(self.from_control);
-            let w = (self.frames_since_change + 1) as f32 / (self.cfg.settle_frames + 1) as f32;
+            let w = self.settle_weight();
             self.noise.expose_blend(
                 &from,
                 &target,

@@ -18,6 +18,8 @@ pub(crate) struct Movers {
     intrinsics: Intrinsics,
     margin: usize,
     work: CompositeScratch,
+    /// One layer per object, far to near at the last frame.
+    layers: Vec<MovingLayer>,
     /// The composited noise-free frame.
     pub(crate) target: Vec<u16>,
     /// Exact depth of the last frame, metres.
@@ -48,6 +50,7 @@ impl Movers {
             intrinsics,
             margin,
             work: CompositeScratch::default(),
+            layers: Vec::new(),
             target: Vec::new(),
             truth_m: Vec::new(),
         }
@@ -83,8 +86,8 @@ impl Movers {
     }
 
     /// The face's pixels in the renderer's padded grid, premultiplied by their coverage, as
-    /// far beyond the frame as a blur of radius `reach_px` brings them into it.
-    fn layer(&self, f: &Face, mag: f64, reach_px: f64) -> MovingLayer {
+    /// far beyond the frame as a blur of radius `reach_px` brings them into it, into `layer`.
+    fn rasterise(&self, f: &Face, mag: f64, reach_px: f64, layer: &mut MovingLayer) {
         let k = &self.intrinsics;
         let (fx, fy) = (k.fx * mag, k.fy * mag);
         let m = self.margin as f64;
@@ -147,7 +150,7 @@ impl Movers {
             o.size_m[1],
             false,
         );
-        let mut texels = Vec::with_capacity(cols.len() * rows.len());
+        layer.reset(f.depth_m);
         for (py, &(cy, dy2, ty)) in (y_lo..=y_hi).zip(&rows) {
             if cy <= 0.0 {
                 continue;
@@ -160,13 +163,9 @@ impl Movers {
                 let c = tex.sample_taps(tx, ty);
                 // The static scene's headlight shading, 0.7 + 0.3 · cos(incidence).
                 let shade = (0.7 + 0.3 / (1.0 + dx2 + dy2).sqrt()) as f32 * cov;
-                texels.push((
-                    (py * pw + px) as u32,
-                    [c[0] * shade, c[1] * shade, c[2] * shade, cov],
-                ));
+                layer.push(px, py, pw, [c[0] * shade, c[1] * shade, c[2] * shade, cov]);
             }
         }
-        MovingLayer::new(f.depth_m, pw, texels)
     }
 
     /// Composites every object at scene time `t_s` over `background` (the static scene's
@@ -180,18 +179,17 @@ impl Movers {
         mag: f64,
     ) {
         let lens = renderer.lens();
-        let layers: Vec<MovingLayer> = self
-            .faces(t_s, mag)
-            .iter()
-            .map(|f| {
-                let r = lens.blur_diameter_px_at_inverse_depth(1.0 / f.depth_m, control) / 2.0;
-                self.layer(f, mag, r)
-            })
-            .collect();
-        let out = &mut self.target;
-        out.clear();
-        out.extend_from_slice(background);
-        renderer.composite_over(&layers, control, out, &mut self.work);
+        let mut layers = std::mem::take(&mut self.layers);
+        let faces = self.faces(t_s, mag);
+        layers.resize_with(faces.len(), MovingLayer::default);
+        for (f, layer) in faces.iter().zip(&mut layers) {
+            let r = lens.blur_diameter_px_at_inverse_depth(1.0 / f.depth_m, control) / 2.0;
+            self.rasterise(f, mag, r, layer);
+        }
+        self.target.clear();
+        self.target.extend_from_slice(background);
+        renderer.composite_over(&layers, control, &mut self.target, &mut self.work);
+        self.layers = layers;
     }
 
     /// The exact depth at scene time `t_s` with magnification `mag`: the static scene's

@@ -106,13 +106,18 @@ impl SensorNoise {
         rng: &mut ChaCha8Rng,
         scratch: &mut Vec<u16>,
     ) {
-        scratch.clear();
-        scratch.extend(a.iter().zip(b).map(|(&x, &y)| {
-            let v = f32::from(x) + w * (f32::from(y) - f32::from(x));
-            (v + 0.5) as u16
-        }));
+        blend_into(a, b, w, scratch);
         self.expose(scratch, out, rng);
     }
+}
+
+/// `out = (1 - w) · a + w · b`, rounded: the noise-free frame of an unsettled lens.
+pub(crate) fn blend_into(a: &[u16], b: &[u16], w: f32, out: &mut Vec<u16>) {
+    out.clear();
+    out.extend(a.iter().zip(b).map(|(&x, &y)| {
+        let v = f32::from(x) + w * (f32::from(y) - f32::from(x));
+        (v + 0.5) as u16
+    }));
 }
 
 /// Converts a linear image in `[0, 1]` (1 = 255 DN) to the 1/256-DN `u16` cache format.

@@ -581,12 +581,6 @@ impl LayeredRenderer {
         }
     }
 
-    /// Frame margin, pixels, of this renderer's padded grid.
-    #[must_use]
-    pub fn margin(&self) -> usize {
-        self.margin
-    }
-
     /// Adds a blurred region `out` (origin `(ox, oy)`, `ow` wide) into `slab`; returns the
     /// part inside the image as `[x0, y0, x1, y1)`.
     fn deposit(
@@ -728,32 +722,45 @@ impl LayeredRenderer {
 }
 
 /// A moving object as one depth layer of premultiplied colour and coverage, in a
-/// [`LayeredRenderer`]'s padded grid, ready for [`LayeredRenderer::composite_over`].
+/// [`LayeredRenderer`]'s padded grid, ready for [`LayeredRenderer::composite_over`]. Its
+/// buffers are kept from frame to frame.
 #[derive(Debug, Clone)]
 pub(crate) struct MovingLayer(Layer);
 
-impl MovingLayer {
-    /// A layer at `depth_m` from `(padded pixel index, premultiplied RGBA)` pairs.
-    pub(crate) fn new(depth_m: f64, padded_width: usize, texels: Vec<(u32, [f32; 4])>) -> Self {
-        let mut bbox = [usize::MAX, usize::MAX, 0, 0];
-        let (mut pixels, mut colours) = (Vec::with_capacity(texels.len()), Vec::new());
-        for (p, c) in texels {
-            let (x, y) = (p as usize % padded_width, p as usize / padded_width);
-            bbox = [
-                bbox[0].min(x),
-                bbox[1].min(y),
-                bbox[2].max(x + 1),
-                bbox[3].max(y + 1),
-            ];
-            pixels.push(p);
-            colours.push(c);
-        }
+impl Default for MovingLayer {
+    fn default() -> Self {
         Self(Layer {
-            inverse_depth_per_m: 1.0 / depth_m,
-            bbox,
-            pixels,
-            colours,
+            inverse_depth_per_m: 0.0,
+            bbox: [usize::MAX, usize::MAX, 0, 0],
+            pixels: Vec::new(),
+            colours: Vec::new(),
         })
+    }
+}
+
+impl MovingLayer {
+    /// Empties the layer for a face at `depth_m`, keeping its buffers.
+    pub(crate) fn reset(&mut self, depth_m: f64) {
+        let l = &mut self.0;
+        l.inverse_depth_per_m = 1.0 / depth_m;
+        l.bbox = [usize::MAX, usize::MAX, 0, 0];
+        l.pixels.clear();
+        l.colours.clear();
+    }
+
+    /// Adds padded-grid pixel `(x, y)` of a grid `padded_width` wide with premultiplied RGBA
+    /// `c`.
+    #[inline]
+    pub(crate) fn push(&mut self, x: usize, y: usize, padded_width: usize, c: [f32; 4]) {
+        let l = &mut self.0;
+        l.bbox = [
+            l.bbox[0].min(x),
+            l.bbox[1].min(y),
+            l.bbox[2].max(x + 1),
+            l.bbox[3].max(y + 1),
+        ];
+        l.pixels.push((y * padded_width + x) as u32);
+        l.colours.push(c);
     }
 }
 

@@ -40,45 +40,51 @@ use focusd_core::geometry::Intrinsics;
 
 use crate::scene::{Plane, Scene};
 use crate::texture::{Texture, TextureKind};
-use crate::SimError;
 
 /// Nearest depth (m) a moving object's centre may reach.
 pub const MIN_OBJECT_DEPTH_M: f64 = 0.1;
 
-/// What stands still behind the moving objects.
-#[derive(Debug, Clone, PartialEq)]
+/// What stands still behind the moving objects (`[background]`, chosen by `kind`).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case", tag = "kind")]
 pub enum Background {
     /// One textured fronto-parallel wall filling the view.
     Wall {
         /// Its distance, metres.
+        #[serde(rename = "depth-m")]
         depth_m: f64,
         /// Its texture.
+        #[serde(default = "fractal")]
         texture: TextureKind,
     },
     /// The seeded procedural scene of [`crate::SceneKind::Planes`].
     Procedural,
 }
 
-/// An object that moves in a straight line at constant velocity.
-#[derive(Debug, Clone, PartialEq)]
+/// An object that moves in a straight line at constant velocity (one `[[objects]]`).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
 pub struct MovingObject {
     /// Its name in messages.
     pub name: String,
     /// Width and height of its camera-facing side, metres.
     pub size_m: [f64; 2],
     /// Texture of that side.
+    #[serde(default = "fractal")]
     pub texture: TextureKind,
     /// Centre when the motion starts, webcam frame, metres.
     pub start_m: [f64; 3],
     /// Velocity, webcam frame, metres per second.
     pub velocity_m_per_s: [f64; 3],
     /// Scene time the motion starts, seconds (within each repetition).
+    #[serde(default)]
     pub start_s: f64,
-    /// How long it moves, seconds; `None`: until the repetition ends (or forever).
+    /// How long it moves, seconds; `None`: it does not move.
     pub duration_s: Option<f64>,
     /// The motion restarts every this many seconds; `None`: it runs once.
     pub repeat_every_s: Option<f64>,
     /// Each repetition's start is delayed by a seeded uniform draw in `[0, start_jitter_s]`.
+    #[serde(default)]
     pub start_jitter_s: f64,
 }
 
@@ -89,75 +95,25 @@ pub struct Scenario {
     pub description: String,
     /// The static part.
     pub background: Background,
-    /// The moving part, drawn in this order (later ones over earlier ones).
+    /// The moving part, drawn far to near at every frame.
     pub objects: Vec<MovingObject>,
     /// Seed of the start jitter (the rig's seed).
     pub seed: u64,
 }
 
-#[derive(Debug, Clone, Copy, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-enum TextureName {
-    Fractal,
-    DeadLeaves,
-    Stripes,
-    Checker,
-    Flat,
-}
-
-impl From<TextureName> for TextureKind {
-    fn from(t: TextureName) -> Self {
-        match t {
-            TextureName::Fractal => Self::Fractal,
-            TextureName::DeadLeaves => Self::DeadLeaves,
-            TextureName::Stripes => Self::Stripes,
-            TextureName::Checker => Self::Checker,
-            TextureName::Flat => Self::Flat,
-        }
-    }
-}
-
+/// The file: a scenario without the seed.
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields, rename_all = "kebab-case")]
 struct File {
     #[serde(default)]
     description: String,
-    background: BackgroundFile,
+    background: Background,
     #[serde(default)]
-    objects: Vec<ObjectFile>,
+    objects: Vec<MovingObject>,
 }
 
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields, rename_all = "kebab-case", tag = "kind")]
-enum BackgroundFile {
-    Wall {
-        #[serde(rename = "depth-m")]
-        depth_m: f64,
-        #[serde(default = "fractal")]
-        texture: TextureName,
-    },
-    Procedural,
-}
-
-fn fractal() -> TextureName {
-    TextureName::Fractal
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields, rename_all = "kebab-case")]
-struct ObjectFile {
-    name: String,
-    size_m: [f64; 2],
-    #[serde(default = "fractal")]
-    texture: TextureName,
-    start_m: [f64; 3],
-    velocity_m_per_s: [f64; 3],
-    #[serde(default)]
-    start_s: f64,
-    duration_s: Option<f64>,
-    repeat_every_s: Option<f64>,
-    #[serde(default)]
-    start_jitter_s: f64,
+fn fractal() -> TextureKind {
+    TextureKind::Fractal
 }
 
 /// Why a scenario cannot be used.
@@ -187,12 +143,6 @@ pub enum ScenarioError {
         /// What is wrong and what is accepted.
         what: String,
     },
-}
-
-impl From<ScenarioError> for SimError {
-    fn from(e: ScenarioError) -> Self {
-        SimError::InvalidConfig(e.to_string())
-    }
 }
 
 impl Scenario {
@@ -228,32 +178,10 @@ impl Scenario {
             path: path.clone(),
             reason: e.to_string(),
         })?;
-        let background = match file.background {
-            BackgroundFile::Wall { depth_m, texture } => Background::Wall {
-                depth_m,
-                texture: texture.into(),
-            },
-            BackgroundFile::Procedural => Background::Procedural,
-        };
-        let objects = file
-            .objects
-            .into_iter()
-            .map(|o| MovingObject {
-                name: o.name,
-                size_m: o.size_m,
-                texture: o.texture.into(),
-                start_m: o.start_m,
-                velocity_m_per_s: o.velocity_m_per_s,
-                start_s: o.start_s,
-                duration_s: o.duration_s,
-                repeat_every_s: o.repeat_every_s,
-                start_jitter_s: o.start_jitter_s,
-            })
-            .collect();
         let s = Self {
             description: file.description,
-            background,
-            objects,
+            background: file.background,
+            objects: file.objects,
             seed,
         };
         s.validate()
@@ -399,9 +327,17 @@ impl MovingObject {
     /// Where the motion ends (its centre after `duration_s`).
     #[must_use]
     pub fn end_m(&self) -> [f64; 3] {
-        let d = self.duration_s.unwrap_or(0.0);
+        self.moved_for(self.duration_s.unwrap_or(0.0))
+    }
+
+    /// The centre after moving for `tau_s` seconds from `start_m`.
+    fn moved_for(&self, tau_s: f64) -> [f64; 3] {
         let (p, v) = (self.start_m, self.velocity_m_per_s);
-        [p[0] + v[0] * d, p[1] + v[1] * d, p[2] + v[2] * d]
+        [
+            p[0] + v[0] * tau_s,
+            p[1] + v[1] * tau_s,
+            p[2] + v[2] * tau_s,
+        ]
     }
 
     /// The delay of repetition `k` (seeded by `seed`, the object's index and `k`).
@@ -430,8 +366,7 @@ impl MovingObject {
         };
         let tau =
             (t_s - self.motion_start_s(seed, index, k)).clamp(0.0, self.duration_s.unwrap_or(0.0));
-        let (p, v) = (self.start_m, self.velocity_m_per_s);
-        [p[0] + v[0] * tau, p[1] + v[1] * tau, p[2] + v[2] * tau]
+        self.moved_for(tau)
     }
 
     /// Every scene time before `until_s` at which the centre's depth comes down through

@@ -7,8 +7,9 @@
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-/// Which generator made a texture.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// Which generator made a texture (kebab-case in scenario files: `dead-leaves`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
 pub enum TextureKind {
     /// Sum of value-noise octaves of equal amplitude: equal contrast per octave, the 1/f
     /// amplitude spectrum of natural images (Field 1987).

@@ -29,6 +29,8 @@ pub(super) struct StripPlanes {
     planes: Vec<f32>,
     incoming: Vec<f32>,
     peaks: Vec<PeakCache>,
+    /// Pixels whose curve is to be scanned again.
+    rescans: Vec<usize>,
 }
 
 /// A strip's curve summaries read from its planes (for [`finish_strip`]).
@@ -136,14 +138,14 @@ impl DepthFromFocus {
             return self.compute_all(stack, lens, out_depth_m, out_confidence);
         }
         let pre = self.prologue(stack, lens, out_depth_m.len(), out_confidence.len())?;
-        let alignment = pre.alignment(&self.cfg);
+        let inputs = SliceInputs::new(stack, &pre, &self.cfg, &self.align_x0, &self.align_fx);
         let key = PlanesKey {
             controls: stack.controls.to_vec(),
             lens: *lens,
             format: stack.format,
             row_stride_bytes: stack.row_stride_bytes,
             step: pre.step,
-            alignment: alignment.map(|(_, s)| s.to_vec()),
+            alignment: inputs.alignment.map(|(_, s)| s.to_vec()),
         };
         let fresh = self.planes_key.as_ref() != Some(&key);
         if fresh {
@@ -154,7 +156,6 @@ impl DepthFromFocus {
         let w = self.width;
         let last = u32::try_from(n - 1).unwrap_or(u32::MAX);
         let cfg = &self.cfg;
-        let (x0_all, fx_all) = (&self.align_x0, &self.align_fx);
         let chunk = STRIP_ROWS * w;
         let arch = self.arch;
         let finish = Finish::new(cfg, pre.noise_sum, lens, pre.far);
@@ -170,16 +171,7 @@ impl DepthFromFocus {
                     let rescanned = arch.dispatch(ChangedPass {
                         strip: &mut *strip,
                         planes,
-                        inputs: SliceInputs {
-                            stack,
-                            geom: pre.geom,
-                            measure: cfg.measure,
-                            half: pre.half,
-                            step: pre.step,
-                            alignment,
-                            x0_all,
-                            fx_all,
-                        },
+                        inputs,
                         changed,
                         fresh,
                     });
@@ -270,15 +262,10 @@ struct ChangedPass<'a> {
 impl ChangedPass<'_> {
     /// Measures slice `s` of this strip into `out` (`rows × width`).
     #[inline(always)]
-    fn measure_into(&mut self, s: usize, out: &mut Vec<f32>) {
+    fn measure_into(&mut self, s: usize, out: &mut [f32]) {
         let w = self.inputs.geom.width;
         let (r0, r1) = (self.strip.r0, self.strip.r1);
-        out.resize((r1 - r0) * w, 0.0);
-        let mut sink = BufferSink {
-            out: &mut out[..],
-            width: w,
-            r0,
-        };
+        let mut sink = BufferSink { out, width: w, r0 };
         self.inputs.measure(
             s,
             (r0, r1),
@@ -299,49 +286,50 @@ impl WithSimd for ChangedPass<'_> {
         let len = (self.strip.r1 - self.strip.r0) * self.inputs.geom.width;
         let mut planes = std::mem::take(&mut self.planes.planes);
         let mut incoming = std::mem::take(&mut self.planes.incoming);
+        let mut rescans = std::mem::take(&mut self.planes.rescans);
         let mut rescanned = 0;
         if self.fresh {
             planes.resize(n * len, 0.0);
-            for s in 0..n {
-                self.measure_into(s, &mut incoming);
-                planes[s * len..(s + 1) * len].copy_from_slice(&incoming);
+            for (s, plane) in planes.chunks_exact_mut(len).enumerate() {
+                self.measure_into(s, plane);
             }
             fold_all(self.strip, &planes, n, len);
         } else {
+            incoming.resize(len, 0.0);
             for s in (0..n).filter(|&s| self.changed[s]) {
                 self.measure_into(s, &mut incoming);
-                rescanned += replace_slice(self.strip, &mut planes, n, len, s, &incoming);
+                let update = (s, incoming.as_slice());
+                rescanned += replace_slice(self.strip, &mut planes, n, update, &mut rescans);
             }
-            if self.changed[0] {
-                exact_sums(self.strip, &planes, n, len);
-            }
+        }
+        if self.fresh || self.changed[0] {
+            exact_sums(self.strip, &planes, n, len);
         }
         self.planes.planes = planes;
         self.planes.incoming = incoming;
+        self.planes.rescans = rescans;
         rescanned
     }
 }
 
-/// The running state from every plane, in slice order: what the full pass computes.
+/// Every pixel's best slice from the planes, the first maximum winning as in the full pass
+/// (the sums are [`exact_sums`]').
 #[inline(always)]
 fn fold_all(strip: &mut Strip, planes: &[f32], n: usize, len: usize) {
     strip.best[..len].copy_from_slice(&planes[..len]);
     strip.best_idx[..len].fill(0);
-    strip.sum[..len].copy_from_slice(&planes[..len]);
     for s in 1..n {
         let row = &planes[s * len..(s + 1) * len];
         let s32 = u32::try_from(s).unwrap_or(u32::MAX);
-        for (((b, i), sum), &f) in strip.best[..len]
+        for ((b, i), &f) in strip.best[..len]
             .iter_mut()
             .zip(&mut strip.best_idx[..len])
-            .zip(&mut strip.sum[..len])
             .zip(row)
         {
             if f > *b {
                 *b = f;
                 *i = s32;
             }
-            *sum += f;
         }
     }
 }
@@ -360,19 +348,19 @@ fn exact_sums(strip: &mut Strip, planes: &[f32], n: usize, len: usize) {
     }
 }
 
-/// Puts slice `s`'s new measure into its plane and updates best, index and sum; returns the
-/// pixels whose curve was scanned again.
+/// Puts slice `s`'s new measure (`incoming`) into its plane and updates best, index and
+/// sum; returns the pixels whose curve was scanned again (`rescans`: their scratch).
 #[inline(always)]
 fn replace_slice(
     strip: &mut Strip,
     planes: &mut [f32],
     n: usize,
-    len: usize,
-    s: usize,
-    incoming: &[f32],
+    (s, incoming): (usize, &[f32]),
+    rescans: &mut Vec<usize>,
 ) -> u64 {
+    let len = incoming.len();
     let s32 = u32::try_from(s).unwrap_or(u32::MAX);
-    let mut rescans = Vec::new();
+    rescans.clear();
     {
         let plane = &mut planes[s * len..(s + 1) * len];
         for (p, ((((old, &new), b), i), sum)) in plane
@@ -399,7 +387,7 @@ fn replace_slice(
             *old = new;
         }
     }
-    for &p in &rescans {
+    for &p in rescans.iter() {
         let (mut best, mut idx) = (planes[p], 0u32);
         for k in 1..n {
             let f = planes[k * len + p];
