@@ -34,7 +34,7 @@ use focusd_node::ipc::create_node;
 use focusd_node::{DepthSubscriber, Next, ObstacleSubscriber, StackSubscriber};
 use focusd_shm_schema::{DepthView, ServiceNames};
 use focusd_sim::Scenario;
-use focusd_test_support::{Proc, TestEnv};
+use focusd_test_support::{quantile, Proc, TestEnv};
 
 const SEED: u64 = 11;
 const FPS: f64 = 30.0;
@@ -49,19 +49,6 @@ fn repo() -> PathBuf {
 
 fn scenario_path() -> PathBuf {
     repo().join("devices/sim/scenarios/approach.toml")
-}
-
-fn quantile(v: &[f64], q: f64) -> f64 {
-    let mut v = v.to_vec();
-    v.sort_by(f64::total_cmp);
-    #[expect(
-        clippy::cast_possible_truncation,
-        clippy::cast_sign_loss,
-        clippy::cast_precision_loss,
-        reason = "an index into a short list"
-    )]
-    let i = ((v.len() as f64 - 1.0) * q).round() as usize;
-    v.get(i).copied().unwrap_or(f64::NAN)
 }
 
 /// What the watcher saw.
@@ -457,18 +444,18 @@ fn bench() -> Result<()> {
     println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     let mut results = Vec::new();
     for setup in &setups {
-        let r = run(setup, approaches)?;
+        let mut r = run(setup, approaches)?;
         println!(
             "| {} | {} | {:.0} | {:.0} | {} | {} / {} | {:.0} | {:.0} | {:.3} | {:.3} | {:.1} | {} | {} |",
             setup.name(),
             r.ttd_ms.len(),
-            quantile(&r.ttd_ms, 0.5),
-            quantile(&r.ttd_ms, 1.0),
+            quantile(&mut r.ttd_ms, 0.5),
+            quantile(&mut r.ttd_ms, 1.0),
             r.missed,
             r.early,
             r.judged,
-            quantile(&r.age_ms, 0.5),
-            quantile(&r.lead_ms, 0.5),
+            quantile(&mut r.age_ms, 0.5),
+            quantile(&mut r.lead_ms, 0.5),
             r.box_abs_rel,
             r.wall_abs_rel,
             r.rate_hz,
@@ -478,8 +465,8 @@ fn bench() -> Result<()> {
         results.push(r);
     }
     let (base, fast) = (
-        quantile(&results[0].ttd_ms, 0.5),
-        quantile(&results[1].ttd_ms, 0.5),
+        quantile(&mut results[0].ttd_ms, 0.5),
+        quantile(&mut results[1].ttd_ms, 0.5),
     );
     println!(
         "\nrolling / sweep median time-to-detect: {:.2} (goal ≤ 0.4; and ≤ 300 ms)",

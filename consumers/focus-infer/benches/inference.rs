@@ -22,6 +22,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, ensure, Context, Result};
 use focus_infer::preprocess::Preprocess;
 use focus_infer::runtime::{Model, Runtime};
+use focusd_test_support::quantile;
 
 const TIMED: usize = 60;
 const WARMUP: usize = 10;
@@ -54,18 +55,6 @@ for line in sys.stdin:
 
 fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
-fn quantile(v: &mut [f64], q: f64) -> f64 {
-    v.sort_by(f64::total_cmp);
-    #[expect(
-        clippy::cast_precision_loss,
-        clippy::cast_possible_truncation,
-        clippy::cast_sign_loss,
-        reason = "an index into a short list"
-    )]
-    let i = ((v.len() - 1) as f64 * q).round() as usize;
-    v[i]
 }
 
 /// A textured stack: every slice a different blur-free pattern (the cost does not depend on

@@ -29,22 +29,10 @@ use focusd_core::clock::{monotonic_nanos, RealtimeOffset};
 use focusd_node::ipc::create_node;
 use focusd_node::DepthSubscriber;
 use focusd_shm_schema::ServiceNames;
-use focusd_test_support::{ros2_events, NetNamespace, Proc, Ros2Topics, TestEnv};
+use focusd_test_support::{quantile, ros2_events, NetNamespace, Proc, Ros2Topics, TestEnv};
 
 const MAPS: usize = 60;
 const DOMAIN: u16 = 43;
-
-fn quantile(v: &mut [f64], q: f64) -> f64 {
-    v.sort_by(f64::total_cmp);
-    #[expect(
-        clippy::cast_possible_truncation,
-        clippy::cast_sign_loss,
-        clippy::cast_precision_loss,
-        reason = "an index into a short list"
-    )]
-    let i = ((v.len() as f64 - 1.0) * q).round() as usize;
-    v.get(i).copied().unwrap_or(f64::NAN)
-}
 
 /// Per depth map seen here: its sweep middle on the wall clock → (published, received here).
 type Seen = HashMap<i128, (u64, u64)>;

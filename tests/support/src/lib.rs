@@ -577,3 +577,18 @@ pub fn training_script(python: &Path, script: &str, args: &[&std::ffi::OsStr]) -
     );
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
+
+/// The `q` quantile (0 = smallest, 1 = largest, nearest rank) of `v`, sorting it in place;
+/// NaN when empty. The benchmarks' one definition of their medians and tails.
+#[must_use]
+pub fn quantile(v: &mut [f64], q: f64) -> f64 {
+    v.sort_by(f64::total_cmp);
+    #[expect(
+        clippy::cast_possible_truncation,
+        clippy::cast_sign_loss,
+        clippy::cast_precision_loss,
+        reason = "an index into a short list"
+    )]
+    let i = ((v.len() as f64 - 1.0) * q.clamp(0.0, 1.0)).round() as usize;
+    v.get(i).copied().unwrap_or(f64::NAN)
+}
