@@ -1,8 +1,10 @@
 #!/bin/bash
 # Boots the stock Debian kernel under qemu (TCG) with a tiny busybox initramfs, loads the
-# vivid V4L2 test driver as one webcam and runs a guest program (the project's backend)
-# against it. The guest's stdout comes back on the serial console; lines starting with
-# "VIVID " are the results the host test checks.
+# vivid V4L2 test driver as one webcam (or, with FOCUSD_GUEST_MODULES=uvc, the USB/IP host
+# controller vhci-hcd and uvcvideo, for the emulated UVC camera the guest program plugs in
+# itself) and runs a guest program (the project's backend) against it. The guest's stdout
+# comes back on the serial console; lines starting with "VIVID " are the results the host
+# test checks.
 #
 # usage: run-vivid.sh --check                    exit 0 when everything needed is here,
 #                                                77 (and why on stderr) when not
@@ -14,6 +16,12 @@
 #        FOCUSD_VIVID_WORK   work directory for the initramfs and the log (default: mktemp)
 #        QEMU_TIMEOUT        seconds before qemu is killed (default 300)
 #        VIVID_OPTS          vivid module options (default: one webcam input)
+#        FOCUSD_GUEST_MODULES
+#                            vivid (default): vivid and what it needs, loaded with
+#                            VIVID_OPTS, the guest waits for /dev/video0;
+#                            uvc: vhci-hcd and uvcvideo and what they need, no video device
+#                            until the guest program attaches one (--check exits 77 naming
+#                            the module when the kernel lacks one)
 #        FOCUSD_VIVID_EXTRA_BINS
 #                            space-separated executables (paths without spaces) the guest
 #                            program needs besides itself: each one is copied to
@@ -23,6 +31,14 @@ set -euo pipefail
 
 CACHE=${FOCUSD_VIVID_CACHE:-/var/cache/focusd-vivid}
 VIVID_OPTS=${VIVID_OPTS:-"n_devs=1 node_types=0x1 num_inputs=1 input_types=0x0"}
+MODULE_SET=${FOCUSD_GUEST_MODULES:-vivid}
+case "$MODULE_SET" in
+  vivid) ORDER=order ;;
+  uvc) ORDER=uvc.order ;;
+  *) echo "run-vivid: FOCUSD_GUEST_MODULES=$MODULE_SET is neither vivid nor uvc" >&2; exit 1 ;;
+esac
+# The emulated UVC camera: USB/IP's virtual host controller and the UVC driver.
+UVC_MODULES="vhci-hcd uvcvideo"
 
 skip() { echo "run-vivid: $*" >&2; exit 77; }
 die() { echo "run-vivid: $*" >&2; exit 1; }
@@ -48,7 +64,11 @@ kernel_version() {
   ls -1 "$CACHE" 2>/dev/null | grep -E '^[0-9]' | sort -V | tail -1 || true
 }
 
-cached() { [ -s "$CACHE/$1/vmlinux" ] && [ -s "$CACHE/$1/modules/order" ]; }
+# A cache is complete once it knows both module sets (uvc.missing: why the kernel has none).
+cached() {
+  [ -s "$CACHE/$1/vmlinux" ] && [ -s "$CACHE/$1/modules/order" ] \
+    && { [ -s "$CACHE/$1/modules/uvc.order" ] || [ -s "$CACHE/$1/modules/uvc.missing" ]; }
+}
 
 can_fetch() {
   command -v apt-get >/dev/null && command -v dpkg >/dev/null && command -v depmod >/dev/null \
@@ -56,7 +76,8 @@ can_fetch() {
 }
 
 # Downloads the kernel package and keeps only what the guest needs: the ELF vmlinux (PVH
-# entry: boots without in-guest decompression) and vivid's modules in load order.
+# entry: boots without in-guest decompression), vivid's modules in load order (order) and
+# those of the UVC set (uvc.order; uvc.missing names a module the kernel lacks).
 fetch_kernel() {
   local kver=$1 tmp pkg img off m
   mkdir -p "$CACHE"
@@ -80,6 +101,18 @@ fetch_kernel() {
     basename "$m" >> "$tmp/out/modules/order"
   done
   grep -q '^vivid.ko' "$tmp/out/modules/order" || die "vivid.ko is not in $pkg"
+  : > "$tmp/out/modules/uvc.order"
+  for name in $UVC_MODULES; do
+    if ! deps=$(modprobe -d "$tmp/root" -S "$kver" --show-depends "$name" 2>/dev/null); then
+      echo "kernel $kver has no module $name" > "$tmp/out/modules/uvc.missing"
+      rm -f "$tmp/out/modules/uvc.order"
+      break
+    fi
+    for m in $(echo "$deps" | awk '$1=="insmod"{print $2}'); do
+      [ -e "$tmp/out/modules/$(basename "$m")" ] || cp "$m" "$tmp/out/modules/"
+      grep -qx "$(basename "$m")" "$tmp/out/modules/uvc.order" || basename "$m" >> "$tmp/out/modules/uvc.order"
+    done
+  done
   mv "$tmp/vmlinux" "$tmp/out/vmlinux"
   rm -rf "${CACHE:?}/$kver"
   mv "$tmp/out" "$CACHE/$kver"
@@ -92,6 +125,9 @@ if [ -z "$KVER" ]; then
 fi
 if ! cached "$KVER" && ! can_fetch; then
   skip "kernel $KVER is not cached in $CACHE and apt-get/dpkg/depmod/xz are missing to fetch it"
+fi
+if [ "$MODULE_SET" = uvc ] && cached "$KVER" && [ -s "$CACHE/$KVER/modules/uvc.missing" ]; then
+  skip "$(cat "$CACHE/$KVER/modules/uvc.missing"): the emulated UVC camera needs $UVC_MODULES"
 fi
 if [ "${1:-}" = --check ]; then
   exit 0
@@ -106,6 +142,9 @@ for b in "${EXTRA_BINS[@]}"; do
 done
 cached "$KVER" || fetch_kernel "$KVER"
 K=$CACHE/$KVER
+if [ "$MODULE_SET" = uvc ] && [ -s "$K/modules/uvc.missing" ]; then
+  skip "$(cat "$K/modules/uvc.missing"): the emulated UVC camera needs $UVC_MODULES"
+fi
 
 # --- initramfs -----------------------------------------------------------------------------
 W=${FOCUSD_VIVID_WORK:-$(mktemp -d /tmp/focusd-vivid-XXXXXX)}
@@ -132,7 +171,8 @@ if [ ${#EXTRA_BINS[@]} -gt 0 ]; then
     copy_libs "$b"
   done
 fi
-cp "$K"/modules/*.ko "$K/modules/order" "$R/mod/"
+for m in $(cat "$K/modules/$ORDER"); do cp "$K/modules/$m" "$R/mod/"; done
+cp "$K/modules/$ORDER" "$R/mod/order"
 
 GUEST_ARGS=""
 for a in "$@"; do GUEST_ARGS="$GUEST_ARGS '$a'"; done
@@ -144,12 +184,15 @@ mount -t proc proc /proc
 mount -t sysfs sys /sys
 mount -t devtmpfs dev /dev
 mount -t tmpfs tmp /tmp
+ip link set lo up 2>/dev/null || ifconfig lo 127.0.0.1 up
 echo "VIVID info kernel=\$(uname -r) up_s=\$(cut -d' ' -f1 /proc/uptime)"
 for m in \$(cat /mod/order); do
   if [ "\$m" = vivid.ko ]; then insmod /mod/\$m $VIVID_OPTS; else insmod /mod/\$m; fi \
     || echo "VIVID info insmod_failed=\$m"
 done
-i=0; while [ ! -e /dev/video0 ] && [ \$i -lt 50 ]; do sleep 0.1; i=\$((i+1)); done
+if [ "$MODULE_SET" = vivid ]; then
+  i=0; while [ ! -e /dev/video0 ] && [ \$i -lt 50 ]; do sleep 0.1; i=\$((i+1)); done
+fi
 /bin/guest /dev/video0 $GUEST_ARGS
 echo "VIVID info guest_rc=\$? up_s=\$(cut -d' ' -f1 /proc/uptime)"
 poweroff -f

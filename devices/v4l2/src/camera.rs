@@ -11,7 +11,7 @@ use crate::config::{DeviceSelector, V4l2Config};
 use crate::controls::{self, ControlDesc, ControlError, ControlState, SweepControl};
 use crate::convert::{self, YuvColorimetry};
 use crate::select::{self, FormatOffer, Interval, IntervalRange, Selection, SizeOffer, SizeRange};
-use crate::seq::{frame_start_nanos, SequenceTracker};
+use crate::seq::{frame_start_nanos, SequenceTracker, StampRule};
 use crate::sys::{self, FdControls, MmapQueue};
 use focusd_core::format::CaptureFormat;
 
@@ -47,6 +47,7 @@ struct Opened {
     bytes_per_line: usize,
     colorimetry: YuvColorimetry,
     interval_nanos: u64,
+    stamp_rule: StampRule,
     description: String,
 }
 
@@ -67,8 +68,8 @@ impl std::fmt::Debug for V4l2Camera {
 /// and exposure manual. Every control changed is restored by [`V4l2Camera::close`] or drop.
 ///
 /// Stale frames: [`FrameMeta::timestamp_nanos`] is the frame's start on `CLOCK_MONOTONIC`
-/// (end-of-frame buffer stamps are moved back one frame interval, see
-/// [`crate::seq::frame_start_nanos`]), the same clock as
+/// (end-of-frame buffer stamps are moved back one frame interval, `uvcvideo`'s first-packet
+/// stamps by the exposure time, see [`crate::seq::frame_start_nanos`]), the same clock as
 /// [`V4l2Camera::last_control_change_nanos`] and [`focusd_core::clock::monotonic_nanos`]; a frame whose
 /// timestamp is earlier than the last change was (at least partly) captured before it.
 pub struct V4l2Camera {
@@ -139,6 +140,22 @@ impl V4l2Camera {
     #[must_use]
     pub fn device_path(&self) -> Option<&Path> {
         self.opened.as_ref().map(|o| o.path.as_path())
+    }
+
+    /// How the open driver's buffer stamps are turned into exposure starts.
+    #[must_use]
+    pub fn stamp_rule(&self) -> Option<StampRule> {
+        self.opened.as_ref().map(|o| o.stamp_rule)
+    }
+
+    /// How far the last open's frame starts lie before the driver's buffer stamps (for
+    /// start-of-exposure flagged buffers, as `uvcvideo` flags its own).
+    #[must_use]
+    pub fn stamp_lead_nanos(&self) -> Option<u64> {
+        self.opened.as_ref().map(|o| {
+            o.stamp_rule
+                .lead_nanos(crate::seq::TSTAMP_SRC_SOE, o.interval_nanos)
+        })
     }
 
     /// The negotiated format.
@@ -261,6 +278,8 @@ impl V4l2Camera {
                 .map_err(|e| control_error(&e))?;
         }
         self.exposure_micros = exposure_micros(&descs, &mut io);
+        let stamp_rule =
+            StampRule::for_driver(&caps.driver, self.exposure_micros, uvc_hw_timestamps());
 
         let description = format!("{} {} at {} ({shown})", caps.driver, caps.card, caps.bus);
         self.info = CameraInfo {
@@ -285,6 +304,7 @@ impl V4l2Camera {
             colorimetry,
             interval_nanos: u64::from(got.numerator) * 1_000_000_000
                 / u64::from(got.denominator.max(1)),
+            stamp_rule,
             description,
         });
         Ok(())
@@ -352,6 +372,13 @@ fn negotiate(
     }
 
     Ok((selection, set, colorimetry, got))
+}
+
+/// Whether `uvcvideo` converts the camera's own clock into buffer stamps (its
+/// `hwtimestamps` parameter); off when the module or the parameter is absent.
+fn uvc_hw_timestamps() -> bool {
+    std::fs::read_to_string("/sys/module/uvcvideo/parameters/hwtimestamps")
+        .is_ok_and(|v| matches!(v.trim(), "1" | "Y" | "y"))
 }
 
 fn exposure_micros(descs: &[ControlDesc], io: &mut FdControls) -> u32 {
@@ -504,8 +531,12 @@ impl Camera for V4l2Camera {
                 buffer.flags & sys::BUF_FLAG_TIMESTAMP_MASK
             )));
         }
-        let start_nanos =
-            frame_start_nanos(buffer.timestamp_nanos, buffer.flags, opened.interval_nanos);
+        let start_nanos = frame_start_nanos(
+            buffer.timestamp_nanos,
+            buffer.flags,
+            opened.interval_nanos,
+            opened.stamp_rule,
+        );
         let mut corrupt = buffer.flags & sys::BUF_FLAG_ERROR != 0;
         // A frame that started before the last control change is stale: it is reported so and
         // not converted (`out` keeps what it held). This is the only place the rule lives.

@@ -1,0 +1,618 @@
+//! Guest side of the emulated-UVC harness: plugs `focusd-uvc-camera` into the guest's
+//! `vhci-hcd`, lets the kernel's `uvcvideo` bind it, and drives the real backend against it.
+//! Prints one line per check, `VIVID check=<name> ok=<0|1> key=value ...`, then `VIVID done`.
+//!
+//! usage: `focusd-uvc-check [IGNORED_DEVICE] --bin BIN_DIR` — `BIN_DIR` holds
+//! `focusd-uvc-camera` (the host test puts it in `/opt/focusd/bin`).
+//!
+//! What the camera's side saw comes from its event log (`--events`): every `SET_CUR` it
+//! accepted or refused, each stream on/off, and each frame it sent with the focus it was
+//! exposed at — `uvcvideo` numbers frames from 0 at every stream-on exactly as the camera
+//! sends them, so a kept frame's sequence finds its exposure.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitCode, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context as _, Result};
+use focusd_core::capture::{SliceCapture, Step};
+use focusd_core::device::{Camera, CameraError, FrameMeta};
+use focusd_v4l2::{DeviceSelector, V4l2Camera, V4l2Config};
+use serde_json::Value;
+
+mod physics;
+
+const SERIAL: &str = "FOCUSD0001";
+const FPS: f64 = 10.0;
+/// The sweep: the lens's whole range in five steps.
+const SWEEP: [i32; 6] = [0, 50, 100, 150, 200, 250];
+const WORK: &str = "/tmp/focusd-uvc";
+
+fn report(name: &str, ok: bool, fields: &str) -> bool {
+    println!("VIVID check={name} ok={} {fields}", u8::from(ok));
+    ok
+}
+
+fn no_spaces(s: &str) -> String {
+    s.replace(char::is_whitespace, "_")
+}
+
+/// The emulated camera process and its event log.
+struct EmulatedCamera {
+    child: Child,
+    events: PathBuf,
+    bin: PathBuf,
+}
+
+impl EmulatedCamera {
+    fn start(bin_dir: &Path, name: &str, settle: u32, latency_ms: u32) -> Result<Self> {
+        let bin = bin_dir.join("focusd-uvc-camera");
+        let events = Path::new(WORK).join(format!("{name}.events.jsonl"));
+        let prewarm: Vec<String> = SWEEP.iter().map(ToString::to_string).collect();
+        let child = Command::new(&bin)
+            .args(["serve", "--attach", "--serial", SERIAL, "--settle-frames"])
+            .arg(settle.to_string())
+            .arg("--control-latency-ms")
+            .arg(latency_ms.to_string())
+            .arg("--prewarm")
+            .arg(prewarm.join(","))
+            .arg("--events")
+            .arg(&events)
+            .stdout(Stdio::null())
+            .spawn()
+            .with_context(|| format!("starting {}", bin.display()))?;
+        Ok(Self { child, events, bin })
+    }
+
+    fn events(&self) -> Vec<Value> {
+        std::fs::read_to_string(&self.events)
+            .unwrap_or_default()
+            .lines()
+            .filter_map(|l| serde_json::from_str(l).ok())
+            .collect()
+    }
+
+    fn plug(&self, attach: bool) -> Result<()> {
+        let status = Command::new(&self.bin)
+            .arg(if attach { "attach" } else { "detach" })
+            .status()
+            .context("running focusd-uvc-camera attach/detach")?;
+        if !status.success() {
+            bail!(
+                "focusd-uvc-camera {} failed: {status}",
+                if attach { "attach" } else { "detach" }
+            );
+        }
+        Ok(())
+    }
+
+    /// Unplugs the camera, waits for its node to go, and ends the process.
+    fn stop(mut self) {
+        let _ = self.plug(false);
+        let until = Instant::now() + Duration::from_secs(10);
+        while wait_for_node(Duration::ZERO).is_some() && Instant::now() < until {
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// The capture node `uvcvideo` made for the camera with our serial, once it is there.
+fn wait_for_node(timeout: Duration) -> Option<PathBuf> {
+    let until = Instant::now() + timeout;
+    loop {
+        if let Ok(dir) = std::fs::read_dir("/sys/class/video4linux") {
+            for entry in dir.flatten() {
+                let p = entry.path();
+                let driver = std::fs::read_link(p.join("device/driver")).unwrap_or_default();
+                let index = std::fs::read_to_string(p.join("index")).unwrap_or_default();
+                let serial =
+                    std::fs::read_to_string(p.join("device/../serial")).unwrap_or_default();
+                if driver.ends_with("uvcvideo") && index.trim() == "0" && serial.trim() == SERIAL {
+                    let dev = Path::new("/dev").join(entry.file_name());
+                    if dev.exists() {
+                        return Some(dev);
+                    }
+                }
+            }
+        }
+        if Instant::now() >= until {
+            return None;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+fn sysfs(node: &Path, rel: &str) -> String {
+    let name = node
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    std::fs::read_to_string(Path::new("/sys/class/video4linux").join(name).join(rel))
+        .map(|s| s.trim().to_owned())
+        .unwrap_or_default()
+}
+
+fn config(format: focusd_core::format::CaptureFormat) -> V4l2Config {
+    V4l2Config {
+        device: DeviceSelector::Serial(SERIAL.into()),
+        width_px: 640,
+        height_px: 480,
+        fps: FPS,
+        pixel_formats: vec![format],
+        sweep_control: "focus_absolute".into(),
+        frame_timeout_ms: 5000,
+        ..V4l2Config::default()
+    }
+}
+
+/// One kept slice.
+#[derive(Debug, Clone)]
+struct Slice {
+    value: i32,
+    readback: i32,
+    meta: FrameMeta,
+    /// How long the control transfer took.
+    control_nanos: u64,
+    returned_nanos: u64,
+    /// Every frame read for this slice, the kept one last.
+    read: Vec<FrameMeta>,
+    /// The backend's lead of exposure start before the driver's stamp.
+    lead_nanos: u64,
+}
+
+impl Slice {
+    /// The frame the rule before the UVC stamp fix kept (settle 0): the first whose
+    /// driver stamp — taken as the exposure start — is not before the change.
+    fn kept_by_driver_stamp(&self) -> FrameMeta {
+        self.read
+            .iter()
+            .copied()
+            .find(|m| m.timestamp_nanos + self.lead_nanos >= self.returned_nanos)
+            .unwrap_or(self.meta)
+    }
+
+    /// From the control's return to the kept frame's arrival (its driver stamp).
+    fn fresh_frame_nanos(&self) -> u64 {
+        (self.meta.timestamp_nanos + self.lead_nanos).saturating_sub(self.returned_nanos)
+    }
+}
+
+/// Sets `value` and keeps a frame by the daemon's rules ([`SliceCapture`]).
+fn slice(camera: &mut V4l2Camera, frame: &mut [u8], value: i32, settle: u32) -> Result<Slice> {
+    let before = focusd_core::clock::monotonic_nanos();
+    let readback = camera.set_sweep_control(value)?;
+    let returned_nanos = camera.last_control_change_nanos();
+    let lead_nanos = camera.stamp_lead_nanos().unwrap_or(0);
+    let mut capture = SliceCapture::new(settle);
+    let mut read = Vec::new();
+    for _ in 0..64 {
+        let meta = camera.next_frame(frame)?;
+        read.push(meta);
+        if let Step::Keep = capture.on_frame(&meta) {
+            return Ok(Slice {
+                value,
+                readback,
+                meta,
+                control_nanos: returned_nanos - before,
+                returned_nanos,
+                read,
+                lead_nanos,
+            });
+        }
+    }
+    bail!("no usable frame for focus {value} within 64 frames")
+}
+
+/// What the camera logged about one frame it sent.
+#[derive(Debug, Clone, Copy, Default)]
+struct Exposure {
+    focus: i64,
+    settling: bool,
+    render_ms: f64,
+    sent_ms: f64,
+    dropped_before: u64,
+}
+
+/// The focus each frame the camera sent since its last stream-on was exposed at, by
+/// sequence.
+fn exposures(events: &[Value]) -> Vec<Exposure> {
+    let start = events
+        .iter()
+        .rposition(|e| e["event"] == "stream_on")
+        .map_or(0, |i| i + 1);
+    let mut by_seq = Vec::new();
+    for e in &events[start..] {
+        if e["event"] == "frame" {
+            let seq = usize::try_from(e["sequence"].as_u64().unwrap_or(0)).unwrap_or(0);
+            if by_seq.len() <= seq {
+                by_seq.resize(
+                    seq + 1,
+                    Exposure {
+                        focus: -1,
+                        ..Exposure::default()
+                    },
+                );
+            }
+            by_seq[seq] = Exposure {
+                focus: e["focus"].as_i64().unwrap_or(-1),
+                settling: e["settling"].as_bool().unwrap_or(true),
+                render_ms: e["render_ms"].as_f64().unwrap_or(f64::NAN),
+                sent_ms: e["sent_ms"].as_f64().unwrap_or(f64::NAN),
+                dropped_before: e["dropped_before"].as_u64().unwrap_or(0),
+            };
+        }
+    }
+    by_seq
+}
+
+/// Whether the frame `meta` was exposed settled at `value`.
+fn exposed_at(exposed: &[Exposure], meta: &FrameMeta, value: i32) -> bool {
+    usize::try_from(meta.sequence)
+        .ok()
+        .and_then(|i| exposed.get(i))
+        .is_some_and(|e| e.focus == i64::from(value) && !e.settling)
+}
+
+/// The camera's side of a run: frames sent, the slots it could not render in time, and its
+/// median render time.
+fn camera_side(exposed: &[Exposure]) -> String {
+    let median = |f: &dyn Fn(&Exposure) -> f64| {
+        let mut v: Vec<f64> = exposed.iter().map(f).filter(|v| v.is_finite()).collect();
+        v.sort_by(f64::total_cmp);
+        v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+    };
+    let dropped: u64 = exposed.iter().map(|e| e.dropped_before).sum();
+    format!(
+        "camera_frames={} camera_slots_missed={dropped} camera_render_ms_median={:.1} camera_send_ms_median={:.1}",
+        exposed.len(),
+        median(&|e| e.render_ms),
+        median(&|e| e.sent_ms)
+    )
+}
+
+/// The `SET_CUR`s the camera accepted, in order, as `control=value`.
+fn sets(events: &[Value]) -> Vec<String> {
+    events
+        .iter()
+        .filter(|e| e["event"] == "set_cur" || e["event"] == "refused")
+        .map(|e| {
+            let refused = if e["event"] == "refused" {
+                "REFUSED:"
+            } else {
+                ""
+            };
+            format!(
+                "{refused}{}={}",
+                e["control"].as_str().unwrap_or("?"),
+                if refused.is_empty() {
+                    e["value"].to_string()
+                } else {
+                    e["error"].to_string()
+                }
+            )
+        })
+        .collect()
+}
+
+fn check_enumerate(node: &Path) -> bool {
+    let vendor = sysfs(node, "device/../idVendor");
+    let product = sysfs(node, "device/../idProduct");
+    let speed = sysfs(node, "device/../speed");
+    let name = sysfs(node, "name");
+    let ok = vendor == "046d" && product == "082d" && speed == "480";
+    report(
+        "enumerate",
+        ok,
+        &format!(
+            "node={} driver=uvcvideo id={vendor}:{product} serial={SERIAL} speed_mbps={speed} name={}",
+            node.display(),
+            no_spaces(&name)
+        ),
+    )
+}
+
+/// Opens by serial: the locks reach the camera (its own log), a sweep of the whole focus
+/// range keeps frames each exposed at its slice's focus and matching the simulator's
+/// rendering there, and closing restores the auto modes.
+fn check_sweep(
+    cam: &EmulatedCamera,
+    settle: u32,
+    name: &str,
+    physics: &mut physics::Reference,
+) -> Result<bool> {
+    let before = cam.events().len();
+    let mut camera = V4l2Camera::open(config(focusd_core::format::CaptureFormat::Yuyv))
+        .context("opening the emulated camera by serial")?;
+    let opened = cam.events();
+    let locks = sets(&opened[before..]);
+    let locked = [
+        "focus_auto=0",
+        "white_balance_auto=0",
+        "auto_exposure_mode=1",
+    ]
+    .iter()
+    .all(|l| locks.iter().any(|s| s == l))
+        && locks.iter().any(|s| s.starts_with("exposure_absolute="));
+    let mut frame = vec![0u8; 640 * 480 * 3];
+    let mut slices = Vec::new();
+    // The second sweep's frames, judged after it (the comparison costs more than a frame
+    // under TCG and would stretch the period).
+    let mut kept = Vec::new();
+    for round in 0..2 {
+        for &v in &SWEEP {
+            slices.push(slice(&mut camera, &mut frame, v, settle)?);
+            if round == 1 {
+                kept.push(frame.clone());
+            }
+        }
+    }
+    let last = slice(&mut camera, &mut frame, SWEEP[0], settle)?;
+    let matches: Vec<i32> = kept.iter().map(|f| physics.nearest(f, &SWEEP)).collect();
+    let events = cam.events();
+    let exposed = exposures(&events);
+    let wrong_exposure: Vec<String> = slices
+        .iter()
+        .filter(|s| !exposed_at(&exposed, &s.meta, s.value))
+        .map(|s| format!("{}@seq{}", s.value, s.meta.sequence))
+        .collect();
+    let physics_ok = matches.iter().zip(SWEEP).all(|(m, v)| *m == v);
+    let readback = slices.iter().all(|s| s.readback == s.value);
+    let n = SWEEP.len();
+    #[expect(clippy::cast_precision_loss, reason = "nanosecond spans")]
+    let period_s = (last.meta.timestamp_nanos - slices[n].meta.timestamp_nanos) as f64 * 1e-9;
+    let ideal_s = f64::from(u32::try_from(n).unwrap_or(0) * (settle + 1)) / FPS;
+    let (control_ms, fresh_ms) = latencies(&slices);
+    let failures = camera.close();
+    drop(camera);
+    let after = sets(&cam.events()[events.len()..]);
+    let restored = [
+        "focus_auto=1",
+        "white_balance_auto=1",
+        "auto_exposure_mode=8",
+    ]
+    .iter()
+    .all(|l| after.iter().any(|s| s == l));
+    let mut nearest = String::new();
+    for (m, v) in matches.iter().zip(SWEEP) {
+        let _ = write!(nearest, "{v}:{m},");
+    }
+    let ok = locked
+        && physics_ok
+        && readback
+        && wrong_exposure.is_empty()
+        && restored
+        && failures.is_empty();
+    Ok(report(
+        name,
+        ok,
+        &format!(
+            "settle={settle} locked={} locks={} exposed_as_set={} wrong_exposures={} nearest_render={} readback={} period_ms={:.1} ideal_ms={:.1} efficiency={:.3} control_ms={control_ms:.1} control_to_fresh_frame_ms={fresh_ms:.1} restored={} restores={} {}",
+            u8::from(locked),
+            locks.join(","),
+            u8::from(wrong_exposure.is_empty()),
+            if wrong_exposure.is_empty() { "none".into() } else { wrong_exposure.join(",") },
+            nearest.trim_end_matches(','),
+            u8::from(readback),
+            period_s * 1e3,
+            ideal_s * 1e3,
+            period_s / ideal_s,
+            u8::from(restored),
+            after.join(","),
+            camera_side(&exposed),
+        ),
+    ))
+}
+
+/// Mean control-transfer time and mean control-return → fresh-frame arrival, ms.
+fn latencies(slices: &[Slice]) -> (f64, f64) {
+    #[expect(
+        clippy::cast_precision_loss,
+        reason = "nanosecond spans and small counts"
+    )]
+    let mean = |f: &dyn Fn(&Slice) -> u64| {
+        slices.iter().map(|s| f(s) as f64 * 1e-6).sum::<f64>() / slices.len().max(1) as f64
+    };
+    (mean(&|s| s.control_nanos), mean(&Slice::fresh_frame_nanos))
+}
+
+/// The stale-frame race: settle 0, a control latency of a few ms and a long exposure (80 ms
+/// of the 100 ms frame). Each slice's frames are judged twice: by the driver's stamp taken
+/// as the exposure start (the rule before the fix) and by the backend (`uvcvideo`'s stamp
+/// moved back by the exposure). The camera's log says which frames were really exposed at
+/// the new focus: the old rule must keep some that were not (reproduced), the backend none.
+fn check_stale_race(bin_dir: &Path) -> Result<bool> {
+    let cam = EmulatedCamera::start(bin_dir, "race", 0, 5)?;
+    if wait_for_node(Duration::from_mins(2)).is_none() {
+        cam.stop();
+        return Ok(report("stale_race", false, "reason=no_node_after_restart"));
+    }
+    let mut cfg = config(focusd_core::format::CaptureFormat::Yuyv);
+    cfg.exposure = focusd_v4l2::ExposureSetting::Fixed(800);
+    let mut camera = V4l2Camera::open(cfg).context("opening the emulated camera for the race")?;
+    let rule = camera.stamp_rule();
+    let mut frame = vec![0u8; 640 * 480 * 3];
+    let mut slices = Vec::new();
+    for _ in 0..2 {
+        for &v in &SWEEP {
+            slices.push(slice(&mut camera, &mut frame, v, 0)?);
+        }
+    }
+    drop(camera);
+    let exposed = exposures(&cam.events());
+    let old_wrong = slices
+        .iter()
+        .filter(|s| !exposed_at(&exposed, &s.kept_by_driver_stamp(), s.value))
+        .count();
+    let new_wrong = slices
+        .iter()
+        .filter(|s| !exposed_at(&exposed, &s.meta, s.value))
+        .count();
+    let stale: usize = slices.iter().map(|s| s.read.len() - 1).sum();
+    let (control_ms, fresh_ms) = latencies(&slices);
+    cam.stop();
+    Ok(report(
+        "stale_race",
+        old_wrong > 0 && new_wrong == 0,
+        &format!(
+            "settle=0 latency_ms=5 exposure_ms=80 slices={} wrong_by_driver_stamp={old_wrong} wrong_by_backend={new_wrong} stale_discarded={stale} rule={} control_ms={control_ms:.1} control_to_fresh_frame_ms={fresh_ms:.1} {}",
+            slices.len(),
+            no_spaces(&format!("{rule:?}")),
+            camera_side(&exposed)
+        ),
+    ))
+}
+
+fn check_mjpeg(cam: &EmulatedCamera, physics: &mut physics::Reference) -> Result<bool> {
+    let mut camera = V4l2Camera::open(config(focusd_core::format::CaptureFormat::Mjpg))
+        .context("opening the emulated camera for MJPEG")?;
+    let sel = camera.selection().context("closed")?;
+    let mut frame = vec![0u8; 640 * 480 * 3];
+    let s = slice(&mut camera, &mut frame, 150, 1)?;
+    let nearest = physics.nearest(&frame, &SWEEP);
+    let diff = physics.mean_abs_diff(&frame, 150);
+    drop(camera);
+    let exposed = exposures(&cam.events());
+    let as_set = exposed_at(&exposed, &s.meta, 150);
+    let ok = sel.pixel_format == focusd_core::format::CaptureFormat::Mjpg
+        && !s.meta.corrupt
+        && as_set
+        && nearest == 150
+        && diff < 6.0;
+    Ok(report(
+        "mjpeg",
+        ok,
+        &format!(
+            "format={} exposed_as_set={} nearest_render={nearest} mean_abs_diff_dn={diff:.2} {}",
+            sel.pixel_format,
+            u8::from(as_set),
+            camera_side(&exposed)
+        ),
+    ))
+}
+
+/// Detach mid-sweep: `Disconnected`; re-attach: the reopen succeeds, the locks are sent to
+/// the freshly powered-up camera again and frames flow.
+fn check_unplug(cam: &EmulatedCamera) -> Result<bool> {
+    let mut camera = V4l2Camera::open(config(focusd_core::format::CaptureFormat::Yuyv))?;
+    let mut frame = vec![0u8; 640 * 480 * 3];
+    slice(&mut camera, &mut frame, 100, 1)?;
+    cam.plug(false)?;
+    let mut message = None;
+    for _ in 0..30 {
+        match camera.next_frame(&mut frame) {
+            Ok(_) => {}
+            Err(CameraError::Disconnected(m)) => {
+                message = Some(m);
+                break;
+            }
+            Err(e) => {
+                message = Some(format!("WRONG_VARIANT:{e}"));
+                break;
+            }
+        }
+    }
+    let Some(message) = message else {
+        return Ok(report("unplug", false, "reason=no_disconnect_reported"));
+    };
+    let before = cam.events().len();
+    cam.plug(true)?;
+    let mut attempts = 0;
+    let mut delay = Duration::from_millis(100);
+    loop {
+        attempts += 1;
+        match camera.reopen() {
+            Ok(()) => break,
+            Err(CameraError::Disconnected(_)) if attempts < 40 => {
+                std::thread::sleep(delay);
+                delay = (delay * 2).min(Duration::from_millis(500));
+            }
+            Err(e) => return Err(e).context("reopening after the re-attach"),
+        }
+    }
+    let s = slice(&mut camera, &mut frame, 200, 1)?;
+    let relocked = sets(&cam.events()[before..]);
+    let locked = [
+        "focus_auto=0",
+        "white_balance_auto=0",
+        "auto_exposure_mode=1",
+    ]
+    .iter()
+    .all(|l| relocked.iter().any(|x| x == l));
+    drop(camera);
+    let ok = !message.starts_with("WRONG_VARIANT") && locked && s.readback == 200;
+    Ok(report(
+        "unplug",
+        ok,
+        &format!(
+            "disconnected={} reopen_attempts={attempts} relocked={} sets_after_replug={} message={}",
+            u8::from(!message.starts_with("WRONG_VARIANT")),
+            u8::from(locked),
+            relocked.join(","),
+            no_spaces(&message)
+        ),
+    ))
+}
+
+fn run(bin_dir: &Path) -> Result<bool> {
+    std::fs::create_dir_all(WORK)?;
+    let t0 = Instant::now();
+    let mut physics = physics::Reference::new(&SWEEP)?;
+    println!(
+        "VIVID info reference_render_s={:.1}",
+        t0.elapsed().as_secs_f64()
+    );
+    let t0 = Instant::now();
+    let cam = EmulatedCamera::start(bin_dir, "main", 1, 2)?;
+    let Some(node) = wait_for_node(Duration::from_mins(2)) else {
+        let log = std::fs::read_to_string("/proc/kmsg").unwrap_or_default();
+        println!("VIVID info dmesg={}", no_spaces(&log));
+        report("enumerate", false, "reason=no_uvcvideo_node_within_120s");
+        cam.stop();
+        return Ok(false);
+    };
+    println!(
+        "VIVID info attach_to_node_s={:.1}",
+        t0.elapsed().as_secs_f64()
+    );
+    let mut all = check_enumerate(&node);
+    all &= check_sweep(&cam, 1, "sweep", &mut physics)?;
+    all &= check_mjpeg(&cam, &mut physics)?;
+    all &= check_unplug(&cam)?;
+    cam.stop();
+    all &= check_stale_race(bin_dir)?;
+    Ok(all)
+}
+
+fn main() -> ExitCode {
+    let mut bin = None;
+    let mut it = std::env::args().skip(1);
+    while let Some(a) = it.next() {
+        if a == "--bin" {
+            bin = it.next().map(PathBuf::from);
+        }
+    }
+    let result = match bin {
+        Some(b) => run(&b),
+        None => Err(anyhow::anyhow!(
+            "usage: focusd-uvc-check [DEVICE] --bin BIN_DIR"
+        )),
+    };
+    match result {
+        Ok(all) => {
+            println!("VIVID done ok={}", u8::from(all));
+            if all {
+                ExitCode::SUCCESS
+            } else {
+                ExitCode::from(1)
+            }
+        }
+        Err(e) => {
+            println!("VIVID error message={}", no_spaces(&format!("{e:#}")));
+            println!("VIVID done ok=0");
+            ExitCode::from(2)
+        }
+    }
+}
