@@ -262,6 +262,10 @@ impl V4l2Camera {
                 queue.len()
             )));
         }
+        // The originals before STREAMON (see `ControlState::remember_originals`).
+        self.controls
+            .remember_originals(&mut FdControls(fd), &descs, sweep.id)
+            .map_err(|e| control_error(&e))?;
         queue
             .start()
             .map_err(|e| os_error(&format!("starting the stream on {shown}"), &e))?;

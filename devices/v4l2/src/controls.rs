@@ -335,6 +335,36 @@ impl ControlState {
         Ok(current)
     }
 
+    /// Records the originals of every control [`ControlState::lock`] and the sweep will
+    /// change, before streaming starts. `uvcvideo` rewrites its cached controls when a
+    /// C920 starts streaming (its `RESTORE_CTRLS_ON_INIT` quirk), in control order: the
+    /// auto-exposure mode before the exposure time, which the camera refuses while the mode
+    /// is automatic, and the rewrite then leaves the controls after it cached at values the
+    /// camera does not have. Read after STREAMON, those would be restored at close
+    /// (autofocus left off).
+    ///
+    /// # Errors
+    /// [`ControlError::Get`] when a present control cannot be read.
+    pub fn remember_originals(
+        &mut self,
+        io: &mut dyn ControlIo,
+        descs: &[ControlDesc],
+        sweep_id: u32,
+    ) -> Result<(), ControlError> {
+        for id in [
+            ids::FOCUS_AUTO,
+            ids::AUTO_WHITE_BALANCE,
+            ids::EXPOSURE_AUTO,
+            ids::EXPOSURE_ABSOLUTE,
+            sweep_id,
+        ] {
+            if let Some(desc) = descs.iter().find(|d| d.id == id && d.writable()) {
+                self.remember(io, id, &desc.key())?;
+            }
+        }
+        Ok(())
+    }
+
     /// Sets a control, recording its original first, and checks the read-back.
     ///
     /// # Errors
@@ -614,6 +644,26 @@ mod tests {
             resolve_sweep(&[desc(7, "Mute", ControlKind::Boolean, 0, 1, 1)], "mute"),
             Err(ControlError::NotInteger { .. })
         ));
+    }
+
+    #[test]
+    fn originals_read_before_streaming_survive_a_driver_cache_gone_stale_at_stream_start() {
+        let descs = c920();
+        let mut io = c920_io();
+        let before = io.values.clone();
+        let sweep = resolve_sweep(&descs, "focus_absolute").unwrap();
+        let mut state = ControlState::new();
+        state.remember_originals(&mut io, &descs, sweep.id).unwrap();
+        // STREAMON: the driver's failed control rewrite leaves autofocus and the focus
+        // cached at stale values.
+        io.values.insert(ids::FOCUS_AUTO, 0);
+        io.values.insert(ids::FOCUS_ABSOLUTE, 40);
+        state
+            .lock(&mut io, &descs, ExposureSetting::LockCurrent)
+            .unwrap();
+        state.set_sweep(&mut io, &sweep, 125).unwrap();
+        assert!(state.restore(&mut io).is_empty());
+        assert_eq!(io.values, before, "the pre-stream originals come back");
     }
 
     #[test]

@@ -8,13 +8,20 @@
 //!
 //! Time base: `FrameMeta::timestamp_nanos` is the frame's start from the buffer timestamp
 //! (`CLOCK_MONOTONIC`, checked from the buffer flags; an end-of-frame stamp is moved back one
-//! frame interval, a start-of-exposure stamp kept). A frame whose start is earlier than
+//! frame interval, a start-of-exposure stamp kept — except `uvcvideo`'s, which is when the
+//! frame's first packet arrived, an exposure time after it began: [`seq::StampRule`]). A
+//! frame whose start is earlier than
 //! `focusd_core::clock::monotonic_nanos` read right after `set_sweep_control` returned
 //! ([`V4l2Camera::last_control_change_nanos`]) is reported `FrameMeta::stale` and not converted.
 //!
 //! The pure parts (format choice, sequence-gap accounting, control locking and restore,
 //! conversion) are unit-tested on the host; the device path is verified against the kernel's
-//! `vivid` driver under qemu (`tests/vivid.rs`, harness in `tests/vivid/` of the repository).
+//! `vivid` driver and against an emulated C920 through the kernel's `uvcvideo` under qemu
+//! (`tests/vivid/` and `tests/uvc/` of the repository).
+//!
+//! Control originals are read before STREAMON ([`controls::ControlState::remember_originals`]):
+//! `uvcvideo`'s C920 quirk rewrites its cached controls at stream start, and a refused
+//! rewrite leaves the cache stale.
 
 #![deny(unsafe_code)]
 

@@ -15,6 +15,9 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, ensure, Context as _, Result};
 use focusd_v4l2::get_control_on;
+use focusd_vivid_guest::{
+    daemon_stats, field, log_tail, mount_shm, no_spaces, output, report, terminate,
+};
 
 const WORK: &str = "/tmp/focusd-vivid";
 const SLICES: usize = 6;
@@ -55,45 +58,6 @@ stats-interval-ms = 1000
     )
 }
 
-/// Runs a command to completion; its stdout, or an error with its stderr.
-fn output(cmd: &mut Command) -> Result<String> {
-    let out = cmd
-        .output()
-        .with_context(|| format!("cannot run {cmd:?}"))?;
-    if !out.status.success() {
-        bail!(
-            "{cmd:?} exited with {}: {}",
-            out.status,
-            String::from_utf8_lossy(&out.stderr).trim()
-        );
-    }
-    Ok(String::from_utf8_lossy(&out.stdout).into_owned())
-}
-
-/// The daemon's figures from `focusctl status --json` (`{prefix}/stats/focusd`).
-fn daemon_stats(focusctl: &Path, config: &Path) -> Result<serde_json::Value> {
-    let text = output(
-        Command::new(focusctl)
-            .arg("--config")
-            .arg(config)
-            .args(["status", "--json", "--wait", "3"]),
-    )?;
-    let all: serde_json::Value =
-        serde_json::from_str(&text).with_context(|| format!("status is not JSON: {text}"))?;
-    all.as_object()
-        .and_then(|m| m.iter().find(|(k, _)| k.ends_with("/stats/focusd")))
-        .map(|(_, v)| v.clone())
-        .filter(|v| !v.is_null())
-        .with_context(|| format!("no report from focusd in {text}"))
-}
-
-fn field(stats: &serde_json::Value, key: &str) -> f64 {
-    stats
-        .get(key)
-        .and_then(serde_json::Value::as_f64)
-        .unwrap_or(f64::NAN)
-}
-
 /// `(brightness requested, read back, luma, frame start ns)` of every slice of the dumped
 /// stack record, in order (luma: BT.601 mean over every 4th pixel of every 4th row).
 fn dumped_slices(dir: &Path) -> Result<Vec<(i64, i64, f64, u64)>> {
@@ -116,27 +80,6 @@ fn dumped_slices(dir: &Path) -> Result<Vec<(i64, i64, f64, u64)>> {
         .collect())
 }
 
-/// SIGTERM (busybox `kill`), then the exit code within `limit` (None: still running, killed).
-fn terminate(child: &mut Child, limit: Duration) -> Result<Option<i32>> {
-    output(Command::new("kill").args(["-TERM", &child.id().to_string()]))?;
-    let t0 = Instant::now();
-    while t0.elapsed() < limit {
-        if let Some(status) = child.try_wait()? {
-            return Ok(Some(status.code().unwrap_or(-1)));
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    let _ = child.kill();
-    let _ = child.wait();
-    Ok(None)
-}
-
-fn log_tail(path: &Path) -> String {
-    let text = std::fs::read_to_string(path).unwrap_or_default();
-    let lines: Vec<&str> = text.lines().collect();
-    lines[lines.len().saturating_sub(15)..].join("\n")
-}
-
 /// The whole check; prints `VIVID check=daemon ...` and returns whether it passed.
 pub fn check_daemon(device: &Path, bin_dir: &Path) -> Result<bool> {
     let (focusd, focusctl) = (bin_dir.join("focusd"), bin_dir.join("focusctl"));
@@ -149,9 +92,7 @@ pub fn check_daemon(device: &Path, bin_dir: &Path) -> Result<bool> {
     }
     let work = PathBuf::from(WORK);
     std::fs::create_dir_all(&work)?;
-    std::fs::create_dir_all("/dev/shm")?;
-    output(Command::new("mount").args(["-t", "tmpfs", "-o", "size=128m", "shm", "/dev/shm"]))
-        .context("mounting /dev/shm for iceoryx2")?;
+    mount_shm()?;
     let config = work.join("focusd.toml");
     std::fs::write(&config, config_text(device))?;
     output(Command::new(&focusd).arg("validate").arg(&config)).context("focusd validate")?;
@@ -174,17 +115,14 @@ pub fn check_daemon(device: &Path, bin_dir: &Path) -> Result<bool> {
     let exit = terminate(&mut child, Duration::from_secs(10))?;
     let after = get_control_on(device, "brightness")?;
     for line in log_tail(&log_path).lines() {
-        println!("VIVID info focusd_log={}", super::no_spaces(line));
+        println!("VIVID info focusd_log={}", no_spaces(line));
     }
     let (fields, watched_ok) = match result {
         Ok((fields, ok)) => (fields, ok),
-        Err(e) => (
-            format!("reason={}", super::no_spaces(&format!("{e:#}"))),
-            false,
-        ),
+        Err(e) => (format!("reason={}", no_spaces(&format!("{e:#}"))), false),
     };
     let ok = watched_ok && exit == Some(0) && after == before;
-    Ok(super::report(
+    Ok(report(
         "daemon",
         ok,
         &format!(

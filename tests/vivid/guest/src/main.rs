@@ -19,6 +19,7 @@ use anyhow::{bail, Context as _, Result};
 use focusd_core::capture::{Discard, SliceCapture, Step};
 use focusd_core::device::{Camera, CameraError, FrameMeta};
 use focusd_v4l2::{get_control_on, set_control_on, NamedControl, V4l2Camera, V4l2Config};
+use focusd_vivid_guest::{no_spaces, report};
 
 mod daemon;
 
@@ -51,20 +52,10 @@ fn parse_args() -> Result<Args> {
     Ok(args)
 }
 
-/// Prints a check line and returns whether it passed.
-fn report(name: &str, ok: bool, fields: &str) -> bool {
-    println!("VIVID check={name} ok={} {fields}", u8::from(ok));
-    ok
-}
-
 /// Mean BT.601 luma of a 640-pixel-wide frame over every 8th pixel of every 8th row: the
 /// guest runs under TCG, where a full-frame mean in a debug build costs more than a frame period.
 fn mean_luma(rgb: &[u8]) -> f64 {
     focusd_core::luma::mean_luma(rgb, 640, 8)
-}
-
-fn no_spaces(s: &str) -> String {
-    s.replace(char::is_whitespace, "_")
 }
 
 /// One published slice of the mini sweep loop.

@@ -11,10 +11,13 @@
 //! Skipped (with a message) when qemu, busybox-static or the kernel cannot be had, unless
 //! `FOCUSD_REQUIRE_VIVID` is set (CI sets it and installs them through `.ci/vivid`).
 
-use std::collections::BTreeMap;
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
 use std::process::Command;
+
+mod common;
+
+use common::{failures, harness, parse, stripped};
 
 const REQUIRED: [&str; 11] = [
     "missing_control",
@@ -32,23 +35,6 @@ const REQUIRED: [&str; 11] = [
 
 /// Where the harness puts the executables named in `FOCUSD_VIVID_EXTRA_BINS`.
 const GUEST_BIN_DIR: &str = "/opt/focusd/bin";
-
-/// `binary` without debug info (`objcopy --strip-debug`) in `dir`, or `binary` itself when
-/// objcopy is missing or fails: debug builds are large and the initramfs is packed every run.
-fn stripped(binary: &Path, dir: &Path) -> PathBuf {
-    let dst = dir.join(binary.file_name().expect("a binary has a file name"));
-    let ok = Command::new("objcopy")
-        .arg("--strip-debug")
-        .arg(binary)
-        .arg(&dst)
-        .status()
-        .is_ok_and(|s| s.success());
-    if ok {
-        dst
-    } else {
-        binary.to_owned()
-    }
-}
 
 /// The guest program and the value of `FOCUSD_VIVID_EXTRA_BINS` (stripped `focusd` and
 /// `focusctl`, freshly built, `focusd` with the V4L2 backend), written to `dir`; the reason
@@ -86,32 +72,6 @@ fn daemon_bins(check: &Path, dir: &Path) -> Result<(PathBuf, String), String> {
         "FOCUSD_VIVID_EXTRA_BINS is split at spaces: {extra:?}"
     );
     Ok((stripped(check, dir), extra.join(" ")))
-}
-
-fn harness() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../run-vivid.sh")
-}
-
-/// `check name -> (ok, fields)` from the guest's `VIVID check=... ok=...` lines.
-fn parse(log: &str) -> BTreeMap<String, (bool, BTreeMap<String, String>)> {
-    let mut checks = BTreeMap::new();
-    for line in log.lines() {
-        let Some(rest) = line
-            .find("VIVID check=")
-            .map(|at| &line[at + "VIVID check=".len()..])
-        else {
-            continue;
-        };
-        let mut words = rest.split_whitespace();
-        let name = words.next().unwrap_or_default().to_owned();
-        let fields: BTreeMap<String, String> = words
-            .filter_map(|w| w.split_once('='))
-            .map(|(k, v)| (k.to_owned(), v.to_owned()))
-            .collect();
-        let ok = fields.get("ok").is_some_and(|v| v == "1");
-        checks.insert(name, (ok, fields));
-    }
-    checks
 }
 
 #[test]
@@ -179,15 +139,9 @@ fn vivid_backend_checks_pass_in_the_guest() {
     );
 
     let checks = parse(&log);
-    let mut failed = Vec::new();
     let daemon = with_daemon.then_some("daemon");
-    for name in REQUIRED.into_iter().chain(daemon) {
-        match checks.get(name) {
-            Some((true, _)) => {}
-            Some((false, fields)) => failed.push(format!("{name} failed: {fields:?}")),
-            None => failed.push(format!("{name} did not report")),
-        }
-    }
+    let required: Vec<&str> = REQUIRED.into_iter().chain(daemon).collect();
+    let failed = failures(&checks, &required);
     assert!(
         failed.is_empty(),
         "vivid checks failed:\n{}\n--- guest log ---\n{log}",
@@ -219,14 +173,4 @@ fn vivid_backend_checks_pass_in_the_guest() {
             fields["exit_code"]
         );
     }
-}
-
-#[test]
-fn result_lines_parse_into_checks() {
-    let log = "junk\r\nVIVID check=drops ok=1 counted=7 missing=7\nVIVID check=sweep ok=0 efficiency=1.3\nVIVID done ok=0\n";
-    let checks = parse(log);
-    assert_eq!(checks.len(), 2);
-    assert!(checks["drops"].0);
-    assert_eq!(checks["drops"].1["counted"], "7");
-    assert!(!checks["sweep"].0);
 }

@@ -2,8 +2,10 @@
 //! `vhci-hcd`, lets the kernel's `uvcvideo` bind it, and drives the real backend against it.
 //! Prints one line per check, `VIVID check=<name> ok=<0|1> key=value ...`, then `VIVID done`.
 //!
-//! usage: `focusd-uvc-check [IGNORED_DEVICE] --bin BIN_DIR` — `BIN_DIR` holds
-//! `focusd-uvc-camera` (the host test puts it in `/opt/focusd/bin`).
+//! usage: `focusd-uvc-check [IGNORED_DEVICE] --bin BIN_DIR [--run-s SECONDS]` — `BIN_DIR`
+//! holds `focusd-uvc-camera` and, for the `daemon` check, `focusd` (feature `v4l2`),
+//! `focusctl` and `udevadm` (the host test puts them in `/opt/focusd/bin`); `--run-s` is
+//! how long the daemon runs before its figures are read (default 20).
 //!
 //! What the camera's side saw comes from its event log (`--events`): every `SET_CUR` it
 //! accepted or refused, each stream on/off, and each frame it sent with the focus it was
@@ -19,27 +21,22 @@ use anyhow::{bail, Context as _, Result};
 use focusd_core::capture::{SliceCapture, Step};
 use focusd_core::device::{Camera, CameraError, FrameMeta};
 use focusd_v4l2::{DeviceSelector, V4l2Camera, V4l2Config};
+use focusd_vivid_guest::{no_spaces, report};
 use serde_json::Value;
 
+mod daemon;
 mod physics;
 
 const SERIAL: &str = "FOCUSD0001";
-const FPS: f64 = 10.0;
+pub(crate) const FPS: f64 = 10.0;
 /// The sweep: the lens's whole range in five steps.
-const SWEEP: [i32; 6] = [0, 50, 100, 150, 200, 250];
-const WORK: &str = "/tmp/focusd-uvc";
-
-fn report(name: &str, ok: bool, fields: &str) -> bool {
-    println!("VIVID check={name} ok={} {fields}", u8::from(ok));
-    ok
-}
-
-fn no_spaces(s: &str) -> String {
-    s.replace(char::is_whitespace, "_")
-}
+pub(crate) const SWEEP: [i32; 6] = [0, 50, 100, 150, 200, 250];
+pub(crate) const WORK: &str = "/tmp/focusd-uvc";
+/// The main camera's lens settle, frames (what `calibrate-settle` must find).
+const MAIN_SETTLE: u32 = 2;
 
 /// The emulated camera process and its event log.
-struct EmulatedCamera {
+pub(crate) struct EmulatedCamera {
     child: Child,
     events: PathBuf,
     bin: PathBuf,
@@ -65,7 +62,7 @@ impl EmulatedCamera {
         Ok(Self { child, events, bin })
     }
 
-    fn events(&self) -> Vec<Value> {
+    pub(crate) fn events(&self) -> Vec<Value> {
         std::fs::read_to_string(&self.events)
             .unwrap_or_default()
             .lines()
@@ -73,7 +70,7 @@ impl EmulatedCamera {
             .collect()
     }
 
-    fn plug(&self, attach: bool) -> Result<()> {
+    pub(crate) fn plug(&self, attach: bool) -> Result<()> {
         let status = Command::new(&self.bin)
             .arg(if attach { "attach" } else { "detach" })
             .status()
@@ -274,7 +271,7 @@ fn camera_side(exposed: &[Exposure]) -> String {
 }
 
 /// The `SET_CUR`s the camera accepted, in order, as `control=value`.
-fn sets(events: &[Value]) -> Vec<String> {
+pub(crate) fn sets(events: &[Value]) -> Vec<String> {
     events
         .iter()
         .filter(|e| e["event"] == "set_cur" || e["event"] == "refused")
@@ -470,24 +467,36 @@ fn check_mjpeg(cam: &EmulatedCamera, physics: &mut physics::Reference) -> Result
         .context("opening the emulated camera for MJPEG")?;
     let sel = camera.selection().context("closed")?;
     let mut frame = vec![0u8; 640 * 480 * 3];
-    let s = slice(&mut camera, &mut frame, 150, 1)?;
+    let s = slice(&mut camera, &mut frame, 150, MAIN_SETTLE)?;
     let nearest = physics.nearest(&frame, &SWEEP);
     let diff = physics.mean_abs_diff(&frame, 150);
     drop(camera);
-    let exposed = exposures(&cam.events());
+    let events = cam.events();
+    let exposed = exposures(&events);
     let as_set = exposed_at(&exposed, &s.meta, 150);
+    // This open's stream start made uvcvideo rewrite its cached controls (the C920
+    // quirk), which the camera partly refused: the close must still restore autofocus on.
+    let open_at = events
+        .iter()
+        .rposition(|e| e["event"] == "stream_on")
+        .unwrap_or(0);
+    let closing = sets(&events[open_at..]);
+    let restored = closing.last().is_some_and(|s| s == "focus_auto=1");
     let ok = sel.pixel_format == focusd_core::format::CaptureFormat::Mjpg
         && !s.meta.corrupt
         && as_set
         && nearest == 150
-        && diff < 6.0;
+        && diff < 6.0
+        && restored;
     Ok(report(
         "mjpeg",
         ok,
         &format!(
-            "format={} exposed_as_set={} nearest_render={nearest} mean_abs_diff_dn={diff:.2} {}",
+            "format={} exposed_as_set={} nearest_render={nearest} mean_abs_diff_dn={diff:.2} restored_after_reopen={} sets={} {}",
             sel.pixel_format,
             u8::from(as_set),
+            u8::from(restored),
+            closing.join(","),
             camera_side(&exposed)
         ),
     ))
@@ -498,7 +507,7 @@ fn check_mjpeg(cam: &EmulatedCamera, physics: &mut physics::Reference) -> Result
 fn check_unplug(cam: &EmulatedCamera) -> Result<bool> {
     let mut camera = V4l2Camera::open(config(focusd_core::format::CaptureFormat::Yuyv))?;
     let mut frame = vec![0u8; 640 * 480 * 3];
-    slice(&mut camera, &mut frame, 100, 1)?;
+    slice(&mut camera, &mut frame, 100, MAIN_SETTLE)?;
     cam.plug(false)?;
     let mut message = None;
     for _ in 0..30 {
@@ -532,7 +541,7 @@ fn check_unplug(cam: &EmulatedCamera) -> Result<bool> {
             Err(e) => return Err(e).context("reopening after the re-attach"),
         }
     }
-    let s = slice(&mut camera, &mut frame, 200, 1)?;
+    let s = slice(&mut camera, &mut frame, 200, MAIN_SETTLE)?;
     let relocked = sets(&cam.events()[before..]);
     let locked = [
         "focus_auto=0",
@@ -556,8 +565,9 @@ fn check_unplug(cam: &EmulatedCamera) -> Result<bool> {
     ))
 }
 
-fn run(bin_dir: &Path) -> Result<bool> {
+fn run(bin_dir: &Path, run_s: u64) -> Result<bool> {
     std::fs::create_dir_all(WORK)?;
+    let udev = daemon::start_udev(bin_dir, Path::new(WORK))?;
     let t0 = Instant::now();
     let mut physics = physics::Reference::new(&SWEEP)?;
     println!(
@@ -565,11 +575,11 @@ fn run(bin_dir: &Path) -> Result<bool> {
         t0.elapsed().as_secs_f64()
     );
     let t0 = Instant::now();
-    let cam = EmulatedCamera::start(bin_dir, "main", 1, 2)?;
+    let cam = EmulatedCamera::start(bin_dir, "main", MAIN_SETTLE, 2)?;
     let Some(node) = wait_for_node(Duration::from_mins(2)) else {
         let log = std::fs::read_to_string("/proc/kmsg").unwrap_or_default();
         println!("VIVID info dmesg={}", no_spaces(&log));
-        report("enumerate", false, "reason=no_uvcvideo_node_within_120s");
+        let _ = report("enumerate", false, "reason=no_uvcvideo_node_within_120s");
         cam.stop();
         return Ok(false);
     };
@@ -578,9 +588,17 @@ fn run(bin_dir: &Path) -> Result<bool> {
         t0.elapsed().as_secs_f64()
     );
     let mut all = check_enumerate(&node);
-    all &= check_sweep(&cam, 1, "sweep", &mut physics)?;
+    all &= check_sweep(&cam, MAIN_SETTLE, "sweep", &mut physics)?;
     all &= check_mjpeg(&cam, &mut physics)?;
     all &= check_unplug(&cam)?;
+    if udev.is_some() && bin_dir.join("focusd").is_file() {
+        all &= daemon::check_daemon(&cam, bin_dir, run_s, MAIN_SETTLE, &mut physics)?;
+    } else {
+        println!(
+            "VIVID info daemon=skipped_no_udevadm_or_focusd_in_{}",
+            bin_dir.display()
+        );
+    }
     cam.stop();
     all &= check_stale_race(bin_dir)?;
     Ok(all)
@@ -588,16 +606,19 @@ fn run(bin_dir: &Path) -> Result<bool> {
 
 fn main() -> ExitCode {
     let mut bin = None;
+    let mut run_s = 20;
     let mut it = std::env::args().skip(1);
     while let Some(a) = it.next() {
-        if a == "--bin" {
-            bin = it.next().map(PathBuf::from);
+        match a.as_str() {
+            "--bin" => bin = it.next().map(PathBuf::from),
+            "--run-s" => run_s = it.next().and_then(|v| v.parse().ok()).unwrap_or(run_s),
+            _ => {}
         }
     }
     let result = match bin {
-        Some(b) => run(&b),
+        Some(b) => run(&b, run_s),
         None => Err(anyhow::anyhow!(
-            "usage: focusd-uvc-check [DEVICE] --bin BIN_DIR"
+            "usage: focusd-uvc-check [DEVICE] --bin BIN_DIR [--run-s SECONDS]"
         )),
     };
     match result {
