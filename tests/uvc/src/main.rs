@@ -3,7 +3,7 @@
 //! ```text
 //! focusd-uvc-camera serve [--listen ADDR] [--attach] [--serial S] [--settle-frames N]
 //!                         [--control-latency-ms MS] [--prewarm V,V,...] [--events FILE]
-//!                         [--seed N]
+//!                         [--seed N] [--focus-breathing FRACTION]
 //! focusd-uvc-camera attach [--to ADDR] [--port N]    plug the camera in (vhci-hcd)
 //! focusd-uvc-camera detach [--port N]                pull it out
 //! ```
@@ -13,7 +13,8 @@
 //! connects to the server and hands the connection to `vhci-hcd`
 //! (`/sys/devices/platform/vhci_hcd.0/attach`, high speed, on virtual port `N`, default 0);
 //! `detach` writes the port to `.../detach`, which is what unplugging the cable does to the
-//! host. Exit codes: 0 done, 1 failure (the message names what and why), 2 bad usage.
+//! host. `--focus-breathing` is how much larger the image is at the far end of the focus
+//! range than at the near end (0.01: 1 %). Exit codes: 0 done, 1 failure (the message names what and why), 2 bad usage.
 
 use std::net::{TcpListener, TcpStream};
 use std::os::fd::AsRawFd as _;
@@ -29,7 +30,7 @@ use focusd_uvc_camera::model::CameraModel;
 const VHCI: &str = "/sys/devices/platform/vhci_hcd.0";
 /// `USB_SPEED_HIGH`.
 const HIGH_SPEED: u32 = 3;
-const USAGE: &str = "usage: focusd-uvc-camera serve [--listen ADDR] [--attach] [--serial S] [--settle-frames N] [--control-latency-ms MS] [--prewarm V,V,...] [--events FILE] [--seed N] | attach [--to ADDR] [--port N] | detach [--port N]";
+const USAGE: &str = "usage: focusd-uvc-camera serve [--listen ADDR] [--attach] [--serial S] [--settle-frames N] [--control-latency-ms MS] [--prewarm V,V,...] [--events FILE] [--seed N] [--focus-breathing FRACTION] | attach [--to ADDR] [--port N] | detach [--port N]";
 
 struct Serve {
     listen: String,
@@ -75,6 +76,7 @@ fn parse_serve(mut it: impl Iterator<Item = String>) -> Result<Serve> {
                 s.opts.control_latency = Duration::from_millis(value(&mut it, &a)?);
             }
             "--seed" => s.opts.rig.seed = value(&mut it, &a)?,
+            "--focus-breathing" => s.opts.rig.focus_breathing = value(&mut it, &a)?,
             "--events" => s.events = Some(value(&mut it, &a)?),
             "--prewarm" => {
                 let list: String = value(&mut it, &a)?;

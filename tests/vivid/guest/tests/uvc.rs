@@ -4,8 +4,8 @@
 //! line it prints.
 //!
 //! The guest gets, in `/opt/focusd/bin` (`FOCUSD_VIVID_EXTRA_BINS`), freshly built copies
-//! without debug info of `focusd-uvc-camera` (the camera), `focusd` (feature `v4l2`) and
-//! `focusctl`, and the host's `udevadm` (the real `systemd-udevd` applying the shipped rules).
+//! without debug info of `focusd-uvc-camera` (the camera), `focusd` (feature `v4l2`),
+//! `focusctl` and `focus-dff`, and the host's `udevadm` (the real `systemd-udevd` applying the shipped rules).
 //! `FOCUSD_UVC_RUN_S` (default 120) is how long the daemon runs before its drops are read.
 //!
 //! Skipped (with a message) when qemu, busybox-static, the kernel or one of its modules
@@ -107,6 +107,8 @@ fn uvc_camera_checks_pass_in_the_guest() {
         "focusd/v4l2",
         "-p",
         "focusctl",
+        "-p",
+        "focus-dff",
     ]) {
         Ok(t) => t,
         Err(why) => {
@@ -116,7 +118,7 @@ fn uvc_camera_checks_pass_in_the_guest() {
     };
     let dir = std::env::temp_dir().join(format!("focusd-uvc-guest-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let mut extra: Vec<String> = ["focusd-uvc-camera", "focusd", "focusctl"]
+    let mut extra: Vec<String> = ["focusd-uvc-camera", "focusd", "focusctl", "focus-dff"]
         .iter()
         .map(|b| {
             stripped(&target.join(b), &dir)

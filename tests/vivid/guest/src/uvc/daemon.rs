@@ -1,9 +1,11 @@
 //! The `daemon` check on the emulated UVC camera: the real `udevd` applies the shipped rules
 //! (`/dev/focusd/webcam`, group `focusd`, mode 0660), then the README's bring-up sequence
-//! runs against the camera — `focusd validate`, `focusd calibrate-settle --write` (which
+//! runs against the camera — `[camera.lens]` written from the simulator's lens (the step
+//! that fits it needs a depth sensor), `focusd validate`, `focusd calibrate-settle --write` (which
 //! must find the settle the camera was started with), `focusd run` for the measured window,
 //! `focusctl status` and `focusctl dump` (every slice the simulator's rendering at its
-//! focus) — then an unplug by detaching the camera mid-run and a replug, and SIGTERM.
+//! focus), `focus-dff calibrate-breathing --write` (must find the lens's breathing within
+//! 10 %) — then an unplug by detaching the camera mid-run and a replug, and SIGTERM.
 
 use std::fs::File;
 use std::os::unix::fs::MetadataExt as _;
@@ -63,7 +65,7 @@ pub fn start_udev(bin_dir: &Path, work: &Path) -> Result<Option<Child>> {
     Ok(Some(child))
 }
 
-fn config_text() -> String {
+fn config_text(lens_section: &str) -> String {
     format!(
         r#"[camera]
 backend = "v4l2"
@@ -75,6 +77,7 @@ pixel-format = "YUYV"
 sweep-control = "focus_absolute"
 buffers = 4
 
+{lens_section}
 [sweep]
 slices = {slices}
 direction = "up"
@@ -139,7 +142,7 @@ pub fn check_daemon(
     let udev = webcam_link()?;
     mount_shm()?;
     let config = work.join("focusd.toml");
-    std::fs::write(&config, config_text())?;
+    std::fs::write(&config, config_text(&physics.lens_section()))?;
     output(Command::new(&focusd).arg("validate").arg(&config)).context("focusd validate")?;
     let phase = cam.events().len();
     let calibration = output(
@@ -257,6 +260,10 @@ fn watch(
     }
     let physics_ok = nearest.len() == SWEEP.len() && nearest.iter().all(|(want, got)| want == got);
 
+    let expected = physics.breathing_per_control;
+    let breathing = calibrate_breathing(focusctl, config)?;
+    let breathing_ok = (breathing - expected).abs() <= 0.1 * expected.abs();
+
     // Unplug mid-run, replug: the daemon reconnects and the camera is locked again.
     let before = cam.events().len();
     cam.plug(false)?;
@@ -289,13 +296,14 @@ fn watch(
     let shown: Vec<String> = nearest.iter().map(|(w, g)| format!("{w}:{g}")).collect();
     let efficiency = field(&stats, "sweep_efficiency");
     let ok = physics_ok
+        && breathing_ok
         && relocked
         && field(&stats, "frames_corrupt") == 0.0
         && efficiency > 0.0
         && delta("stacks_published") >= 1.0;
     Ok((
         format!(
-            "window_s={window_s:.1} stacks_in_window={} frames_in_window={} frames_dropped_in_window={} stacks_dropped_in_window={} frames_discarded_in_window={} sweep_efficiency={efficiency:.3} sweep_period_s={:.3} dumped_nearest_render={} reconnects_after_replug={} resumed_after_replug_s={resumed_s:.1} relocked={}",
+            "window_s={window_s:.1} stacks_in_window={} frames_in_window={} frames_dropped_in_window={} stacks_dropped_in_window={} frames_discarded_in_window={} sweep_efficiency={efficiency:.3} sweep_period_s={:.3} dumped_nearest_render={} breathing_per_control={breathing:.3e} breathing_expected={expected:.3e} reconnects_after_replug={} resumed_after_replug_s={resumed_s:.1} relocked={}",
             delta("stacks_published"),
             delta("frames_captured"),
             delta("frames_dropped"),
@@ -308,4 +316,33 @@ fn watch(
         ),
         ok,
     ))
+}
+
+/// The bring-up's breathing step on the running daemon's stacks of a static scene: the
+/// `camera.breathing-per-control` it wrote (NaN when none).
+fn calibrate_breathing(focusctl: &Path, config: &Path) -> Result<f64> {
+    let focus_dff = focusctl.with_file_name("focus-dff");
+    output(
+        Command::new(&focus_dff)
+            .args(["--config"])
+            .arg(config)
+            .args([
+                "calibrate-breathing",
+                "--stacks",
+                "2",
+                "--write",
+                "--timeout-s",
+                "120",
+            ]),
+    )
+    .context("focus-dff calibrate-breathing")?;
+    Ok(std::fs::read_to_string(config)?
+        .lines()
+        .find_map(|l| {
+            l.trim()
+                .strip_prefix("breathing-per-control = ")
+                .map(str::to_owned)
+        })
+        .and_then(|v| v.parse::<f64>().ok())
+        .unwrap_or(f64::NAN))
 }

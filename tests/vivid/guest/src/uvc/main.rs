@@ -32,6 +32,8 @@ pub(crate) const FPS: f64 = 10.0;
 /// The sweep: the lens's whole range in five steps.
 pub(crate) const SWEEP: [i32; 6] = [0, 50, 100, 150, 200, 250];
 pub(crate) const WORK: &str = "/tmp/focusd-uvc";
+/// The lens's focus breathing (what `calibrate-breathing` must find).
+pub(crate) const FOCUS_BREATHING: f64 = 0.01;
 /// The main camera's lens settle, frames (what `calibrate-settle` must find).
 const MAIN_SETTLE: u32 = 2;
 
@@ -56,6 +58,8 @@ impl EmulatedCamera {
             .arg(prewarm.join(","))
             .arg("--events")
             .arg(&events)
+            .arg("--focus-breathing")
+            .arg(FOCUS_BREATHING.to_string())
             .stdout(Stdio::null())
             .spawn()
             .with_context(|| format!("starting {}", bin.display()))?;

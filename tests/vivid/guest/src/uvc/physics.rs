@@ -9,6 +9,29 @@ use focusd_sim::{SimCamera, SimRig};
 /// Renderings at each sweep focus, 8-bit RGB.
 pub struct Reference {
     renders: Vec<(i32, Vec<u8>)>,
+    /// The lens's magnification change per focus control unit.
+    pub breathing_per_control: f64,
+    /// The lens (what `focus-dff calibrate` fits from depth-sensor stacks).
+    pub lens: focusd_core::optics::LensModel,
+}
+
+impl Reference {
+    /// `[camera.lens]` for the configuration: the bring-up's lens step, which needs a depth
+    /// sensor the guest does not have, taken from the simulator's exact lens instead.
+    #[must_use]
+    pub fn lens_section(&self) -> String {
+        let (l, f) = (self.lens.lens, self.lens.focus);
+        format!(
+            "[camera.lens]\nfocal-length-mm = {}\nf-number = {}\npixel-pitch-um = {}\ncontrol-min = {}\ncontrol-max = {}\nsensor-distance-at-min-mm = {}\nsensor-distance-at-max-mm = {}\n",
+            l.focal_length_mm,
+            l.f_number,
+            l.pixel_pitch_um,
+            f.control_min,
+            f.control_max,
+            f.sensor_distance_at_min_mm,
+            f.sensor_distance_at_max_mm
+        )
+    }
 }
 
 impl Reference {
@@ -19,9 +42,12 @@ impl Reference {
             realtime: false,
             read_noise: 0.0,
             shot_noise: false,
+            focus_breathing: super::FOCUS_BREATHING,
             ..SimRig::default()
         };
         let mut sim = SimCamera::new(&rig)?;
+        let breathing_per_control = sim.breathing_per_control();
+        let lens = sim.config().lens_model();
         let renders = values
             .iter()
             .map(|&v| {
@@ -30,7 +56,11 @@ impl Reference {
                 (v, out)
             })
             .collect();
-        Ok(Self { renders })
+        Ok(Self {
+            renders,
+            breathing_per_control,
+            lens,
+        })
     }
 
     /// Mean absolute difference to the rendering at `value`, DN, on every 4th pixel of
