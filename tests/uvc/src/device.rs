@@ -326,6 +326,29 @@ impl Shared {
         }
     }
 
+    /// The next URB of `queue`, marked in progress, waiting for one while `go_on` holds;
+    /// `None` once it does not.
+    fn take(
+        &self,
+        queue: impl Fn(&mut State) -> &mut VecDeque<Submit>,
+        go_on: impl Fn(&State) -> bool,
+    ) -> Option<Submit> {
+        let mut st = self.lock();
+        loop {
+            if !go_on(&st) {
+                return None;
+            }
+            if let Some(urb) = queue(&mut st).pop_front() {
+                st.in_progress.insert(urb.seqnum, None);
+                return Some(urb);
+            }
+            st = self
+                .wake
+                .wait(st)
+                .unwrap_or_else(std::sync::PoisonError::into_inner);
+        }
+    }
+
     /// Sends the reply of an URB taken from a queue, then the unlink that waited for it.
     fn finish(&self, urb: &Submit, reply: &[u8]) {
         self.send(reply);
@@ -463,21 +486,8 @@ fn read_loop(shared: &Shared, mut stream: TcpStream) -> Result<(), SessionError>
 
 fn control_thread(shared: &Shared, latency: Duration) {
     loop {
-        let urb = {
-            let mut st = shared.lock();
-            loop {
-                if st.closed {
-                    return;
-                }
-                if let Some(urb) = st.control_queue.pop_front() {
-                    st.in_progress.insert(urb.seqnum, None);
-                    break urb;
-                }
-                st = shared
-                    .wake
-                    .wait(st)
-                    .unwrap_or_else(std::sync::PoisonError::into_inner);
-            }
+        let Some(urb) = shared.take(|st| &mut st.control_queue, |st| !st.closed) else {
+            return;
         };
         let reply = match answer_control(shared, &urb, latency) {
             Ok(data) => {
@@ -745,21 +755,8 @@ fn run_stream(shared: &Shared, renderers: &mut Renderers, run: &StreamRun, settl
 /// Sends one frame through the queued isochronous URBs; `false` when the stream stopped.
 fn send_frame(shared: &Shared, run: &StreamRun, mut frame: FramePayloads) -> bool {
     while !frame.is_done() {
-        let urb = {
-            let mut st = shared.lock();
-            loop {
-                if !streaming(&st, run) {
-                    return false;
-                }
-                if let Some(urb) = st.iso_queue.pop_front() {
-                    st.in_progress.insert(urb.seqnum, None);
-                    break urb;
-                }
-                st = shared
-                    .wake
-                    .wait(st)
-                    .unwrap_or_else(std::sync::PoisonError::into_inner);
-            }
+        let Some(urb) = shared.take(|st| &mut st.iso_queue, |st| streaming(st, run)) else {
+            return false;
         };
         let packets: Vec<Vec<u8>> = urb
             .iso

@@ -8,9 +8,8 @@
 //! slice PNG must increase with its brightness value), and SIGTERM: exit code 0 and brightness
 //! back to its value before.
 
-use std::fs::File;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, ensure, Context as _, Result};
@@ -37,24 +36,9 @@ pixel-format = "YUYV"
 sweep-control = "brightness"
 buffers = 4
 
-[sweep]
-slices = {SLICES}
-direction = "up"
-mode = "sweep"
-settle-frames = 0
-
-[depth-sensor]
-backend = "none"
-
-[publish]
-prefix = "vivid"
-ipc-root = "{WORK}/ipc"
-max-subscribers = 2
-subscriber-buffer = 1
-subscriber-borrowed = 1
-stats-interval-ms = 1000
-"#,
-        device = device.display()
+{tail}"#,
+        device = device.display(),
+        tail = focusd_vivid_guest::daemon_sections(SLICES, "vivid", WORK),
     )
 }
 
@@ -99,18 +83,8 @@ pub fn check_daemon(device: &Path, bin_dir: &Path) -> Result<bool> {
 
     let before = get_control_on(device, "brightness")?;
     let log_path = work.join("focusd.log");
-    let log = File::create(&log_path)?;
     let t0 = Instant::now();
-    let mut child = Command::new(&focusd)
-        .arg("run")
-        .arg("--config")
-        .arg(&config)
-        .env("RUST_LOG", "info")
-        .stdin(Stdio::null())
-        .stdout(log.try_clone()?)
-        .stderr(log)
-        .spawn()
-        .context("starting focusd run")?;
+    let mut child = focusd_vivid_guest::spawn_focusd(&focusd, &config, &log_path)?;
     let result = watch(&focusctl, &config, &work, &mut child, t0);
     let exit = terminate(&mut child, Duration::from_secs(10))?;
     let after = get_control_on(device, "brightness")?;

@@ -5,7 +5,7 @@
 //! `focusd-uvc-check` (the emulated UVC camera through `uvcvideo`).
 
 use std::path::Path;
-use std::process::{Child, Command};
+use std::process::{Child, Command, ExitCode, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context as _, Result};
@@ -106,4 +106,69 @@ pub fn mount_shm() -> Result<()> {
     output(Command::new("mount").args(["-t", "tmpfs", "-o", "size=128m", "shm", "/dev/shm"]))
         .context("mounting /dev/shm for iceoryx2")?;
     Ok(())
+}
+
+/// Prints the closing line of a guest program and its exit code: 0 all passed, 1 a check
+/// failed, 2 the program itself failed (the message as `VIVID error`).
+#[must_use]
+pub fn finish(result: Result<bool>) -> ExitCode {
+    match result {
+        Ok(all) => {
+            println!("VIVID done ok={}", u8::from(all));
+            if all {
+                ExitCode::SUCCESS
+            } else {
+                ExitCode::from(1)
+            }
+        }
+        Err(e) => {
+            println!("VIVID error message={}", no_spaces(&format!("{e:#}")));
+            println!("VIVID done ok=0");
+            ExitCode::from(2)
+        }
+    }
+}
+
+/// The `[sweep]`, `[depth-sensor]` and `[publish]` sections of a guest daemon's
+/// configuration: `slices` positions, settle 0 (a calibration may rewrite it), no depth
+/// sensor, services under `prefix` with their IPC root in `work`.
+#[must_use]
+pub fn daemon_sections(slices: usize, prefix: &str, work: &str) -> String {
+    format!(
+        r#"[sweep]
+slices = {slices}
+direction = "up"
+mode = "sweep"
+settle-frames = 0
+
+[depth-sensor]
+backend = "none"
+
+[publish]
+prefix = "{prefix}"
+ipc-root = "{work}/ipc"
+max-subscribers = 2
+subscriber-buffer = 1
+subscriber-borrowed = 1
+stats-interval-ms = 1000
+"#
+    )
+}
+
+/// Starts `focusd run --config CONFIG` with its log (info level) in `log_path`.
+///
+/// # Errors
+/// The log cannot be created or the daemon not started.
+pub fn spawn_focusd(focusd: &Path, config: &Path, log_path: &Path) -> Result<Child> {
+    let log = std::fs::File::create(log_path)?;
+    Command::new(focusd)
+        .arg("run")
+        .arg("--config")
+        .arg(config)
+        .env("RUST_LOG", "info")
+        .stdin(Stdio::null())
+        .stdout(log.try_clone()?)
+        .stderr(log)
+        .spawn()
+        .context("starting focusd run")
 }

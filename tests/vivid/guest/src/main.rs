@@ -471,19 +471,5 @@ fn run(args: &Args) -> Result<bool> {
 
 fn main() -> ExitCode {
     let result = parse_args().and_then(|args| run(&args));
-    match result {
-        Ok(all) => {
-            println!("VIVID done ok={}", u8::from(all));
-            if all {
-                ExitCode::SUCCESS
-            } else {
-                ExitCode::from(1)
-            }
-        }
-        Err(e) => {
-            println!("VIVID error message={}", no_spaces(&format!("{e:#}")));
-            println!("VIVID done ok=0");
-            ExitCode::from(2)
-        }
-    }
+    focusd_vivid_guest::finish(result)
 }

@@ -19,7 +19,7 @@ use std::process::Command;
 
 mod common;
 
-use common::{failures, harness, parse, stripped};
+use common::{harness, harness_missing, run_guest, stripped};
 
 const REQUIRED: [&str; 5] = ["enumerate", "sweep", "mjpeg", "unplug", "stale_race"];
 const GUEST_BIN_DIR: &str = "/opt/focusd/bin";
@@ -88,14 +88,8 @@ fn print_measurements(checks: &common::Checks, with_daemon: bool) {
 fn uvc_camera_checks_pass_in_the_guest() {
     let script = harness();
     let required = std::env::var_os("FOCUSD_REQUIRE_UVC").is_some();
-    let check = Command::new("bash")
-        .arg(&script)
-        .arg("--check")
-        .env("FOCUSD_GUEST_MODULES", "uvc")
-        .output()
-        .unwrap();
-    if !check.status.success() {
-        skip(required, String::from_utf8_lossy(&check.stderr).trim());
+    if let Some(why) = harness_missing("uvc") {
+        skip(required, &why);
         return;
     }
     let target = match focusd_test_support::build_bins(&[
@@ -129,38 +123,15 @@ fn uvc_camera_checks_pass_in_the_guest() {
     let with_daemon = add_udevadm(&mut extra, required);
     let guest = stripped(Path::new(env!("CARGO_BIN_EXE_focusd-uvc-check")), &dir);
     let run_s = std::env::var("FOCUSD_UVC_RUN_S").unwrap_or_else(|_| "120".into());
-    let out = Command::new("bash")
-        .arg(&script)
+    let mut cmd = Command::new("bash");
+    cmd.arg(&script)
         .arg(&guest)
         .args(["--bin", GUEST_BIN_DIR, "--run-s", &run_s])
         .env("FOCUSD_GUEST_MODULES", "uvc")
         .env("FOCUSD_VIVID_EXTRA_BINS", extra.join(" "))
-        .env("QEMU_TIMEOUT", "900")
-        .output()
-        .unwrap();
-    let _ = std::fs::remove_dir_all(&dir);
-    let log = String::from_utf8_lossy(&out.stdout);
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    for line in log.lines().filter(|l| l.contains("VIVID ")) {
-        println!("{}", line.trim());
-    }
-    assert!(
-        out.status.success(),
-        "the harness failed ({}): {stderr}\n--- guest log ---\n{log}",
-        out.status
-    );
-    let checks = parse(&log);
+        .env("QEMU_TIMEOUT", "900");
     let daemon = with_daemon.then_some("daemon");
     let wanted: Vec<&str> = REQUIRED.into_iter().chain(daemon).collect();
-    let failed = failures(&checks, &wanted);
-    assert!(
-        failed.is_empty(),
-        "UVC checks failed:\n{}\n--- guest log ---\n{log}",
-        failed.join("\n")
-    );
-    assert!(
-        log.lines().any(|l| l.trim() == "VIVID done ok=1"),
-        "the guest did not finish cleanly:\n{log}"
-    );
+    let checks = run_guest(cmd, &dir, &wanted, "UVC");
     print_measurements(&checks, with_daemon);
 }

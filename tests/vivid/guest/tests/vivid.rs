@@ -17,7 +17,7 @@ use std::process::Command;
 
 mod common;
 
-use common::{failures, harness, parse, stripped};
+use common::{harness, harness_missing, run_guest, stripped};
 
 const REQUIRED: [&str; 11] = [
     "missing_control",
@@ -78,13 +78,7 @@ fn daemon_bins(check: &Path, dir: &Path) -> Result<(PathBuf, String), String> {
 fn vivid_backend_checks_pass_in_the_guest() {
     let script = harness();
     let required = std::env::var_os("FOCUSD_REQUIRE_VIVID").is_some();
-    let check = Command::new("bash")
-        .arg(&script)
-        .arg("--check")
-        .output()
-        .unwrap();
-    if !check.status.success() {
-        let why = String::from_utf8_lossy(&check.stderr);
+    if let Some(why) = harness_missing("vivid") {
         assert!(
             !required,
             "FOCUSD_REQUIRE_VIVID is set but the vivid harness cannot run: {why}"
@@ -93,8 +87,7 @@ fn vivid_backend_checks_pass_in_the_guest() {
         // must be visible in a plain `cargo test`.
         let _ = writeln!(
             std::io::stderr(),
-            "SKIPPED vivid_backend_checks_pass_in_the_guest: {}; set FOCUSD_REQUIRE_VIVID=1 to make this a failure (.ci/vivid installs what is missing)",
-            why.trim()
+            "SKIPPED vivid_backend_checks_pass_in_the_guest: {why}; set FOCUSD_REQUIRE_VIVID=1 to make this a failure (.ci/vivid installs what is missing)"
         );
         return;
     }
@@ -119,38 +112,14 @@ fn vivid_backend_checks_pass_in_the_guest() {
         }
     }
     let with_daemon = !extra_bins.is_empty();
-    let out = Command::new("bash")
-        .arg(&script)
+    let mut cmd = Command::new("bash");
+    cmd.arg(&script)
         .arg(&guest)
         .args(&guest_args)
-        .env("FOCUSD_VIVID_EXTRA_BINS", &extra_bins)
-        .output()
-        .unwrap();
-    let _ = std::fs::remove_dir_all(&dir);
-    let log = String::from_utf8_lossy(&out.stdout);
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    for line in log.lines().filter(|l| l.contains("VIVID ")) {
-        println!("{}", line.trim());
-    }
-    assert!(
-        out.status.success(),
-        "the harness failed ({}): {stderr}\n--- guest log ---\n{log}",
-        out.status
-    );
-
-    let checks = parse(&log);
+        .env("FOCUSD_VIVID_EXTRA_BINS", &extra_bins);
     let daemon = with_daemon.then_some("daemon");
     let required: Vec<&str> = REQUIRED.into_iter().chain(daemon).collect();
-    let failed = failures(&checks, &required);
-    assert!(
-        failed.is_empty(),
-        "vivid checks failed:\n{}\n--- guest log ---\n{log}",
-        failed.join("\n")
-    );
-    assert!(
-        log.lines().any(|l| l.trim() == "VIVID done ok=1"),
-        "the guest did not finish cleanly:\n{log}"
-    );
+    let checks = run_guest(cmd, &dir, &required, "vivid");
 
     // Exact drop accounting: the backend's sum equals the gaps in the sequence numbers.
     let drops = &checks["drops"].1;

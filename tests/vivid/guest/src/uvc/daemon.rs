@@ -78,26 +78,9 @@ sweep-control = "focus_absolute"
 buffers = 4
 
 {lens_section}
-[sweep]
-slices = {slices}
-direction = "up"
-mode = "sweep"
-settle-frames = 0
-
-[depth-sensor]
-backend = "none"
-
-[publish]
-prefix = "uvc"
-ipc-root = "{work}/ipc"
-max-subscribers = 2
-subscriber-buffer = 1
-subscriber-borrowed = 1
-stats-interval-ms = 1000
-"#,
+{tail}"#,
         fps = super::FPS,
-        slices = SWEEP.len(),
-        work = super::WORK,
+        tail = focusd_vivid_guest::daemon_sections(SWEEP.len(), "uvc", super::WORK),
     )
 }
 
@@ -165,18 +148,8 @@ pub fn check_daemon(
     let calibration_sets = sets(&cam.events()[phase..]);
 
     let log_path = work.join("focusd.log");
-    let log = File::create(&log_path)?;
     let t0 = Instant::now();
-    let mut child = Command::new(&focusd)
-        .arg("run")
-        .arg("--config")
-        .arg(&config)
-        .env("RUST_LOG", "info")
-        .stdin(Stdio::null())
-        .stdout(log.try_clone()?)
-        .stderr(log)
-        .spawn()
-        .context("starting focusd run")?;
+    let mut child = focusd_vivid_guest::spawn_focusd(&focusd, &config, &log_path)?;
     let result = watch(cam, &focusctl, &config, &mut child, run_s, physics);
     let before_exit = cam.events().len();
     let exit = terminate(&mut child, Duration::from_secs(10))?;

@@ -625,19 +625,5 @@ fn main() -> ExitCode {
             "usage: focusd-uvc-check [DEVICE] --bin BIN_DIR [--run-s SECONDS]"
         )),
     };
-    match result {
-        Ok(all) => {
-            println!("VIVID done ok={}", u8::from(all));
-            if all {
-                ExitCode::SUCCESS
-            } else {
-                ExitCode::from(1)
-            }
-        }
-        Err(e) => {
-            println!("VIVID error message={}", no_spaces(&format!("{e:#}")));
-            println!("VIVID done ok=0");
-            ExitCode::from(2)
-        }
-    }
+    focusd_vivid_guest::finish(result)
 }

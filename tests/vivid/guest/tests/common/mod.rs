@@ -22,6 +22,18 @@ pub fn stripped(binary: &Path, dir: &Path) -> PathBuf {
     }
 }
 
+/// `run-vivid.sh --check` with `modules` (`FOCUSD_GUEST_MODULES`): why the harness cannot
+/// run, if it cannot.
+pub fn harness_missing(modules: &str) -> Option<String> {
+    let check = Command::new("bash")
+        .arg(harness())
+        .arg("--check")
+        .env("FOCUSD_GUEST_MODULES", modules)
+        .output()
+        .expect("bash runs the harness");
+    (!check.status.success()).then(|| String::from_utf8_lossy(&check.stderr).trim().to_owned())
+}
+
 /// `tests/vivid/run-vivid.sh`.
 pub fn harness() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../run-vivid.sh")
@@ -52,8 +64,38 @@ pub fn parse(log: &str) -> Checks {
 /// `check name -> (ok, fields)`.
 pub type Checks = BTreeMap<String, (bool, BTreeMap<String, String>)>;
 
+/// Runs the harness command `cmd` (then removes `scratch`), echoes the guest's result lines,
+/// and asserts that the harness succeeded, every check in `required` passed and the guest
+/// finished cleanly; the checks.
+pub fn run_guest(mut cmd: Command, scratch: &Path, required: &[&str], what: &str) -> Checks {
+    let out = cmd.output().expect("bash runs the harness");
+    let _ = std::fs::remove_dir_all(scratch);
+    let log = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    for line in log.lines().filter(|l| l.contains("VIVID ")) {
+        println!("{}", line.trim());
+    }
+    assert!(
+        out.status.success(),
+        "the harness failed ({}): {stderr}\n--- guest log ---\n{log}",
+        out.status
+    );
+    let checks = parse(&log);
+    let failed = failures(&checks, required);
+    assert!(
+        failed.is_empty(),
+        "{what} checks failed:\n{}\n--- guest log ---\n{log}",
+        failed.join("\n")
+    );
+    assert!(
+        log.lines().any(|l| l.trim() == "VIVID done ok=1"),
+        "the guest did not finish cleanly:\n{log}"
+    );
+    checks
+}
+
 /// A message for each of `required` that failed or did not report.
-pub fn failures(checks: &Checks, required: &[&str]) -> Vec<String> {
+fn failures(checks: &Checks, required: &[&str]) -> Vec<String> {
     let mut failed = Vec::new();
     for name in required {
         match checks.get(*name) {
