@@ -19,20 +19,26 @@ const SYSFS_VIDEO: &str = "/sys/class/video4linux";
 
 /// Maps an OS error to the variant the daemon reacts to: ENODEV (and the "gone" family) and
 /// EIO are a disconnect, the rest plain I/O.
+/// Whether `errno` from a control request means the device is gone: `ENODEV`/`ENXIO` once
+/// the node is removed, `ESHUTDOWN` while the USB device is being torn down (a control
+/// transfer in flight when the cable is pulled). Not `EIO`: `uvcvideo` also reports a
+/// camera's refusal of a value so.
+fn control_gone(errno: Option<i32>) -> bool {
+    matches!(errno, Some(libc::ENODEV | libc::ENXIO | libc::ESHUTDOWN))
+}
+
 fn os_error(context: &str, e: &io::Error) -> CameraError {
-    match e.raw_os_error() {
-        Some(libc::ENODEV | libc::ENXIO | libc::ENOENT | libc::EIO | libc::ESHUTDOWN) => {
-            CameraError::Disconnected(format!("{context}: {e}"))
-        }
-        _ => CameraError::Io(format!("{context}: {e}")),
+    if control_gone(e.raw_os_error()) || matches!(e.raw_os_error(), Some(libc::ENOENT | libc::EIO))
+    {
+        CameraError::Disconnected(format!("{context}: {e}"))
+    } else {
+        CameraError::Io(format!("{context}: {e}"))
     }
 }
 
 fn control_error(e: &ControlError) -> CameraError {
     match e.os_error() {
-        Some(os) if matches!(os.raw_os_error(), Some(libc::ENODEV | libc::ENXIO)) => {
-            CameraError::Disconnected(e.to_string())
-        }
+        Some(os) if control_gone(os.raw_os_error()) => CameraError::Disconnected(e.to_string()),
         Some(_) => CameraError::Io(e.to_string()),
         None => CameraError::Unsupported(e.to_string()),
     }
@@ -665,4 +671,31 @@ pub fn set_control_on(path: &Path, key: &str, value: i32) -> Result<(), CameraEr
 /// [`CameraError`] when the node or the control is missing.
 pub fn get_control_on(path: &Path, key: &str) -> Result<i32, CameraError> {
     NamedControl::open(path, key)?.get()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_control_transfer_cut_by_an_unplug_is_a_disconnect_a_refusal_is_not() {
+        let set = |errno| ControlError::Set {
+            key: "focus_absolute".into(),
+            value: 150,
+            source: io::Error::from_raw_os_error(errno),
+        };
+        assert!(matches!(
+            control_error(&set(libc::ESHUTDOWN)),
+            CameraError::Disconnected(_)
+        ));
+        assert!(matches!(
+            control_error(&set(libc::ENODEV)),
+            CameraError::Disconnected(_)
+        ));
+        assert!(matches!(control_error(&set(libc::EIO)), CameraError::Io(_)));
+        assert!(matches!(
+            os_error("VIDIOC_DQBUF", &io::Error::from_raw_os_error(libc::EIO)),
+            CameraError::Disconnected(_)
+        ));
+    }
 }
