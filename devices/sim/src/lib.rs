@@ -44,6 +44,7 @@ mod io;
 mod kinect;
 mod moving;
 mod noise;
+pub use noise::normal_quantiles;
 pub mod render;
 mod rgbd;
 pub mod scenario;

@@ -13,8 +13,10 @@ use rand_chacha::ChaCha8Rng;
 const GAUSS_BITS: u32 = 12;
 const GAUSS_LEN: usize = 1 << GAUSS_BITS;
 
-/// Standard-normal quantiles at `(i + 0.5) / n`, from a numerically integrated CDF.
-pub(crate) fn normal_quantiles(n: usize) -> Vec<f32> {
+/// Standard-normal quantiles at `(i + 0.5) / n`, from a numerically integrated CDF: `n`
+/// equally likely standard normal variates (a table to index with random bits).
+#[must_use]
+pub fn normal_quantiles(n: usize) -> Vec<f32> {
     // Cumulative trapezoid of the pdf on [-8, 8]; then invert by linear interpolation.
     let steps = 64_000usize;
     let lo = -8.0f64;

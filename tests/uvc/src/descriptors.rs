@@ -119,7 +119,7 @@ fn video_control(out: &mut Vec<u8>) {
     out.extend_from_slice(&units);
 }
 
-fn frames(model: &CameraModel, encoding: Encoding, subtype: u8) -> Vec<u8> {
+fn frames(model: &CameraModel, subtype: u8) -> Vec<u8> {
     let mut out = Vec::new();
     for (i, size) in model.sizes.iter().enumerate() {
         let bytes = size.width as usize * size.height as usize * 2;
@@ -151,7 +151,6 @@ fn frames(model: &CameraModel, encoding: Encoding, subtype: u8) -> Vec<u8> {
             out.extend_from_slice(&v.to_le_bytes());
         }
     }
-    let _ = encoding;
     out
 }
 
@@ -165,11 +164,11 @@ fn video_streaming(model: &CameraModel, out: &mut Vec<u8>) {
                 formats.extend_from_slice(&[27, 0x24, 0x04, index, n_sizes]);
                 formats.extend_from_slice(&YUY2_GUID);
                 formats.extend_from_slice(&[16, 1, 0, 0, 0, 0]);
-                formats.extend(frames(model, *encoding, 0x05));
+                formats.extend(frames(model, 0x05));
             }
             Encoding::Mjpeg => {
                 formats.extend_from_slice(&[11, 0x24, 0x06, index, n_sizes, 1, 1, 0, 0, 0, 0]);
-                formats.extend(frames(model, *encoding, 0x07));
+                formats.extend(frames(model, 0x07));
             }
         }
         // Colour matching: BT.709 primaries and transfer, BT.601 (SMPTE 170M) matrix — what

@@ -145,36 +145,38 @@ fn encode(rgb: &[u8], size: Size, encoding: Encoding, quality: u8) -> Vec<u8> {
 
 /// Gaussian read noise from a table, added in integers (the simulator's own noise model
 /// computes in floating point per sample, which a guest under TCG cannot do at the frame
-/// rate). Each frame starts at a pseudo-random offset into the table.
+/// rate). The table holds the simulator's normal quantiles scaled to `σ` in a seeded random
+/// order; each frame starts at a pseudo-random offset into it.
 struct ReadNoise {
     table: Vec<i8>,
     state: u64,
 }
 
+/// One xorshift64 step.
+fn xorshift(state: &mut u64) -> u64 {
+    *state ^= *state << 13;
+    *state ^= *state >> 7;
+    *state ^= *state << 17;
+    *state
+}
+
 impl ReadNoise {
     const LEN: usize = 1 << 21;
+    /// Quantiles in the table (12 random bits pick one).
+    const QUANTILES: usize = 1 << 12;
 
-    /// `sigma_dn` standard deviation (Irwin–Hall: the sum of 12 uniforms, minus 6), seeded.
+    /// `sigma_dn` standard deviation, seeded.
     fn new(sigma_dn: f64, seed: u64) -> Self {
+        let quantiles = focusd_sim::normal_quantiles(Self::QUANTILES);
         let mut state = seed ^ 0x9e37_79b9_7f4a_7c15;
-        let mut next = move || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            state
-        };
         #[expect(
-            clippy::cast_precision_loss,
             clippy::cast_possible_truncation,
-            reason = "uniforms from 24 random bits; the sample is clamped to i8"
+            reason = "12 random bits index the table; the sample is clamped to i8"
         )]
         let table = (0..Self::LEN)
             .map(|_| {
-                let z: f64 = (0..12)
-                    .map(|_| (next() >> 40) as f64 / f64::from(1u32 << 24))
-                    .sum::<f64>()
-                    - 6.0;
-                (z * sigma_dn).round().clamp(-127.0, 127.0) as i8
+                let z = quantiles[(xorshift(&mut state) >> 52) as usize];
+                (f64::from(z) * sigma_dn).round().clamp(-127.0, 127.0) as i8
             })
             .collect();
         Self {
@@ -187,11 +189,8 @@ impl ReadNoise {
         if frame.len() >= Self::LEN {
             return;
         }
-        self.state ^= self.state << 13;
-        self.state ^= self.state >> 7;
-        self.state ^= self.state << 17;
         let room = u64::try_from(Self::LEN - frame.len()).unwrap_or(1);
-        let start = usize::try_from(self.state % room).unwrap_or(0);
+        let start = usize::try_from(xorshift(&mut self.state) % room).unwrap_or(0);
         for (p, &n) in frame.iter_mut().zip(&self.table[start..]) {
             *p = p.saturating_add_signed(n);
         }
@@ -507,7 +506,7 @@ fn answer_control(shared: &Shared, urb: &Submit, latency: Duration) -> Result<Ve
     let (request_type, request) = (s[0], s[1]);
     let w_value = u16::from_le_bytes([s[2], s[3]]);
     let w_index = u16::from_le_bytes([s[4], s[5]]);
-    let [value_lo, value_hi] = w_value.to_le_bytes();
+    let selector = w_value.to_le_bytes()[1];
     match (request_type >> 5) & 3 {
         0 => standard_request(shared, request_type, request, w_value, w_index),
         1 => {
@@ -515,10 +514,9 @@ fn answer_control(shared: &Shared, urb: &Submit, latency: Duration) -> Result<Ve
                 if entity == CAMERA_TERMINAL_ID || entity == PROCESSING_UNIT_ID {
                     std::thread::sleep(latency);
                 }
-                control_request(shared, entity, value_hi, request, &urb.out_data)
+                control_request(shared, entity, selector, request, &urb.out_data)
             } else if w_index.to_le_bytes()[0] == STREAMING_INTERFACE {
-                let _ = value_lo;
-                streaming_request(shared, value_hi, request, &urb.out_data)
+                streaming_request(shared, selector, request, &urb.out_data)
             } else {
                 Err(())
             }

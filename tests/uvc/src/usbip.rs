@@ -240,13 +240,12 @@ pub fn ret_submit_iso(urb: &Submit, packets: &[Vec<u8>]) -> Vec<u8> {
     }
     let mut out = Vec::with_capacity(HEADER_BYTES + data.len() + descriptors.len());
     basic(&mut out, RET_SUBMIT, urb.seqnum, urb.devid);
-    let actual = u32::try_from(data.len()).unwrap_or(u32::MAX);
+    let actual = i32::try_from(data.len()).unwrap_or(i32::MAX);
     let count = i32::try_from(urb.iso.len()).unwrap_or(i32::MAX);
-    for v in [0i32, 0, urb.start_frame, count, 0] {
+    // status, actual length, start frame, packets, error count.
+    for v in [0, actual, urb.start_frame, count, 0] {
         out.extend_from_slice(&v.to_be_bytes());
     }
-    // The actual length overwrites the second field.
-    out[24..28].copy_from_slice(&actual.to_be_bytes());
     out.extend_from_slice(&[0u8; 8]);
     out.extend_from_slice(&data);
     out.extend_from_slice(&descriptors);

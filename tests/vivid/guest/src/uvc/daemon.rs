@@ -18,7 +18,7 @@ use focusd_vivid_guest::{
     daemon_stats, field, log_tail, mount_shm, no_spaces, output, report, terminate,
 };
 
-use super::{physics, sets, EmulatedCamera, SWEEP};
+use super::{has_all, physics, sets, EmulatedCamera, LOCKS, RESTORES, SWEEP};
 
 /// The shipped rules, as installed by the package.
 const RULES: &str = include_str!("../../../../../udev/72-focusd.rules");
@@ -115,7 +115,7 @@ pub fn check_daemon(
     bin_dir: &Path,
     run_s: u64,
     camera_settle: u32,
-    physics: &mut physics::Reference,
+    physics: &physics::Reference,
 ) -> Result<bool> {
     let (focusd, focusctl) = (bin_dir.join("focusd"), bin_dir.join("focusctl"));
     for bin in [&focusd, &focusctl] {
@@ -154,13 +154,7 @@ pub fn check_daemon(
     let before_exit = cam.events().len();
     let exit = terminate(&mut child, Duration::from_secs(10))?;
     let closing_sets = sets(&cam.events()[before_exit..]);
-    let restored = [
-        "focus_auto=1",
-        "white_balance_auto=1",
-        "auto_exposure_mode=8",
-    ]
-    .iter()
-    .all(|l| closing_sets.iter().any(|s| s == l));
+    let restored = has_all(&closing_sets, &RESTORES);
     for line in log_tail(&log_path).lines() {
         println!("VIVID info focusd_log={}", no_spaces(line));
     }
@@ -191,7 +185,7 @@ fn watch(
     config: &Path,
     child: &mut Child,
     run_s: u64,
-    physics: &mut physics::Reference,
+    physics: &physics::Reference,
 ) -> Result<(String, bool)> {
     let t0 = Instant::now();
     // Under TCG every focusctl start costs the daemon CPU: ask rarely.
@@ -259,13 +253,7 @@ fn watch(
     };
     let resumed_s = replug.elapsed().as_secs_f64();
     let relocks = sets(&cam.events()[before..]);
-    let relocked = [
-        "focus_auto=0",
-        "white_balance_auto=0",
-        "auto_exposure_mode=1",
-    ]
-    .iter()
-    .all(|l| relocks.iter().any(|s| s == l));
+    let relocked = has_all(&relocks, &LOCKS);
     let shown: Vec<String> = nearest.iter().map(|(w, g)| format!("{w}:{g}")).collect();
     let efficiency = field(&stats, "sweep_efficiency");
     let ok = physics_ok

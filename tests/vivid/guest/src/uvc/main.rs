@@ -274,6 +274,24 @@ fn camera_side(exposed: &[Exposure]) -> String {
     )
 }
 
+/// What locking sends the camera: autofocus off, auto white balance off, manual exposure.
+pub(crate) const LOCKS: [&str; 3] = [
+    "focus_auto=0",
+    "white_balance_auto=0",
+    "auto_exposure_mode=1",
+];
+/// What closing sends it back: autofocus, auto white balance, aperture priority.
+pub(crate) const RESTORES: [&str; 3] = [
+    "focus_auto=1",
+    "white_balance_auto=1",
+    "auto_exposure_mode=8",
+];
+
+/// Whether `sent` holds every one of `wanted`.
+pub(crate) fn has_all(sent: &[String], wanted: &[&str]) -> bool {
+    wanted.iter().all(|w| sent.iter().any(|s| s == w))
+}
+
 /// The `SET_CUR`s the camera accepted, in order, as `control=value`.
 pub(crate) fn sets(events: &[Value]) -> Vec<String> {
     events
@@ -322,21 +340,15 @@ fn check_sweep(
     cam: &EmulatedCamera,
     settle: u32,
     name: &str,
-    physics: &mut physics::Reference,
+    physics: &physics::Reference,
 ) -> Result<bool> {
     let before = cam.events().len();
     let mut camera = V4l2Camera::open(config(focusd_core::format::CaptureFormat::Yuyv))
         .context("opening the emulated camera by serial")?;
     let opened = cam.events();
     let locks = sets(&opened[before..]);
-    let locked = [
-        "focus_auto=0",
-        "white_balance_auto=0",
-        "auto_exposure_mode=1",
-    ]
-    .iter()
-    .all(|l| locks.iter().any(|s| s == l))
-        && locks.iter().any(|s| s.starts_with("exposure_absolute="));
+    let locked =
+        has_all(&locks, &LOCKS) && locks.iter().any(|s| s.starts_with("exposure_absolute="));
     let mut frame = vec![0u8; 640 * 480 * 3];
     let mut slices = Vec::new();
     // The second sweep's frames, judged after it (the comparison costs more than a frame
@@ -369,13 +381,7 @@ fn check_sweep(
     let failures = camera.close();
     drop(camera);
     let after = sets(&cam.events()[events.len()..]);
-    let restored = [
-        "focus_auto=1",
-        "white_balance_auto=1",
-        "auto_exposure_mode=8",
-    ]
-    .iter()
-    .all(|l| after.iter().any(|s| s == l));
+    let restored = has_all(&after, &RESTORES);
     let mut nearest = String::new();
     for (m, v) in matches.iter().zip(SWEEP) {
         let _ = write!(nearest, "{v}:{m},");
@@ -466,7 +472,7 @@ fn check_stale_race(bin_dir: &Path) -> Result<bool> {
     ))
 }
 
-fn check_mjpeg(cam: &EmulatedCamera, physics: &mut physics::Reference) -> Result<bool> {
+fn check_mjpeg(cam: &EmulatedCamera, physics: &physics::Reference) -> Result<bool> {
     let mut camera = V4l2Camera::open(config(focusd_core::format::CaptureFormat::Mjpg))
         .context("opening the emulated camera for MJPEG")?;
     let sel = camera.selection().context("closed")?;
@@ -547,13 +553,7 @@ fn check_unplug(cam: &EmulatedCamera) -> Result<bool> {
     }
     let s = slice(&mut camera, &mut frame, 200, MAIN_SETTLE)?;
     let relocked = sets(&cam.events()[before..]);
-    let locked = [
-        "focus_auto=0",
-        "white_balance_auto=0",
-        "auto_exposure_mode=1",
-    ]
-    .iter()
-    .all(|l| relocked.iter().any(|x| x == l));
+    let locked = has_all(&relocked, &LOCKS);
     drop(camera);
     let ok = !message.starts_with("WRONG_VARIANT") && locked && s.readback == 200;
     Ok(report(
@@ -573,7 +573,7 @@ fn run(bin_dir: &Path, run_s: u64) -> Result<bool> {
     std::fs::create_dir_all(WORK)?;
     let udev = daemon::start_udev(bin_dir, Path::new(WORK))?;
     let t0 = Instant::now();
-    let mut physics = physics::Reference::new(&SWEEP)?;
+    let physics = physics::Reference::new(&SWEEP)?;
     println!(
         "VIVID info reference_render_s={:.1}",
         t0.elapsed().as_secs_f64()
@@ -592,11 +592,11 @@ fn run(bin_dir: &Path, run_s: u64) -> Result<bool> {
         t0.elapsed().as_secs_f64()
     );
     let mut all = check_enumerate(&node);
-    all &= check_sweep(&cam, MAIN_SETTLE, "sweep", &mut physics)?;
-    all &= check_mjpeg(&cam, &mut physics)?;
+    all &= check_sweep(&cam, MAIN_SETTLE, "sweep", &physics)?;
+    all &= check_mjpeg(&cam, &physics)?;
     all &= check_unplug(&cam)?;
     if udev.is_some() && bin_dir.join("focusd").is_file() {
-        all &= daemon::check_daemon(&cam, bin_dir, run_s, MAIN_SETTLE, &mut physics)?;
+        all &= daemon::check_daemon(&cam, bin_dir, run_s, MAIN_SETTLE, &physics)?;
     } else {
         println!(
             "VIVID info daemon=skipped_no_udevadm_or_focusd_in_{}",

@@ -85,7 +85,7 @@ impl Reference {
     }
 
     /// The sweep focus whose rendering is nearest `frame`.
-    pub fn nearest(&mut self, frame: &[u8], values: &[i32]) -> i32 {
+    pub fn nearest(&self, frame: &[u8], values: &[i32]) -> i32 {
         values
             .iter()
             .copied()
