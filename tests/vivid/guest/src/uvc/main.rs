@@ -34,6 +34,9 @@ pub(crate) const SWEEP: [i32; 6] = [0, 50, 100, 150, 200, 250];
 pub(crate) const WORK: &str = "/tmp/focusd-uvc";
 /// The lens's focus breathing (what `calibrate-breathing` must find).
 pub(crate) const FOCUS_BREATHING: f64 = 0.01;
+/// Share of the judged pixels whose sharpest slice must be the one the lens blurs least at
+/// their exact depth (the simulator's own noisy frames reach 0.92).
+const MIN_EXACT: f64 = 0.8;
 /// The main camera's lens settle, frames (what `calibrate-settle` must find).
 const MAIN_SETTLE: u32 = 2;
 
@@ -45,10 +48,18 @@ pub(crate) struct EmulatedCamera {
 }
 
 impl EmulatedCamera {
-    fn start(bin_dir: &Path, name: &str, settle: u32, latency_ms: u32) -> Result<Self> {
+    /// Starts the camera with the focuses it renders ahead (`prewarm`: a focus rendered
+    /// first when asked would take longer than a frame under TCG).
+    fn start(
+        bin_dir: &Path,
+        name: &str,
+        settle: u32,
+        latency_ms: u32,
+        prewarm: &[i32],
+    ) -> Result<Self> {
         let bin = bin_dir.join("focusd-uvc-camera");
         let events = Path::new(WORK).join(format!("{name}.events.jsonl"));
-        let prewarm: Vec<String> = SWEEP.iter().map(ToString::to_string).collect();
+        let prewarm: Vec<String> = prewarm.iter().map(ToString::to_string).collect();
         let child = Command::new(&bin)
             .args(["serve", "--attach", "--serial", SERIAL, "--settle-frames"])
             .arg(settle.to_string())
@@ -431,7 +442,7 @@ fn latencies(slices: &[Slice]) -> (f64, f64) {
 /// moved back by the exposure). The camera's log says which frames were really exposed at
 /// the new focus: the old rule must keep some that were not (reproduced), the backend none.
 fn check_stale_race(bin_dir: &Path) -> Result<bool> {
-    let cam = EmulatedCamera::start(bin_dir, "race", 0, 5)?;
+    let cam = EmulatedCamera::start(bin_dir, "race", 0, 5, &SWEEP)?;
     if wait_for_node(Duration::from_mins(2)).is_none() {
         cam.stop();
         return Ok(report("stale_race", false, "reason=no_node_after_restart"));
@@ -468,6 +479,49 @@ fn check_stale_race(bin_dir: &Path) -> Result<bool> {
             slices.len(),
             no_spaces(&format!("{rule:?}")),
             camera_side(&exposed)
+        ),
+    ))
+}
+
+/// Physics end to end through USB: a sweep planned by depth of field over the scene, and
+/// per pixel the slice with the largest focus measure against the slice the lens blurs
+/// least at the scene's exact depth there — each slice's sharpest pixels must lie at depths
+/// it is the sharpest for. The same judgement on the simulator's noise-free renderings of
+/// those focuses is reported beside it.
+fn check_sharpest(cam: &EmulatedCamera, physics: &physics::Reference) -> Result<bool> {
+    let values = &physics.depth_sweep;
+    let mut camera = V4l2Camera::open(config(focusd_core::format::CaptureFormat::Yuyv))
+        .context("opening the emulated camera for the depth sweep")?;
+    let mut frames = vec![vec![0u8; 640 * 480 * 3]; values.len()];
+    let mut slices = Vec::new();
+    for _round in 0..2 {
+        for (&v, frame) in values.iter().zip(&mut frames) {
+            slices.push(slice(&mut camera, frame, v, MAIN_SETTLE)?);
+        }
+    }
+    drop(camera);
+    let exposed = exposures(&cam.events());
+    let exposed_as_set = slices
+        .iter()
+        .all(|s| exposed_at(&exposed, &s.meta, s.value));
+    let usb: Vec<&[u8]> = frames.iter().map(Vec::as_slice).collect();
+    let through_usb = physics::sharpest(&usb, values, &physics.truth_m, &physics.lens);
+    let clean: Vec<&[u8]> = values.iter().filter_map(|&v| physics.render(v)).collect();
+    let rendered = physics::sharpest(&clean, values, &physics.truth_m, &physics.lens);
+    let ok = exposed_as_set && through_usb.ok(MIN_EXACT);
+    Ok(report(
+        "sharpest_depth",
+        ok,
+        &format!(
+            "values={} exposed_as_set={} judged_px={} exact={:.3} within_one={:.3} min_exact={MIN_EXACT} slices={} noise_free_exact={:.3} noise_free_slices={}",
+            values.iter().map(ToString::to_string).collect::<Vec<_>>().join(","),
+            u8::from(exposed_as_set),
+            through_usb.judged,
+            through_usb.exact,
+            through_usb.within_one,
+            through_usb.summary(),
+            rendered.exact,
+            rendered.summary(),
         ),
     ))
 }
@@ -579,7 +633,8 @@ fn run(bin_dir: &Path, run_s: u64) -> Result<bool> {
         t0.elapsed().as_secs_f64()
     );
     let t0 = Instant::now();
-    let cam = EmulatedCamera::start(bin_dir, "main", MAIN_SETTLE, 2)?;
+    let prewarm: Vec<i32> = SWEEP.iter().chain(&physics.depth_sweep).copied().collect();
+    let cam = EmulatedCamera::start(bin_dir, "main", MAIN_SETTLE, 2, &prewarm)?;
     let Some(node) = wait_for_node(Duration::from_mins(2)) else {
         let log = std::fs::read_to_string("/proc/kmsg").unwrap_or_default();
         println!("VIVID info dmesg={}", no_spaces(&log));
@@ -593,6 +648,7 @@ fn run(bin_dir: &Path, run_s: u64) -> Result<bool> {
     );
     let mut all = check_enumerate(&node);
     all &= check_sweep(&cam, MAIN_SETTLE, "sweep", &physics)?;
+    all &= check_sharpest(&cam, &physics)?;
     all &= check_mjpeg(&cam, &physics)?;
     all &= check_unplug(&cam)?;
     if udev.is_some() && bin_dir.join("focusd").is_file() {
