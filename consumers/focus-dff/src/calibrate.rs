@@ -28,11 +28,19 @@ pub struct CalibrateOptions {
     pub focal_length_mm: Option<f64>,
     /// Inlier threshold of the robust fit, control units.
     pub inlier_threshold: f64,
+    /// The depth-from-focus confidence gate for samples (in place of `dff.min-confidence`).
+    pub min_confidence: f32,
     /// Give up after this long without enough stacks.
     pub timeout: Duration,
     /// Write the fitted model into this config file.
     pub write: Option<std::path::PathBuf>,
 }
+
+/// The default sample gate: measured on the simulator's C920 lens (3.7 mm f/2, 640×480)
+/// swept over controls 0–70 (infinity to 0.26 m) with the scene at 0.6–6 m, the live gate
+/// of 0.4 keeps 1 pixel in 307 200 and 0.2 keeps 39 %, from which the fit recovers the lens
+/// (the `c920` case of this crate's process test).
+pub const MIN_CONFIDENCE: f32 = 0.2;
 
 /// What a stack contributed.
 struct Collected {
@@ -161,7 +169,10 @@ fn collect(cfg: &Config, opts: &CalibrateOptions) -> Result<Collected, Failure> 
     let mut sub = StackSubscriber::new(names, cfg.publish.subscriber_buffer);
     let mut collector = Collector {
         opts,
-        params: DffParams::from_config(&cfg.dff),
+        params: DffParams {
+            min_confidence: opts.min_confidence,
+            ..DffParams::from_config(&cfg.dff)
+        },
         dff: None,
         reg: Registration::new(),
         depth: Vec::new(),
@@ -334,6 +345,16 @@ pub fn calibrate(cfg: &Config, opts: &CalibrateOptions) -> Result<(), Failure> {
             anyhow!(
                 "--inlier-threshold {} is not a positive number of focus-control units (3 is a good start)",
                 opts.inlier_threshold
+            ),
+        ));
+    }
+    if !(opts.min_confidence.is_finite() && (0.0..1.0).contains(&opts.min_confidence)) {
+        return Err(Failure::new(
+            Exit::Config,
+            anyhow!(
+                "--min-confidence {} is not a confidence in [0, 1) ({} is the default)",
+                opts.min_confidence,
+                MIN_CONFIDENCE
             ),
         ));
     }

@@ -67,6 +67,12 @@ enum Command {
         /// Inlier threshold of the robust fit, in focus-control units.
         #[arg(long, default_value_t = 3.0)]
         inlier_threshold: f64,
+        /// Confidence a pixel's focus peak needs to become a sample, in place of
+        /// `dff.min-confidence` (the live gate for depth output): the robust fit, not this
+        /// gate, rejects wrong peaks, and a lens with little blur (a webcam's) swept densely
+        /// over the depths the sensor sees keeps every pixel below the live gate.
+        #[arg(long, default_value_t = calibrate::MIN_CONFIDENCE)]
+        min_confidence: f32,
         /// Give up after this many seconds without enough stacks.
         #[arg(long, default_value_t = 120)]
         timeout_s: u64,
@@ -148,6 +154,7 @@ fn main_inner(cli: &Cli) -> Result<(), Failure> {
             stride,
             focal_length_mm,
             inlier_threshold,
+            min_confidence,
             timeout_s,
         }) => {
             let write = write_target(cli, *write, "[camera.lens]")?;
@@ -158,6 +165,7 @@ fn main_inner(cli: &Cli) -> Result<(), Failure> {
                     stride: *stride,
                     focal_length_mm: *focal_length_mm,
                     inlier_threshold: *inlier_threshold,
+                    min_confidence: *min_confidence,
                     timeout: Duration::from_secs(*timeout_s),
                     write,
                 },

@@ -303,3 +303,37 @@ fn breathing_calibration_measures_the_simulated_lens_and_the_consumer_uses_it() 
     dff.terminate_cleanly(Duration::from_secs(10));
     daemon.terminate_cleanly(Duration::from_secs(10));
 }
+
+/// The lens of a webcam with little blur — the simulator's Logitech C920, 3.7 mm f/2 at
+/// 640×480 — calibrated as the README's bring-up does it: a sweep dense over the depths the
+/// depth sensor sees (controls 0–70: infinity to 0.26 m; the scene lies at 0.6–6 m), where
+/// the live depth gate keeps almost no pixel.
+#[test]
+fn calibration_recovers_a_webcam_lens_with_little_blur() {
+    let env = TestEnv::new("dff-calib-c920");
+    let cfg = env.dir.join("c920.toml");
+    std::fs::write(
+        &cfg,
+        "[camera]\nwidth = 640\nheight = 480\n\n[sim]\nseed = 3\nrealtime = false\npreset = \"c920\"\n\n[sweep]\nvalues = [0, 5, 10, 15, 20, 25, 30, 35, 40, 50, 60, 70]\n",
+    )
+    .unwrap();
+    let cfg = cfg.display().to_string();
+    let mut daemon = env.spawn_daemon("focusd", &["--config", &cfg]);
+    daemon.wait_for_log("services created", Duration::from_mins(1));
+    let names = ServiceNames::new(&env.prefix).unwrap();
+    let (node, _) = create_node("dffc920-test", &env.config()).unwrap();
+    let (truth_lens, _) = next_stack_lens(&node, &names);
+    let log = run_calibration(&env, "calibrate", &cfg);
+    daemon.terminate_cleanly(Duration::from_secs(10));
+    let lens = Config::load(std::path::Path::new(&cfg))
+        .unwrap()
+        .camera
+        .lens
+        .expect("[camera.lens] written");
+    let mut fitted = truth_lens;
+    fitted.focus.sensor_distance_at_min_mm = lens.sensor_distance_at_min_mm;
+    fitted.focus.sensor_distance_at_max_mm = lens.sensor_distance_at_max_mm;
+    let err = focusd_dff::calib::model_depth_error(&fitted, &truth_lens, 50);
+    eprintln!("c920 median in-focus distance error {err}");
+    assert!(err < 0.05, "median in-focus distance error {err}:\n{log}");
+}

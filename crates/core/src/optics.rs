@@ -6,6 +6,13 @@
 //! `1/f = 1/s + 1/v`, and an object at depth `d` is imaged as a blur circle of diameter
 //! `c = (f/N) · f · |d − s| / (d · (s − f))` on the sensor.
 
+/// The nearest a lens-to-sensor distance may sit to the lens, as a fraction of the focal
+/// length: focus lenses travel a little beyond infinity focus (`v < f`) so that infinity is
+/// reached despite tolerances, and a focus model fitted to a webcam that focuses at infinity
+/// at its lowest control lands there within the fit's noise. In-focus distances of such
+/// controls are infinite.
+pub const MIN_SENSOR_DISTANCE_PER_FOCAL_LENGTH: f64 = 0.98;
+
 /// Lens constants.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ThinLens {

@@ -10,7 +10,7 @@
 //! inliers until they no longer change. The line then gives `v` at the two ends of the control
 //! range.
 
-use focusd_core::optics::{FocusModel, LensModel};
+use focusd_core::optics::{FocusModel, LensModel, MIN_SENSOR_DISTANCE_PER_FOCAL_LENGTH};
 
 /// One observation: the focus control at which a pixel was sharpest and its true depth.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -218,14 +218,16 @@ pub fn fit_focus_model(
             .map(|(_, &wt)| wt)
             .sum()
     };
-    // Only lenses that can exist: the control range maps to sensor distances from just short
-    // of infinity focus (v = f) to unit magnification (v = 2f). Without this a nearly flat
+    // Only lenses that can exist: the control range maps to sensor distances from a little
+    // beyond infinity focus (the configuration's own lower bound) to unit magnification
+    // (v = 2f). Without this a nearly flat
     // line through the crowd of far pixels (whose peaks all sit within a few controls of
     // infinity on a short lens) puts v in the centimetres.
     let plausible = |a: f64, b: f64| {
         [control_min, control_max].iter().all(|&c| {
             let v = (f64::from(c) - a) / b;
-            (0.98 * focal_length_mm..=2.0 * focal_length_mm).contains(&v)
+            (MIN_SENSOR_DISTANCE_PER_FOCAL_LENGTH * focal_length_mm..=2.0 * focal_length_mm)
+                .contains(&v)
         })
     };
     let mut rng = SplitMix(cfg.seed);

@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 use super::{invalid, ConfigError};
 use crate::format::CaptureFormat;
 use crate::geometry::Intrinsics;
-use crate::optics::{FocusModel, LensModel, ThinLens};
+use crate::optics::{FocusModel, LensModel, ThinLens, MIN_SENSOR_DISTANCE_PER_FOCAL_LENGTH};
 
 /// Which webcam backend.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -231,12 +231,14 @@ impl LensConfig {
                 self.sensor_distance_at_max_mm,
             ),
         ] {
-            if !(v.is_finite() && v >= f && v < 100.0 * f) {
+            let nearest = MIN_SENSOR_DISTANCE_PER_FOCAL_LENGTH * f;
+            if !(v.is_finite() && v >= nearest && v < 100.0 * f) {
                 return invalid(
                     key,
                     format!(
-                        "is {v:?}; a lens-to-sensor distance is at least the focal length ({f} mm) \
-                         and not far beyond it: run `focus-dff calibrate --write`"
+                        "is {v:?}; a lens-to-sensor distance is about the focal length ({f} mm) or \
+                         more (at least {nearest} mm, a little beyond infinity focus) and not far \
+                         beyond it: run `focus-dff calibrate --write`"
                     ),
                 );
             }

@@ -327,6 +327,19 @@ mod tests {
     }
 
     #[test]
+    fn a_lens_fitted_a_little_beyond_infinity_is_kept() {
+        // What `focus-dff calibrate` fits for a webcam focused at infinity at control 0.
+        let c = parse(
+            "[camera.lens]\nfocal-length-mm = 3.7\ncontrol-min = 0\ncontrol-max = 250\n\
+             sensor-distance-at-min-mm = 3.69975\nsensor-distance-at-max-mm = 3.897\n",
+        )
+        .unwrap();
+        let lens = crate::optics::LensModel::from(c.camera.lens.unwrap());
+        assert!(lens.in_focus_distance_m(0.0).is_infinite());
+        assert!(lens.in_focus_distance_m(250.0) < 0.1);
+    }
+
+    #[test]
     fn kebab_case_keys_parse_into_types() {
         let c = parse(
             "[sweep]\nslices = 5\nsettle-frames = 3\ndirection = \"ping-pong\"\nmode = \"rolling\"\n\
