@@ -179,6 +179,18 @@ fn balance_weights(points: &[(f64, f64)]) -> Vec<f64> {
 /// Bins of [`balance_weights`].
 const DEPTH_BINS: usize = 24;
 
+/// Whether the line `control = a + b · v` describes a lens that can exist: the control range
+/// maps to sensor distances from a little beyond infinity focus (the configuration's own
+/// lower bound) to unit magnification (v = 2f). Without this a nearly flat line through the
+/// crowd of far pixels (whose peaks all sit within a few controls of infinity on a short
+/// lens) puts v in the centimetres.
+fn plausible_line(a: f64, b: f64, focal_length_mm: f64, controls: [i32; 2]) -> bool {
+    let range = MIN_SENSOR_DISTANCE_PER_FOCAL_LENGTH * focal_length_mm..=2.0 * focal_length_mm;
+    controls
+        .iter()
+        .all(|&c| range.contains(&((f64::from(c) - a) / b)))
+}
+
 /// Fits the focus model for a lens of focal length `focal_length_mm` whose control runs from
 /// `control_min` to `control_max`.
 ///
@@ -218,18 +230,8 @@ pub fn fit_focus_model(
             .map(|(_, &wt)| wt)
             .sum()
     };
-    // Only lenses that can exist: the control range maps to sensor distances from a little
-    // beyond infinity focus (the configuration's own lower bound) to unit magnification
-    // (v = 2f). Without this a nearly flat
-    // line through the crowd of far pixels (whose peaks all sit within a few controls of
-    // infinity on a short lens) puts v in the centimetres.
-    let plausible = |a: f64, b: f64| {
-        [control_min, control_max].iter().all(|&c| {
-            let v = (f64::from(c) - a) / b;
-            (MIN_SENSOR_DISTANCE_PER_FOCAL_LENGTH * focal_length_mm..=2.0 * focal_length_mm)
-                .contains(&v)
-        })
-    };
+    let plausible =
+        |a: f64, b: f64| plausible_line(a, b, focal_length_mm, [control_min, control_max]);
     let mut rng = SplitMix(cfg.seed);
     let mut best: Option<(f64, f64, f64)> = None;
     for _ in 0..cfg.iterations {

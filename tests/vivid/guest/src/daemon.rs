@@ -38,7 +38,12 @@ buffers = 4
 
 {tail}"#,
         device = device.display(),
-        tail = focusd_vivid_guest::daemon_sections(SLICES, "vivid", WORK),
+        tail = focusd_vivid_guest::daemon_sections(
+            &format!("slices = {SLICES}\nsettle-frames = 0"),
+            "backend = \"none\"",
+            "vivid",
+            WORK
+        ),
     )
 }
 

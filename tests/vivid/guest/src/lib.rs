@@ -130,19 +130,19 @@ pub fn finish(result: Result<bool>) -> ExitCode {
 }
 
 /// The `[sweep]`, `[depth-sensor]` and `[publish]` sections of a guest daemon's
-/// configuration: `slices` positions, settle 0 (a calibration may rewrite it), no depth
-/// sensor, services under `prefix` with their IPC root in `work`.
+/// configuration: `sweep` and `depth_sensor` are those sections' own lines (the positions
+/// and settle; the backend), the direction up and a full sweep, services under `prefix`
+/// with their IPC root in `work`.
 #[must_use]
-pub fn daemon_sections(slices: usize, prefix: &str, work: &str) -> String {
+pub fn daemon_sections(sweep: &str, depth_sensor: &str, prefix: &str, work: &str) -> String {
     format!(
         r#"[sweep]
-slices = {slices}
+{sweep}
 direction = "up"
 mode = "sweep"
-settle-frames = 0
 
 [depth-sensor]
-backend = "none"
+{depth_sensor}
 
 [publish]
 prefix = "{prefix}"

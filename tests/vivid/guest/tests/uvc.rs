@@ -70,8 +70,17 @@ fn print_measurements(checks: &common::Checks, with_daemon: bool) {
         "stale-frame race (settle 0): {} of {} slices wrong by the driver's stamp, {} by the backend",
         race["wrong_by_driver_stamp"], race["slices"], race["wrong_by_backend"]
     );
+    let sharpest = &checks["sharpest_depth"].1;
+    println!(
+        "sharpest slice against exact depth (sweep {}): {} of the judged pixels agree through USB, {} on the simulator's noise-free renderings",
+        sharpest["values"], sharpest["exact"], sharpest["noise_free_exact"]
+    );
     if with_daemon {
         let d = &checks["daemon"].1;
+        println!(
+            "bring-up lens step: median in-focus distance error {} of the fitted lens ({})",
+            d["lens_error"], d["lens_fit"]
+        );
         println!(
             "focusd on the emulated C920 for {} s: {} stacks, frames dropped {}, stacks dropped {}, efficiency {}, calibrated settle {}",
             d["window_s"],

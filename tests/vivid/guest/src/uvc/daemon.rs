@@ -1,11 +1,15 @@
 //! The `daemon` check on the emulated UVC camera: the real `udevd` applies the shipped rules
 //! (`/dev/focusd/webcam`, group `focusd`, mode 0660), then the README's bring-up sequence
-//! runs against the camera — `[camera.lens]` written from the simulator's lens (the step
-//! that fits it needs a depth sensor), `focusd validate`, `focusd calibrate-settle --write` (which
-//! must find the settle the camera was started with), `focusd run` for the measured window,
-//! `focusctl status` and `focusctl dump` (every slice the simulator's rendering at its
-//! focus), `focus-dff calibrate-breathing --write` (must find the lens's breathing within
-//! 10 %) — then an unplug by detaching the camera mid-run and a replug, and SIGTERM.
+//! runs against the camera — `focusd validate`; the intrinsics as a `camera_info` YAML
+//! (`camera.intrinsics-file`, the simulator's exact ones standing in for a checkerboard
+//! tool's); `focusd calibrate-settle --write` (which must find the settle the camera was
+//! started with); the lens: `focusd` on a calibration sweep with the simulated depth sensor
+//! (the guest has no Kinect), `focus-dff calibrate --write` (within 10 % of the simulator's
+//! lens), the sweep set back; `focusd run` for the measured window, `focusctl status` and
+//! `focusctl dump` (every slice the simulator's rendering at its focus; the intrinsics, the
+//! fitted lens and depth in the stack), `focus-dff calibrate-breathing --write` (must find
+//! the lens's breathing within 10 %) — then an unplug by detaching the camera mid-run and a
+//! replug, and SIGTERM.
 
 use std::fs::File;
 use std::os::unix::fs::MetadataExt as _;
@@ -17,6 +21,9 @@ use anyhow::{bail, ensure, Context as _, Result};
 use focusd_vivid_guest::{
     daemon_stats, field, log_tail, mount_shm, no_spaces, output, report, terminate,
 };
+
+use focusd_core::config::Config;
+use focusd_core::optics::LensModel;
 
 use super::{has_all, physics, sets, EmulatedCamera, LOCKS, RESTORES, SWEEP};
 
@@ -65,7 +72,22 @@ pub fn start_udev(bin_dir: &Path, work: &Path) -> Result<Option<Child>> {
     Ok(Some(child))
 }
 
-fn config_text(lens_section: &str) -> String {
+/// The bring-up's lens step sweeps where the scene is (0.6–6 m: controls 0 to about 30 on
+/// this lens) with slices beyond it, so near pixels peak inside the sweep; the even sweep of
+/// the run puts four of its six slices nearer than 0.2 m.
+pub(crate) const CALIBRATION_SWEEP: [i32; 12] = [0, 5, 10, 15, 20, 25, 30, 35, 40, 50, 60, 70];
+/// Largest median in-focus distance error of the fitted lens against the simulator's over
+/// the whole control range (the simulator's own frames of this scene give 7 %).
+const MAX_LENS_ERROR: f64 = 0.10;
+
+/// The configuration as the bring-up edits it: `sweep` (the `[sweep]` lines), the lens
+/// section once calibrated, the webcam's intrinsics from `intrinsics_file`, and with
+/// `depth` the simulated depth sensor — the guest has no Kinect; `[sim]` gives it the scene
+/// the emulated camera shows (seed 0, the C920 lens, 640×480) and it knows its own pose.
+/// The depth sensor runs for the lens step only: rendering 30 depth frames a second on the
+/// guest's two emulated CPUs starves the daemon (it then drops about 50 camera frames a
+/// stack, counted), which would make the measured run measure the emulation.
+fn config_text(sweep: &str, depth: bool, lens_section: &str, intrinsics_file: &Path) -> String {
     format!(
         r#"[camera]
 backend = "v4l2"
@@ -76,11 +98,26 @@ fps = {fps:.1}
 pixel-format = "YUYV"
 sweep-control = "focus_absolute"
 buffers = 4
+intrinsics-file = "{intrinsics}"
 
 {lens_section}
+[sim]
+seed = 0
+preset = "c920"
+
 {tail}"#,
         fps = super::FPS,
-        tail = focusd_vivid_guest::daemon_sections(SWEEP.len(), "uvc", super::WORK),
+        intrinsics = intrinsics_file.display(),
+        tail = focusd_vivid_guest::daemon_sections(
+            sweep,
+            if depth {
+                "backend = \"sim\""
+            } else {
+                "backend = \"none\""
+            },
+            "uvc",
+            super::WORK
+        ),
     )
 }
 
@@ -124,33 +161,72 @@ pub fn check_daemon(
     let work = PathBuf::from(super::WORK);
     let udev = webcam_link()?;
     mount_shm()?;
+    // Step 2: the intrinsics a checkerboard calibration would write, as its camera_info YAML
+    // (the simulator's exact ones: the guest has no checkerboard tool).
+    let intrinsics_file = work.join("webcam.yaml");
+    std::fs::write(
+        &intrinsics_file,
+        focusd_core::config::camera_info::to_yaml(&physics.intrinsics, "focusd_emulated_c920"),
+    )?;
     let config = work.join("focusd.toml");
-    std::fs::write(&config, config_text(&physics.lens_section()))?;
+    let slices = SWEEP.len();
+    std::fs::write(
+        &config,
+        config_text(
+            &format!("slices = {slices}\nsettle-frames = 0"),
+            false,
+            "",
+            &intrinsics_file,
+        ),
+    )?;
+    // Step 1 and 3, on the run's even sweep: its large steps show the lens settling (the
+    // calibration sweep's 5-control steps barely change a frame).
     output(Command::new(&focusd).arg("validate").arg(&config)).context("focusd validate")?;
     let phase = cam.events().len();
-    let calibration = output(
+    let settle_out = output(
         Command::new(&focusd)
             .args(["calibrate-settle", "--config"])
             .arg(&config)
             .arg("--write"),
     )
     .context("focusd calibrate-settle")?;
-    let measured = std::fs::read_to_string(&config)?
-        .lines()
-        .find_map(|l| l.trim().strip_prefix("settle-frames = ").map(str::to_owned))
-        .and_then(|v| v.parse::<u32>().ok());
-    let settle_line = calibration
+    let measured = Config::load(&config)?.sweep.settle_frames;
+    let settle_line = settle_out
         .lines()
         .find(|l| l.starts_with("settle-frames"))
         .unwrap_or_default()
         .to_owned();
     println!("VIVID info calibrate_settle={}", no_spaces(&settle_line));
     let calibration_sets = sets(&cam.events()[phase..]);
+    let calibration = work.join("calibration.toml");
+    let sweep = CALIBRATION_SWEEP.map(|v| v.to_string()).join(", ");
+    std::fs::write(
+        &calibration,
+        config_text(
+            &format!("values = [{sweep}]\nsettle-frames = {measured}"),
+            true,
+            "",
+            &intrinsics_file,
+        ),
+    )?;
+    // Step 4: the lens, on the running daemon's stacks with depth.
+    let (lens, lens_fields, lens_ok) = calibrate_lens(&focusd, &focusctl, &calibration, physics)?;
+    // The sweep set back, the fitted lens in.
+    std::fs::write(
+        &config,
+        config_text(
+            &format!("slices = {slices}\nsettle-frames = {measured}"),
+            false,
+            &physics::lens_section(&lens),
+            &intrinsics_file,
+        ),
+    )?;
+    output(Command::new(&focusd).arg("validate").arg(&config)).context("focusd validate")?;
 
     let log_path = work.join("focusd.log");
     let t0 = Instant::now();
     let mut child = focusd_vivid_guest::spawn_focusd(&focusd, &config, &log_path)?;
-    let result = watch(cam, &focusctl, &config, &mut child, run_s, physics);
+    let result = watch(cam, &focusctl, &config, &mut child, run_s, physics, &lens);
     let before_exit = cam.events().len();
     let exit = terminate(&mut child, Duration::from_secs(10))?;
     let closing_sets = sets(&cam.events()[before_exit..]);
@@ -160,21 +236,83 @@ pub fn check_daemon(
     }
     let (fields, watched_ok) =
         result.unwrap_or_else(|e| (format!("reason={}", no_spaces(&format!("{e:#}"))), false));
-    let settle_ok = measured == Some(camera_settle)
-        && calibration_sets.last().is_some_and(|s| s == "focus_auto=1");
-    let ok = watched_ok && settle_ok && exit == Some(0) && restored;
+    let settle_ok =
+        measured == camera_settle && calibration_sets.last().is_some_and(|s| s == "focus_auto=1");
+    let ok = watched_ok && settle_ok && lens_ok && exit == Some(0) && restored;
     Ok(report(
         "daemon",
         ok,
         &format!(
-            "{udev} calibrated_settle={} camera_settle={camera_settle} {fields} exit_code={} restored={} restores={} run_s={:.1}",
-            measured.map_or_else(|| "none".to_owned(), |v| v.to_string()),
+            "{udev} calibrated_settle={measured} camera_settle={camera_settle} {lens_fields} {fields} exit_code={} restored={} restores={} run_s={:.1}",
             exit.map_or_else(|| "none_killed".to_owned(), |c| c.to_string()),
             u8::from(restored),
             closing_sets.join(","),
             t0.elapsed().as_secs_f64()
         ),
     ))
+}
+
+/// Step 4 of the bring-up: `focusd` on the calibration sweep with the depth sensor,
+/// `focus-dff calibrate --write` on its stacks, `focusd` stopped. Returns the lens written,
+/// the report's fields and whether it is within [`MAX_LENS_ERROR`] of the simulator's.
+fn calibrate_lens(
+    focusd: &Path,
+    focusctl: &Path,
+    calibration: &Path,
+    physics: &physics::Reference,
+) -> Result<(LensModel, String, bool)> {
+    let log_path = Path::new(super::WORK).join("calibration.log");
+    let t0 = Instant::now();
+    let mut child = focusd_vivid_guest::spawn_focusd(focusd, calibration, &log_path)?;
+    let fit = output(
+        Command::new(focusctl.with_file_name("focus-dff"))
+            .arg("--config")
+            .arg(calibration)
+            .args([
+                "calibrate",
+                "--stacks",
+                "3",
+                "--write",
+                "--timeout-s",
+                "240",
+            ])
+            // The datasheet's focal length: a webcam's stacks carry none before this step.
+            .arg("--focal-length-mm")
+            .arg(physics.lens.lens.focal_length_mm.to_string()),
+    );
+    let exit = terminate(&mut child, Duration::from_secs(10))?;
+    for line in log_tail(&log_path).lines() {
+        println!("VIVID info calibration_focusd_log={}", no_spaces(line));
+    }
+    let fit = fit.with_context(|| {
+        format!(
+            "focus-dff calibrate (focusd: {})",
+            no_spaces(&log_tail(&log_path))
+        )
+    })?;
+    let lens = LensModel::from(
+        Config::load(calibration)?
+            .camera
+            .lens
+            .context("focus-dff calibrate --write left no [camera.lens]")?,
+    );
+    let error = focusd_dff::calib::model_depth_error(&lens, &physics.lens, 50);
+    let samples = fit
+        .lines()
+        .find(|l| l.trim_start().starts_with("samples"))
+        .unwrap_or_default();
+    let (got, want) = (lens.focus, physics.lens.focus);
+    let fields = format!(
+        "lens_error={error:.4} max_lens_error={MAX_LENS_ERROR} lens_fit={} lens_v_mm={:.6}..{:.6} true_v_mm={:.6}..{:.6} lens_step_s={:.1} lens_step_exit={}",
+        no_spaces(samples.trim()),
+        got.sensor_distance_at_min_mm,
+        got.sensor_distance_at_max_mm,
+        want.sensor_distance_at_min_mm,
+        want.sensor_distance_at_max_mm,
+        t0.elapsed().as_secs_f64(),
+        exit.map_or_else(|| "none_killed".to_owned(), |c| c.to_string()),
+    );
+    Ok((lens, fields, error <= MAX_LENS_ERROR && exit == Some(0)))
 }
 
 /// Stacks until `run_s` have passed, a dumped stack checked against the physics, then the
@@ -186,6 +324,7 @@ fn watch(
     child: &mut Child,
     run_s: u64,
     physics: &physics::Reference,
+    lens: &LensModel,
 ) -> Result<(String, bool)> {
     let t0 = Instant::now();
     // Under TCG every focusctl start costs the daemon CPU: ask rarely.
@@ -226,6 +365,7 @@ fn watch(
         nearest.push((s.focus_requested, physics.nearest(pixels, &SWEEP)));
     }
     let physics_ok = nearest.len() == SWEEP.len() && nearest.iter().all(|(want, got)| want == got);
+    let (intrinsics_ok, lens_stamped) = stamped(&record.meta, physics, lens);
 
     let expected = physics.breathing_per_control;
     let breathing = calibrate_breathing(focusctl, config)?;
@@ -257,6 +397,8 @@ fn watch(
     let shown: Vec<String> = nearest.iter().map(|(w, g)| format!("{w}:{g}")).collect();
     let efficiency = field(&stats, "sweep_efficiency");
     let ok = physics_ok
+        && intrinsics_ok
+        && lens_stamped
         && breathing_ok
         && relocked
         && field(&stats, "frames_corrupt") == 0.0
@@ -264,7 +406,7 @@ fn watch(
         && delta("stacks_published") >= 1.0;
     Ok((
         format!(
-            "window_s={window_s:.1} stacks_in_window={} frames_in_window={} frames_dropped_in_window={} stacks_dropped_in_window={} frames_discarded_in_window={} sweep_efficiency={efficiency:.3} sweep_period_s={:.3} dumped_nearest_render={} breathing_per_control={breathing:.3e} breathing_expected={expected:.3e} reconnects_after_replug={} resumed_after_replug_s={resumed_s:.1} relocked={}",
+            "window_s={window_s:.1} stacks_in_window={} frames_in_window={} frames_dropped_in_window={} stacks_dropped_in_window={} frames_discarded_in_window={} sweep_efficiency={efficiency:.3} sweep_period_s={:.3} dumped_nearest_render={} intrinsics_stamped={} lens_stamped={} breathing_per_control={breathing:.3e} breathing_expected={expected:.3e} reconnects_after_replug={} resumed_after_replug_s={resumed_s:.1} relocked={}",
             delta("stacks_published"),
             delta("frames_captured"),
             delta("frames_dropped"),
@@ -272,11 +414,34 @@ fn watch(
             delta("frames_discarded"),
             field(&stats, "sweep_period_s"),
             shown.join(","),
+            u8::from(intrinsics_ok),
+            u8::from(lens_stamped),
             field(&after, "reconnects"),
             u8::from(relocked),
         ),
         ok,
     ))
+}
+
+/// Whether what the bring-up configured travels in the stack: the intrinsics file's
+/// intrinsics, and the fitted lens.
+fn stamped(
+    m: &focusd_record::RecordMeta,
+    physics: &physics::Reference,
+    lens: &LensModel,
+) -> (bool, bool) {
+    let k = &physics.intrinsics;
+    let intrinsics = m.intrinsics.is_some_and(|r| {
+        (r.width, r.height) == (k.width, k.height)
+            && [r.fx - k.fx, r.fy - k.fy, r.cx - k.cx, r.cy - k.cy]
+                .iter()
+                .all(|d| d.abs() < 1e-9)
+    });
+    let lens = m
+        .lens
+        .as_ref()
+        .is_some_and(|l| l.model().focus == lens.focus);
+    (intrinsics, lens)
 }
 
 /// The bring-up's breathing step on the running daemon's stacks of a static scene: the

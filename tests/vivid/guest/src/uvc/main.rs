@@ -633,7 +633,12 @@ fn run(bin_dir: &Path, run_s: u64) -> Result<bool> {
         t0.elapsed().as_secs_f64()
     );
     let t0 = Instant::now();
-    let prewarm: Vec<i32> = SWEEP.iter().chain(&physics.depth_sweep).copied().collect();
+    let prewarm: Vec<i32> = SWEEP
+        .iter()
+        .chain(&physics.depth_sweep)
+        .chain(&daemon::CALIBRATION_SWEEP)
+        .copied()
+        .collect();
     let cam = EmulatedCamera::start(bin_dir, "main", MAIN_SETTLE, 2, &prewarm)?;
     let Some(node) = wait_for_node(Duration::from_mins(2)) else {
         let log = std::fs::read_to_string("/proc/kmsg").unwrap_or_default();

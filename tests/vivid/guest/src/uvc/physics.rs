@@ -3,6 +3,8 @@
 //! `uvcvideo` and the backend's conversion) when its nearest rendering is the one at the
 //! focus it was taken at.
 
+use std::fmt::Write as _;
+
 use anyhow::Result;
 use focusd_sim::{SimCamera, SimRig};
 
@@ -18,25 +20,28 @@ pub struct Reference {
     pub breathing_per_control: f64,
     /// The lens (what `focus-dff calibrate` fits from depth-sensor stacks).
     pub lens: focusd_core::optics::LensModel,
+    /// The webcam's intrinsics (what a checkerboard calibration finds).
+    pub intrinsics: focusd_core::geometry::Intrinsics,
 }
 
-impl Reference {
-    /// `[camera.lens]` for the configuration: the bring-up's lens step, which needs a depth
-    /// sensor the guest does not have, taken from the simulator's exact lens instead.
-    #[must_use]
-    pub fn lens_section(&self) -> String {
-        let (l, f) = (self.lens.lens, self.lens.focus);
-        format!(
-            "[camera.lens]\nfocal-length-mm = {}\nf-number = {}\npixel-pitch-um = {}\ncontrol-min = {}\ncontrol-max = {}\nsensor-distance-at-min-mm = {}\nsensor-distance-at-max-mm = {}\n",
-            l.focal_length_mm,
-            l.f_number,
-            l.pixel_pitch_um,
-            f.control_min,
-            f.control_max,
-            f.sensor_distance_at_min_mm,
-            f.sensor_distance_at_max_mm
-        )
+/// `lens` as the configuration's `[camera.lens]` (an unknown f-number or pixel pitch, as a
+/// fitted lens has, left out).
+#[must_use]
+pub fn lens_section(lens: &focusd_core::optics::LensModel) -> String {
+    let (l, f) = (lens.lens, lens.focus);
+    let mut s = format!("[camera.lens]\nfocal-length-mm = {}\n", l.focal_length_mm);
+    if l.f_number.is_finite() {
+        let _ = writeln!(s, "f-number = {}", l.f_number);
     }
+    if l.pixel_pitch_um.is_finite() {
+        let _ = writeln!(s, "pixel-pitch-um = {}", l.pixel_pitch_um);
+    }
+    let _ = write!(
+        s,
+        "control-min = {}\ncontrol-max = {}\nsensor-distance-at-min-mm = {}\nsensor-distance-at-max-mm = {}\n",
+        f.control_min, f.control_max, f.sensor_distance_at_min_mm, f.sensor_distance_at_max_mm
+    );
+    s
 }
 
 impl Reference {
@@ -73,6 +78,7 @@ impl Reference {
             depth_sweep,
             breathing_per_control,
             lens,
+            intrinsics: sim.intrinsics(),
         })
     }
 
