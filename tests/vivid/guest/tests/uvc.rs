@@ -62,8 +62,8 @@ fn add_udevadm(extra: &mut Vec<String>, required: bool) -> bool {
 fn print_measurements(checks: &common::Checks, with_daemon: bool) {
     let sweep = &checks["sweep"].1;
     println!(
-        "emulated C920: sweep efficiency {} (settle {}), control transfer {} ms, control → fresh frame {} ms",
-        sweep["efficiency"], sweep["settle"], sweep["control_ms"], sweep["control_to_fresh_frame_ms"]
+        "emulated C920: sweep efficiency {} (settle {}; {} stale frames in the timed sweep), control transfer {} ms, control → fresh frame {} ms",
+        sweep["efficiency"], sweep["settle"], sweep["stale_frames_in_timed_sweep"], sweep["control_ms"], sweep["control_to_fresh_frame_ms"]
     );
     let race = &checks["stale_race"].1;
     println!(

@@ -389,6 +389,13 @@ fn check_sweep(
     let period_s = (last.meta.timestamp_nanos - slices[n].meta.timestamp_nanos) as f64 * 1e-9;
     let ideal_s = f64::from(u32::try_from(n).unwrap_or(0) * (settle + 1)) / FPS;
     let (control_ms, fresh_ms) = latencies(&slices);
+    // Frames of the timed sweep exposed before their control transfer ended: each costs a
+    // frame period (the transfer ran past the next exposure's start).
+    let stale: usize = slices[n + 1..]
+        .iter()
+        .chain([&last])
+        .map(|s| s.read.len().saturating_sub(1 + settle as usize))
+        .sum();
     let failures = camera.close();
     drop(camera);
     let after = sets(&cam.events()[events.len()..]);
@@ -407,7 +414,7 @@ fn check_sweep(
         name,
         ok,
         &format!(
-            "settle={settle} locked={} locks={} exposed_as_set={} wrong_exposures={} nearest_render={} readback={} period_ms={:.1} ideal_ms={:.1} efficiency={:.3} control_ms={control_ms:.1} control_to_fresh_frame_ms={fresh_ms:.1} restored={} restores={} {}",
+            "settle={settle} locked={} locks={} exposed_as_set={} wrong_exposures={} nearest_render={} readback={} period_ms={:.1} ideal_ms={:.1} efficiency={:.3} stale_frames_in_timed_sweep={stale} control_ms={control_ms:.1} control_to_fresh_frame_ms={fresh_ms:.1} restored={} restores={} {}",
             u8::from(locked),
             locks.join(","),
             u8::from(wrong_exposure.is_empty()),
