@@ -115,7 +115,11 @@ fn run(python: &Path, only_scan: bool) -> Result<Latencies> {
         slice_info: "",
     };
     let release = |name: &str| repo().join("target/release").join(name);
-    let mut listener = env.spawn_ros2_listener(&ns, python, &out, topics, only_scan);
+    let listen = focusd_test_support::Listen {
+        only_scan,
+        ..focusd_test_support::Listen::default()
+    };
+    let mut listener = env.spawn_ros2_listener(&ns, python, &out, topics, listen);
     let mut procs: Vec<Proc> = Vec::new();
     let daemon = [
         "run",

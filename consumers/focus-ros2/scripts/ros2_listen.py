@@ -142,6 +142,7 @@ def main() -> int:
     ap.add_argument("--save-images", type=int, default=3)
     ap.add_argument("--seconds", type=float, default=600.0)
     ap.add_argument("--only-scan", action="store_true")
+    ap.add_argument("--reliability", choices=["reliable", "best-effort"], default="reliable")
     a = ap.parse_args()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -208,9 +209,10 @@ def main() -> int:
                      translation=[p.x, p.y, p.z], rotation=[q.x, q.y, q.z, q.w])
 
     dp = DomainParticipant(a.domain)
-    # Nav2's subscribers: reliable, volatile, the newest message only.
-    qos = Qos(Policy.Reliability.Reliable(0), Policy.Durability.Volatile,
-              Policy.History.KeepLast(1))
+    # Nav2's subscribers: reliable, volatile, the newest message only (or best-effort ones).
+    reliability = (Policy.Reliability.BestEffort if a.reliability == "best-effort"
+                   else Policy.Reliability.Reliable(0))
+    qos = Qos(reliability, Policy.Durability.Volatile, Policy.History.KeepLast(1))
     tf_qos = Qos(Policy.Reliability.Reliable(0), Policy.Durability.TransientLocal,
                  Policy.History.KeepLast(1))
     readers = []

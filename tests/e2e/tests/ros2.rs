@@ -8,7 +8,9 @@
 //! camera info holds the map's intrinsics, the scan's ranges are the bands along their rays,
 //! every stamp lies inside its sweep, `/tf_static` holds the mount; and the subscriber keeps
 //! receiving across a restart of the bridge and one of the daemon. The latency from the depth
-//! map's publication on shared memory to its arrival in the subscriber is printed.
+//! map's publication on shared memory to its arrival in the subscriber is printed. With
+//! `reliability = "best-effort"`, best-effort subscribers receive and a reliable one matches
+//! nothing (but `/tf_static`, which stays reliable).
 //!
 //! Needs root (`unshare --net`, `nsenter`, `ip`) and `FOCUSD_PYTHON` with `cyclonedds`; it is
 //! skipped without them unless `FOCUSD_REQUIRE_PRIVILEGED` / `FOCUSD_REQUIRE_PYTHON` are set.
@@ -28,7 +30,7 @@ use focusd_node::ipc::create_node;
 use focusd_node::{DepthSubscriber, ObstacleSubscriber};
 use focusd_shm_schema::{DepthHeader, DepthView, ObstacleScan, ServiceNames};
 use focusd_test_support::{
-    python_interpreter, ros2_events, NetNamespace, Proc, Ros2Topics, TestEnv,
+    python_interpreter, ros2_events, Listen, NetNamespace, Proc, Ros2Topics, TestEnv,
 };
 use serde_json::Value;
 
@@ -332,7 +334,7 @@ fn a_cyclone_dds_subscriber_reads_the_bridge_across_restarts() {
         slice: SLICE_TOPIC,
         slice_info: SLICE_INFO_TOPIC,
     };
-    let mut listener = env.spawn_ros2_listener(&ns, &python, &out, topics, false);
+    let mut listener = env.spawn_ros2_listener(&ns, &python, &out, topics, Listen::default());
     let mut daemon = env.spawn_daemon("focusd", &["--config", &cfg_arg]);
     let mut dff = env.spawn("focus-dff", "dff", &common);
     dff.wait_for_log("services created", Duration::from_mins(1));
@@ -465,6 +467,112 @@ fn a_cyclone_dds_subscriber_reads_the_bridge_across_restarts() {
         percentile(&mut scan, 0.5),
         percentile(&mut scan, 0.99),
         scan.len()
+    );
+}
+
+/// `reliability = "best-effort"`: best-effort subscribers receive the maps and scans; a
+/// reliable subscriber (Nav2's kind) matches none of them — which is why reliable is the
+/// default — though it does receive the reliable `/tf_static`, so it was there and listening.
+#[test]
+fn a_best_effort_bridge_reaches_best_effort_subscribers_only() {
+    let test = "a_best_effort_bridge_reaches_best_effort_subscribers_only";
+    let Some(python) = python_interpreter(test, "cyclonedds, numpy") else {
+        return;
+    };
+    let Some(ns) = netns(test) else {
+        return;
+    };
+    let env = TestEnv::new("ros2-best-effort");
+    let cfg_path = env.dir.join("focusd.toml");
+    std::fs::write(
+        &cfg_path,
+        format!(
+            "[sim]\nrealtime = false\n\n[ros2]\ndomain-id = {}\nreliability = \"best-effort\"\n\n\
+             [[ros2.sources]]\nmethod = \"dff\"\ndepth-topic = \"{DEPTH_TOPIC}\"\n\
+             camera-info-topic = \"{INFO_TOPIC}\"\nscan-topic = \"{SCAN_TOPIC}\"\n",
+            DOMAIN + 1
+        ),
+    )
+    .unwrap();
+    let cfg_arg = cfg_path.display().to_string();
+    let common = [
+        "--config",
+        cfg_arg.as_str(),
+        "--prefix",
+        env.prefix.as_str(),
+    ];
+    let topics = Ros2Topics {
+        domain: DOMAIN + 1,
+        depth: DEPTH_TOPIC,
+        info: INFO_TOPIC,
+        scan: SCAN_TOPIC,
+        confidence: CONFIDENCE_TOPIC,
+        slice: "",
+        slice_info: "",
+    };
+    let (best_out, reliable_out) = (env.dir.join("best-effort"), env.dir.join("reliable"));
+    let listen = |name, best_effort| Listen {
+        name,
+        best_effort,
+        ..Listen::default()
+    };
+    let mut best = env.spawn_ros2_listener(&ns, &python, &best_out, topics, listen("best", true));
+    let mut reliable = env.spawn_ros2_listener(
+        &ns,
+        &python,
+        &reliable_out,
+        topics,
+        listen("reliable", false),
+    );
+    let mut daemon = env.spawn_daemon("focusd", &["--config", &cfg_arg]);
+    let mut dff = env.spawn("focus-dff", "dff", &common);
+    dff.wait_for_log("services created", Duration::from_mins(1));
+    for out in [&best_out, &reliable_out] {
+        let deadline = Instant::now() + Duration::from_mins(1);
+        while !out.join("ready").exists() {
+            assert!(
+                Instant::now() < deadline,
+                "a listener did not subscribe within 60 s"
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+    let bridge_bin = focusd_test_support::bin("focus-ros2");
+    let mut bridge = env.spawn_wrapped(&ns.wrapper(), &bridge_bin, "ros2", &common, &[]);
+    bridge.wait_for_log("ROS 2 publishers up", Duration::from_secs(30));
+    wait_for(
+        &best_out,
+        6,
+        0,
+        "best-effort",
+        &[&daemon, &dff, &bridge, &best],
+    );
+    let ev = ros2_events(&reliable_out);
+    let sent = env.stats("focus-ros2");
+    for p in [&mut reliable, &mut best] {
+        p.terminate_cleanly(Duration::from_secs(10));
+    }
+    bridge.terminate_cleanly(Duration::from_secs(10));
+    dff.terminate_cleanly(Duration::from_secs(10));
+    daemon.terminate_cleanly(Duration::from_secs(20));
+    let best_ev = ros2_events(&best_out);
+    assert!(count(&best_ev, "info", 0) >= 6, "camera info, best-effort");
+    for topic in ["image", "scan", "info"] {
+        assert_eq!(
+            count(&ev, topic, 0),
+            0,
+            "a reliable subscriber matched a best-effort {topic}"
+        );
+    }
+    assert!(
+        ev.iter().any(|e| e["topic"] == "tf"),
+        "the reliable subscriber heard /tf_static, so it was listening: {ev:?}"
+    );
+    println!(
+        "best-effort: {} images and {} scans reached the best-effort subscriber by its end, 0 the reliable one (the bridge counted {} images sent when the test first asked)",
+        count(&best_ev, "image", 0),
+        count(&best_ev, "scan", 0),
+        sent["dff.images_sent"]
     );
 }
 

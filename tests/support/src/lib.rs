@@ -252,6 +252,27 @@ pub struct Ros2Topics<'a> {
     pub slice_info: &'a str,
 }
 
+/// How a ROS 2 listener subscribes.
+#[derive(Debug, Clone, Copy)]
+pub struct Listen<'a> {
+    /// Its log's name.
+    pub name: &'a str,
+    /// The scan alone.
+    pub only_scan: bool,
+    /// Best-effort data readers (else reliable, as Nav2's); `/tf_static` stays reliable.
+    pub best_effort: bool,
+}
+
+impl Default for Listen<'_> {
+    fn default() -> Self {
+        Self {
+            name: "listener",
+            only_scan: false,
+            best_effort: false,
+        }
+    }
+}
+
 /// Cyclone DDS on loopback only, with multicast (a [`NetNamespace`] has nothing else).
 pub const CYCLONE_LOOPBACK: &str = "<CycloneDDS><Domain Id=\"any\"><General><Interfaces>\
     <NetworkInterface name=\"lo\" multicast=\"true\"/></Interfaces><AllowMulticast>true\
@@ -259,8 +280,8 @@ pub const CYCLONE_LOOPBACK: &str = "<CycloneDDS><Domain Id=\"any\"><General><Int
 
 impl TestEnv {
     /// Starts the Cyclone DDS listener (`consumers/focus-ros2/scripts/ros2_listen.py`) on
-    /// `python` inside `ns`, writing what it hears under `out` (see [`ros2_events`]); with
-    /// `only_scan` it subscribes to the scan alone.
+    /// `python` inside `ns`, writing what it hears under `out` (see [`ros2_events`]), as
+    /// `listen` says.
     #[must_use]
     pub fn spawn_ros2_listener(
         &self,
@@ -268,7 +289,7 @@ impl TestEnv {
         python: &Path,
         out: &Path,
         topics: Ros2Topics<'_>,
-        only_scan: bool,
+        listen: Listen<'_>,
     ) -> Proc {
         let script = repo_root().join("consumers/focus-ros2/scripts/ros2_listen.py");
         let (script, out, domain) = (
@@ -295,13 +316,16 @@ impl TestEnv {
             "--slice-info-topic",
             topics.slice_info,
         ];
-        if only_scan {
+        if listen.only_scan {
             args.push("--only-scan");
+        }
+        if listen.best_effort {
+            args.extend(["--reliability", "best-effort"]);
         }
         self.spawn_wrapped(
             &ns.wrapper(),
             python,
-            "listener",
+            listen.name,
             &args,
             &[("CYCLONEDDS_URI", CYCLONE_LOOPBACK)],
         )
