@@ -62,6 +62,28 @@ fn netns(test: &str) -> Option<NetNamespace> {
     }
 }
 
+/// What a bridge test needs, or `None` (skipped) without Cyclone DDS or a network namespace:
+/// the listener's interpreter, the namespace, the test's environment and the path of its
+/// configuration file, which holds `config`.
+fn bridge_test(
+    test: &str,
+    name: &str,
+    config: &str,
+) -> Option<(std::path::PathBuf, NetNamespace, TestEnv, String)> {
+    let python = python_interpreter(test, "cyclonedds, numpy")?;
+    let ns = netns(test)?;
+    let env = TestEnv::new(name);
+    let cfg_path = env.dir.join("focusd.toml");
+    std::fs::write(&cfg_path, config).unwrap();
+    let cfg = cfg_path.display().to_string();
+    Some((python, ns, env, cfg))
+}
+
+/// `--config CFG --prefix PREFIX`: what every process of a bridge test is given.
+fn common_args<'a>(cfg: &'a str, env: &'a TestEnv) -> [&'a str; 4] {
+    ["--config", cfg, "--prefix", env.prefix.as_str()]
+}
+
 /// What the test read from shared memory: each depth map (header and depth) and each scan.
 #[derive(Default)]
 struct Truth {
@@ -297,33 +319,18 @@ fn latencies(ev: &[Value], topic: &str, truth: &Truth, clock: &RealtimeOffset) -
 )]
 fn a_cyclone_dds_subscriber_reads_the_bridge_across_restarts() {
     let test = "a_cyclone_dds_subscriber_reads_the_bridge_across_restarts";
-    let Some(python) = python_interpreter(test, "cyclonedds, numpy") else {
-        return;
-    };
-    let Some(ns) = netns(test) else {
-        return;
-    };
-    let env = TestEnv::new("ros2");
-    let cfg_path = env.dir.join("focusd.toml");
-    std::fs::write(
-        &cfg_path,
-        format!(
+    let config = format!(
             "[sim]\nrealtime = false\n\n[ros2]\ndomain-id = {DOMAIN}\nimage-topic = \"{SLICE_TOPIC}\"\n\
              image-camera-info-topic = \"{SLICE_INFO_TOPIC}\"\n\n[[ros2.sources]]\n\
              method = \"dff\"\ndepth-topic = \"{DEPTH_TOPIC}\"\ncamera-info-topic = \
              \"{INFO_TOPIC}\"\nscan-topic = \"{SCAN_TOPIC}\"\nconfidence-topic = \
              \"{CONFIDENCE_TOPIC}\"\n\n[ros2.static-transform]\nparent-frame = \"base_link\"\n\
              translation-m = [0.1, 0.0, 0.3]\nrpy-rad = [0.0, 0.2, 0.0]\n"
-        ),
-    )
-    .unwrap();
-    let cfg_arg = cfg_path.display().to_string();
-    let common = [
-        "--config",
-        cfg_arg.as_str(),
-        "--prefix",
-        env.prefix.as_str(),
-    ];
+        );
+    let Some((python, ns, env, cfg_arg)) = bridge_test(test, "ros2", &config) else {
+        return;
+    };
+    let common = common_args(&cfg_arg, &env);
     let out = env.dir.join("listener");
     let topics = Ros2Topics {
         domain: DOMAIN,
@@ -476,31 +483,16 @@ fn a_cyclone_dds_subscriber_reads_the_bridge_across_restarts() {
 #[test]
 fn a_best_effort_bridge_reaches_best_effort_subscribers_only() {
     let test = "a_best_effort_bridge_reaches_best_effort_subscribers_only";
-    let Some(python) = python_interpreter(test, "cyclonedds, numpy") else {
+    let config = format!(
+        "[sim]\nrealtime = false\n\n[ros2]\ndomain-id = {}\nreliability = \"best-effort\"\n\n\
+         [[ros2.sources]]\nmethod = \"dff\"\ndepth-topic = \"{DEPTH_TOPIC}\"\n\
+         camera-info-topic = \"{INFO_TOPIC}\"\nscan-topic = \"{SCAN_TOPIC}\"\n",
+        DOMAIN + 1
+    );
+    let Some((python, ns, env, cfg_arg)) = bridge_test(test, "ros2-best-effort", &config) else {
         return;
     };
-    let Some(ns) = netns(test) else {
-        return;
-    };
-    let env = TestEnv::new("ros2-best-effort");
-    let cfg_path = env.dir.join("focusd.toml");
-    std::fs::write(
-        &cfg_path,
-        format!(
-            "[sim]\nrealtime = false\n\n[ros2]\ndomain-id = {}\nreliability = \"best-effort\"\n\n\
-             [[ros2.sources]]\nmethod = \"dff\"\ndepth-topic = \"{DEPTH_TOPIC}\"\n\
-             camera-info-topic = \"{INFO_TOPIC}\"\nscan-topic = \"{SCAN_TOPIC}\"\n",
-            DOMAIN + 1
-        ),
-    )
-    .unwrap();
-    let cfg_arg = cfg_path.display().to_string();
-    let common = [
-        "--config",
-        cfg_arg.as_str(),
-        "--prefix",
-        env.prefix.as_str(),
-    ];
+    let common = common_args(&cfg_arg, &env);
     let topics = Ros2Topics {
         domain: DOMAIN + 1,
         depth: DEPTH_TOPIC,
