@@ -39,7 +39,7 @@ pub struct CalibrateOptions {
 /// The default sample gate: measured on the simulator's C920 lens (3.7 mm f/2, 640×480)
 /// swept over controls 0–70 (infinity to 0.26 m) with the scene at 0.6–6 m, the live gate
 /// of 0.4 keeps 1 pixel in 307 200 and 0.2 keeps 39 %, from which the fit recovers the lens
-/// (the `c920` case of this crate's process test).
+/// (`calibration_recovers_a_webcam_lens_with_little_blur` in this crate's process test).
 pub const MIN_CONFIDENCE: f32 = 0.2;
 
 /// What a stack contributed.

@@ -327,6 +327,11 @@ fn numbers_on_the_command_line_are_checked_not_panicked_on() {
             &["calibrate", "--focal-length-mm=-1"],
             "--focal-length-mm",
         ),
+        (
+            "focus-dff",
+            &["calibrate", "--min-confidence", "1.5"],
+            "--min-confidence 1.5",
+        ),
     ];
     for (name, args, needle) in cases {
         let out = Command::new(bin(name))
