@@ -6,8 +6,8 @@
 //! started with); the lens: `focusd` on a calibration sweep with the simulated depth sensor
 //! (the guest has no Kinect), `focus-dff calibrate --write` (within 10 % of the simulator's
 //! lens), the sweep set back; `focusd run` for the measured window, `focusctl status` and
-//! `focusctl dump` (every slice the simulator's rendering at its focus; the intrinsics, the
-//! fitted lens and depth in the stack), `focus-dff calibrate-breathing --write` (must find
+//! `focusctl dump` (every slice the simulator's rendering at its focus; the intrinsics and the
+//! fitted lens in the stack), `focus-dff calibrate-breathing --write` (must find
 //! the lens's breathing within 10 %) — then an unplug by detaching the camera mid-run and a
 //! replug, and SIGTERM.
 
