@@ -17,8 +17,6 @@ use focusd_core::format::CaptureFormat;
 
 const SYSFS_VIDEO: &str = "/sys/class/video4linux";
 
-/// Maps an OS error to the variant the daemon reacts to: ENODEV (and the "gone" family) and
-/// EIO are a disconnect, the rest plain I/O.
 /// Whether `errno` from a control request means the device is gone: `ENODEV`/`ENXIO` once
 /// the node is removed, `ESHUTDOWN` while the USB device is being torn down (a control
 /// transfer in flight when the cable is pulled). Not `EIO`: `uvcvideo` also reports a
@@ -27,6 +25,8 @@ fn control_gone(errno: Option<i32>) -> bool {
     matches!(errno, Some(libc::ENODEV | libc::ENXIO | libc::ESHUTDOWN))
 }
 
+/// Maps an OS error of the stream to the variant the daemon reacts to: the control's "gone"
+/// family, `ENOENT` and `EIO` are a disconnect, the rest plain I/O.
 fn os_error(context: &str, e: &io::Error) -> CameraError {
     if control_gone(e.raw_os_error()) || matches!(e.raw_os_error(), Some(libc::ENOENT | libc::EIO))
     {

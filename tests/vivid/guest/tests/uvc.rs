@@ -21,7 +21,14 @@ mod common;
 
 use common::{harness, harness_missing, run_guest, stripped};
 
-const REQUIRED: [&str; 5] = ["enumerate", "sweep", "mjpeg", "unplug", "stale_race"];
+const REQUIRED: [&str; 6] = [
+    "enumerate",
+    "sweep",
+    "sharpest_depth",
+    "mjpeg",
+    "unplug",
+    "stale_race",
+];
 const GUEST_BIN_DIR: &str = "/opt/focusd/bin";
 
 fn skip(required: bool, why: &str) {

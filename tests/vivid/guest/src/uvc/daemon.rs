@@ -80,14 +80,14 @@ pub(crate) const CALIBRATION_SWEEP: [i32; 12] = [0, 5, 10, 15, 20, 25, 30, 35, 4
 /// the whole control range (the simulator's own frames of this scene give 7 %).
 const MAX_LENS_ERROR: f64 = 0.10;
 
-/// The configuration as the bring-up edits it: `sweep` (the `[sweep]` lines), the lens
-/// section once calibrated, the webcam's intrinsics from `intrinsics_file`, and with
+/// The configuration before the bring-up's calibrations write into it: `sweep` (the
+/// `[sweep]` lines), the webcam's intrinsics from `intrinsics_file`, and with
 /// `depth` the simulated depth sensor — the guest has no Kinect; `[sim]` gives it the scene
 /// the emulated camera shows (seed 0, the C920 lens, 640×480) and it knows its own pose.
 /// The depth sensor runs for the lens step only: rendering 30 depth frames a second on the
 /// guest's two emulated CPUs starves the daemon (it then drops about 50 camera frames a
 /// stack, counted), which would make the measured run measure the emulation.
-fn config_text(sweep: &str, depth: bool, lens_section: &str, intrinsics_file: &Path) -> String {
+fn config_text(sweep: &str, depth: bool, intrinsics_file: &Path) -> String {
     format!(
         r#"[camera]
 backend = "v4l2"
@@ -100,7 +100,6 @@ sweep-control = "focus_absolute"
 buffers = 4
 intrinsics-file = "{intrinsics}"
 
-{lens_section}
 [sim]
 seed = 0
 preset = "c920"
@@ -175,7 +174,6 @@ pub fn check_daemon(
         config_text(
             &format!("slices = {slices}\nsettle-frames = 0"),
             false,
-            "",
             &intrinsics_file,
         ),
     )?;
@@ -205,22 +203,28 @@ pub fn check_daemon(
         config_text(
             &format!("values = [{sweep}]\nsettle-frames = {measured}"),
             true,
-            "",
             &intrinsics_file,
         ),
     )?;
-    // Step 4: the lens, on the running daemon's stacks with depth.
-    let (lens, lens_fields, lens_ok) = calibrate_lens(&focusd, &focusctl, &calibration, physics)?;
-    // The sweep set back, the fitted lens in.
-    std::fs::write(
-        &config,
-        config_text(
-            &format!("slices = {slices}\nsettle-frames = {measured}"),
-            false,
-            &physics::lens_section(&lens),
-            &intrinsics_file,
-        ),
-    )?;
+    // Step 4: the lens, on the running daemon's stacks with depth; then the fitted
+    // `[camera.lens]` moved into the run's file (its sweep and settle as they were) with the
+    // write-back every calibration uses.
+    let (lens_fields, lens_ok) = calibrate_lens(&focusd, &focusctl, &calibration, physics)?;
+    let fitted: focusd_core::config::edit::Document =
+        std::fs::read_to_string(&calibration)?.parse()?;
+    let lens_table = fitted
+        .get("camera")
+        .and_then(|c| c.get("lens"))
+        .context("focus-dff calibrate --write left no [camera.lens]")?
+        .clone();
+    let lens = LensModel::from(
+        focusd_core::config::edit::edit(&config, |doc| {
+            focusd_core::config::edit::table(doc, "camera").insert("lens", lens_table);
+        })?
+        .camera
+        .lens
+        .context("the run's configuration holds no [camera.lens] after the copy")?,
+    );
     output(Command::new(&focusd).arg("validate").arg(&config)).context("focusd validate")?;
 
     let log_path = work.join("focusd.log");
@@ -253,14 +257,14 @@ pub fn check_daemon(
 }
 
 /// Step 4 of the bring-up: `focusd` on the calibration sweep with the depth sensor,
-/// `focus-dff calibrate --write` on its stacks, `focusd` stopped. Returns the lens written,
-/// the report's fields and whether it is within [`MAX_LENS_ERROR`] of the simulator's.
+/// `focus-dff calibrate --write` on its stacks, `focusd` stopped. Returns the report's fields
+/// and whether the lens written is within [`MAX_LENS_ERROR`] of the simulator's.
 fn calibrate_lens(
     focusd: &Path,
     focusctl: &Path,
     calibration: &Path,
     physics: &physics::Reference,
-) -> Result<(LensModel, String, bool)> {
+) -> Result<(String, bool)> {
     let log_path = Path::new(super::WORK).join("calibration.log");
     let t0 = Instant::now();
     let mut child = focusd_vivid_guest::spawn_focusd(focusd, calibration, &log_path)?;
@@ -301,18 +305,22 @@ fn calibrate_lens(
         .lines()
         .find(|l| l.trim_start().starts_with("samples"))
         .unwrap_or_default();
-    let (got, want) = (lens.focus, physics.lens.focus);
+    // The simulator's sensor distances at the fitted range's ends (the swept controls).
+    let got = lens.focus;
+    let want = |c: i32| physics.lens.sensor_distance_mm(f64::from(c));
     let fields = format!(
-        "lens_error={error:.4} max_lens_error={MAX_LENS_ERROR} lens_fit={} lens_v_mm={:.6}..{:.6} true_v_mm={:.6}..{:.6} lens_step_s={:.1} lens_step_exit={}",
+        "lens_error={error:.4} max_lens_error={MAX_LENS_ERROR} lens_fit={} lens_controls={}..{} lens_v_mm={:.6}..{:.6} true_v_mm={:.6}..{:.6} lens_step_s={:.1} lens_step_exit={}",
         no_spaces(samples.trim()),
+        got.control_min,
+        got.control_max,
         got.sensor_distance_at_min_mm,
         got.sensor_distance_at_max_mm,
-        want.sensor_distance_at_min_mm,
-        want.sensor_distance_at_max_mm,
+        want(got.control_min),
+        want(got.control_max),
         t0.elapsed().as_secs_f64(),
         exit.map_or_else(|| "none_killed".to_owned(), |c| c.to_string()),
     );
-    Ok((lens, fields, error <= MAX_LENS_ERROR && exit == Some(0)))
+    Ok((fields, error <= MAX_LENS_ERROR && exit == Some(0)))
 }
 
 /// Stacks until `run_s` have passed, a dumped stack checked against the physics, then the

@@ -1,12 +1,22 @@
-//! The simulator's own rendering of the scene the camera shows, noise-free, at each focus
-//! of the sweep: a captured frame is the physics end to end (thin-lens defocus through USB,
-//! `uvcvideo` and the backend's conversion) when its nearest rendering is the one at the
-//! focus it was taken at.
-
-use std::fmt::Write as _;
+//! The simulator's own view of the scene the camera shows: its noise-free renderings at
+//! each focus the checks sweep (a captured frame is the physics end to end — thin-lens
+//! defocus through USB, `uvcvideo` and the backend's conversion — when its nearest rendering
+//! is the one at the focus it was taken at), its exact depth, lens and intrinsics, the sweep
+//! planned over the scene's depths, and the judgement of where each slice is sharpest.
 
 use anyhow::Result;
 use focusd_sim::{SimCamera, SimRig};
+
+/// The emulated camera's rig: its frame rate, breathing, seed and lens (with the
+/// simulator's default sensor noise; the camera adds its own read noise instead).
+fn rig() -> SimRig {
+    SimRig {
+        fps: super::FPS,
+        realtime: false,
+        focus_breathing: super::FOCUS_BREATHING,
+        ..SimRig::default()
+    }
+}
 
 /// Renderings at each sweep focus, 8-bit RGB, and the scene's exact depth.
 pub struct Reference {
@@ -24,39 +34,15 @@ pub struct Reference {
     pub intrinsics: focusd_core::geometry::Intrinsics,
 }
 
-/// `lens` as the configuration's `[camera.lens]` (an unknown f-number or pixel pitch, as a
-/// fitted lens has, left out).
-#[must_use]
-pub fn lens_section(lens: &focusd_core::optics::LensModel) -> String {
-    let (l, f) = (lens.lens, lens.focus);
-    let mut s = format!("[camera.lens]\nfocal-length-mm = {}\n", l.focal_length_mm);
-    if l.f_number.is_finite() {
-        let _ = writeln!(s, "f-number = {}", l.f_number);
-    }
-    if l.pixel_pitch_um.is_finite() {
-        let _ = writeln!(s, "pixel-pitch-um = {}", l.pixel_pitch_um);
-    }
-    let _ = write!(
-        s,
-        "control-min = {}\ncontrol-max = {}\nsensor-distance-at-min-mm = {}\nsensor-distance-at-max-mm = {}\n",
-        f.control_min, f.control_max, f.sensor_distance_at_min_mm, f.sensor_distance_at_max_mm
-    );
-    s
-}
-
 impl Reference {
     /// Renders `values` and the depth sweep with the camera's rig (same seed and lens),
     /// without noise.
     pub fn new(values: &[i32]) -> Result<Self> {
-        let rig = SimRig {
-            fps: super::FPS,
-            realtime: false,
+        let mut sim = SimCamera::new(&SimRig {
             read_noise: 0.0,
             shot_noise: false,
-            focus_breathing: super::FOCUS_BREATHING,
-            ..SimRig::default()
-        };
-        let mut sim = SimCamera::new(&rig)?;
+            ..rig()
+        })?;
         let breathing_per_control = sim.breathing_per_control();
         let lens = sim.config().lens_model();
         let truth_m = sim.truth_depth_m().to_vec();
@@ -115,12 +101,9 @@ impl Reference {
     pub fn nearest(&self, frame: &[u8], values: &[i32]) -> i32 {
         values
             .iter()
-            .copied()
-            .min_by(|a, b| {
-                self.mean_abs_diff(frame, *a)
-                    .total_cmp(&self.mean_abs_diff(frame, *b))
-            })
-            .unwrap_or(i32::MIN)
+            .map(|&v| (v, self.mean_abs_diff(frame, v)))
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .map_or(i32::MIN, |(v, _)| v)
     }
 }
 
@@ -237,12 +220,12 @@ pub fn sharpest(
         .map(|f| focusd_dff::measure::measure_image(f, 640, 480, measure, 9, 1))
         .collect();
     let least_blur = |d: f64| {
-        (0..values.len())
-            .min_by(|&a, &b| {
-                lens.blur_diameter_px(d, f64::from(values[a]))
-                    .total_cmp(&lens.blur_diameter_px(d, f64::from(values[b])))
-            })
-            .unwrap_or(0)
+        values
+            .iter()
+            .map(|&v| lens.blur_diameter_px(d, f64::from(v)))
+            .enumerate()
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .map_or(0, |(k, _)| k)
     };
     let mut depths: Vec<Vec<f32>> = vec![Vec::new(); values.len()];
     let (mut judged, mut exact, mut within_one) = (0usize, 0usize, 0usize);
@@ -296,32 +279,24 @@ pub fn sharpest(
 mod tests {
     use super::*;
 
-    /// The camera's frames: the rig's read and shot noise on.
-    fn noisy(values: &[i32]) -> (Vec<Vec<u8>>, Reference) {
-        let reference = Reference::new(&[]).unwrap();
-        let rig = SimRig {
-            fps: super::super::FPS,
-            realtime: false,
-            focus_breathing: super::super::FOCUS_BREATHING,
-            ..SimRig::default()
-        };
-        let mut sim = SimCamera::new(&rig).unwrap();
-        let frames = values
+    /// The camera's frames at `values`: the rig's read and shot noise on.
+    fn noisy(values: &[i32]) -> Vec<Vec<u8>> {
+        let mut sim = SimCamera::new(&rig()).unwrap();
+        values
             .iter()
             .map(|&v| {
                 let mut out = vec![0u8; 640 * 480 * 3];
                 sim.expose_at(v, &mut out);
                 out
             })
-            .collect();
-        (frames, reference)
+            .collect()
     }
 
     #[test]
     fn the_simulators_own_sweep_is_sharpest_where_the_lens_says() {
         let reference = Reference::new(&[]).unwrap();
         let values = reference.depth_sweep.clone();
-        let (frames, reference) = noisy(&values);
+        let frames = noisy(&values);
         let frames: Vec<&[u8]> = frames.iter().map(Vec::as_slice).collect();
         let r = sharpest(&frames, &values, &reference.truth_m, &reference.lens);
         println!(
@@ -346,7 +321,7 @@ mod tests {
         let values = reference.depth_sweep.clone();
         let mut shuffled = values.clone();
         shuffled.reverse();
-        let (frames, reference) = noisy(&shuffled);
+        let frames = noisy(&shuffled);
         let frames: Vec<&[u8]> = frames.iter().map(Vec::as_slice).collect();
         let r = sharpest(&frames, &values, &reference.truth_m, &reference.lens);
         assert!(!r.ok(super::super::MIN_EXACT), "{r:#?}");
