@@ -688,6 +688,37 @@ mod tests {
     }
 
     #[test]
+    fn every_float_of_the_metadata_reads_back_bit_for_bit() {
+        // A fitted lens's sensor distances are arbitrary doubles; a JSON reader that is off by
+        // one unit in the last place makes a stack's lens differ from the configuration's.
+        let root = scratch("floats");
+        let dir = root.join("rec");
+        let mut r = sample();
+        let mut x = 0x9e37_79b9_7f4a_7c15_u64;
+        let mut next = || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            3.6 + f64::from(u32::try_from(x >> 40).unwrap()) * 1e-8
+        };
+        for _ in 0..100 {
+            let lens = r.meta.lens.as_mut().unwrap();
+            lens.sensor_distance_at_min_mm = next();
+            lens.sensor_distance_at_max_mm = next();
+            lens.breathing_per_control = next() * 1e-5;
+            let lens = *lens;
+            r.write(&dir).unwrap();
+            let back = Record::read(&dir).unwrap().meta.lens.unwrap();
+            assert_eq!(back.model().focus, lens.model().focus);
+            assert_eq!(
+                back.breathing_per_control.to_bits(),
+                lens.breathing_per_control.to_bits()
+            );
+        }
+        std::fs::remove_dir_all(root).unwrap();
+    }
+
+    #[test]
     fn a_rewrite_replaces_the_whole_record_and_a_failed_one_leaves_the_old() {
         let root = scratch("replace");
         let dir = root.join("rec");
