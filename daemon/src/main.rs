@@ -355,6 +355,18 @@ fn run(args: &RunArgs) -> Result<(), Failure> {
     // Everything the configuration alone decides, before any device is opened.
     let pre = preflight(&cfg)?;
     publisher::check_room(&cfg, &pre.layout).or_exit(Exit::Ipc)?;
+    // The depth sensor first: a webcam streams from the moment it opens, and every frame it
+    // delivers while a slow sensor (a Kinect takes seconds) opens would be counted dropped.
+    let mut depth = backends::open_depth(&cfg)
+        .map(|open| {
+            depth::DepthThread::spawn(
+                open,
+                cfg.depth_sensor.queue_frames,
+                cfg.depth_sensor.max_frames_per_stack,
+            )
+        })
+        .transpose()
+        .or_exit(Exit::Device)?;
     let mut camera = backends::open_camera(&cfg).or_exit(Exit::Device)?;
     let info = camera.info();
     tracing::info!(
@@ -373,16 +385,6 @@ fn run(args: &RunArgs) -> Result<(), Failure> {
         .or_exit(Exit::Config)?;
     log_plan(&plan);
     let positions = plan.controls;
-    let mut depth = backends::open_depth(&cfg)
-        .map(|open| {
-            depth::DepthThread::spawn(
-                open,
-                cfg.depth_sensor.queue_frames,
-                cfg.depth_sensor.max_frames_per_stack,
-            )
-        })
-        .transpose()
-        .or_exit(Exit::Device)?;
     let depth_facts = depth.as_ref().map(|d| facts::depth(&cfg, &d.info));
     log_facts(&camera_facts, depth_facts.as_ref());
     let layout = StackLayout {
