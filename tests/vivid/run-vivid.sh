@@ -27,6 +27,10 @@
 #                            program needs besides itself: each one is copied to
 #                            /opt/focusd/bin/<name> in the initramfs, with its ldd libraries
 #                            (default: none)
+#        FOCUSD_VIVID_EXTRA_FILES
+#                            space-separated plain files (paths without spaces) the guest
+#                            program reads: each one is copied to /opt/focusd/etc/<name>
+#                            (default: none)
 set -euo pipefail
 
 CACHE=${FOCUSD_VIVID_CACHE:-/var/cache/focusd-vivid}
@@ -140,6 +144,11 @@ read -r -a EXTRA_BINS <<<"${FOCUSD_VIVID_EXTRA_BINS:-}"
 for b in "${EXTRA_BINS[@]}"; do
   [ -f "$b" ] && [ -x "$b" ] || die "FOCUSD_VIVID_EXTRA_BINS names $b, which is not an executable file"
 done
+EXTRA_FILES=()
+read -r -a EXTRA_FILES <<<"${FOCUSD_VIVID_EXTRA_FILES:-}"
+for f in "${EXTRA_FILES[@]}"; do
+  [ -f "$f" ] || die "FOCUSD_VIVID_EXTRA_FILES names $f, which is not a file"
+done
 cached "$KVER" || fetch_kernel "$KVER"
 K=$CACHE/$KVER
 if [ "$MODULE_SET" = uvc ] && [ -s "$K/modules/uvc.missing" ]; then
@@ -169,6 +178,14 @@ if [ ${#EXTRA_BINS[@]} -gt 0 ]; then
       || die "FOCUSD_VIVID_EXTRA_BINS names two executables called $(basename "$b")"
     cp "$b" "$R/opt/focusd/bin/"
     copy_libs "$b"
+  done
+fi
+if [ ${#EXTRA_FILES[@]} -gt 0 ]; then
+  mkdir -p "$R/opt/focusd/etc"
+  for f in "${EXTRA_FILES[@]}"; do
+    [ ! -e "$R/opt/focusd/etc/$(basename "$f")" ] \
+      || die "FOCUSD_VIVID_EXTRA_FILES names two files called $(basename "$f")"
+    cp "$f" "$R/opt/focusd/etc/"
   done
 fi
 for m in $(cat "$K/modules/$ORDER"); do cp "$K/modules/$m" "$R/mod/"; done

@@ -48,10 +48,21 @@ fn udevadm() -> Option<PathBuf> {
         .find(|p| p.is_file())
 }
 
-/// Puts the host's `udevadm` among the guest's binaries; whether the `daemon` check can run.
-fn add_udevadm(extra: &mut Vec<String>, required: bool) -> bool {
+/// Puts the host's `udevadm` among the guest's binaries and the distribution's
+/// `50-udev-default.rules` (it imports the USB properties the shipped rules match on)
+/// among its files; whether the `daemon` check can run.
+fn add_udevadm(extra: &mut Vec<String>, files: &mut Vec<String>, required: bool) -> bool {
     if let Some(u) = udevadm() {
         extra.push(u.to_string_lossy().into_owned());
+        let default_rules = ["/usr/lib/udev/rules.d", "/lib/udev/rules.d"]
+            .iter()
+            .map(|d| PathBuf::from(d).join("50-udev-default.rules"))
+            .find(|p| p.is_file());
+        assert!(
+            default_rules.is_some() || !required,
+            "FOCUSD_REQUIRE_UVC is set but 50-udev-default.rules is missing (apt-get install udev)"
+        );
+        files.extend(default_rules.map(|p| p.to_string_lossy().into_owned()));
         return true;
     }
     assert!(
@@ -136,7 +147,8 @@ fn uvc_camera_checks_pass_in_the_guest() {
                 .into_owned()
         })
         .collect();
-    let with_daemon = add_udevadm(&mut extra, required);
+    let mut files = Vec::new();
+    let with_daemon = add_udevadm(&mut extra, &mut files, required);
     let guest = stripped(Path::new(env!("CARGO_BIN_EXE_focusd-uvc-check")), &dir);
     let run_s = std::env::var("FOCUSD_UVC_RUN_S").unwrap_or_else(|_| "120".into());
     let mut cmd = Command::new("bash");
@@ -145,6 +157,7 @@ fn uvc_camera_checks_pass_in_the_guest() {
         .args(["--bin", GUEST_BIN_DIR, "--run-s", &run_s])
         .env("FOCUSD_GUEST_MODULES", "uvc")
         .env("FOCUSD_VIVID_EXTRA_BINS", extra.join(" "))
+        .env("FOCUSD_VIVID_EXTRA_FILES", files.join(" "))
         .env("QEMU_TIMEOUT", "900");
     let daemon = with_daemon.then_some("daemon");
     let wanted: Vec<&str> = REQUIRED.into_iter().chain(daemon).collect();

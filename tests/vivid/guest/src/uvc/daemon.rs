@@ -46,6 +46,11 @@ pub fn start_udev(bin_dir: &Path, work: &Path) -> Result<Option<Child>> {
         std::fs::create_dir_all(dir)?;
     }
     std::fs::write("/etc/udev/rules.d/72-focusd.rules", RULES)?;
+    // The distribution's defaults, as on a robot: they import the USB properties ours use.
+    let default_rules = bin_dir.join("../etc/50-udev-default.rules");
+    if default_rules.is_file() {
+        std::fs::copy(&default_rules, "/etc/udev/rules.d/50-udev-default.rules")?;
+    }
     std::fs::write("/etc/passwd", "root:x:0:0:root:/root:/bin/sh\n")?;
     std::fs::write("/etc/group", format!("root:x:0:\nfocusd:x:{FOCUSD_GID}:\n"))?;
     // udevadm is the daemon when called systemd-udevd.
@@ -139,8 +144,21 @@ fn webcam_link() -> Result<String> {
         target.display(),
         meta.gid()
     );
+    // The camera's USB device (the capture node's interface's parent): autosuspend off.
+    let name = target.file_name().unwrap_or_default();
+    let power = Path::new("/sys/class/video4linux")
+        .join(name)
+        .join("device/../power/control");
+    let autosuspend =
+        std::fs::read_to_string(&power).with_context(|| format!("reading {}", power.display()))?;
+    ensure!(
+        autosuspend.trim() == "on",
+        "{} is {:?}, not \"on\": the rules left autosuspend on",
+        power.display(),
+        autosuspend.trim()
+    );
     Ok(format!(
-        "link_target={} mode=0660 group=focusd",
+        "link_target={} mode=0660 group=focusd power_control=on",
         target.display()
     ))
 }
@@ -243,6 +261,9 @@ pub fn check_daemon(
     let settle_ok =
         measured == camera_settle && calibration_sets.last().is_some_and(|s| s == "focus_auto=1");
     let ok = watched_ok && settle_ok && lens_ok && exit == Some(0) && restored;
+    if !ok {
+        print_events(&cam.events()[phase..]);
+    }
     Ok(report(
         "daemon",
         ok,
@@ -254,6 +275,20 @@ pub fn check_daemon(
             t0.elapsed().as_secs_f64()
         ),
     ))
+}
+
+/// What the camera saw, in order, apart from frames: for the reader of a failure.
+fn print_events(events: &[serde_json::Value]) {
+    let seen: Vec<String> = events
+        .iter()
+        .filter(|e| e["event"] != "frame")
+        .map(|e| match e["event"].as_str() {
+            Some("set_cur") => format!("{}={}", e["control"], e["value"]),
+            Some(other) => other.to_owned(),
+            None => "?".to_owned(),
+        })
+        .collect();
+    println!("VIVID info daemon_camera_events={}", seen.join(","));
 }
 
 /// Step 4 of the bring-up: `focusd` on the calibration sweep with the depth sensor,
