@@ -171,23 +171,20 @@ copy_libs() {
 }
 cp "$GUEST" "$R/bin/guest"
 copy_libs "$GUEST"
-if [ ${#EXTRA_BINS[@]} -gt 0 ]; then
-  mkdir -p "$R/opt/focusd/bin"
-  for b in "${EXTRA_BINS[@]}"; do
-    [ ! -e "$R/opt/focusd/bin/$(basename "$b")" ] \
-      || die "FOCUSD_VIVID_EXTRA_BINS names two executables called $(basename "$b")"
-    cp "$b" "$R/opt/focusd/bin/"
-    copy_libs "$b"
+# copy_extra VAR DIR FILE...: each FILE into $R/opt/focusd/DIR (executables with their
+# libraries); two of the same name stop the harness, naming VAR.
+copy_extra() {
+  local var=$1 dir=$R/opt/focusd/$2 f
+  shift 2
+  mkdir -p "$dir"
+  for f in "$@"; do
+    [ ! -e "$dir/$(basename "$f")" ] || die "$var names two files called $(basename "$f")"
+    cp "$f" "$dir/"
+    if [ "$var" = FOCUSD_VIVID_EXTRA_BINS ]; then copy_libs "$f"; fi
   done
-fi
-if [ ${#EXTRA_FILES[@]} -gt 0 ]; then
-  mkdir -p "$R/opt/focusd/etc"
-  for f in "${EXTRA_FILES[@]}"; do
-    [ ! -e "$R/opt/focusd/etc/$(basename "$f")" ] \
-      || die "FOCUSD_VIVID_EXTRA_FILES names two files called $(basename "$f")"
-    cp "$f" "$R/opt/focusd/etc/"
-  done
-fi
+}
+[ ${#EXTRA_BINS[@]} -eq 0 ] || copy_extra FOCUSD_VIVID_EXTRA_BINS bin "${EXTRA_BINS[@]}"
+[ ${#EXTRA_FILES[@]} -eq 0 ] || copy_extra FOCUSD_VIVID_EXTRA_FILES etc "${EXTRA_FILES[@]}"
 for m in $(cat "$K/modules/$ORDER"); do cp "$K/modules/$m" "$R/mod/"; done
 cp "$K/modules/$ORDER" "$R/mod/order"
 
