@@ -20,7 +20,7 @@ use ndarray_npy::WriteNpyExt;
 /// Samples per shard (`FOCUSD_BENCH_SAMPLES` overrides; 210 is the default shard limit of
 /// 512 MiB at these sizes).
 const SAMPLES: usize = 40;
-const ROUNDS: usize = 5;
+const ROUNDS: usize = 6;
 
 fn npy<A: ndarray_npy::WritableElement, D: ndarray::Dimension>(
     a: &ndarray::Array<A, D>,
@@ -33,6 +33,22 @@ fn npy<A: ndarray_npy::WritableElement, D: ndarray::Dimension>(
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
+}
+
+/// Seconds `dd bs=1M conv=fdatasync` takes to copy `src` into `dir` (the copy removed).
+fn copy_with_dd(src: &std::path::Path, dir: &std::path::Path) -> f64 {
+    let copy = dir.join("dd.bin");
+    let t = Instant::now();
+    let status = Command::new("dd")
+        .arg(format!("if={}", src.display()))
+        .arg(format!("of={}", copy.display()))
+        .args(["bs=1M", "conv=fdatasync", "status=none"])
+        .status()
+        .unwrap();
+    let secs = t.elapsed().as_secs_f64();
+    assert!(status.success(), "dd failed: {status}");
+    std::fs::remove_file(&copy).unwrap();
+    secs
 }
 
 fn main() {
@@ -65,7 +81,14 @@ fn main() {
     ];
     let (mut ours, mut dd, mut hash) = (Vec::new(), Vec::new(), Vec::new());
     let mut bytes = 0;
+    // The order alternates (odd rounds copy the previous round's shard first), so neither
+    // side always meets the other's writeback.
+    let mut previous: Option<PathBuf> = None;
     for round in 0..ROUNDS {
+        let dd_first = previous.as_ref().filter(|_| round % 2 == 1);
+        if let Some(src) = dd_first {
+            dd.push(copy_with_dd(src, &dir));
+        }
         // The consumer hands over freshly encoded members; they are made before the clock
         // starts.
         let samples: Vec<_> = (0..samples_per_shard).map(|_| members.clone()).collect();
@@ -84,18 +107,15 @@ fn main() {
         let digest = sha2::Digest::finalize(<sha2::Sha256 as sha2::Digest>::new_with_prefix(&data));
         hash.push(t.elapsed().as_secs_f64());
         assert_eq!(hex(&digest), entry.sha256);
-        let copy = dir.join("dd.bin");
-        let t = Instant::now();
-        let status = Command::new("dd")
-            .arg(format!("if={}", shard.display()))
-            .arg(format!("of={}", copy.display()))
-            .args(["bs=1M", "conv=fdatasync", "status=none"])
-            .status()
-            .unwrap();
-        dd.push(t.elapsed().as_secs_f64());
-        assert!(status.success(), "dd failed: {status}");
-        std::fs::remove_file(&shard).unwrap();
-        std::fs::remove_file(&copy).unwrap();
+        if dd_first.is_none() {
+            dd.push(copy_with_dd(&shard, &dir));
+        }
+        if let Some(old) = previous.replace(shard) {
+            std::fs::remove_file(old).unwrap();
+        }
+    }
+    if let Some(old) = previous {
+        std::fs::remove_file(old).unwrap();
     }
     std::fs::remove_dir_all(&dir).unwrap();
     #[expect(clippy::cast_precision_loss, reason = "sizes")]

@@ -258,8 +258,9 @@ pub fn check_daemon(
     }
     let (fields, watched_ok) =
         result.unwrap_or_else(|e| (format!("reason={}", no_spaces(&format!("{e:#}"))), false));
-    let settle_ok =
-        measured == camera_settle && calibration_sets.last().is_some_and(|s| s == "focus_auto=1");
+    let steps = settle_steps(&settle_out);
+    let settle_ok = settle_found(&steps, measured, camera_settle)
+        && calibration_sets.last().is_some_and(|s| s == "focus_auto=1");
     let ok = watched_ok && settle_ok && lens_ok && exit == Some(0) && restored;
     if !ok {
         print_events(&cam.events()[phase..]);
@@ -268,13 +269,39 @@ pub fn check_daemon(
         "daemon",
         ok,
         &format!(
-            "{udev} calibrated_settle={measured} camera_settle={camera_settle} {lens_fields} {fields} exit_code={} restored={} restores={} run_s={:.1}",
+            "{udev} calibrated_settle={measured} calibrate_settle_steps={} camera_settle={camera_settle} {lens_fields} {fields} exit_code={} restored={} restores={} run_s={:.1}",
+            steps.iter().map(u32::to_string).collect::<Vec<_>>().join(","),
             exit.map_or_else(|| "none_killed".to_owned(), |c| c.to_string()),
             u8::from(restored),
             closing_sets.join(","),
             t0.elapsed().as_secs_f64()
         ),
     ))
+}
+
+/// The frames each step of `focusd calibrate-settle` took to settle, from its table (`step
+/// focus frames_to_settle changes…`).
+fn settle_steps(table: &str) -> Vec<u32> {
+    table
+        .lines()
+        .filter_map(|l| {
+            let cols: Vec<&str> = l.split_whitespace().collect();
+            let step = cols.first()?.parse::<u32>().ok();
+            step.and(cols.get(2)?.parse().ok())
+        })
+        .collect()
+}
+
+/// Whether `calibrate-settle` found the camera's settle: most steps took `camera_settle`
+/// frames and `written` is the largest step. A control transfer that ends after the next
+/// exposure began (TCG stretches its ~50 ms) makes a step look one frame slower, and the
+/// largest step is what is written: one frame more is safe, fewer never is.
+fn settle_found(steps: &[u32], written: u32, camera_settle: u32) -> bool {
+    let mut sorted = steps.to_vec();
+    sorted.sort_unstable();
+    sorted.get(sorted.len() / 2) == Some(&camera_settle)
+        && sorted.last() == Some(&written)
+        && written <= camera_settle + 1
 }
 
 /// What the camera saw, in order, apart from frames: for the reader of a failure.
@@ -514,4 +541,33 @@ fn calibrate_breathing(focusctl: &Path, config: &Path) -> Result<f64> {
         })
         .and_then(|v| v.parse::<f64>().ok())
         .unwrap_or(f64::NAN))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{settle_found, settle_steps};
+
+    #[test]
+    fn the_settle_table_gives_each_steps_frames() {
+        let out =
+            "step  focus  frames_to_settle  changes (mean |Δluma| between consecutive frames)\n\
+                   \x20  0      0                 2  9.10 4.20 0.00 0.00 0.00\n\
+                   \x20  1     50                 3  8.00 6.50 3.10 0.00 0.00\n\
+                   \x20  2    100                 2  7.70 3.90 0.00 0.00 0.00\n\
+                   settle-frames = 3  (the largest over 3 steps)\n";
+        assert_eq!(settle_steps(out), [2, 3, 2]);
+        assert!(settle_steps("settle-frames = 3").is_empty());
+    }
+
+    #[test]
+    fn one_slow_step_is_tolerated_a_fast_one_or_a_slow_camera_is_not() {
+        assert!(settle_found(&[2, 2, 2, 2, 2, 2], 2, 2));
+        assert!(settle_found(&[2, 3, 2, 2, 2, 2], 3, 2));
+        // Too few frames, most steps slow, two frames more, or not the largest written.
+        assert!(!settle_found(&[1, 1, 1, 1, 2, 2], 2, 2));
+        assert!(!settle_found(&[3, 3, 3, 3, 2, 2], 3, 2));
+        assert!(!settle_found(&[2, 2, 4, 2, 2, 2], 4, 2));
+        assert!(!settle_found(&[2, 3, 2, 2, 2, 2], 2, 2));
+        assert!(!settle_found(&[], 2, 2));
+    }
 }
