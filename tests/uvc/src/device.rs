@@ -2,7 +2,9 @@
 //! a control thread answers endpoint 0 (each class request to a terminal or unit taking the
 //! configured latency), a streaming thread exposes frames on the camera's own frame clock
 //! at the focus in effect when each exposure began and sends each one after its exposure,
-//! like a sensor read out at the end of the frame.
+//! like a sensor read out at the end of the frame. A frame rendered too slowly to leave by
+//! then (the emulation, not a sensor, is late) while the focus changed meanwhile is given up
+//! and counted as missed, not sent stamped after the change it was exposed before.
 //!
 //! Every `SET_CUR`, refusal, stream on/off and sent frame goes to the event log, one JSON
 //! object per line: the emulated camera's side of what the host did.
@@ -686,7 +688,7 @@ fn run_stream(shared: &Shared, renderers: &mut Renderers, run: &StreamRun, settl
     let encoding = run.params.encoding(&shared.model);
     let period_nanos = u64::from(run.params.interval_100ns) * 100;
     let start = monotonic_nanos();
-    let (mut slot, mut sequence, mut dropped) = (0u64, 0u64, 0u64);
+    let (mut slot, mut sequence, mut dropped, mut given_up) = (0u64, 0u64, 0u64, 0u64);
     let mut fid = false;
     // The lens: where it is heading, where it came from, frames since it was told.
     let (mut target, mut from, mut since_change) = (None::<i32>, 0, u32::MAX);
@@ -718,8 +720,22 @@ fn run_stream(shared: &Shared, renderers: &mut Renderers, run: &StreamRun, settl
         let rendered = monotonic_nanos();
         // Read out when the exposure ends (at most a frame later): only then does the
         // frame's first packet leave the camera.
-        sleep_until(exposure_start + exposure_nanos.min(period_nanos));
+        let exposure_end = exposure_start + exposure_nanos.min(period_nanos);
+        sleep_until(exposure_end);
         let sending = monotonic_nanos();
+        // A focus set since the exposure began, and the frame late (under TCG a render can
+        // outlast the frame period): it would reach the host stamped after the change
+        // although exposed before it, which no sensor's timing does (its frame leaves as its
+        // exposure ends). The slot is given up, counted as missed, and the next frame is
+        // exposed at the new focus.
+        let refocused = shared.lock().controls.get(ControlId::FocusAbsolute).cur != focus;
+        if refocused && sending > exposure_end + LATE_NANOS {
+            // This slot, and any the late frame overran, were exposed by nobody.
+            let now_slot = (sending - start) / period_nanos;
+            given_up += 1 + now_slot.saturating_sub(slot + 1);
+            slot = (slot + 1).max(now_slot);
+            continue;
+        }
         if !send_frame(shared, run, FramePayloads::new(data, fid)) {
             break;
         }
@@ -737,8 +753,9 @@ fn run_stream(shared: &Shared, renderers: &mut Renderers, run: &StreamRun, settl
             "render_ms": render_ms,
             "send_start_nanos": sending,
             "sent_ms": sent_ms,
-            "dropped_before": dropped,
+            "dropped_before": dropped + given_up,
         }));
+        given_up = 0;
         sequence += 1;
         fid = !fid;
         // A frame that took longer than its period costs the slots it overran: a real
@@ -749,6 +766,10 @@ fn run_stream(shared: &Shared, renderers: &mut Renderers, run: &StreamRun, settl
         slot = next.max(now_slot);
     }
 }
+
+/// How long after its exposure ends a frame may still leave with a focus set meanwhile:
+/// a real camera's readout latency, about a millisecond.
+const LATE_NANOS: u64 = 1_000_000;
 
 /// Sends one frame through the queued isochronous URBs; `false` when the stream stopped.
 fn send_frame(shared: &Shared, run: &StreamRun, mut frame: FramePayloads) -> bool {

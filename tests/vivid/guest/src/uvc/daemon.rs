@@ -90,8 +90,8 @@ const MAX_LENS_ERROR: f64 = 0.10;
 /// `depth` the simulated depth sensor — the guest has no Kinect; `[sim]` gives it the scene
 /// the emulated camera shows (seed 0, the C920 lens, 640×480) and it knows its own pose.
 /// The depth sensor runs for the lens step only: rendering 30 depth frames a second on the
-/// guest's two emulated CPUs starves the daemon (it then drops about 50 camera frames a
-/// stack, counted), which would make the measured run measure the emulation.
+/// guest's two emulated CPUs starves the daemon (it then drops about 200 camera frames a
+/// stack of the lens step's 12 slices, counted), which would make the measured run measure the emulation.
 fn config_text(sweep: &str, depth: bool, intrinsics_file: &Path) -> String {
     format!(
         r#"[camera]
