@@ -520,11 +520,12 @@ fn a_best_effort_bridge_reaches_best_effort_subscribers_only() {
     let mut dff = env.spawn("focus-dff", "dff", &common);
     dff.wait_for_log("services created", Duration::from_mins(1));
     for out in [&best_out, &reliable_out] {
-        let deadline = Instant::now() + Duration::from_mins(1);
+        // Two Python interpreters importing Cyclone DDS on a loaded two-core machine.
+        let deadline = Instant::now() + Duration::from_mins(2);
         while !out.join("ready").exists() {
             assert!(
                 Instant::now() < deadline,
-                "a listener did not subscribe within 60 s"
+                "a listener did not subscribe within 120 s"
             );
             std::thread::sleep(Duration::from_millis(100));
         }
@@ -539,7 +540,24 @@ fn a_best_effort_bridge_reaches_best_effort_subscribers_only() {
         "best-effort",
         &[&daemon, &dff, &bridge, &best],
     );
-    let ev = ros2_events(&reliable_out);
+    // Best-effort may lose a message on a loaded machine, and the reliable subscriber matches
+    // only the reliable /tf_static: wait for six camera infos at the one and that at the other
+    // (it was listening all along).
+    let deadline = Instant::now() + Duration::from_secs(90);
+    let ev = loop {
+        let (best_ev, ev) = (ros2_events(&best_out), ros2_events(&reliable_out));
+        let heard_tf = ev.iter().any(|e| e["topic"] == "tf");
+        let infos = count(&best_ev, "info", 0);
+        if infos >= 6 && heard_tf {
+            break ev;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "within 90 s: {infos} camera infos at the best-effort subscriber (6 wanted), \
+             /tf_static heard by the reliable one: {heard_tf}"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    };
     let sent = env.stats("focus-ros2");
     for p in [&mut reliable, &mut best] {
         p.terminate_cleanly(Duration::from_secs(10));
@@ -548,7 +566,6 @@ fn a_best_effort_bridge_reaches_best_effort_subscribers_only() {
     dff.terminate_cleanly(Duration::from_secs(10));
     daemon.terminate_cleanly(Duration::from_secs(20));
     let best_ev = ros2_events(&best_out);
-    assert!(count(&best_ev, "info", 0) >= 6, "camera info, best-effort");
     for topic in ["image", "scan", "info"] {
         assert_eq!(
             count(&ev, topic, 0),
@@ -556,10 +573,6 @@ fn a_best_effort_bridge_reaches_best_effort_subscribers_only() {
             "a reliable subscriber matched a best-effort {topic}"
         );
     }
-    assert!(
-        ev.iter().any(|e| e["topic"] == "tf"),
-        "the reliable subscriber heard /tf_static, so it was listening: {ev:?}"
-    );
     println!(
         "best-effort: {} images and {} scans reached the best-effort subscriber by its end, 0 the reliable one (the bridge counted {} images sent when the test first asked)",
         count(&best_ev, "image", 0),
