@@ -2,9 +2,9 @@
 //! a control thread answers endpoint 0 (each class request to a terminal or unit taking the
 //! configured latency), a streaming thread exposes frames on the camera's own frame clock
 //! at the focus in effect when each exposure began and sends each one after its exposure,
-//! like a sensor read out at the end of the frame. A frame rendered too slowly to leave by
-//! then (the emulation, not a sensor, is late) while the focus changed meanwhile is given up
-//! and counted as missed, not sent stamped after the change it was exposed before.
+//! like a sensor read out at the end of the frame. A frame whose rendering outlasted its
+//! exposure (the emulation, not a sensor, is late) while the focus changed meanwhile is given
+//! up and counted as missed, not sent stamped after the change it was exposed before.
 //!
 //! Every `SET_CUR`, refusal, stream on/off and sent frame goes to the event log, one JSON
 //! object per line: the emulated camera's side of what the host did.
@@ -723,13 +723,14 @@ fn run_stream(shared: &Shared, renderers: &mut Renderers, run: &StreamRun, settl
         let exposure_end = exposure_start + exposure_nanos.min(period_nanos);
         sleep_until(exposure_end);
         let sending = monotonic_nanos();
-        // A focus set since the exposure began, and the frame late (under TCG a render can
-        // outlast the frame period): it would reach the host stamped after the change
-        // although exposed before it, which no sensor's timing does (its frame leaves as its
-        // exposure ends). The slot is given up, counted as missed, and the next frame is
-        // exposed at the new focus.
+        // A focus set since the exposure began, and a rendering that outlasted the exposure
+        // (under TCG it can outlast the frame period): sent now, the frame would reach the
+        // host stamped after the change although exposed before it, which no sensor's timing
+        // does (its frame leaves as its exposure ends). The slot is given up, counted as
+        // missed, and the next frame is exposed at the new focus. A rendering done in time is
+        // sent however late the wake-up: the host's scheduler, not the camera, is late then.
         let refocused = shared.lock().controls.get(ControlId::FocusAbsolute).cur != focus;
-        if refocused && sending > exposure_end + LATE_NANOS {
+        if refocused && rendered > exposure_end {
             // This slot, and any the late frame overran, were exposed by nobody.
             let now_slot = (sending - start) / period_nanos;
             given_up += 1 + now_slot.saturating_sub(slot + 1);
@@ -766,10 +767,6 @@ fn run_stream(shared: &Shared, renderers: &mut Renderers, run: &StreamRun, settl
         slot = next.max(now_slot);
     }
 }
-
-/// How long after its exposure ends a frame may still leave with a focus set meanwhile:
-/// a real camera's readout latency, about a millisecond.
-const LATE_NANOS: u64 = 1_000_000;
 
 /// Sends one frame through the queued isochronous URBs; `false` when the stream stopped.
 fn send_frame(shared: &Shared, run: &StreamRun, mut frame: FramePayloads) -> bool {
