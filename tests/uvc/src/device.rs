@@ -2,9 +2,7 @@
 //! a control thread answers endpoint 0 (each class request to a terminal or unit taking the
 //! configured latency), a streaming thread exposes frames on the camera's own frame clock
 //! at the focus in effect when each exposure began and sends each one after its exposure,
-//! like a sensor read out at the end of the frame. A frame whose rendering outlasted its
-//! exposure (the emulation, not a sensor, is late) while the focus changed meanwhile is given
-//! up and counted as missed, not sent stamped after the change it was exposed before.
+//! like a sensor read out at the end of the frame.
 //!
 //! Every `SET_CUR`, refusal, stream on/off and sent frame goes to the event log, one JSON
 //! object per line: the emulated camera's side of what the host did.
@@ -688,7 +686,7 @@ fn run_stream(shared: &Shared, renderers: &mut Renderers, run: &StreamRun, settl
     let encoding = run.params.encoding(&shared.model);
     let period_nanos = u64::from(run.params.interval_100ns) * 100;
     let start = monotonic_nanos();
-    let (mut slot, mut sequence, mut dropped, mut given_up) = (0u64, 0u64, 0u64, 0u64);
+    let (mut slot, mut sequence, mut dropped) = (0u64, 0u64, 0u64);
     let mut fid = false;
     // The lens: where it is heading, where it came from, frames since it was told.
     let (mut target, mut from, mut since_change) = (None::<i32>, 0, u32::MAX);
@@ -720,23 +718,8 @@ fn run_stream(shared: &Shared, renderers: &mut Renderers, run: &StreamRun, settl
         let rendered = monotonic_nanos();
         // Read out when the exposure ends (at most a frame later): only then does the
         // frame's first packet leave the camera.
-        let exposure_end = exposure_start + exposure_nanos.min(period_nanos);
-        sleep_until(exposure_end);
+        sleep_until(exposure_start + exposure_nanos.min(period_nanos));
         let sending = monotonic_nanos();
-        // A focus set since the exposure began, and a rendering that outlasted the exposure
-        // (under TCG it can outlast the frame period): sent now, the frame would reach the
-        // host stamped after the change although exposed before it, which no sensor's timing
-        // does (its frame leaves as its exposure ends). The slot is given up, counted as
-        // missed, and the next frame is exposed at the new focus. A rendering done in time is
-        // sent however late the wake-up: the host's scheduler, not the camera, is late then.
-        let refocused = shared.lock().controls.get(ControlId::FocusAbsolute).cur != focus;
-        if refocused && rendered > exposure_end {
-            // This slot, and any the late frame overran, were exposed by nobody.
-            let now_slot = (sending - start) / period_nanos;
-            given_up += 1 + now_slot.saturating_sub(slot + 1);
-            slot = (slot + 1).max(now_slot);
-            continue;
-        }
         if !send_frame(shared, run, FramePayloads::new(data, fid)) {
             break;
         }
@@ -754,9 +737,8 @@ fn run_stream(shared: &Shared, renderers: &mut Renderers, run: &StreamRun, settl
             "render_ms": render_ms,
             "send_start_nanos": sending,
             "sent_ms": sent_ms,
-            "dropped_before": dropped + given_up,
+            "dropped_before": dropped,
         }));
-        given_up = 0;
         sequence += 1;
         fid = !fid;
         // A frame that took longer than its period costs the slots it overran: a real
