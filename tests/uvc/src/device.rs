@@ -693,7 +693,7 @@ fn run_stream(shared: &Shared, renderers: &mut Renderers, run: &StreamRun, settl
     loop {
         let exposure_start = start + slot * period_nanos;
         sleep_until(exposure_start);
-        let (focus, exposure_nanos) = {
+        let (focus, exposure_nanos, focus_read_nanos) = {
             let st = shared.lock();
             if !streaming(&st, run) {
                 break;
@@ -702,6 +702,9 @@ fn run_stream(shared: &Shared, renderers: &mut Renderers, run: &StreamRun, settl
             (
                 st.controls.get(ControlId::FocusAbsolute).cur,
                 u64::try_from(exposure).unwrap_or(0) * 100_000,
+                // The frame shows the focus read now: its exposure really begins here, a
+                // late wake-up later than `exposure_start`.
+                monotonic_nanos(),
             )
         };
         if target != Some(focus) {
@@ -734,6 +737,8 @@ fn run_stream(shared: &Shared, renderers: &mut Renderers, run: &StreamRun, settl
             "focus": focus,
             "settling": settling,
             "exposure_start_nanos": exposure_start,
+            "focus_read_nanos": focus_read_nanos,
+            "exposure_nanos": exposure_nanos,
             "render_ms": render_ms,
             "send_start_nanos": sending,
             "sent_ms": sent_ms,

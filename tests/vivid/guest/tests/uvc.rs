@@ -158,7 +158,8 @@ fn uvc_camera_checks_pass_in_the_guest() {
         .env("FOCUSD_GUEST_MODULES", "uvc")
         .env("FOCUSD_VIVID_EXTRA_BINS", extra.join(" "))
         .env("FOCUSD_VIVID_EXTRA_FILES", files.join(" "))
-        .env("QEMU_TIMEOUT", "900");
+        // Room for a busy host: the daemon check's lens step alone may take 8 minutes then.
+        .env("QEMU_TIMEOUT", "1500");
     let daemon = with_daemon.then_some("daemon");
     let wanted: Vec<&str> = REQUIRED.into_iter().chain(daemon).collect();
     let checks = run_guest(cmd, &dir, &wanted, "UVC");

@@ -339,8 +339,10 @@ fn calibrate_lens(
                 "--stacks",
                 "3",
                 "--write",
+                // On a busy host the daemon took 100 s to start and 70 s a stack (the
+                // simulated depth sensor's rendering under TCG starves it): 240 s ran out.
                 "--timeout-s",
-                "240",
+                "480",
             ])
             // The datasheet's focal length: a webcam's stacks carry none before this step.
             .arg("--focal-length-mm")
@@ -528,7 +530,7 @@ fn calibrate_breathing(focusctl: &Path, config: &Path) -> Result<f64> {
                 "2",
                 "--write",
                 "--timeout-s",
-                "120",
+                "240",
             ]),
     )
     .context("focus-dff calibrate-breathing")?;
