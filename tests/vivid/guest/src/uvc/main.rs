@@ -552,22 +552,11 @@ fn check_sweep(
     let matches: Vec<i32> = kept.iter().map(|f| physics.nearest(f, &SWEEP)).collect();
     let events = cam.events();
     let exposed = exposures(&events);
-    let changes = focus_changes(&events);
-    let judged = |want: Verdict| -> Vec<&Slice> {
-        slices
-            .iter()
-            .filter(|s| s.verdict(&exposed) == want)
-            .collect()
-    };
-    let (wrong, misled) = (judged(Verdict::Wrong), judged(Verdict::Misled));
+    let judged = Judged::of(&slices, &events, &exposed);
+    let (wrong, misled) = (&judged.wrong, &judged.misled);
     let wrong_exposure: Vec<String> = wrong
         .iter()
         .map(|s| format!("{}@seq{}", s.value, s.meta.sequence))
-        .collect();
-    let detail: Vec<String> = wrong
-        .iter()
-        .chain(&misled)
-        .map(|s| explain(s, &exposed, &changes))
         .collect();
     let physics_ok = matches.iter().zip(SWEEP).all(|(m, v)| *m == v);
     let readback = slices.iter().all(|s| s.readback == s.value);
@@ -616,14 +605,51 @@ fn check_sweep(
             u8::from(restored),
             after.join(","),
             camera_side(&exposed),
-            delivery_late(&slices, &exposed, &changes),
-            if detail.is_empty() {
-                String::new()
-            } else {
-                format!(" detail={}", detail.join(","))
-            },
+            delivery_late(&slices, &exposed, &judged.changes),
+            judged.detail,
         ),
     ))
+}
+
+/// The backend's slices of one check sorted by [`Verdict`], with what a reader of a failure
+/// needs.
+struct Judged<'a> {
+    wrong: Vec<&'a Slice>,
+    misled: Vec<&'a Slice>,
+    /// When the camera applied each focus ([`focus_changes`]).
+    changes: Vec<(u64, i64)>,
+    /// ` detail=…`: every frame of the wrong and misled slices ([`explain`]); empty when
+    /// there are none.
+    detail: String,
+}
+
+impl<'a> Judged<'a> {
+    fn of(slices: &'a [Slice], events: &[Value], exposed: &[Exposure]) -> Self {
+        let changes = focus_changes(events);
+        let pick = |want: Verdict| -> Vec<&'a Slice> {
+            slices
+                .iter()
+                .filter(|s| s.verdict(exposed) == want)
+                .collect()
+        };
+        let (wrong, misled) = (pick(Verdict::Wrong), pick(Verdict::Misled));
+        let shown: Vec<String> = wrong
+            .iter()
+            .chain(&misled)
+            .map(|s| explain(s, exposed, &changes))
+            .collect();
+        let detail = if shown.is_empty() {
+            String::new()
+        } else {
+            format!(" detail={}", shown.join(","))
+        };
+        Self {
+            wrong,
+            misled,
+            changes,
+            detail,
+        }
+    }
 }
 
 /// Mean control-transfer time and mean control-return → fresh-frame arrival, ms.
@@ -676,20 +702,8 @@ fn check_stale_race(bin_dir: &Path) -> Result<bool> {
             ) == Verdict::Wrong
         })
         .count();
-    let changes = focus_changes(&events);
-    let backend = |want: Verdict| -> Vec<&Slice> {
-        slices
-            .iter()
-            .filter(|s| s.verdict(&exposed) == want)
-            .collect()
-    };
-    let (wrong, misled) = (backend(Verdict::Wrong), backend(Verdict::Misled));
-    let detail: Vec<String> = wrong
-        .iter()
-        .chain(&misled)
-        .map(|s| explain(s, &exposed, &changes))
-        .collect();
-    let new_wrong = wrong.len();
+    let judged = Judged::of(&slices, &events, &exposed);
+    let (new_wrong, misled) = (judged.wrong.len(), &judged.misled);
     let stale: usize = slices.iter().map(|s| s.read.len() - 1).sum();
     let (control_ms, fresh_ms) = latencies(&slices);
     cam.stop();
@@ -702,12 +716,8 @@ fn check_stale_race(bin_dir: &Path) -> Result<bool> {
             misled.len(),
             no_spaces(&format!("{rule:?}")),
             camera_side(&exposed),
-            delivery_late(&slices, &exposed, &changes),
-            if detail.is_empty() {
-                String::new()
-            } else {
-                format!(" detail={}", detail.join(","))
-            },
+            delivery_late(&slices, &exposed, &judged.changes),
+            judged.detail,
         ),
     ))
 }
