@@ -702,8 +702,8 @@ fn run_stream(shared: &Shared, renderers: &mut Renderers, run: &StreamRun, settl
             (
                 st.controls.get(ControlId::FocusAbsolute).cur,
                 u64::try_from(exposure).unwrap_or(0) * 100_000,
-                // The frame shows the focus read now: its exposure really begins here, a
-                // late wake-up later than `exposure_start`.
+                // The frame shows the focus read now: its exposure really begins here
+                // (after a late wake-up, later than `exposure_start`).
                 monotonic_nanos(),
             )
         };

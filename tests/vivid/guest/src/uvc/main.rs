@@ -302,12 +302,17 @@ fn exposures(events: &[Value]) -> Vec<Exposure> {
     by_seq
 }
 
-/// Whether the frame `meta` was exposed settled at `value`.
-fn exposed_at(exposed: &[Exposure], meta: &FrameMeta, value: i32) -> bool {
+/// The camera's record of the frame `meta` (found by its sequence).
+fn record_of(exposed: &[Exposure], meta: &FrameMeta) -> Option<Exposure> {
     usize::try_from(meta.sequence)
         .ok()
         .and_then(|i| exposed.get(i))
-        .is_some_and(|e| e.focus == i64::from(value) && !e.settling)
+        .copied()
+}
+
+/// Whether the frame `meta` was exposed settled at `value`.
+fn exposed_at(exposed: &[Exposure], meta: &FrameMeta, value: i32) -> bool {
+    record_of(exposed, meta).is_some_and(|e| e.focus == i64::from(value) && !e.settling)
 }
 
 /// What a slice's kept frame shows against what the slice asked for.
@@ -337,19 +342,14 @@ fn verdict(
     lead_nanos: u64,
     returned_nanos: u64,
 ) -> Verdict {
-    let record = |m: &FrameMeta| {
-        usize::try_from(m.sequence)
-            .ok()
-            .and_then(|i| exposed.get(i))
-            .copied()
+    let Some(kept) = frames.last() else {
+        return Verdict::Wrong;
     };
-    match frames.last() {
-        Some(kept) if exposed_at(exposed, kept, value) => return Verdict::Right,
-        Some(_) => {}
-        None => return Verdict::Wrong,
+    if exposed_at(exposed, kept, value) {
+        return Verdict::Right;
     }
     let misled = frames.iter().any(|m| {
-        record(m).is_some_and(|e| {
+        record_of(exposed, m).is_some_and(|e| {
             e.focus != i64::from(value)
                 && (m.timestamp_nanos + lead_nanos).saturating_sub(e.length_nanos) >= returned_nanos
         })
@@ -395,11 +395,7 @@ fn explain(slice: &Slice, exposed: &[Exposure], changes: &[(u64, i64)]) -> Strin
         ms(slice.returned_nanos, applied)
     );
     for m in &slice.read {
-        let e = usize::try_from(m.sequence)
-            .ok()
-            .and_then(|i| exposed.get(i))
-            .copied()
-            .unwrap_or_default();
+        let e = record_of(exposed, m).unwrap_or_default();
         #[expect(clippy::cast_precision_loss, reason = "nanosecond spans")]
         let late_ms = e.delivery_late_nanos(m, slice.lead_nanos) as f64 * 1e-6;
         let _ = write!(
@@ -426,7 +422,7 @@ fn delivery_late(slices: &[Slice], exposed: &[Exposure], changes: &[(u64, i64)])
     let mut late: Vec<f64> = slices
         .iter()
         .filter_map(|s| {
-            let e = exposed.get(usize::try_from(s.meta.sequence).ok()?)?;
+            let e = record_of(exposed, &s.meta)?;
             Some(e.delivery_late_nanos(&s.meta, s.lead_nanos) as f64 * 1e-6)
         })
         .collect();
@@ -537,16 +533,15 @@ fn check_sweep(
         has_all(&locks, &LOCKS) && locks.iter().any(|s| s.starts_with("exposure_absolute="));
     let mut frame = vec![0u8; 640 * 480 * 3];
     let mut slices = Vec::new();
-    // The second sweep's frames, judged after it (the comparison costs more than a frame
+    for &v in &SWEEP {
+        slices.push(slice(&mut camera, &mut frame, v, settle)?);
+    }
+    // The second, timed sweep's frames go straight into buffers of their own, judged after
+    // it (the comparison, or a copy, costs time between a kept frame and the next control
     // under TCG and would stretch the period).
-    let mut kept = Vec::new();
-    for round in 0..2 {
-        for &v in &SWEEP {
-            slices.push(slice(&mut camera, &mut frame, v, settle)?);
-            if round == 1 {
-                kept.push(frame.clone());
-            }
-        }
+    let mut kept = vec![vec![0u8; 640 * 480 * 3]; SWEEP.len()];
+    for (&v, out) in SWEEP.iter().zip(&mut kept) {
+        slices.push(slice(&mut camera, out, v, settle)?);
     }
     let last = slice(&mut camera, &mut frame, SWEEP[0], settle)?;
     let matches: Vec<i32> = kept.iter().map(|f| physics.nearest(f, &SWEEP)).collect();
@@ -689,7 +684,7 @@ fn check_stale_race(bin_dir: &Path) -> Result<bool> {
     drop(camera);
     let events = cam.events();
     let exposed = exposures(&events);
-    // Reproduced only by frames that reached the host on time: the rule's fault alone.
+    // Reproduced only on slices the emulation did not mislead: the old rule's fault alone.
     let old_wrong = slices
         .iter()
         .filter(|s| {
@@ -1010,8 +1005,9 @@ mod tests {
             v(&cam, &[meta(0, 101), meta(1, 110)], LEAD),
             Verdict::Misled
         );
-        // A backend that forgot the lead (start = driver stamp) kept frame 0, exposed at the
-        // old focus before the return by its true stamp (80 ms + 25 ms less 25 ms): wrong.
+        // A backend that forgot the lead (start = driver stamp) kept frame 0, of the old
+        // focus: its driver stamp, 105 ms, less the 25 ms exposure lies before the return,
+        // so the stamp told the truth and the backend is wrong.
         assert_eq!(v(&cam, &[meta(0, 105)], 0), Verdict::Wrong);
         // A frame the camera never logged is wrong; so is a slice with no frame.
         assert_eq!(v(&[], &[meta(0, 120)], LEAD), Verdict::Wrong);
