@@ -1,5 +1,5 @@
 //! Render benchmark of the simulated webcam: uncached slice, cached frame, 52-slice stack,
-//! and the per-frame compositing of a scenario's moving box.
+//! the per-frame compositing of a scenario's moving box, and of a moving camera's whole view.
 //!
 //! Single-threaded (the simulator must run the daemon in real time on one core). Prints a
 //! table; the memcpy row is the same-run baseline of this machine's memory speed.
@@ -111,6 +111,7 @@ fn main() {
         );
     }
     scenario_frames(width, height);
+    driving_frames(width, height);
     println!("baseline: memcpy of one {width}x{height} RGB24 frame: {memcpy_ms:.3} ms");
     println!(
         "slice ms = uncached noise-free render of one focus value (mean over the stack), \
@@ -172,5 +173,59 @@ fn scenario_frames(width: u32, height: u32) {
         scenario.description,
         far.0 / f64::from(far.1.max(1)),
         near.0 / f64::from(near.1.max(1))
+    );
+}
+
+/// Frames of `scenarios/drive-toward.toml` (`dslr`, the focus stepping as in
+/// [`scenario_frames`]): ms per frame while the camera stands (the box composited over the
+/// cached wall) and while it drives (the wall composited too, every frame).
+fn driving_frames(width: u32, height: u32) {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/drive-toward.toml");
+    let scenario = Scenario::load(&path, 7).expect("the shipped scenario loads");
+    let cfg = SimRig {
+        width,
+        height,
+        preset: LensPreset::Dslr,
+        realtime: false,
+        settle_frames: 1,
+        scene: SceneKind::Scenario(scenario.clone()),
+        ..SimRig::default()
+    };
+    let mut cam = SimCamera::new(&cfg).expect("bench config is valid");
+    let range = cam.info().sweep_control;
+    let controls: Vec<i32> = (0..16)
+        .map(|i| {
+            cam.set_sweep_control(range.min + (range.max - range.min) * i / 15)
+                .expect("sim accepts controls")
+        })
+        .collect();
+    cam.prewarm_values(&controls);
+    let mut buf = vec![0u8; (width * height * 3) as usize];
+    let (mut still, mut driving) = ((0.0, 0u32), (0.0, 0u32));
+    let mut last_z = 0.0;
+    // One repetition: 6 s of frames at 30 fps.
+    for n in 0..180_u32 {
+        if n % 2 == 0 {
+            cam.set_sweep_control(controls[n as usize / 2 % 16])
+                .expect("sim accepts controls");
+        }
+        let t = Instant::now();
+        black_box(cam.next_frame(&mut buf).expect("frame"));
+        let spent = ms(t);
+        let z = scenario.camera_at_m(cam.scene_time_s())[2];
+        if (z - last_z).abs() > 1e-9 {
+            driving = (driving.0 + spent, driving.1 + 1);
+        } else {
+            still = (still.0 + spent, still.1 + 1);
+        }
+        last_z = z;
+    }
+    println!(
+        "scenario {:?} (dslr, 16 positions, 1 settle frame): {:.2} ms/frame standing, {:.2} \
+         ms/frame driving ({} frames)",
+        scenario.description,
+        still.0 / f64::from(still.1.max(1)),
+        driving.0 / f64::from(driving.1.max(1)),
+        driving.1
     );
 }

@@ -183,7 +183,7 @@ impl SimCamera {
             reopen_failures_left: 0,
             frames_until_unplug: cfg.unplug_every_frames,
             moving: match &cfg.scene {
-                SceneKind::Scenario(sc) if !sc.objects.is_empty() => {
+                SceneKind::Scenario(sc) if !sc.objects.is_empty() || sc.camera.is_some() => {
                     Some(Movers::new(sc.clone(), world.intrinsics, world.margin))
                 }
                 _ => None,

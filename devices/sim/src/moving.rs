@@ -1,7 +1,8 @@
-//! The moving part of a [`Scenario`]: each frame, every object rasterised at its position at
-//! the frame's time (exact pixel coverage of its face), defocused for the focus in effect
-//! and composited over the cached rendering of the static background; the frame's exact
-//! depth beside it.
+//! The moving part of a [`Scenario`]: each frame, every object rasterised where the camera
+//! sees it at the frame's time (exact pixel coverage of its face), defocused for the focus in
+//! effect and composited over the cached rendering of the static background; the frame's
+//! exact depth beside it. When the camera moves, the background wall is one more such layer,
+//! composited first.
 
 use focusd_core::geometry::Intrinsics;
 
@@ -13,6 +14,7 @@ use crate::texture::Texture;
 #[derive(Debug)]
 pub(crate) struct Movers {
     scenario: Scenario,
+    /// One per object, then the wall's when the camera moves.
     textures: Vec<Texture>,
     /// The frame's intrinsics at control min (before breathing).
     intrinsics: Intrinsics,
@@ -26,14 +28,20 @@ pub(crate) struct Movers {
     pub(crate) truth_m: Vec<f32>,
 }
 
-/// One object's face at a moment: its depth and where it covers the frame.
+/// One object's face (or a moving camera's wall) at a moment: its depth and where it covers
+/// the frame.
 struct Face {
+    /// Its texture in [`Movers::textures`].
     index: usize,
     depth_m: f64,
     /// Image extent `[u0, v0, u1, v1]` in frame pixels (pixel centres at integers).
     extent_px: [f64; 4],
-    /// Its left/top edge in metres, plane coordinates.
+    size_m: [f64; 2],
+    /// Where texture coordinate 0 lies, metres, camera-relative plane coordinates: an
+    /// object's left/top edge (its texture spans it once); the wall's point in front of the
+    /// camera's start (its texture tiles, as on the static wall).
     origin_m: [f64; 2],
+    tiled: bool,
 }
 
 /// Overlap of the pixel `[c − ½, c + ½]` with `[lo, hi]`.
@@ -43,7 +51,16 @@ fn overlap(c: f64, lo: f64, hi: f64) -> f64 {
 
 impl Movers {
     pub(crate) fn new(scenario: Scenario, intrinsics: Intrinsics, margin: usize) -> Self {
-        let textures = scenario.object_textures(&intrinsics);
+        let mut textures = scenario.object_textures(&intrinsics);
+        if scenario.moving_wall_m(&intrinsics, 0.0).is_some() {
+            textures.extend(
+                scenario
+                    .static_scene(&intrinsics)
+                    .textures
+                    .into_iter()
+                    .take(1),
+            );
+        }
         Self {
             scenario,
             textures,
@@ -60,27 +77,38 @@ impl Movers {
     fn faces(&self, t_s: f64, mag: f64) -> Vec<Face> {
         let k = &self.intrinsics;
         let (fx, fy) = (k.fx * mag, k.fy * mag);
-        let mut faces: Vec<Face> = self
-            .scenario
-            .objects
+        let face = |index: usize, [x, y, z]: [f64; 3], size_m: [f64; 2], tiled: bool| {
+            let [hx, hy] = size_m.map(|s| s / 2.0);
+            Face {
+                index,
+                depth_m: z,
+                extent_px: [
+                    k.cx + fx * (x - hx) / z,
+                    k.cy + fy * (y - hy) / z,
+                    k.cx + fx * (x + hx) / z,
+                    k.cy + fy * (y + hy) / z,
+                ],
+                size_m,
+                origin_m: if tiled { [x, y] } else { [x - hx, y - hy] },
+                tiled,
+            }
+        };
+        let objects = &self.scenario.objects;
+        let mut faces: Vec<Face> = objects
             .iter()
             .enumerate()
             .map(|(index, o)| {
-                let [x, y, z] = o.centre_at_m(self.scenario.seed, index, t_s);
-                let [hx, hy] = o.size_m.map(|s| s / 2.0);
-                Face {
+                face(
                     index,
-                    depth_m: z,
-                    extent_px: [
-                        k.cx + fx * (x - hx) / z,
-                        k.cy + fy * (y - hy) / z,
-                        k.cx + fx * (x + hx) / z,
-                        k.cy + fy * (y + hy) / z,
-                    ],
-                    origin_m: [x - hx, y - hy],
-                }
+                    self.scenario.relative_centre_m(index, t_s),
+                    o.size_m,
+                    false,
+                )
             })
             .collect();
+        if let Some((centre, side)) = self.scenario.moving_wall_m(k, t_s) {
+            faces.push(face(objects.len(), centre, [side, side], true));
+        }
         faces.sort_by(|a, b| b.depth_m.total_cmp(&a.depth_m));
         faces
     }
@@ -96,7 +124,6 @@ impl Movers {
             k.height as usize + 2 * self.margin,
         );
         let [u0, v0, u1, v1] = f.extent_px;
-        let o = &self.scenario.objects[f.index];
         let tex = &self.textures[f.index];
         let reach = (reach_px.ceil() + 2.0).min(m);
         let clamp_px =
@@ -123,7 +150,8 @@ impl Movers {
                 .map(|p| {
                     let at = p as f64 - m;
                     let d = (at - c_px) / f_px;
-                    let t = ((d * f.depth_m - origin) / size).clamp(0.0, 1.0);
+                    let t = (d * f.depth_m - origin) / size;
+                    let t = if f.tiled { t } else { t.clamp(0.0, 1.0) };
                     (overlap(at, e0, e1), d * d, tex.axis_taps(t, x))
                 })
                 .collect::<Vec<_>>()
@@ -136,7 +164,7 @@ impl Movers {
             u0,
             u1,
             f.origin_m[0],
-            o.size_m[0],
+            f.size_m[0],
             true,
         );
         let rows = axis(
@@ -147,7 +175,7 @@ impl Movers {
             v0,
             v1,
             f.origin_m[1],
-            o.size_m[1],
+            f.size_m[1],
             false,
         );
         layer.reset(f.depth_m);
@@ -357,6 +385,178 @@ velocity-m-per-s = [0.0, 0.0, 0.0]
         assert!(
             last_area as f64 > 3.0 * at_1_2_m,
             "{last_area} px vs {at_1_2_m:.0} at 1.2 m ({k:?})"
+        );
+    }
+
+    const MOVING_CAMERA: &str = r#"
+[background]
+kind = "wall"
+depth-m = 3.0
+[[objects]]
+name = "box"
+size-m = [0.16, 0.12]
+texture = "checker"
+start-m = [0.04, -0.02, 1.2]
+velocity-m-per-s = [0.0, 0.0, 0.0]
+[camera]
+velocity-m-per-s = [0.0, 0.0, 0.6]
+start-s = 0.5
+duration-s = 1.0
+"#;
+
+    /// Mean |a − b| in DN of two 8-bit frames over the columns `xs` and rows `ys` of `a`,
+    /// `b` read `dx` columns to the right.
+    fn mae_shifted(
+        a: &[u8],
+        b: &[u8],
+        width: usize,
+        xs: std::ops::Range<usize>,
+        ys: std::ops::Range<usize>,
+        dx: isize,
+    ) -> f64 {
+        let mut sum = 0.0;
+        let mut n = 0usize;
+        for y in ys {
+            for x in xs.clone() {
+                let xb = x.checked_add_signed(dx).unwrap();
+                for c in 0..3 {
+                    let (p, q) = (a[(y * width + x) * 3 + c], b[(y * width + xb) * 3 + c]);
+                    sum += f64::from(p.abs_diff(q));
+                    n += 1;
+                }
+            }
+        }
+        sum / n as f64
+    }
+
+    #[test]
+    fn a_moving_camera_sees_the_wall_as_its_static_scene_before_it_moves() {
+        // The wall composited as a moving layer, with the camera still at its start, against
+        // the cached static render of the same wall (the layer it replaces).
+        let sc = Scenario::parse(MOVING_CAMERA, 2).unwrap();
+        let cfg = rig(sc.clone());
+        let mut cam = SimCamera::new(&cfg).unwrap();
+        let k = cam.intrinsics();
+        let lens = cfg.lens_model();
+        let mut scene = sc.static_scene(&k);
+        let o = &sc.objects[0];
+        let mut face = Plane::oriented(o.start_m, 0.0, 0.0, Some(o.size_m.map(|s| s / 2.0)), 1);
+        face.texture_span_m = o.size_m;
+        scene.planes.push(face);
+        scene.textures.push(sc.object_textures(&k).remove(0));
+        let margin = blur_margin_px(&lens, 0.42, 6.0);
+        let reference = LayeredRenderer::with_margin(
+            &scene.render_pinhole(&padded(&k, margin)),
+            margin,
+            &lens,
+            1.0,
+        );
+        let px = (k.width * k.height) as usize;
+        for control in [0, 60, 150, 250] {
+            cam.set_sweep_control(control).unwrap();
+            let mut frame = vec![0u8; px * 3];
+            cam.next_frame(&mut frame).unwrap();
+            assert!(cam.scene_time_s() < 0.5, "the camera has not started");
+            let want = to_mean_u16(&reference.render(f64::from(control)));
+            let mae = frame
+                .iter()
+                .zip(&want)
+                .map(|(&a, &b)| (f64::from(a) - f64::from(b) / 256.0).abs())
+                .sum::<f64>()
+                / (px * 3) as f64;
+            // Control 0 focuses far: the wall nearly sharp, its texture's phase and shading
+            // those of the static wall (a 1 cm shift of the layer gives 5.2 DN here). Blurred,
+            // the layer takes the moving path (a separable kernel, the reduced grid above 2 px
+            // radius) where the static wall took the disc: 1.2–1.4 DN here.
+            let bound = if control == 0 { 1.0 } else { 1.5 };
+            assert!(mae < bound, "control {control}: mean |error| {mae:.3} DN");
+        }
+    }
+
+    #[test]
+    fn a_camera_driving_forward_brings_wall_and_box_nearer_at_its_speed() {
+        let sc = Scenario::parse(MOVING_CAMERA, 2).unwrap();
+        let cfg = rig(sc.clone());
+        let mut cam = SimCamera::new(&cfg).unwrap();
+        let k = cam.intrinsics();
+        let w = k.width as usize;
+        let mut frame = vec![0u8; (k.width * k.height * 3) as usize];
+        let box_area = |gt: &[f32], z: f64| {
+            gt.iter()
+                .filter(|&&d| (f64::from(d) - z).abs() < 1e-5)
+                .count() as f64
+        };
+        for n in 0..60u32 {
+            cam.next_frame(&mut frame).unwrap();
+            let t = f64::from(n) / cfg.fps;
+            let travelled = 0.6 * (t - 0.5).clamp(0.0, 1.0);
+            let gt = cam.ground_truth_depth_m().unwrap();
+            // The wall everywhere outside the box (a corner), the box at its centre's pixel.
+            assert!(
+                (f64::from(gt[0]) - (3.0 - travelled)).abs() < 1e-5,
+                "frame {n}: wall {} m",
+                gt[0]
+            );
+            let z = 1.2 - travelled;
+            let u = (k.cx + k.fx * 0.04 / z).round() as usize;
+            let v = (k.cy - k.fy * 0.02 / z).round() as usize;
+            assert!((f64::from(gt[v * w + u]) - z).abs() < 1e-5, "frame {n}");
+            // Its image grows as 1/z².
+            let area = (k.fx * 0.16 / z) * (k.fy * 0.12 / z);
+            let got = box_area(gt, z);
+            assert!(
+                (got / area - 1.0).abs() < 0.08,
+                "frame {n}: {got} px vs {area:.0}"
+            );
+        }
+        assert!(
+            (sc.camera_at_m(2.0)[2] - 0.6).abs() < 1e-12,
+            "it stops after duration-s"
+        );
+    }
+
+    #[test]
+    fn a_camera_moving_sideways_shifts_near_and_far_by_their_parallax() {
+        // To the right for 1 s, at the speed that moves the wall at 3 m 4 px left: the box at
+        // 1.2 m moves 2.5 times as far, 10 px. The focus fixed: the same pixels, shifted.
+        let k = rig(Scenario::parse(MOVING_CAMERA, 2).unwrap()).webcam_intrinsics();
+        let vx = 4.0 * 3.0 / k.fx;
+        let text = MOVING_CAMERA.replace(
+            "velocity-m-per-s = [0.0, 0.0, 0.6]",
+            &format!("velocity-m-per-s = [{vx}, 0.0, 0.0]"),
+        );
+        let sc = Scenario::parse(&text, 2).unwrap();
+        let mut cam = SimCamera::new(&rig(sc)).unwrap();
+        let (w, h) = (k.width as usize, k.height as usize);
+        cam.set_sweep_control(60).unwrap();
+        let mut before = vec![0u8; w * h * 3];
+        let mut after = before.clone();
+        cam.next_frame(&mut before).unwrap();
+        while cam.scene_time_s() < 1.6 {
+            cam.next_frame(&mut after).unwrap();
+        }
+        // A strip of wall above the box; the box's middle.
+        let box_top = (k.cy - k.fy * 0.08 / 1.2) as usize;
+        let wall_rows = 2..box_top - 6;
+        let wall = mae_shifted(&after, &before, w, 12..w - 12, wall_rows.clone(), 4);
+        let wall_unshifted = mae_shifted(&after, &before, w, 12..w - 12, wall_rows, 0);
+        let u = (k.cx + k.fx * 0.04 / 1.2).round() as usize - 10;
+        let v = (k.cy - k.fy * 0.02 / 1.2).round() as usize;
+        let (cols, rows) = (u - 6..u + 6, v - 6..v + 6);
+        let boxed = mae_shifted(&after, &before, w, cols.clone(), rows.clone(), 10);
+        let box_unshifted = mae_shifted(&after, &before, w, cols, rows, 0);
+        assert!(
+            wall < 0.6,
+            "wall shifted by 4 px: mean |error| {wall:.3} DN"
+        );
+        assert!(
+            wall_unshifted > 4.0 * wall,
+            "the wall moved: {wall_unshifted:.3} vs {wall:.3}"
+        );
+        assert!(boxed < 0.6, "box shifted by 10 px: {boxed:.3} DN");
+        assert!(
+            box_unshifted > 4.0 * boxed,
+            "the box moved: {box_unshifted:.3} vs {boxed:.3}"
         );
     }
 }
