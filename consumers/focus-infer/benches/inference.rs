@@ -9,7 +9,9 @@
 //!    see the same machine; the outputs compared.
 //! 3. **End to end**: the release `focusd` (simulator, 640×480, 16 slices) and `focus-infer`
 //!    as separate processes; per depth map the stages from its header — stack sent → received →
-//!    preprocessed → inferred → published — median and p99 over 40 maps.
+//!    preprocessed → inferred → published — median and p99 over 40 maps; once with sweep-mode
+//!    stacks (every slice new), once with rolling stacks (one new slice a stack, the others
+//!    already in focus-infer's input tensor).
 //!
 //! Run: `cargo build --release --bins && ORT_DYLIB_PATH=… FOCUSD_TRAINING_PYTHON=… cargo
 //! bench -p focus-infer --bench inference`.
@@ -176,7 +178,7 @@ fn inference(model: &mut Model, python: &Path, threads: usize, tensor: &[f32]) -
     clippy::too_many_lines,
     reason = "start, measure, stop, print: one linear script"
 )]
-fn end_to_end(threads: usize) -> Result<()> {
+fn end_to_end(threads: usize, mode: &str) -> Result<()> {
     use focusd_core::config::Config;
     use focusd_node::ipc::create_node;
     use focusd_node::DepthSubscriber;
@@ -198,7 +200,7 @@ fn end_to_end(threads: usize) -> Result<()> {
     std::fs::write(
         &cfg_file,
         format!(
-            "[infer]\nmodel = {:?}\nintra-threads = {threads}\n",
+            "[infer]\nmodel = {:?}\nintra-threads = {threads}\n[sweep]\nmode = \"{mode}\"\n",
             repo()
                 .join("training/models/focus-volume.onnx")
                 .display()
@@ -274,7 +276,8 @@ fn end_to_end(threads: usize) -> Result<()> {
     );
     println!();
     println!(
-        "| end to end, {} maps, 640×480 × 16 slices, {threads} thread(s) | median ms | p99 ms |",
+        "| end to end, {mode} stacks, {} maps, 640×480 × 16 slices, {threads} thread(s) | median \
+         ms | p99 ms |",
         stages[4].len()
     );
     println!("| --- | --- | --- |");
@@ -328,7 +331,8 @@ fn main() -> ExitCode {
         println!();
         inference(&mut model, Path::new(&python), threads, &tensor)?;
         drop(model);
-        end_to_end(threads)
+        end_to_end(threads, "sweep")?;
+        end_to_end(threads, "rolling")
     };
     match run() {
         Ok(()) => ExitCode::SUCCESS,

@@ -5,7 +5,7 @@ use std::time::Duration;
 
 use anyhow::anyhow;
 use focus_infer::model::distances_text;
-use focus_infer::preprocess::Preprocess;
+use focus_infer::preprocess::{distances_input, Preprocess};
 use focus_infer::runtime::Model;
 use focusd_core::clock::monotonic_nanos;
 use focusd_core::config::Config;
@@ -32,6 +32,8 @@ struct Totals {
     /// The last stack's stages, milliseconds.
     preprocess_ms: f64,
     infer_ms: f64,
+    /// Slices the last stack needed preprocessed (the others were in the tensor already).
+    slices_preprocessed: usize,
     /// Stack sent → depth published, the last stack.
     latency_ms: f64,
     truth: TruthScores,
@@ -55,6 +57,9 @@ struct Consumer<'a> {
     pre: Option<Preprocess>,
     scanner: ObstacleScanner,
     tensor: Vec<f32>,
+    /// Per tensor slot: the camera sequence and timestamp of the frame it holds. A rolling
+    /// stack repeats all but its newest frame, which alone is preprocessed again.
+    tensor_frames: Vec<(u64, u64)>,
     distances: Vec<f32>,
     totals: Totals,
     warn: Warnings,
@@ -157,6 +162,7 @@ impl Consumer<'_> {
             );
         }
         if stale || self.pre.is_none() {
+            self.tensor_frames.clear();
             let p = Preprocess::for_model(h.width, h.height, facts);
             tracing::info!(crop = ?p.crop(), input = format!("{iw}x{ih}"), "stacks cropped for the model");
             self.pre = Some(p);
@@ -164,19 +170,25 @@ impl Consumer<'_> {
         let Some(pre) = self.pre.as_ref() else {
             return Ok(None);
         };
-        pre.fill(
+        let frames: Vec<(u64, u64)> = view.slice_meta()[sel.clone()]
+            .iter()
+            .map(|m| (m.camera_sequence, m.timestamp_nanos))
+            .collect();
+        let refill: Vec<bool> = frames
+            .iter()
+            .enumerate()
+            .map(|(j, f)| self.tensor_frames.get(j) != Some(f))
+            .collect();
+        self.totals.slices_preprocessed = pre.refill(
             view.slices_bytes(),
             sel.clone(),
+            &refill,
             self.cfg.infer.preprocess_threads as usize,
             &mut self.tensor,
         );
+        self.tensor_frames = frames;
         self.distances.clear();
-        #[expect(clippy::cast_possible_truncation, reason = "distances in metres")]
-        self.distances.extend(
-            distances[sel]
-                .iter()
-                .map(|d| d.map_or(f32::INFINITY, |v| v as f32)),
-        );
+        self.distances.extend(distances_input(&distances[sel]));
         Ok(Some(monotonic_nanos()))
     }
 }
@@ -281,6 +293,7 @@ impl StackConsumer for Consumer<'_> {
             ("stacks_skipped", t.skipped as f64),
             ("geometry_changes", t.geometry_changes as f64),
             ("preprocess_ms", t.preprocess_ms),
+            ("slices_preprocessed", t.slices_preprocessed as f64),
             ("infer_ms", t.infer_ms),
             ("latency_ms", t.latency_ms),
         ]);
@@ -326,6 +339,7 @@ pub fn run(cfg: &Config, model: Model) -> Result<(), Failure> {
         pre: None,
         scanner: ObstacleScanner::new(cfg.obstacles.band_config()),
         tensor: Vec::new(),
+        tensor_frames: Vec::new(),
         distances: Vec::new(),
         totals: Totals::default(),
         warn: Warnings {

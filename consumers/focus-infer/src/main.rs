@@ -30,7 +30,7 @@ use std::process::ExitCode;
 use anyhow::{anyhow, Context};
 use clap::{Parser, Subcommand};
 use focus_dataset::read::{DatasetReader, ShardSample, SplitChoice, Visit};
-use focus_infer::preprocess::{push_planar, Preprocess};
+use focus_infer::preprocess::{distances_input, push_planar, Preprocess};
 use focus_infer::runtime::{Inferred, Model, Runtime};
 use focusd_core::config::Config;
 use focusd_core::depthmap::score;
@@ -158,11 +158,7 @@ fn inputs(model: &Model, sample: &ShardSample) -> anyhow::Result<(Vec<f32>, Vec<
     for i in sel.clone() {
         push_planar(&bytes[i * h * w * 3..(i + 1) * h * w * 3], &mut out);
     }
-    #[expect(clippy::cast_possible_truncation, reason = "distances in metres")]
-    let dist = distances[sel]
-        .iter()
-        .map(|d| d.map_or(f32::INFINITY, |v| v as f32))
-        .collect();
+    let dist = distances_input(&distances[sel]).collect();
     Ok((out, dist))
 }
 
@@ -338,11 +334,7 @@ fn record(cfg: &Config, model: &mut Model, path: &Path, dest: &Path) -> Result<(
         &mut tensor,
     );
     let preprocess_millis = started.elapsed().as_secs_f64() * 1e3;
-    #[expect(clippy::cast_possible_truncation, reason = "distances in metres")]
-    let focus_m: Vec<f32> = distances[sel]
-        .iter()
-        .map(|d| d.map_or(f32::INFINITY, |v| v as f32))
-        .collect();
+    let focus_m: Vec<f32> = distances_input(&distances[sel]).collect();
     let started = std::time::Instant::now();
     let inferred = model
         .run(&tensor, &focus_m)

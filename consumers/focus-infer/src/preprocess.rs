@@ -18,6 +18,15 @@ pub fn push_planar(rgb: &[u8], out: &mut Vec<f32>) {
     }
 }
 
+/// The network's focus-distance input from slices' in-focus distances, metres (`None`:
+/// infinity, fed as `+∞`).
+#[expect(clippy::cast_possible_truncation, reason = "distances in metres")]
+pub fn distances_input(distances_m: &[Option<f64>]) -> impl Iterator<Item = f32> + '_ {
+    distances_m
+        .iter()
+        .map(|d| d.map_or(f32::INFINITY, |v| v as f32))
+}
+
 /// The preprocessing of one stack geometry (`width × height` slices, a model input
 /// `input_w × input_h`, an output `output_w × output_h`), with its scratch.
 #[derive(Debug, Clone)]
@@ -77,9 +86,32 @@ impl Preprocess {
         threads: usize,
         tensor: &mut Vec<f32>,
     ) {
+        let all = vec![true; selected.len()];
+        self.refill(slices, selected, &all, threads, tensor);
+    }
+
+    /// [`Preprocess::fill`] for the tensor slots `refill` marks (slot `j` holds slice
+    /// `selected.start + j`); the others keep what they hold, unless the tensor has another
+    /// size, when it is resized and every slot is filled. Returns the slots filled. A rolling
+    /// stack brings one new slice: its other slots are already in the tensor.
+    ///
+    /// # Panics
+    /// When `slices` holds fewer slices than `selected` names, or `refill` is not one flag per
+    /// selected slice.
+    pub fn refill(
+        &self,
+        slices: &[u8],
+        selected: Range<usize>,
+        refill: &[bool],
+        threads: usize,
+        tensor: &mut Vec<f32>,
+    ) -> usize {
+        assert_eq!(refill.len(), selected.len(), "one flag per selected slice");
         let per = self.width as usize * self.height as usize * 3;
         let plane = self.input.0 as usize * self.input.1 as usize;
-        tensor.resize(selected.len() * 3 * plane, 0.0);
+        let len = selected.len() * 3 * plane;
+        let every = tensor.len() != len;
+        tensor.resize(len, 0.0);
         let one = |i: usize, dst: &mut [f32]| {
             resize_rgb_each(
                 &slices[i * per..(i + 1) * per],
@@ -93,25 +125,31 @@ impl Preprocess {
                 },
             );
         };
-        let n = selected.len();
-        let threads = threads.clamp(1, n.max(1));
+        let mut jobs: Vec<(usize, &mut [f32])> = selected
+            .zip(tensor.chunks_exact_mut(3 * plane))
+            .zip(refill)
+            .filter(|&(_, &again)| every || again)
+            .map(|(job, _)| job)
+            .collect();
+        let filled = jobs.len();
+        let threads = threads.clamp(1, filled.max(1));
         if threads == 1 {
-            for (i, dst) in selected.zip(tensor.chunks_exact_mut(3 * plane)) {
+            for (i, dst) in jobs {
                 one(i, dst);
             }
-            return;
+            return filled;
         }
-        let per_thread = n.div_ceil(threads);
+        let per_thread = filled.div_ceil(threads);
         std::thread::scope(|scope| {
-            for (k, chunk) in tensor.chunks_mut(per_thread * 3 * plane).enumerate() {
-                let first = selected.start + k * per_thread;
-                scope.spawn(move || {
-                    for (j, dst) in chunk.chunks_exact_mut(3 * plane).enumerate() {
-                        one(first + j, dst);
+            for chunk in jobs.chunks_mut(per_thread) {
+                scope.spawn(|| {
+                    for (i, dst) in chunk.iter_mut() {
+                        one(*i, dst);
                     }
                 });
             }
         });
+        filled
     }
 
     /// The intrinsics of the output grid: the camera's, moved to the crop and scaled to the
@@ -213,6 +251,20 @@ mod tests {
             p.fill(&slices, 0..2, threads, &mut shared);
             assert_eq!(shared, t, "{threads} threads");
         }
+        // Refilling one slot leaves the other as it was; a tensor of another size is filled
+        // whole.
+        let mut swapped = slices.clone();
+        swapped.rotate_left((w * h * 3) as usize);
+        let mut kept = t.clone();
+        assert_eq!(p.refill(&swapped, 0..2, &[false, true], 1, &mut kept), 1);
+        assert_eq!(kept[..12], t[..12], "slot 0 kept");
+        assert!(
+            kept[12..].iter().all(|&v| v == 0.0),
+            "slot 1 now holds the dark slice"
+        );
+        let mut fresh = Vec::new();
+        assert_eq!(p.refill(&swapped, 0..2, &[false, false], 2, &mut fresh), 2);
+        assert_eq!(fresh[..12], vec![1.0; 12][..]);
     }
 
     #[test]

@@ -736,3 +736,141 @@ fn live_focus_infer_skips_and_counts_the_stacks_it_had_no_time_for() {
     );
     assert_eq!(received, processed + superseded + skipped, "{log}");
 }
+
+/// A stack as seen on the wire: its sequence, slices and in-focus distances.
+struct SeenStack {
+    sequence: u64,
+    slices: Vec<u8>,
+    distances_m: Vec<Option<f64>>,
+}
+
+/// Rolling stacks: focus-infer preprocesses only each stack's new slice (the others are in its
+/// input tensor from the stack before), and every map it publishes equals the model run here,
+/// in this process, on the whole stack preprocessed afresh.
+#[test]
+fn live_focus_infer_on_rolling_stacks_preprocesses_the_new_slice_and_infers_as_on_the_whole_stack()
+{
+    use std::collections::{HashMap, VecDeque};
+    use std::time::{Duration, Instant};
+
+    use focusd_core::sweep::in_focus_distances_m;
+    use focusd_node::ipc::create_node;
+    use focusd_node::{DepthSubscriber, Next, StackSubscriber};
+    use focusd_shm_schema::{DepthView, ServiceNames};
+
+    let Some(python) = training_python() else {
+        return;
+    };
+    let library = onnxruntime_library(&python);
+    let model_path = repo_root().join("training/models/focus-volume.onnx");
+    let env = TestEnv::new("rolling-infer");
+    let cfg = env.dir.join("infer.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "[infer]\nmodel = {:?}\nonnxruntime = {:?}\n[publish]\nstats-interval-ms = 200\n\
+             subscriber-buffer = 4\n[sweep]\nmode = \"rolling\"\n",
+            model_path.display().to_string(),
+            library.display().to_string()
+        ),
+    )
+    .unwrap();
+    let cfg_arg = cfg.display().to_string();
+    let mut daemon = env.spawn_daemon(
+        "daemon",
+        &[
+            "--config", &cfg_arg, "--size", "160x120", "--slices", "8", "--preset", "dslr",
+        ],
+    );
+    daemon.wait_for_log("services created", Duration::from_secs(30));
+    let mut infer = env.spawn(
+        "focus-infer",
+        "infer",
+        &["--config", &cfg_arg, "--prefix", &env.prefix],
+    );
+    infer.wait_for_log("services created", Duration::from_secs(30));
+    let names = ServiceNames::new(&env.prefix).unwrap();
+    let (node, _) = create_node("rolling-infer-test", &env.config()).unwrap();
+    let depth_sub = DepthSubscriber::open(&node, &names, "onnx").unwrap();
+    let mut stacks = StackSubscriber::new(names, 4);
+    // The last stacks seen and the maps, by their stack's sequence.
+    let mut seen: VecDeque<SeenStack> = VecDeque::new();
+    let mut maps: HashMap<u64, Vec<f32>> = HashMap::new();
+    let mut pairs: Vec<(SeenStack, Vec<f32>)> = Vec::new();
+    let deadline = Instant::now() + Duration::from_mins(2);
+    while pairs.len() < 6 {
+        assert!(
+            Instant::now() < deadline,
+            "{} maps matched to their stacks in 120 s:\n{}",
+            pairs.len(),
+            infer.log_text()
+        );
+        if let Next::Stack(s) = stacks.next(&node, Duration::from_millis(20)).unwrap() {
+            let v = s.view();
+            let (lens, _) = v.lens().expect("the simulator's stacks carry the lens");
+            seen.push_back(SeenStack {
+                sequence: v.header().sequence,
+                slices: v.slices_bytes().to_vec(),
+                distances_m: in_focus_distances_m(&lens, &v.focus_controls())
+                    .into_iter()
+                    .map(|d| d.is_finite().then_some(d))
+                    .collect(),
+            });
+            if seen.len() > 64 {
+                seen.pop_front();
+            }
+        }
+        while let Some(m) = depth_sub.next(Duration::from_millis(1)).unwrap() {
+            let v = DepthView::new(m.user_header(), m.payload()).unwrap();
+            maps.insert(v.header().source_sequence, v.depth_m().to_vec());
+        }
+        while let Some(at) = seen.iter().position(|s| maps.contains_key(&s.sequence)) {
+            let stack = seen.remove(at).unwrap();
+            let map = maps.remove(&stack.sequence).unwrap();
+            pairs.push((stack, map));
+        }
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    let stats = env.stats("focus-infer");
+    infer.terminate_cleanly(Duration::from_secs(20));
+    daemon.terminate_cleanly(Duration::from_secs(20));
+    let preprocessed = stats["slices_preprocessed"].as_f64().unwrap();
+    assert!(
+        (1.0..=3.0).contains(&preprocessed),
+        "one new slice per rolling stack (two or three when it fell behind): {stats}"
+    );
+    infer_here_as_live(&library, &model_path, (160, 120), &pairs);
+}
+
+/// Runs the model in this process on each stack, preprocessed afresh, and compares with the
+/// live map of the same stack.
+fn infer_here_as_live(
+    library: &Path,
+    model_path: &Path,
+    (width, height): (u32, u32),
+    pairs: &[(SeenStack, Vec<f32>)],
+) {
+    use focus_infer::preprocess::{distances_input, Preprocess};
+    use focus_infer::runtime::Runtime;
+
+    let runtime = Runtime::load(Some(library)).unwrap();
+    let mut model = runtime.open(model_path, 1).unwrap();
+    let pre = Preprocess::for_model(width, height, &model.facts);
+    let mut tensor = Vec::new();
+    for (stack, live) in pairs {
+        let sel = model.facts.selected(stack.distances_m.len());
+        pre.fill(&stack.slices, sel.clone(), 1, &mut tensor);
+        let dist: Vec<f32> = distances_input(&stack.distances_m[sel]).collect();
+        let here = model.run(&tensor, &dist).unwrap();
+        let diff = here
+            .depth_m
+            .iter()
+            .zip(live)
+            .filter(|(a, _)| a.is_finite() && **a > 0.0)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        let seq = stack.sequence;
+        eprintln!("stack {seq}: live map vs the whole stack here: max |diff| {diff:.2e} m");
+        assert!(diff <= 1e-5, "stack {seq}: {diff}");
+    }
+}
