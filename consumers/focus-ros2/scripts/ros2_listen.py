@@ -198,7 +198,8 @@ def main() -> int:
             emit("scan", t, s.header, angle_min=s.angle_min, angle_max=s.angle_max,
                  angle_increment=s.angle_increment, range_min=finite(s.range_min),
                  range_max=finite(s.range_max), scan_time=s.scan_time,
-                 ranges=[finite(r) for r in s.ranges])
+                 ranges=[finite(r) for r in s.ranges],
+                 intensities=[finite(v) for v in s.intensities])
 
     def on_tf(reader):
         t = time.monotonic_ns()

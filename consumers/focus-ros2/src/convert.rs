@@ -13,7 +13,7 @@
 //! * Every stamp is the middle of the source sweep on the wall clock.
 
 use focusd_core::clock::RealtimeOffset;
-use focusd_core::config::{InvalidDepth, StaticTransform};
+use focusd_core::config::{InvalidDepth, ScanIntensities, StaticTransform};
 use focusd_core::depthmap::{is_valid, FARTHER_THAN_BOUND};
 use focusd_core::format::SliceFormat;
 use focusd_core::luma::luma_row;
@@ -222,7 +222,8 @@ pub enum ScanSkip {
 }
 
 /// The obstacle scan as a `LaserScan` in the camera's body frame (`header.frame_id`), with
-/// the range limits of the sweep's in-focus range.
+/// the range limits of the sweep's in-focus range; `intensities` as `what` says (each band's
+/// evidence age counted back from the depth map's capture time, which stamps the scan).
 ///
 /// # Errors
 /// [`ScanSkip`] when the scan has no bands or no angles.
@@ -230,6 +231,7 @@ pub fn laser_scan(
     header: Header,
     depth: &DepthHeader,
     scan: &ObstacleScan,
+    what: ScanIntensities,
 ) -> Result<LaserScan, ScanSkip> {
     let n = (scan.band_count as usize).min(scan.nearest_m.len());
     if n == 0 {
@@ -282,7 +284,21 @@ pub fn laser_scan(
         range_min,
         range_max,
         ranges,
-        intensities: Vec::new(),
+        intensities: match what {
+            ScanIntensities::None => Vec::new(),
+            ScanIntensities::EvidenceAge => {
+                // Signed: the stamp is the sweep's middle, and a rolling stack's newest
+                // evidence comes after it.
+                let stamp = i128::from(depth.captured_nanos());
+                (0..n)
+                    .rev()
+                    .map(|i| match scan.evidence_nanos[i] {
+                        0 => 0.0,
+                        e => (stamp - i128::from(e)) as f32 * 1e-9,
+                    })
+                    .collect()
+            }
+        },
     })
 }
 
@@ -420,7 +436,7 @@ mod tests {
             ..ObstacleScan::default()
         };
         s.nearest_m[..4].copy_from_slice(&[1.0, 0.0, 2.0, 3.0]);
-        let l = laser_scan(Header::default(), &h, &s).unwrap();
+        let l = laser_scan(Header::default(), &h, &s, ScanIntensities::None).unwrap();
         // Band centres at −0.3, −0.1, 0.1, 0.3 (optical): body angles 0.3 … −0.3.
         assert!((l.angle_min + 0.3).abs() < 1e-6 && (l.angle_max - 0.3).abs() < 1e-6);
         assert!((l.angle_increment - 0.2).abs() < 1e-6);
@@ -439,21 +455,30 @@ mod tests {
         assert_eq!(l.range_min, 0.5);
         assert!((l.range_max - 4.0 / 0.4f32.cos()).abs() < 1e-5);
         assert!((l.scan_time - 0.25).abs() < 1e-6);
+        assert!(l.intensities.is_empty());
+        // Evidence ages, in the ranges' order, from the sweep's middle (125 ms): band 3 rests
+        // on a frame of 25 ms, band 0 on one of 200 ms (after the middle), band 1 on none.
+        s.evidence_nanos[..4].copy_from_slice(&[200_000_000, 0, 100_000_000, 25_000_000]);
+        let aged = laser_scan(Header::default(), &h, &s, ScanIntensities::EvidenceAge).unwrap();
+        assert_eq!(aged.ranges, l.ranges);
+        for (a, e) in aged.intensities.iter().zip([0.1, 0.025, 0.0, -0.075]) {
+            assert!((a - e).abs() < 1e-6, "{:?}", aged.intensities);
+        }
         // The last range is at angle_max: the count agrees with the increment.
         let last = l.angle_min + l.angle_increment * (l.ranges.len() - 1) as f32;
         assert!((last - l.angle_max).abs() < 1e-6);
         // No lens: no limits. No intrinsics: no scan.
         (h.focus_near_m, h.focus_far_m) = (0.0, 0.0);
-        let l = laser_scan(Header::default(), &h, &s).unwrap();
+        let l = laser_scan(Header::default(), &h, &s, ScanIntensities::None).unwrap();
         assert_eq!((l.range_min, l.range_max), (0.0, f32::INFINITY));
         s.angle_max_rad = s.angle_min_rad;
         assert_eq!(
-            laser_scan(Header::default(), &h, &s),
+            laser_scan(Header::default(), &h, &s, ScanIntensities::None),
             Err(ScanSkip::NoAngles)
         );
         s.band_count = 0;
         assert_eq!(
-            laser_scan(Header::default(), &h, &s),
+            laser_scan(Header::default(), &h, &s, ScanIntensities::None),
             Err(ScanSkip::NoBands)
         );
     }

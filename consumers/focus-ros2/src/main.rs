@@ -305,7 +305,7 @@ impl Source {
             stamp,
             frame_id: self.body_frame.clone(),
         };
-        match convert::laser_scan(header, &h, s) {
+        match convert::laser_scan(header, &h, s, self.cfg.scan_intensities) {
             Ok(scan) => {
                 let age = age_ms(stamp);
                 if publisher.publish(scan).is_ok() {

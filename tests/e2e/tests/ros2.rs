@@ -88,7 +88,8 @@ fn common_args<'a>(cfg: &'a str, env: &'a TestEnv) -> [&'a str; 4] {
 #[derive(Default)]
 struct Truth {
     maps: Vec<(DepthHeader, Vec<f32>)>,
-    scans: HashMap<u64, ObstacleScan>,
+    /// By source sequence: the daemon restarts, and its sequences with it.
+    scans: HashMap<u64, Vec<ObstacleScan>>,
 }
 
 impl Truth {
@@ -105,9 +106,18 @@ impl Truth {
         }
         if let Some(o) = obstacles {
             while let Ok(Some(s)) = o.try_next() {
-                self.scans.insert(s.source_sequence, s);
+                self.scans.entry(s.source_sequence).or_default().push(s);
             }
         }
+    }
+
+    /// The scan made from the map `h`: of its sequence, the first published after it.
+    fn scan_of(&self, h: &DepthHeader) -> Option<&ObstacleScan> {
+        self.scans
+            .get(&h.source_sequence)?
+            .iter()
+            .filter(|s| s.published_nanos >= h.published_nanos)
+            .min_by_key(|s| s.published_nanos)
     }
 
     /// The map a stamp was made from: its sweep's middle, on the wall clock.
@@ -262,7 +272,7 @@ fn check_scans(ev: &[Value], truth: &Truth, clock: &RealtimeOffset) -> usize {
             panic!("scan stamped {stamp} matches no depth map's sweep");
         };
         let h = &truth.maps[index].0;
-        let Some(s) = truth.scans.get(&h.source_sequence) else {
+        let Some(s) = truth.scan_of(h) else {
             continue;
         };
         assert_eq!(e["frame_id"], "focusd_camera_link");
@@ -285,6 +295,21 @@ fn check_scans(ev: &[Value], truth: &Truth, clock: &RealtimeOffset) -> usize {
             } else {
                 assert_eq!(r, "inf", "band {band} has no return");
             }
+        }
+        // Intensities: each band's evidence age from the stamp (the sweep's middle), in the
+        // ranges' order; 0 for a band with no return.
+        let ages = e["intensities"].as_array().unwrap();
+        assert_eq!(ages.len(), n);
+        let middle = i128::from(h.captured_nanos());
+        for (k, a) in ages.iter().enumerate() {
+            let band = n - 1 - k;
+            #[expect(clippy::cast_precision_loss, reason = "nanoseconds as seconds")]
+            let expect = match s.evidence_nanos[band] {
+                0 => 0.0,
+                ev => (middle - i128::from(ev)) as f64 * 1e-9,
+            };
+            let got = a.as_f64().unwrap();
+            assert!((got - expect).abs() < 1e-6, "band {band} age {got} vs {expect}");
         }
         let amin = e["angle_min"].as_f64().unwrap();
         assert!((amin + (f64::from(s.angle_min_rad) + (n as f64 - 0.5) * step)).abs() < 1e-5);

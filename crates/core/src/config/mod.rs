@@ -40,8 +40,8 @@ pub use obstacles::ObstaclesConfig;
 pub use publish::PublishConfig;
 pub use register::{PoseKeys, RegisterConfig};
 pub use ros2::{
-    InvalidDepth, Middleware, Reliability, Ros2Config, Ros2Source, StaticTransform, MAX_DOMAIN_ID,
-    MAX_SOURCES, MAX_SOURCE_METHOD_BYTES,
+    InvalidDepth, Middleware, Reliability, Ros2Config, Ros2Source, ScanIntensities,
+    StaticTransform, MAX_DOMAIN_ID, MAX_SOURCES, MAX_SOURCE_METHOD_BYTES,
 };
 pub use sim::{LensPreset, RgbdSceneConfig, SimConfig, SimScene};
 pub use sweep::{FrameSize, SweepConfig, SweepDirection, SweepMode, SweepPlanKind};

@@ -48,6 +48,19 @@ pub enum InvalidDepth {
     Zero,
 }
 
+/// What a `LaserScan`'s `intensities` carry (the message's field for device-specific values
+/// per range, in the ranges' order).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ScanIntensities {
+    /// How old each band's evidence is, seconds before the scan's stamp (the oldest frame its
+    /// nearest depth rests on; 0 where the band has no return): an avoidance loop can trust
+    /// a fresh range more than one a sweep old.
+    EvidenceAge,
+    /// None (an empty array).
+    None,
+}
+
 /// One depth producer the bridge republishes.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields, rename_all = "kebab-case")]
@@ -61,6 +74,8 @@ pub struct Ros2Source {
     pub camera_info_topic: String,
     /// `sensor_msgs/msg/LaserScan` from the obstacle bands; empty: not published.
     pub scan_topic: String,
+    /// What its `intensities` carry.
+    pub scan_intensities: ScanIntensities,
     /// `sensor_msgs/msg/Image`, `32FC1` confidence 0–1; empty: not published.
     pub confidence_topic: String,
 }
@@ -72,6 +87,7 @@ impl Default for Ros2Source {
             depth_topic: "focusd/depth/image".to_owned(),
             camera_info_topic: "focusd/depth/camera_info".to_owned(),
             scan_topic: "focusd/scan".to_owned(),
+            scan_intensities: ScanIntensities::EvidenceAge,
             confidence_topic: String::new(),
         }
     }
