@@ -15,6 +15,11 @@
 //! wall's, the depth update rate, focus-dff's compute time per map and the stacks it dropped.
 //! Goals: the fast path's median ≤ 0.4× sweep mode's and ≤ 300 ms.
 //!
+//! `FOCUSD_TTD_SCENARIO=drive-toward.toml` runs the ego-motion case instead: the camera
+//! drives toward a still box (`devices/sim/scenarios/drive-toward.toml`), the box coming
+//! nearer exactly as in `approach.toml` while the wall behind it comes nearer too, every pixel
+//! changing depth from frame to frame.
+//!
 //! Run: `cargo build --release --bins && cargo bench -p focus-dff --bench time_to_detect`
 //! (`FOCUSD_TTD_APPROACHES`, default 20, sets the approaches per configuration, 7.3 s each;
 //! `FOCUSD_TTD_TRADEOFFS=1` adds rolling sweeps of fewer slices, no settle frame and the
@@ -40,15 +45,16 @@ const SEED: u64 = 11;
 const FPS: f64 = 30.0;
 const CROSS_M: f64 = 1.0;
 const DETECT_M: f32 = 1.2;
-/// Ground truth at or beyond this is the wall.
-const WALL_M: f32 = 3.99;
 
 fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
 }
 
+/// `devices/sim/scenarios/` and the file `$FOCUSD_TTD_SCENARIO` names (default
+/// `approach.toml`).
 fn scenario_path() -> PathBuf {
-    repo().join("devices/sim/scenarios/approach.toml")
+    let file = std::env::var("FOCUSD_TTD_SCENARIO").unwrap_or_else(|_| "approach.toml".into());
+    repo().join("devices/sim/scenarios").join(file)
 }
 
 /// What the watcher saw.
@@ -72,12 +78,14 @@ struct Seen {
 type Truths = VecDeque<(u64, Vec<f32>)>;
 
 fn add_errors(seen: &mut Seen, depth: &[f32], truth: &[f32]) {
+    // The wall is the farthest thing in the frame (wherever a moving camera has it).
+    let wall_m = truth.iter().copied().fold(0.0f32, f32::max) - 1e-3;
     for (&d, &g) in depth.iter().zip(truth) {
         if d <= 0.0 || !d.is_finite() || g <= 0.0 {
             continue;
         }
         let e = f64::from((d - g).abs() / g);
-        let acc = if g >= WALL_M {
+        let acc = if g >= wall_m {
             &mut seen.wall_err
         } else {
             &mut seen.box_err
@@ -312,8 +320,7 @@ fn run_pipeline(setup: &Setup, until_s: f64) -> Result<(Seen, serde_json::Value)
 
 fn run(setup: &Setup, approaches: usize) -> Result<ModeResult> {
     let scenario = Scenario::load(&scenario_path(), SEED)?;
-    let object = &scenario.objects[0];
-    let repeat = object.repeat_every_s.context("the scenario repeats")?;
+    let repeat = scenario.repeat_every_s().context("the scenario repeats")?;
     let until_s = repeat * f64::from(u32::try_from(approaches)?);
     let (seen, dff_stats) = run_pipeline(setup, until_s)?;
     let epoch = seen.epoch_nanos.context("no stack arrived")?;
@@ -323,7 +330,7 @@ fn run(setup: &Setup, approaches: usize) -> Result<ModeResult> {
     );
     let (mut ttd_ms, mut age_ms, mut lead_ms) = (Vec::new(), Vec::new(), Vec::new());
     let (mut missed, mut early, mut judged) = (0, 0, 0);
-    for (k, t) in (0u32..).zip(object.crossings_s(SEED, 0, CROSS_M, until_s)) {
+    for (k, t) in (0u32..).zip(scenario.crossings_s(0, CROSS_M, until_s)) {
         let cross = epoch + nanos(t);
         // Only the part of the run the scans cover (focus-dff settles in for 2 s).
         if cross > last_scan || cross < first_scan.saturating_add(nanos(2.0)) {

@@ -203,8 +203,8 @@ fn driving_frames(width: u32, height: u32) {
     let mut buf = vec![0u8; (width * height * 3) as usize];
     let (mut still, mut driving) = ((0.0, 0u32), (0.0, 0u32));
     let mut last_z = 0.0;
-    // One repetition: 6 s of frames at 30 fps.
-    for n in 0..180_u32 {
+    // One repetition: 7.3 s of frames at 30 fps.
+    for n in 0..219_u32 {
         if n % 2 == 0 {
             cam.set_sweep_control(controls[n as usize / 2 % 16])
                 .expect("sim accepts controls");

@@ -318,6 +318,52 @@ impl Scenario {
         [c[0] - p[0], c[1] - p[1], c[2] - p[2]]
     }
 
+    /// Every scene time before `until_s` at which object `index`'s centre comes down through
+    /// `depth_m` from the camera (the moments it crosses it, approaching or approached),
+    /// ascending. A still camera's are [`MovingObject::crossings_s`]'; with a moving camera
+    /// they are found on a 1 ms grid and refined by bisection (to well under a microsecond).
+    ///
+    /// # Panics
+    /// When there is no object `index`.
+    #[must_use]
+    pub fn crossings_s(&self, index: usize, depth_m: f64, until_s: f64) -> Vec<f64> {
+        if self.camera.is_none() {
+            return self.objects[index].crossings_s(self.seed, index, depth_m, until_s);
+        }
+        let z = |t: f64| self.relative_centre_m(index, t)[2];
+        let dt = 1e-3;
+        let mut out = Vec::new();
+        let (mut t0, mut z0) = (0.0, z(0.0));
+        while t0 < until_s {
+            let t1 = (t0 + dt).min(until_s);
+            let z1 = z(t1);
+            if z0 > depth_m && z1 <= depth_m {
+                let (mut lo, mut hi) = (t0, t1);
+                for _ in 0..40 {
+                    let mid = 0.5 * (lo + hi);
+                    if z(mid) > depth_m {
+                        lo = mid;
+                    } else {
+                        hi = mid;
+                    }
+                }
+                out.push(hi);
+            }
+            (t0, z0) = (t1, z1);
+        }
+        out
+    }
+
+    /// How often the scenario's motion repeats, seconds: the first object's, else the
+    /// camera's.
+    #[must_use]
+    pub fn repeat_every_s(&self) -> Option<f64> {
+        self.objects
+            .first()
+            .and_then(|o| o.repeat_every_s)
+            .or_else(|| self.camera.as_ref().and_then(|c| c.repeat_every_s))
+    }
+
     /// The background wall as a moving camera sees it at scene time `t_s`: its centre
     /// relative to the camera and its side (a square), metres; `None` when the camera stands
     /// still (the wall is then the cached static scene) or there is no wall.
@@ -739,6 +785,18 @@ start-jitter-s = 1.5
         );
         let ok = ok.unwrap();
         assert!((ok.camera_at_m(5.0)[2] - 0.3).abs() < 1e-12);
+        // The box at 0.5 m/s; the camera 0.3 m forward in its first second, then still: every
+        // approach crosses 1.0 m from the camera 0.6 s earlier than a still camera sees it.
+        let still = Scenario::parse(APPROACH, 0).unwrap();
+        let (a, b) = (
+            still.crossings_s(0, 1.0, 24.0),
+            ok.crossings_s(0, 1.0, 24.0),
+        );
+        assert_eq!((a.len(), b.len()), (3, 3), "{a:?} {b:?}");
+        for (a, b) in a.iter().zip(&b) {
+            assert!((a - b - 0.6).abs() < 1e-6, "{a} {b}");
+            assert!((ok.relative_centre_m(0, *b)[2] - 1.0).abs() < 1e-6);
+        }
         assert!((ok.relative_centre_m(0, 0.5)[0] + 0.05).abs() < 1e-12);
         let e = Scenario::load(Path::new("/nonexistent/approach.toml"), 0).unwrap_err();
         assert!(e.to_string().contains("/nonexistent/approach.toml"), "{e}");

@@ -309,7 +309,10 @@ fn check_scans(ev: &[Value], truth: &Truth, clock: &RealtimeOffset) -> usize {
                 ev => (middle - i128::from(ev)) as f64 * 1e-9,
             };
             let got = a.as_f64().unwrap();
-            assert!((got - expect).abs() < 1e-6, "band {band} age {got} vs {expect}");
+            assert!(
+                (got - expect).abs() < 1e-6,
+                "band {band} age {got} vs {expect}"
+            );
         }
         let amin = e["angle_min"].as_f64().unwrap();
         assert!((amin + (f64::from(s.angle_min_rad) + (n as f64 - 0.5) * step)).abs() < 1e-5);
