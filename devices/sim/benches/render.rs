@@ -125,26 +125,7 @@ fn main() {
 /// one settle frame each (a blend, as the daemon's sweep sees them); ms per frame while the
 /// box is far (3 m, about 90 px wide) and near (0.5 m, filling the frame).
 fn scenario_frames(width: u32, height: u32) {
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/approach.toml");
-    let scenario = Scenario::load(&path, 7).expect("the shipped scenario loads");
-    let cfg = SimRig {
-        width,
-        height,
-        preset: LensPreset::Dslr,
-        realtime: false,
-        settle_frames: 1,
-        scene: SceneKind::Scenario(scenario.clone()),
-        ..SimRig::default()
-    };
-    let mut cam = SimCamera::new(&cfg).expect("bench config is valid");
-    let range = cam.info().sweep_control;
-    let controls: Vec<i32> = (0..16)
-        .map(|i| {
-            cam.set_sweep_control(range.min + (range.max - range.min) * i / 15)
-                .expect("sim accepts controls")
-        })
-        .collect();
-    cam.prewarm_values(&controls);
+    let (scenario, mut cam, controls) = sweeping_camera("approach.toml", width, height);
     let mut buf = vec![0u8; (width * height * 3) as usize];
     let o = &scenario.objects[0];
     let moving_from = o.motion_start_s(7, 0, 0);
@@ -180,26 +161,7 @@ fn scenario_frames(width: u32, height: u32) {
 /// [`scenario_frames`]): ms per frame while the camera stands (the box composited over the
 /// cached wall) and while it drives (the wall composited too, every frame).
 fn driving_frames(width: u32, height: u32) {
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/drive-toward.toml");
-    let scenario = Scenario::load(&path, 7).expect("the shipped scenario loads");
-    let cfg = SimRig {
-        width,
-        height,
-        preset: LensPreset::Dslr,
-        realtime: false,
-        settle_frames: 1,
-        scene: SceneKind::Scenario(scenario.clone()),
-        ..SimRig::default()
-    };
-    let mut cam = SimCamera::new(&cfg).expect("bench config is valid");
-    let range = cam.info().sweep_control;
-    let controls: Vec<i32> = (0..16)
-        .map(|i| {
-            cam.set_sweep_control(range.min + (range.max - range.min) * i / 15)
-                .expect("sim accepts controls")
-        })
-        .collect();
-    cam.prewarm_values(&controls);
+    let (scenario, mut cam, controls) = sweeping_camera("drive-toward.toml", width, height);
     let mut buf = vec![0u8; (width * height * 3) as usize];
     let (mut still, mut driving) = ((0.0, 0u32), (0.0, 0u32));
     let mut last_z = 0.0;
@@ -228,4 +190,32 @@ fn driving_frames(width: u32, height: u32) {
         driving.0 / f64::from(driving.1.max(1)),
         driving.1
     );
+}
+
+/// A `dslr` camera on the shipped scenario `file` (seed 7, one settle frame, not paced), and
+/// 16 focus positions over its control range, prewarmed.
+fn sweeping_camera(file: &str, width: u32, height: u32) -> (Scenario, SimCamera, Vec<i32>) {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("scenarios")
+        .join(file);
+    let scenario = Scenario::load(&path, 7).expect("the shipped scenario loads");
+    let cfg = SimRig {
+        width,
+        height,
+        preset: LensPreset::Dslr,
+        realtime: false,
+        settle_frames: 1,
+        scene: SceneKind::Scenario(scenario.clone()),
+        ..SimRig::default()
+    };
+    let mut cam = SimCamera::new(&cfg).expect("bench config is valid");
+    let range = cam.info().sweep_control;
+    let controls: Vec<i32> = (0..16)
+        .map(|i| {
+            cam.set_sweep_control(range.min + (range.max - range.min) * i / 15)
+                .expect("sim accepts controls")
+        })
+        .collect();
+    cam.prewarm_values(&controls);
+    (scenario, cam, controls)
 }

@@ -296,14 +296,14 @@ velocity-m-per-s = [0.0, 0.0, 0.0]
         p
     }
 
-    #[test]
-    fn a_still_object_composited_per_frame_matches_it_rendered_as_static_scene() {
-        let sc = Scenario::parse(STILL_BOX, 5).unwrap();
+    /// Each `controls` frame of a camera on `sc` (its first object still, where it starts)
+    /// against the same scene rendered as a static one — the object a bounded plane of it,
+    /// with the same texture: the mean |error| in DN per control, and the camera.
+    fn against_static_render(sc: &Scenario, controls: &[i32]) -> (Vec<f64>, SimCamera) {
         let cfg = rig(sc.clone());
         let mut cam = SimCamera::new(&cfg).unwrap();
         let k = cam.intrinsics();
         let lens = cfg.lens_model();
-        // The same box as a bounded plane of the static scene, with the same texture.
         let mut scene = sc.static_scene(&k);
         let o = &sc.objects[0];
         let mut face = Plane::oriented(o.start_m, 0.0, 0.0, Some(o.size_m.map(|s| s / 2.0)), 1);
@@ -314,18 +314,32 @@ velocity-m-per-s = [0.0, 0.0, 0.0]
         let view: View = scene.render_pinhole(&padded(&k, margin));
         let reference = LayeredRenderer::with_margin(&view, margin, &lens, 1.0);
         let px = (k.width * k.height) as usize;
-        for control in [0, 60, 150, 250] {
+        let mut frame = vec![0u8; px * 3];
+        let errors = controls
+            .iter()
+            .map(|&control| {
+                cam.set_sweep_control(control).unwrap();
+                cam.next_frame(&mut frame).unwrap();
+                let want = to_mean_u16(&reference.render(f64::from(control)));
+                frame
+                    .iter()
+                    .zip(&want)
+                    .map(|(&a, &b)| (f64::from(a) - f64::from(b) / 256.0).abs())
+                    .sum::<f64>()
+                    / (px * 3) as f64
+            })
+            .collect();
+        (errors, cam)
+    }
+
+    #[test]
+    fn a_still_object_composited_per_frame_matches_it_rendered_as_static_scene() {
+        let sc = Scenario::parse(STILL_BOX, 5).unwrap();
+        let controls = [0, 60, 150, 250];
+        let (errors, cam) = against_static_render(&sc, &controls);
+        let k = cam.intrinsics();
+        for (control, mae) in controls.into_iter().zip(errors) {
             // Control 60 focuses near the box's 1.2 m.
-            cam.set_sweep_control(control).unwrap();
-            let mut frame = vec![0u8; px * 3];
-            cam.next_frame(&mut frame).unwrap();
-            let want = to_mean_u16(&reference.render(f64::from(control)));
-            let mae = frame
-                .iter()
-                .zip(&want)
-                .map(|(&a, &b)| (f64::from(a) - f64::from(b) / 256.0).abs())
-                .sum::<f64>()
-                / (px * 3) as f64;
             // Edge pixels differ (fractional coverage here, a centre ray there): 0.5 DN with
             // the box nearly in focus (control 60). Radii above 2 px take a coarser reduced
             // grid here than in the static renderer: up to 1.75 DN (0.7 % of full scale).
@@ -434,36 +448,10 @@ duration-s = 1.0
         // The wall composited as a moving layer, with the camera still at its start, against
         // the cached static render of the same wall (the layer it replaces).
         let sc = Scenario::parse(MOVING_CAMERA, 2).unwrap();
-        let cfg = rig(sc.clone());
-        let mut cam = SimCamera::new(&cfg).unwrap();
-        let k = cam.intrinsics();
-        let lens = cfg.lens_model();
-        let mut scene = sc.static_scene(&k);
-        let o = &sc.objects[0];
-        let mut face = Plane::oriented(o.start_m, 0.0, 0.0, Some(o.size_m.map(|s| s / 2.0)), 1);
-        face.texture_span_m = o.size_m;
-        scene.planes.push(face);
-        scene.textures.push(sc.object_textures(&k).remove(0));
-        let margin = blur_margin_px(&lens, 0.42, 6.0);
-        let reference = LayeredRenderer::with_margin(
-            &scene.render_pinhole(&padded(&k, margin)),
-            margin,
-            &lens,
-            1.0,
-        );
-        let px = (k.width * k.height) as usize;
-        for control in [0, 60, 150, 250] {
-            cam.set_sweep_control(control).unwrap();
-            let mut frame = vec![0u8; px * 3];
-            cam.next_frame(&mut frame).unwrap();
-            assert!(cam.scene_time_s() < 0.5, "the camera has not started");
-            let want = to_mean_u16(&reference.render(f64::from(control)));
-            let mae = frame
-                .iter()
-                .zip(&want)
-                .map(|(&a, &b)| (f64::from(a) - f64::from(b) / 256.0).abs())
-                .sum::<f64>()
-                / (px * 3) as f64;
+        let controls = [0, 60, 150, 250];
+        let (errors, cam) = against_static_render(&sc, &controls);
+        assert!(cam.scene_time_s() < 0.5, "the camera has not started");
+        for (control, mae) in controls.into_iter().zip(errors) {
             // Control 0 focuses far: the wall nearly sharp, its texture's phase and shading
             // those of the static wall (a 1 cm shift of the layer gives 5.2 DN here). Blurred,
             // the layer takes the moving path (a separable kernel, the reduced grid above 2 px

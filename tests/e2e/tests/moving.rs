@@ -51,19 +51,7 @@ fn an_approaching_box_reaches_the_stacks_frame_by_frame_and_focus_dff_measures_o
 ) {
     let env = TestEnv::new("moving");
     let cfg = config(&env.dir, APPROACH, "rolling");
-    let mut daemon = env.spawn(
-        "focusd",
-        "focusd",
-        &[
-            "run",
-            "--config",
-            &cfg,
-            "--prefix",
-            &env.prefix,
-            "--camera",
-            "sim",
-        ],
-    );
+    let mut daemon = env.spawn_daemon("focusd", &["--config", &cfg]);
     daemon.wait_for_log("services created", Duration::from_mins(1));
     let mut dff = env.spawn(
         "focus-dff",
@@ -139,19 +127,7 @@ fn a_driving_camera_brings_the_whole_view_nearer_frame_by_frame() {
                  duration-s = 3.0\n";
     let env = TestEnv::new("driving");
     let cfg = config(&env.dir, drive, "rolling");
-    let mut daemon = env.spawn(
-        "focusd",
-        "focusd",
-        &[
-            "run",
-            "--config",
-            &cfg,
-            "--prefix",
-            &env.prefix,
-            "--camera",
-            "sim",
-        ],
-    );
+    let mut daemon = env.spawn_daemon("focusd", &["--config", &cfg]);
     daemon.wait_for_log("services created", Duration::from_mins(1));
     // A corner pixel: the wall, which a still camera would see at 3 m in every frame.
     let corner = truth_by_newest_frame(&env, 0, 40);
