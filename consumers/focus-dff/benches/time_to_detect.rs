@@ -74,12 +74,14 @@ struct Seen {
     last_map_nanos: u64,
 }
 
-/// Ground truth of the last stacks, by sequence.
-type Truths = VecDeque<(u64, Vec<f32>)>;
+/// Ground truth of the last stacks, by sequence, with the wall's depth at the stack's newest
+/// frame.
+type Truths = VecDeque<(u64, Vec<f32>, f32)>;
 
-fn add_errors(seen: &mut Seen, depth: &[f32], truth: &[f32]) {
-    // The wall is the farthest thing in the frame (wherever a moving camera has it).
-    let wall_m = truth.iter().copied().fold(0.0f32, f32::max) - 1e-3;
+/// `wall_m`: the wall's depth in that frame (a moving camera brings it nearer; the box may
+/// fill the frame, so the frame's farthest depth is not it).
+fn add_errors(seen: &mut Seen, depth: &[f32], truth: &[f32], wall_m: f32) {
+    let wall_m = wall_m - 1e-3;
     for (&d, &g) in depth.iter().zip(truth) {
         if d <= 0.0 || !d.is_finite() || g <= 0.0 {
             continue;
@@ -100,6 +102,7 @@ fn watch(
     stop: Arc<AtomicBool>,
 ) -> std::thread::JoinHandle<Result<Seen>> {
     std::thread::spawn(move || {
+        let scenario = Scenario::load(&scenario_path(), SEED)?;
         let names = ServiceNames::new(&cfg.publish.prefix)?;
         let (node, _) = create_node("ttd-bench", &cfg)?;
         let deadline = Instant::now() + Duration::from_mins(3);
@@ -132,7 +135,16 @@ fn watch(
                 let epoch = m.timestamp_nanos - (m.camera_sequence as f64 * period) as u64;
                 seen.epoch_nanos.get_or_insert(epoch);
                 if let Some(gt) = v.ground_truth_m() {
-                    truths.push_back((v.header().sequence, gt.to_vec()));
+                    let newest = v.slice_meta().iter().map(|m| m.camera_sequence).max();
+                    #[expect(
+                        clippy::cast_precision_loss,
+                        clippy::cast_possible_truncation,
+                        reason = "frame counts and metres"
+                    )]
+                    let wall_m = newest
+                        .and_then(|f| scenario.wall_depth_m(f as f64 / FPS))
+                        .map_or(f32::INFINITY, |d| d as f32);
+                    truths.push_back((v.header().sequence, gt.to_vec(), wall_m));
                     while truths.len() > 8 {
                         truths.pop_front();
                     }
@@ -169,9 +181,9 @@ fn watch(
                 };
                 seen.scans.push((received, nearest, oldest));
             }
-            if let Some((_, gt)) = truths.iter().find(|(s, _)| *s == seq) {
-                let gt = gt.clone();
-                add_errors(&mut seen, view.depth_m(), &gt);
+            if let Some((_, gt, wall_m)) = truths.iter().find(|(s, ..)| *s == seq) {
+                let (gt, wall_m) = (gt.clone(), *wall_m);
+                add_errors(&mut seen, view.depth_m(), &gt, wall_m);
             }
             if seen.maps == 0 {
                 seen.first_map_nanos = received;

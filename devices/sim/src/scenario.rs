@@ -354,6 +354,16 @@ impl Scenario {
         out
     }
 
+    /// The background wall's depth from the camera at scene time `t_s`, metres; `None` for
+    /// the procedural background.
+    #[must_use]
+    pub fn wall_depth_m(&self, t_s: f64) -> Option<f64> {
+        match self.background {
+            Background::Wall { depth_m, .. } => Some(depth_m - self.camera_at_m(t_s)[2]),
+            Background::Procedural => None,
+        }
+    }
+
     /// How often the scenario's motion repeats, seconds: the first object's, else the
     /// camera's.
     #[must_use]
@@ -785,6 +795,7 @@ start-jitter-s = 1.5
         );
         let ok = ok.unwrap();
         assert!((ok.camera_at_m(5.0)[2] - 0.3).abs() < 1e-12);
+        assert!((ok.wall_depth_m(5.0).unwrap() - 3.7).abs() < 1e-12);
         // The box at 0.5 m/s; the camera 0.3 m forward in its first second, then still: every
         // approach crosses 1.0 m from the camera 0.6 s earlier than a still camera sees it.
         let still = Scenario::parse(APPROACH, 0).unwrap();
