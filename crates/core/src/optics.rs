@@ -109,7 +109,18 @@ impl LensModel {
     /// sensor sits inside the focal length ("beyond infinity").
     #[must_use]
     pub fn in_focus_inverse_m(&self, control: f64) -> f64 {
-        (1.0 / self.lens.focal_length_mm - 1.0 / self.sensor_distance_mm(control)) * 1000.0
+        self.in_focus_inverse_m_at_sensor_mm(self.sensor_distance_mm(control))
+    }
+
+    /// In-focus inverse distance (1/m) with the sensor `sensor_mm` behind the lens
+    /// ([`Self::in_focus_inverse_m`] of a control): `1/f − 1/v` as one quotient, one
+    /// division and no difference of two nearly equal reciprocals. The sensor distance is
+    /// linear in the control, so a caller mapping many fractional controls of one sweep may
+    /// interpolate its slices' sensor distances and map those.
+    #[must_use]
+    pub fn in_focus_inverse_m_at_sensor_mm(&self, sensor_mm: f64) -> f64 {
+        let f = self.lens.focal_length_mm;
+        (sensor_mm - f) / (f * sensor_mm) * 1000.0
     }
 
     /// Half-width of the depth of field in inverse distance (1/m) with the focus at `control`,

@@ -527,6 +527,9 @@ struct Strip {
     first: Vec<f32>,
     /// Measure rows of one slice in its own (breathing) geometry, before the warp.
     warp: Vec<f32>,
+    /// Every pixel's peak mapped ([`PeakMap`]) in one tight pass after the fold.
+    control: Vec<f32>,
+    inverse_m: Vec<f32>,
 }
 
 impl Strip {
@@ -758,7 +761,8 @@ impl DepthFromFocus {
         let chunk = STRIP_ROWS * w;
         let strips = &mut self.strips;
         let arch = self.arch;
-        let finish = Finish::new(cfg, pre.noise_sum, lens, pre.far);
+        let finish = Finish::new(cfg, pre.noise_sum, pre.far, stack.slices());
+        let map = PeakMap::new(stack.controls, lens);
         let stats = self.pool.install(|| {
             strips
                 .par_iter_mut()
@@ -769,18 +773,29 @@ impl DepthFromFocus {
                     arch.dispatch(StripPass {
                         strip: &mut *strip,
                         inputs,
+                        interpolation: cfg.interpolation,
+                        map: &map,
                     });
                     let pixels = (strip.r1 - strip.r0) * w;
-                    finish_strip(
-                        &mut Streamed(strip),
-                        pixels,
+                    let far = if finish.far.index == 0 {
+                        &strip.first
+                    } else {
+                        &strip.prev
+                    };
+                    let summary = Summary {
+                        best: &strip.best[..pixels],
+                        idx: &strip.best_idx,
+                        sum: &strip.sum,
+                        far,
+                        control: &strip.control,
+                        inverse_m: &strip.inverse_m,
+                    };
+                    arch.dispatch(FinishPass {
+                        summary: &summary,
                         cfg,
-                        stack.controls,
-                        &finish,
-                        depth,
-                        conf,
-                        peak,
-                    )
+                        finish: &finish,
+                        out: (depth, conf, peak),
+                    })
                 })
                 .reduce(DffStats::default, |mut a, b| {
                     a.add(&b);
@@ -1002,6 +1017,8 @@ fn check_monotonic(controls: &[i32]) -> Result<(), DffError> {
 struct StripPass<'a> {
     strip: &'a mut Strip,
     inputs: SliceInputs<'a>,
+    interpolation: PeakInterpolation,
+    map: &'a PeakMap,
 }
 
 /// What measuring one slice of a strip needs besides the strip: the stack, its geometry, the
@@ -1096,6 +1113,24 @@ impl pulp::WithSimd for StripPass<'_> {
             let rows = (self.strip.r0, self.strip.r1);
             let (mut state, scratch, warp) = self.strip.state_sink(w, s);
             self.inputs.measure(s, rows, scratch, warp, &mut state);
+        }
+        let len = (self.strip.r1 - self.strip.r0) * w;
+        let strip = &mut *self.strip;
+        strip.control.resize(len, f32::NAN);
+        strip.inverse_m.resize(len, f32::NAN);
+        // Every peak mapped in one tight pass (three logarithms each for the Gaussian fit,
+        // and a division: inside the finish's branches they cost a third of the stack's
+        // time). At either end of the sweep there is no offset.
+        let (method, controls) = (self.interpolation, self.inputs.stack.controls);
+        let last = u32::try_from(controls.len() - 1).unwrap_or(u32::MAX);
+        for i in 0..len {
+            let k = strip.best_idx[i];
+            let delta = if k == 0 || k == last {
+                0.0
+            } else {
+                peak_offset(strip.left[i], strip.best[i], strip.right[i], method)
+            };
+            (strip.control[i], strip.inverse_m[i]) = self.map.map(k, delta);
         }
     }
 }
@@ -1284,21 +1319,23 @@ pub fn peak_offset(left: f32, peak: f32, right: f32, method: PeakInterpolation) 
     }
 }
 
-/// Focus control at a fractional slice index (linear between neighbouring slices).
-fn control_at(controls: &[i32], index: f32) -> f64 {
-    let last = controls.len() - 1;
+/// The segment of a sweep of `slices` a fractional slice index falls in: its first slice and
+/// the fraction of the way to the next (clamped to the sweep).
+#[inline(always)]
+fn segment_at(slices: usize, index: f32) -> (usize, f64) {
+    let last = slices - 1;
     #[expect(clippy::cast_precision_loss, reason = "slice counts are tiny")]
     let pos = f64::from(index).clamp(0.0, last as f64);
+    // `pos ≥ 0`: truncation is the floor.
     #[expect(
         clippy::cast_possible_truncation,
         clippy::cast_sign_loss,
         reason = "pos is clamped to [0, last]"
     )]
-    let i0 = (pos.floor() as usize).min(last.saturating_sub(1));
+    let i0 = (pos as usize).min(last.saturating_sub(1));
     #[expect(clippy::cast_precision_loss, reason = "slice counts are tiny")]
     let t = pos - i0 as f64;
-    let (a, b) = (f64::from(controls[i0]), f64::from(controls[i0 + 1]));
-    a + t * (b - a)
+    (i0, t)
 }
 
 /// Which end of a stack focuses farthest, and what a pixel that peaks beyond it is known to be.
@@ -1360,8 +1397,7 @@ impl Prologue {
 }
 
 /// Per-stack inputs of [`finish_strip`].
-struct Finish<'a> {
-    lens: &'a LensModel,
+struct Finish {
     /// Noise floor on the peak window sum.
     floor_sum: f32,
     /// The noise's own response, window-sum units, subtracted from the focus curve.
@@ -1370,12 +1406,14 @@ struct Finish<'a> {
     /// How far a focus curve wanders with the noise (one standard deviation), window-sum
     /// units: the stack's estimate, or the one the fixed floor implies.
     wander_sum: f32,
+    /// Slices in the stack.
+    slices: usize,
 }
 
-impl<'a> Finish<'a> {
+impl Finish {
     /// The thresholds for one stack: `noise_sum` is the measure's response to the estimated
     /// noise (window-sum units; 0 without an estimate, when the fixed floor implies one).
-    fn new(cfg: &DffParams, noise_sum: f32, lens: &'a LensModel, far: FarEnd) -> Self {
+    fn new(cfg: &DffParams, noise_sum: f32, far: FarEnd, slices: usize) -> Self {
         #[expect(clippy::cast_precision_loss, reason = "window areas are small")]
         let area = (cfg.window_px * cfg.window_px) as f32;
         let assumed_noise = if noise_sum > 0.0 {
@@ -1390,185 +1428,176 @@ impl<'a> Finish<'a> {
             floor_sum: (cfg.min_energy * area + noise_sum)
                 .max(noise_floor_ratio(cfg.measure) * noise_sum),
             noise_sum,
-            lens,
             far,
+            slices,
         }
     }
 }
 
-/// A pixel's peak as [`finish_strip`] last mapped it: the best slice and the control and
-/// in-focus inverse distance it gave (the costly part of the finish), reused by
-/// [`DepthFromFocus::compute_changed`] while neither the best slice nor its neighbours
-/// changed. `idx = u32::MAX`: nothing kept.
-#[derive(Debug, Clone, Copy)]
-struct PeakCache {
-    idx: u32,
-    control: f32,
-    inverse_m: f32,
+/// A sweep's peaks as focus control and in-focus inverse distance: each slice's control and
+/// sensor distance, both linear between slices (the sensor distance is linear in the control).
+#[derive(Debug)]
+struct PeakMap {
+    controls: Vec<f64>,
+    sensor_mm: Vec<f64>,
+    lens: LensModel,
 }
 
-impl Default for PeakCache {
-    fn default() -> Self {
+impl PeakMap {
+    fn new(controls: &[i32], lens: &LensModel) -> Self {
         Self {
-            idx: u32::MAX,
-            control: f32::NAN,
-            inverse_m: f32::NAN,
+            controls: controls.iter().map(|&c| f64::from(c)).collect(),
+            sensor_mm: controls
+                .iter()
+                .map(|&c| lens.sensor_distance_mm(f64::from(c)))
+                .collect(),
+            lens: *lens,
         }
+    }
+
+    /// A peak at slice `idx` plus a sub-slice offset `delta`: its control and in-focus
+    /// inverse distance (1/m), with one division. The costly part of the finish, done once
+    /// per pixel where its peak changed ([`DepthFromFocus::compute_changed`] keeps them).
+    #[inline(always)]
+    fn map(&self, idx: u32, delta: f32) -> (f32, f32) {
+        #[expect(clippy::cast_precision_loss, reason = "slice counts are tiny")]
+        let (i0, t) = segment_at(self.controls.len(), idx as f32 + delta);
+        let at = |v: &[f64]| v[i0] + t * (v[i0 + 1] - v[i0]);
+        #[expect(
+            clippy::cast_possible_truncation,
+            reason = "controls are far inside f32 range, inverse distances small"
+        )]
+        (
+            at(&self.controls) as f32,
+            self.lens
+                .in_focus_inverse_m_at_sensor_mm(at(&self.sensor_mm)) as f32,
+        )
     }
 }
 
-/// Where [`finish_strip`] reads a pixel's focus-curve summary.
-trait CurveState {
+/// A strip's focus-curve summaries, pixel by pixel, as [`finish_strip`] reads them.
+struct Summary<'a> {
     /// The curve's maximum and its slice.
-    fn best(&self, i: usize) -> (f32, u32);
+    best: &'a [f32],
+    idx: &'a [u32],
     /// The sum over the slices.
-    fn sum(&self, i: usize) -> f32;
-    /// The value at slice `k` (the first or the last).
-    fn end(&self, i: usize, k: u32) -> f32;
-    /// The values beside the best (the best itself at either end).
-    fn beside(&self, i: usize) -> (f32, f32);
-    /// The mapping of the peak kept from the last call, when still valid.
-    fn kept(&self, i: usize, idx: u32) -> Option<(f32, f32)>;
-    /// Keeps (`Some`) or forgets the pixel's mapping (not called when [`Self::kept`] gave it).
-    fn keep(&mut self, i: usize, mapping: Option<(u32, f32, f32)>);
+    sum: &'a [f32],
+    /// The value at the slice focused farthest.
+    far: &'a [f32],
+    /// The peak's control and in-focus inverse distance ([`PeakMap`]).
+    control: &'a [f32],
+    inverse_m: &'a [f32],
 }
 
-/// The streaming pass's running state: nothing is kept between stacks.
-struct Streamed<'a>(&'a Strip);
+/// [`finish_strip`] dispatched like the strip pass, so that it compiles to the CPU's vectors.
+struct FinishPass<'a, 'b> {
+    summary: &'a Summary<'b>,
+    cfg: &'a DffParams,
+    finish: &'a Finish,
+    /// Depth, confidence, peak control.
+    out: (&'a mut [f32], &'a mut [f32], &'a mut [f32]),
+}
 
-impl CurveState for Streamed<'_> {
+impl pulp::WithSimd for FinishPass<'_, '_> {
+    type Output = DffStats;
+
     #[inline(always)]
-    fn best(&self, i: usize) -> (f32, u32) {
-        (self.0.best[i], self.0.best_idx[i])
+    fn with_simd<S: pulp::Simd>(self, _simd: S) -> DffStats {
+        let (depth, conf, peak) = self.out;
+        finish_strip(self.summary, self.cfg, self.finish, depth, conf, peak)
     }
-    #[inline(always)]
-    fn sum(&self, i: usize) -> f32 {
-        self.0.sum[i]
-    }
-    #[inline(always)]
-    fn end(&self, i: usize, k: u32) -> f32 {
-        if k == 0 {
-            self.0.first[i]
-        } else {
-            self.0.prev[i]
-        }
-    }
-    #[inline(always)]
-    fn beside(&self, i: usize) -> (f32, f32) {
-        (self.0.left[i], self.0.right[i])
-    }
-    #[inline(always)]
-    fn kept(&self, _: usize, _: u32) -> Option<(f32, f32)> {
-        None
-    }
-    #[inline(always)]
-    fn keep(&mut self, _: usize, _: Option<(u32, f32, f32)>) {}
 }
 
 /// Turns a strip's focus-curve summaries into depth, confidence and peak control.
-#[expect(clippy::too_many_arguments, reason = "one output per buffer")]
+///
+/// Free of branches (selects and counts), so that it compiles to vector code: a rolling
+/// update runs it over every pixel for one new slice, where branches on each pixel's outcome
+/// cost more than the arithmetic.
 #[inline(always)]
 fn finish_strip(
-    curve: &mut impl CurveState,
-    pixels: usize,
+    curve: &Summary<'_>,
     cfg: &DffParams,
-    controls: &[i32],
-    finish: &Finish<'_>,
+    finish: &Finish,
     depth: &mut [f32],
     conf: &mut [f32],
     peak_control: &mut [f32],
 ) -> DffStats {
-    let n = controls.len();
+    let pixels = curve.best.len();
+    let n = finish.slices;
     let last = u32::try_from(n - 1).unwrap_or(u32::MAX);
     #[expect(clippy::cast_precision_loss, reason = "slice counts are tiny")]
     let inv_n = 1.0 / n as f32;
     let (floor, noise) = (finish.floor_sum, finish.noise_sum);
-    let prominence = PEAK_PROMINENCE;
+    let prominence = PEAK_PROMINENCE * noise;
+    let distinct = DISTINCT_FROM_FAR * finish.wander_sum;
     let far = finish.far;
-    let mut stats = DffStats {
-        pixels: pixels as u64,
-        ..DffStats::default()
-    };
+    let bounded = far.bound_m.is_some();
+    let beyond_last_finite = far.infinite && bounded;
+    let refuse_edges = !cfg.accept_edge_peaks;
+    let min_confidence = cfg.min_confidence;
+    let (depth, conf, peak_control) = (
+        &mut depth[..pixels],
+        &mut conf[..pixels],
+        &mut peak_control[..pixels],
+    );
+    let (idx, sum, far_value) = (
+        &curve.idx[..pixels],
+        &curve.sum[..pixels],
+        &curve.far[..pixels],
+    );
+    let (control, inverse_m) = (&curve.control[..pixels], &curve.inverse_m[..pixels]);
+    let mut counts = [0_u32; 7];
     for i in 0..pixels {
-        depth[i] = INVALID_DEPTH_M;
-        conf[i] = 0.0;
-        peak_control[i] = f32::NAN;
-        let (f0, idx) = curve.best(i);
-        if f0.is_nan() || f0 <= floor || f0 <= 0.0 {
-            stats.below_noise_floor += 1;
-            curve.keep(i, None);
-            continue;
-        }
+        let (f0, k) = (curve.best[i], idx[i]);
         // The noise lifts every slice of the curve by its own response: take it off, so a
         // noisy sensor's flat tails do not read as a flatter curve.
-        let raw_mean = curve.sum(i) * inv_n;
+        let raw_mean = sum[i] * inv_n;
         let mean = (raw_mean - noise).max(0.0);
         let c = (1.0 - mean / (f0 - noise)).clamp(0.0, 1.0);
+        // The gates in order; the first that holds decides. Below the noise floor (NaN too):
+        let below = !(f0 > floor && f0 > 0.0);
         // A peak that stands above the curve's mean by less than the noise makes the curve
         // wander by is no peak (a deep depth of field seen through a noisy sensor).
-        if c < cfg.min_confidence || f0 - raw_mean < prominence * noise {
-            stats.low_confidence += 1;
-            curve.keep(i, None);
-            continue;
-        }
+        let low = !below && (c < min_confidence || f0 - raw_mean < prominence);
         // A peak no clearly higher than the farthest slice could as well be anywhere out to
         // it (a deep depth of field, or a noisy curve): no number for it.
-        let far_value = curve.end(i, far.index);
-        if idx != far.index && f0 - far_value < DISTINCT_FROM_FAR * finish.wander_sum {
-            stats.indistinct_from_far += 1;
-            curve.keep(i, None);
-            continue;
-        }
-        let edge = idx == 0 || idx == last;
-        if edge && !cfg.accept_edge_peaks {
-            if idx == far.index && far.bound_m.is_some() {
-                conf[i] = FARTHER_THAN_BOUND;
-                stats.farther += 1;
-            } else {
-                stats.edge_peaks += 1;
-            }
-            curve.keep(i, None);
-            continue;
-        }
-        let kept = curve.kept(i, idx);
-        let (control, u_peak) = kept.unwrap_or_else(|| {
-            let delta = if edge {
-                0.0
-            } else {
-                let (left, right) = curve.beside(i);
-                peak_offset(left, f0, right, cfg.interpolation)
-            };
-            #[expect(clippy::cast_precision_loss, reason = "slice counts are tiny")]
-            #[expect(
-                clippy::cast_possible_truncation,
-                reason = "controls are far inside f32 range"
-            )]
-            let control = control_at(controls, idx as f32 + delta) as f32;
-            #[expect(
-                clippy::cast_possible_truncation,
-                reason = "inverse distances are small"
-            )]
-            let u = finish.lens.in_focus_inverse_m(f64::from(control)) as f32;
-            (control, u)
-        });
-        if kept.is_none() {
-            curve.keep(i, Some((idx, control, u_peak)));
-        }
-        peak_control[i] = control;
-        if far.infinite && u_peak < far.last_finite_inverse_m && far.bound_m.is_some() {
-            conf[i] = FARTHER_THAN_BOUND;
-            stats.farther += 1;
-            continue;
-        }
-        if !(u_peak.is_finite() && u_peak > 0.0) {
-            stats.out_of_range += 1;
-            continue;
-        }
-        depth[i] = 1.0 / u_peak;
-        conf[i] = c;
-        stats.valid += 1;
+        let passed = !below && !low;
+        let indistinct = passed && k != far.index && f0 - far_value[i] < distinct;
+        let passed = passed && !indistinct;
+        let edge = passed && refuse_edges && (k == 0 || k == last);
+        // An edge peak at the far end: farther than the bound.
+        let far_edge = edge && k == far.index && bounded;
+        let peak = passed && !edge;
+        let u = inverse_m[i];
+        let farther = peak && beyond_last_finite && u < far.last_finite_inverse_m;
+        let valid = peak && !farther && u.is_finite() && u > 0.0;
+        depth[i] = if valid { 1.0 / u } else { INVALID_DEPTH_M };
+        conf[i] = if farther || far_edge {
+            FARTHER_THAN_BOUND
+        } else if valid {
+            c
+        } else {
+            0.0
+        };
+        peak_control[i] = if peak { control[i] } else { f32::NAN };
+        counts[0] += u32::from(below);
+        counts[1] += u32::from(low);
+        counts[2] += u32::from(indistinct);
+        counts[3] += u32::from(edge && !far_edge);
+        counts[4] += u32::from(farther || far_edge);
+        counts[5] += u32::from(peak && !farther && !valid);
+        counts[6] += u32::from(valid);
     }
-    stats
+    DffStats {
+        pixels: pixels as u64,
+        below_noise_floor: counts[0].into(),
+        low_confidence: counts[1].into(),
+        indistinct_from_far: counts[2].into(),
+        edge_peaks: counts[3].into(),
+        farther: counts[4].into(),
+        out_of_range: counts[5].into(),
+        valid: counts[6].into(),
+    }
 }
 
 #[cfg(test)]
@@ -1653,10 +1682,29 @@ mod tests {
     }
 
     #[test]
-    fn control_interpolation_follows_the_sweep_either_way() {
-        assert!((control_at(&[0, 10, 30], 1.5) - 20.0).abs() < 1e-9);
-        assert!((control_at(&[30, 10, 0], 0.25) - 25.0).abs() < 1e-9);
-        assert!((control_at(&[0, 10, 30], 2.0) - 30.0).abs() < 1e-9);
+    fn peaks_map_between_slices_either_way_of_the_sweep() {
+        assert_eq!(segment_at(3, 1.5), (1, 0.5));
+        assert_eq!(segment_at(3, 0.25), (0, 0.25));
+        // The last slice ends the last segment; beyond either end clamps.
+        assert_eq!(segment_at(3, 2.0), (1, 1.0));
+        assert_eq!(segment_at(3, 2.7), (1, 1.0));
+        assert_eq!(segment_at(3, -0.4), (0, 0.0));
+        let lens = test_lens();
+        let map = |controls: &[i32], index: f32| {
+            let (whole, frac) = (index.floor(), index.fract());
+            #[expect(clippy::cast_sign_loss, reason = "non-negative test indices")]
+            PeakMap::new(controls, &lens).map(whole as u32, frac)
+        };
+        assert!((map(&[0, 10, 30], 1.5).0 - 20.0).abs() < 1e-5);
+        assert!((map(&[30, 10, 0], 0.25).0 - 25.0).abs() < 1e-5);
+        assert!((map(&[0, 10, 30], 2.0).0 - 30.0).abs() < 1e-5);
+        // The inverse distance is the lens's at the interpolated control.
+        let (c, u) = map(&[0, 40, 100], 1.3);
+        let want = lens.in_focus_inverse_m(f64::from(c));
+        assert!(
+            (f64::from(u) - want).abs() < 1e-5 * want.abs().max(1.0),
+            "{u} vs {want}"
+        );
     }
 
     use crate::synthetic;

@@ -15,80 +15,25 @@ use pulp::WithSimd;
 use rayon::prelude::*;
 
 use super::{
-    finish_strip, BufferSink, CurveState, DepthFromFocus, DffError, DffStats, Finish, FocalStack,
-    PeakCache, SliceInputs, Strip, STRIP_ROWS,
+    peak_offset, BufferSink, DepthFromFocus, DffError, DffStats, Finish, FinishPass, FocalStack,
+    PeakInterpolation, PeakMap, SliceInputs, Strip, Summary, STRIP_ROWS,
 };
 use focusd_core::format::SliceFormat;
 use focusd_core::optics::LensModel;
 
 /// Every slice's measure rows of one strip, the rows of a slice being replaced, and every
-/// pixel's last peak mapping.
+/// pixel's peak mapping.
 #[derive(Debug, Default)]
 pub(super) struct StripPlanes {
     /// `slices × rows × width`.
     planes: Vec<f32>,
     incoming: Vec<f32>,
-    peaks: Vec<PeakCache>,
+    /// Per pixel: the best slice its mapping is for, and that mapping ([`PeakMap`]).
+    mapped_idx: Vec<u32>,
+    mapped_control: Vec<f32>,
+    mapped_inverse_m: Vec<f32>,
     /// Pixels whose curve is to be scanned again.
     rescans: Vec<usize>,
-}
-
-/// A strip's curve summaries read from its planes (for [`finish_strip`]).
-struct Planed<'a> {
-    best: &'a [f32],
-    idx: &'a [u32],
-    sum: &'a [f32],
-    planes: &'a [f32],
-    len: usize,
-    last: u32,
-    /// Per slice `k`: whether a slice in `k − 1 ..= k + 1` was measured by this call.
-    touched: &'a [bool],
-    peaks: &'a mut [PeakCache],
-}
-
-impl CurveState for Planed<'_> {
-    #[inline(always)]
-    fn best(&self, i: usize) -> (f32, u32) {
-        (self.best[i], self.idx[i])
-    }
-    #[inline(always)]
-    fn sum(&self, i: usize) -> f32 {
-        self.sum[i]
-    }
-    #[inline(always)]
-    fn end(&self, i: usize, k: u32) -> f32 {
-        self.planes[k as usize * self.len + i]
-    }
-    #[inline(always)]
-    fn beside(&self, i: usize) -> (f32, f32) {
-        let (b, k) = (self.best[i], self.idx[i]);
-        let at = |k: u32| self.planes[k as usize * self.len + i];
-        (
-            if k == 0 { b } else { at(k - 1) },
-            if k == self.last { b } else { at(k + 1) },
-        )
-    }
-    #[inline(always)]
-    fn kept(&self, i: usize, idx: u32) -> Option<(f32, f32)> {
-        let c = self.peaks[i];
-        (c.idx == idx && !self.touched[idx as usize]).then_some((c.control, c.inverse_m))
-    }
-    #[inline(always)]
-    fn keep(&mut self, i: usize, mapping: Option<(u32, f32, f32)>) {
-        let c = &mut self.peaks[i];
-        match mapping {
-            Some((idx, control, inverse_m)) => {
-                *c = PeakCache {
-                    idx,
-                    control,
-                    inverse_m,
-                };
-            }
-            // Forgetting costs a store only where something was kept.
-            None if c.idx != u32::MAX => c.idx = u32::MAX,
-            None => {}
-        }
-    }
 }
 
 /// What the kept planes were measured with; any change measures every slice afresh.
@@ -154,11 +99,11 @@ impl DepthFromFocus {
         }
         let (measured, touched) = touched(changed, fresh);
         let w = self.width;
-        let last = u32::try_from(n - 1).unwrap_or(u32::MAX);
         let cfg = &self.cfg;
         let chunk = STRIP_ROWS * w;
         let arch = self.arch;
-        let finish = Finish::new(cfg, pre.noise_sum, lens, pre.far);
+        let finish = Finish::new(cfg, pre.noise_sum, pre.far, n);
+        let map = PeakMap::new(stack.controls, lens);
         let (strips, planes) = (&mut self.strips, &mut self.planes);
         let (stats, rescanned) = self.pool.install(|| {
             strips
@@ -173,30 +118,27 @@ impl DepthFromFocus {
                         planes,
                         inputs,
                         changed,
+                        touched: &touched,
                         fresh,
+                        interpolation: cfg.interpolation,
+                        map: &map,
                     });
                     let len = (strip.r1 - strip.r0) * w;
-                    planes.peaks.resize(len, PeakCache::default());
-                    let mut curve = Planed {
-                        best: &strip.best,
+                    let k = finish.far.index as usize;
+                    let summary = Summary {
+                        best: &strip.best[..len],
                         idx: &strip.best_idx,
                         sum: &strip.sum,
-                        planes: &planes.planes,
-                        len,
-                        last,
-                        touched: &touched,
-                        peaks: &mut planes.peaks,
+                        far: &planes.planes[k * len..(k + 1) * len],
+                        control: &planes.mapped_control,
+                        inverse_m: &planes.mapped_inverse_m,
                     };
-                    let stats = finish_strip(
-                        &mut curve,
-                        len,
+                    let stats = arch.dispatch(FinishPass {
+                        summary: &summary,
                         cfg,
-                        stack.controls,
-                        &finish,
-                        depth,
-                        conf,
-                        peak,
-                    );
+                        finish: &finish,
+                        out: (depth, conf, peak),
+                    });
                     (stats, rescanned)
                 })
                 .reduce(
@@ -256,7 +198,11 @@ struct ChangedPass<'a> {
     planes: &'a mut StripPlanes,
     inputs: SliceInputs<'a>,
     changed: &'a [bool],
+    /// Per slice `k`: whether a slice in `k − 1 ..= k + 1` is measured by this call.
+    touched: &'a [bool],
     fresh: bool,
+    interpolation: PeakInterpolation,
+    map: &'a PeakMap,
 }
 
 impl ChangedPass<'_> {
@@ -273,6 +219,42 @@ impl ChangedPass<'_> {
             &mut self.strip.warp,
             &mut sink,
         );
+    }
+}
+
+impl ChangedPass<'_> {
+    /// Maps afresh the peak of every pixel whose best slice changed, or whose best slice or
+    /// a neighbour of it was measured (the offset between slices moved); every pixel when
+    /// `fresh`. The others keep their mapping: this is where a rolling update saves most of
+    /// the finish.
+    #[inline(always)]
+    fn remap(&mut self, planes: &[f32], len: usize) {
+        let strip = &*self.strip;
+        let p = &mut *self.planes;
+        if self.fresh || p.mapped_idx.len() != len {
+            p.mapped_idx.clear();
+            p.mapped_idx.resize(len, u32::MAX);
+            p.mapped_control.resize(len, f32::NAN);
+            p.mapped_inverse_m.resize(len, f32::NAN);
+        }
+        let controls = self.inputs.stack.controls;
+        let last = u32::try_from(controls.len() - 1).unwrap_or(u32::MAX);
+        for i in 0..len {
+            let k = strip.best_idx[i];
+            if p.mapped_idx[i] == k && !self.touched[k as usize] {
+                continue;
+            }
+            let delta = if k == 0 || k == last {
+                0.0
+            } else {
+                let at = |k: u32| planes[k as usize * len + i];
+                peak_offset(at(k - 1), strip.best[i], at(k + 1), self.interpolation)
+            };
+            let (control, inverse_m) = self.map.map(k, delta);
+            p.mapped_idx[i] = k;
+            p.mapped_control[i] = control;
+            p.mapped_inverse_m[i] = inverse_m;
+        }
     }
 }
 
@@ -305,6 +287,7 @@ impl WithSimd for ChangedPass<'_> {
         if self.fresh || self.changed[0] {
             exact_sums(self.strip, &planes, n, len);
         }
+        self.remap(&planes, len);
         self.planes.planes = planes;
         self.planes.incoming = incoming;
         self.planes.rescans = rescans;
@@ -348,6 +331,9 @@ fn exact_sums(strip: &mut Strip, planes: &[f32], n: usize, len: usize) {
     }
 }
 
+/// Pixels [`replace_slice`] updates between two checks for a fallen best.
+const REPLACE_CHUNK: usize = 16;
+
 /// Puts slice `s`'s new measure (`incoming`) into its plane and updates best, index and
 /// sum; returns the pixels whose curve was scanned again (`rescans`: their scratch).
 #[inline(always)]
@@ -363,41 +349,57 @@ fn replace_slice(
     rescans.clear();
     {
         let plane = &mut planes[s * len..(s + 1) * len];
-        for (p, ((((old, &new), b), i), sum)) in plane
-            .iter_mut()
-            .zip(incoming)
-            .zip(&mut strip.best[..len])
-            .zip(&mut strip.best_idx[..len])
-            .zip(&mut strip.sum[..len])
-            .enumerate()
-        {
-            *sum += new - *old;
-            // The first maximum wins, as in the full pass.
-            #[expect(
-                clippy::float_cmp,
-                reason = "a tie of identical values decides the index"
-            )]
-            let tie = new == *b;
-            if new > *b || (tie && s32 < *i) {
-                *b = new;
-                *i = s32;
-            } else if *i == s32 && new < *old {
-                rescans.push(p);
+        let (best, idx, sum) = (
+            &mut strip.best[..len],
+            &mut strip.best_idx[..len],
+            &mut strip.sum[..len],
+        );
+        // Chunk by chunk, free of branches within a chunk (so it compiles to vector code),
+        // noting the chunks where a pixel's best slice lost value; those pixels are listed
+        // after.
+        for c0 in (0..len).step_by(REPLACE_CHUNK) {
+            let c1 = (c0 + REPLACE_CHUNK).min(len);
+            let mut fell = false;
+            for p in c0..c1 {
+                let (old, new, b, i) = (plane[p], incoming[p], best[p], idx[p]);
+                sum[p] += new - old;
+                // The first maximum wins, as in the full pass.
+                #[expect(
+                    clippy::float_cmp,
+                    reason = "a tie of identical values decides the index"
+                )]
+                let take = new > b || (new == b && s32 < i);
+                best[p] = if take { new } else { b };
+                idx[p] = if take { s32 } else { i };
+                fell |= !take && i == s32 && new < old;
+                plane[p] = new;
             }
-            *old = new;
+            if fell {
+                // The chunk's old values are gone: a pixel whose best is this slice and no
+                // longer its best value is one whose best value fell.
+                for p in c0..c1 {
+                    if idx[p] == s32 && plane[p] < best[p] {
+                        rescans.push(p);
+                    }
+                }
+            }
         }
     }
+    // Plane by plane over the listed pixels, not pixel by pixel across the planes: each plane
+    // is then read in increasing pixel order (a pixel's slices lie a plane apart).
     for &p in rescans.iter() {
-        let (mut best, mut idx) = (planes[p], 0u32);
-        for k in 1..n {
-            let f = planes[k * len + p];
-            if f > best {
-                best = f;
-                idx = u32::try_from(k).unwrap_or(u32::MAX);
+        strip.best[p] = planes[p];
+        strip.best_idx[p] = 0;
+    }
+    for k in 1..n {
+        let plane = &planes[k * len..(k + 1) * len];
+        let k32 = u32::try_from(k).unwrap_or(u32::MAX);
+        for &p in rescans.iter() {
+            if plane[p] > strip.best[p] {
+                strip.best[p] = plane[p];
+                strip.best_idx[p] = k32;
             }
         }
-        strip.best[p] = best;
-        strip.best_idx[p] = idx;
     }
     rescans.len() as u64
 }
