@@ -762,7 +762,7 @@ impl DepthFromFocus {
         let strips = &mut self.strips;
         let arch = self.arch;
         let finish = Finish::new(cfg, pre.noise_sum, pre.far, stack.slices());
-        let map = PeakMap::new(stack.controls, lens);
+        let map = PeakMap::new(stack.controls, lens, cfg.interpolation);
         let stats = self.pool.install(|| {
             strips
                 .par_iter_mut()
@@ -773,7 +773,6 @@ impl DepthFromFocus {
                     arch.dispatch(StripPass {
                         strip: &mut *strip,
                         inputs,
-                        interpolation: cfg.interpolation,
                         map: &map,
                     });
                     let pixels = (strip.r1 - strip.r0) * w;
@@ -1017,7 +1016,6 @@ fn check_monotonic(controls: &[i32]) -> Result<(), DffError> {
 struct StripPass<'a> {
     strip: &'a mut Strip,
     inputs: SliceInputs<'a>,
-    interpolation: PeakInterpolation,
     map: &'a PeakMap,
 }
 
@@ -1120,17 +1118,12 @@ impl pulp::WithSimd for StripPass<'_> {
         strip.inverse_m.resize(len, f32::NAN);
         // Every peak mapped in one tight pass (three logarithms each for the Gaussian fit,
         // and a division: inside the finish's branches they cost a third of the stack's
-        // time). At either end of the sweep there is no offset.
-        let (method, controls) = (self.interpolation, self.inputs.stack.controls);
-        let last = u32::try_from(controls.len() - 1).unwrap_or(u32::MAX);
+        // time).
         for i in 0..len {
-            let k = strip.best_idx[i];
-            let delta = if k == 0 || k == last {
-                0.0
-            } else {
-                peak_offset(strip.left[i], strip.best[i], strip.right[i], method)
-            };
-            (strip.control[i], strip.inverse_m[i]) = self.map.map(k, delta);
+            (strip.control[i], strip.inverse_m[i]) =
+                self.map.peak(strip.best_idx[i], strip.best[i], || {
+                    (strip.left[i], strip.right[i])
+                });
         }
     }
 }
@@ -1441,10 +1434,11 @@ struct PeakMap {
     controls: Vec<f64>,
     sensor_mm: Vec<f64>,
     lens: LensModel,
+    method: PeakInterpolation,
 }
 
 impl PeakMap {
-    fn new(controls: &[i32], lens: &LensModel) -> Self {
+    fn new(controls: &[i32], lens: &LensModel, method: PeakInterpolation) -> Self {
         Self {
             controls: controls.iter().map(|&c| f64::from(c)).collect(),
             sensor_mm: controls
@@ -1452,7 +1446,22 @@ impl PeakMap {
                 .map(|&c| lens.sensor_distance_mm(f64::from(c)))
                 .collect(),
             lens: *lens,
+            method,
         }
+    }
+
+    /// A pixel's peak `value` at slice `idx` ([`Self::map`]), offset between slices by the
+    /// values `beside` it (read only off the ends of the sweep, where there is no offset).
+    #[inline(always)]
+    fn peak(&self, idx: u32, value: f32, beside: impl FnOnce() -> (f32, f32)) -> (f32, f32) {
+        let at_end = idx == 0 || idx as usize + 1 == self.controls.len();
+        let delta = if at_end {
+            0.0
+        } else {
+            let (left, right) = beside();
+            peak_offset(left, value, right, self.method)
+        };
+        self.map(idx, delta)
     }
 
     /// A peak at slice `idx` plus a sub-slice offset `delta`: its control and in-focus
@@ -1693,7 +1702,7 @@ mod tests {
         let map = |controls: &[i32], index: f32| {
             let (whole, frac) = (index.floor(), index.fract());
             #[expect(clippy::cast_sign_loss, reason = "non-negative test indices")]
-            PeakMap::new(controls, &lens).map(whole as u32, frac)
+            PeakMap::new(controls, &lens, PeakInterpolation::Gaussian).map(whole as u32, frac)
         };
         assert!((map(&[0, 10, 30], 1.5).0 - 20.0).abs() < 1e-5);
         assert!((map(&[30, 10, 0], 0.25).0 - 25.0).abs() < 1e-5);

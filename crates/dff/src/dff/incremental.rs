@@ -15,8 +15,8 @@ use pulp::WithSimd;
 use rayon::prelude::*;
 
 use super::{
-    peak_offset, BufferSink, DepthFromFocus, DffError, DffStats, Finish, FinishPass, FocalStack,
-    PeakInterpolation, PeakMap, SliceInputs, Strip, Summary, STRIP_ROWS,
+    BufferSink, DepthFromFocus, DffError, DffStats, Finish, FinishPass, FocalStack, PeakMap,
+    SliceInputs, Strip, Summary, STRIP_ROWS,
 };
 use focusd_core::format::SliceFormat;
 use focusd_core::optics::LensModel;
@@ -103,7 +103,7 @@ impl DepthFromFocus {
         let chunk = STRIP_ROWS * w;
         let arch = self.arch;
         let finish = Finish::new(cfg, pre.noise_sum, pre.far, n);
-        let map = PeakMap::new(stack.controls, lens);
+        let map = PeakMap::new(stack.controls, lens, cfg.interpolation);
         let (strips, planes) = (&mut self.strips, &mut self.planes);
         let (stats, rescanned) = self.pool.install(|| {
             strips
@@ -120,7 +120,6 @@ impl DepthFromFocus {
                         changed,
                         touched: &touched,
                         fresh,
-                        interpolation: cfg.interpolation,
                         map: &map,
                     });
                     let len = (strip.r1 - strip.r0) * w;
@@ -201,7 +200,6 @@ struct ChangedPass<'a> {
     /// Per slice `k`: whether a slice in `k − 1 ..= k + 1` is measured by this call.
     touched: &'a [bool],
     fresh: bool,
-    interpolation: PeakInterpolation,
     map: &'a PeakMap,
 }
 
@@ -220,9 +218,7 @@ impl ChangedPass<'_> {
             &mut sink,
         );
     }
-}
 
-impl ChangedPass<'_> {
     /// Maps afresh the peak of every pixel whose best slice changed, or whose best slice or
     /// a neighbour of it was measured (the offset between slices moved); every pixel when
     /// `fresh`. The others keep their mapping: this is where a rolling update saves most of
@@ -231,26 +227,17 @@ impl ChangedPass<'_> {
     fn remap(&mut self, planes: &[f32], len: usize) {
         let strip = &*self.strip;
         let p = &mut *self.planes;
-        if self.fresh || p.mapped_idx.len() != len {
-            p.mapped_idx.clear();
-            p.mapped_idx.resize(len, u32::MAX);
-            p.mapped_control.resize(len, f32::NAN);
-            p.mapped_inverse_m.resize(len, f32::NAN);
-        }
-        let controls = self.inputs.stack.controls;
-        let last = u32::try_from(controls.len() - 1).unwrap_or(u32::MAX);
+        // (When `fresh`, every slice counts as measured: every pixel is mapped.)
+        p.mapped_idx.resize(len, u32::MAX);
+        p.mapped_control.resize(len, f32::NAN);
+        p.mapped_inverse_m.resize(len, f32::NAN);
         for i in 0..len {
             let k = strip.best_idx[i];
             if p.mapped_idx[i] == k && !self.touched[k as usize] {
                 continue;
             }
-            let delta = if k == 0 || k == last {
-                0.0
-            } else {
-                let at = |k: u32| planes[k as usize * len + i];
-                peak_offset(at(k - 1), strip.best[i], at(k + 1), self.interpolation)
-            };
-            let (control, inverse_m) = self.map.map(k, delta);
+            let at = |k: u32| planes[k as usize * len + i];
+            let (control, inverse_m) = self.map.peak(k, strip.best[i], || (at(k - 1), at(k + 1)));
             p.mapped_idx[i] = k;
             p.mapped_control[i] = control;
             p.mapped_inverse_m[i] = inverse_m;
