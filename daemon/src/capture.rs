@@ -40,6 +40,10 @@ pub struct Counters {
     pub stacks_published: u64,
     /// Stacks that could not be loaned or sent.
     pub stacks_dropped: u64,
+    /// Slices sent ahead of their stack (`{prefix}/slice`, sweep mode).
+    pub slices_published: u64,
+    /// Slices that could not be loaned or sent there (their stack still carries them).
+    pub slices_dropped: u64,
     /// Stacks abandoned half-way (camera unplugged mid-sweep).
     pub stacks_aborted: u64,
     /// Camera reconnections.
@@ -235,6 +239,8 @@ impl<'a> Capture<'a> {
             ("frames_corrupt", f(c.frames_corrupt)),
             ("stacks_published", f(c.stacks_published)),
             ("stacks_dropped", f(c.stacks_dropped)),
+            ("slices_published", f(c.slices_published)),
+            ("slices_dropped", f(c.slices_dropped)),
             ("stacks_aborted", f(c.stacks_aborted)),
             ("reconnects", f(c.reconnects)),
             ("camera_errors", f(c.camera_errors)),
@@ -439,6 +445,8 @@ impl<'a> Capture<'a> {
                     };
                     if let Some(w) = window.as_deref_mut() {
                         w.update(idx, meta.timestamp_nanos);
+                    } else {
+                        self.send_slice(stack, idx, sweep_start);
                     }
                 }
                 SliceOutcome::Terminated => return Ok(SweepEnd::Terminated),
@@ -472,6 +480,27 @@ impl<'a> Capture<'a> {
         self.counters.capture_s_per_slice = capture_s / n_f64;
         self.counters.sweep_efficiency = if ideal_s > 0.0 { period / ideal_s } else { 0.0 };
         Ok(SweepEnd::Complete)
+    }
+
+    /// Sends slice `idx` of the sweep in progress on the slice service (when the daemon
+    /// publishes slices), counting a failure.
+    fn send_slice(&mut self, stack: &mut StackMut<'_>, idx: usize, sweep_start: u64) {
+        let Some(pixels) = stack.slice_mut(idx) else {
+            return;
+        };
+        match self
+            .publisher
+            .send_slice(pixels, self.metas[idx], sweep_start)
+        {
+            Ok(true) => self.counters.slices_published += 1,
+            Ok(false) => {}
+            Err(e) => {
+                self.counters.slices_dropped += 1;
+                if let Some(suppressed) = self.error_log.allow() {
+                    tracing::warn!(suppressed, "{e:#}; its stack still carries it");
+                }
+            }
+        }
     }
 
     fn done(&self) -> bool {

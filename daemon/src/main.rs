@@ -403,8 +403,15 @@ fn run(args: &RunArgs) -> Result<(), Failure> {
     // Before any shared memory is touched: a full /dev/shm must be an error, not a SIGBUS.
     publisher::check_room(&cfg, &layout).or_exit(Exit::Ipc)?;
     let node = process::node("focusd", &cfg)?;
-    let publisher =
-        publisher::StackPublisher::new(&node, &names, &layout, &cfg.publish).or_exit(Exit::Ipc)?;
+    let publisher = publisher::StackPublisher::new(
+        &node,
+        &names,
+        &layout,
+        &template,
+        &cfg.publish,
+        publisher::publishes_slices(&cfg),
+    )
+    .or_exit(Exit::Ipc)?;
     let stats = StatsPublisher::new(&node, &names, "focusd").or_exit(Exit::Ipc)?;
     // Every chunk backed by memory now: a /dev/shm that fills later cannot SIGBUS the sweep.
     let reserved = reserve_segments(&cfg, "the stack service").or_exit(Exit::Ipc)?;

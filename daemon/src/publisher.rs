@@ -1,10 +1,15 @@
 //! The stack service: sized deliberately, checked against /dev/shm before creation, one
-//! publisher per prefix, and an event so consumers block instead of spinning.
+//! publisher per prefix, and an event so consumers block instead of spinning; beside it, in
+//! sweep mode, the slice service (each slice as it is captured) and the event after every
+//! slice and stack.
 
 use anyhow::{bail, Context, Result};
-use focusd_core::config::{Config, PublishConfig};
+use focusd_core::config::{Config, PublishConfig, SweepMode};
 use focusd_node::ipc::{check_shm_room, service_name, Ipc, NODE_SHM_BYTES};
-use focusd_shm_schema::{ServiceNames, StackHeader, StackLayout, PAYLOAD_ALIGNMENT};
+use focusd_shm_schema::{
+    ServiceNames, SliceMeta, StackHeader, StackLayout, StackMut, FLAG_INTRINSICS, FLAG_LENS,
+    PAYLOAD_ALIGNMENT,
+};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::prelude::*;
@@ -28,30 +33,52 @@ pub fn shm_bytes_needed(p: &PublishConfig, payload_len: u64) -> u64 {
     u64::try_from(chunk_count(p)).unwrap_or(u64::MAX) * per_chunk
 }
 
-/// Refuses to start when /dev/shm cannot hold the stack service of `layout` and this process's
-/// node (iceoryx2 would die later with SIGBUS when a page cannot be backed). Run before any
-/// iceoryx2 node exists.
+/// Whether the daemon publishes slices ahead of their stack: `publish.slices` in sweep mode.
+#[must_use]
+pub fn publishes_slices(cfg: &Config) -> bool {
+    cfg.publish.slices && cfg.sweep.mode == SweepMode::Sweep
+}
+
+/// The layout of one slice message: the stack's slices, one of them, nothing else.
+#[must_use]
+pub fn slice_layout(stack: &StackLayout) -> StackLayout {
+    StackLayout {
+        slice_count: 1,
+        depth_size: None,
+        ground_truth: false,
+        ..*stack
+    }
+}
+
+/// Refuses to start when /dev/shm cannot hold the stack service of `layout` (and the slice
+/// service beside it) and this process's node (iceoryx2 would die later with SIGBUS when a
+/// page cannot be backed). Run before any iceoryx2 node exists.
 ///
 /// # Errors
 /// A message saying how much is needed and how to get it.
 pub fn check_room(cfg: &Config, layout: &StackLayout) -> Result<()> {
     let p = &cfg.publish;
     let payload_len = layout.payload_len().context("stack geometry")?;
+    let mut needed = shm_bytes_needed(p, payload_len) + NODE_SHM_BYTES;
+    let mut also = "";
+    if publishes_slices(cfg) {
+        let slice_len = slice_layout(layout)
+            .payload_len()
+            .context("slice geometry")?;
+        needed += shm_bytes_needed(p, slice_len);
+        also = ", and as many of one slice (publish.slices = false saves them)";
+    }
     let what = format!(
         "the stack service ({} chunks of one {} MiB stack: publish.max-subscribers={} × \
-         (subscriber-buffer={} + subscriber-borrowed={}) + 1; lower those keys, sweep.slices or \
-         the frame size)",
+         (subscriber-buffer={} + subscriber-borrowed={}) + 1{also}; lower those keys, \
+         sweep.slices or the frame size)",
         chunk_count(p),
         payload_len.div_ceil(1 << 20),
         p.max_subscribers,
         p.subscriber_buffer,
         p.subscriber_borrowed,
     );
-    check_shm_room(
-        cfg,
-        shm_bytes_needed(p, payload_len) + NODE_SHM_BYTES,
-        &what,
-    )?;
+    check_shm_room(cfg, needed, &what)?;
     Ok(())
 }
 
@@ -60,6 +87,9 @@ pub fn check_room(cfg: &Config, layout: &StackLayout) -> Result<()> {
 pub struct StackPublisher {
     publisher: Publisher<Ipc, [u8], StackHeader>,
     notifier: Notifier<Ipc>,
+    /// `{prefix}/slice/ready`: after every slice and every stack.
+    any_notifier: Notifier<Ipc>,
+    slices: Option<SlicePublisher>,
     payload_len: usize,
     /// One payload of zeros to initialise loans from: a `memcpy` (from never-touched, hence
     /// shared zero, pages) instead of a per-byte closure, which an unoptimised (debug) build
@@ -67,8 +97,73 @@ pub struct StackPublisher {
     zeros: Vec<u8>,
 }
 
+/// A publisher of `[u8]` payloads with a [`StackHeader`] on `service`, sized by `p`.
+fn open_publisher(
+    node: &Node<Ipc>,
+    service: &str,
+    payload_len: usize,
+    p: &PublishConfig,
+    prefix: &str,
+) -> Result<Publisher<Ipc, [u8], StackHeader>> {
+    let svc = node
+        .service_builder(&service_name(service)?)
+        .publish_subscribe::<[u8]>()
+        .user_header::<StackHeader>()
+        // No `payload_alignment`: for a `[u8]` payload iceoryx2 0.10 pads every element to
+        // it (64× the memory). The payload follows the 8-byte aligned headers, which is
+        // all the f32 blocks need; `loan_zeroed` checks it.
+        .max_publishers(1)
+        .max_subscribers(p.max_subscribers)
+        .subscriber_max_buffer_size(p.subscriber_buffer)
+        .subscriber_max_borrowed_samples(p.subscriber_borrowed)
+        .history_size(0)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(|e| {
+            anyhow::anyhow!(
+                "cannot create or open service {service}: {e:?}; if consumers from an older \
+                 configuration still hold it, restart them or use another publish.prefix"
+            )
+        })?;
+    svc.publisher_builder()
+        .initial_max_slice_len(payload_len)
+        .allocation_strategy(AllocationStrategy::Static)
+        .max_loaned_samples(1)
+        .create()
+        .map_err(|e| {
+            anyhow::anyhow!(
+                "cannot publish on {service}: {e:?}; another focusd is probably running with \
+                 publish.prefix = {prefix:?} (stop it, or give this one another prefix)"
+            )
+        })
+}
+
+/// A notifier on the event service `service`.
+fn open_notifier(node: &Node<Ipc>, service: &str) -> Result<Notifier<Ipc>> {
+    node.service_builder(&service_name(service)?)
+        .event()
+        .open_or_create()
+        .map_err(|e| anyhow::anyhow!("cannot create event service {service}: {e:?}"))?
+        .notifier_builder()
+        .create()
+        .map_err(|e| anyhow::anyhow!("cannot notify on {service}: {e:?}"))
+}
+
+/// Publisher of each slice as it is captured (`{prefix}/slice`, sweep mode).
+#[derive(Debug)]
+struct SlicePublisher {
+    publisher: Publisher<Ipc, [u8], StackHeader>,
+    /// The stack template's camera facts in a one-slice layout.
+    template: StackHeader,
+    payload_len: usize,
+    /// A payload of zeros (see [`StackPublisher`]'s).
+    zeros: Vec<u8>,
+    sequence: u64,
+}
+
 impl StackPublisher {
-    /// Creates the services for stacks of `layout`.
+    /// Creates the services for stacks of `layout` whose headers start from `template`, and
+    /// the slice service when `slices` ([`publishes_slices`]).
     ///
     /// # Errors
     /// When /dev/shm is too small, another daemon publishes on the prefix, or iceoryx2 fails.
@@ -76,59 +171,93 @@ impl StackPublisher {
         node: &Node<Ipc>,
         names: &ServiceNames,
         layout: &StackLayout,
+        template: &StackHeader,
         p: &PublishConfig,
+        slices: bool,
     ) -> Result<Self> {
         let payload_len = layout.payload_len().context("stack geometry")?;
         let payload_len = usize::try_from(payload_len).context("stack larger than memory")?;
-        let stack = names.stack();
-        let svc = node
-            .service_builder(&service_name(&stack)?)
-            .publish_subscribe::<[u8]>()
-            .user_header::<StackHeader>()
-            // No `payload_alignment`: for a `[u8]` payload iceoryx2 0.10 pads every element to
-            // it (64× the memory). The payload follows the 8-byte aligned headers, which is
-            // all the f32 blocks need; `loan_zeroed` checks it.
-            .max_publishers(1)
-            .max_subscribers(p.max_subscribers)
-            .subscriber_max_buffer_size(p.subscriber_buffer)
-            .subscriber_max_borrowed_samples(p.subscriber_borrowed)
-            .history_size(0)
-            .enable_safe_overflow(true)
-            .open_or_create()
-            .map_err(|e| {
-                anyhow::anyhow!(
-                    "cannot create or open service {stack}: {e:?}; if consumers from an older \
-                     configuration still hold it, restart them or use another publish.prefix"
-                )
-            })?;
-        let publisher = svc
-            .publisher_builder()
-            .initial_max_slice_len(payload_len)
-            .allocation_strategy(AllocationStrategy::Static)
-            .max_loaned_samples(1)
-            .create()
-            .map_err(|e| {
-                anyhow::anyhow!(
-                    "cannot publish on {stack}: {e:?}; another focusd is probably running with \
-                     publish.prefix = {:?} (stop it, or give this one another prefix)",
-                    names.prefix()
-                )
-            })?;
-        let ready = names.stack_ready();
-        let notifier = node
-            .service_builder(&service_name(&ready)?)
-            .event()
-            .open_or_create()
-            .map_err(|e| anyhow::anyhow!("cannot create event service {ready}: {e:?}"))?
-            .notifier_builder()
-            .create()
-            .map_err(|e| anyhow::anyhow!("cannot notify on {ready}: {e:?}"))?;
+        let publisher = open_publisher(node, &names.stack(), payload_len, p, names.prefix())?;
+        let notifier = open_notifier(node, &names.stack_ready())?;
+        let any_notifier = open_notifier(node, &names.slice_ready())?;
+        let slices = if slices {
+            let one = slice_layout(layout);
+            let len = usize::try_from(one.payload_len().context("slice geometry")?)
+                .context("slice larger than memory")?;
+            let mut h = StackHeader::default();
+            one.write_into(&mut h).context("slice layout")?;
+            h.flags = template.flags & (FLAG_INTRINSICS | FLAG_LENS);
+            h.intrinsics = template.intrinsics;
+            h.lens = template.lens;
+            Some(SlicePublisher {
+                publisher: open_publisher(node, &names.slice(), len, p, names.prefix())?,
+                template: h,
+                payload_len: len,
+                zeros: vec![0; len],
+                sequence: 0,
+            })
+        } else {
+            None
+        };
         Ok(Self {
             publisher,
             notifier,
+            any_notifier,
+            slices,
             payload_len,
             zeros: vec![0; payload_len],
         })
+    }
+
+    /// Sends `pixels` (one slice, `meta` its frame) of the sweep that started at
+    /// `sweep_start_nanos` on the slice service and wakes its listeners. `Ok(false)` when the
+    /// daemon publishes no slices.
+    ///
+    /// # Errors
+    /// When no chunk is free (every chunk is held by slow subscribers) or iceoryx2 fails.
+    pub fn send_slice(
+        &mut self,
+        pixels: &[u8],
+        meta: SliceMeta,
+        sweep_start_nanos: u64,
+    ) -> Result<bool> {
+        let Some(sp) = self.slices.as_mut() else {
+            return Ok(false);
+        };
+        let mut sample = sp
+            .publisher
+            .loan_slice_uninit(sp.payload_len)
+            .map_err(|e| anyhow::anyhow!("cannot loan a slice sample: {e:?}"))?
+            .write_from_slice(&sp.zeros);
+        let mut header = sp.template;
+        header.sequence = sp.sequence;
+        header.sweep_start_nanos = sweep_start_nanos;
+        header.sweep_end_nanos = meta.timestamp_nanos;
+        header.slice_meta[0] = meta;
+        {
+            let mut one = StackMut::new(&mut header, sample.payload_mut())
+                .context("internal: the slice layout does not fit its sample")?;
+            let out = one
+                .slice_mut(0)
+                .context("internal: a slice message without its slice")?;
+            if out.len() != pixels.len() {
+                bail!(
+                    "internal: a slice of {} bytes for a message of {}",
+                    pixels.len(),
+                    out.len()
+                );
+            }
+            out.copy_from_slice(pixels);
+        }
+        header.publish_nanos = focusd_core::clock::monotonic_nanos();
+        *sample.user_header_mut() = header;
+        // The sequence counts slices offered: a send that fails leaves a gap subscribers see.
+        sp.sequence += 1;
+        sample
+            .send()
+            .map_err(|e| anyhow::anyhow!("cannot send a slice: {e:?}"))?;
+        let _ = self.any_notifier.notify();
+        Ok(true)
     }
 
     /// Payload bytes of one stack.
@@ -182,6 +311,7 @@ impl StackPublisher {
             .map_err(|e| anyhow::anyhow!("cannot send a stack: {e:?}"))?;
         // A failed wake-up only delays consumers until their timeout; the stack is delivered.
         let _ = self.notifier.notify();
+        let _ = self.any_notifier.notify();
         Ok(n)
     }
 }
@@ -196,6 +326,32 @@ mod tests {
         assert_eq!(chunk_count(&p), 8 * (2 + 2) + 1);
         let need = shm_bytes_needed(&p, 48_000_000);
         assert!(need > 33 * 48_000_000 && need < 34 * 48_000_000, "{need}");
+    }
+
+    #[test]
+    fn a_slice_message_holds_one_slice_and_only_sweeps_send_them() {
+        let stack = StackLayout {
+            slice_count: 16,
+            width: 640,
+            height: 480,
+            row_stride_bytes: 640 * 3,
+            pixel_format: focusd_shm_schema::FOURCC_RGB24,
+            depth_size: Some((512, 424)),
+            ground_truth: true,
+        };
+        let one = slice_layout(&stack);
+        assert_eq!(one.payload_len().unwrap(), 640 * 480 * 3);
+        assert_eq!((one.width, one.height, one.slice_count), (640, 480, 1));
+        let mut cfg = Config::default();
+        assert!(publishes_slices(&cfg), "on by default in sweep mode");
+        cfg.sweep.mode = SweepMode::Rolling;
+        assert!(
+            !publishes_slices(&cfg),
+            "rolling stacks come a slice at a time"
+        );
+        cfg.sweep.mode = SweepMode::Sweep;
+        cfg.publish.slices = false;
+        assert!(!publishes_slices(&cfg));
     }
 
     #[test]

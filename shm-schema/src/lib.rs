@@ -13,6 +13,8 @@
 //! |---------------------------------|--------------------|-------------------------------------------|
 //! | `{prefix}/stack`                | publish-subscribe  | [`StackHeader`] + `[u8]` (see below)      |
 //! | `{prefix}/stack/ready`          | event              | notified after every stack is sent        |
+//! | `{prefix}/slice`                | publish-subscribe  | [`StackHeader`] + `[u8]`, one slice (below) |
+//! | `{prefix}/slice/ready`          | event              | notified after every slice and every stack |
 //! | `{prefix}/stats/{name}`         | publish-subscribe  | [`StatsMessage`]                          |
 //! | `{prefix}/depth/{method}`       | publish-subscribe  | [`DepthHeader`] + `[u8]`                  |
 //! | `{prefix}/depth/{method}/ready` | event              | notified after every depth map            |
@@ -41,6 +43,17 @@
 //! All integers and floats are little-endian (the only byte order iceoryx2 shares memory in
 //! practice). The Python mirror of every struct is `python/focusd/shm.py`; the unit
 //! test `layout_table` prints the offsets both sides are checked against.
+//!
+//! # Slices ahead of their stack
+//!
+//! In sweep mode (with `publish.slices`) each kept slice is also sent on `{prefix}/slice` the
+//! moment it is captured, as a one-slice stack message: the stack's camera facts and flags
+//! (`FLAG_INTRINSICS`, `FLAG_LENS`; no depth, ground truth or checksum), `slice_meta[0]` the
+//! frame, `sequence` counting slices (gaps are slices a subscriber missed),
+//! `sweep_start_nanos` the start of the sweep it belongs to. Its place in the coming stack is
+//! the slot whose focus value it carries; it is the same frame, byte for byte, as that slot
+//! (same `camera_sequence` and `timestamp_nanos`). A consumer that preprocesses slices as
+//! they come has only the last one left when the stack arrives.
 //!
 //! # Reading and writing
 //!

@@ -59,6 +59,20 @@ impl ServiceNames {
         format!("{}/stack/ready", self.prefix)
     }
 
+    /// `{prefix}/slice`: in sweep mode, each slice as it is captured (a one-slice stack
+    /// message), publish-subscribe.
+    #[must_use]
+    pub fn slice(&self) -> String {
+        format!("{}/slice", self.prefix)
+    }
+
+    /// `{prefix}/slice/ready`: event notified after every slice and every stack, so one
+    /// listener wakes for both.
+    #[must_use]
+    pub fn slice_ready(&self) -> String {
+        format!("{}/slice/ready", self.prefix)
+    }
+
     /// `{prefix}/sample`: registered samples (`focus-register`).
     #[must_use]
     pub fn sample(&self) -> String {
@@ -124,6 +138,8 @@ mod tests {
         let n = ServiceNames::new("robot1/focusd").unwrap();
         assert_eq!(n.stack(), "robot1/focusd/stack");
         assert_eq!(n.stack_ready(), "robot1/focusd/stack/ready");
+        assert_eq!(n.slice(), "robot1/focusd/slice");
+        assert_eq!(n.slice_ready(), "robot1/focusd/slice/ready");
         assert_eq!(n.stats("focusd").unwrap(), "robot1/focusd/stats/focusd");
         assert_eq!(n.depth("dff").unwrap(), "robot1/focusd/depth/dff");
         assert_eq!(

@@ -473,7 +473,7 @@ fn run(cfg: &Config, cli: &Cli) -> Result<(), Failure> {
     let Some(sub) = open_samples(&node, &names)? else {
         return Ok(());
     };
-    let mut raw_stacks = dcfg_raw.then(|| StackSubscriber::new(names.clone(), 2));
+    let mut raw_stacks = dcfg_raw.then(|| StackSubscriber::new(&names, 2));
     tracing::info!(
         service = %names.sample(),
         raw_stacks = dcfg_raw,

@@ -118,7 +118,7 @@ fn watch(
             }
             std::thread::sleep(Duration::from_millis(20));
         };
-        let mut stacks = StackSubscriber::new(names.clone(), 4);
+        let mut stacks = StackSubscriber::new(&names, 4);
         let mut truths = Truths::new();
         let mut seen = Seen::default();
         let period = 1e9 / FPS;

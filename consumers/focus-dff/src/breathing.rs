@@ -52,7 +52,7 @@ pub fn calibrate_breathing(cfg: &Config, opts: &BreathingOptions) -> Result<(), 
     crate::check_timeout(opts.timeout)?;
     let names = ServiceNames::new(&cfg.publish.prefix).or_exit(Exit::Config)?;
     let node = process::node("focus-dff-breathing", cfg)?;
-    let mut sub = StackSubscriber::new(names, cfg.publish.subscriber_buffer);
+    let mut sub = StackSubscriber::new(&names, cfg.publish.subscriber_buffer);
     tracing::info!(stacks = opts.stacks, prefix = %cfg.publish.prefix, "measuring focus breathing");
     let deadline = Instant::now() + opts.timeout;
     let mut estimates = Vec::new();

@@ -166,7 +166,7 @@ impl Collector<'_> {
 fn collect(cfg: &Config, opts: &CalibrateOptions) -> Result<Collected, Failure> {
     let names = ServiceNames::new(&cfg.publish.prefix).or_exit(Exit::Config)?;
     let node = process::node("focus-dff-calibrate", cfg)?;
-    let mut sub = StackSubscriber::new(names, cfg.publish.subscriber_buffer);
+    let mut sub = StackSubscriber::new(&names, cfg.publish.subscriber_buffer);
     let mut collector = Collector {
         opts,
         params: DffParams {

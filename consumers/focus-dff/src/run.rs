@@ -415,7 +415,7 @@ pub fn run(cfg: &Config, method: &str) -> Result<(), Failure> {
         .or_exit(Exit::Config)?;
     let node = process::node(&format!("focus-dff-{method}"), cfg)?;
     let stats = StatsPublisher::new(&node, &names, "focus-dff").or_exit(Exit::Ipc)?;
-    let mut sub = StackSubscriber::new(names.clone(), cfg.publish.subscriber_buffer);
+    let mut sub = StackSubscriber::new(&names, cfg.publish.subscriber_buffer);
     let mut consumer = Consumer {
         cfg,
         method,

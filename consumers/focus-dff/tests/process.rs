@@ -62,7 +62,7 @@ fn run_calibration(env: &TestEnv, subcommand: &str, cfg: &str) -> String {
 
 /// The lens model and breathing of the next stack on the prefix.
 fn next_stack_lens(node: &IpcNode, names: &ServiceNames) -> (LensModel, f64) {
-    let mut sub = StackSubscriber::new(names.clone(), 2);
+    let mut sub = StackSubscriber::new(names, 2);
     let deadline = Instant::now() + Duration::from_mins(1);
     while Instant::now() < deadline {
         if let Next::Stack(s) = sub.next(node, Duration::from_millis(200)).unwrap() {
@@ -114,7 +114,7 @@ fn depth_maps_from_the_process_match_ground_truth_and_calibration_recovers_the_l
         .subscriber_builder()
         .create()
         .unwrap();
-    let mut stack_sub = StackSubscriber::new(names.clone(), 4);
+    let mut stack_sub = StackSubscriber::new(&names, 4);
 
     // Stacks seen here: sequence → publish time, plus the (static scene's) ground truth and lens.
     let mut sent: HashMap<u64, u64> = HashMap::new();

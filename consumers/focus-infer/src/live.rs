@@ -12,6 +12,7 @@ use focusd_core::config::Config;
 use focusd_core::depthmap::{is_valid, ObstacleScanner, INVALID_DEPTH_M};
 use focusd_core::format::SliceFormat;
 use focusd_core::sweep::in_focus_distances_m;
+use focusd_node::ipc::IpcNode;
 use focusd_node::ipc::{check_shm_room, reserve_segments};
 use focusd_node::process::{self, Exit, Failure, OrExit};
 use focusd_node::{
@@ -34,6 +35,8 @@ struct Totals {
     infer_ms: f64,
     /// Slices the last stack needed preprocessed (the others were in the tensor already).
     slices_preprocessed: usize,
+    /// Slices preprocessed ahead of their stack, from the slice service.
+    slices_ahead: u64,
     /// Stack sent → depth published, the last stack.
     latency_ms: f64,
     truth: TruthScores,
@@ -52,6 +55,13 @@ fn warn_limited(limiter: &mut RateLimiter, seq: u64, e: &dyn std::fmt::Display) 
 
 struct Consumer<'a> {
     cfg: &'a Config,
+    node: &'a IpcNode,
+    /// The daemon's slices as they are captured (sweep mode): preprocessed into their slot
+    /// while the sweep goes on, so the stack finds them done.
+    slices: StackSubscriber,
+    /// Per tensor slot: the focus value the last stack had there (a slice's slot is the one
+    /// of its focus value).
+    slot_controls: Vec<i32>,
     model: Model,
     publisher: DepthPublisher,
     pre: Option<Preprocess>,
@@ -187,13 +197,59 @@ impl Consumer<'_> {
             &mut self.tensor,
         );
         self.tensor_frames = frames;
+        self.slot_controls = controls[sel.clone()].to_vec();
         self.distances.clear();
         self.distances.extend(distances_input(&distances[sel]));
         Ok(Some(monotonic_nanos()))
     }
+
+    /// Preprocesses every slice waiting on the slice service into the slot of its focus
+    /// value, unless that slot already holds the frame; a slice that fits no slot (another
+    /// size, another sweep, no stack seen yet) is left for its stack.
+    fn take_slices(&mut self) -> Result<(), Failure> {
+        loop {
+            let slice = match self.slices.poll(self.node) {
+                Ok(Some(s)) => s,
+                Ok(None) => return Ok(()),
+                Err(e) => return Err(Failure::new(Exit::Runtime, e)),
+            };
+            let view = slice.view();
+            let Some(pre) = self.pre.as_ref() else {
+                continue;
+            };
+            let h = view.header();
+            let packed =
+                view.slice_format() == SliceFormat::Rgb24 && h.row_stride_bytes == h.width * 3;
+            let Some(meta) = view.slice_meta().first() else {
+                continue;
+            };
+            if !packed || pre.stack_size() != (h.width, h.height) {
+                continue;
+            }
+            let Some(slot) = self
+                .slot_controls
+                .iter()
+                .position(|&c| c == meta.focus_requested)
+            else {
+                continue;
+            };
+            let frame = (meta.camera_sequence, meta.timestamp_nanos);
+            if self.tensor_frames.get(slot) == Some(&frame) {
+                continue;
+            }
+            if pre.fill_slot(view.slices_bytes(), slot, &mut self.tensor) {
+                self.tensor_frames[slot] = frame;
+                self.totals.slices_ahead += 1;
+            }
+        }
+    }
 }
 
 impl StackConsumer for Consumer<'_> {
+    fn idle(&mut self) -> Result<(), Failure> {
+        self.take_slices()
+    }
+
     fn process(&mut self, stack: &ReceivedStack) -> Result<(), Failure> {
         let view = stack.view();
         let h = *view.header();
@@ -294,6 +350,8 @@ impl StackConsumer for Consumer<'_> {
             ("geometry_changes", t.geometry_changes as f64),
             ("preprocess_ms", t.preprocess_ms),
             ("slices_preprocessed", t.slices_preprocessed as f64),
+            ("slices_ahead", t.slices_ahead as f64),
+            ("slices_missed", self.slices.counters().missed as f64),
             ("infer_ms", t.infer_ms),
             ("latency_ms", t.latency_ms),
         ]);
@@ -331,9 +389,14 @@ pub fn run(cfg: &Config, model: Model) -> Result<(), Failure> {
         service = %names.depth(METHOD).unwrap_or_default(),
         "services created; waiting for stacks"
     );
-    let mut sub = StackSubscriber::new(names, cfg.publish.subscriber_buffer);
+    let slices = StackSubscriber::slices(&names, cfg.publish.subscriber_buffer);
+    let mut sub =
+        StackSubscriber::new(&names, cfg.publish.subscriber_buffer).waking_on_slices(&names);
     let mut consumer = Consumer {
         cfg,
+        node: &node,
+        slices,
+        slot_controls: Vec::new(),
         model,
         publisher,
         pre: None,

@@ -112,19 +112,7 @@ impl Preprocess {
         let len = selected.len() * 3 * plane;
         let every = tensor.len() != len;
         tensor.resize(len, 0.0);
-        let one = |i: usize, dst: &mut [f32]| {
-            resize_rgb_each(
-                &slices[i * per..(i + 1) * per],
-                self.width,
-                self.crop,
-                self.input,
-                |at, px| {
-                    for (c, &v) in px.iter().enumerate() {
-                        dst[c * plane + at] = f32::from(v) / 255.0;
-                    }
-                },
-            );
-        };
+        let one = |i: usize, dst: &mut [f32]| self.fill_one(&slices[i * per..(i + 1) * per], dst);
         let mut jobs: Vec<(usize, &mut [f32])> = selected
             .zip(tensor.chunks_exact_mut(3 * plane))
             .zip(refill)
@@ -150,6 +138,32 @@ impl Preprocess {
             }
         });
         filled
+    }
+
+    /// Fills tensor slot `slot` of a tensor [`Preprocess::refill`] sized with one packed
+    /// RGB24 `slice` of the stack size, as `refill` would from the stack holding it (a slice
+    /// that arrived ahead of its stack). Returns false, filling nothing, when the tensor has
+    /// no such slot or the slice is not one slice of the stack size.
+    pub fn fill_slot(&self, slice: &[u8], slot: usize, tensor: &mut [f32]) -> bool {
+        let per = self.width as usize * self.height as usize * 3;
+        let len = 3 * self.input.0 as usize * self.input.1 as usize;
+        match tensor.chunks_exact_mut(len).nth(slot) {
+            Some(dst) if slice.len() == per => {
+                self.fill_one(slice, dst);
+                true
+            }
+            _ => false,
+        }
+    }
+
+    /// One slice into one slot (`[3][h][w]`).
+    fn fill_one(&self, slice: &[u8], dst: &mut [f32]) {
+        let plane = self.input.0 as usize * self.input.1 as usize;
+        resize_rgb_each(slice, self.width, self.crop, self.input, |at, px| {
+            for (c, &v) in px.iter().enumerate() {
+                dst[c * plane + at] = f32::from(v) / 255.0;
+            }
+        });
     }
 
     /// The intrinsics of the output grid: the camera's, moved to the crop and scaled to the
@@ -265,6 +279,16 @@ mod tests {
         let mut fresh = Vec::new();
         assert_eq!(p.refill(&swapped, 0..2, &[false, false], 2, &mut fresh), 2);
         assert_eq!(fresh[..12], vec![1.0; 12][..]);
+        // One slice that came ahead of its stack, into its slot: what the stack would give.
+        let per = (w * h * 3) as usize;
+        let mut ahead = t.clone();
+        assert!(p.fill_slot(&slices[..per], 1, &mut ahead));
+        assert_eq!(ahead[12..], fresh[12..], "slot 1 from slice 0 alone");
+        assert_eq!(ahead[..12], t[..12], "slot 0 untouched");
+        // No such slot, or not one slice of the stack size: nothing written.
+        assert!(!p.fill_slot(&slices[..per], 2, &mut ahead));
+        assert!(!p.fill_slot(&slices[..per - 3], 0, &mut ahead));
+        assert_eq!(ahead[..12], t[..12]);
     }
 
     #[test]

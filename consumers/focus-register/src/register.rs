@@ -463,7 +463,7 @@ pub fn run(cfg: &Config) -> Result<(), Failure> {
     let names = ServiceNames::new(&cfg.publish.prefix).or_exit(Exit::Config)?;
     let node = process::node("focus-register", cfg)?;
     let stats = StatsPublisher::new(&node, &names, "focus-register").or_exit(Exit::Ipc)?;
-    let mut sub = StackSubscriber::new(names.clone(), cfg.publish.subscriber_buffer);
+    let mut sub = StackSubscriber::new(&names, cfg.publish.subscriber_buffer);
     let mut consumer = Consumer {
         cfg,
         node: &node,

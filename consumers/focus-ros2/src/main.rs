@@ -374,7 +374,7 @@ impl SliceImages {
             Some(dds.publisher(&r.image_camera_info_topic, &qos)?)
         };
         Ok(Some(Self {
-            sub: StackSubscriber::new(names.clone(), cfg.publish.subscriber_buffer),
+            sub: StackSubscriber::new(names, cfg.publish.subscriber_buffer),
             image: dds.publisher(&r.image_topic, &qos)?,
             info,
             frame_id: r.optical_frame_id.clone(),

@@ -19,6 +19,15 @@ pub trait StackConsumer {
     /// The figures to publish, the subscriber's counters among them.
     fn stats(&self, sub: &StackSubscriber) -> Vec<(&'static str, f64)>;
 
+    /// Called when the wait ended without a stack (a slice arrived, or a second passed with
+    /// nothing); `Err` ends the process.
+    ///
+    /// # Errors
+    /// A failure retrying cannot fix.
+    fn idle(&mut self) -> Result<(), Failure> {
+        Ok(())
+    }
+
     /// Whether only the newest waiting stack matters
     /// ([`StackSubscriber::next_latest`]: older ones are skipped and counted); otherwise
     /// every buffered stack is processed in order.
@@ -53,7 +62,11 @@ pub fn consume(
                     break Err(f);
                 }
             }
-            Ok(Next::Idle) => {}
+            Ok(Next::Idle) => {
+                if let Err(f) = consumer.idle() {
+                    break Err(f);
+                }
+            }
             Err(ConsumerError::Terminated) => break Ok(()),
             Err(e) => break Err(Failure::new(Exit::Runtime, e)),
         }

@@ -1,6 +1,6 @@
 //! Stack subscription: event wait, validation, gap counting, survival of daemon restarts.
 
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use focusd_shm_schema::{ServiceNames, StackHeader, StackView, FLAG_CHECKSUM};
 use iceoryx2::port::listener::Listener;
@@ -167,7 +167,10 @@ type StackPorts = (Subscriber<Ipc, [u8], StackHeader>, Listener<Ipc>);
 /// publisher restart.
 #[derive(Debug)]
 pub struct StackSubscriber {
-    names: ServiceNames,
+    /// The stack service (or the slice service).
+    service: String,
+    /// The event it waits on.
+    ready: String,
     buffer: usize,
     port: Option<StackPorts>,
     not_connected: Option<String>,
@@ -178,6 +181,8 @@ pub struct StackSubscriber {
     connect_log: RateLimiter,
     /// Stacks the service lets this subscriber hold at once.
     max_borrowed: usize,
+    /// When [`StackSubscriber::poll`] last tried to connect.
+    last_attempt: Option<Instant>,
 }
 
 /// What [`StackSubscriber::next`] produced.
@@ -192,9 +197,32 @@ pub enum Next {
 impl StackSubscriber {
     /// A subscriber on `names`' stack service with a queue of `buffer` stacks.
     #[must_use]
-    pub fn new(names: ServiceNames, buffer: usize) -> Self {
+    pub fn new(names: &ServiceNames, buffer: usize) -> Self {
+        Self::on(names.stack(), names.stack_ready(), buffer)
+    }
+
+    /// A subscriber on `names`' slice service (each slice of a sweep as it is captured, a
+    /// one-slice stack message; see `focusd_shm_schema`), read with
+    /// [`StackSubscriber::poll`] beside a stack subscriber made
+    /// [`StackSubscriber::waking_on_slices`].
+    #[must_use]
+    pub fn slices(names: &ServiceNames, buffer: usize) -> Self {
+        Self::on(names.slice(), names.slice_ready(), buffer)
+    }
+
+    /// Waits on `{prefix}/slice/ready` instead of `{prefix}/stack/ready`: the daemon notifies
+    /// it after every stack and every slice, so [`StackSubscriber::next`] also returns
+    /// ([`Next::Idle`]) when a slice arrived.
+    #[must_use]
+    pub fn waking_on_slices(mut self, names: &ServiceNames) -> Self {
+        self.ready = names.slice_ready();
+        self
+    }
+
+    fn on(service: String, ready: String, buffer: usize) -> Self {
         Self {
-            names,
+            service,
+            ready,
             buffer: buffer.max(1),
             port: None,
             not_connected: None,
@@ -204,6 +232,7 @@ impl StackSubscriber {
             malformed_log: RateLimiter::new(Duration::from_secs(5)),
             connect_log: RateLimiter::new(Duration::from_secs(10)),
             max_borrowed: 1,
+            last_attempt: None,
         }
     }
 
@@ -228,7 +257,7 @@ impl StackSubscriber {
 
     fn connect(&mut self, node: &Node<Ipc>) -> Result<(), OpenError> {
         use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError as E;
-        let stack = self.names.stack();
+        let stack = self.service.clone();
         // iceoryx2 writes a connection segment into /dev/shm while connecting; on a full one
         // that write would be a SIGBUS. Wait for room instead (and say so).
         if let Some(free) = crate::ipc::shm_free_bytes() {
@@ -272,7 +301,7 @@ impl StackSubscriber {
                 detail: detail(e),
                 hint: "; it admits no more subscribers (publish.max-subscribers of the daemon): stop one of its readers or raise the key",
             })?;
-        let ready = self.names.stack_ready();
+        let ready = self.ready.clone();
         let listener = node
             .service_builder(&service_name(&ready)?)
             .event()
@@ -335,6 +364,30 @@ impl StackSubscriber {
         Ok(self.try_receive()?.map_or(Next::Idle, Next::Stack))
     }
 
+    /// The next valid message already waiting, without blocking; while not connected it
+    /// tries to connect at most once a second, quietly (a daemon in rolling mode or with
+    /// `publish.slices = false` has no slice service, and nothing is wrong).
+    ///
+    /// # Errors
+    /// When the subscription fails.
+    pub fn poll(&mut self, node: &Node<Ipc>) -> Result<Option<ReceivedStack>, ConsumerError> {
+        if self.port.is_none() {
+            if self
+                .last_attempt
+                .is_some_and(|t| t.elapsed() < Duration::from_secs(1))
+            {
+                return Ok(None);
+            }
+            self.last_attempt = Some(Instant::now());
+            if let Err(e) = self.connect(node) {
+                self.not_connected = Some(e.to_string());
+                return Ok(None);
+            }
+            self.not_connected = None;
+        }
+        self.try_receive()
+    }
+
     /// [`StackSubscriber::next`], then the newest of the stacks already waiting behind it:
     /// latest wins. Each one passed over is counted in
     /// [`SubscriberCounters::superseded`]. A consumer slower than the daemon thus always
@@ -372,7 +425,7 @@ impl StackSubscriber {
                 Ok(None) => return Ok(None),
                 Err(e) => {
                     return Err(ConsumerError::Ipc {
-                        service: self.names.stack(),
+                        service: self.service.clone(),
                         detail: detail(e),
                     })
                 }

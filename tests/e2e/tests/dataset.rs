@@ -460,7 +460,7 @@ fn raw_stacks_travel_with_their_samples_byte_for_byte() {
     let (mut daemon, mut reg) = pipeline(&env, &cfg);
     let ds = env.dir.join("ds");
     let (node, _) = create_node("e2e-dataset-raw", &env.config()).unwrap();
-    let mut stacks = focusd_node::StackSubscriber::new(ServiceNames::new(&env.prefix).unwrap(), 4);
+    let mut stacks = focusd_node::StackSubscriber::new(&ServiceNames::new(&env.prefix).unwrap(), 4);
     let mut writer = spawn_writer(&env, "focus-dataset", &cfg, &ds.display().to_string(), &[]);
     writer.wait_for_log("writing samples", Duration::from_mins(1));
     let published = receive_stacks(&node, &mut stacks, 12);

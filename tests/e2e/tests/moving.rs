@@ -92,7 +92,7 @@ fn an_approaching_box_reaches_the_stacks_frame_by_frame_and_focus_dff_measures_o
 /// `count` stacks' exact depth at pixel `at`, each with the stack's newest camera frame.
 fn truth_by_newest_frame(env: &TestEnv, at: usize, count: usize) -> Vec<(u64, f32)> {
     let (node, _) = create_node("e2e-moving", &env.config()).unwrap();
-    let mut sub = StackSubscriber::new(ServiceNames::new(&env.prefix).unwrap(), 4);
+    let mut sub = StackSubscriber::new(&ServiceNames::new(&env.prefix).unwrap(), 4);
     let mut out: Vec<(u64, f32)> = Vec::new();
     let deadline = Instant::now() + Duration::from_mins(1);
     while out.len() < count {

@@ -64,7 +64,7 @@ fn take<F: FnMut(&ReceivedStack)>(
 fn subscriber(env: &TestEnv, tag: &str) -> (IpcNode, StackSubscriber) {
     let cfg = env.config();
     let (node, _) = create_node(tag, &cfg).unwrap();
-    let sub = StackSubscriber::new(ServiceNames::new(&env.prefix).unwrap(), 4);
+    let sub = StackSubscriber::new(&ServiceNames::new(&env.prefix).unwrap(), 4);
     (node, sub)
 }
 
@@ -349,6 +349,71 @@ fn sigterm_exits_cleanly_and_removes_the_shared_memory() {
     let left = segments_of(&ports);
     assert!(left.is_empty(), "left behind: {left:?}");
     assert!(d.log_text().contains("focusd stopped"));
+}
+
+/// Sweep mode: each slice goes out on `{prefix}/slice` as it is captured, a one-slice message
+/// with the stack's camera facts, and is the very frame, byte for byte, its stack later holds
+/// in the slot of its focus value.
+#[test]
+fn sweep_mode_sends_each_slice_ahead_of_its_stack_as_the_stack_holds_it() {
+    use std::collections::HashMap;
+
+    let env = TestEnv::new("slices");
+    let mut d = env.spawn_daemon("focusd", &SMALL);
+    d.wait_for_log("services created", Duration::from_mins(1));
+    let names = ServiceNames::new(&env.prefix).unwrap();
+    let (node, _) = create_node("e2e-slices", &env.config()).unwrap();
+    let mut stacks = StackSubscriber::new(&names, 4).waking_on_slices(&names);
+    let mut slices = StackSubscriber::slices(&names, 4);
+    // Slices by their frame: (focus value, pixels).
+    let mut ahead: HashMap<(u64, u64), (i32, Vec<u8>)> = HashMap::new();
+    let (mut matched, mut stacks_seen) = (0, 0);
+    let deadline = Instant::now() + Duration::from_mins(1);
+    while matched < 3 {
+        assert!(
+            Instant::now() < deadline,
+            "{matched} of {stacks_seen} stacks found every slot among the slices sent ahead"
+        );
+        let next = stacks.next(&node, Duration::from_millis(200)).unwrap();
+        // The stack's last slice was sent just before it: take every slice first.
+        while let Some(m) = slices.poll(&node).unwrap() {
+            let v = m.view();
+            let h = v.header();
+            assert_eq!(v.len(), 1, "one slice a message");
+            assert_ne!(h.flags & FLAG_LENS, 0, "the camera facts travel with it");
+            assert_eq!(h.flags & (FLAG_GROUND_TRUTH | FLAG_DEPTH), 0);
+            let meta = v.slice_meta()[0];
+            assert!(h.sweep_start_nanos <= meta.timestamp_nanos);
+            ahead.insert(
+                (meta.camera_sequence, meta.timestamp_nanos),
+                (meta.focus_requested, v.slices_bytes().to_vec()),
+            );
+        }
+        if let Next::Stack(s) = next {
+            stacks_seen += 1;
+            let v = s.view();
+            let all = v.slice_meta().iter().enumerate().all(|(i, m)| {
+                ahead
+                    .get(&(m.camera_sequence, m.timestamp_nanos))
+                    .is_some_and(|(control, pixels)| {
+                        assert_eq!(*control, m.focus_requested, "slot {i}'s focus value");
+                        assert_eq!(pixels.as_slice(), v.slice(i).unwrap(), "slot {i}'s pixels");
+                        true
+                    })
+            });
+            if all && s.missed_before == 0 {
+                matched += 1;
+            }
+        }
+    }
+    std::thread::sleep(Duration::from_millis(2500));
+    let stats = env.stats("focusd");
+    d.terminate_cleanly(Duration::from_secs(10));
+    assert!(
+        stats["slices_published"].as_f64().unwrap() >= 4.0 * 3.0
+            && stats["slices_dropped"].as_f64() == Some(0.0),
+        "{stats}"
+    );
 }
 
 #[test]

@@ -750,6 +750,40 @@ struct SeenStack {
 #[test]
 fn live_focus_infer_on_rolling_stacks_preprocesses_the_new_slice_and_infers_as_on_the_whole_stack()
 {
+    let Some(stats) = live_focus_infer_as_on_the_whole_stack("rolling") else {
+        return;
+    };
+    let preprocessed = stats["slices_preprocessed"].as_f64().unwrap();
+    assert!(
+        (1.0..=3.0).contains(&preprocessed),
+        "one new slice per rolling stack (two or three when it fell behind): {stats}"
+    );
+}
+
+/// Sweep stacks: the daemon sends each slice ahead of its stack, focus-infer preprocesses it
+/// into its slot during the sweep, and the stack then finds (nearly) every slot done; every
+/// map still equals the model run here on the whole stack preprocessed afresh, so a slice
+/// taken ahead is the stack's own frame in the stack's own slot.
+#[test]
+fn live_focus_infer_on_sweep_stacks_preprocesses_slices_ahead_and_infers_as_on_the_whole_stack() {
+    let Some(stats) = live_focus_infer_as_on_the_whole_stack("sweep") else {
+        return;
+    };
+    let ahead = stats["slices_ahead"].as_f64().unwrap();
+    let preprocessed = stats["slices_preprocessed"].as_f64().unwrap();
+    let processed = stats["stacks_processed"].as_f64().unwrap();
+    // 8 slices a stack; a slice still queued when its stack arrives is taken from the stack.
+    assert!(
+        ahead >= 4.0 * processed && preprocessed <= 4.0,
+        "slices preprocessed ahead of their stacks: {stats}"
+    );
+}
+
+/// Runs the daemon (simulator, 160×120, 8 slices, `mode`) and the live focus-infer, checks
+/// that each of 6 published maps equals the committed model run in this process on the whole
+/// stack preprocessed afresh, and returns focus-infer's last statistics (`None` without the
+/// training environment).
+fn live_focus_infer_as_on_the_whole_stack(mode: &str) -> Option<serde_json::Value> {
     use std::collections::{HashMap, VecDeque};
     use std::time::{Duration, Instant};
 
@@ -758,18 +792,16 @@ fn live_focus_infer_on_rolling_stacks_preprocesses_the_new_slice_and_infers_as_o
     use focusd_node::{DepthSubscriber, Next, StackSubscriber};
     use focusd_shm_schema::{DepthView, ServiceNames};
 
-    let Some(python) = training_python() else {
-        return;
-    };
+    let python = training_python()?;
     let library = onnxruntime_library(&python);
     let model_path = repo_root().join("training/models/focus-volume.onnx");
-    let env = TestEnv::new("rolling-infer");
+    let env = TestEnv::new(&format!("{mode}-infer"));
     let cfg = env.dir.join("infer.toml");
     std::fs::write(
         &cfg,
         format!(
             "[infer]\nmodel = {:?}\nonnxruntime = {:?}\n[publish]\nstats-interval-ms = 200\n\
-             subscriber-buffer = 4\n[sweep]\nmode = \"rolling\"\n",
+             subscriber-buffer = 4\n[sweep]\nmode = \"{mode}\"\n",
             model_path.display().to_string(),
             library.display().to_string()
         ),
@@ -790,9 +822,9 @@ fn live_focus_infer_on_rolling_stacks_preprocesses_the_new_slice_and_infers_as_o
     );
     infer.wait_for_log("services created", Duration::from_secs(30));
     let names = ServiceNames::new(&env.prefix).unwrap();
-    let (node, _) = create_node("rolling-infer-test", &env.config()).unwrap();
+    let (node, _) = create_node(&format!("{mode}-infer-test"), &env.config()).unwrap();
     let depth_sub = DepthSubscriber::open(&node, &names, "onnx").unwrap();
-    let mut stacks = StackSubscriber::new(names, 4);
+    let mut stacks = StackSubscriber::new(&names, 4);
     // The last stacks seen and the maps, by their stack's sequence.
     let mut seen: VecDeque<SeenStack> = VecDeque::new();
     let mut maps: HashMap<u64, Vec<f32>> = HashMap::new();
@@ -834,12 +866,8 @@ fn live_focus_infer_on_rolling_stacks_preprocesses_the_new_slice_and_infers_as_o
     let stats = env.stats("focus-infer");
     infer.terminate_cleanly(Duration::from_secs(20));
     daemon.terminate_cleanly(Duration::from_secs(20));
-    let preprocessed = stats["slices_preprocessed"].as_f64().unwrap();
-    assert!(
-        (1.0..=3.0).contains(&preprocessed),
-        "one new slice per rolling stack (two or three when it fell behind): {stats}"
-    );
     infer_here_as_live(&library, &model_path, (160, 120), &pairs);
+    Some(stats)
 }
 
 /// Runs the model in this process on each stack, preprocessed afresh, and compares with the
@@ -853,7 +881,9 @@ fn infer_here_as_live(
     use focus_infer::preprocess::{distances_input, Preprocess};
     use focus_infer::runtime::Runtime;
 
-    let runtime = Runtime::load(Some(library)).unwrap();
+    // ONNX Runtime is loaded once per process: the tests that call this run side by side.
+    static RUNTIME: std::sync::OnceLock<Runtime> = std::sync::OnceLock::new();
+    let runtime = RUNTIME.get_or_init(|| Runtime::load(Some(library)).unwrap());
     let mut model = runtime.open(model_path, 1).unwrap();
     let pre = Preprocess::for_model(width, height, &model.facts);
     let mut tensor = Vec::new();

@@ -74,7 +74,7 @@ pub fn run(base: &Config, config_path: Option<&Path>, args: &DemoArgs) -> Result
 
     let node = process::node(&format!("focusctl-demo-{}", std::process::id()), &cfg)?;
     let names = ServiceNames::new(&prefix).or_exit(Exit::Config)?;
-    let mut stacks = StackSubscriber::new(names.clone(), 2);
+    let mut stacks = StackSubscriber::new(&names, 2);
     let mut depth_sub: Option<DepthSubscriber> = None;
     let start = Instant::now();
     let mut last_print = Instant::now();

@@ -25,7 +25,7 @@ pub fn camera_info(
     let timeout = crate::seconds("--timeout", timeout_s)?;
     let node = process::node(&format!("focusctl-{}", std::process::id()), cfg)?;
     let names = ServiceNames::new(&cfg.publish.prefix).or_exit(Exit::Config)?;
-    let mut sub = StackSubscriber::new(names, 1);
+    let mut sub = StackSubscriber::new(&names, 1);
     let deadline = Instant::now() + timeout;
     while Instant::now() < deadline {
         if let Next::Stack(s) = sub
@@ -82,7 +82,7 @@ pub fn run(cfg: &Config, out: &Path, timeout_s: f64) -> Result<(), Failure> {
         .or_exit(Exit::Config)?;
     let node = process::node(&format!("focusctl-{}", std::process::id()), cfg)?;
     let names = ServiceNames::new(&cfg.publish.prefix).or_exit(Exit::Config)?;
-    let mut sub = StackSubscriber::new(names, 1);
+    let mut sub = StackSubscriber::new(&names, 1);
     let deadline = Instant::now() + timeout;
     while Instant::now() < deadline {
         if let Next::Stack(s) = sub

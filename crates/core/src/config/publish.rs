@@ -24,6 +24,11 @@ pub struct PublishConfig {
     pub subscriber_borrowed: usize,
     /// Compute a CRC-32 of every payload into the header (costs ~10 ms per 48 MB stack).
     pub checksum: bool,
+    /// Sweep mode: also publish every kept slice on `{prefix}/slice` as it is captured, so a
+    /// consumer can work on a sweep's slices before its stack is complete (`focus-infer`
+    /// preprocesses them). The service holds the same number of chunks as the stack
+    /// service, each of one slice. Rolling mode publishes a stack per slice and ignores it.
+    pub slices: bool,
     /// Statistics period, milliseconds.
     pub stats_interval_ms: u64,
 }
@@ -37,6 +42,7 @@ impl Default for PublishConfig {
             subscriber_buffer: 2,
             subscriber_borrowed: 2,
             checksum: false,
+            slices: true,
             stats_interval_ms: 2000,
         }
     }

@@ -49,7 +49,7 @@ fn node(prefix: &str) -> (IpcNode, ServiceNames, Config) {
 fn hold(prefix: &str, subscribers: usize, seconds: f64) {
     let (node, names, _) = node(prefix);
     let mut subs: Vec<(StackSubscriber, VecDeque<focusd_node::ReceivedStack>)> = (0..subscribers)
-        .map(|_| (StackSubscriber::new(names.clone(), 2), VecDeque::new()))
+        .map(|_| (StackSubscriber::new(&names, 2), VecDeque::new()))
         .collect();
     // Ready once every subscriber is connected (or after 10 s, when the service never came).
     let connecting = Instant::now() + Duration::from_secs(10);
