@@ -9,9 +9,13 @@
 //!    see the same machine; the outputs compared.
 //! 3. **End to end**: the release `focusd` (simulator, 640×480, 16 slices) and `focus-infer`
 //!    as separate processes; per depth map the stages from its header — stack sent → received →
-//!    preprocessed → inferred → published — median and p99 over 40 maps; once with sweep-mode
-//!    stacks (every slice new), once with rolling stacks (one new slice a stack, the others
-//!    already in focus-infer's input tensor).
+//!    preprocessed → inferred → published — and what each map took beyond its inference,
+//!    median and p99 over 40 maps; with sweep-mode stacks (every slice new, each sent ahead
+//!    on `{prefix}/slice` as it is captured) and with rolling stacks (one new slice a stack,
+//!    the others already in focus-infer's input tensor). Each twice: the simulated daemon at
+//!    nice 10, then at focus-infer's priority. Its rendering of every frame (a camera's work,
+//!    done in the camera) shares this machine's cores with the consumer: at equal priority a
+//!    woken focus-infer can wait for the scheduler to hand it a core the simulator holds.
 //!
 //! Run: `cargo build --release --bins && ORT_DYLIB_PATH=… FOCUSD_TRAINING_PYTHON=… cargo
 //! bench -p focus-infer --bench inference`.
@@ -178,7 +182,10 @@ fn inference(model: &mut Model, python: &Path, threads: usize, tensor: &[f32]) -
     clippy::too_many_lines,
     reason = "start, measure, stop, print: one linear script"
 )]
-fn end_to_end(threads: usize, mode: &str) -> Result<()> {
+/// One end-to-end run on `mode` stacks; `daemon_nice`: the simulated daemon's niceness (its
+/// rendering stands in for a camera's hardware, and on two cores it otherwise holds the core a
+/// woken consumer needs).
+fn end_to_end(threads: usize, mode: &str, daemon_nice: u8) -> Result<()> {
     use focusd_core::config::Config;
     use focusd_node::ipc::create_node;
     use focusd_node::DepthSubscriber;
@@ -207,9 +214,10 @@ fn end_to_end(threads: usize, mode: &str) -> Result<()> {
                 .to_string()
         ),
     )?;
-    let spawn = |bin: &str, args: &[&str]| {
-        Command::new(release.join(bin))
-            .args(args)
+    let spawn = |bin: &str, nice: u8, args: &[&str]| {
+        let mut c = Command::new("nice");
+        c.args(["-n", &nice.to_string()]).arg(release.join(bin));
+        c.args(args)
             .env("FOCUSD_IPC_ROOT", &root)
             .env("RUST_LOG", "warn")
             .stdin(Stdio::null())
@@ -219,12 +227,17 @@ fn end_to_end(threads: usize, mode: &str) -> Result<()> {
     let cfg_arg = cfg_file.display().to_string();
     let mut daemon = spawn(
         "focusd",
+        daemon_nice,
         &[
             "run", "--config", &cfg_arg, "--prefix", &prefix, "--camera", "sim", "--seed", "8",
             "--slices", "16",
         ],
     )?;
-    let mut infer = spawn("focus-infer", &["--config", &cfg_arg, "--prefix", &prefix])?;
+    let mut infer = spawn(
+        "focus-infer",
+        0,
+        &["--config", &cfg_arg, "--prefix", &prefix],
+    )?;
     let mut cfg = Config::default();
     cfg.publish.ipc_root.clone_from(&root);
     cfg.publish.prefix.clone_from(&prefix);
@@ -240,7 +253,7 @@ fn end_to_end(threads: usize, mode: &str) -> Result<()> {
         }
         std::thread::sleep(Duration::from_millis(100));
     };
-    let mut stages: [Vec<f64>; 5] = Default::default();
+    let mut stages: [Vec<f64>; 6] = Default::default();
     let deadline = Instant::now() + Duration::from_mins(3);
     let mut seen = 0;
     while seen < MAPS + 3 && Instant::now() < deadline {
@@ -258,6 +271,9 @@ fn end_to_end(threads: usize, mode: &str) -> Result<()> {
         stages[2].push(ms(h.preprocessed_nanos, h.computed_nanos));
         stages[3].push(ms(h.computed_nanos, h.published_nanos));
         stages[4].push(ms(h.stack_sent_nanos, h.published_nanos));
+        stages[5].push(
+            ms(h.stack_sent_nanos, h.published_nanos) - ms(h.preprocessed_nanos, h.computed_nanos),
+        );
     }
     drop(sub);
     drop(node);
@@ -276,8 +292,8 @@ fn end_to_end(threads: usize, mode: &str) -> Result<()> {
     );
     println!();
     println!(
-        "| end to end, {mode} stacks, {} maps, 640×480 × 16 slices, {threads} thread(s) | median \
-         ms | p99 ms |",
+        "| end to end, {mode} stacks, {} maps, 640×480 × 16 slices, {threads} thread(s), \
+         simulator at nice {daemon_nice} | median ms | p99 ms |",
         stages[4].len()
     );
     println!("| --- | --- | --- |");
@@ -287,6 +303,7 @@ fn end_to_end(threads: usize, mode: &str) -> Result<()> {
         "preprocessed → inferred (inference)",
         "inferred → published",
         "stack sent → depth published",
+        "beyond inference, per map (e2e − its inference)",
     ];
     let mut q = Vec::new();
     for (name, v) in names.iter().zip(stages.iter_mut()) {
@@ -295,7 +312,7 @@ fn end_to_end(threads: usize, mode: &str) -> Result<()> {
         println!("| {name} | {m:.2} | {p:.2} |");
     }
     println!(
-        "| e2e − inference | {:.2} | {:.2} |   goal ≤ 2 ms",
+        "| e2e − inference (each quantile of one minus the other's) | {:.2} | {:.2} |   goal ≤ 2 ms",
         q[4].0 - q[2].0,
         q[4].1 - q[2].1
     );
@@ -331,8 +348,10 @@ fn main() -> ExitCode {
         println!();
         inference(&mut model, Path::new(&python), threads, &tensor)?;
         drop(model);
-        end_to_end(threads, "sweep")?;
-        end_to_end(threads, "rolling")
+        end_to_end(threads, "sweep", 10)?;
+        end_to_end(threads, "rolling", 10)?;
+        end_to_end(threads, "sweep", 0)?;
+        end_to_end(threads, "rolling", 0)
     };
     match run() {
         Ok(()) => ExitCode::SUCCESS,
