@@ -28,6 +28,16 @@ pub fn sibling(name: &str) -> Option<PathBuf> {
 }
 
 pub fn spawn(name: &str, args: &[String], log: &Path) -> Result<ChildGuard> {
+    spawn_with_env(name, args, &[], log)
+}
+
+/// [`spawn`] with `env` added to its environment.
+pub fn spawn_with_env(
+    name: &str,
+    args: &[String],
+    env: &[(&str, &Path)],
+    log: &Path,
+) -> Result<ChildGuard> {
     let bin = sibling(name).with_context(|| {
         format!("{name} is not installed beside focusctl; build it first (cargo build --release)")
     })?;
@@ -43,6 +53,7 @@ pub fn spawn(name: &str, args: &[String], log: &Path) -> Result<ChildGuard> {
     .with_context(|| format!("cannot create log {}", log.display()))?;
     let child = Command::new(&bin)
         .args(args)
+        .envs(env.iter().copied())
         .stdin(Stdio::null())
         .stdout(log_file.try_clone()?)
         .stderr(log_file)

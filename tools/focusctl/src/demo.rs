@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 
-use crate::children::{sibling, spawn};
+use crate::children::{sibling, spawn, spawn_with_env};
 use focusd_core::config::{Config, LensPreset};
 use focusd_core::depthmap::score;
 use focusd_node::process::{self, Exit, Failure, OrExit};
@@ -189,6 +189,31 @@ pub fn run(base: &Config, config_path: Option<&Path>, args: &DemoArgs) -> Result
     Ok(())
 }
 
+/// The ONNX Runtime library of the newest training venv `bash .ci/setup training` made (in
+/// `$FOCUSD_VENV_CACHE`, default `/var/cache/focusd/venvs`), if any.
+fn training_venv_library() -> Option<PathBuf> {
+    let cache = std::env::var_os("FOCUSD_VENV_CACHE")
+        .map_or_else(|| PathBuf::from("/var/cache/focusd/venvs"), PathBuf::from);
+    let dirs = |p: &Path| -> Vec<PathBuf> {
+        std::fs::read_dir(p)
+            .map(|d| d.flatten().map(|e| e.path()).collect())
+            .unwrap_or_default()
+    };
+    let named = |p: &Path, prefix: &str| {
+        p.file_name()
+            .and_then(|n| n.to_str())
+            .is_some_and(|n| n.starts_with(prefix))
+    };
+    dirs(&cache)
+        .into_iter()
+        .filter(|v| named(v, "training-"))
+        .flat_map(|v| dirs(&v.join("lib")))
+        .filter(|p| named(p, "python3"))
+        .map(|p| p.join("site-packages/onnxruntime/capi/libonnxruntime.so.1.31.1"))
+        .filter(|l| l.is_file())
+        .max_by_key(|l| std::fs::metadata(l).and_then(|m| m.modified()).ok())
+}
+
 /// `focus-infer` beside `focus-dff`: started when it is built and its model is found; its
 /// error and latency come from its own statistics (it scores each map against the stacks'
 /// ground truth where the depth sensor it learnt from sees), its picture from its depth
@@ -223,7 +248,21 @@ impl Infer {
         if !cfg.infer.model.exists() && checkout.exists() {
             args.extend(["--model".to_owned(), checkout.display().to_string()]);
         }
-        me.child = Some(spawn("focus-infer", &args, &log).or_exit(Exit::Runtime)?);
+        // Where none is configured, the ONNX Runtime of the training venv, if the tests' set-up
+        // made one.
+        let library = (cfg.infer.onnxruntime.is_none()
+            && std::env::var_os("ORT_DYLIB_PATH").is_none())
+        .then(training_venv_library)
+        .flatten();
+        let mut env = Vec::new();
+        if let Some(l) = &library {
+            println!(
+                "ONNX Runtime for focus-infer: {} (the training venv's)",
+                l.display()
+            );
+            env.push(("ORT_DYLIB_PATH", l.as_path()));
+        }
+        me.child = Some(spawn_with_env("focus-infer", &args, &env, &log).or_exit(Exit::Runtime)?);
         Ok(me)
     }
 
