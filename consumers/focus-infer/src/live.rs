@@ -12,8 +12,7 @@ use focusd_core::config::Config;
 use focusd_core::depthmap::{is_valid, ObstacleScanner, INVALID_DEPTH_M};
 use focusd_core::format::SliceFormat;
 use focusd_core::sweep::in_focus_distances_m;
-use focusd_node::ipc::IpcNode;
-use focusd_node::ipc::{check_shm_room, reserve_segments};
+use focusd_node::ipc::{check_shm_room, reserve_segments, IpcNode};
 use focusd_node::process::{self, Exit, Failure, OrExit};
 use focusd_node::{
     consume, DepthPublisher, RateLimiter, ReceivedStack, StackConsumer, StackSubscriber,
@@ -352,6 +351,7 @@ impl StackConsumer for Consumer<'_> {
             ("slices_preprocessed", t.slices_preprocessed as f64),
             ("slices_ahead", t.slices_ahead as f64),
             ("slices_missed", self.slices.counters().missed as f64),
+            ("slices_malformed", self.slices.counters().malformed as f64),
             ("infer_ms", t.infer_ms),
             ("latency_ms", t.latency_ms),
         ]);
