@@ -7,7 +7,7 @@ use anyhow::{bail, Context, Result};
 use focusd_core::config::{Config, PublishConfig, SweepMode};
 use focusd_node::ipc::{check_shm_room, service_name, Ipc, NODE_SHM_BYTES};
 use focusd_shm_schema::{
-    ServiceNames, SliceMeta, StackHeader, StackLayout, StackMut, FLAG_INTRINSICS, FLAG_LENS,
+    ServiceNames, SliceMeta, StackHeader, StackLayout, FLAG_INTRINSICS, FLAG_LENS,
     PAYLOAD_ALIGNMENT,
 };
 use iceoryx2::port::notifier::Notifier;
@@ -156,8 +156,6 @@ struct SlicePublisher {
     /// The stack template's camera facts in a one-slice layout.
     template: StackHeader,
     payload_len: usize,
-    /// A payload of zeros (see [`StackPublisher`]'s).
-    zeros: Vec<u8>,
     sequence: u64,
 }
 
@@ -193,7 +191,6 @@ impl StackPublisher {
                 publisher: open_publisher(node, &names.slice(), len, p, names.prefix())?,
                 template: h,
                 payload_len: len,
-                zeros: vec![0; len],
                 sequence: 0,
             })
         } else {
@@ -224,35 +221,31 @@ impl StackPublisher {
         let Some(sp) = self.slices.as_mut() else {
             return Ok(false);
         };
+        // A one-slice payload is that slice and nothing else (`slice_layout`): loaned straight
+        // from the pixels, one copy.
+        if pixels.len() != sp.payload_len {
+            bail!(
+                "internal: a slice of {} bytes for a message of {}",
+                pixels.len(),
+                sp.payload_len
+            );
+        }
+        // The sequence counts slices offered: one that cannot be loaned or sent leaves a gap
+        // its subscribers see.
+        let sequence = sp.sequence;
+        sp.sequence += 1;
         let mut sample = sp
             .publisher
             .loan_slice_uninit(sp.payload_len)
             .map_err(|e| anyhow::anyhow!("cannot loan a slice sample: {e:?}"))?
-            .write_from_slice(&sp.zeros);
+            .write_from_slice(pixels);
         let mut header = sp.template;
-        header.sequence = sp.sequence;
+        header.sequence = sequence;
         header.sweep_start_nanos = sweep_start_nanos;
         header.sweep_end_nanos = meta.timestamp_nanos;
         header.slice_meta[0] = meta;
-        {
-            let mut one = StackMut::new(&mut header, sample.payload_mut())
-                .context("internal: the slice layout does not fit its sample")?;
-            let out = one
-                .slice_mut(0)
-                .context("internal: a slice message without its slice")?;
-            if out.len() != pixels.len() {
-                bail!(
-                    "internal: a slice of {} bytes for a message of {}",
-                    pixels.len(),
-                    out.len()
-                );
-            }
-            out.copy_from_slice(pixels);
-        }
         header.publish_nanos = focusd_core::clock::monotonic_nanos();
         *sample.user_header_mut() = header;
-        // The sequence counts slices offered: a send that fails leaves a gap subscribers see.
-        sp.sequence += 1;
         sample
             .send()
             .map_err(|e| anyhow::anyhow!("cannot send a slice: {e:?}"))?;

@@ -61,6 +61,25 @@ fn view_exposes_slices_and_depth() {
     assert_eq!(v.slice(3), None);
     assert!((v.depth_m().unwrap()[0] - 1.5).abs() < f32::EPSILON);
     assert_eq!(v.ground_truth_m().unwrap().len(), 32);
+    assert!(v.is_packed_rgb24());
+    // Padded rows, or YUYV, are not what a resize of packed RGB24 reads.
+    for (stride, format) in [(32, FOURCC_RGB24), (16, FOURCC_YUYV)] {
+        let other = StackLayout {
+            row_stride_bytes: stride,
+            pixel_format: format,
+            ..layout()
+        };
+        let mut h = StackHeader::default();
+        other.write_into(&mut h).unwrap();
+        let len = usize::try_from(other.payload_len().unwrap()).unwrap();
+        let words = vec![0u32; len.div_ceil(4)];
+        let v = StackView::new(&h, &bytemuck::cast_slice(&words)[..len]).unwrap();
+        assert!(
+            !v.is_packed_rgb24(),
+            "stride {stride}, {}",
+            fourcc_name(format)
+        );
+    }
 }
 
 #[test]

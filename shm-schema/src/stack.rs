@@ -515,6 +515,14 @@ impl<'a> StackView<'a> {
         SliceFormat::from_fourcc(self.header.pixel_format).unwrap_or_default()
     }
 
+    /// Whether the slices are packed RGB24 (`[H][W][3]`, rows without padding): what the
+    /// consumers that resize them read.
+    #[must_use]
+    pub fn is_packed_rgb24(&self) -> bool {
+        self.slice_format() == SliceFormat::Rgb24
+            && u64::from(self.header.row_stride_bytes) == 3 * u64::from(self.header.width)
+    }
+
     /// The webcam intrinsics the stack carries ([`FLAG_INTRINSICS`]), at the slices' size.
     #[must_use]
     pub fn intrinsics(&self) -> Option<Intrinsics> {

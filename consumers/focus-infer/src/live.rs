@@ -10,7 +10,6 @@ use focus_infer::runtime::Model;
 use focusd_core::clock::monotonic_nanos;
 use focusd_core::config::Config;
 use focusd_core::depthmap::{is_valid, ObstacleScanner, INVALID_DEPTH_M};
-use focusd_core::format::SliceFormat;
 use focusd_core::sweep::in_focus_distances_m;
 use focusd_node::ipc::{check_shm_room, reserve_segments, IpcNode};
 use focusd_node::process::{self, Exit, Failure, OrExit};
@@ -115,7 +114,7 @@ impl Consumer<'_> {
     fn prepare(&mut self, view: &StackView<'_>) -> Result<Option<u64>, Failure> {
         let h = view.header();
         let seq = h.sequence;
-        if view.slice_format() != SliceFormat::Rgb24 || h.row_stride_bytes != h.width * 3 {
+        if !view.is_packed_rgb24() {
             self.skip(
                 seq,
                 &format!(
@@ -217,12 +216,10 @@ impl Consumer<'_> {
                 continue;
             };
             let h = view.header();
-            let packed =
-                view.slice_format() == SliceFormat::Rgb24 && h.row_stride_bytes == h.width * 3;
             let Some(meta) = view.slice_meta().first() else {
                 continue;
             };
-            if !packed || pre.stack_size() != (h.width, h.height) {
+            if !view.is_packed_rgb24() || pre.stack_size() != (h.width, h.height) {
                 continue;
             }
             let Some(slot) = self

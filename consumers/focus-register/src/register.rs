@@ -5,7 +5,6 @@ use std::time::Duration;
 use focusd_core::clock::monotonic_nanos;
 use focusd_core::config::Config;
 use focusd_core::depthmap::is_valid;
-use focusd_core::format::SliceFormat;
 use focusd_core::geometry::Registration;
 use focusd_core::sample::{
     downsample_valid, fill_sample, registered_depth, CleanParams, CleanStats, Crop, SampleOut,
@@ -307,7 +306,7 @@ impl StackConsumer for Consumer<'_> {
                 return Ok(());
             }
         };
-        if view.slice_format() != SliceFormat::Rgb24 || h.row_stride_bytes != h.width * 3 {
+        if !view.is_packed_rgb24() {
             self.totals.skipped += 1;
             warn_limited(
                 &mut self.warn.bad_stack,
