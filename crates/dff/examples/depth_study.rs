@@ -11,8 +11,9 @@
 //!    the default plan and N = 16, with the noise estimate on and off (the default: a fixed
 //!    noise floor, the raw confidence).
 //!
-//! The last plan row of each scene fixes the modified Laplacian's tap at 2 pixels: the
-//! consumer's behaviour before `dff.step-from-sweep`.
+//! Every plan is also run with `dff.interpolation = "reciprocal"` (the rows so marked). The
+//! last plan row of each scene fixes the modified Laplacian's tap at 2 pixels: the consumer's
+//! behaviour before `dff.step-from-sweep`.
 //!
 //! `cargo run --release -p focusd-dff --example depth_study [FIRST_SEED] [SEEDS]`
 //! (default seeds 10, 11, 12: not the ones the defaults were chosen on).
@@ -27,7 +28,7 @@ use focusd_core::config::{DffConfig, LensPreset, SweepConfig, SweepPlanKind};
 use focusd_core::depthmap::{score, Score, FARTHER_THAN_BOUND};
 use focusd_core::device::Camera;
 use focusd_core::optics::LensModel;
-use focusd_dff::{DepthFromFocus, DffParams, DffStats, FocalStack};
+use focusd_dff::{DepthFromFocus, DffParams, DffStats, FocalStack, PeakInterpolation};
 use focusd_sim::{SimCamera, SimRig};
 
 struct Run {
@@ -133,11 +134,18 @@ fn row(label: &str, r: &Run) {
     );
 }
 
+/// One scene's noise comparison: per setting, the noisy run and the noise-free one.
+type NoiseRows = (LensPreset, u64, Vec<(&'static str, Run, Run)>);
+
 fn main() {
     let mut args = std::env::args().skip(1).map(|a| a.parse::<u64>().ok());
     let first = args.next().flatten().unwrap_or(10);
     let count = args.next().flatten().unwrap_or(3);
     let defaults = DffParams::from_config(&DffConfig::default());
+    let reciprocal = DffParams {
+        interpolation: PeakInterpolation::Reciprocal,
+        ..defaults.clone()
+    };
     let fixed_step = DffParams {
         step_from_sweep: false,
         ..defaults.clone()
@@ -155,7 +163,7 @@ fn main() {
          slice | of them finite | finite & >25 % off | marked farther |"
     );
     println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|");
-    let mut noise_rows = Vec::new();
+    let mut noise_rows: Vec<NoiseRows> = Vec::new();
     for preset in [LensPreset::Dslr, LensPreset::C920] {
         for seed in first..first + count {
             let mut cam = camera(preset, seed, true);
@@ -180,6 +188,11 @@ fn main() {
             for (name, controls) in &plans {
                 let r = run(&mut cam, &lens, controls, &truth, defaults.clone());
                 row(&format!("{} · {seed} · {name}", preset.name()), &r);
+                let r = run(&mut cam, &lens, controls, &truth, reciprocal.clone());
+                row(
+                    &format!("{} · {seed} · {name}, reciprocal", preset.name()),
+                    &r,
+                );
             }
             // The same even plan with the tap distance fixed at 2 (before step-from-sweep).
             let r = run(&mut cam, &lens, &plans[0].1, &truth, fixed_step.clone());
@@ -199,14 +212,29 @@ fn main() {
                     ..defaults.clone()
                 },
             );
-            let noisy_on = run(&mut cam, &lens, &controls, &truth, estimated.clone());
-            let noisy_off = run(&mut cam, &lens, &controls, &truth, fixed.clone());
+            let recip_fixed = DffParams {
+                interpolation: PeakInterpolation::Reciprocal,
+                ..fixed.clone()
+            };
             let mut clean = camera(preset, seed, false);
-            let clean_on = run(&mut clean, &lens, &controls, &truth, estimated);
-            let clean_off = run(&mut clean, &lens, &controls, &truth, fixed);
-            noise_rows.push((preset, seed, noisy_on, clean_on, noisy_off, clean_off));
+            let mut pairs = Vec::new();
+            for (label, params) in [
+                ("on", estimated),
+                ("off (fixed floor)", fixed),
+                ("off, reciprocal", recip_fixed),
+            ] {
+                let noisy = run(&mut cam, &lens, &controls, &truth, params.clone());
+                let clean = run(&mut clean, &lens, &controls, &truth, params);
+                pairs.push((label, noisy, clean));
+            }
+            noise_rows.push((preset, seed, pairs));
         }
     }
+    print_noise(&noise_rows);
+}
+
+/// The noise table: each setting on the noisy sensor against the same scene noise-free.
+fn print_noise(noise_rows: &[NoiseRows]) {
     println!();
     println!("## Noise (the default plan, N = 16)");
     println!();
@@ -215,8 +243,8 @@ fn main() {
          clean | AbsRel ratio | noisy: below floor / low confidence / edge / farther |"
     );
     println!("|---|---|---:|---:|---:|---:|---:|");
-    for (preset, seed, on, clean_on, off, clean_off) in &noise_rows {
-        for (label, n, c) in [("on", on, clean_on), ("off (fixed floor)", off, clean_off)] {
+    for (preset, seed, pairs) in noise_rows {
+        for (label, n, c) in pairs {
             let pct = |v: u64| 100.0 * v as f64 / n.stats.pixels.max(1) as f64;
             println!(
                 "| {} · {seed} | {label} | {} | {:.1} % / {:.1} % | {:.4} / {:.4} | {:.2} | \

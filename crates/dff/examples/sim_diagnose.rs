@@ -49,6 +49,7 @@ fn main() {
     let interpolation = match args.get(7).map(String::as_str) {
         Some("none") => focusd_dff::PeakInterpolation::None,
         Some("parabolic") => focusd_dff::PeakInterpolation::Parabolic,
+        Some("reciprocal") => focusd_dff::PeakInterpolation::Reciprocal,
         _ => focusd_dff::PeakInterpolation::Gaussian,
     };
     std::fs::create_dir_all(&out).expect("out dir");

@@ -17,7 +17,10 @@
 //! (Nayar & Nakagawa's choice) fits `ln f = a − (i − μ)² / 2σ²` through the three points:
 //! `δ = (ln f− − ln f+) / (2 (ln f− − 2 ln f0 + ln f+))`. It needs all three values positive
 //! and a strictly concave log-curve; otherwise, and when asked for, the parabolic fit
-//! `δ = (f− − f+) / (2 (f− − 2 f0 + f+))` is used. `δ` is clamped to `[−½, ½]` (with `f0` the
+//! `δ = (f− − f+) / (2 (f− − 2 f0 + f+))` is used. The reciprocal fit
+//! (`dff.interpolation = "reciprocal"`) puts the parabola through `1/f` instead: a measure
+//! that falls as the inverse of a blur growing linearly away from focus has a heavier tail
+//! than a Gaussian, and the Gaussian fit of such a curve pulls the peak toward the slice. `δ` is clamped to `[−½, ½]` (with `f0` the
 //! maximum both fits stay inside that range anyway). The fractional slice index `i0 + δ` maps
 //! to a control by linear interpolation between the neighbouring slices' controls and then to
 //! metres through [`LensModel::in_focus_distance_m`]. (Fitting at the slices' own controls or
@@ -49,6 +52,7 @@
               with its SIMD target features; a plain #[inline] leaves them at the SSE2 baseline"
 )]
 
+pub use focusd_core::config::PeakInterpolation;
 use focusd_core::config::{self, FocusMeasure};
 use focusd_core::depthmap::{FARTHER_THAN_BOUND, INVALID_DEPTH_M};
 use focusd_core::format::SliceFormat;
@@ -73,19 +77,6 @@ pub const DISTINCT_FROM_FAR: f32 = 3.0;
 /// focus curve (with the noise estimate on): less is the curve wandering with the noise.
 pub const PEAK_PROMINENCE: f32 = 0.3;
 
-/// How the focus curve's peak is refined between slices.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
-pub enum PeakInterpolation {
-    /// The best slice as it is.
-    None,
-    /// Parabola through the peak and its two neighbours.
-    Parabolic,
-    /// Gaussian through the peak and its two neighbours (parabola in `ln f`), falling back to
-    /// the parabola where the logarithm is undefined or not concave.
-    #[default]
-    Gaussian,
-}
-
 /// Focus-breathing alignment: slice `n` is resampled at `c + scale[n] · (p − c)` (bilinear)
 /// before measuring, where `c` is the principal point. `scale[n]` is the slice's magnification
 /// relative to the reference slice (a calibrated input; `1.0` leaves a slice as it is).
@@ -100,7 +91,7 @@ pub struct SliceAlignment {
 }
 
 /// Depth-from-focus settings: the `[dff]` section ([`DffParams::from_config`]) plus the knobs
-/// a configuration file does not set (interpolation, edge peaks, the breathing alignment).
+/// a configuration file does not set (edge peaks, the breathing alignment).
 #[derive(Debug, Clone, PartialEq)]
 pub struct DffParams {
     /// Focus measure operator.
@@ -134,7 +125,7 @@ pub struct DffParams {
 
 impl DffParams {
     /// The settings a `[dff]` section gives (the consumer process and offline runs use
-    /// exactly this mapping); Gaussian interpolation, no edge peaks, no alignment.
+    /// exactly this mapping); no edge peaks, no alignment.
     #[must_use]
     pub fn from_config(d: &config::DffConfig) -> Self {
         Self {
@@ -142,7 +133,7 @@ impl DffParams {
             window_px: d.window_px,
             step_px: d.step_px,
             step_from_sweep: d.step_from_sweep,
-            interpolation: PeakInterpolation::Gaussian,
+            interpolation: d.interpolation,
             min_energy: d.min_energy(),
             estimate_noise: d.estimate_noise,
             min_confidence: d.min_confidence,
@@ -1309,6 +1300,16 @@ pub fn peak_offset(left: f32, peak: f32, right: f32, method: PeakInterpolation) 
             }
             parabolic()
         }
+        PeakInterpolation::Reciprocal => {
+            if left > 0.0 && peak > 0.0 && right > 0.0 {
+                let (a, b, c) = (left.recip(), peak.recip(), right.recip());
+                let den = a - 2.0 * b + c;
+                if den > 0.0 {
+                    return (0.5 * (a - c) / den).clamp(-0.5, 0.5);
+                }
+            }
+            parabolic()
+        }
     }
 }
 
@@ -1629,6 +1630,39 @@ mod tests {
             let d = peak_offset(g(-1.0), g(0.0), g(1.0), PeakInterpolation::Gaussian);
             assert!((d - mu).abs() < 1e-4, "mu {mu}: {d}");
         }
+    }
+
+    #[test]
+    fn reciprocal_offset_is_exact_where_one_over_the_measure_is_a_parabola() {
+        for mu in [-0.45_f32, -0.2, 0.0, 0.1, 0.4] {
+            let f = |i: f32| 1.0 / (0.5 + 0.8 * (i - mu).powi(2));
+            let d = peak_offset(f(-1.0), f(0.0), f(1.0), PeakInterpolation::Reciprocal);
+            assert!((d - mu).abs() < 1e-5, "mu {mu}: {d}");
+            // The Gaussian fit of the same heavy-tailed curve is biased toward the slice.
+            let g = peak_offset(f(-1.0), f(0.0), f(1.0), PeakInterpolation::Gaussian);
+            assert!(mu == 0.0 || g.abs() < mu.abs() - 0.01, "mu {mu}: {g}");
+        }
+        // A zero neighbour has no reciprocal: the parabola.
+        let d = peak_offset(0.0, 4.0, 2.0, PeakInterpolation::Reciprocal);
+        let e = peak_offset(0.0, 4.0, 2.0, PeakInterpolation::Parabolic);
+        assert!((d - e).abs() < 1e-6 && d > 0.0, "{d} {e}");
+        assert!(peak_offset(3.0, 3.0, 3.0, PeakInterpolation::Reciprocal).abs() < 1e-9);
+    }
+
+    #[test]
+    fn the_configured_interpolation_reaches_the_parameters() {
+        let d = config::DffConfig {
+            interpolation: PeakInterpolation::Reciprocal,
+            ..config::DffConfig::default()
+        };
+        assert_eq!(
+            DffParams::from_config(&d).interpolation,
+            PeakInterpolation::Reciprocal
+        );
+        assert_eq!(
+            DffParams::from_config(&config::DffConfig::default()).interpolation,
+            PeakInterpolation::Gaussian
+        );
     }
 
     #[test]

@@ -94,6 +94,27 @@ impl std::str::FromStr for FocusMeasure {
     }
 }
 
+/// How the focus curve's peak is refined between slices, from the peak `f0` and its two
+/// neighbours `f−`, `f+` (`dff.interpolation`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PeakInterpolation {
+    /// The best slice as it is.
+    None,
+    /// Parabola through the peak and its two neighbours.
+    Parabolic,
+    /// Gaussian through the peak and its two neighbours (parabola in `ln f`), falling back to
+    /// the parabola where the logarithm is undefined or not concave.
+    #[default]
+    Gaussian,
+    /// Parabola through `1/f` (the measure falling as the inverse of a blur that grows
+    /// linearly away from focus, a heavier tail than the Gaussian's), falling back to the
+    /// parabola where `1/f` is undefined or not convex. Measured better than `gaussian` on
+    /// the simulator's noisy `c920` scenes and most noisy `dslr` ones, worse on noise-free
+    /// `dslr` renders (README, "Depth from focus").
+    Reciprocal,
+}
+
 /// Allowed focus window sides, pixels (odd).
 pub const WINDOW_PX: std::ops::RangeInclusive<u32> = 1..=63;
 /// Allowed tap distances of the modified Laplacian, pixels.
@@ -111,6 +132,8 @@ pub struct DffConfig {
     pub min_confidence: f32,
     /// Tap distance of the modified Laplacian in pixels (1–4); larger steps see coarser texture.
     pub step_px: u32,
+    /// Peak refinement between slices: `gaussian`, `reciprocal`, `parabolic` or `none`.
+    pub interpolation: PeakInterpolation,
     /// Choose the tap distance from the sweep instead: the blur change between neighbouring
     /// slices, halved, within 2–4 pixels (a sparse sweep wants coarser texture).
     pub step_from_sweep: bool,
@@ -131,6 +154,7 @@ impl Default for DffConfig {
             window_px: 9,
             min_confidence: 0.4,
             step_px: 2,
+            interpolation: PeakInterpolation::Gaussian,
             step_from_sweep: true,
             min_energy: None,
             estimate_noise: false,
@@ -212,5 +236,24 @@ mod tests {
             assert_eq!(d.measure, m);
         }
         assert!("fft".parse::<FocusMeasure>().is_err());
+    }
+
+    #[test]
+    fn interpolations_parse_from_their_kebab_case_names_and_nothing_else() {
+        for (name, want) in [
+            ("none", PeakInterpolation::None),
+            ("parabolic", PeakInterpolation::Parabolic),
+            ("gaussian", PeakInterpolation::Gaussian),
+            ("reciprocal", PeakInterpolation::Reciprocal),
+        ] {
+            let d: DffConfig = toml::from_str(&format!("interpolation = \"{name}\"\n")).unwrap();
+            assert_eq!(d.interpolation, want);
+        }
+        let e = toml::from_str::<DffConfig>("interpolation = \"cubic\"\n").unwrap_err();
+        assert!(e.to_string().contains("reciprocal"), "{e}");
+        assert_eq!(
+            DffConfig::default().interpolation,
+            PeakInterpolation::Gaussian
+        );
     }
 }

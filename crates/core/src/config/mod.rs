@@ -34,7 +34,7 @@ use serde::{Deserialize, Serialize};
 pub use camera::{CameraBackend, CameraConfig, LensConfig};
 pub use dataset::DatasetConfig;
 pub use depth_sensor::{DepthBackend, DepthSensorConfig, DeviceLogLevel, PoseConfig};
-pub use dff::{DffConfig, FocusMeasure, STEP_PX, WINDOW_PX};
+pub use dff::{DffConfig, FocusMeasure, PeakInterpolation, STEP_PX, WINDOW_PX};
 pub use infer::{ExecutionProvider, InferConfig};
 pub use obstacles::ObstaclesConfig;
 pub use publish::PublishConfig;
