@@ -77,6 +77,16 @@ def masked_loss(kind: str, pred: torch.Tensor, depth: torch.Tensor, mask: torch.
     return torch.nn.functional.smooth_l1_loss(pred[m], depth[m], beta=0.1)
 
 
+def slice_subset(stack: torch.Tensor, dist: torch.Tensor, min_slices: int, rng: np.random.Generator):
+    """A batch's stacks cut to one random subset of their slices, in sweep order: between
+    `min_slices` and all of them, every subset size equally likely. A network that reads each
+    slice's in-focus distance learns so to take stacks of other lengths and focus distances."""
+    n = stack.shape[1]
+    k = int(rng.integers(min(min_slices, n), n + 1))
+    keep = torch.from_numpy(np.sort(rng.choice(n, size=k, replace=False))).to(stack.device)
+    return stack.index_select(1, keep), dist.index_select(1, keep)
+
+
 def manifest_sha256(directory: str) -> str:
     with open(os.path.join(directory, "manifest.json"), "rb") as f:
         return hashlib.sha256(f.read()).hexdigest()
@@ -133,6 +143,7 @@ def train(args) -> int:
             "model": args.model, "slices": int(n), "size": [int(h), int(w)], "out": [int(out[0]), int(out[1])],
             "mean_depth_m": float(d.mean()) if d.size else 2.0, "lr": args.lr, "batch": args.batch,
             "epochs": args.epochs, "augment": args.augment, "seed": args.seed,
+            "slice_subsets": args.slice_subsets, "lr_decay": args.lr_decay,
             "data": os.path.abspath(args.data), "manifest_sha256": manifest_sha256(args.data),
             "focus_distances_m": [None if not math.isfinite(x) else float(x) for x in first.focus_distances_m],
             "calibration": train_set.shards.manifest.get("calibration"),
@@ -146,21 +157,32 @@ def train(args) -> int:
         opt = torch.optim.SGD(net.parameters(), lr=cfg["lr"], momentum=0.9)
         loss_kind = "mse"
     history, start_epoch = [], 0
+    gen = torch.Generator().manual_seed(args.seed + (state["epoch"] + 1 if state is not None else 0))
+    loader = DataLoader(train_set, batch_size=cfg["batch"], shuffle=True, generator=gen, num_workers=args.workers)
+    # Cosine decay to zero over the run's steps: the last epochs settle instead of ending
+    # wherever the last few steps of a constant rate left the weights.
+    sched = (torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, cfg["epochs"] * len(loader)))
+             if cfg.get("lr_decay") == "cosine" else None)
     if state is not None:
         net.load_state_dict(state["state"])
         opt.load_state_dict(state["optim"])
+        if sched is not None and state.get("sched") is not None:
+            sched.load_state_dict(state["sched"])
         history, start_epoch = state["history"], state["epoch"] + 1
         torch.set_rng_state(state["rng"])
         print(f"resuming {ckpt_path} after epoch {start_epoch}", file=sys.stderr)
-    gen = torch.Generator().manual_seed(args.seed + start_epoch)
-    loader = DataLoader(train_set, batch_size=cfg["batch"], shuffle=True, generator=gen, num_workers=args.workers)
     test_loader = DataLoader(test_set, batch_size=cfg["batch"], num_workers=args.workers)
     steps_left = args.max_steps
+    subsets = cfg.get("slice_subsets")
     for epoch in range(start_epoch, args.epochs):
         started = time.monotonic()
         total, losses = len(loader), []
+        # Per epoch, so that a resumed run draws the same subsets as an unbroken one.
+        pick = np.random.default_rng([args.seed, epoch])
         for i, batch in enumerate(loader):
             stack, dist, depth, mask = batch_inputs(batch, dev)
+            if subsets:
+                stack, dist = slice_subset(stack, dist, subsets, pick)
             pred, _ = models.predict(net, args.model, stack, dist)
             loss = masked_loss(loss_kind, pred, depth, mask)
             opt.zero_grad()
@@ -168,6 +190,8 @@ def train(args) -> int:
             # Clipped: MSE on depths up to several metres gives the first steps large gradients.
             torch.nn.utils.clip_grad_norm_(net.parameters(), CLIP_NORM)
             opt.step()
+            if sched is not None:
+                sched.step()
             losses.append(loss.item())
             progress(f"{args.model} epoch {epoch + 1}/{args.epochs}", i + 1, total, started, f"loss {np.mean(losses[-20:]):.4f}")
             if steps_left is not None:
@@ -177,7 +201,9 @@ def train(args) -> int:
         test = evaluate_net(net, args.model, test_loader, dev) if len(test_set) else {}
         history.append({"epoch": epoch, "train_loss": float(np.mean(losses)), "step_losses": losses, "test": test, "seconds": time.monotonic() - started})
         print(f"epoch {epoch + 1}: train {loss_kind} {np.mean(losses):.4f}, test MAE {test.get('mae_m', float('nan')):.3f} m, AbsRel {test.get('abs_rel', float('nan')):.3f}", file=sys.stderr)
-        save_atomic({"model": args.model, "config": cfg, "state": net.state_dict(), "optim": opt.state_dict(), "epoch": epoch, "history": history, "rng": torch.get_rng_state()}, ckpt_path)
+        save_atomic({"model": args.model, "config": cfg, "state": net.state_dict(), "optim": opt.state_dict(),
+                     "sched": sched.state_dict() if sched is not None else None, "epoch": epoch,
+                     "history": history, "rng": torch.get_rng_state()}, ckpt_path)
         with open(os.path.join(args.out, "history.json"), "w") as f:
             json.dump({"config": cfg, "history": history}, f, indent=1)
         if steps_left is not None and steps_left <= 0:
@@ -443,6 +469,10 @@ def main(argv=None) -> int:
     t.add_argument("--lr", type=float, default=None, help="default: 1e-3 (Adam, focus-volume), 1e-2 (SGD, paper)")
     t.add_argument("--augment", type=int, default=0, help="K perspective perturbations per capture (the report: 10)")
     t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--slice-subsets", type=int, default=0, metavar="MIN",
+                   help="train each batch on a random subset of MIN or more of its slices (focus-volume only; 0: all)")
+    t.add_argument("--lr-decay", choices=["none", "cosine"], default="none",
+                   help="learning rate over the run: constant, or cosine decay to zero over the --epochs the run was started with")
     t.add_argument("--max-steps", type=int, default=None, help="stop after this many steps (smoke tests)")
     t.add_argument("--resume", action="store_true")
     e = sub.add_parser("evaluate", help="Table I-style metrics of runs on the test captures")
@@ -464,6 +494,10 @@ def main(argv=None) -> int:
         q.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
     args = p.parse_args(argv)
     if args.command == "train":
+        if args.slice_subsets and args.model != "focus-volume":
+            p.error(f"--slice-subsets needs a network that takes any number of slices (focus-volume), not {args.model}")
+        if args.slice_subsets < 0:
+            p.error("--slice-subsets takes a number of slices ≥ 1 (or 0 for all of them)")
         if args.lr is None:
             args.lr = 1e-3 if args.model == "focus-volume" else 1e-2
         return train(args)

@@ -1,5 +1,6 @@
 """The networks' shapes, and focus-volume's independence of the number of slices."""
 
+import os
 import unittest
 
 import numpy as np
@@ -50,6 +51,66 @@ class Models(unittest.TestCase):
         a, _ = net(x, dist)
         b, _ = net(x[:, perm], dist[:, perm])
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+
+    def test_slice_subsets_keep_the_sweep_order_and_pair_each_slice_with_its_distance(self):
+        from focusd_training.train import slice_subset
+
+        n = 16
+        stack = torch.arange(n, dtype=torch.float32).reshape(1, n, 1, 1, 1).expand(2, n, 3, 4, 4).contiguous()
+        dist = torch.linspace(0.3, 5.0, n).expand(2, n).contiguous()
+        rng = np.random.default_rng(0)
+        sizes = set()
+        for _ in range(200):
+            s, d = slice_subset(stack, dist, 4, rng)
+            k = s.shape[1]
+            sizes.add(k)
+            self.assertTrue(4 <= k <= n)
+            kept = s[0, :, 0, 0, 0].long()
+            self.assertTrue(bool((kept[1:] > kept[:-1]).all()), kept)
+            torch.testing.assert_close(d[0], dist[0, kept])
+            torch.testing.assert_close(s[1], s[0])
+        self.assertEqual(sizes, set(range(4, n + 1)))
+        # Fewer slices than the minimum: all of them.
+        s, _ = slice_subset(stack[:, :3], dist[:, :3], 4, rng)
+        self.assertEqual(s.shape[1], 3)
+
+    def test_cosine_decay_ends_the_run_near_zero_and_resumes_from_its_checkpoint(self):
+        import contextlib
+        import io
+        import tempfile
+
+        from focusd_training.train import main
+
+        rng = np.random.default_rng(5)
+        samples = [fixtures.random_sample(rng, c, q, n=4, size=(32, 32), out=(4, 4))
+                   for c in ("a-000", "b-000") for q in range(4)]
+        with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stderr(io.StringIO()):
+            data, out = os.path.join(tmp, "data"), os.path.join(tmp, "run")
+            fixtures.write(data, [samples[:4], samples[4:]], split_test=("b-000",))
+            args = ["train", "--data", data, "--model", "focus-volume", "--out", out, "--batch", "2",
+                    "--device", "cpu", "--lr-decay", "cosine", "--slice-subsets", "2"]
+            self.assertEqual(main(args + ["--epochs", "1"]), 0)
+            ckpt = torch.load(os.path.join(out, "checkpoint.pt"), weights_only=False)
+            self.assertEqual(ckpt["config"]["lr_decay"], "cosine")
+            self.assertEqual(ckpt["config"]["slice_subsets"], 2)
+            # The decay runs over the first invocation's --epochs: one epoch ends at zero.
+            self.assertLess(ckpt["optim"]["param_groups"][0]["lr"], 1e-9)
+            self.assertEqual(ckpt["sched"]["last_epoch"], 2)
+            self.assertEqual(main(args + ["--epochs", "2", "--resume"]), 0)
+            ckpt = torch.load(os.path.join(out, "checkpoint.pt"), weights_only=False)
+            self.assertEqual((ckpt["epoch"], ckpt["sched"]["last_epoch"]), (1, 4))
+
+    def test_slice_subsets_are_refused_for_a_network_of_fixed_slices(self):
+        import contextlib
+        import io
+
+        from focusd_training.train import main
+
+        err = io.StringIO()
+        with self.assertRaises(SystemExit) as e, contextlib.redirect_stderr(err):
+            main(["train", "--data", "unused", "--model", "paper", "--out", "unused", "--slice-subsets", "4"])
+        self.assertEqual(e.exception.code, 2)
+        self.assertIn("focus-volume", err.getvalue())
 
     def test_metrics_match_their_definitions(self):
         acc = Accumulator()
