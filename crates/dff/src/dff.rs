@@ -20,12 +20,13 @@
 //! `δ = (f− − f+) / (2 (f− − 2 f0 + f+))` is used. The reciprocal fit
 //! (`dff.interpolation = "reciprocal"`) puts the parabola through `1/f` instead: a measure
 //! that falls as the inverse of a blur growing linearly away from focus has a heavier tail
-//! than a Gaussian, and the Gaussian fit of such a curve pulls the peak toward the slice. `δ` is clamped to `[−½, ½]` (with `f0` the
-//! maximum both fits stay inside that range anyway). The fractional slice index `i0 + δ` maps
-//! to a control by linear interpolation between the neighbouring slices' controls and then to
-//! metres through [`LensModel::in_focus_distance_m`]. (Fitting at the slices' own controls or
-//! in-focus inverse distances instead, for the unevenly spaced slices of a snapped plan, did
-//! not do better on the simulator: `examples/depth_study`.)
+//! than a Gaussian, and the Gaussian fit of such a curve pulls the peak toward the slice. `δ`
+//! is clamped to `[−½, ½]` (with `f0` the maximum every fit stays inside that range anyway).
+//! The fractional slice index `i0 + δ` maps to a control by linear interpolation between the
+//! neighbouring slices' controls and then to metres through
+//! [`LensModel::in_focus_distance_m`]. (Fitting at the slices' own controls or in-focus inverse
+//! distances instead, for the unevenly spaced slices of a snapped plan, did not do better on
+//! the simulator: `examples/depth_study`.)
 //!
 //! # Noise and confidence
 //!
