@@ -157,27 +157,28 @@ def train(args) -> int:
         opt = torch.optim.SGD(net.parameters(), lr=cfg["lr"], momentum=0.9)
         loss_kind = "mse"
     history, start_epoch = [], 0
-    gen = torch.Generator().manual_seed(args.seed + (state["epoch"] + 1 if state is not None else 0))
-    loader = DataLoader(train_set, batch_size=cfg["batch"], shuffle=True, generator=gen, num_workers=args.workers)
-    # Cosine decay to zero over the run's steps: the last epochs settle instead of ending
-    # wherever the last few steps of a constant rate left the weights.
-    sched = (torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, cfg["epochs"] * len(loader)))
-             if cfg.get("lr_decay") == "cosine" else None)
     if state is not None:
         net.load_state_dict(state["state"])
         opt.load_state_dict(state["optim"])
-        if sched is not None and state.get("sched") is not None:
-            sched.load_state_dict(state["sched"])
         history, start_epoch = state["history"], state["epoch"] + 1
         torch.set_rng_state(state["rng"])
         print(f"resuming {ckpt_path} after epoch {start_epoch}", file=sys.stderr)
+    gen = torch.Generator().manual_seed(args.seed + start_epoch)
+    loader = DataLoader(train_set, batch_size=cfg["batch"], shuffle=True, generator=gen, num_workers=args.workers)
+    # Cosine decay to zero over the run's steps: the last epochs settle instead of ending
+    # wherever the last few steps of a constant rate left the weights.
+    sched = None
+    if cfg.get("lr_decay") == "cosine":
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, cfg["epochs"] * len(loader)))
+        if state is not None and state.get("sched") is not None:
+            sched.load_state_dict(state["sched"])
     test_loader = DataLoader(test_set, batch_size=cfg["batch"], num_workers=args.workers)
     steps_left = args.max_steps
     subsets = cfg.get("slice_subsets")
     for epoch in range(start_epoch, args.epochs):
         started = time.monotonic()
         total, losses = len(loader), []
-        # Per epoch, so that a resumed run draws the same subsets as an unbroken one.
+        # Drawn from (seed, epoch): a run's subsets do not depend on where it was resumed.
         pick = np.random.default_rng([args.seed, epoch])
         for i, batch in enumerate(loader):
             stack, dist, depth, mask = batch_inputs(batch, dev)

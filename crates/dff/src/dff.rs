@@ -1278,40 +1278,35 @@ fn update_row(
 }
 
 /// Sub-slice offset of the peak from the focus values at the best slice and its neighbours.
+///
+/// Every fit is the vertex of the parabola through `(−1, g(f−)), (0, g(f0)), (1, g(f+))` for
+/// a transform `g` that turns the curve's peak into a maximum: `f` itself (parabolic), `ln f`
+/// (Gaussian), `−1/f` (reciprocal). The last two need positive values and fall back to the
+/// parabola where they have none or where the transformed curve is not concave.
 #[must_use]
 pub fn peak_offset(left: f32, peak: f32, right: f32, method: PeakInterpolation) -> f32 {
-    let parabolic = || {
-        let den = left - 2.0 * peak + right;
-        if den < 0.0 {
-            (0.5 * (left - right) / den).clamp(-0.5, 0.5)
-        } else {
-            0.0
-        }
-    };
+    let parabolic = || concave_vertex(left, peak, right).unwrap_or(0.0);
+    let positive = left > 0.0 && peak > 0.0 && right > 0.0;
     match method {
         PeakInterpolation::None => 0.0,
         PeakInterpolation::Parabolic => parabolic(),
-        PeakInterpolation::Gaussian => {
-            if left > 0.0 && peak > 0.0 && right > 0.0 {
-                let (a, b, c) = (left.ln(), peak.ln(), right.ln());
-                let den = a - 2.0 * b + c;
-                if den < 0.0 {
-                    return (0.5 * (a - c) / den).clamp(-0.5, 0.5);
-                }
-            }
-            parabolic()
-        }
-        PeakInterpolation::Reciprocal => {
-            if left > 0.0 && peak > 0.0 && right > 0.0 {
-                let (a, b, c) = (left.recip(), peak.recip(), right.recip());
-                let den = a - 2.0 * b + c;
-                if den > 0.0 {
-                    return (0.5 * (a - c) / den).clamp(-0.5, 0.5);
-                }
-            }
-            parabolic()
-        }
+        PeakInterpolation::Gaussian => positive
+            .then(|| concave_vertex(left.ln(), peak.ln(), right.ln()))
+            .flatten()
+            .unwrap_or_else(parabolic),
+        PeakInterpolation::Reciprocal => positive
+            .then(|| concave_vertex(-left.recip(), -peak.recip(), -right.recip()))
+            .flatten()
+            .unwrap_or_else(parabolic),
     }
+}
+
+/// The vertex, within ±½, of the parabola through `(−1, a), (0, b), (1, c)` when it is a
+/// maximum (strictly concave); `None` otherwise.
+#[inline(always)]
+fn concave_vertex(a: f32, b: f32, c: f32) -> Option<f32> {
+    let den = a - 2.0 * b + c;
+    (den < 0.0).then(|| (0.5 * (a - c) / den).clamp(-0.5, 0.5))
 }
 
 /// The segment of a sweep of `slices` a fractional slice index falls in: its first slice and
